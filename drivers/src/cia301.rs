@@ -1,0 +1,1 @@
+//! CiA 301: NMT, SYNC, heartbeat, EMCY, expedited SDO.

@@ -1,0 +1,1 @@
+//! CiA 406 encoder profile.

@@ -1,0 +1,18 @@
+//! tandem-drivers: how tandem talks to drives and encoders.
+//!
+//! The [`bus::CanBus`] trait is the only I/O boundary: SocketCAN ([`socketcan_bus`]) and the
+//! in-memory hub ([`bus::MemBus`]) implement it. The protocol modules are sans-IO: they turn
+//! frames into typed values and back, and hold the CiA 402 state machines, so the daemon, the
+//! emulator and the tests share one implementation of each protocol. Nothing here depends on
+//! tokio or mcap.
+
+pub mod bus;
+pub mod cia301;
+pub mod cia402;
+pub mod cia406;
+pub mod frame;
+pub mod socketcan_bus;
+pub mod units;
+
+pub use bus::{BusError, CanBus, IdFilter, MemBus, MemEndpoint, Received};
+pub use frame::Frame;
