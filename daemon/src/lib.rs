@@ -1,8 +1,17 @@
 //! tandem-daemon: the control side of tandem.
 //!
 //! `tandemd` drives two or more torque-mode servo drives on one geared output. The control law
-//! ([`control`]) is pure; the cycle runner ([`runner`]) owns the bus and the clock; the API and
-//! the recorder run on their own threads and meet the control thread only through bounded
-//! lock-free queues carrying the plain records of [`telemetry`].
+//! ([`control`]) is pure; the cycle runner ([`runner`]) owns the bus and the clock; the API
+//! ([`api`]) and the recorder ([`recorder`]) run on their own threads and meet the control
+//! thread only through bounded lock-free queues carrying the plain records of [`telemetry`].
 
+pub mod api;
+pub mod clock;
+pub mod config;
+pub mod control;
+#[cfg(feature = "sim")]
+pub mod embedded;
+pub mod recorder;
+pub mod recording;
+pub mod runner;
 pub mod telemetry;

@@ -151,6 +151,8 @@ pub struct Event {
 }
 
 /// What the control thread hands to the recorder.
+// Cycle is the big one and also the most frequent, so boxing it would only add an allocation.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Record {
     Frame(FrameRecord),

@@ -32,7 +32,9 @@ pub enum BusError {
     #[error("CAN interface '{0}' does not exist")]
     NoSuchInterface(String),
     /// The kernel has no SocketCAN (AF_CAN not supported).
-    #[error("this kernel has no SocketCAN support (AF_CAN: address family not supported); load the can and can-raw modules or use the embedded emulator")]
+    #[error(
+        "this kernel has no SocketCAN support (AF_CAN: address family not supported); load the can and can-raw modules or use the embedded emulator"
+    )]
     NoKernelSupport,
     /// Any other OS error, with errno and text.
     #[error("CAN I/O error on '{iface}': {message} (errno {errno})")]

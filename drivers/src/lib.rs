@@ -10,9 +10,12 @@ pub mod bus;
 pub mod cia301;
 pub mod cia402;
 pub mod cia406;
+pub mod clock;
 pub mod frame;
 pub mod socketcan_bus;
 pub mod units;
 
 pub use bus::{BusError, CanBus, IdFilter, MemBus, MemEndpoint, Received};
+pub use cia301::DecodeError;
 pub use frame::Frame;
+pub use units::{EncoderCounts, NodeId, PerMille};

@@ -1,1 +1,207 @@
-//! SocketCAN backend.
+//! SocketCAN backend: a CAN_RAW socket behind the [`CanBus`] trait.
+//!
+//! ```text
+//! struct can_frame (16 bytes): can_id u32 (EFF 0x80000000 | RTR 0x40000000 | ERR 0x20000000 | id)
+//!                              len u8, pad, res0, len8_dlc, data[8]
+//! error frame: can_id = ERR_FLAG | class bits (0x040 bus-off, 0x004 controller, ...), len 8,
+//!              data[1] controller state, data[6]/[7] TX/RX error counters
+//! ```
+//!
+//! The socket is opened non-blocking with kernel ID filters, optional error frames and
+//! SO_TIMESTAMPNS receive timestamps; [`CanBus::recv`] waits with ppoll(2) up to an absolute
+//! CLOCK_MONOTONIC deadline, with nanosecond resolution.
+//!
+//! What the bus does on start/stop/error: a frame sent while the interface is down fails with
+//! ENETDOWN, reported as [`BusError::BusOff`]; when the controller's queue is full (no ACK, bus
+//! saturated, bus-off) the kernel answers ENOBUFS at once, reported as
+//! [`BusError::TxQueueFull`] with the dropped frame. Controller problems (error passive,
+//! bus-off, restarted) arrive, when asked for, as error frames: they come back from `recv` as
+//! ordinary [`Frame`]s with [`ERR_FLAG`](crate::frame::ERR_FLAG) set, not as `Err`, so the
+//! supervisor sees them in order with the data frames.
+
+use std::io;
+use std::os::fd::AsFd;
+use std::time::{Duration, SystemTime};
+
+use nix::errno::Errno;
+use nix::poll::{PollFd, PollFlags, ppoll};
+use nix::sys::time::TimeSpec;
+use socketcan::{CanFilter, CanFrame, CanSocket, EmbeddedFrame, Socket, SocketOptions};
+
+use crate::bus::{BusError, CanBus, IdFilter, Received};
+use crate::clock::monotonic_now_ns;
+use crate::frame::Frame;
+
+/// All error classes (Linux `CAN_ERR_MASK`).
+const ERR_MASK_ALL: u32 = 0x1FFF_FFFF;
+
+/// A CAN_RAW socket bound to one interface.
+#[derive(Debug)]
+pub struct SocketCanBus {
+    sock: CanSocket,
+    iface: String,
+}
+
+impl SocketCanBus {
+    /// Open `iface` with kernel acceptance `filters` (empty = everything) and, if
+    /// `error_frames`, all error classes reported as error frames.
+    pub fn open(iface: &str, filters: &[IdFilter], error_frames: bool) -> Result<SocketCanBus, BusError> {
+        let err = |e: io::Error| map_error(iface, &e, None);
+        let sock = CanSocket::open(iface).map_err(err)?;
+        if !filters.is_empty() {
+            let kernel: Vec<CanFilter> = filters.iter().map(|f| CanFilter::new(f.id, f.mask)).collect();
+            sock.set_filters(&kernel).map_err(err)?;
+        }
+        if error_frames {
+            sock.set_error_filter(ERR_MASK_ALL).map_err(err)?;
+        }
+        sock.set_recv_timestamp(true).map_err(err)?;
+        sock.set_nonblocking(true).map_err(err)?;
+        Ok(SocketCanBus { sock, iface: iface.to_string() })
+    }
+
+    pub fn iface(&self) -> &str {
+        &self.iface
+    }
+
+    /// One non-blocking read: `Ok(None)` when the queue is empty.
+    fn try_read(&mut self) -> Result<Option<Received>, BusError> {
+        loop {
+            match self.sock.read_frame_with_timestamps() {
+                Ok((frame, ts)) => {
+                    let timestamp_ns = ts.socket.and_then(system_time_ns);
+                    return Ok(Some(Received { frame: from_socketcan(&frame), timestamp_ns }));
+                }
+                Err(e) if e.kind() == io::ErrorKind::WouldBlock => return Ok(None),
+                Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+                // A datagram that is not one classic frame (cannot happen on a non-FD socket):
+                // it is consumed, skip it.
+                Err(e) if e.kind() == io::ErrorKind::InvalidData => continue,
+                Err(e) => return Err(map_error(&self.iface, &e, None)),
+            }
+        }
+    }
+}
+
+impl CanBus for SocketCanBus {
+    fn send(&mut self, frame: &Frame) -> Result<(), BusError> {
+        let cf = to_socketcan(frame);
+        loop {
+            match self.sock.write_frame(&cf) {
+                Ok(()) => return Ok(()),
+                Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+                Err(e) => return Err(map_error(&self.iface, &e, Some(*frame))),
+            }
+        }
+    }
+
+    fn recv(&mut self, deadline_ns: u64) -> Result<Option<Received>, BusError> {
+        loop {
+            if let Some(r) = self.try_read()? {
+                return Ok(Some(r));
+            }
+            let now = monotonic_now_ns();
+            if now >= deadline_ns {
+                return Ok(None);
+            }
+            let wait = TimeSpec::from_duration(Duration::from_nanos(deadline_ns - now));
+            let mut fds = [PollFd::new(self.sock.as_fd(), PollFlags::POLLIN)];
+            match ppoll(&mut fds, Some(wait), None) {
+                Ok(_) | Err(Errno::EINTR) => continue,
+                Err(e) => return Err(map_error(&self.iface, &io::Error::from(e), None)),
+            }
+        }
+    }
+}
+
+fn system_time_ns(t: SystemTime) -> Option<u64> {
+    let d = t.duration_since(SystemTime::UNIX_EPOCH).ok()?;
+    u64::try_from(d.as_nanos()).ok()
+}
+
+/// Our frame as a kernel frame.
+fn to_socketcan(f: &Frame) -> CanFrame {
+    let mut raw = socketcan::frame::can_frame_default();
+    raw.can_id = f.id;
+    raw.can_dlc = f.len.min(8);
+    raw.data = f.data;
+    CanFrame::from(raw)
+}
+
+/// A kernel frame as ours; error frames keep ERR_FLAG and their 8 data bytes.
+fn from_socketcan(cf: &CanFrame) -> Frame {
+    let id = socketcan::Frame::id_word(cf);
+    let mut f = Frame::from_raw(id, cf.data()).unwrap_or(Frame { id, len: 0, data: [0; 8] });
+    if cf.is_remote_frame() {
+        // A remote frame carries a DLC but no data; dlc() <= 8 for classic frames.
+        f.len = cf.dlc().min(8) as u8;
+    }
+    f
+}
+
+/// Map an OS error to the bus error the daemon reacts to.
+fn map_error(iface: &str, e: &io::Error, frame: Option<Frame>) -> BusError {
+    match (e.raw_os_error(), frame) {
+        (Some(libc::EAFNOSUPPORT), _) => BusError::NoKernelSupport,
+        (Some(libc::ENODEV), _) => BusError::NoSuchInterface(iface.to_string()),
+        (Some(libc::ENOBUFS | libc::EAGAIN), Some(f)) => BusError::TxQueueFull(f),
+        (Some(libc::ENETDOWN), _) => BusError::BusOff,
+        (errno, _) => BusError::Io { iface: iface.to_string(), errno: errno.unwrap_or(0), message: e.to_string() },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::frame::{EFF_FLAG, ERR_FLAG, RTR_FLAG};
+
+    #[test]
+    fn opening_without_socketcan_gives_a_typed_one_line_error() {
+        match SocketCanBus::open("vcan0", &[IdFilter::exact(0x181)], true) {
+            Ok(_) => eprintln!("vcan0 exists here; the missing-support path is not exercised"),
+            Err(e) => {
+                let expected = match &e {
+                    BusError::NoKernelSupport => true,
+                    BusError::NoSuchInterface(n) => n == "vcan0",
+                    _ => false,
+                };
+                assert!(expected, "{e:?}");
+                let msg = e.to_string();
+                assert!(!msg.is_empty() && !msg.contains('\n'), "{msg}");
+            }
+        }
+        match SocketCanBus::open("lo", &[], false) {
+            Ok(_) => eprintln!("AF_CAN exists here"),
+            Err(e) => assert!(
+                matches!(e, BusError::NoKernelSupport | BusError::Io { .. } | BusError::NoSuchInterface(_)),
+                "{e:?}"
+            ),
+        }
+    }
+
+    #[test]
+    fn errno_mapping() {
+        let f = Frame::new(0x201, &[1]).unwrap();
+        let e = |n| io::Error::from_raw_os_error(n);
+        assert_eq!(map_error("can0", &e(97), None), BusError::NoKernelSupport);
+        assert_eq!(map_error("can0", &e(19), None), BusError::NoSuchInterface("can0".into()));
+        assert_eq!(map_error("can0", &e(105), Some(f)), BusError::TxQueueFull(f));
+        assert_eq!(map_error("can0", &e(100), Some(f)), BusError::BusOff);
+        assert!(matches!(map_error("can0", &e(1), None), BusError::Io { errno: 1, .. }));
+    }
+
+    #[test]
+    fn frames_convert_both_ways() {
+        for f in [
+            Frame::new(0x181, &[1, 2, 3, 4, 5, 6, 7, 8]).unwrap(),
+            Frame::new(0x080, &[]).unwrap(),
+            Frame::from_raw(EFF_FLAG | 0x1234_5678, &[9]).unwrap(),
+            Frame::from_raw(ERR_FLAG | 0x040, &[0, 0x20, 0, 0, 0, 0, 0x80, 0x10]).unwrap(),
+        ] {
+            assert_eq!(from_socketcan(&to_socketcan(&f)), f, "{f:?}");
+        }
+        let mut rtr = Frame::from_raw(RTR_FLAG | 0x2C, &[]).unwrap();
+        rtr.len = 8;
+        assert_eq!(from_socketcan(&to_socketcan(&rtr)), rtr);
+    }
+}

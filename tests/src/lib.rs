@@ -1,1 +1,47 @@
-//! Shared helpers for the integration tests.
+//! Shared helpers for the integration tests: stepped runners on the embedded emulator.
+
+use tandem_daemon::clock::StepClock;
+use tandem_daemon::config::Config;
+use tandem_daemon::embedded::{self, EmbeddedSim};
+use tandem_daemon::runner::Runner;
+use tandem_daemon::telemetry::Mode;
+use tandem_drivers::MemEndpoint;
+
+pub type SimRunner = Runner<MemEndpoint, StepClock, EmbeddedSim>;
+
+/// The embedded default config, with the mode replaced.
+pub fn config_with_mode(mode: Mode) -> Config {
+    let text = tandem_daemon::config::EMBEDDED_SIM_TOML
+        .replace("mode = \"preload_bias\"", &format!("mode = \"{}\"", mode.name()));
+    match Config::from_toml("config/sim.toml", &text) {
+        Ok(c) => c,
+        Err(e) => panic!("embedded config must parse: {e}"),
+    }
+}
+
+/// A brought-up stepped runner on the default plant.
+pub fn stepped_runner(cfg: &Config, seed: u64) -> SimRunner {
+    let mut r = match embedded::runner(cfg, StepClock::new(), Some(seed)) {
+        Ok(r) => r,
+        Err(e) => panic!("runner: {e}"),
+    };
+    if let Err(e) = r.bring_up() {
+        panic!("bring-up: {e}");
+    }
+    r
+}
+
+/// Run `cycles` control cycles.
+pub fn run(r: &mut SimRunner, cycles: u64) {
+    for _ in 0..cycles {
+        r.run_cycle();
+    }
+}
+
+/// The true output angle of the plant (not the encoder reading).
+pub fn true_output_rad(r: &SimRunner) -> f64 {
+    r.sim().emulator().plant().output_position_rad()
+}
+
+/// One output-encoder count of the default plant, rad.
+pub const COUNT_RAD: f64 = std::f64::consts::TAU / 131072.0;

@@ -1,0 +1,456 @@
+//! The daemon's config: strict TOML, validated into domain types.
+//!
+//! Raw structs mirror the file with `deny_unknown_fields`; [`Config::from_toml`] converts them
+//! (degrees to radians, ranges and cross-field rules checked). Every refusal is one line naming
+//! the file, line, column and key, e.g.
+//! `config/sim.toml:31:11: axis.drives.node_id: node id 200 is out of range 1..=127`.
+
+use std::path::PathBuf;
+
+use serde::Deserialize;
+use tandem_sim_spans::{SpannedError, from_toml_error, node_id, render};
+
+use crate::control::ControlParams;
+use crate::telemetry::{MAX_DRIVES, Mode};
+
+/// Span helpers shared with the emulator's config (kept here when the emulator is compiled
+/// out, so the hardware build parses configs the same way).
+mod tandem_sim_spans {
+    use std::ops::Range;
+
+    #[derive(Debug, Clone, PartialEq)]
+    pub struct SpannedError {
+        pub message: String,
+        pub span: Option<Range<usize>>,
+    }
+
+    impl SpannedError {
+        pub fn new(message: impl Into<String>, span: Option<Range<usize>>) -> Self {
+            Self { message: message.into(), span }
+        }
+    }
+
+    pub fn render(file: &str, text: &str, e: &SpannedError) -> String {
+        match &e.span {
+            Some(span) => {
+                let before = &text[..span.start.min(text.len())];
+                let line = before.matches('\n').count() + 1;
+                let col = before.rfind('\n').map_or(before.len(), |p| before.len() - p - 1) + 1;
+                format!("{file}:{line}:{col}: {}", e.message)
+            }
+            None => format!("{file}: {}", e.message),
+        }
+    }
+
+    pub fn from_toml_error(e: &toml::de::Error) -> SpannedError {
+        SpannedError::new(e.message().trim().replace('\n', " "), e.span())
+    }
+
+    pub fn node_id(key: &str, v: &toml::Spanned<i64>) -> Result<u8, SpannedError> {
+        match u8::try_from(*v.get_ref()) {
+            Ok(id @ 1..=127) => Ok(id),
+            _ => Err(SpannedError::new(
+                format!("{key}: node id {} is out of range 1..=127", v.get_ref()),
+                Some(v.span()),
+            )),
+        }
+    }
+}
+
+/// The embedded default config (the emulator in process).
+pub const EMBEDDED_SIM_TOML: &str = include_str!("../../config/sim.toml");
+
+/// A refused config: one line, ready to print.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct ConfigError(pub String);
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawConfig {
+    daemon: RawDaemon,
+    bus: Option<RawBus>,
+    axis: RawAxis,
+    control: RawControl,
+    #[serde(default)]
+    supervision: RawSupervision,
+    /// Validated by the emulator's own parser (see `tandem_sim::config`).
+    plant: Option<toml::Table>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawDaemon {
+    socket: PathBuf,
+    #[serde(default = "d_period")]
+    period_us: u32,
+    /// Directory for MCAP recordings; absent = no recording.
+    recording_dir: Option<PathBuf>,
+    /// The daemon's own node id, for its heartbeat.
+    #[serde(default = "d_master_node")]
+    node_id: toml::Spanned<i64>,
+    #[serde(default = "d_heartbeat")]
+    heartbeat_ms: u16,
+}
+
+fn d_period() -> u32 {
+    1000
+}
+fn d_master_node() -> toml::Spanned<i64> {
+    toml::Spanned::new(0..0, 127)
+}
+fn d_heartbeat() -> u16 {
+    50
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawBus {
+    interface: String,
+    #[serde(default = "d_bitrate")]
+    bitrate: u32,
+}
+
+fn d_bitrate() -> u32 {
+    1_000_000
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawAxis {
+    #[serde(default = "d_axis_name")]
+    name: String,
+    mode: toml::Spanned<Mode>,
+    position_min_deg: f64,
+    position_max_deg: f64,
+    velocity_limit_deg_s: f64,
+    accel_limit_deg_s2: f64,
+    #[serde(default = "d_in_position")]
+    in_position_counts: u32,
+    output_encoder: RawEncoder,
+    drives: toml::Spanned<Vec<RawDrive>>,
+}
+
+fn d_axis_name() -> String {
+    "axis".into()
+}
+fn d_in_position() -> u32 {
+    3
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawEncoder {
+    node_id: toml::Spanned<i64>,
+    counts_per_rev: u32,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawDrive {
+    node_id: toml::Spanned<i64>,
+    gear_ratio: f64,
+    eps_deg: f64,
+    torque_limit_nm: f64,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawControl {
+    kp_nm_per_rad: f64,
+    kd_nms_per_rad: f64,
+    ki_single_nm_per_rad_s: f64,
+    velocity_filter_hz: f64,
+    alpha_per_s: f64,
+    delta_limit_deg: f64,
+    delta_kp: f64,
+    delta_kd_s: f64,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawSupervision {
+    #[serde(default = "d_missed")]
+    missed_cycles_limit: u32,
+    #[serde(default = "d_window")]
+    receive_window_us: u32,
+    #[serde(default = "d_consumer")]
+    drive_heartbeat_timeout_ms: u16,
+    #[serde(default = "d_abort")]
+    abort_connection_option: i16,
+    #[serde(default = "d_bringup")]
+    bringup_timeout_ms: u32,
+}
+
+impl Default for RawSupervision {
+    fn default() -> Self {
+        Self {
+            missed_cycles_limit: d_missed(),
+            receive_window_us: d_window(),
+            drive_heartbeat_timeout_ms: d_consumer(),
+            abort_connection_option: d_abort(),
+            bringup_timeout_ms: d_bringup(),
+        }
+    }
+}
+
+fn d_missed() -> u32 {
+    3
+}
+fn d_window() -> u32 {
+    600
+}
+fn d_consumer() -> u16 {
+    150
+}
+fn d_abort() -> i16 {
+    2
+}
+fn d_bringup() -> u32 {
+    2000
+}
+
+/// `[daemon]`, validated.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DaemonConfig {
+    pub socket_path: PathBuf,
+    pub period_ns: u64,
+    pub recording_dir: Option<PathBuf>,
+    pub node_id: u8,
+    pub heartbeat_ms: u16,
+}
+
+/// `[bus]`, validated. Absent = the embedded emulator.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BusConfig {
+    pub interface: String,
+    pub bitrate: u32,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct DriveConfig {
+    pub node_id: u8,
+    pub gear_ratio: f64,
+    pub eps_rad: f64,
+    /// Output-referred torque limit.
+    pub torque_limit_nm: f64,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct EncoderConfig {
+    pub node_id: u8,
+    pub counts_per_rev: u32,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct AxisConfig {
+    pub name: String,
+    pub mode: Mode,
+    pub position_min_rad: f64,
+    pub position_max_rad: f64,
+    pub velocity_limit_rad_s: f64,
+    pub accel_limit_rad_s2: f64,
+    pub in_position_counts: u32,
+    pub output_encoder: EncoderConfig,
+    pub drives: Vec<DriveConfig>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct SupervisionConfig {
+    pub missed_cycles_limit: u32,
+    pub receive_window_ns: u64,
+    pub drive_heartbeat_timeout_ms: u16,
+    pub abort_connection_option: i16,
+    pub bringup_timeout_ns: u64,
+}
+
+/// A validated config.
+#[derive(Debug, Clone)]
+pub struct Config {
+    /// Where it came from (a path, or "embedded config/sim.toml").
+    pub source: String,
+    /// The file's text, kept for the recording's metadata.
+    pub text: String,
+    pub daemon: DaemonConfig,
+    pub bus: Option<BusConfig>,
+    pub axis: AxisConfig,
+    pub control: ControlParams,
+    pub supervision: SupervisionConfig,
+    /// Whether the file has a `[plant]` section (needed when no bus is configured).
+    pub has_plant: bool,
+}
+
+fn err(msg: impl Into<String>, span: Option<std::ops::Range<usize>>) -> SpannedError {
+    SpannedError::new(msg, span)
+}
+
+fn positive(key: &str, v: f64) -> Result<f64, SpannedError> {
+    if v.is_finite() && v > 0.0 { Ok(v) } else { Err(err(format!("{key} must be a positive number, got {v}"), None)) }
+}
+
+fn non_negative(key: &str, v: f64) -> Result<f64, SpannedError> {
+    if v.is_finite() && v >= 0.0 { Ok(v) } else { Err(err(format!("{key} must be zero or more, got {v}"), None)) }
+}
+
+impl Config {
+    /// The embedded default.
+    pub fn embedded() -> Result<Self, ConfigError> {
+        Self::from_toml("embedded config/sim.toml", EMBEDDED_SIM_TOML)
+    }
+
+    /// Read and validate a file.
+    pub fn from_path(path: &std::path::Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| ConfigError(format!("{}: cannot read config: {e}", path.display())))?;
+        Self::from_toml(&path.display().to_string(), &text)
+    }
+
+    /// Parse and validate config text; `source` names it in errors.
+    pub fn from_toml(source: &str, text: &str) -> Result<Self, ConfigError> {
+        Self::build(source, text).map_err(|e| ConfigError(render(source, text, &e)))
+    }
+
+    fn build(source: &str, text: &str) -> Result<Self, SpannedError> {
+        let raw: RawConfig = toml::from_str(text).map_err(|e| from_toml_error(&e))?;
+        let d = &raw.daemon;
+        if d.period_us < 100 || d.period_us > 100_000 {
+            return Err(err(format!("daemon.period_us must be in 100..=100000, got {}", d.period_us), None));
+        }
+        let master = node_id("daemon.node_id", &d.node_id)?;
+        let daemon = DaemonConfig {
+            socket_path: d.socket.clone(),
+            period_ns: u64::from(d.period_us) * 1000,
+            recording_dir: d.recording_dir.clone(),
+            node_id: master,
+            heartbeat_ms: d.heartbeat_ms,
+        };
+        let bus = raw.bus.as_ref().map(|b| BusConfig { interface: b.interface.clone(), bitrate: b.bitrate });
+        if let Some(b) = &bus {
+            if b.interface.is_empty() {
+                return Err(err("bus.interface is empty: name a CAN interface such as can0, or remove [bus] to use the embedded emulator", None));
+            }
+        }
+
+        let a = &raw.axis;
+        let mode = *a.mode.get_ref();
+        let mut ids: Vec<u8> = vec![master];
+        let enc_id = node_id("axis.output_encoder.node_id", &a.output_encoder.node_id)?;
+        let mut claim = |key: &str, id: u8, span: std::ops::Range<usize>| -> Result<(), SpannedError> {
+            if ids.contains(&id) {
+                return Err(err(format!("{key}: node id {id} is already used by another device (or the daemon)"), Some(span)));
+            }
+            ids.push(id);
+            Ok(())
+        };
+        claim("axis.output_encoder.node_id", enc_id, a.output_encoder.node_id.span())?;
+        if a.output_encoder.counts_per_rev < 2 {
+            return Err(err("axis.output_encoder.counts_per_rev must be at least 2", None));
+        }
+        let mut drives = Vec::new();
+        for rd in a.drives.get_ref() {
+            let id = node_id("axis.drives.node_id", &rd.node_id)?;
+            claim("axis.drives.node_id", id, rd.node_id.span())?;
+            drives.push(DriveConfig {
+                node_id: id,
+                gear_ratio: positive("axis.drives.gear_ratio", rd.gear_ratio)?,
+                eps_rad: rd.eps_deg.to_radians(),
+                torque_limit_nm: positive("axis.drives.torque_limit_nm", rd.torque_limit_nm)?,
+            });
+        }
+        if drives.is_empty() {
+            return Err(err("axis.drives: at least one drive is needed", Some(a.drives.span())));
+        }
+        if drives.len() > MAX_DRIVES {
+            return Err(err(format!("axis.drives: at most {MAX_DRIVES} drives per axis, got {}", drives.len()), Some(a.drives.span())));
+        }
+        if mode != Mode::Single {
+            if drives.len() < 2 {
+                return Err(err(
+                    format!("axis.mode: mode {} needs at least 2 drives, the axis has {}", mode.name(), drives.len()),
+                    Some(a.mode.span()),
+                ));
+            }
+            let pos = drives.iter().any(|d| d.eps_rad > 0.0);
+            let neg = drives.iter().any(|d| d.eps_rad < 0.0);
+            if !(pos && neg) {
+                return Err(err(
+                    "axis.drives.eps_deg: a preload mode needs drives with opposite eps signs",
+                    Some(a.drives.span()),
+                ));
+            }
+        }
+        if !(a.position_min_deg.is_finite() && a.position_max_deg.is_finite() && a.position_min_deg < a.position_max_deg) {
+            return Err(err("axis.position_min_deg must be below axis.position_max_deg", None));
+        }
+        let axis = AxisConfig {
+            name: a.name.clone(),
+            mode,
+            position_min_rad: a.position_min_deg.to_radians(),
+            position_max_rad: a.position_max_deg.to_radians(),
+            velocity_limit_rad_s: positive("axis.velocity_limit_deg_s", a.velocity_limit_deg_s)?.to_radians(),
+            accel_limit_rad_s2: positive("axis.accel_limit_deg_s2", a.accel_limit_deg_s2)?.to_radians(),
+            in_position_counts: a.in_position_counts,
+            output_encoder: EncoderConfig { node_id: enc_id, counts_per_rev: a.output_encoder.counts_per_rev },
+            drives,
+        };
+
+        let c = &raw.control;
+        let mut eps_rad = [0.0; MAX_DRIVES];
+        let mut torque_limit_nm = [0.0; MAX_DRIVES];
+        for (i, dcfg) in axis.drives.iter().enumerate() {
+            eps_rad[i] = dcfg.eps_rad;
+            torque_limit_nm[i] = dcfg.torque_limit_nm;
+        }
+        let control = ControlParams {
+            mode,
+            n_drives: axis.drives.len(),
+            kp_nm_per_rad: positive("control.kp_nm_per_rad", c.kp_nm_per_rad)?,
+            kd_nms_per_rad: non_negative("control.kd_nms_per_rad", c.kd_nms_per_rad)?,
+            ki_single_nm_per_rad_s: non_negative("control.ki_single_nm_per_rad_s", c.ki_single_nm_per_rad_s)?,
+            velocity_filter_hz: positive("control.velocity_filter_hz", c.velocity_filter_hz)?,
+            eps_rad,
+            alpha_per_s: non_negative("control.alpha_per_s", c.alpha_per_s)?,
+            delta_limit_rad: non_negative("control.delta_limit_deg", c.delta_limit_deg)?.to_radians(),
+            delta_kp: non_negative("control.delta_kp", c.delta_kp)?,
+            delta_kd_s: non_negative("control.delta_kd_s", c.delta_kd_s)?,
+            torque_limit_nm,
+            velocity_limit_rad_s: axis.velocity_limit_rad_s,
+            accel_limit_rad_s2: axis.accel_limit_rad_s2,
+            position_min_rad: axis.position_min_rad,
+            position_max_rad: axis.position_max_rad,
+        };
+        let s = &raw.supervision;
+        let supervision = SupervisionConfig {
+            missed_cycles_limit: s.missed_cycles_limit.max(1),
+            receive_window_ns: u64::from(s.receive_window_us) * 1000,
+            drive_heartbeat_timeout_ms: s.drive_heartbeat_timeout_ms,
+            abort_connection_option: s.abort_connection_option,
+            bringup_timeout_ns: u64::from(s.bringup_timeout_ms) * 1_000_000,
+        };
+        if !(0..=3).contains(&supervision.abort_connection_option) {
+            return Err(err("supervision.abort_connection_option must be 0 (none), 1 (fault), 2 (disable voltage) or 3 (quick stop)", None));
+        }
+        if supervision.receive_window_ns >= daemon.period_ns {
+            return Err(err("supervision.receive_window_us must be shorter than daemon.period_us", None));
+        }
+        let has_plant = raw.plant.is_some();
+        if bus.is_none() && !has_plant {
+            return Err(err("no [bus] and no [plant]: name a CAN interface in [bus], or describe the emulated plant in [plant]", None));
+        }
+        Ok(Self {
+            source: source.to_string(),
+            text: text.to_string(),
+            daemon,
+            bus,
+            axis,
+            control,
+            supervision,
+            has_plant,
+        })
+    }
+
+    /// One output-encoder count, in radians.
+    pub fn output_count_rad(&self) -> f64 {
+        2.0 * std::f64::consts::PI / f64::from(self.axis.output_encoder.counts_per_rev)
+    }
+}

@@ -1,0 +1,262 @@
+//! The control law: pure, no I/O, no clock, no allocation.
+//!
+//! Per actuator `i` a PD position loop on its own encoder tracks `s + eps_i + delta`, where `s`
+//! is the profiled setpoint (paper eq. 13-14). `delta` is common to all actuators and integrates
+//! the output-encoder error (eq. 15) once the profile has arrived, clamped for anti-windup. In
+//! `single` only the first actuator works (a PID on its own encoder, the paper's baseline) and
+//! the others are commanded zero torque. `step` is called once per cycle with the latest
+//! measurements and returns one torque per drive.
+
+use crate::telemetry::{MAX_DRIVES, Mode};
+
+/// Gains and limits of the control law. All SI, output-referred.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ControlParams {
+    pub mode: Mode,
+    /// Number of drives on the axis (1..=MAX_DRIVES).
+    pub n_drives: usize,
+    pub kp_nm_per_rad: f64,
+    pub kd_nms_per_rad: f64,
+    /// Integral gain of the actuator loop, used in `single` only (the paper's PI baseline).
+    pub ki_single_nm_per_rad_s: f64,
+    /// Corner frequency of the actuator velocity estimate.
+    pub velocity_filter_hz: f64,
+    /// Preload offsets, one per drive (opposite signs).
+    pub eps_rad: [f64; MAX_DRIVES],
+    /// Gain of eq. 15, 1/s.
+    pub alpha_per_s: f64,
+    /// |delta| never exceeds this (anti-windup).
+    pub delta_limit_rad: f64,
+    /// Proportional part of delta on the output error (rad per rad). 0 = the paper's pure eq. 15.
+    pub delta_kp: f64,
+    /// Damping part of delta on the output velocity error (s). 0 = the paper's pure eq. 15.
+    pub delta_kd_s: f64,
+    pub torque_limit_nm: [f64; MAX_DRIVES],
+    pub velocity_limit_rad_s: f64,
+    pub accel_limit_rad_s2: f64,
+    pub position_min_rad: f64,
+    pub position_max_rad: f64,
+}
+
+/// Measurements for one cycle.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Inputs {
+    /// Output-referred actuator positions from the drives' encoders.
+    pub actuator_rad: [f64; MAX_DRIVES],
+    /// Output encoder position.
+    pub output_rad: f64,
+}
+
+/// What the law decided this cycle.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Outputs {
+    pub torque_nm: [f64; MAX_DRIVES],
+    pub reference_rad: [f64; MAX_DRIVES],
+    pub eps_rad: [f64; MAX_DRIVES],
+    pub setpoint_rad: f64,
+    pub delta_rad: f64,
+    /// The profile has reached the target.
+    pub profile_done: bool,
+}
+
+/// Online trapezoidal profile towards a target, under velocity and acceleration limits.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Profile {
+    pub position_rad: f64,
+    pub velocity_rad_s: f64,
+    pub target_rad: f64,
+}
+
+impl Profile {
+    pub fn at(position_rad: f64) -> Self {
+        Self { position_rad, velocity_rad_s: 0.0, target_rad: position_rad }
+    }
+
+    pub fn done(&self) -> bool {
+        self.position_rad == self.target_rad && self.velocity_rad_s == 0.0
+    }
+
+    /// Advance one period. Brakes in time for the target, so it never overshoots.
+    pub fn step(&mut self, v_max: f64, a_max: f64, dt: f64) {
+        let d = self.target_rad - self.position_rad;
+        let dv = a_max * dt;
+        if d.abs() <= 0.5 * dv * dt && self.velocity_rad_s.abs() <= dv {
+            self.position_rad = self.target_rad;
+            self.velocity_rad_s = 0.0;
+            return;
+        }
+        // Fastest speed from which we can still stop at the target, allowing for one period
+        // of travel before braking starts.
+        let reach = (2.0 * a_max * (d.abs() - self.velocity_rad_s.abs() * dt).max(0.0)).sqrt();
+        let v_des = d.signum() * reach.min(v_max);
+        let v = self.velocity_rad_s + (v_des - self.velocity_rad_s).clamp(-dv, dv);
+        let next = self.position_rad + v * dt;
+        // Never step past the target.
+        if (self.target_rad - next).signum() != d.signum() && d != 0.0 {
+            self.position_rad = self.target_rad;
+            self.velocity_rad_s = 0.0;
+        } else {
+            self.position_rad = next;
+            self.velocity_rad_s = v;
+        }
+    }
+}
+
+/// The controller's state.
+#[derive(Debug, Clone)]
+pub struct Controller {
+    params: ControlParams,
+    profile: Profile,
+    delta_rad: f64,
+    /// Integral of the single-mode actuator error.
+    single_integral: f64,
+    last_actuator_rad: [f64; MAX_DRIVES],
+    velocity_rad_s: [f64; MAX_DRIVES],
+    last_output_rad: f64,
+    output_velocity_rad_s: f64,
+    primed: bool,
+}
+
+impl Controller {
+    pub fn new(params: ControlParams, start_rad: f64) -> Self {
+        Self {
+            params,
+            profile: Profile::at(start_rad),
+            delta_rad: 0.0,
+            single_integral: 0.0,
+            last_actuator_rad: [0.0; MAX_DRIVES],
+            velocity_rad_s: [0.0; MAX_DRIVES],
+            last_output_rad: start_rad,
+            output_velocity_rad_s: 0.0,
+            primed: false,
+        }
+    }
+
+    pub fn params(&self) -> &ControlParams {
+        &self.params
+    }
+
+    pub fn mode(&self) -> Mode {
+        self.params.mode
+    }
+
+    pub fn profile(&self) -> &Profile {
+        &self.profile
+    }
+
+    pub fn delta_rad(&self) -> f64 {
+        self.delta_rad
+    }
+
+    /// Accept a new target. Returns false (and changes nothing) if it is outside the limits.
+    pub fn set_target(&mut self, target_rad: f64) -> bool {
+        let p = &self.params;
+        if !target_rad.is_finite() || target_rad < p.position_min_rad || target_rad > p.position_max_rad {
+            return false;
+        }
+        if target_rad != self.profile.target_rad {
+            self.profile.target_rad = target_rad;
+            // The offset the integral found belongs to the old target.
+            self.delta_rad = 0.0;
+            self.single_integral = 0.0;
+        }
+        true
+    }
+
+    /// Restart the profile from where the output is (at enable, or after a fault).
+    pub fn reset_at(&mut self, position_rad: f64) {
+        self.profile = Profile::at(position_rad);
+        self.delta_rad = 0.0;
+        self.single_integral = 0.0;
+        self.primed = false;
+    }
+
+    pub fn step(&mut self, inputs: &Inputs, dt: f64) -> Outputs {
+        let p = self.params;
+        let n = p.n_drives.min(MAX_DRIVES);
+        self.profile.step(p.velocity_limit_rad_s, p.accel_limit_rad_s2, dt);
+        let s = self.profile.position_rad;
+        let v_ref = self.profile.velocity_rad_s;
+        let done = self.profile.done();
+
+        // Velocity estimate per actuator: filtered difference of its encoder.
+        let a = {
+            let tau = 1.0 / (2.0 * std::f64::consts::PI * p.velocity_filter_hz);
+            dt / (tau + dt)
+        };
+        for i in 0..n {
+            let x = inputs.actuator_rad[i];
+            if self.primed {
+                let raw = (x - self.last_actuator_rad[i]) / dt;
+                self.velocity_rad_s[i] += a * (raw - self.velocity_rad_s[i]);
+            }
+            self.last_actuator_rad[i] = x;
+        }
+        if self.primed {
+            let raw = (inputs.output_rad - self.last_output_rad) / dt;
+            self.output_velocity_rad_s += a * (raw - self.output_velocity_rad_s);
+        }
+        self.last_output_rad = inputs.output_rad;
+        self.primed = true;
+
+        let mut out = Outputs { setpoint_rad: s, profile_done: done, ..Outputs::default() };
+        match p.mode {
+            Mode::Single => {
+                let e = s - inputs.actuator_rad[0];
+                let lim = p.torque_limit_nm[0];
+                let unsat = p.kp_nm_per_rad * e + p.kd_nms_per_rad * (v_ref - self.velocity_rad_s[0]);
+                // Integrate only while the result is not saturated (anti-windup).
+                let candidate = self.single_integral + p.ki_single_nm_per_rad_s * e * dt;
+                if (unsat + candidate).abs() < lim {
+                    self.single_integral = candidate;
+                }
+                out.reference_rad[0] = s;
+                out.torque_nm[0] = (unsat + self.single_integral).clamp(-lim, lim);
+            }
+            Mode::Preload | Mode::PreloadBias => {
+                if p.mode == Mode::PreloadBias && done {
+                    let e = s - inputs.output_rad;
+                    self.delta_rad =
+                        (self.delta_rad + p.alpha_per_s * e * dt).clamp(-p.delta_limit_rad, p.delta_limit_rad);
+                }
+                let delta = if p.mode == Mode::PreloadBias {
+                    let e = s - inputs.output_rad;
+                    let ev = v_ref - self.output_velocity_rad_s;
+                    self.delta_rad + p.delta_kp * e + p.delta_kd_s * ev
+                } else {
+                    0.0
+                };
+                for i in 0..n {
+                    let r = s + p.eps_rad[i] + delta;
+                    let lim = p.torque_limit_nm[i];
+                    let u = p.kp_nm_per_rad * (r - inputs.actuator_rad[i])
+                        + p.kd_nms_per_rad * (v_ref - self.velocity_rad_s[i]);
+                    out.reference_rad[i] = r;
+                    out.eps_rad[i] = p.eps_rad[i];
+                    out.torque_nm[i] = u.clamp(-lim, lim);
+                }
+                out.delta_rad = delta;
+            }
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn profile_reaches_target_without_overshoot() {
+        let mut pr = Profile::at(0.0);
+        pr.target_rad = 1.0;
+        let mut max = 0.0f64;
+        for _ in 0..5000 {
+            pr.step(2.0, 10.0, 1e-3);
+            max = max.max(pr.position_rad);
+            assert!(pr.velocity_rad_s.abs() <= 2.0 + 1e-12);
+        }
+        assert!(pr.done());
+        assert!(max <= 1.0);
+    }
+}

@@ -1,0 +1,108 @@
+//! The embedded emulator: with no `[bus]` in the config, the daemon runs the plant of the
+//! config's `[plant]` section in its own control thread, on an in-memory bus, advanced exactly
+//! to each cycle's SYNC. The daemon still speaks only CANopen frames to it.
+
+use tandem_drivers::{CanBus, MemBus, MemEndpoint};
+use tandem_sim::config::{PlantConfig, plant_from_file_text, render};
+use tandem_sim::emulator::Emulator;
+
+use crate::clock::Clock;
+use crate::config::{Config, ConfigError};
+use crate::runner::{CoSim, RunError, Runner};
+
+/// The emulator and its bus endpoint.
+#[derive(Debug)]
+pub struct EmbeddedSim {
+    emu: Emulator,
+    bus: MemEndpoint,
+}
+
+impl EmbeddedSim {
+    pub fn emulator(&self) -> &Emulator {
+        &self.emu
+    }
+
+    pub fn emulator_mut(&mut self) -> &mut Emulator {
+        &mut self.emu
+    }
+
+    /// Raise a drive fault with its EMCY on the bus (fault injection from tests).
+    pub fn raise_fault(&mut self, drive: usize, emcy_code: u16) {
+        let Self { emu, bus } = self;
+        emu.raise_fault(drive, emcy_code, &mut |f| {
+            let _ = bus.send(&f);
+        });
+    }
+}
+
+impl CoSim for EmbeddedSim {
+    fn poll(&mut self, now_ns: u64) {
+        let Self { emu, bus } = self;
+        let mut out = |f| {
+            // The in-memory bus cannot fail a send.
+            let _ = bus.send(&f);
+        };
+        emu.advance_to(now_ns, &mut out);
+        while let Some(frame) = bus.try_recv() {
+            emu.on_frame(&frame, &mut |f| {
+                // Replies go out at once; the daemon reads them in this same cycle.
+                let _ = bus.send(&f);
+            });
+        }
+    }
+}
+
+/// Parse the config's `[plant]` and check it matches the axis it is to emulate.
+pub fn plant_for(cfg: &Config) -> Result<PlantConfig, ConfigError> {
+    let plant = plant_from_file_text(&cfg.text).map_err(|e| ConfigError(render(&cfg.source, &cfg.text, &e)))?;
+    let axis = &cfg.axis;
+    if plant.drives.len() != axis.drives.len() {
+        return Err(ConfigError(format!(
+            "{}: plant.drives has {} drives but axis.drives has {}",
+            cfg.source,
+            plant.drives.len(),
+            axis.drives.len()
+        )));
+    }
+    for (p, a) in plant.drives.iter().zip(&axis.drives) {
+        if p.node_id != a.node_id || (p.gear_ratio - a.gear_ratio).abs() > 1e-9 {
+            return Err(ConfigError(format!(
+                "{}: plant drive node {} (gear {}) does not match axis drive node {} (gear {})",
+                cfg.source, p.node_id, p.gear_ratio, a.node_id, a.gear_ratio
+            )));
+        }
+    }
+    if plant.encoder_node_id != axis.output_encoder.node_id {
+        return Err(ConfigError(format!(
+            "{}: plant.encoder.node_id {} does not match axis.output_encoder.node_id {}",
+            cfg.source, plant.encoder_node_id, axis.output_encoder.node_id
+        )));
+    }
+    Ok(plant)
+}
+
+/// A runner on the embedded emulator. `seed` overrides the plant's seed when given.
+pub fn runner<C: Clock>(
+    cfg: &Config,
+    clock: C,
+    seed: Option<u64>,
+) -> Result<Runner<MemEndpoint, C, EmbeddedSim>, RunError> {
+    let mut plant = plant_for(cfg).map_err(|e| RunError::BringUp { node: 0, message: e.0 })?;
+    if let Some(s) = seed {
+        plant.seed = s;
+    }
+    let bus = MemBus::new();
+    runner_on(cfg, clock, &plant, &bus)
+}
+
+/// A runner on the embedded emulator, on a given bus (so tests can tap it).
+pub fn runner_on<C: Clock>(
+    cfg: &Config,
+    clock: C,
+    plant: &PlantConfig,
+    bus: &MemBus,
+) -> Result<Runner<MemEndpoint, C, EmbeddedSim>, RunError> {
+    let emu = Emulator::new(plant).map_err(|message| RunError::BringUp { node: 0, message })?;
+    let sim = EmbeddedSim { emu, bus: bus.endpoint() };
+    Runner::new(cfg, bus.endpoint(), clock, sim)
+}

@@ -1,0 +1,441 @@
+//! Reads back the MCAP files that [`crate::recorder`] writes.
+//!
+//! Used by replay, by the determinism tests (which compare [`Recording::messages`] of two runs
+//! byte for byte) and by tools. The channel layout is described in [`crate::recorder`]:
+//! `/can/frames` messages are rebuilt into [`Frame`] values equal to the ones recorded,
+//! `/control/cycle` and `/events` messages are kept as JSON values, the `tandem` Metadata record
+//! becomes [`Recording::metadata`], and every message of every topic is kept raw, in file order.
+//!
+//! [`read`] wants a complete file. [`read_truncated`] takes a file cut short (the daemon was
+//! killed, the disk filled up) and returns everything before the damage: MCAP chunks are only
+//! whole once closed, so that is every message in the chunks closed before the cut.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use mcap::McapError;
+use mcap::read::{ChunkFlattener, Options};
+use mcap::records::Record as McapRecord;
+use serde::Deserialize;
+use tandem_drivers::Frame;
+use tandem_drivers::frame::{EFF_FLAG, EFF_MASK, ERR_FLAG, RTR_FLAG};
+use thiserror::Error;
+
+use crate::recorder::{METADATA_NAME, TOPIC_CYCLE, TOPIC_EVENTS, TOPIC_FRAMES};
+use crate::telemetry::Direction;
+
+/// Everything in one recording.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Recording {
+    /// `/can/frames`, in file order.
+    pub frames: Vec<RecordedFrame>,
+    /// `/control/cycle` messages, in file order.
+    pub cycles: Vec<serde_json::Value>,
+    /// `/events` messages, in file order.
+    pub events: Vec<serde_json::Value>,
+    /// The pairs of the `tandem` Metadata record (`config_toml`, `version`, `seed`, ...).
+    pub metadata: BTreeMap<String, String>,
+    /// Every message of every topic, in file order.
+    pub messages: Vec<RawMessage>,
+}
+
+/// One recorded CAN frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RecordedFrame {
+    pub t_ns: u64,
+    pub direction: Direction,
+    pub frame: Frame,
+    /// Kernel receive timestamp, where one was recorded.
+    pub kernel_ts_ns: Option<u64>,
+}
+
+/// One message as stored.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RawMessage {
+    pub topic: String,
+    pub log_time: u64,
+    pub sequence: u32,
+    pub data: Vec<u8>,
+}
+
+/// Why a recording could not be read.
+#[derive(Debug, Error)]
+pub enum RecordingError {
+    #[error("cannot read recording {path}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("recording {path} is not a valid MCAP file")]
+    Mcap {
+        path: PathBuf,
+        #[source]
+        source: McapError,
+    },
+    #[error(
+        "recording {path}: message {sequence} names channel {channel_id}, which was never defined"
+    )]
+    UnknownChannel {
+        path: PathBuf,
+        channel_id: u16,
+        sequence: u32,
+    },
+    #[error("recording {path}: message {sequence} on {topic} is not the expected JSON")]
+    Json {
+        path: PathBuf,
+        topic: String,
+        sequence: u32,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("recording {path}: frame message {sequence} is malformed: {reason}")]
+    BadFrame {
+        path: PathBuf,
+        sequence: u32,
+        reason: FrameDecodeError,
+    },
+}
+
+/// What is wrong with a `/can/frames` message.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Error)]
+pub enum FrameDecodeError {
+    #[error("direction is neither \"tx\" nor \"rx\"")]
+    Direction,
+    #[error("id 0x{0:X} does not fit in 29 bits")]
+    Id(u32),
+    #[error("data is not upper- or lower-case hex bytes")]
+    Hex,
+    #[error("data carries {got} bytes but len {len} means {want}")]
+    Length { len: u8, got: usize, want: usize },
+}
+
+/// Reads a complete recording. Any damage is an error; see [`read_truncated`] for crashed runs.
+pub fn read(path: &Path) -> Result<Recording, RecordingError> {
+    let bytes = read_file(path)?;
+    let mut rec = Recording::default();
+    parse(path, &bytes, false, &mut rec)?;
+    Ok(rec)
+}
+
+/// Reads what can be read of a recording that may have been cut short: everything up to the
+/// first damaged or missing record, and the error that stopped the reading (`None` if the file
+/// was whole). Only a file that cannot be opened is an `Err`.
+pub fn read_truncated(path: &Path) -> Result<(Recording, Option<RecordingError>), RecordingError> {
+    let bytes = read_file(path)?;
+    let mut rec = Recording::default();
+    let stop = parse(path, &bytes, true, &mut rec).err();
+    Ok((rec, stop))
+}
+
+fn read_file(path: &Path) -> Result<Vec<u8>, RecordingError> {
+    std::fs::read(path).map_err(|source| RecordingError::Io {
+        path: path.to_owned(),
+        source,
+    })
+}
+
+/// Appends the file's content to `rec` record by record, so on an error `rec` holds everything
+/// before it. A message is appended whole or not at all.
+fn parse(
+    path: &Path,
+    bytes: &[u8],
+    truncated_ok: bool,
+    rec: &mut Recording,
+) -> Result<(), RecordingError> {
+    let mcap_err = |source| RecordingError::Mcap {
+        path: path.to_owned(),
+        source,
+    };
+    let mut topics: BTreeMap<u16, String> = BTreeMap::new();
+    let records = if truncated_ok {
+        ChunkFlattener::new_with_options(
+            bytes,
+            Options::ValidateChunkCrcs | Options::IgnoreEndMagic,
+        )
+    } else {
+        ChunkFlattener::new_with_options(bytes, Options::ValidateChunkCrcs.into())
+    };
+    for record in records.map_err(mcap_err)? {
+        match record.map_err(mcap_err)? {
+            McapRecord::Channel(ch) => {
+                topics.insert(ch.id, ch.topic);
+            }
+            McapRecord::Metadata(m) if m.name == METADATA_NAME => {
+                rec.metadata.extend(m.metadata);
+            }
+            McapRecord::Message { header, data } => {
+                let sequence = header.sequence;
+                let topic = topics.get(&header.channel_id).ok_or_else(|| {
+                    RecordingError::UnknownChannel {
+                        path: path.to_owned(),
+                        channel_id: header.channel_id,
+                        sequence,
+                    }
+                })?;
+                let json_err = |source| RecordingError::Json {
+                    path: path.to_owned(),
+                    topic: topic.clone(),
+                    sequence,
+                    source,
+                };
+                match topic.as_str() {
+                    TOPIC_FRAMES => {
+                        let frame = decode_frame(&data).map_err(|e| match e {
+                            DecodeError::Json(source) => json_err(source),
+                            DecodeError::Frame(reason) => RecordingError::BadFrame {
+                                path: path.to_owned(),
+                                sequence,
+                                reason,
+                            },
+                        })?;
+                        rec.frames.push(frame);
+                    }
+                    TOPIC_CYCLE => rec
+                        .cycles
+                        .push(serde_json::from_slice(&data).map_err(json_err)?),
+                    TOPIC_EVENTS => rec
+                        .events
+                        .push(serde_json::from_slice(&data).map_err(json_err)?),
+                    _ => {}
+                }
+                rec.messages.push(RawMessage {
+                    topic: topic.clone(),
+                    log_time: header.log_time,
+                    sequence,
+                    data: data.into_owned(),
+                });
+            }
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
+#[derive(Deserialize)]
+struct FrameIn<'a> {
+    t_ns: u64,
+    direction: &'a str,
+    id: u32,
+    extended: bool,
+    rtr: bool,
+    error: bool,
+    len: u8,
+    data: &'a str,
+    kernel_ts_ns: Option<u64>,
+}
+
+#[derive(Debug)]
+pub(crate) enum DecodeError {
+    Json(serde_json::Error),
+    Frame(FrameDecodeError),
+}
+
+/// Rebuilds a frame from its `/can/frames` JSON.
+pub(crate) fn decode_frame(data: &[u8]) -> Result<RecordedFrame, DecodeError> {
+    let m: FrameIn<'_> = serde_json::from_slice(data).map_err(DecodeError::Json)?;
+    let bad = DecodeError::Frame;
+    let direction = match m.direction {
+        "tx" => Direction::Tx,
+        "rx" => Direction::Rx,
+        _ => return Err(bad(FrameDecodeError::Direction)),
+    };
+    if m.id & !EFF_MASK != 0 {
+        return Err(bad(FrameDecodeError::Id(m.id)));
+    }
+    let hex = m.data.as_bytes();
+    let want = usize::from(m.len.min(8));
+    if !hex.len().is_multiple_of(2) {
+        return Err(bad(FrameDecodeError::Hex));
+    }
+    if hex.len() / 2 != want {
+        return Err(bad(FrameDecodeError::Length {
+            len: m.len,
+            got: hex.len() / 2,
+            want,
+        }));
+    }
+    let mut bytes = [0u8; 8];
+    for (b, pair) in bytes.iter_mut().zip(hex.chunks_exact(2)) {
+        let (Some(hi), Some(lo)) = (nibble(pair[0]), nibble(pair[1])) else {
+            return Err(bad(FrameDecodeError::Hex));
+        };
+        *b = hi << 4 | lo;
+    }
+    let mut id = m.id;
+    for (set, flag) in [
+        (m.extended, EFF_FLAG),
+        (m.rtr, RTR_FLAG),
+        (m.error, ERR_FLAG),
+    ] {
+        if set {
+            id |= flag;
+        }
+    }
+    Ok(RecordedFrame {
+        t_ns: m.t_ns,
+        direction,
+        frame: Frame {
+            id,
+            len: m.len,
+            data: bytes,
+        },
+        kernel_ts_ns: m.kernel_ts_ns,
+    })
+}
+
+fn nibble(c: u8) -> Option<u8> {
+    match c {
+        b'0'..=b'9' => Some(c - b'0'),
+        b'A'..=b'F' => Some(c - b'A' + 10),
+        b'a'..=b'f' => Some(c - b'a' + 10),
+        _ => None,
+    }
+}
+
+#[cfg(test)]
+// The workspace warns on unwrap/expect; a failing unwrap is how a test fails.
+#[allow(clippy::unwrap_used, clippy::expect_used)]
+mod tests {
+    use super::*;
+    use crate::recorder::tests::sample_records;
+    use crate::recorder::{self, Encoder, RecorderConfig, remove_quietly, temp_path};
+    use crate::telemetry::{FrameRecord, Record};
+    use proptest::prelude::*;
+
+    fn write(path: &Path, records: &[Record], chunk_size_bytes: u64) {
+        let cfg = RecorderConfig {
+            chunk_size_bytes,
+            ..RecorderConfig::new(path)
+        };
+        let (mut sink, recorder) = recorder::start(cfg, &[("config_toml", "a = 1\n")]).unwrap();
+        for &r in records {
+            sink.push(r);
+        }
+        recorder.finish().unwrap();
+    }
+
+    #[test]
+    fn a_file_cut_short_gives_a_prefix() {
+        let path = temp_path("full");
+        let records = sample_records(6000);
+        write(&path, &records, 4096);
+        let full = read(&path).unwrap();
+        let (again, stop) = read_truncated(&path).unwrap();
+        assert!(stop.is_none(), "{stop:?}");
+        assert_eq!(again, full);
+
+        let bytes = std::fs::read(&path).unwrap();
+        let cut_path = temp_path("cut");
+        let mut last = 0;
+        for frac in [0.1, 0.5, 0.9, 0.99] {
+            let cut = (bytes.len() as f64 * frac) as usize;
+            std::fs::write(&cut_path, &bytes[..cut]).unwrap();
+            assert!(read(&cut_path).is_err());
+            let (part, stop) = read_truncated(&cut_path).unwrap();
+            assert!(stop.is_some());
+            assert_eq!(part.metadata, full.metadata);
+            assert_eq!(part.messages[..], full.messages[..part.messages.len()]);
+            assert_eq!(part.frames[..], full.frames[..part.frames.len()]);
+            assert!(part.messages.len() >= last);
+            last = part.messages.len();
+        }
+        assert!(
+            last > records.len() / 2,
+            "a 99% file kept only {last} messages"
+        );
+        remove_quietly(&path);
+        remove_quietly(&cut_path);
+    }
+
+    #[test]
+    fn not_an_mcap_file_is_an_error() {
+        let path = temp_path("garbage");
+        std::fs::write(&path, b"definitely not mcap").unwrap();
+        assert!(matches!(read(&path), Err(RecordingError::Mcap { .. })));
+        remove_quietly(&path);
+        assert!(matches!(read(&path), Err(RecordingError::Io { .. })));
+        assert!(matches!(
+            read_truncated(&path),
+            Err(RecordingError::Io { .. })
+        ));
+    }
+
+    #[test]
+    fn rejects_malformed_frames() {
+        let ok = r#"{"t_ns":1,"direction":"tx","id":1,"extended":false,"rtr":false,"error":false,"len":2,"data":"0aFF","kernel_ts_ns":7}"#;
+        let f = decode_frame(ok.as_bytes()).unwrap();
+        assert_eq!(f.frame, Frame::new(1, &[0x0A, 0xFF]).unwrap());
+        assert_eq!(f.kernel_ts_ns, Some(7));
+        for (from, to, want) in [
+            (r#""tx""#, r#""up""#, FrameDecodeError::Direction),
+            (
+                r#""id":1"#,
+                r#""id":536870912"#,
+                FrameDecodeError::Id(0x2000_0000),
+            ),
+            (r#""0aFF""#, r#""0aF""#, FrameDecodeError::Hex),
+            (r#""0aFF""#, r#""0aFG""#, FrameDecodeError::Hex),
+            (
+                r#""0aFF""#,
+                r#""0a""#,
+                FrameDecodeError::Length {
+                    len: 2,
+                    got: 1,
+                    want: 2,
+                },
+            ),
+        ] {
+            match decode_frame(ok.replace(from, to).as_bytes()) {
+                Err(DecodeError::Frame(got)) => assert_eq!(got, want),
+                other => panic!("{to}: {other:?}"),
+            }
+        }
+        assert!(matches!(decode_frame(b"{}"), Err(DecodeError::Json(_))));
+    }
+
+    fn any_frame() -> impl Strategy<Value = Frame> {
+        (any::<u32>(), 0u8..=15, any::<[u8; 8]>()).prop_map(|(id, len, mut data)| {
+            for b in data.iter_mut().skip(usize::from(len.min(8))) {
+                *b = 0;
+            }
+            Frame { id, len, data }
+        })
+    }
+
+    proptest! {
+        #[test]
+        fn any_frame_round_trips(
+            frame in any_frame(),
+            t_ns in any::<u64>(),
+            tx in any::<bool>(),
+            kernel_ts_ns in any::<Option<u64>>(),
+        ) {
+            let direction = if tx { Direction::Tx } else { Direction::Rx };
+            let record = Record::Frame(FrameRecord { t_ns, direction, frame, kernel_ts_ns });
+            let mut buf = Vec::new();
+            Encoder::default().encode(&record, &mut buf).unwrap();
+            let got = decode_frame(&buf).unwrap();
+            prop_assert_eq!(got, RecordedFrame { t_ns, direction, frame, kernel_ts_ns });
+        }
+
+        #[test]
+        fn decoding_any_bytes_never_panics(data in proptest::collection::vec(any::<u8>(), 0..200)) {
+            let _ = decode_frame(&data);
+        }
+
+        #[test]
+        fn decoding_any_field_values_never_panics(
+            direction in ".{0,4}",
+            id in any::<u64>(),
+            len in any::<u16>(),
+            hex in "[0-9A-Za-z]{0,20}",
+        ) {
+            let json = serde_json::json!({
+                "t_ns": 1, "direction": direction, "id": id, "extended": true, "rtr": false,
+                "error": false, "len": len, "data": hex, "kernel_ts_ns": null,
+            });
+            let _ = decode_frame(json.to_string().as_bytes());
+        }
+    }
+}

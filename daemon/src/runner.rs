@@ -1,0 +1,946 @@
+//! The cycle runner: one control thread owns the bus, the clock and the control law.
+//!
+//! One cycle (period T): wake at the absolute deadline, send SYNC, let an in-process emulator
+//! run (if any), collect the TPDOs until all have come or the receive window closes, take new
+//! commands, supervise, run the control law, send one RPDO per drive, then hand the cycle's
+//! frames and state to the recorder and the API through bounded lock-free queues. Nothing here
+//! allocates, blocks on another thread or formats text once the axis is running.
+//!
+//! Bring-up: SDO checks and settings per device (device type, CST support, rated torque,
+//! encoder resolution, mode 10, heartbeat consumer 0x1016 for the daemon's heartbeat, abort
+//! connection option 0x6007), NMT start, then the CiA 402 enable sequence on the RPDO
+//! controlword. Shutdown: torque to zero, Disable voltage until every drive reports Switch on
+//! disabled, consumer off, NMT pre-operational. On any fault: stop all, torque off.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use tandem_drivers::cia301::{self, CobKind, NmtCommand, NmtState, SdoClient, SdoError, SdoRequest, SdoResponse, od};
+use tandem_drivers::cia402::{self, Controlword, DriveRpdo, DriveTpdo, State402, Statusword};
+use tandem_drivers::cia406::{self, EncoderTpdo};
+use tandem_drivers::units::{NodeId, PerMille};
+use tandem_drivers::{BusError, CanBus, Frame, Received};
+
+use crate::clock::Clock;
+use crate::config::Config;
+use crate::control::{Controller, Inputs};
+use crate::recorder::RecordSink;
+use crate::telemetry::{
+    AxisState, Command, CycleRecord, Direction, DriveCycle, DriveStatus, Event, EventKind, FaultCode, FrameRecord,
+    MAX_DRIVES, Record, StatusSnapshot,
+};
+
+/// Something that runs alongside the bus in the control thread: the embedded emulator.
+pub trait CoSim {
+    /// Let the co-simulation catch up to `now_ns` and answer what is on the bus.
+    fn poll(&mut self, now_ns: u64);
+}
+
+/// No co-simulation (hardware).
+#[derive(Debug, Default)]
+pub struct NoSim;
+
+impl CoSim for NoSim {
+    fn poll(&mut self, _now_ns: u64) {}
+}
+
+/// Why the runner could not start or had to stop.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RunError {
+    #[error("bring-up: node {node}: {message}")]
+    BringUp { node: u8, message: String },
+    #[error("bring-up timed out: {0}")]
+    BringUpTimeout(String),
+    #[error("bus: {0}")]
+    Bus(#[from] BusError),
+    #[error("bad node id in config: {0}")]
+    Node(u8),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Step {
+    DeviceType,
+    SupportedModes,
+    RatedTorque,
+    EncoderIncrements,
+    EncoderRevolutions,
+    WriteMode,
+    ReadMode,
+    WriteConsumer,
+    WriteAbortOption,
+    Done,
+}
+
+const DRIVE_STEPS: [Step; 10] = [
+    Step::DeviceType,
+    Step::SupportedModes,
+    Step::RatedTorque,
+    Step::EncoderIncrements,
+    Step::EncoderRevolutions,
+    Step::WriteMode,
+    Step::ReadMode,
+    Step::WriteConsumer,
+    Step::WriteAbortOption,
+    Step::Done,
+];
+
+#[derive(Debug, Clone, Copy)]
+struct DriveSlot {
+    node: NodeId,
+    gear_ratio: f64,
+    eps_rad: f64,
+    torque_limit_nm: f64,
+    rated_torque_mnm: u32,
+    encoder_increments: u32,
+    encoder_revolutions: u32,
+    rad_per_count: f64,
+    state: State402,
+    position_rad: f64,
+    torque_actual_nm: f64,
+    torque_cmd_nm: f64,
+    fresh: bool,
+    missed_in_row: u32,
+    last_emcy: Option<u16>,
+    step: usize,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct EncoderSlot {
+    node: NodeId,
+    counts_per_rev: u32,
+    position_rad: f64,
+    fresh: bool,
+    seen: bool,
+    missed_in_row: u32,
+}
+
+/// Settings the runner takes from the config.
+#[derive(Debug, Clone, Copy)]
+struct Timing {
+    period_ns: u64,
+    window_ns: u64,
+    heartbeat_ns: u64,
+    missed_limit: u32,
+    consumer_timeout_ms: u16,
+    abort_option: i16,
+    bringup_timeout_ns: u64,
+    in_position_rad: f64,
+    master: NodeId,
+}
+
+/// The control thread's state.
+pub struct Runner<B: CanBus, C: Clock, S: CoSim> {
+    bus: B,
+    clock: C,
+    sim: S,
+    ctl: Controller,
+    timing: Timing,
+    drives: [Option<DriveSlot>; MAX_DRIVES],
+    n: usize,
+    encoder: EncoderSlot,
+    sdo: [Option<SdoClient>; MAX_DRIVES + 1],
+    sdo_results: [Option<Result<SdoResponse, SdoError>>; MAX_DRIVES + 1],
+    sink: Option<RecordSink>,
+    status: Option<triple_buffer::Input<StatusSnapshot>>,
+    commands: Option<rtrb::Consumer<Command>>,
+    cycle: u64,
+    t_next_ns: u64,
+    next_heartbeat_ns: u64,
+    axis_state: AxisState,
+    last_fault: Option<(u8, FaultCode)>,
+    missed_total: u64,
+    unexpected_frames: u64,
+    tx_errors: u64,
+    last_wake_late_ns: u64,
+}
+
+impl<B: CanBus, C: Clock, S: CoSim> std::fmt::Debug for Runner<B, C, S> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Runner").field("cycle", &self.cycle).field("axis_state", &self.axis_state).finish()
+    }
+}
+
+fn node(id: u8) -> Result<NodeId, RunError> {
+    NodeId::new(id).map_err(|_| RunError::Node(id))
+}
+
+impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
+    pub fn new(cfg: &Config, bus: B, clock: C, sim: S) -> Result<Self, RunError> {
+        let mut drives = [None; MAX_DRIVES];
+        for (i, d) in cfg.axis.drives.iter().enumerate().take(MAX_DRIVES) {
+            drives[i] = Some(DriveSlot {
+                node: node(d.node_id)?,
+                gear_ratio: d.gear_ratio,
+                eps_rad: d.eps_rad,
+                torque_limit_nm: d.torque_limit_nm,
+                rated_torque_mnm: 0,
+                encoder_increments: 0,
+                encoder_revolutions: 1,
+                rad_per_count: 0.0,
+                state: State402::NotReadyToSwitchOn,
+                position_rad: 0.0,
+                torque_actual_nm: 0.0,
+                torque_cmd_nm: 0.0,
+                fresh: false,
+                missed_in_row: 0,
+                last_emcy: None,
+                step: 0,
+            });
+        }
+        let n = cfg.axis.drives.len().min(MAX_DRIVES);
+        let mut sdo: [Option<SdoClient>; MAX_DRIVES + 1] = std::array::from_fn(|_| None);
+        for (i, d) in drives.iter().enumerate().take(n) {
+            if let Some(d) = d {
+                sdo[i] = Some(SdoClient::new(d.node));
+            }
+        }
+        let enc_node = node(cfg.axis.output_encoder.node_id)?;
+        sdo[MAX_DRIVES] = Some(SdoClient::new(enc_node));
+        let s = &cfg.supervision;
+        let timing = Timing {
+            period_ns: cfg.daemon.period_ns,
+            window_ns: s.receive_window_ns,
+            heartbeat_ns: u64::from(cfg.daemon.heartbeat_ms) * 1_000_000,
+            missed_limit: s.missed_cycles_limit,
+            consumer_timeout_ms: s.drive_heartbeat_timeout_ms,
+            abort_option: s.abort_connection_option,
+            bringup_timeout_ns: s.bringup_timeout_ns,
+            in_position_rad: f64::from(cfg.axis.in_position_counts) * cfg.output_count_rad(),
+            master: node(cfg.daemon.node_id)?,
+        };
+        let start = clock.now_ns();
+        Ok(Self {
+            bus,
+            clock,
+            sim,
+            ctl: Controller::new(cfg.control, 0.0),
+            timing,
+            drives,
+            n,
+            encoder: EncoderSlot {
+                node: enc_node,
+                counts_per_rev: cfg.axis.output_encoder.counts_per_rev,
+                position_rad: 0.0,
+                fresh: false,
+                seen: false,
+                missed_in_row: 0,
+            },
+            sdo,
+            sdo_results: std::array::from_fn(|_| None),
+            sink: None,
+            status: None,
+            commands: None,
+            cycle: 0,
+            t_next_ns: start,
+            next_heartbeat_ns: start,
+            axis_state: AxisState::Starting,
+            last_fault: None,
+            missed_total: 0,
+            unexpected_frames: 0,
+            tx_errors: 0,
+            last_wake_late_ns: 0,
+        })
+    }
+
+    /// Record every frame and cycle into `sink`.
+    pub fn with_recorder(mut self, sink: RecordSink) -> Self {
+        self.sink = Some(sink);
+        self
+    }
+
+    /// Publish the status into `status` every cycle.
+    pub fn with_status(mut self, status: triple_buffer::Input<StatusSnapshot>) -> Self {
+        self.status = Some(status);
+        self
+    }
+
+    /// Take commands from `commands`.
+    pub fn with_commands(mut self, commands: rtrb::Consumer<Command>) -> Self {
+        self.commands = Some(commands);
+        self
+    }
+
+    pub fn sim(&self) -> &S {
+        &self.sim
+    }
+
+    pub fn sim_mut(&mut self) -> &mut S {
+        &mut self.sim
+    }
+
+    pub fn controller(&self) -> &Controller {
+        &self.ctl
+    }
+
+    pub fn axis_state(&self) -> AxisState {
+        self.axis_state
+    }
+
+    pub fn last_fault(&self) -> Option<(u8, FaultCode)> {
+        self.last_fault
+    }
+
+    pub fn cycle(&self) -> u64 {
+        self.cycle
+    }
+
+    pub fn output_position_rad(&self) -> f64 {
+        self.encoder.position_rad
+    }
+
+    /// Frames that matched no device of the axis.
+    pub fn unexpected_frames(&self) -> u64 {
+        self.unexpected_frames
+    }
+
+    /// Set a new target directly (tests; the daemon uses the command ring).
+    pub fn set_target(&mut self, target_rad: f64) -> bool {
+        if self.axis_state != AxisState::Enabled {
+            return false;
+        }
+        let ok = self.ctl.set_target(target_rad);
+        if ok {
+            self.event(EventKind::MoveAccepted { target_rad });
+        }
+        ok
+    }
+
+    /// True once the profile is done and the output is within the in-position tolerance.
+    pub fn in_position(&self) -> bool {
+        let p = self.ctl.profile();
+        p.done() && (self.encoder.position_rad - p.target_rad).abs() <= self.timing.in_position_rad
+    }
+
+    fn now(&self) -> u64 {
+        self.clock.now_ns()
+    }
+
+    fn record(&mut self, r: Record) {
+        if let Some(s) = self.sink.as_mut() {
+            s.push(r);
+        }
+    }
+
+    fn event(&mut self, kind: EventKind) {
+        let t_ns = self.now();
+        self.record(Record::Event(Event { t_ns, kind }));
+    }
+
+    fn send(&mut self, frame: Frame) {
+        let t_ns = self.now();
+        match self.bus.send(&frame) {
+            Ok(()) => {
+                self.record(Record::Frame(FrameRecord { t_ns, direction: Direction::Tx, frame, kernel_ts_ns: None }))
+            }
+            Err(BusError::BusOff) => {
+                self.tx_errors += 1;
+                self.fault(0, FaultCode::BusOff);
+            }
+            Err(_) => self.tx_errors += 1,
+        }
+    }
+
+    fn send_heartbeat_if_due(&mut self) {
+        let now = self.now();
+        if self.timing.heartbeat_ns > 0 && now >= self.next_heartbeat_ns {
+            self.next_heartbeat_ns = now + self.timing.heartbeat_ns;
+            let state = if self.axis_state == AxisState::Starting { NmtState::PreOperational } else { NmtState::Operational };
+            self.send(cia301::encode_heartbeat(self.timing.master, state));
+        }
+    }
+
+    /// Wait for the next period boundary, catching up if the thread overran.
+    fn wait_next(&mut self) -> u64 {
+        let t = self.t_next_ns;
+        self.clock.wait_until(t);
+        let now = self.now();
+        self.last_wake_late_ns = now.saturating_sub(t);
+        self.t_next_ns = t + self.timing.period_ns;
+        if now >= self.t_next_ns {
+            // Overran a whole period: skip the missed deadlines rather than burst.
+            let behind = (now - t) / self.timing.period_ns;
+            self.t_next_ns = t + (behind + 1) * self.timing.period_ns;
+        }
+        t
+    }
+
+    /// Take everything the bus has until all TPDOs of this cycle came or `deadline` passed.
+    fn collect(&mut self, deadline: u64, want_tpdos: bool) {
+        loop {
+            if want_tpdos && self.all_fresh() {
+                // Drain what is already queued (SDO replies, heartbeats) without waiting.
+                match self.bus.recv(0) {
+                    Ok(Some(rx)) => self.handle(rx),
+                    _ => return,
+                }
+                continue;
+            }
+            match self.bus.recv(deadline) {
+                Ok(Some(rx)) => self.handle(rx),
+                Ok(None) => return,
+                Err(BusError::BusOff) => {
+                    self.fault(0, FaultCode::BusOff);
+                    return;
+                }
+                Err(_) => return,
+            }
+        }
+    }
+
+    fn all_fresh(&self) -> bool {
+        self.encoder.fresh && self.drives.iter().take(self.n).flatten().all(|d| d.fresh)
+    }
+
+    fn handle(&mut self, rx: Received) {
+        let t_ns = self.now();
+        let frame = rx.frame;
+        self.record(Record::Frame(FrameRecord {
+            t_ns,
+            direction: Direction::Rx,
+            frame,
+            kernel_ts_ns: rx.timestamp_ns,
+        }));
+        let Some(id) = frame.standard_id() else {
+            self.unexpected_frames += 1;
+            return;
+        };
+        let payload = frame.payload();
+        match cia301::classify(id) {
+            CobKind::Tpdo { n: 1, node } => {
+                if let Some(d) = self.drives.iter_mut().take(self.n).flatten().find(|d| d.node.get() == node) {
+                    if let Ok(t) = DriveTpdo::decode(payload) {
+                        d.state = Statusword(t.statusword).state().unwrap_or(d.state);
+                        d.position_rad = f64::from(t.position.0) * d.rad_per_count;
+                        d.torque_actual_nm = t.torque.to_nm(d.rated_torque_mnm) * d.gear_ratio;
+                        d.fresh = true;
+                    } else {
+                        self.unexpected_frames += 1;
+                    }
+                } else {
+                    self.unexpected_frames += 1;
+                }
+            }
+            CobKind::Tpdo { n: 2, node } if node == self.encoder.node.get() => match EncoderTpdo::decode(payload) {
+                Ok(e) => {
+                    let cpr = self.encoder.counts_per_rev;
+                    // Centre of the count: unbiased against the true angle.
+                    let count = std::f64::consts::TAU / f64::from(cpr);
+                    self.encoder.position_rad = cia406::counts_to_rad(e.position, cpr) + 0.5 * count;
+                    self.encoder.fresh = true;
+                    self.encoder.seen = true;
+                }
+                Err(_) => self.unexpected_frames += 1,
+            },
+            CobKind::Emcy(node) => {
+                if let Ok(e) = cia301::decode_emcy(payload) {
+                    if let Some(d) = self.drives.iter_mut().take(self.n).flatten().find(|d| d.node.get() == node) {
+                        if !e.is_reset() {
+                            d.last_emcy = Some(e.code);
+                        }
+                    }
+                }
+            }
+            CobKind::SdoTx(node) => self.sdo_reply(node, &frame),
+            CobKind::Heartbeat(_) | CobKind::Sync | CobKind::Nmt => {}
+            _ => self.unexpected_frames += 1,
+        }
+    }
+
+
+    fn sdo_reply(&mut self, node: u8, frame: &Frame) {
+        let slot = self.sdo.iter().position(|c| c.as_ref().is_some_and(|c| c.node().get() == node));
+        if let Some(slot) = slot {
+            if let Some(result) = self.sdo[slot].as_mut().and_then(|c| c.on_frame(frame)) {
+                self.sdo_results[slot] = Some(result);
+            }
+        }
+    }
+
+    /// One bring-up tick: wait a period, heartbeat, let the emulator run, take the replies.
+    fn tick(&mut self) {
+        let t = self.wait_next();
+        self.send_heartbeat_if_due();
+        self.sim.poll(t);
+        self.collect(t, false);
+    }
+
+    fn drive_request(&self, i: usize, step: Step) -> Option<SdoRequest> {
+        let master = self.timing.master.get();
+        Some(match step {
+            Step::DeviceType => SdoRequest::Upload { index: od::DEVICE_TYPE, sub: 0 },
+            Step::SupportedModes => SdoRequest::Upload { index: od::SUPPORTED_MODES, sub: 0 },
+            Step::RatedTorque => SdoRequest::Upload { index: od::RATED_TORQUE, sub: 0 },
+            Step::EncoderIncrements => SdoRequest::Upload { index: od::POSITION_ENCODER_RESOLUTION, sub: 1 },
+            Step::EncoderRevolutions => SdoRequest::Upload { index: od::POSITION_ENCODER_RESOLUTION, sub: 2 },
+            Step::WriteMode => SdoRequest::download_i8(od::MODES_OF_OPERATION, 0, cia402::MODE_CST),
+            Step::ReadMode => SdoRequest::Upload { index: od::MODES_DISPLAY, sub: 0 },
+            Step::WriteConsumer => SdoRequest::download_u32(
+                od::HEARTBEAT_CONSUMER,
+                1,
+                od::heartbeat_consumer_entry(master, self.timing.consumer_timeout_ms),
+            ),
+            Step::WriteAbortOption => SdoRequest::download_i16(od::ABORT_CONNECTION, 0, self.timing.abort_option),
+            Step::Done => {
+                let _ = i;
+                return None;
+            }
+        })
+    }
+
+    /// Check one SDO reply of the bring-up and keep what it says. Errors name the object.
+    fn accept(&mut self, i: usize, step: Step, r: SdoResponse) -> Result<(), RunError> {
+        let Some(d) = self.drives[i].as_mut() else { return Ok(()) };
+        let node = d.node.get();
+        let fail = |message: String| RunError::BringUp { node, message };
+        let v = r.value_u32();
+        match step {
+            Step::DeviceType => {
+                if v & 0xFFFF != 402 {
+                    return Err(fail(format!("device type 0x{v:08X} is not a CiA 402 drive")));
+                }
+            }
+            Step::SupportedModes => {
+                if v & cia402::SUPPORTED_MODES_CST == 0 {
+                    return Err(fail(format!("supported modes 0x{v:08X} lack cyclic synchronous torque")));
+                }
+            }
+            Step::RatedTorque => {
+                if v == 0 {
+                    return Err(fail("rated torque 0x6076 is 0".into()));
+                }
+                d.rated_torque_mnm = v;
+            }
+            Step::EncoderIncrements => {
+                if v == 0 {
+                    return Err(fail("encoder increments 0x608F:1 is 0".into()));
+                }
+                d.encoder_increments = v;
+            }
+            Step::EncoderRevolutions => {
+                d.encoder_revolutions = v.max(1);
+                d.rad_per_count = std::f64::consts::TAU * f64::from(d.encoder_revolutions)
+                    / (f64::from(d.encoder_increments) * d.gear_ratio);
+            }
+            Step::ReadMode => {
+                if v as u8 as i8 != cia402::MODE_CST {
+                    return Err(fail(format!("mode display 0x6061 = {} after writing 10 (CST)", v as u8 as i8)));
+                }
+            }
+            Step::WriteMode | Step::WriteConsumer | Step::WriteAbortOption | Step::Done => {}
+        }
+        Ok(())
+    }
+
+    /// SDO configuration, NMT start and the CiA 402 enable sequence. On error, the caller
+    /// must run [`Runner::shutdown`] (torque off).
+    pub fn bring_up(&mut self) -> Result<(), RunError> {
+        let t0 = self.now();
+        let timeout = self.timing.bringup_timeout_ns;
+        self.t_next_ns = t0;
+        // Put everything in pre-operational first, so PDOs stop while we configure.
+        for i in 0..self.n {
+            if let Some(d) = self.drives[i] {
+                self.send(cia301::encode_nmt(NmtCommand::EnterPreOperational, Some(d.node)));
+            }
+        }
+        self.send(cia301::encode_nmt(NmtCommand::EnterPreOperational, Some(self.encoder.node)));
+        let mut encoder_checked = false;
+        loop {
+            self.tick();
+            let now = self.now();
+            if now.saturating_sub(t0) > timeout {
+                return Err(RunError::BringUpTimeout(self.bring_up_progress()));
+            }
+            let mut all_done = true;
+            for i in 0..self.n {
+                let Some(d) = self.drives[i] else { continue };
+                let step = DRIVE_STEPS[d.step.min(DRIVE_STEPS.len() - 1)];
+                if step == Step::Done {
+                    continue;
+                }
+                all_done = false;
+                if let Some(result) = self.sdo_results[i].take() {
+                    match result {
+                        Ok(r) => {
+                            self.accept(i, step, r)?;
+                            if let Some(d) = self.drives[i].as_mut() {
+                                d.step += 1;
+                            }
+                        }
+                        Err(e) => return Err(RunError::BringUp { node: d.node.get(), message: e.to_string() }),
+                    }
+                }
+                let busy = self.sdo[i].as_ref().is_some_and(SdoClient::is_busy);
+                if let Some(err) = self.sdo[i].as_mut().and_then(|c| c.poll_timeout(now)) {
+                    return Err(RunError::BringUp { node: d.node.get(), message: err.to_string() });
+                }
+                let step = self.drives[i].map_or(Step::Done, |d| DRIVE_STEPS[d.step.min(DRIVE_STEPS.len() - 1)]);
+                if !busy && self.sdo_results[i].is_none() {
+                    if let Some(req) = self.drive_request(i, step) {
+                        if let Some(f) = self.sdo[i].as_mut().map(|c| c.start(req, now, 100_000_000)) {
+                            self.send(f);
+                        }
+                    }
+                }
+            }
+            // The output encoder: check it is a CiA 406 device.
+            if !encoder_checked {
+                all_done = false;
+                if let Some(result) = self.sdo_results[MAX_DRIVES].take() {
+                    let enc = self.encoder.node.get();
+                    match result {
+                        Ok(r) if cia406::is_encoder_device_type(r.value_u32()) => encoder_checked = true,
+                        Ok(r) => {
+                            return Err(RunError::BringUp {
+                                node: enc,
+                                message: format!("device type 0x{:08X} is not a CiA 406 encoder", r.value_u32()),
+                            });
+                        }
+                        Err(e) => return Err(RunError::BringUp { node: enc, message: e.to_string() }),
+                    }
+                } else if let Some(c) = self.sdo[MAX_DRIVES].as_mut() {
+                    if let Some(err) = c.poll_timeout(now) {
+                        return Err(RunError::BringUp { node: self.encoder.node.get(), message: err.to_string() });
+                    }
+                    if !c.is_busy() {
+                        let f = c.start(SdoRequest::Upload { index: od::DEVICE_TYPE, sub: 0 }, now, 100_000_000);
+                        self.send(f);
+                    }
+                }
+            }
+            if all_done {
+                break;
+            }
+        }
+        // Operational: PDOs flow from the next SYNC.
+        for i in 0..self.n {
+            if let Some(d) = self.drives[i] {
+                self.send(cia301::encode_nmt(NmtCommand::Start, Some(d.node)));
+            }
+        }
+        self.send(cia301::encode_nmt(NmtCommand::Start, Some(self.encoder.node)));
+        // Enable sequence through the RPDO controlword, one step per cycle.
+        loop {
+            self.exchange(None);
+            let now = self.now();
+            let all_enabled = self.drives.iter().take(self.n).flatten().all(|d| d.state == State402::OperationEnabled);
+            if all_enabled && self.encoder.seen {
+                break;
+            }
+            if let Some(d) = self.drives.iter().take(self.n).flatten().find(|d| d.state.is_fault()) {
+                let msg = match d.last_emcy {
+                    Some(code) => format!(
+                        "drive is in Fault (EMCY 0x{code:04X}: {}); clear it before starting",
+                        cia301::emcy_code_text(code)
+                    ),
+                    None => "drive is in Fault; clear it before starting".to_string(),
+                };
+                return Err(RunError::BringUp { node: d.node.get(), message: msg });
+            }
+            if now.saturating_sub(t0) > timeout {
+                return Err(RunError::BringUpTimeout(self.bring_up_progress()));
+            }
+        }
+        self.ctl.reset_at(self.encoder.position_rad);
+        self.axis_state = AxisState::Enabled;
+        self.event(EventKind::DrivesEnabled);
+        Ok(())
+    }
+
+    fn bring_up_progress(&self) -> String {
+        let mut s = String::new();
+        for d in self.drives.iter().take(self.n).flatten() {
+            let step = DRIVE_STEPS[d.step.min(DRIVE_STEPS.len() - 1)];
+            s.push_str(&format!("node {}: {:?}, {}; ", d.node.get(), step, d.state.name()));
+        }
+        s.push_str(&format!("encoder node {}: {}", self.encoder.node.get(), if self.encoder.seen { "ok" } else { "no TPDO" }));
+        s
+    }
+
+    /// One cycle of SYNC, TPDO collection and RPDO output. With `torques` the drives are kept
+    /// enabled and commanded; without, they are stepped towards Operation enabled with zero
+    /// torque (bring-up).
+    fn exchange(&mut self, torques: Option<&[f64; MAX_DRIVES]>) -> u64 {
+        let t = self.wait_next();
+        for d in self.drives.iter_mut().flatten() {
+            d.fresh = false;
+        }
+        self.encoder.fresh = false;
+        self.send(cia301::encode_sync(None));
+        self.send_heartbeat_if_due();
+        self.sim.poll(t);
+        self.collect(t + self.timing.window_ns, true);
+        for i in 0..self.n {
+            let Some(d) = self.drives[i] else { continue };
+            let (cw, torque_nm) = match torques {
+                Some(tq) if self.axis_state == AxisState::Enabled => (Controlword::ENABLE_OPERATION, tq[i]),
+                Some(_) => (Controlword::DISABLE_VOLTAGE, 0.0),
+                None => (cia402::next_controlword(d.state, true), 0.0),
+            };
+            let pm = PerMille::from_nm(torque_nm / d.gear_ratio, d.rated_torque_mnm);
+            if let Some(slot) = self.drives[i].as_mut() {
+                slot.torque_cmd_nm = pm.to_nm(slot.rated_torque_mnm) * slot.gear_ratio;
+            }
+            self.send(DriveRpdo { controlword: cw.0, target_torque: pm }.encode(d.node));
+        }
+        t
+    }
+
+    /// One cycle while running.
+    pub fn run_cycle(&mut self) {
+        let started = self.t_next_ns;
+        // Commands first: a new target takes effect in this cycle's profile step.
+        while let Some(cmd) = self.commands.as_mut().and_then(|c| c.pop().ok()) {
+            match cmd {
+                Command::Move { target_rad } => {
+                    self.set_target(target_rad);
+                }
+            }
+        }
+        // Measurements of this cycle arrive inside `exchange`, so the law runs on the
+        // previous cycle's torques being applied; compute after collecting.
+        let t = self.wait_next();
+        for d in self.drives.iter_mut().flatten() {
+            d.fresh = false;
+        }
+        self.encoder.fresh = false;
+        self.send(cia301::encode_sync(None));
+        self.send_heartbeat_if_due();
+        self.sim.poll(t);
+        self.collect(t + self.timing.window_ns, true);
+        self.supervise();
+
+        let mut inputs = Inputs { output_rad: self.encoder.position_rad, ..Inputs::default() };
+        for i in 0..self.n {
+            if let Some(d) = self.drives[i] {
+                inputs.actuator_rad[i] = d.position_rad;
+            }
+        }
+        let dt = self.timing.period_ns as f64 * 1e-9;
+        let out = self.ctl.step(&inputs, dt);
+        let mut missed = 0u32;
+        for i in 0..self.n {
+            let Some(d) = self.drives[i] else { continue };
+            if !d.fresh {
+                missed += 1;
+            }
+            let enabled = self.axis_state == AxisState::Enabled;
+            let (cw, torque_nm) =
+                if enabled { (Controlword::ENABLE_OPERATION, out.torque_nm[i]) } else { (Controlword::DISABLE_VOLTAGE, 0.0) };
+            let pm = PerMille::from_nm(torque_nm / d.gear_ratio, d.rated_torque_mnm);
+            if let Some(slot) = self.drives[i].as_mut() {
+                slot.torque_cmd_nm = pm.to_nm(slot.rated_torque_mnm) * slot.gear_ratio;
+            }
+            self.send(DriveRpdo { controlword: cw.0, target_torque: pm }.encode(d.node));
+        }
+        if !self.encoder.fresh {
+            missed += 1;
+        }
+        self.missed_total += u64::from(missed);
+        let stepped = self.clock.is_stepped();
+        let compute_ns = if stepped { 0 } else { self.now().saturating_sub(t) };
+        let wake_late_ns = if stepped { 0 } else { self.last_wake_late_ns };
+        let _ = started;
+
+        let mut rec = CycleRecord {
+            cycle: self.cycle,
+            t_ns: t,
+            wake_late_ns,
+            compute_ns,
+            mode: self.ctl.mode(),
+            target_rad: self.ctl.profile().target_rad,
+            setpoint_rad: out.setpoint_rad,
+            output_rad: self.encoder.position_rad,
+            delta_rad: out.delta_rad,
+            n_drives: self.n as u8,
+            drives: [DriveCycle::default(); MAX_DRIVES],
+            missed_frames: missed,
+        };
+        for i in 0..self.n {
+            if let Some(d) = self.drives[i] {
+                rec.drives[i] = DriveCycle {
+                    position_rad: d.position_rad,
+                    reference_rad: out.reference_rad[i],
+                    eps_rad: out.eps_rad[i],
+                    torque_cmd_nm: d.torque_cmd_nm,
+                    torque_actual_nm: d.torque_actual_nm,
+                    state: d.state,
+                    fresh: d.fresh,
+                };
+            }
+        }
+        self.record(Record::Cycle(rec));
+        self.publish(&out);
+        self.cycle += 1;
+    }
+
+    fn publish(&mut self, out: &crate::control::Outputs) {
+        if self.status.is_none() {
+            return;
+        }
+        let mut s = StatusSnapshot {
+            cycle: self.cycle,
+            t_ns: self.now(),
+            axis_state: self.axis_state,
+            mode: self.ctl.mode(),
+            output_position_rad: self.encoder.position_rad,
+            target_position_rad: self.ctl.profile().target_rad,
+            setpoint_rad: out.setpoint_rad,
+            delta_rad: out.delta_rad,
+            in_position: self.in_position(),
+            n_drives: self.n as u8,
+            drives: [DriveStatus::default(); MAX_DRIVES],
+            last_fault: self.last_fault,
+            missed_frames_total: self.missed_total,
+            recorder_dropped: self.sink.as_ref().map_or(0, RecordSink::dropped),
+        };
+        for i in 0..self.n {
+            if let Some(d) = self.drives[i] {
+                s.drives[i] = DriveStatus {
+                    node_id: d.node.get(),
+                    position_rad: d.position_rad,
+                    torque_nm: d.torque_actual_nm,
+                    state: d.state,
+                };
+            }
+        }
+        if let Some(st) = self.status.as_mut() {
+            st.write(s);
+        }
+    }
+
+    /// Check every device after the cycle's frames came in. Any problem: stop all.
+    fn supervise(&mut self) {
+        if self.axis_state != AxisState::Enabled {
+            return;
+        }
+        let limit = self.timing.missed_limit;
+        let mut fault: Option<(u8, FaultCode)> = None;
+        for d in self.drives.iter_mut().take(self.n).flatten() {
+            if d.fresh {
+                d.missed_in_row = 0;
+            } else {
+                d.missed_in_row += 1;
+                if d.missed_in_row >= limit && fault.is_none() {
+                    fault = Some((d.node.get(), FaultCode::TpdoTimeout));
+                }
+            }
+            if fault.is_none() && d.fresh && d.state != State402::OperationEnabled {
+                let code = if d.state.is_fault() {
+                    FaultCode::DriveFault { emcy_code: d.last_emcy.unwrap_or(0) }
+                } else {
+                    FaultCode::UnexpectedState
+                };
+                fault = Some((d.node.get(), code));
+            }
+        }
+        if self.encoder.fresh {
+            self.encoder.missed_in_row = 0;
+        } else {
+            self.encoder.missed_in_row += 1;
+            if self.encoder.missed_in_row >= limit && fault.is_none() {
+                fault = Some((self.encoder.node.get(), FaultCode::EncoderTimeout));
+            }
+        }
+        if let Some((node, code)) = fault {
+            self.fault(node, code);
+        }
+    }
+
+    /// Stop all: from now on every RPDO carries Disable voltage and zero torque.
+    fn fault(&mut self, node: u8, code: FaultCode) {
+        if self.axis_state == AxisState::Faulted {
+            return;
+        }
+        self.axis_state = AxisState::Faulted;
+        self.last_fault = Some((node, code));
+        self.event(EventKind::Fault { node_id: node, code });
+    }
+
+    /// Run until `stop` is set, then shut down. Returns when the drives are disabled.
+    pub fn run(&mut self, stop: &AtomicBool) {
+        while !stop.load(Ordering::Relaxed) {
+            self.run_cycle();
+        }
+        self.shutdown();
+    }
+
+    /// Torque to zero, then Disable voltage until every drive reports Switch on disabled (or
+    /// 200 cycles pass), heartbeat consumers off, NMT pre-operational.
+    pub fn shutdown(&mut self) {
+        if self.axis_state == AxisState::Enabled {
+            self.axis_state = AxisState::ShuttingDown;
+        }
+        let zero = [0.0; MAX_DRIVES];
+        // One cycle of zero torque while still enabled, so the torque falls before the bridge
+        // opens.
+        if self.axis_state == AxisState::ShuttingDown {
+            self.axis_state = AxisState::Enabled;
+            self.exchange(Some(&zero));
+            self.axis_state = AxisState::ShuttingDown;
+        }
+        for _ in 0..200 {
+            self.exchange(Some(&zero));
+            let off = self
+                .drives
+                .iter()
+                .take(self.n)
+                .flatten()
+                .all(|d| matches!(d.state, State402::SwitchOnDisabled | State402::Fault | State402::ReadyToSwitchOn));
+            if off {
+                break;
+            }
+        }
+        let now = self.now();
+        for i in 0..self.n {
+            if let (Some(d), Some(c)) = (self.drives[i], self.sdo[i].as_mut()) {
+                c.cancel();
+                let f = c.start(SdoRequest::download_u32(od::HEARTBEAT_CONSUMER, 1, 0), now, 50_000_000);
+                let _ = d;
+                self.send(f);
+            }
+        }
+        self.tick();
+        for i in 0..self.n {
+            if let Some(d) = self.drives[i] {
+                self.send(cia301::encode_nmt(NmtCommand::EnterPreOperational, Some(d.node)));
+            }
+        }
+        self.send(cia301::encode_nmt(NmtCommand::EnterPreOperational, Some(self.encoder.node)));
+        self.tick();
+        if self.axis_state != AxisState::Faulted {
+            self.axis_state = AxisState::Disabled;
+        }
+        self.event(EventKind::DrivesDisabled);
+        self.publish_final();
+    }
+
+    fn publish_final(&mut self) {
+        let out = crate::control::Outputs::default();
+        self.publish(&out);
+    }
+
+    /// Give the record sink back (so the caller can finish the recording).
+    pub fn take_recorder(&mut self) -> Option<RecordSink> {
+        self.sink.take()
+    }
+
+    /// Abandon the runner without its shutdown path (tests of a dead daemon).
+    pub fn abandon(self) -> S {
+        self.sim
+    }
+
+    /// Drive state of each drive, as last reported.
+    pub fn drive_states(&self) -> impl Iterator<Item = State402> + '_ {
+        self.drives.iter().take(self.n).flatten().map(|d| d.state)
+    }
+
+    /// Let the bus and the co-simulation run for `cycles` periods without a control cycle
+    /// (no SYNC, no heartbeat): what happens after the daemon stops.
+    pub fn idle(&mut self, cycles: u64) {
+        for _ in 0..cycles {
+            let t = self.wait_next();
+            self.sim.poll(t);
+            self.collect(t, false);
+        }
+    }
+}

@@ -1,0 +1,265 @@
+//! The `[plant]` section of a config file: what the emulator emulates.
+//!
+//! Parsed strictly (unknown keys are errors) into raw structs, then converted to
+//! [`crate::plant::PlantParams`] and a device list with units converted and ranges checked.
+//! The same section drives the in-process emulator of `tandemd` and the `tandem-sim` binary.
+
+use std::ops::Range;
+
+use serde::Deserialize;
+
+use crate::plant::{ActuatorParams, OutputParams, PlantParams};
+
+/// A config problem with the byte span of the offending value, so callers can name the line.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SpannedError {
+    pub message: String,
+    pub span: Option<Range<usize>>,
+}
+
+impl SpannedError {
+    pub fn new(message: impl Into<String>, span: Option<Range<usize>>) -> Self {
+        Self { message: message.into(), span }
+    }
+}
+
+/// `line:column` (1-based) of a byte offset in `text`.
+pub fn line_col(text: &str, offset: usize) -> (usize, usize) {
+    let before = &text[..offset.min(text.len())];
+    let line = before.matches('\n').count() + 1;
+    let col = before.rfind('\n').map_or(before.len(), |p| before.len() - p - 1) + 1;
+    (line, col)
+}
+
+/// Render an error as one line: `file:line:col: message`.
+pub fn render(file: &str, text: &str, e: &SpannedError) -> String {
+    match &e.span {
+        Some(span) => {
+            let (l, c) = line_col(text, span.start);
+            format!("{file}:{l}:{c}: {}", e.message)
+        }
+        None => format!("{file}: {}", e.message),
+    }
+}
+
+/// Turn a toml deserialisation error into a one-line message with its span.
+pub fn from_toml_error(e: &toml::de::Error) -> SpannedError {
+    SpannedError::new(e.message().trim().replace('\n', " "), e.span())
+}
+
+fn default_substep_us() -> f64 {
+    100.0
+}
+fn default_ripple() -> f64 {
+    0.1
+}
+
+/// `[plant]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawPlant {
+    /// Seed of every random choice the plant makes (initial mesh offsets, friction ripple).
+    #[serde(default)]
+    pub seed: u64,
+    #[serde(default = "default_substep_us")]
+    pub substep_us: f64,
+    #[serde(default = "default_ripple")]
+    pub friction_ripple: f64,
+    #[serde(default)]
+    pub initial_position_deg: f64,
+    /// Heartbeat period the emulated devices produce, ms (0 = off).
+    #[serde(default = "default_heartbeat_ms")]
+    pub heartbeat_ms: u16,
+    pub actuator: RawActuator,
+    pub output: RawOutput,
+    pub drives: Vec<RawDrive>,
+    pub encoder: RawEncoder,
+}
+
+fn default_heartbeat_ms() -> u16 {
+    100
+}
+
+/// `[plant.actuator]`: mechanics shared by every emulated actuator, output-referred.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawActuator {
+    pub inertia_kgm2: f64,
+    pub coulomb_nm: f64,
+    pub stiction_nm: f64,
+    pub viscous_nms_per_rad: f64,
+    pub backlash_deg: f64,
+    pub mesh_stiffness_nm_per_rad: f64,
+    pub mesh_damping_nms_per_rad: f64,
+    pub encoder_dead_zone_deg: f64,
+}
+
+/// `[plant.output]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawOutput {
+    pub inertia_kgm2: f64,
+    pub coulomb_nm: f64,
+    pub stiction_nm: f64,
+    pub viscous_nms_per_rad: f64,
+    #[serde(default)]
+    pub gravity_nm: f64,
+}
+
+/// `[[plant.drives]]`: one emulated CiA 402 drive.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawDrive {
+    pub node_id: toml::Spanned<i64>,
+    /// Motor revolutions per output revolution.
+    pub gear_ratio: f64,
+    /// Motor encoder increments per motor revolution (0x608F).
+    pub encoder_counts_per_rev: u32,
+    /// Motor rated torque, Nm at the motor (0x6076).
+    pub rated_torque_nm: f64,
+    /// Max torque, per mille of rated (0x6072).
+    pub max_torque_permille: u16,
+}
+
+/// `[plant.encoder]`: the emulated CiA 406 output encoder.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawEncoder {
+    pub node_id: toml::Spanned<i64>,
+    pub counts_per_rev: u32,
+}
+
+/// One emulated drive, validated.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DriveSpec {
+    pub node_id: u8,
+    pub gear_ratio: f64,
+    pub encoder_counts_per_rev: u32,
+    pub rated_torque_nm: f64,
+    pub max_torque_permille: u16,
+}
+
+/// The validated plant: mechanics plus the devices that answer on the bus.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlantConfig {
+    pub params: PlantParams,
+    pub drives: Vec<DriveSpec>,
+    pub encoder_node_id: u8,
+    pub seed: u64,
+    pub heartbeat_ms: u16,
+}
+
+fn positive(name: &str, v: f64) -> Result<f64, SpannedError> {
+    if v.is_finite() && v > 0.0 {
+        Ok(v)
+    } else {
+        Err(SpannedError::new(format!("plant: {name} must be a positive number, got {v}"), None))
+    }
+}
+
+fn non_negative(name: &str, v: f64) -> Result<f64, SpannedError> {
+    if v.is_finite() && v >= 0.0 {
+        Ok(v)
+    } else {
+        Err(SpannedError::new(format!("plant: {name} must be zero or more, got {v}"), None))
+    }
+}
+
+/// Check a node id (1..=127) from a spanned TOML integer.
+pub fn node_id(key: &str, v: &toml::Spanned<i64>) -> Result<u8, SpannedError> {
+    match u8::try_from(*v.get_ref()) {
+        Ok(id @ 1..=127) => Ok(id),
+        _ => Err(SpannedError::new(
+            format!("{key}: node id {} is out of range 1..=127", v.get_ref()),
+            Some(v.span()),
+        )),
+    }
+}
+
+impl RawPlant {
+    pub fn validate(&self) -> Result<PlantConfig, SpannedError> {
+        let a = &self.actuator;
+        let o = &self.output;
+        if self.drives.is_empty() {
+            return Err(SpannedError::new("plant.drives: at least one drive is needed", None));
+        }
+        let mut seen: Vec<(u8, Range<usize>)> = Vec::new();
+        let mut check = |key: &str, v: &toml::Spanned<i64>| -> Result<u8, SpannedError> {
+            let id = node_id(key, v)?;
+            if seen.iter().any(|(s, _)| *s == id) {
+                return Err(SpannedError::new(format!("{key}: node id {id} is used twice"), Some(v.span())));
+            }
+            seen.push((id, v.span()));
+            Ok(id)
+        };
+        let mut drives = Vec::new();
+        for d in &self.drives {
+            let id = check("plant.drives.node_id", &d.node_id)?;
+            positive("drives.gear_ratio", d.gear_ratio)?;
+            positive("drives.rated_torque_nm", d.rated_torque_nm)?;
+            if d.encoder_counts_per_rev == 0 {
+                return Err(SpannedError::new("plant.drives.encoder_counts_per_rev must be > 0", None));
+            }
+            drives.push(DriveSpec {
+                node_id: id,
+                gear_ratio: d.gear_ratio,
+                encoder_counts_per_rev: d.encoder_counts_per_rev,
+                rated_torque_nm: d.rated_torque_nm,
+                max_torque_permille: d.max_torque_permille,
+            });
+        }
+        let encoder_node_id = check("plant.encoder.node_id", &self.encoder.node_id)?;
+        if self.encoder.counts_per_rev == 0 {
+            return Err(SpannedError::new("plant.encoder.counts_per_rev must be > 0", None));
+        }
+        let actuators = drives
+            .iter()
+            .map(|d| {
+                Ok(ActuatorParams {
+                    inertia_kgm2: positive("actuator.inertia_kgm2", a.inertia_kgm2)?,
+                    coulomb_nm: non_negative("actuator.coulomb_nm", a.coulomb_nm)?,
+                    stiction_nm: non_negative("actuator.stiction_nm", a.stiction_nm)?.max(a.coulomb_nm),
+                    viscous_nms_per_rad: non_negative("actuator.viscous_nms_per_rad", a.viscous_nms_per_rad)?,
+                    torque_limit_nm: d.rated_torque_nm * f64::from(d.max_torque_permille) / 1000.0 * d.gear_ratio,
+                    backlash_rad: non_negative("actuator.backlash_deg", a.backlash_deg)?.to_radians(),
+                    mesh_stiffness_nm_per_rad: positive("actuator.mesh_stiffness_nm_per_rad", a.mesh_stiffness_nm_per_rad)?,
+                    mesh_damping_nms_per_rad: non_negative("actuator.mesh_damping_nms_per_rad", a.mesh_damping_nms_per_rad)?,
+                    encoder_resolution_rad: 2.0 * std::f64::consts::PI
+                        / (f64::from(d.encoder_counts_per_rev) * d.gear_ratio),
+                    encoder_dead_zone_rad: non_negative("actuator.encoder_dead_zone_deg", a.encoder_dead_zone_deg)?
+                        .to_radians(),
+                })
+            })
+            .collect::<Result<Vec<_>, SpannedError>>()?;
+        let params = PlantParams {
+            actuators,
+            output: OutputParams {
+                inertia_kgm2: positive("output.inertia_kgm2", o.inertia_kgm2)?,
+                coulomb_nm: non_negative("output.coulomb_nm", o.coulomb_nm)?,
+                stiction_nm: non_negative("output.stiction_nm", o.stiction_nm)?.max(o.coulomb_nm),
+                viscous_nms_per_rad: non_negative("output.viscous_nms_per_rad", o.viscous_nms_per_rad)?,
+                gravity_nm: o.gravity_nm,
+                encoder_counts_per_rev: self.encoder.counts_per_rev,
+            },
+            substep_s: positive("substep_us", self.substep_us)? * 1e-6,
+            friction_ripple: non_negative("friction_ripple", self.friction_ripple)?,
+            initial_position_rad: self.initial_position_deg.to_radians(),
+        };
+        Ok(PlantConfig { params, drives, encoder_node_id, seed: self.seed, heartbeat_ms: self.heartbeat_ms })
+    }
+}
+
+/// Read the `[plant]` section of a whole config file (other sections are left to their owners).
+pub fn plant_from_file_text(text: &str) -> Result<PlantConfig, SpannedError> {
+    #[derive(Deserialize)]
+    struct Outer {
+        plant: Option<RawPlant>,
+        #[serde(flatten)]
+        _rest: toml::Table,
+    }
+    let outer: Outer = toml::from_str(text).map_err(|e| from_toml_error(&e))?;
+    match outer.plant {
+        Some(p) => p.validate(),
+        None => Err(SpannedError::new("no [plant] section: the emulator needs one", None)),
+    }
+}
