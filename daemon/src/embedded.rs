@@ -15,6 +15,8 @@ use crate::runner::{CoSim, RunError, Runner};
 pub struct EmbeddedSim {
     emu: Emulator,
     bus: MemEndpoint,
+    /// Daemon clock at the first poll: the emulator's time zero.
+    epoch_ns: Option<u64>,
 }
 
 impl EmbeddedSim {
@@ -28,7 +30,7 @@ impl EmbeddedSim {
 
     /// Raise a drive fault with its EMCY on the bus (fault injection from tests).
     pub fn raise_fault(&mut self, drive: usize, emcy_code: u16) {
-        let Self { emu, bus } = self;
+        let Self { emu, bus, .. } = self;
         emu.raise_fault(drive, emcy_code, &mut |f| {
             let _ = bus.send(&f);
         });
@@ -37,7 +39,9 @@ impl EmbeddedSim {
 
 impl CoSim for EmbeddedSim {
     fn poll(&mut self, now_ns: u64) {
-        let Self { emu, bus } = self;
+        let epoch = *self.epoch_ns.get_or_insert(now_ns);
+        let now_ns = now_ns.saturating_sub(epoch);
+        let Self { emu, bus, .. } = self;
         let mut out = |f| {
             // The in-memory bus cannot fail a send.
             let _ = bus.send(&f);
@@ -103,6 +107,6 @@ pub fn runner_on<C: Clock>(
     bus: &MemBus,
 ) -> Result<Runner<MemEndpoint, C, EmbeddedSim>, RunError> {
     let emu = Emulator::new(plant).map_err(|message| RunError::BringUp { node: 0, message })?;
-    let sim = EmbeddedSim { emu, bus: bus.endpoint() };
+    let sim = EmbeddedSim { emu, bus: bus.endpoint(), epoch_ns: None };
     Runner::new(cfg, bus.endpoint(), clock, sim)
 }

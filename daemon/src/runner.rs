@@ -87,8 +87,6 @@ const DRIVE_STEPS: [Step; 10] = [
 struct DriveSlot {
     node: NodeId,
     gear_ratio: f64,
-    eps_rad: f64,
-    torque_limit_nm: f64,
     rated_torque_mnm: u32,
     encoder_increments: u32,
     encoder_revolutions: u32,
@@ -170,8 +168,6 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             drives[i] = Some(DriveSlot {
                 node: node(d.node_id)?,
                 gear_ratio: d.gear_ratio,
-                eps_rad: d.eps_rad,
-                torque_limit_nm: d.torque_limit_nm,
                 rated_torque_mnm: 0,
                 encoder_increments: 0,
                 encoder_revolutions: 1,
