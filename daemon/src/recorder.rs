@@ -263,6 +263,9 @@ pub enum RecorderError {
 pub struct RecordSink {
     producer: rtrb::Producer<Record>,
     dropped: Arc<AtomicU64>,
+    /// Wait for room instead of dropping: only for the stepped clock, where no deadline
+    /// exists and a lost record would make a run irreproducible.
+    lossless: bool,
 }
 
 impl RecordSink {
@@ -270,9 +273,26 @@ impl RecordSink {
     /// allocates or formats: the ring was allocated by [`start`] and `Record` is `Copy`.
     #[inline]
     pub fn push(&mut self, r: Record) {
-        if self.producer.push(r).is_err() {
-            self.dropped.fetch_add(1, Ordering::Relaxed);
+        let mut r = r;
+        loop {
+            match self.producer.push(r) {
+                Ok(()) => return,
+                Err(rtrb::PushError::Full(back)) if self.lossless => {
+                    r = back;
+                    std::thread::yield_now();
+                }
+                Err(_) => {
+                    self.dropped.fetch_add(1, Ordering::Relaxed);
+                    return;
+                }
+            }
         }
+    }
+
+    /// Make `push` wait for room instead of dropping. For stepped (simulated-time) runs only:
+    /// a real-time control thread must never wait on the recorder.
+    pub fn set_lossless(&mut self, lossless: bool) {
+        self.lossless = lossless;
     }
 
     /// Records dropped so far because the ring was full.
@@ -464,7 +484,7 @@ fn start_with<W: Output>(
     };
 
     Ok((
-        RecordSink { producer, dropped },
+        RecordSink { producer, dropped, lossless: false },
         Recorder {
             running: Some(Running {
                 stop,
