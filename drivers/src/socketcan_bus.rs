@@ -47,7 +47,7 @@ impl SocketCanBus {
     /// `error_frames`, all error classes reported as error frames.
     pub fn open(iface: &str, filters: &[IdFilter], error_frames: bool) -> Result<SocketCanBus, BusError> {
         let err = |e: io::Error| map_error(iface, &e, None);
-        let sock = CanSocket::open(iface).map_err(err)?;
+        let sock = CanSocket::open(iface).map_err(err).map_err(kernel_first)?;
         if !filters.is_empty() {
             let kernel: Vec<CanFilter> = filters.iter().map(|f| CanFilter::new(f.id, f.mask)).collect();
             sock.set_filters(&kernel).map_err(err)?;
@@ -203,5 +203,20 @@ mod tests {
         let mut rtr = Frame::from_raw(RTR_FLAG | 0x2C, &[]).unwrap();
         rtr.len = 8;
         assert_eq!(from_socketcan(&to_socketcan(&rtr)), rtr);
+    }
+}
+
+/// `CanSocket::open` looks the interface name up before it makes the CAN socket, so a kernel
+/// without SocketCAN reports every interface as missing. Say what is really wrong.
+fn kernel_first(e: BusError) -> BusError {
+    use nix::sys::socket::{AddressFamily, SockFlag, SockProtocol, SockType, socket};
+    match e {
+        BusError::NoSuchInterface(_)
+            if socket(AddressFamily::Can, SockType::Raw, SockFlag::SOCK_CLOEXEC, SockProtocol::CanRaw).err()
+                == Some(nix::errno::Errno::EAFNOSUPPORT) =>
+        {
+            BusError::NoKernelSupport
+        }
+        e => e,
     }
 }

@@ -169,10 +169,7 @@ fn non_negative(name: &str, v: f64) -> Result<f64, SpannedError> {
 pub fn node_id(key: &str, v: &toml::Spanned<i64>) -> Result<u8, SpannedError> {
     match u8::try_from(*v.get_ref()) {
         Ok(id @ 1..=127) => Ok(id),
-        _ => Err(SpannedError::new(
-            format!("{key}: node id {} is out of range 1..=127", v.get_ref()),
-            Some(v.span()),
-        )),
+        _ => Err(SpannedError::new(format!("{key}: node id {} is out of range 1..=127", v.get_ref()), Some(v.span()))),
     }
 }
 
@@ -222,8 +219,14 @@ impl RawPlant {
                     viscous_nms_per_rad: non_negative("actuator.viscous_nms_per_rad", a.viscous_nms_per_rad)?,
                     torque_limit_nm: d.rated_torque_nm * f64::from(d.max_torque_permille) / 1000.0 * d.gear_ratio,
                     backlash_rad: non_negative("actuator.backlash_deg", a.backlash_deg)?.to_radians(),
-                    mesh_stiffness_nm_per_rad: positive("actuator.mesh_stiffness_nm_per_rad", a.mesh_stiffness_nm_per_rad)?,
-                    mesh_damping_nms_per_rad: non_negative("actuator.mesh_damping_nms_per_rad", a.mesh_damping_nms_per_rad)?,
+                    mesh_stiffness_nm_per_rad: positive(
+                        "actuator.mesh_stiffness_nm_per_rad",
+                        a.mesh_stiffness_nm_per_rad,
+                    )?,
+                    mesh_damping_nms_per_rad: non_negative(
+                        "actuator.mesh_damping_nms_per_rad",
+                        a.mesh_damping_nms_per_rad,
+                    )?,
                     encoder_resolution_rad: 2.0 * std::f64::consts::PI
                         / (f64::from(d.encoder_counts_per_rev) * d.gear_ratio),
                     encoder_dead_zone_rad: non_negative("actuator.encoder_dead_zone_deg", a.encoder_dead_zone_deg)?

@@ -205,19 +205,16 @@ impl Emulator {
                     }
                 }
             }
-            CobKind::Sync => {
-                if cia301::decode_sync(payload).is_ok() {
+            CobKind::Sync
+                if cia301::decode_sync(payload).is_ok() => {
                     self.on_sync(out);
                 }
-            }
             CobKind::Rpdo { n: 1, node } => {
-                if let Some(d) = self.drives.iter_mut().find(|d| d.dev.node.get() == node) {
-                    if d.dev.nmt == NmtState::Operational {
-                        if let Ok(r) = DriveRpdo::decode(payload) {
+                if let Some(d) = self.drives.iter_mut().find(|d| d.dev.node.get() == node)
+                    && d.dev.nmt == NmtState::Operational
+                        && let Ok(r) = DriveRpdo::decode(payload) {
                             d.pending = Some(r);
                         }
-                    }
-                }
             }
             CobKind::SdoRx(node) => {
                 let Ok(req) = cia301::decode_sdo_request(payload) else { return };
@@ -226,11 +223,10 @@ impl Emulator {
                     if let Some(resp) = sdo_drive(d, &self.plant, &req, now) {
                         out(cia301::encode_sdo_response(d.dev.node, &resp));
                     }
-                } else if node == self.encoder.node.get() {
-                    if let Some(resp) = sdo_encoder(&mut self.encoder, &self.plant, self.encoder_cpr, &req) {
+                } else if node == self.encoder.node.get()
+                    && let Some(resp) = sdo_encoder(&mut self.encoder, &self.plant, self.encoder_cpr, &req) {
                         out(cia301::encode_sdo_response(self.encoder.node, &resp));
                     }
-                }
             }
             CobKind::Heartbeat(node) => {
                 let now = self.time_ns;
@@ -280,7 +276,8 @@ impl Emulator {
             let d = &self.drives[i];
             let on = d.dev.nmt == NmtState::Operational && d.sm.torque_enabled() && d.mode == cia402::MODE_CST;
             let torque = if on {
-                let pm = i32::from(d.target_torque.0).clamp(-i32::from(d.max_torque_permille), i32::from(d.max_torque_permille));
+                let pm = i32::from(d.target_torque.0)
+                    .clamp(-i32::from(d.max_torque_permille), i32::from(d.max_torque_permille));
                 f64::from(pm) / 1000.0 * d.spec.rated_torque_nm * d.spec.gear_ratio
             } else {
                 0.0
@@ -367,9 +364,7 @@ fn sdo_drive(d: &mut EmulatedDrive, plant: &Plant, req: &SdoRequest, now: u64) -
             (od::ERROR_CODE, 0) => upload(index, sub, u32::from(d.error_code), 2),
             (od::STATUSWORD, 0) => upload(index, sub, u32::from(d.sm.statusword().0), 2),
             (od::MODES_OF_OPERATION, 0) | (od::MODES_DISPLAY, 0) => upload(index, sub, u32::from(d.mode as u8), 1),
-            (od::POSITION_ACTUAL, 0) => {
-                upload(index, sub, wrap_i32(plant.actuator_encoder_counts(i)) as u32, 4)
-            }
+            (od::POSITION_ACTUAL, 0) => upload(index, sub, wrap_i32(plant.actuator_encoder_counts(i)) as u32, 4),
             (od::TARGET_TORQUE, 0) => upload(index, sub, u32::from(d.target_torque.0 as u16), 2),
             (od::MAX_TORQUE, 0) => upload(index, sub, u32::from(d.max_torque_permille), 2),
             (od::RATED_TORQUE, 0) => upload(index, sub, (d.spec.rated_torque_nm * 1000.0).round() as u32, 4),
@@ -423,12 +418,26 @@ fn sdo_drive(d: &mut EmulatedDrive, plant: &Plant, req: &SdoRequest, now: u64) -
                     d.target_torque = PerMille(v as u16 as i16);
                     SdoResponse::DownloadAck { index, sub }
                 }
-                (od::HEARTBEAT_PRODUCER | od::HEARTBEAT_CONSUMER | od::ABORT_CONNECTION | od::MODES_OF_OPERATION
-                | od::MAX_TORQUE | od::CONTROLWORD | od::TARGET_TORQUE, _) => {
-                    abort(index, sub, SdoAbortCode::TYPE_MISMATCH)
-                }
-                (od::DEVICE_TYPE | od::STATUSWORD | od::POSITION_ACTUAL | od::RATED_TORQUE | od::TORQUE_ACTUAL
-                | od::SUPPORTED_MODES | od::MODES_DISPLAY, _) => abort(index, sub, SdoAbortCode::READ_ONLY),
+                (
+                    od::HEARTBEAT_PRODUCER
+                    | od::HEARTBEAT_CONSUMER
+                    | od::ABORT_CONNECTION
+                    | od::MODES_OF_OPERATION
+                    | od::MAX_TORQUE
+                    | od::CONTROLWORD
+                    | od::TARGET_TORQUE,
+                    _,
+                ) => abort(index, sub, SdoAbortCode::TYPE_MISMATCH),
+                (
+                    od::DEVICE_TYPE
+                    | od::STATUSWORD
+                    | od::POSITION_ACTUAL
+                    | od::RATED_TORQUE
+                    | od::TORQUE_ACTUAL
+                    | od::SUPPORTED_MODES
+                    | od::MODES_DISPLAY,
+                    _,
+                ) => abort(index, sub, SdoAbortCode::READ_ONLY),
                 _ => abort(index, sub, SdoAbortCode::OBJECT_DOES_NOT_EXIST),
             })
         }

@@ -7,3 +7,4 @@
 pub mod config;
 pub mod emulator;
 pub mod plant;
+pub mod realtime;

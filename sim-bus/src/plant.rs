@@ -123,11 +123,8 @@ impl Plant {
     pub fn new(params: PlantParams, seed: u64) -> Self {
         let mut rng = SplitMix64::new(seed);
         let y0 = params.initial_position_rad;
-        let actuators: Vec<Body> = params
-            .actuators
-            .iter()
-            .map(|a| Body { x: y0 + (rng.next_f64() - 0.5) * a.backlash_rad, v: 0.0 })
-            .collect();
+        let actuators: Vec<Body> =
+            params.actuators.iter().map(|a| Body { x: y0 + (rng.next_f64() - 0.5) * a.backlash_rad, v: 0.0 }).collect();
         let encoders = actuators
             .iter()
             .zip(&params.actuators)
