@@ -107,10 +107,7 @@ mod code {
 
 /// `{"ok":false,"id":..,"error":{"code":..,"message":..}}`. The message is kept to one line.
 pub fn error_reply(id: &Value, code: &str, message: &str) -> Value {
-    let message: String = message
-        .chars()
-        .map(|c| if c == '\n' || c == '\r' { ' ' } else { c })
-        .collect();
+    let message: String = message.chars().map(|c| if c == '\n' || c == '\r' { ' ' } else { c }).collect();
     json!({"ok": false, "id": id, "error": {"code": code, "message": message}})
 }
 
@@ -176,28 +173,16 @@ fn bad_request(message: String) -> Refusal {
 /// Returns the reply and, for an accepted `move`, the command to push to the control thread.
 /// Never panics; every input gets a reply carrying `"ok"`. The caller turns a full command ring
 /// into a `busy` reply.
-pub fn handle_request(
-    line: &str,
-    status: &StatusSnapshot,
-    limits: &ApiLimits,
-) -> (Value, Option<Command>) {
+pub fn handle_request(line: &str, status: &StatusSnapshot, limits: &ApiLimits) -> (Value, Option<Command>) {
     let request: Value = match serde_json::from_str(line) {
         Ok(v) => v,
         Err(e) => {
-            let reply = error_reply(
-                &Value::Null,
-                code::BAD_JSON,
-                &format!("request is not valid JSON: {e}"),
-            );
+            let reply = error_reply(&Value::Null, code::BAD_JSON, &format!("request is not valid JSON: {e}"));
             return (reply, None);
         }
     };
     let Value::Object(obj) = request else {
-        let reply = error_reply(
-            &Value::Null,
-            code::BAD_REQUEST,
-            "request must be a JSON object",
-        );
+        let reply = error_reply(&Value::Null, code::BAD_REQUEST, "request must be a JSON object");
         return (reply, None);
     };
     let id = obj.get("id").cloned().unwrap_or(Value::Null);
@@ -209,11 +194,7 @@ pub fn handle_request(
 
 type Accepted = (Map<String, Value>, Option<Command>);
 
-fn dispatch(
-    obj: &Map<String, Value>,
-    status: &StatusSnapshot,
-    limits: &ApiLimits,
-) -> Result<Accepted, Refusal> {
+fn dispatch(obj: &Map<String, Value>, status: &StatusSnapshot, limits: &ApiLimits) -> Result<Accepted, Refusal> {
     let cmd = match obj.get("cmd") {
         None => return Err(bad_request("missing field `cmd`".into())),
         Some(Value::String(s)) => s.as_str(),
@@ -239,10 +220,7 @@ fn dispatch(
         }
         other => Err(Refusal(
             code::UNKNOWN_CMD,
-            format!(
-                "unknown cmd {}; expected move, status or version",
-                Value::String(other.into())
-            ),
+            format!("unknown cmd {}; expected move, status or version", Value::String(other.into())),
         )),
     }
 }
@@ -252,29 +230,18 @@ fn dispatch(
 fn only_fields(obj: &Map<String, Value>, allowed: &[&str]) -> Result<(), Refusal> {
     match obj.keys().find(|k| !allowed.contains(&k.as_str())) {
         None => Ok(()),
-        Some(k) => Err(bad_request(format!(
-            "unknown field {}",
-            Value::String(k.clone())
-        ))),
+        Some(k) => Err(bad_request(format!("unknown field {}", Value::String(k.clone())))),
     }
 }
 
-fn handle_move(
-    obj: &Map<String, Value>,
-    status: &StatusSnapshot,
-    limits: &ApiLimits,
-) -> Result<Accepted, Refusal> {
+fn handle_move(obj: &Map<String, Value>, status: &StatusSnapshot, limits: &ApiLimits) -> Result<Accepted, Refusal> {
     let position = match obj.get("position") {
         None => return Err(bad_request("missing field `position`".into())),
-        Some(v) => v
-            .as_f64()
-            .ok_or_else(|| bad_request("field `position` must be a number".into()))?,
+        Some(v) => v.as_f64().ok_or_else(|| bad_request("field `position` must be a number".into()))?,
     };
     let unit = match obj.get("unit") {
         None => {
-            return Err(bad_request(
-                "missing field `unit` (\"deg\" or \"rad\")".into(),
-            ));
+            return Err(bad_request("missing field `unit` (\"deg\" or \"rad\")".into()));
         }
         Some(Value::String(s)) => s.as_str(),
         Some(_) => return Err(bad_request("field `unit` must be a string".into())),
@@ -283,9 +250,7 @@ fn handle_move(
         "rad" => position,
         "deg" => position.to_radians(),
         _ => {
-            return Err(bad_request(
-                "field `unit` must be \"deg\" or \"rad\"".into(),
-            ));
+            return Err(bad_request("field `unit` must be \"deg\" or \"rad\"".into()));
         }
     };
     let (min, max) = (limits.position_min_rad, limits.position_max_rad);
@@ -304,10 +269,7 @@ fn handle_move(
     if status.axis_state != AxisState::Enabled {
         return Err(Refusal(
             code::NOT_ENABLED,
-            format!(
-                "axis is {}, not enabled; moves are accepted only when enabled",
-                status.axis_state.name()
-            ),
+            format!("axis is {}, not enabled; moves are accepted only when enabled", status.axis_state.name()),
         ));
     }
     let mut fields = Map::new();
@@ -327,17 +289,13 @@ pub fn parse_angle(s: &str) -> Result<f64, String> {
     } else if t.parse::<f64>().is_ok() {
         return Err("give a unit: 30deg or 0.52rad".into());
     } else {
-        return Err(format!(
-            "cannot read angle {t:?}: expected a number and a unit, like 30deg or 0.52rad"
-        ));
+        return Err(format!("cannot read angle {t:?}: expected a number and a unit, like 30deg or 0.52rad"));
     };
     let number = number.trim_end();
     // f64::from_str also takes "inf" and "NaN"; an angle must be finite.
     match number.parse::<f64>() {
         Ok(v) if v.is_finite() => Ok(to_rad(v)),
-        _ => Err(format!(
-            "cannot read angle {t:?}: expected a number and a unit, like 30deg or 0.52rad"
-        )),
+        _ => Err(format!("cannot read angle {t:?}: expected a number and a unit, like 30deg or 0.52rad")),
     }
 }
 
@@ -375,51 +333,32 @@ pub fn spawn(
 ) -> Result<ApiServer, ApiError> {
     let path = socket_path.to_path_buf();
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|source| ApiError::CreateDir {
-            path: dir.to_path_buf(),
-            source,
-        })?;
+        std::fs::create_dir_all(dir).map_err(|source| ApiError::CreateDir { path: dir.to_path_buf(), source })?;
     }
     remove_stale_socket(&path)?;
 
-    let runtime = tokio::runtime::Builder::new_current_thread()
-        .enable_io()
-        .enable_time()
-        .build()
-        .map_err(ApiError::Thread)?;
+    let runtime =
+        tokio::runtime::Builder::new_current_thread().enable_io().enable_time().build().map_err(ApiError::Thread)?;
     let listener = {
         // Registering the listener needs the runtime's reactor.
         let _entered = runtime.enter();
-        UnixListener::bind(&path).map_err(|source| ApiError::Bind {
-            path: path.clone(),
-            source,
-        })?
+        UnixListener::bind(&path).map_err(|source| ApiError::Bind { path: path.clone(), source })?
     };
     // Owner and group only. Between bind and this call the file has the umask's mode; the
     // umask is process-wide, so it is not changed here to narrow that window.
-    if let Err(source) =
-        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(SOCKET_MODE))
-    {
+    if let Err(source) = std::fs::set_permissions(&path, std::fs::Permissions::from_mode(SOCKET_MODE)) {
         let _ = std::fs::remove_file(&path);
         return Err(ApiError::SetMode { path, source });
     }
-    let socket_id = std::fs::symlink_metadata(&path)
-        .ok()
-        .map(|m| (m.dev(), m.ino()));
+    let socket_id = std::fs::symlink_metadata(&path).ok().map(|m| (m.dev(), m.ino()));
 
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel();
-    let shared = Shared {
-        status,
-        commands,
-        limits,
-    };
-    let thread = std::thread::Builder::new()
-        .name("tandem-api".into())
-        .spawn(move || {
-            let local = tokio::task::LocalSet::new();
-            local.block_on(&runtime, serve(listener, shared, stop_rx));
-            // Dropping the LocalSet here drops every connection task, closing their sockets.
-        });
+    let shared = Shared { status, commands, limits };
+    let thread = std::thread::Builder::new().name("tandem-api".into()).spawn(move || {
+        let local = tokio::task::LocalSet::new();
+        local.block_on(&runtime, serve(listener, shared, stop_rx));
+        // Dropping the LocalSet here drops every connection task, closing their sockets.
+    });
     let thread = match thread {
         Ok(t) => t,
         Err(e) => {
@@ -428,12 +367,7 @@ pub fn spawn(
         }
     };
     tracing::info!(socket = %path.display(), "API listening");
-    Ok(ApiServer {
-        socket_path: path,
-        socket_id,
-        stop: Some(stop_tx),
-        thread: Some(thread),
-    })
+    Ok(ApiServer { socket_path: path, socket_id, stop: Some(stop_tx), thread: Some(thread) })
 }
 
 /// Removes `path` if it is a socket nobody answers on. A live daemon is an error, and so is any
@@ -443,10 +377,7 @@ fn remove_stale_socket(path: &Path) -> Result<(), ApiError> {
         Ok(m) => m,
         Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(()),
         Err(source) => {
-            return Err(ApiError::Probe {
-                path: path.into(),
-                source,
-            });
+            return Err(ApiError::Probe { path: path.into(), source });
         }
     };
     if !meta.file_type().is_socket() {
@@ -456,15 +387,9 @@ fn remove_stale_socket(path: &Path) -> Result<(), ApiError> {
         Ok(_) => Err(ApiError::AlreadyListening { path: path.into() }),
         Err(e) if e.kind() == io::ErrorKind::ConnectionRefused => {
             tracing::info!(socket = %path.display(), "removing stale socket");
-            std::fs::remove_file(path).map_err(|source| ApiError::RemoveStale {
-                path: path.into(),
-                source,
-            })
+            std::fs::remove_file(path).map_err(|source| ApiError::RemoveStale { path: path.into(), source })
         }
-        Err(source) => Err(ApiError::Probe {
-            path: path.into(),
-            source,
-        }),
+        Err(source) => Err(ApiError::Probe { path: path.into(), source }),
     }
 }
 
@@ -489,9 +414,7 @@ impl ApiServer {
             tracing::error!("the API thread panicked");
         }
         if let Some(id) = self.socket_id.take() {
-            let ours = std::fs::symlink_metadata(&self.socket_path)
-                .map(|m| (m.dev(), m.ino()) == id)
-                .unwrap_or(false);
+            let ours = std::fs::symlink_metadata(&self.socket_path).map(|m| (m.dev(), m.ino()) == id).unwrap_or(false);
             if ours && let Err(e) = std::fs::remove_file(&self.socket_path) {
                 tracing::warn!(socket = %self.socket_path.display(), "cannot remove socket: {e}");
             }
@@ -514,11 +437,7 @@ impl Drop for ClientSlot {
     }
 }
 
-async fn serve(
-    listener: UnixListener,
-    shared: Shared,
-    mut stop: tokio::sync::oneshot::Receiver<()>,
-) {
+async fn serve(listener: UnixListener, shared: Shared, mut stop: tokio::sync::oneshot::Receiver<()>) {
     let shared = Rc::new(RefCell::new(shared));
     let active = Rc::new(Cell::new(0usize));
     loop {
@@ -547,11 +466,8 @@ async fn serve(
 }
 
 async fn refuse_busy(mut stream: UnixStream) {
-    let reply = error_reply(
-        &Value::Null,
-        code::BUSY,
-        &format!("too many clients ({MAX_CLIENTS} connected); try again later"),
-    );
+    let reply =
+        error_reply(&Value::Null, code::BUSY, &format!("too many clients ({MAX_CLIENTS} connected); try again later"));
     let line = format!("{reply}\n");
     let _ = tokio::time::timeout(WRITE_TIMEOUT, stream.write_all(line.as_bytes())).await;
     let _ = stream.shutdown().await;
@@ -597,22 +513,14 @@ async fn connection(stream: UnixStream, shared: Rc<RefCell<Shared>>, _slot: Clie
 /// Answers one request: reads the latest snapshot, parses, and pushes an accepted command.
 fn answer(line: &str, shared: &RefCell<Shared>) -> Value {
     let mut shared = shared.borrow_mut();
-    let Shared {
-        status,
-        commands,
-        limits,
-    } = &mut *shared;
+    let Shared { status, commands, limits } = &mut *shared;
     let (reply, command) = handle_request(line, status.read(), limits);
     match command {
         Some(command) => match commands.push(command) {
             Ok(()) => reply,
             Err(rtrb::PushError::Full(_)) => {
                 let id = reply.get("id").cloned().unwrap_or(Value::Null);
-                error_reply(
-                    &id,
-                    code::BUSY,
-                    "command queue is full; the control thread has not caught up, try again",
-                )
+                error_reply(&id, code::BUSY, "command queue is full; the control thread has not caught up, try again")
             }
         },
         None => reply,
@@ -638,12 +546,7 @@ struct LineReader<R> {
 
 impl<R: AsyncBufRead + Unpin> LineReader<R> {
     fn new(inner: R, max: usize) -> Self {
-        Self {
-            inner,
-            max,
-            buf: Vec::new(),
-            discarding: false,
-        }
+        Self { inner, max, buf: Vec::new(), discarding: false }
     }
 
     async fn next_line(&mut self) -> io::Result<ReadLine> {
@@ -701,49 +604,27 @@ pub struct Client {
 impl Client {
     /// Connects with a read timeout of [`CLIENT_TIMEOUT`].
     pub fn connect(path: &Path) -> Result<Client, ApiError> {
-        let connect_error = |source| ApiError::Connect {
-            path: path.into(),
-            source,
-        };
+        let connect_error = |source| ApiError::Connect { path: path.into(), source };
         let stream = std::os::unix::net::UnixStream::connect(path).map_err(connect_error)?;
-        stream
-            .set_read_timeout(Some(CLIENT_TIMEOUT))
-            .map_err(connect_error)?;
-        stream
-            .set_write_timeout(Some(CLIENT_TIMEOUT))
-            .map_err(connect_error)?;
+        stream.set_read_timeout(Some(CLIENT_TIMEOUT)).map_err(connect_error)?;
+        stream.set_write_timeout(Some(CLIENT_TIMEOUT)).map_err(connect_error)?;
         let writer = stream.try_clone().map_err(connect_error)?;
-        Ok(Client {
-            reader: BufReader::new(stream),
-            writer,
-            next_id: 1,
-            poisoned: false,
-        })
+        Ok(Client { reader: BufReader::new(stream), writer, next_id: 1, poisoned: false })
     }
 
     /// Changes the read and write timeout.
     pub fn set_timeout(&mut self, timeout: Duration) -> Result<(), ApiError> {
-        self.reader
-            .get_ref()
-            .set_read_timeout(Some(timeout))
-            .map_err(ApiError::Io)?;
-        self.writer
-            .set_write_timeout(Some(timeout))
-            .map_err(ApiError::Io)
+        self.reader.get_ref().set_read_timeout(Some(timeout)).map_err(ApiError::Io)?;
+        self.writer.set_write_timeout(Some(timeout)).map_err(ApiError::Io)
     }
 
     /// Sends one request and returns the reply as the daemon sent it, `"ok": false` included.
     pub fn request(&mut self, req: &Value) -> Result<Value, ApiError> {
         if self.poisoned {
-            return Err(ApiError::BadReply(
-                "connection unusable after an earlier timeout or bad reply".into(),
-            ));
+            return Err(ApiError::BadReply("connection unusable after an earlier timeout or bad reply".into()));
         }
         let result = self.exchange(req);
-        if matches!(
-            result,
-            Err(ApiError::Timeout | ApiError::BadReply(_) | ApiError::Io(_))
-        ) {
+        if matches!(result, Err(ApiError::Timeout | ApiError::BadReply(_) | ApiError::Io(_))) {
             self.poisoned = true;
         }
         result
@@ -751,9 +632,7 @@ impl Client {
 
     fn exchange(&mut self, req: &Value) -> Result<Value, ApiError> {
         let line = format!("{req}\n");
-        self.writer
-            .write_all(line.as_bytes())
-            .map_err(map_io_error)?;
+        self.writer.write_all(line.as_bytes()).map_err(map_io_error)?;
         let mut reply = String::new();
         let n = self.reader.read_line(&mut reply).map_err(map_io_error)?;
         if n == 0 {
@@ -774,9 +653,7 @@ impl Client {
         let reply = self.request(&Value::Object(fields))?;
         if reply.get("id") != Some(&json!(id)) {
             self.poisoned = true;
-            return Err(ApiError::BadReply(format!(
-                "reply id does not match request id {id}"
-            )));
+            return Err(ApiError::BadReply(format!("reply id does not match request id {id}")));
         }
         check_ok(reply)
     }
@@ -788,9 +665,7 @@ impl Client {
         let mut reply = self.call(req)?;
         match reply.get_mut("status") {
             Some(status @ Value::Object(_)) => Ok(status.take()),
-            _ => Err(ApiError::BadReply(
-                "status reply has no status object".into(),
-            )),
+            _ => Err(ApiError::BadReply("status reply has no status object".into())),
         }
     }
 
@@ -816,9 +691,7 @@ impl Client {
         let version = reply.get("version").and_then(Value::as_str);
         match (protocol, version) {
             (Some(p), Some(v)) => Ok((p, v.to_owned())),
-            _ => Err(ApiError::BadReply(
-                "version reply lacks protocol or version".into(),
-            )),
+            _ => Err(ApiError::BadReply("version reply lacks protocol or version".into())),
         }
     }
 }
@@ -829,17 +702,8 @@ pub fn check_ok(reply: Value) -> Result<Value, ApiError> {
         Some(Value::Bool(true)) => Ok(reply),
         Some(Value::Bool(false)) => {
             let error = reply.get("error");
-            let field = |name: &str| {
-                error
-                    .and_then(|e| e.get(name))
-                    .and_then(Value::as_str)
-                    .unwrap_or("?")
-                    .to_owned()
-            };
-            Err(ApiError::Refused {
-                code: field("code"),
-                message: field("message"),
-            })
+            let field = |name: &str| error.and_then(|e| e.get(name)).and_then(Value::as_str).unwrap_or("?").to_owned();
+            Err(ApiError::Refused { code: field("code"), message: field("message") })
         }
         _ => Err(ApiError::BadReply("reply has no boolean \"ok\"".into())),
     }
@@ -866,10 +730,8 @@ mod tests {
     use std::sync::atomic::{AtomicU32, Ordering};
     use tandem_drivers::cia402::State402;
 
-    const LIMITS: ApiLimits = ApiLimits {
-        position_min_rad: -std::f64::consts::PI,
-        position_max_rad: std::f64::consts::PI,
-    };
+    const LIMITS: ApiLimits =
+        ApiLimits { position_min_rad: -std::f64::consts::PI, position_max_rad: std::f64::consts::PI };
 
     fn enabled() -> StatusSnapshot {
         let mut s = StatusSnapshot {
@@ -887,18 +749,8 @@ mod tests {
             recorder_dropped: 4,
             ..Default::default()
         };
-        s.drives[0] = DriveStatus {
-            node_id: 1,
-            position_rad: 0.24,
-            torque_nm: 1.5,
-            state: State402::default(),
-        };
-        s.drives[1] = DriveStatus {
-            node_id: 2,
-            position_rad: 0.26,
-            torque_nm: -1.5,
-            state: State402::default(),
-        };
+        s.drives[0] = DriveStatus { node_id: 1, position_rad: 0.24, torque_nm: 1.5, state: State402::default() };
+        s.drives[1] = DriveStatus { node_id: 2, position_rad: 0.26, torque_nm: -1.5, state: State402::default() };
         s
     }
 
@@ -956,11 +808,7 @@ mod tests {
     fn move_refused_when_not_enabled_names_the_state() {
         let mut s = enabled();
         s.axis_state = AxisState::Faulted;
-        let (reply, cmd) = handle_request(
-            r#"{"id":5,"cmd":"move","position":1,"unit":"deg"}"#,
-            &s,
-            &LIMITS,
-        );
+        let (reply, cmd) = handle_request(r#"{"id":5,"cmd":"move","position":1,"unit":"deg"}"#, &s, &LIMITS);
         assert_eq!(error_code(&reply), "not_enabled");
         assert!(error_message(&reply).contains("faulted"));
         assert_eq!(reply["id"], 5);
@@ -973,17 +821,11 @@ mod tests {
             (r#"{"position":1,"unit":"deg"}"#, "`cmd`"),
             (r#"{"cmd":7}"#, "`cmd`"),
             (r#"{"cmd":"move","unit":"deg"}"#, "`position`"),
-            (
-                r#"{"cmd":"move","position":"30","unit":"deg"}"#,
-                "`position`",
-            ),
+            (r#"{"cmd":"move","position":"30","unit":"deg"}"#, "`position`"),
             (r#"{"cmd":"move","position":30}"#, "`unit`"),
             (r#"{"cmd":"move","position":30,"unit":5}"#, "`unit`"),
             (r#"{"cmd":"move","position":30,"unit":"grad"}"#, "`unit`"),
-            (
-                r#"{"cmd":"move","position":30,"unit":"deg","speed":2}"#,
-                "\"speed\"",
-            ),
+            (r#"{"cmd":"move","position":30,"unit":"deg","speed":2}"#, "\"speed\""),
             (r#"{"cmd":"status","verbose":true}"#, "\"verbose\""),
             (r#"[1,2]"#, "object"),
             (r#""status""#, "object"),
@@ -991,11 +833,7 @@ mod tests {
         for (line, field) in cases {
             let (reply, cmd) = req(line);
             assert_eq!(error_code(&reply), "bad_request", "{line}");
-            assert!(
-                error_message(&reply).contains(field),
-                "{line}: {}",
-                error_message(&reply)
-            );
+            assert!(error_message(&reply).contains(field), "{line}: {}", error_message(&reply));
             assert_eq!(cmd, None);
         }
     }
@@ -1063,27 +901,18 @@ mod tests {
         s.n_drives = 200; // more than MAX_DRIVES: clamped, not a panic
         s.delta_rad = f64::NAN;
         let j = status_json(&s);
-        assert_eq!(
-            j["last_fault"],
-            json!({"node_id": 2, "code": "drive_fault", "emcy_code": 0x2310})
-        );
+        assert_eq!(j["last_fault"], json!({"node_id": 2, "code": "drive_fault", "emcy_code": 0x2310}));
         assert_eq!(j["drives"].as_array().unwrap().len(), MAX_DRIVES);
         assert_eq!(j["delta_rad"], Value::Null);
         s.last_fault = Some((0, FaultCode::EncoderTimeout));
-        assert_eq!(
-            status_json(&s)["last_fault"],
-            json!({"node_id": 0, "code": "encoder_timeout"})
-        );
+        assert_eq!(status_json(&s)["last_fault"], json!({"node_id": 0, "code": "encoder_timeout"}));
     }
 
     #[test]
     fn version_reply() {
         let (reply, cmd) = req(r#"{"cmd":"version"}"#);
         assert_eq!(cmd, None);
-        assert_eq!(
-            reply,
-            json!({"ok": true, "id": null, "protocol": 1, "version": env!("CARGO_PKG_VERSION")})
-        );
+        assert_eq!(reply, json!({"ok": true, "id": null, "protocol": 1, "version": env!("CARGO_PKG_VERSION")}));
     }
 
     #[test]
@@ -1092,16 +921,10 @@ mod tests {
         assert!(close(parse_angle("30deg").unwrap(), 30f64.to_radians()));
         assert!(close(parse_angle("30 deg").unwrap(), 30f64.to_radians()));
         assert!(close(parse_angle("30°").unwrap(), 30f64.to_radians()));
-        assert!(close(
-            parse_angle(" -5.5deg ").unwrap(),
-            (-5.5f64).to_radians()
-        ));
+        assert!(close(parse_angle(" -5.5deg ").unwrap(), (-5.5f64).to_radians()));
         assert!(close(parse_angle("0.52rad").unwrap(), 0.52));
         assert!(close(parse_angle("1e-3 rad").unwrap(), 0.001));
-        assert_eq!(
-            parse_angle("30").unwrap_err(),
-            "give a unit: 30deg or 0.52rad"
-        );
+        assert_eq!(parse_angle("30").unwrap_err(), "give a unit: 30deg or 0.52rad");
         for bad in ["", "deg", "abc", "30 grad", "infdeg", "NaN rad", "3 0deg"] {
             assert!(parse_angle(bad).is_err(), "{bad:?}");
         }
@@ -1184,12 +1007,7 @@ mod tests {
         input.write(enabled());
         let (producer, commands) = rtrb::RingBuffer::new(capacity);
         let server = spawn(&path, output, producer, LIMITS).unwrap();
-        Harness {
-            server: Some(server),
-            input,
-            commands,
-            path,
-        }
+        Harness { server: Some(server), input, commands, path }
     }
 
     fn raw_line(stream: &mut BufReader<StdStream>) -> Value {
@@ -1235,10 +1053,7 @@ mod tests {
             other => panic!("{other:?}"),
         }
         assert_eq!(client.status().unwrap()["axis_state"], "faulted");
-        assert_eq!(
-            client.version().unwrap(),
-            (1, env!("CARGO_PKG_VERSION").into())
-        );
+        assert_eq!(client.version().unwrap(), (1, env!("CARGO_PKG_VERSION").into()));
         assert!(h.commands.pop().is_err());
 
         h.server.take().unwrap().shutdown();
@@ -1277,9 +1092,7 @@ mod tests {
         at_limit.push(b'\n');
         writer.write_all(&at_limit).unwrap();
         // A blank line gets no reply, so send a real one to see where we are.
-        writer
-            .write_all(b"{\"id\":1,\"cmd\":\"version\"}\n")
-            .unwrap();
+        writer.write_all(b"{\"id\":1,\"cmd\":\"version\"}\n").unwrap();
         assert_eq!(raw_line(&mut reader)["id"], 1);
 
         let mut huge = vec![b'x'; 3 * MAX_LINE_BYTES];
@@ -1294,9 +1107,7 @@ mod tests {
     #[test]
     fn too_many_clients_get_busy_and_the_rest_keep_working() {
         let h = start(1);
-        let mut clients: Vec<Client> = (0..MAX_CLIENTS)
-            .map(|_| Client::connect(&h.path).unwrap())
-            .collect();
+        let mut clients: Vec<Client> = (0..MAX_CLIENTS).map(|_| Client::connect(&h.path).unwrap()).collect();
         // Each answered request proves the server has counted that connection.
         for c in &mut clients {
             c.status().unwrap();
@@ -1327,8 +1138,7 @@ mod tests {
         let mut h = start(2);
         {
             let mut s = StdStream::connect(&h.path).unwrap();
-            s.write_all(br#"{"cmd":"move","position":10,"unit":"de"#)
-                .unwrap();
+            s.write_all(br#"{"cmd":"move","position":10,"unit":"de"#).unwrap();
         }
         {
             // Leaves without reading its reply.
@@ -1356,10 +1166,9 @@ mod tests {
         Client::connect(&path).unwrap().status().unwrap();
 
         match new_server(&path) {
-            Err(e @ ApiError::AlreadyListening { .. }) => assert_eq!(
-                e.to_string(),
-                format!("another tandemd is already listening on {}", path.display())
-            ),
+            Err(e @ ApiError::AlreadyListening { .. }) => {
+                assert_eq!(e.to_string(), format!("another tandemd is already listening on {}", path.display()))
+            }
             other => panic!("{other:?}"),
         }
         // The refused second server must not have removed the first one's socket.
@@ -1370,10 +1179,7 @@ mod tests {
         let file = temp_socket("plain-file");
         std::fs::create_dir_all(file.parent().unwrap()).unwrap();
         std::fs::write(&file, b"keep me").unwrap();
-        assert!(matches!(
-            new_server(&file),
-            Err(ApiError::NotASocket { .. })
-        ));
+        assert!(matches!(new_server(&file), Err(ApiError::NotASocket { .. })));
         assert_eq!(std::fs::read(&file).unwrap(), b"keep me");
         for p in [&path, &file] {
             std::fs::remove_dir_all(p.parent().unwrap()).unwrap();
@@ -1383,11 +1189,7 @@ mod tests {
     #[test]
     fn api_thread_is_named() {
         let h = start(1);
-        let name = h
-            .server
-            .as_ref()
-            .and_then(|s| s.thread.as_ref())
-            .and_then(|t| t.thread().name().map(str::to_owned));
+        let name = h.server.as_ref().and_then(|s| s.thread.as_ref()).and_then(|t| t.thread().name().map(str::to_owned));
         assert_eq!(name.as_deref(), Some("tandem-api"));
     }
 

@@ -8,54 +8,10 @@
 use std::path::PathBuf;
 
 use serde::Deserialize;
-use tandem_sim_spans::{SpannedError, from_toml_error, node_id, render};
+use tandem_drivers::config_text::{SpannedError, from_toml_error, node_id, render};
 
 use crate::control::ControlParams;
 use crate::telemetry::{MAX_DRIVES, Mode};
-
-/// Span helpers shared with the emulator's config (kept here when the emulator is compiled
-/// out, so the hardware build parses configs the same way).
-mod tandem_sim_spans {
-    use std::ops::Range;
-
-    #[derive(Debug, Clone, PartialEq)]
-    pub struct SpannedError {
-        pub message: String,
-        pub span: Option<Range<usize>>,
-    }
-
-    impl SpannedError {
-        pub fn new(message: impl Into<String>, span: Option<Range<usize>>) -> Self {
-            Self { message: message.into(), span }
-        }
-    }
-
-    pub fn render(file: &str, text: &str, e: &SpannedError) -> String {
-        match &e.span {
-            Some(span) => {
-                let before = &text[..span.start.min(text.len())];
-                let line = before.matches('\n').count() + 1;
-                let col = before.rfind('\n').map_or(before.len(), |p| before.len() - p - 1) + 1;
-                format!("{file}:{line}:{col}: {}", e.message)
-            }
-            None => format!("{file}: {}", e.message),
-        }
-    }
-
-    pub fn from_toml_error(e: &toml::de::Error) -> SpannedError {
-        SpannedError::new(e.message().trim().replace('\n', " "), e.span())
-    }
-
-    pub fn node_id(key: &str, v: &toml::Spanned<i64>) -> Result<u8, SpannedError> {
-        match u8::try_from(*v.get_ref()) {
-            Ok(id @ 1..=127) => Ok(id),
-            _ => Err(SpannedError::new(
-                format!("{key}: node id {} is out of range 1..=127", v.get_ref()),
-                Some(v.span()),
-            )),
-        }
-    }
-}
 
 /// The embedded default config (the emulator in process).
 pub const EMBEDDED_SIM_TOML: &str = include_str!("../../config/sim.toml");
@@ -83,7 +39,7 @@ struct RawConfig {
 struct RawDaemon {
     socket: PathBuf,
     #[serde(default = "d_period")]
-    period_us: u32,
+    period_us: toml::Spanned<u32>,
     /// Directory for MCAP recordings; absent = no recording.
     recording_dir: Option<PathBuf>,
     /// The daemon's own node id, for its heartbeat.
@@ -93,8 +49,8 @@ struct RawDaemon {
     heartbeat_ms: u16,
 }
 
-fn d_period() -> u32 {
-    1000
+fn d_period() -> toml::Spanned<u32> {
+    toml::Spanned::new(0..0, 1000)
 }
 fn d_master_node() -> toml::Spanned<i64> {
     toml::Spanned::new(0..0, 127)
@@ -311,24 +267,31 @@ impl Config {
     }
 
     fn build(source: &str, text: &str) -> Result<Self, SpannedError> {
-        let raw: RawConfig = toml::from_str(text).map_err(|e| from_toml_error(&e))?;
+        let raw: RawConfig = toml::from_str(text).map_err(|e| from_toml_error(text, &e))?;
         let d = &raw.daemon;
-        if d.period_us < 100 || d.period_us > 100_000 {
-            return Err(err(format!("daemon.period_us must be in 100..=100000, got {}", d.period_us), None));
+        let period_us = *d.period_us.get_ref();
+        if !(100..=100_000).contains(&period_us) {
+            return Err(err(
+                format!("daemon.period_us must be in 100..=100000, got {period_us}"),
+                Some(d.period_us.span()),
+            ));
         }
         let master = node_id("daemon.node_id", &d.node_id)?;
         let daemon = DaemonConfig {
             socket_path: d.socket.clone(),
-            period_ns: u64::from(d.period_us) * 1000,
+            period_ns: u64::from(period_us) * 1000,
             recording_dir: d.recording_dir.clone(),
             node_id: master,
             heartbeat_ms: d.heartbeat_ms,
         };
         let bus = raw.bus.as_ref().map(|b| BusConfig { interface: b.interface.clone(), bitrate: b.bitrate });
-        if let Some(b) = &bus {
-            if b.interface.is_empty() {
-                return Err(err("bus.interface is empty: name a CAN interface such as can0, or remove [bus] to use the embedded emulator", None));
-            }
+        if let Some(b) = &bus
+            && b.interface.is_empty()
+        {
+            return Err(err(
+                "bus.interface is empty: name a CAN interface such as can0, or remove [bus] to use the embedded emulator",
+                None,
+            ));
         }
 
         let a = &raw.axis;
@@ -337,7 +300,10 @@ impl Config {
         let enc_id = node_id("axis.output_encoder.node_id", &a.output_encoder.node_id)?;
         let mut claim = |key: &str, id: u8, span: std::ops::Range<usize>| -> Result<(), SpannedError> {
             if ids.contains(&id) {
-                return Err(err(format!("{key}: node id {id} is already used by another device (or the daemon)"), Some(span)));
+                return Err(err(
+                    format!("{key}: node id {id} is already used by another device (or the daemon)"),
+                    Some(span),
+                ));
             }
             ids.push(id);
             Ok(())
@@ -361,7 +327,10 @@ impl Config {
             return Err(err("axis.drives: at least one drive is needed", Some(a.drives.span())));
         }
         if drives.len() > MAX_DRIVES {
-            return Err(err(format!("axis.drives: at most {MAX_DRIVES} drives per axis, got {}", drives.len()), Some(a.drives.span())));
+            return Err(err(
+                format!("axis.drives: at most {MAX_DRIVES} drives per axis, got {}", drives.len()),
+                Some(a.drives.span()),
+            ));
         }
         if mode != Mode::Single {
             if drives.len() < 2 {
@@ -379,7 +348,10 @@ impl Config {
                 ));
             }
         }
-        if !(a.position_min_deg.is_finite() && a.position_max_deg.is_finite() && a.position_min_deg < a.position_max_deg) {
+        if !(a.position_min_deg.is_finite()
+            && a.position_max_deg.is_finite()
+            && a.position_min_deg < a.position_max_deg)
+        {
             return Err(err("axis.position_min_deg must be below axis.position_max_deg", None));
         }
         let axis = AxisConfig {
@@ -428,14 +400,20 @@ impl Config {
             bringup_timeout_ns: u64::from(s.bringup_timeout_ms) * 1_000_000,
         };
         if !(0..=3).contains(&supervision.abort_connection_option) {
-            return Err(err("supervision.abort_connection_option must be 0 (none), 1 (fault), 2 (disable voltage) or 3 (quick stop)", None));
+            return Err(err(
+                "supervision.abort_connection_option must be 0 (none), 1 (fault), 2 (disable voltage) or 3 (quick stop)",
+                None,
+            ));
         }
         if supervision.receive_window_ns >= daemon.period_ns {
             return Err(err("supervision.receive_window_us must be shorter than daemon.period_us", None));
         }
         let has_plant = raw.plant.is_some();
         if bus.is_none() && !has_plant {
-            return Err(err("no [bus] and no [plant]: name a CAN interface in [bus], or describe the emulated plant in [plant]", None));
+            return Err(err(
+                "no [bus] and no [plant]: name a CAN interface in [bus], or describe the emulated plant in [plant]",
+                None,
+            ));
         }
         Ok(Self {
             source: source.to_string(),

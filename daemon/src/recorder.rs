@@ -233,9 +233,7 @@ pub enum RecorderError {
     },
     #[error("cannot start the {THREAD_NAME} thread")]
     Spawn(#[source] io::Error),
-    #[error(
-        "writing recording {path} failed after {messages} messages; later records were discarded"
-    )]
+    #[error("writing recording {path} failed after {messages} messages; later records were discarded")]
     Write {
         path: PathBuf,
         messages: u64,
@@ -327,9 +325,7 @@ impl Recorder {
 
     /// Whether a write has failed; from then on the thread discards what it drains.
     pub fn write_failed(&self) -> bool {
-        self.running
-            .as_ref()
-            .is_some_and(|r| r.write_failed.load(Ordering::Relaxed))
+        self.running.as_ref().is_some_and(|r| r.write_failed.load(Ordering::Relaxed))
     }
 }
 
@@ -337,9 +333,7 @@ impl Running {
     fn finish(self) -> Result<RecorderStats, RecorderError> {
         self.stop.store(true, Ordering::Release);
         self.thread.thread().unpark();
-        self.thread
-            .join()
-            .map_err(|_| RecorderError::ThreadPanicked)?
+        self.thread.join().map_err(|_| RecorderError::ThreadPanicked)?
     }
 }
 
@@ -355,45 +349,26 @@ impl Drop for Recorder {
 
 /// Opens the recording, writes the header, the `tandem` metadata, the schemas and channels, and
 /// starts the `tandem-recorder` thread.
-pub fn start(
-    cfg: RecorderConfig,
-    metadata: &[(&str, &str)],
-) -> Result<(RecordSink, Recorder), RecorderError> {
+pub fn start(cfg: RecorderConfig, metadata: &[(&str, &str)]) -> Result<(RecordSink, Recorder), RecorderError> {
     validate(&cfg)?;
     if let Some(dir) = cfg.path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|source| RecorderError::CreateDir {
-            path: cfg.path.clone(),
-            source,
-        })?;
+        std::fs::create_dir_all(dir).map_err(|source| RecorderError::CreateDir { path: cfg.path.clone(), source })?;
     }
-    let file = File::create(&cfg.path).map_err(|source| RecorderError::Create {
-        path: cfg.path.clone(),
-        source,
-    })?;
-    start_with(
-        BufWriter::with_capacity(FILE_BUFFER_BYTES, file),
-        cfg,
-        metadata,
-    )
+    let file = File::create(&cfg.path).map_err(|source| RecorderError::Create { path: cfg.path.clone(), source })?;
+    start_with(BufWriter::with_capacity(FILE_BUFFER_BYTES, file), cfg, metadata)
 }
 
 fn validate(cfg: &RecorderConfig) -> Result<(), RecorderError> {
     if cfg.queue_capacity == 0 {
-        return Err(RecorderError::InvalidConfig(
-            "queue_capacity must be at least 1",
-        ));
+        return Err(RecorderError::InvalidConfig("queue_capacity must be at least 1"));
     }
     // rtrb panics on a ring larger than isize::MAX bytes; refuse it here instead.
-    let ring_bytes = cfg
-        .queue_capacity
-        .checked_mul(std::mem::size_of::<Record>());
+    let ring_bytes = cfg.queue_capacity.checked_mul(std::mem::size_of::<Record>());
     if ring_bytes.is_none_or(|b| b > isize::MAX as usize) {
         return Err(RecorderError::InvalidConfig("queue_capacity is too large"));
     }
     if cfg.chunk_size_bytes == 0 {
-        return Err(RecorderError::InvalidConfig(
-            "chunk_size_bytes must be at least 1",
-        ));
+        return Err(RecorderError::InvalidConfig("chunk_size_bytes must be at least 1"));
     }
     Ok(())
 }
@@ -415,11 +390,7 @@ impl Output for BufWriter<File> {
 
 fn write_options(cfg: &RecorderConfig) -> WriteOptions {
     WriteOptions::new()
-        .library(format!(
-            "tandem {} (mcap-rs {})",
-            env!("CARGO_PKG_VERSION"),
-            mcap::VERSION
-        ))
+        .library(format!("tandem {} (mcap-rs {})", env!("CARGO_PKG_VERSION"), mcap::VERSION))
         .use_chunks(true)
         .chunk_size(Some(cfg.chunk_size_bytes))
         .compression(cfg.compression.then_some(mcap::Compression::Zstd))
@@ -433,29 +404,19 @@ fn start_with<W: Output>(
     cfg: RecorderConfig,
     metadata: &[(&str, &str)],
 ) -> Result<(RecordSink, Recorder), RecorderError> {
-    let start_err = |source| RecorderError::Start {
-        path: cfg.path.clone(),
-        source,
-    };
+    let start_err = |source| RecorderError::Start { path: cfg.path.clone(), source };
     let mut writer = write_options(&cfg).create(out).map_err(start_err)?;
 
     let metadata = Metadata {
         name: METADATA_NAME.to_owned(),
-        metadata: metadata
-            .iter()
-            .map(|&(k, v)| (k.to_owned(), v.to_owned()))
-            .collect(),
+        metadata: metadata.iter().map(|&(k, v)| (k.to_owned(), v.to_owned())).collect(),
     };
     writer.write_metadata(&metadata).map_err(start_err)?;
 
     let mut channel_ids = [0u16; 3];
     for (id, (topic, schema_name, schema)) in channel_ids.iter_mut().zip(CHANNELS) {
-        let schema_id = writer
-            .add_schema(schema_name, "jsonschema", schema.as_bytes())
-            .map_err(start_err)?;
-        *id = writer
-            .add_channel(schema_id, topic, "json", &BTreeMap::new())
-            .map_err(start_err)?;
+        let schema_id = writer.add_schema(schema_name, "jsonschema", schema.as_bytes()).map_err(start_err)?;
+        *id = writer.add_channel(schema_id, topic, "json", &BTreeMap::new()).map_err(start_err)?;
     }
 
     let (producer, consumer) = rtrb::RingBuffer::new(cfg.queue_capacity);
@@ -485,13 +446,7 @@ fn start_with<W: Output>(
 
     Ok((
         RecordSink { producer, dropped, lossless: false },
-        Recorder {
-            running: Some(Running {
-                stop,
-                write_failed,
-                thread,
-            }),
-        },
+        Recorder { running: Some(Running { stop, write_failed, thread }) },
     ))
 }
 
@@ -547,26 +502,14 @@ impl<W: Output> Worker<W> {
         let (channel, t_ns) = match self.encoder.encode(record, &mut self.buf) {
             Ok(v) => v,
             Err(source) => {
-                return self.fail(RecorderError::Encode {
-                    path: self.path.clone(),
-                    source,
-                });
+                return self.fail(RecorderError::Encode { path: self.path.clone(), source });
             }
         };
         let i = channel as usize;
         let sequence = self.sequences[i].wrapping_add(1);
-        let header = MessageHeader {
-            channel_id: self.channel_ids[i],
-            sequence,
-            log_time: t_ns,
-            publish_time: t_ns,
-        };
+        let header = MessageHeader { channel_id: self.channel_ids[i], sequence, log_time: t_ns, publish_time: t_ns };
         if let Err(source) = self.writer.write_to_known_channel(&header, &self.buf) {
-            return self.fail(RecorderError::Write {
-                path: self.path.clone(),
-                messages: self.stats.messages,
-                source,
-            });
+            return self.fail(RecorderError::Write { path: self.path.clone(), messages: self.stats.messages, source });
         }
         self.sequences[i] = sequence;
         self.stats.messages += 1;
@@ -588,18 +531,9 @@ impl<W: Output> Worker<W> {
         }
         let path = self.path;
         let messages = self.stats.messages;
-        self.writer
-            .finish()
-            .map_err(|source| RecorderError::Write {
-                path: path.clone(),
-                messages,
-                source,
-            })?;
+        self.writer.finish().map_err(|source| RecorderError::Write { path: path.clone(), messages, source })?;
         let mut out = self.writer.into_inner();
-        let close = |source| RecorderError::Close {
-            path: path.clone(),
-            source,
-        };
+        let close = |source| RecorderError::Close { path: path.clone(), source };
         self.stats.bytes = out.stream_position().map_err(close)?;
         out.close().map_err(close)?;
         Ok(self.stats)
@@ -736,8 +670,7 @@ impl Encoder {
         self.text.clear();
         let (kind, node_id, code, target_rad) = match e.kind {
             EventKind::DrivesEnabled => {
-                self.text
-                    .push_str("bring-up finished: all drives in operation enabled");
+                self.text.push_str("bring-up finished: all drives in operation enabled");
                 ("drives_enabled", None, None, None)
             }
             EventKind::DrivesDisabled => {
@@ -810,10 +743,7 @@ fn fault_text(code: FaultCode) -> &'static str {
 pub(crate) fn temp_path(tag: &str) -> PathBuf {
     static NEXT: AtomicU64 = AtomicU64::new(0);
     let n = NEXT.fetch_add(1, Ordering::Relaxed);
-    std::env::temp_dir().join(format!(
-        "tandem-recorder-test-{}-{n}-{tag}.mcap",
-        std::process::id()
-    ))
+    std::env::temp_dir().join(format!("tandem-recorder-test-{}-{n}-{tag}.mcap", std::process::id()))
 }
 
 /// Removes a test file; a file already gone is fine.
@@ -841,11 +771,7 @@ pub(crate) mod tests {
             x ^= x << 17;
             x
         };
-        let states = [
-            State402::OperationEnabled,
-            State402::SwitchOnDisabled,
-            State402::Fault,
-        ];
+        let states = [State402::OperationEnabled, State402::SwitchOnDisabled, State402::Fault];
         let faults = [
             FaultCode::TpdoTimeout,
             FaultCode::EncoderTimeout,
@@ -874,11 +800,7 @@ pub(crate) mod tests {
                         }
                         Record::Frame(FrameRecord {
                             t_ns,
-                            direction: if r % 3 == 0 {
-                                Direction::Tx
-                            } else {
-                                Direction::Rx
-                            },
+                            direction: if r % 3 == 0 { Direction::Tx } else { Direction::Rx },
                             frame,
                             kernel_ts_ns: (r % 5 != 0).then_some(r >> 3),
                         })
@@ -916,10 +838,7 @@ pub(crate) mod tests {
                         let kind = match (i / 10) % 4 {
                             0 => EventKind::DrivesEnabled,
                             1 => EventKind::MoveAccepted { target_rad: -0.5 },
-                            2 => EventKind::Fault {
-                                node_id: (1 + r % 4) as u8,
-                                code: faults[(i / 40) % faults.len()],
-                            },
+                            2 => EventKind::Fault { node_id: (1 + r % 4) as u8, code: faults[(i / 40) % faults.len()] },
                             _ => EventKind::DrivesDisabled,
                         };
                         Record::Event(Event { t_ns, kind })
@@ -933,10 +852,7 @@ pub(crate) mod tests {
     /// written; the written text is exact (the determinism test compares it).
     fn assert_close(got: &serde_json::Value, want: f64) {
         let got = got.as_f64().unwrap();
-        assert!(
-            (got - want).abs() <= want.abs() * 4.0 * f64::EPSILON,
-            "{got} vs {want}"
-        );
+        assert!((got - want).abs() <= want.abs() * 4.0 * f64::EPSILON, "{got} vs {want}");
     }
 
     fn record_all(cfg: RecorderConfig, records: &[Record]) -> RecorderStats {
@@ -951,10 +867,7 @@ pub(crate) mod tests {
     fn records_read_back_complete_and_in_order() {
         let path = temp_path("roundtrip");
         let records = sample_records(4000);
-        let cfg = RecorderConfig {
-            chunk_size_bytes: 16 * 1024,
-            ..RecorderConfig::new(&path)
-        };
+        let cfg = RecorderConfig { chunk_size_bytes: 16 * 1024, ..RecorderConfig::new(&path) };
         let stats = record_all(cfg, &records);
 
         let frames: Vec<FrameRecord> = records
@@ -986,10 +899,7 @@ pub(crate) mod tests {
         assert_eq!(stats.bytes, std::fs::metadata(&path).unwrap().len());
 
         let rec = recording::read(&path).unwrap();
-        assert_eq!(
-            rec.metadata.get("version").map(String::as_str),
-            Some("test")
-        );
+        assert_eq!(rec.metadata.get("version").map(String::as_str), Some("test"));
         assert_eq!(rec.metadata.get("seed").map(String::as_str), Some("7"));
         assert_eq!(rec.messages.len(), records.len());
 
@@ -1069,12 +979,7 @@ pub(crate) mod tests {
         let bytes = std::fs::read(&path).unwrap();
         let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
         assert!(summary.chunk_indexes.len() > 1);
-        assert!(
-            summary
-                .chunk_indexes
-                .iter()
-                .all(|c| c.compression == "zstd")
-        );
+        assert!(summary.chunk_indexes.iter().all(|c| c.compression == "zstd"));
         assert_eq!(summary.metadata_indexes.len(), 1);
         assert_eq!(summary.stats.unwrap().message_count, records.len() as u64);
         let mut channels: Vec<_> = summary.channels.values().collect();
@@ -1083,10 +988,7 @@ pub(crate) mod tests {
             assert_eq!(ch.topic, topic);
             assert_eq!(ch.message_encoding, "json");
             let s = ch.schema.as_ref().unwrap();
-            assert_eq!(
-                (s.name.as_str(), s.encoding.as_str()),
-                (schema_name, "jsonschema")
-            );
+            assert_eq!((s.name.as_str(), s.encoding.as_str()), (schema_name, "jsonschema"));
             assert_eq!(&s.data[..], schema.as_bytes());
         }
         remove_quietly(&path);
@@ -1100,17 +1002,10 @@ pub(crate) mod tests {
         record_all(RecorderConfig::new(&paths[1]), &records);
         // Chunking and compression change the file, not the messages.
         record_all(
-            RecorderConfig {
-                chunk_size_bytes: 2048,
-                compression: false,
-                ..RecorderConfig::new(&paths[2])
-            },
+            RecorderConfig { chunk_size_bytes: 2048, compression: false, ..RecorderConfig::new(&paths[2]) },
             &records,
         );
-        let runs: Vec<_> = paths
-            .iter()
-            .map(|p| recording::read(p).unwrap().messages)
-            .collect();
+        let runs: Vec<_> = paths.iter().map(|p| recording::read(p).unwrap().messages).collect();
         assert_eq!(runs[0].len(), records.len());
         assert!(runs[0] == runs[1], "same config, different messages");
         assert!(runs[0] == runs[2], "other chunking, different messages");
@@ -1122,10 +1017,7 @@ pub(crate) mod tests {
     #[test]
     fn a_full_queue_drops_and_counts_without_blocking() {
         let path = temp_path("tiny");
-        let cfg = RecorderConfig {
-            queue_capacity: 4,
-            ..RecorderConfig::new(&path)
-        };
+        let cfg = RecorderConfig { queue_capacity: 4, ..RecorderConfig::new(&path) };
         let (mut sink, recorder) = start(cfg, &[]).unwrap();
         let records = sample_records(20_000);
         for &r in &records {
@@ -1156,8 +1048,7 @@ pub(crate) mod tests {
         let path = temp_path("drop");
         let records = sample_records(500);
         {
-            let (mut sink, _recorder) =
-                start(RecorderConfig::new(&path), &[("seed", "1")]).unwrap();
+            let (mut sink, _recorder) = start(RecorderConfig::new(&path), &[("seed", "1")]).unwrap();
             for &r in &records {
                 sink.push(r);
             }
@@ -1181,23 +1072,11 @@ pub(crate) mod tests {
     fn rejects_a_zero_sized_config() {
         let path = temp_path("bad-config");
         for cfg in [
-            RecorderConfig {
-                queue_capacity: 0,
-                ..RecorderConfig::new(&path)
-            },
-            RecorderConfig {
-                queue_capacity: usize::MAX,
-                ..RecorderConfig::new(&path)
-            },
-            RecorderConfig {
-                chunk_size_bytes: 0,
-                ..RecorderConfig::new(&path)
-            },
+            RecorderConfig { queue_capacity: 0, ..RecorderConfig::new(&path) },
+            RecorderConfig { queue_capacity: usize::MAX, ..RecorderConfig::new(&path) },
+            RecorderConfig { chunk_size_bytes: 0, ..RecorderConfig::new(&path) },
         ] {
-            assert!(matches!(
-                start(cfg, &[]),
-                Err(RecorderError::InvalidConfig(_))
-            ));
+            assert!(matches!(start(cfg, &[]), Err(RecorderError::InvalidConfig(_))));
         }
         assert!(!path.exists());
     }
@@ -1231,10 +1110,7 @@ pub(crate) mod tests {
     #[test]
     fn a_write_error_is_returned_and_the_queue_keeps_draining() {
         let fail = Arc::new(AtomicBool::new(false));
-        let out = FailingOutput {
-            inner: io::Cursor::new(Vec::new()),
-            fail: Arc::clone(&fail),
-        };
+        let out = FailingOutput { inner: io::Cursor::new(Vec::new()), fail: Arc::clone(&fail) };
         let cfg = RecorderConfig {
             queue_capacity: 256,
             chunk_size_bytes: 512,
@@ -1293,12 +1169,8 @@ pub(crate) mod tests {
             want.sort();
             got.sort();
             assert_eq!(got, want, "{}", CHANNELS[i].0);
-            let required: Vec<&str> = schema["required"]
-                .as_array()
-                .unwrap()
-                .iter()
-                .map(|v| v.as_str().unwrap())
-                .collect();
+            let required: Vec<&str> =
+                schema["required"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
             assert_eq!(required.len(), props.len());
             if ch == ChannelIndex::Cycle
                 && let Some(d) = msg["drives"].as_array().unwrap().first()
@@ -1320,12 +1192,7 @@ pub(crate) mod tests {
         let mut enc = Encoder::default();
         let mut buf = Vec::new();
         let frame = Frame::new(0x181, &[0x01, 0xAB, 0x00]).unwrap();
-        let r = Record::Frame(FrameRecord {
-            t_ns: 42,
-            direction: Direction::Rx,
-            frame,
-            kernel_ts_ns: None,
-        });
+        let r = Record::Frame(FrameRecord { t_ns: 42, direction: Direction::Rx, frame, kernel_ts_ns: None });
         enc.encode(&r, &mut buf).unwrap();
         assert_eq!(
             std::str::from_utf8(&buf).unwrap(),

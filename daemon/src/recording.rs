@@ -73,14 +73,8 @@ pub enum RecordingError {
         #[source]
         source: McapError,
     },
-    #[error(
-        "recording {path}: message {sequence} names channel {channel_id}, which was never defined"
-    )]
-    UnknownChannel {
-        path: PathBuf,
-        channel_id: u16,
-        sequence: u32,
-    },
+    #[error("recording {path}: message {sequence} names channel {channel_id}, which was never defined")]
+    UnknownChannel { path: PathBuf, channel_id: u16, sequence: u32 },
     #[error("recording {path}: message {sequence} on {topic} is not the expected JSON")]
     Json {
         path: PathBuf,
@@ -90,11 +84,7 @@ pub enum RecordingError {
         source: serde_json::Error,
     },
     #[error("recording {path}: frame message {sequence} is malformed: {reason}")]
-    BadFrame {
-        path: PathBuf,
-        sequence: u32,
-        reason: FrameDecodeError,
-    },
+    BadFrame { path: PathBuf, sequence: u32, reason: FrameDecodeError },
 }
 
 /// What is wrong with a `/can/frames` message.
@@ -129,30 +119,16 @@ pub fn read_truncated(path: &Path) -> Result<(Recording, Option<RecordingError>)
 }
 
 fn read_file(path: &Path) -> Result<Vec<u8>, RecordingError> {
-    std::fs::read(path).map_err(|source| RecordingError::Io {
-        path: path.to_owned(),
-        source,
-    })
+    std::fs::read(path).map_err(|source| RecordingError::Io { path: path.to_owned(), source })
 }
 
 /// Appends the file's content to `rec` record by record, so on an error `rec` holds everything
 /// before it. A message is appended whole or not at all.
-fn parse(
-    path: &Path,
-    bytes: &[u8],
-    truncated_ok: bool,
-    rec: &mut Recording,
-) -> Result<(), RecordingError> {
-    let mcap_err = |source| RecordingError::Mcap {
-        path: path.to_owned(),
-        source,
-    };
+fn parse(path: &Path, bytes: &[u8], truncated_ok: bool, rec: &mut Recording) -> Result<(), RecordingError> {
+    let mcap_err = |source| RecordingError::Mcap { path: path.to_owned(), source };
     let mut topics: BTreeMap<u16, String> = BTreeMap::new();
     let records = if truncated_ok {
-        ChunkFlattener::new_with_options(
-            bytes,
-            Options::ValidateChunkCrcs | Options::IgnoreEndMagic,
-        )
+        ChunkFlattener::new_with_options(bytes, Options::ValidateChunkCrcs | Options::IgnoreEndMagic)
     } else {
         ChunkFlattener::new_with_options(bytes, Options::ValidateChunkCrcs.into())
     };
@@ -166,37 +142,25 @@ fn parse(
             }
             McapRecord::Message { header, data } => {
                 let sequence = header.sequence;
-                let topic = topics.get(&header.channel_id).ok_or_else(|| {
-                    RecordingError::UnknownChannel {
-                        path: path.to_owned(),
-                        channel_id: header.channel_id,
-                        sequence,
-                    }
-                })?;
-                let json_err = |source| RecordingError::Json {
+                let topic = topics.get(&header.channel_id).ok_or_else(|| RecordingError::UnknownChannel {
                     path: path.to_owned(),
-                    topic: topic.clone(),
+                    channel_id: header.channel_id,
                     sequence,
-                    source,
-                };
+                })?;
+                let json_err =
+                    |source| RecordingError::Json { path: path.to_owned(), topic: topic.clone(), sequence, source };
                 match topic.as_str() {
                     TOPIC_FRAMES => {
                         let frame = decode_frame(&data).map_err(|e| match e {
                             DecodeError::Json(source) => json_err(source),
-                            DecodeError::Frame(reason) => RecordingError::BadFrame {
-                                path: path.to_owned(),
-                                sequence,
-                                reason,
-                            },
+                            DecodeError::Frame(reason) => {
+                                RecordingError::BadFrame { path: path.to_owned(), sequence, reason }
+                            }
                         })?;
                         rec.frames.push(frame);
                     }
-                    TOPIC_CYCLE => rec
-                        .cycles
-                        .push(serde_json::from_slice(&data).map_err(json_err)?),
-                    TOPIC_EVENTS => rec
-                        .events
-                        .push(serde_json::from_slice(&data).map_err(json_err)?),
+                    TOPIC_CYCLE => rec.cycles.push(serde_json::from_slice(&data).map_err(json_err)?),
+                    TOPIC_EVENTS => rec.events.push(serde_json::from_slice(&data).map_err(json_err)?),
                     _ => {}
                 }
                 rec.messages.push(RawMessage {
@@ -249,11 +213,7 @@ pub(crate) fn decode_frame(data: &[u8]) -> Result<RecordedFrame, DecodeError> {
         return Err(bad(FrameDecodeError::Hex));
     }
     if hex.len() / 2 != want {
-        return Err(bad(FrameDecodeError::Length {
-            len: m.len,
-            got: hex.len() / 2,
-            want,
-        }));
+        return Err(bad(FrameDecodeError::Length { len: m.len, got: hex.len() / 2, want }));
     }
     let mut bytes = [0u8; 8];
     for (b, pair) in bytes.iter_mut().zip(hex.chunks_exact(2)) {
@@ -263,11 +223,7 @@ pub(crate) fn decode_frame(data: &[u8]) -> Result<RecordedFrame, DecodeError> {
         *b = hi << 4 | lo;
     }
     let mut id = m.id;
-    for (set, flag) in [
-        (m.extended, EFF_FLAG),
-        (m.rtr, RTR_FLAG),
-        (m.error, ERR_FLAG),
-    ] {
+    for (set, flag) in [(m.extended, EFF_FLAG), (m.rtr, RTR_FLAG), (m.error, ERR_FLAG)] {
         if set {
             id |= flag;
         }
@@ -275,11 +231,7 @@ pub(crate) fn decode_frame(data: &[u8]) -> Result<RecordedFrame, DecodeError> {
     Ok(RecordedFrame {
         t_ns: m.t_ns,
         direction,
-        frame: Frame {
-            id,
-            len: m.len,
-            data: bytes,
-        },
+        frame: Frame { id, len: m.len, data: bytes },
         kernel_ts_ns: m.kernel_ts_ns,
     })
 }
@@ -304,10 +256,7 @@ mod tests {
     use proptest::prelude::*;
 
     fn write(path: &Path, records: &[Record], chunk_size_bytes: u64) {
-        let cfg = RecorderConfig {
-            chunk_size_bytes,
-            ..RecorderConfig::new(path)
-        };
+        let cfg = RecorderConfig { chunk_size_bytes, ..RecorderConfig::new(path) };
         let (mut sink, recorder) = recorder::start(cfg, &[("config_toml", "a = 1\n")]).unwrap();
         for &r in records {
             sink.push(r);
@@ -340,10 +289,7 @@ mod tests {
             assert!(part.messages.len() >= last);
             last = part.messages.len();
         }
-        assert!(
-            last > records.len() / 2,
-            "a 99% file kept only {last} messages"
-        );
+        assert!(last > records.len() / 2, "a 99% file kept only {last} messages");
         remove_quietly(&path);
         remove_quietly(&cut_path);
     }
@@ -355,10 +301,7 @@ mod tests {
         assert!(matches!(read(&path), Err(RecordingError::Mcap { .. })));
         remove_quietly(&path);
         assert!(matches!(read(&path), Err(RecordingError::Io { .. })));
-        assert!(matches!(
-            read_truncated(&path),
-            Err(RecordingError::Io { .. })
-        ));
+        assert!(matches!(read_truncated(&path), Err(RecordingError::Io { .. })));
     }
 
     #[test]
@@ -369,22 +312,10 @@ mod tests {
         assert_eq!(f.kernel_ts_ns, Some(7));
         for (from, to, want) in [
             (r#""tx""#, r#""up""#, FrameDecodeError::Direction),
-            (
-                r#""id":1"#,
-                r#""id":536870912"#,
-                FrameDecodeError::Id(0x2000_0000),
-            ),
+            (r#""id":1"#, r#""id":536870912"#, FrameDecodeError::Id(0x2000_0000)),
             (r#""0aFF""#, r#""0aF""#, FrameDecodeError::Hex),
             (r#""0aFF""#, r#""0aFG""#, FrameDecodeError::Hex),
-            (
-                r#""0aFF""#,
-                r#""0a""#,
-                FrameDecodeError::Length {
-                    len: 2,
-                    got: 1,
-                    want: 2,
-                },
-            ),
+            (r#""0aFF""#, r#""0a""#, FrameDecodeError::Length { len: 2, got: 1, want: 2 }),
         ] {
             match decode_frame(ok.replace(from, to).as_bytes()) {
                 Err(DecodeError::Frame(got)) => assert_eq!(got, want),

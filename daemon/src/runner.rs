@@ -339,7 +339,8 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         let now = self.now();
         if self.timing.heartbeat_ns > 0 && now >= self.next_heartbeat_ns {
             self.next_heartbeat_ns = now + self.timing.heartbeat_ns;
-            let state = if self.axis_state == AxisState::Starting { NmtState::PreOperational } else { NmtState::Operational };
+            let state =
+                if self.axis_state == AxisState::Starting { NmtState::PreOperational } else { NmtState::Operational };
             self.send(cia301::encode_heartbeat(self.timing.master, state));
         }
     }
@@ -427,12 +428,11 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
                 Err(_) => self.unexpected_frames += 1,
             },
             CobKind::Emcy(node) => {
-                if let Ok(e) = cia301::decode_emcy(payload) {
-                    if let Some(d) = self.drives.iter_mut().take(self.n).flatten().find(|d| d.node.get() == node) {
-                        if !e.is_reset() {
-                            d.last_emcy = Some(e.code);
-                        }
-                    }
+                if let Ok(e) = cia301::decode_emcy(payload)
+                    && let Some(d) = self.drives.iter_mut().take(self.n).flatten().find(|d| d.node.get() == node)
+                    && !e.is_reset()
+                {
+                    d.last_emcy = Some(e.code);
                 }
             }
             CobKind::SdoTx(node) => self.sdo_reply(node, &frame),
@@ -441,13 +441,12 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         }
     }
 
-
     fn sdo_reply(&mut self, node: u8, frame: &Frame) {
         let slot = self.sdo.iter().position(|c| c.as_ref().is_some_and(|c| c.node().get() == node));
-        if let Some(slot) = slot {
-            if let Some(result) = self.sdo[slot].as_mut().and_then(|c| c.on_frame(frame)) {
-                self.sdo_results[slot] = Some(result);
-            }
+        if let Some(slot) = slot
+            && let Some(result) = self.sdo[slot].as_mut().and_then(|c| c.on_frame(frame))
+        {
+            self.sdo_results[slot] = Some(result);
         }
     }
 
@@ -570,12 +569,12 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
                     return Err(RunError::BringUp { node: d.node.get(), message: err.to_string() });
                 }
                 let step = self.drives[i].map_or(Step::Done, |d| DRIVE_STEPS[d.step.min(DRIVE_STEPS.len() - 1)]);
-                if !busy && self.sdo_results[i].is_none() {
-                    if let Some(req) = self.drive_request(i, step) {
-                        if let Some(f) = self.sdo[i].as_mut().map(|c| c.start(req, now, 100_000_000)) {
-                            self.send(f);
-                        }
-                    }
+                if !busy
+                    && self.sdo_results[i].is_none()
+                    && let Some(req) = self.drive_request(i, step)
+                    && let Some(f) = self.sdo[i].as_mut().map(|c| c.start(req, now, 100_000_000))
+                {
+                    self.send(f);
                 }
             }
             // The output encoder: check it is a CiA 406 device.
@@ -648,7 +647,11 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             let step = DRIVE_STEPS[d.step.min(DRIVE_STEPS.len() - 1)];
             s.push_str(&format!("node {}: {:?}, {}; ", d.node.get(), step, d.state.name()));
         }
-        s.push_str(&format!("encoder node {}: {}", self.encoder.node.get(), if self.encoder.seen { "ok" } else { "no TPDO" }));
+        s.push_str(&format!(
+            "encoder node {}: {}",
+            self.encoder.node.get(),
+            if self.encoder.seen { "ok" } else { "no TPDO" }
+        ));
         s
     }
 
@@ -720,8 +723,11 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
                 missed += 1;
             }
             let enabled = self.axis_state == AxisState::Enabled;
-            let (cw, torque_nm) =
-                if enabled { (Controlword::ENABLE_OPERATION, out.torque_nm[i]) } else { (Controlword::DISABLE_VOLTAGE, 0.0) };
+            let (cw, torque_nm) = if enabled {
+                (Controlword::ENABLE_OPERATION, out.torque_nm[i])
+            } else {
+                (Controlword::DISABLE_VOLTAGE, 0.0)
+            };
             let pm = PerMille::from_nm(torque_nm / d.gear_ratio, d.rated_torque_mnm);
             if let Some(slot) = self.drives[i].as_mut() {
                 slot.torque_cmd_nm = pm.to_nm(slot.rated_torque_mnm) * slot.gear_ratio;
@@ -876,12 +882,10 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         }
         for _ in 0..200 {
             self.exchange(Some(&zero));
-            let off = self
-                .drives
-                .iter()
-                .take(self.n)
-                .flatten()
-                .all(|d| matches!(d.state, State402::SwitchOnDisabled | State402::Fault | State402::ReadyToSwitchOn));
+            let off =
+                self.drives.iter().take(self.n).flatten().all(|d| {
+                    matches!(d.state, State402::SwitchOnDisabled | State402::Fault | State402::ReadyToSwitchOn)
+                });
             if off {
                 break;
             }

@@ -11,6 +11,7 @@ pub mod cia301;
 pub mod cia402;
 pub mod cia406;
 pub mod clock;
+pub mod config_text;
 pub mod frame;
 pub mod socketcan_bus;
 pub mod units;

@@ -150,6 +150,21 @@ fn map_error(iface: &str, e: &io::Error, frame: Option<Frame>) -> BusError {
     }
 }
 
+/// `CanSocket::open` looks the interface name up before it makes the CAN socket, so a kernel
+/// without SocketCAN reports every interface as missing. Say what is really wrong.
+fn kernel_first(e: BusError) -> BusError {
+    use nix::sys::socket::{AddressFamily, SockFlag, SockProtocol, SockType, socket};
+    match e {
+        BusError::NoSuchInterface(_)
+            if socket(AddressFamily::Can, SockType::Raw, SockFlag::SOCK_CLOEXEC, SockProtocol::CanRaw).err()
+                == Some(nix::errno::Errno::EAFNOSUPPORT) =>
+        {
+            BusError::NoKernelSupport
+        }
+        e => e,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -203,20 +218,5 @@ mod tests {
         let mut rtr = Frame::from_raw(RTR_FLAG | 0x2C, &[]).unwrap();
         rtr.len = 8;
         assert_eq!(from_socketcan(&to_socketcan(&rtr)), rtr);
-    }
-}
-
-/// `CanSocket::open` looks the interface name up before it makes the CAN socket, so a kernel
-/// without SocketCAN reports every interface as missing. Say what is really wrong.
-fn kernel_first(e: BusError) -> BusError {
-    use nix::sys::socket::{AddressFamily, SockFlag, SockProtocol, SockType, socket};
-    match e {
-        BusError::NoSuchInterface(_)
-            if socket(AddressFamily::Can, SockType::Raw, SockFlag::SOCK_CLOEXEC, SockProtocol::CanRaw).err()
-                == Some(nix::errno::Errno::EAFNOSUPPORT) =>
-        {
-            BusError::NoKernelSupport
-        }
-        e => e,
     }
 }

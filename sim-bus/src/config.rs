@@ -7,45 +7,9 @@
 use std::ops::Range;
 
 use serde::Deserialize;
+pub use tandem_drivers::config_text::{SpannedError, from_toml_error, line_col, node_id, render};
 
 use crate::plant::{ActuatorParams, OutputParams, PlantParams};
-
-/// A config problem with the byte span of the offending value, so callers can name the line.
-#[derive(Debug, Clone, PartialEq)]
-pub struct SpannedError {
-    pub message: String,
-    pub span: Option<Range<usize>>,
-}
-
-impl SpannedError {
-    pub fn new(message: impl Into<String>, span: Option<Range<usize>>) -> Self {
-        Self { message: message.into(), span }
-    }
-}
-
-/// `line:column` (1-based) of a byte offset in `text`.
-pub fn line_col(text: &str, offset: usize) -> (usize, usize) {
-    let before = &text[..offset.min(text.len())];
-    let line = before.matches('\n').count() + 1;
-    let col = before.rfind('\n').map_or(before.len(), |p| before.len() - p - 1) + 1;
-    (line, col)
-}
-
-/// Render an error as one line: `file:line:col: message`.
-pub fn render(file: &str, text: &str, e: &SpannedError) -> String {
-    match &e.span {
-        Some(span) => {
-            let (l, c) = line_col(text, span.start);
-            format!("{file}:{l}:{c}: {}", e.message)
-        }
-        None => format!("{file}: {}", e.message),
-    }
-}
-
-/// Turn a toml deserialisation error into a one-line message with its span.
-pub fn from_toml_error(e: &toml::de::Error) -> SpannedError {
-    SpannedError::new(e.message().trim().replace('\n', " "), e.span())
-}
 
 fn default_substep_us() -> f64 {
     100.0
@@ -165,14 +129,6 @@ fn non_negative(name: &str, v: f64) -> Result<f64, SpannedError> {
     }
 }
 
-/// Check a node id (1..=127) from a spanned TOML integer.
-pub fn node_id(key: &str, v: &toml::Spanned<i64>) -> Result<u8, SpannedError> {
-    match u8::try_from(*v.get_ref()) {
-        Ok(id @ 1..=127) => Ok(id),
-        _ => Err(SpannedError::new(format!("{key}: node id {} is out of range 1..=127", v.get_ref()), Some(v.span()))),
-    }
-}
-
 impl RawPlant {
     pub fn validate(&self) -> Result<PlantConfig, SpannedError> {
         let a = &self.actuator;
@@ -260,7 +216,7 @@ pub fn plant_from_file_text(text: &str) -> Result<PlantConfig, SpannedError> {
         #[serde(flatten)]
         _rest: toml::Table,
     }
-    let outer: Outer = toml::from_str(text).map_err(|e| from_toml_error(&e))?;
+    let outer: Outer = toml::from_str(text).map_err(|e| from_toml_error(text, &e))?;
     match outer.plant {
         Some(p) => p.validate(),
         None => Err(SpannedError::new("no [plant] section: the emulator needs one", None)),

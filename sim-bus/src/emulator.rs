@@ -205,16 +205,16 @@ impl Emulator {
                     }
                 }
             }
-            CobKind::Sync
-                if cia301::decode_sync(payload).is_ok() => {
-                    self.on_sync(out);
-                }
+            CobKind::Sync if cia301::decode_sync(payload).is_ok() => {
+                self.on_sync(out);
+            }
             CobKind::Rpdo { n: 1, node } => {
                 if let Some(d) = self.drives.iter_mut().find(|d| d.dev.node.get() == node)
                     && d.dev.nmt == NmtState::Operational
-                        && let Ok(r) = DriveRpdo::decode(payload) {
-                            d.pending = Some(r);
-                        }
+                    && let Ok(r) = DriveRpdo::decode(payload)
+                {
+                    d.pending = Some(r);
+                }
             }
             CobKind::SdoRx(node) => {
                 let Ok(req) = cia301::decode_sdo_request(payload) else { return };
@@ -224,9 +224,10 @@ impl Emulator {
                         out(cia301::encode_sdo_response(d.dev.node, &resp));
                     }
                 } else if node == self.encoder.node.get()
-                    && let Some(resp) = sdo_encoder(&mut self.encoder, &self.plant, self.encoder_cpr, &req) {
-                        out(cia301::encode_sdo_response(self.encoder.node, &resp));
-                    }
+                    && let Some(resp) = sdo_encoder(&mut self.encoder, &self.plant, self.encoder_cpr, &req)
+                {
+                    out(cia301::encode_sdo_response(self.encoder.node, &resp));
+                }
             }
             CobKind::Heartbeat(node) => {
                 let now = self.time_ns;

@@ -31,7 +31,11 @@ fn errors(mode: Mode) -> Stats {
     let mean = errs.iter().sum::<f64>() / n;
     let sd = (errs.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
     let max = errs.iter().fold(0.0f64, |m, e| m.max(e.abs()));
-    eprintln!("{:13} mean {mean:8.2} sd {sd:8.2} max {max:8.2} counts (sd {:.4} deg)", mode.name(), (sd * COUNT_RAD).to_degrees());
+    eprintln!(
+        "{:13} mean {mean:8.2} sd {sd:8.2} max {max:8.2} counts (sd {:.4} deg)",
+        mode.name(),
+        (sd * COUNT_RAD).to_degrees()
+    );
     Stats { sd_counts: sd, max_counts: max, mean_counts: mean }
 }
 
@@ -42,7 +46,16 @@ fn preload_bias_is_within_two_counts_and_far_better_than_single() {
     let bias = errors(Mode::PreloadBias);
     assert!(bias.sd_counts <= 2.0, "preload_bias sd {} counts > 2", bias.sd_counts);
     assert!(bias.max_counts <= 5.0, "preload_bias max {} counts > 5", bias.max_counts);
-    assert!(single.sd_counts >= 10.0 * bias.sd_counts, "single sd {} < 10 x preload_bias sd {}", single.sd_counts, bias.sd_counts);
-    assert!(preload.sd_counts < single.sd_counts && preload.sd_counts > bias.sd_counts, "preload sd {} lies between", preload.sd_counts);
+    assert!(
+        single.sd_counts >= 10.0 * bias.sd_counts,
+        "single sd {} < 10 x preload_bias sd {}",
+        single.sd_counts,
+        bias.sd_counts
+    );
+    assert!(
+        preload.sd_counts < single.sd_counts && preload.sd_counts > bias.sd_counts,
+        "preload sd {} lies between",
+        preload.sd_counts
+    );
     let _ = (single.mean_counts, preload.mean_counts, bias.mean_counts);
 }

@@ -62,7 +62,10 @@ fn every_bus_frame_is_recorded_exactly_once_in_order() {
     }
     assert!(rec.metadata.contains_key("config_toml"));
     let kinds: Vec<_> = rec.events.iter().map(|e| e["kind"].as_str().unwrap_or("").to_string()).collect();
-    assert!(kinds.contains(&"drives_enabled".to_string()) && kinds.contains(&"drives_disabled".to_string()), "{kinds:?}");
+    assert!(
+        kinds.contains(&"drives_enabled".to_string()) && kinds.contains(&"drives_disabled".to_string()),
+        "{kinds:?}"
+    );
     std::fs::remove_file(&path).ok();
 }
 

@@ -44,15 +44,13 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Cmd {
     /// Move the output to an absolute angle and wait until it is in position
-    #[command(
-        long_about = "Move the output to an absolute angle and wait until it is in \
+    #[command(long_about = "Move the output to an absolute angle and wait until it is in \
         position.\n\n\
         The angle needs a unit: 30deg, \"30 deg\", 30°, -5.5deg or 0.52rad. Unless --no-wait is \
         given, tandemctl polls the status every 20 ms until the daemon reports the output in \
         position at the target sent and the output encoder is within --tolerance-counts of \
         it, then prints the final position and the error. With --json it prints the final \
-        status object (or, with --no-wait, the daemon's move reply)."
-    )]
+        status object (or, with --no-wait, the daemon's move reply).")]
     Move {
         /// Target angle with a unit, e.g. 30deg or 0.52rad (negative: -5deg)
         #[arg(allow_hyphen_values = true, value_parser = api::parse_angle)]
@@ -72,11 +70,9 @@ enum Cmd {
     },
 
     /// Show the axis state, positions and each drive
-    #[command(
-        long_about = "Show the axis state, control mode, output and target positions, \
+    #[command(long_about = "Show the axis state, control mode, output and target positions, \
         the preload offset and one line per drive. With --json, print the daemon's status \
-        object as pretty JSON; its field names are a stable contract (docs/api.md)."
-    )]
+        object as pretty JSON; its field names are a stable contract (docs/api.md).")]
     Status,
 
     /// Show the versions of tandemctl and of the daemon, and the protocol version
@@ -84,10 +80,7 @@ enum Cmd {
 }
 
 fn parse_timeout(s: &str) -> Result<Duration, String> {
-    let secs: f64 = s
-        .trim()
-        .parse()
-        .map_err(|_| format!("{s:?} is not a number of seconds"))?;
+    let secs: f64 = s.trim().parse().map_err(|_| format!("{s:?} is not a number of seconds"))?;
     if secs <= 0.0 {
         return Err("the timeout must be positive".into());
     }
@@ -142,19 +135,9 @@ fn main() -> ExitCode {
 fn run(cli: &Cli) -> Result<(), Failure> {
     let mut client = Client::connect(&cli.socket)?;
     match &cli.command {
-        Cmd::Move {
-            angle,
-            no_wait,
-            timeout,
-            tolerance_counts,
-        } => cmd_move(
-            &mut client,
-            cli.json,
-            *angle,
-            *no_wait,
-            *timeout,
-            *tolerance_counts,
-        ),
+        Cmd::Move { angle, no_wait, timeout, tolerance_counts } => {
+            cmd_move(&mut client, cli.json, *angle, *no_wait, *timeout, *tolerance_counts)
+        }
         Cmd::Status => cmd_status(&mut client, cli.json),
         Cmd::Version => cmd_version(&mut client, cli.json),
     }
@@ -179,10 +162,7 @@ fn cmd_move(
 ) -> Result<(), Failure> {
     let req = json!({"id": 1, "cmd": "move", "position": target_rad, "unit": "rad"});
     let reply = raw_request(client, json_out, &req)?;
-    let accepted_rad = reply
-        .get("target_rad")
-        .and_then(Value::as_f64)
-        .unwrap_or(target_rad);
+    let accepted_rad = reply.get("target_rad").and_then(Value::as_f64).unwrap_or(target_rad);
     if no_wait {
         if json_out {
             println!("{reply}");
@@ -256,11 +236,7 @@ fn cmd_status(client: &mut Client, json_out: bool) -> Result<(), Failure> {
     println!(
         "output    {:>10.4} deg   in position: {}",
         deg(&status, "output_position_rad"),
-        if status.get("in_position") == Some(&Value::Bool(true)) {
-            "yes"
-        } else {
-            "no"
-        }
+        if status.get("in_position") == Some(&Value::Bool(true)) { "yes" } else { "no" }
     );
     println!(
         "target    {:>10.4} deg   setpoint {:.4} deg",
@@ -271,20 +247,10 @@ fn cmd_status(client: &mut Client, json_out: bool) -> Result<(), Failure> {
     println!(
         "fault     {}   missed frames {}   recorder dropped {}",
         fault_text(&status),
-        status
-            .get("missed_frames_total")
-            .and_then(Value::as_u64)
-            .unwrap_or(0),
-        status
-            .get("recorder_dropped")
-            .and_then(Value::as_u64)
-            .unwrap_or(0)
+        status.get("missed_frames_total").and_then(Value::as_u64).unwrap_or(0),
+        status.get("recorder_dropped").and_then(Value::as_u64).unwrap_or(0)
     );
-    let drives = status
-        .get("drives")
-        .and_then(Value::as_array)
-        .map(Vec::as_slice)
-        .unwrap_or_default();
+    let drives = status.get("drives").and_then(Value::as_array).map(Vec::as_slice).unwrap_or_default();
     for d in drives {
         println!(
             "drive {:>3}  {:<24} {:>10.4} deg {:>9.3} Nm",
@@ -314,10 +280,7 @@ fn cmd_version(client: &mut Client, json_out: bool) -> Result<(), Failure> {
 
 fn print_pretty(v: &Value) {
     // A serde_json::Value always serialises; the fallback is the compact form.
-    println!(
-        "{}",
-        serde_json::to_string_pretty(v).unwrap_or_else(|_| v.to_string())
-    );
+    println!("{}", serde_json::to_string_pretty(v).unwrap_or_else(|_| v.to_string()));
 }
 
 fn num(v: &Value, key: &str) -> f64 {
@@ -334,11 +297,9 @@ fn text<'a>(v: &'a Value, key: &str) -> &'a str {
 
 fn fault_text(status: &Value) -> String {
     match status.get("last_fault") {
-        Some(f @ Value::Object(_)) => format!(
-            "{} on node {}",
-            text(f, "code"),
-            f.get("node_id").and_then(Value::as_u64).unwrap_or(0)
-        ),
+        Some(f @ Value::Object(_)) => {
+            format!("{} on node {}", text(f, "code"), f.get("node_id").and_then(Value::as_u64).unwrap_or(0))
+        }
         _ => "none".into(),
     }
 }

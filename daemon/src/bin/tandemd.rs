@@ -56,8 +56,10 @@ fn load(args: &Args) -> Result<Config, String> {
 }
 
 fn summary(cfg: &Config) -> String {
-    let bus = cfg.bus.as_ref().map_or("embedded emulator".to_string(), |b| format!("{} at {} bit/s", b.interface, b.bitrate));
-    let drives: Vec<String> = cfg.axis.drives.iter().map(|d| format!("node {} eps {:+.3} deg", d.node_id, d.eps_rad.to_degrees())).collect();
+    let bus =
+        cfg.bus.as_ref().map_or("embedded emulator".to_string(), |b| format!("{} at {} bit/s", b.interface, b.bitrate));
+    let drives: Vec<String> =
+        cfg.axis.drives.iter().map(|d| format!("node {} eps {:+.3} deg", d.node_id, d.eps_rad.to_degrees())).collect();
     format!(
         "{}: axis {} mode {} on {}; drives [{}]; output encoder node {} ({} counts/rev); period {} us; socket {}",
         cfg.source,
@@ -128,8 +130,10 @@ fn run(args: &Args) -> Result<(), String> {
     let (sink, recorder) = match &record_path {
         Some(p) => {
             let version = env!("CARGO_PKG_VERSION");
-            let meta = [("config_toml", cfg.text.as_str()), ("config_source", cfg.source.as_str()), ("version", version)];
-            let (s, r) = recorder::start(RecorderConfig::new(p), &meta).map_err(|e| format!("recording {}: {e}", p.display()))?;
+            let meta =
+                [("config_toml", cfg.text.as_str()), ("config_source", cfg.source.as_str()), ("version", version)];
+            let (s, r) = recorder::start(RecorderConfig::new(p), &meta)
+                .map_err(|e| format!("recording {}: {e}", p.display()))?;
             (Some(s), Some(r))
         }
         None => (None, None),
