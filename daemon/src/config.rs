@@ -11,7 +11,8 @@ use serde::Deserialize;
 use tandem_drivers::config_text::{SpannedError, from_toml_error, node_id, render};
 
 use crate::control::ControlParams;
-use crate::telemetry::{MAX_DRIVES, Mode};
+use crate::service_config::{ApiConfig, RawApi, RawRealtime, RealtimeConfig};
+use crate::telemetry::{MAX_DRIVES, Mode, Policy};
 
 /// The embedded default config (the emulator in process).
 pub const EMBEDDED_SIM_TOML: &str = include_str!("../../config/sim.toml");
@@ -30,6 +31,10 @@ struct RawConfig {
     control: RawControl,
     #[serde(default)]
     supervision: RawSupervision,
+    #[serde(default)]
+    api: RawApi,
+    #[serde(default)]
+    realtime: RawRealtime,
     /// Validated by the emulator's own parser (see `tandem_sim::config`).
     plant: Option<toml::Table>,
 }
@@ -108,6 +113,19 @@ struct RawDrive {
     gear_ratio: f64,
     eps_deg: f64,
     torque_limit_nm: f64,
+    /// Motor torque constant, N m/A at the motor (for the preload's electrical cost).
+    #[serde(default = "d_kt")]
+    motor_torque_constant_nm_per_a: f64,
+    /// Motor winding resistance, ohm (for the preload's electrical cost).
+    #[serde(default = "d_r")]
+    motor_resistance_ohm: f64,
+}
+
+fn d_kt() -> f64 {
+    0.05
+}
+fn d_r() -> f64 {
+    1.0
 }
 
 #[derive(Debug, Deserialize)]
@@ -136,6 +154,34 @@ struct RawSupervision {
     abort_connection_option: i16,
     #[serde(default = "d_bringup")]
     bringup_timeout_ms: u32,
+    /// What the axis does when a member fails: stop_all, degrade or hold.
+    #[serde(default)]
+    policy: Policy,
+    /// Time for the preload (and the torque at enable and disable) to ramp in or out.
+    #[serde(default = "d_ramp")]
+    preload_ramp_ms: u32,
+    /// Setpoint minus output above this is a fault.
+    #[serde(default = "d_following")]
+    following_error_limit_deg: f64,
+    /// Torque difference between members above this raises an event (an alarm, not a fault).
+    #[serde(default = "d_torque_diff")]
+    torque_difference_limit_nm: f64,
+    /// The daemon's heartbeat consumer: a device silent this long is lost (0 = off).
+    #[serde(default = "d_device_hb")]
+    device_heartbeat_timeout_ms: u32,
+}
+
+fn d_ramp() -> u32 {
+    200
+}
+fn d_following() -> f64 {
+    5.0
+}
+fn d_torque_diff() -> f64 {
+    15.0
+}
+fn d_device_hb() -> u32 {
+    350
 }
 
 impl Default for RawSupervision {
@@ -146,6 +192,11 @@ impl Default for RawSupervision {
             drive_heartbeat_timeout_ms: d_consumer(),
             abort_connection_option: d_abort(),
             bringup_timeout_ms: d_bringup(),
+            policy: Policy::default(),
+            preload_ramp_ms: d_ramp(),
+            following_error_limit_deg: d_following(),
+            torque_difference_limit_nm: d_torque_diff(),
+            device_heartbeat_timeout_ms: d_device_hb(),
         }
     }
 }
@@ -190,6 +241,8 @@ pub struct DriveConfig {
     pub eps_rad: f64,
     /// Output-referred torque limit.
     pub torque_limit_nm: f64,
+    pub motor_torque_constant_nm_per_a: f64,
+    pub motor_resistance_ohm: f64,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -218,6 +271,11 @@ pub struct SupervisionConfig {
     pub drive_heartbeat_timeout_ms: u16,
     pub abort_connection_option: i16,
     pub bringup_timeout_ns: u64,
+    pub policy: Policy,
+    pub preload_ramp_ns: u64,
+    pub following_error_limit_rad: f64,
+    pub torque_difference_limit_nm: f64,
+    pub device_heartbeat_timeout_ns: u64,
 }
 
 /// A validated config.
@@ -232,6 +290,8 @@ pub struct Config {
     pub axis: AxisConfig,
     pub control: ControlParams,
     pub supervision: SupervisionConfig,
+    pub api: ApiConfig,
+    pub realtime: RealtimeConfig,
     /// Whether the file has a `[plant]` section (needed when no bus is configured).
     pub has_plant: bool,
 }
@@ -321,6 +381,11 @@ impl Config {
                 gear_ratio: positive("axis.drives.gear_ratio", rd.gear_ratio)?,
                 eps_rad: rd.eps_deg.to_radians(),
                 torque_limit_nm: positive("axis.drives.torque_limit_nm", rd.torque_limit_nm)?,
+                motor_torque_constant_nm_per_a: positive(
+                    "axis.drives.motor_torque_constant_nm_per_a",
+                    rd.motor_torque_constant_nm_per_a,
+                )?,
+                motor_resistance_ohm: non_negative("axis.drives.motor_resistance_ohm", rd.motor_resistance_ohm)?,
             });
         }
         if drives.is_empty() {
@@ -398,6 +463,12 @@ impl Config {
             drive_heartbeat_timeout_ms: s.drive_heartbeat_timeout_ms,
             abort_connection_option: s.abort_connection_option,
             bringup_timeout_ns: u64::from(s.bringup_timeout_ms) * 1_000_000,
+            policy: s.policy,
+            preload_ramp_ns: u64::from(s.preload_ramp_ms) * 1_000_000,
+            following_error_limit_rad: positive("supervision.following_error_limit_deg", s.following_error_limit_deg)?
+                .to_radians(),
+            torque_difference_limit_nm: positive("supervision.torque_difference_limit_nm", s.torque_difference_limit_nm)?,
+            device_heartbeat_timeout_ns: u64::from(s.device_heartbeat_timeout_ms) * 1_000_000,
         };
         if !(0..=3).contains(&supervision.abort_connection_option) {
             return Err(err(
@@ -423,6 +494,8 @@ impl Config {
             axis,
             control,
             supervision,
+            api: raw.api.validate()?,
+            realtime: raw.realtime.validate()?,
             has_plant,
         })
     }

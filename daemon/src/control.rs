@@ -106,6 +106,17 @@ impl Profile {
 #[derive(Debug, Clone)]
 pub struct Controller {
     params: ControlParams,
+    /// Mode in force (starts as `params.mode`; changed by `set_mode` or a degrade).
+    mode: Mode,
+    /// Drives that carry the axis; the others get zero torque.
+    active: [bool; MAX_DRIVES],
+    /// The drive that works in `single`.
+    single_drive: usize,
+    /// 0..=1: multiplies every eps_i (preload ramps).
+    preload_scale: f64,
+    /// Limits of the move in progress.
+    velocity_limit_rad_s: f64,
+    accel_limit_rad_s2: f64,
     profile: Profile,
     delta_rad: f64,
     /// Integral of the single-mode actuator error.
@@ -119,8 +130,18 @@ pub struct Controller {
 
 impl Controller {
     pub fn new(params: ControlParams, start_rad: f64) -> Self {
+        let mut active = [false; MAX_DRIVES];
+        for a in active.iter_mut().take(params.n_drives.min(MAX_DRIVES)) {
+            *a = true;
+        }
         Self {
             params,
+            mode: params.mode,
+            active,
+            single_drive: 0,
+            preload_scale: 1.0,
+            velocity_limit_rad_s: params.velocity_limit_rad_s,
+            accel_limit_rad_s2: params.accel_limit_rad_s2,
             profile: Profile::at(start_rad),
             delta_rad: 0.0,
             single_integral: 0.0,
@@ -137,7 +158,61 @@ impl Controller {
     }
 
     pub fn mode(&self) -> Mode {
-        self.params.mode
+        self.mode
+    }
+
+    /// Change the mode. `single` works on the first active drive. Delta restarts.
+    pub fn set_mode(&mut self, mode: Mode) {
+        if mode != self.mode {
+            self.mode = mode;
+            self.delta_rad = 0.0;
+            self.single_integral = 0.0;
+        }
+        self.single_drive = self.active.iter().position(|a| *a).unwrap_or(0);
+    }
+
+    /// Which drives carry the axis; the others get zero torque. `single` works on the first
+    /// active one.
+    pub fn set_active(&mut self, active: [bool; MAX_DRIVES]) {
+        self.active = active;
+        self.single_drive = active.iter().position(|a| *a).unwrap_or(0);
+    }
+
+    pub fn active(&self) -> [bool; MAX_DRIVES] {
+        self.active
+    }
+
+    /// Scale every eps_i by `scale` (0..=1), for the preload ramps.
+    pub fn set_preload_scale(&mut self, scale: f64) {
+        self.preload_scale = scale.clamp(0.0, 1.0);
+    }
+
+    pub fn preload_scale(&self) -> f64 {
+        self.preload_scale
+    }
+
+    /// A move with its own velocity and acceleration limits (capped at the axis limits;
+    /// 0 or less = the axis limits). False (and nothing changes) outside the position limits.
+    pub fn set_target_limited(&mut self, target_rad: f64, velocity_rad_s: f64, accel_rad_s2: f64) -> bool {
+        if !self.set_target(target_rad) {
+            return false;
+        }
+        let pick = |v: f64, max: f64| if v.is_finite() && v > 0.0 { v.min(max) } else { max };
+        self.velocity_limit_rad_s = pick(velocity_rad_s, self.params.velocity_limit_rad_s);
+        self.accel_limit_rad_s2 = pick(accel_rad_s2, self.params.accel_limit_rad_s2);
+        true
+    }
+
+    /// Brake to rest at `accel_scale` times the axis acceleration; the target becomes where
+    /// the profile stops.
+    pub fn stop(&mut self, accel_scale: f64) {
+        let a = self.params.accel_limit_rad_s2 * accel_scale.max(1.0);
+        let v = self.profile.velocity_rad_s;
+        let stop_at = self.profile.position_rad + v * v.abs() / (2.0 * a);
+        let stop_at = stop_at.clamp(self.params.position_min_rad, self.params.position_max_rad);
+        self.profile.target_rad = stop_at;
+        self.accel_limit_rad_s2 = a;
+        self.delta_rad = 0.0;
     }
 
     pub fn profile(&self) -> &Profile {
@@ -154,6 +229,8 @@ impl Controller {
         if !target_rad.is_finite() || target_rad < p.position_min_rad || target_rad > p.position_max_rad {
             return false;
         }
+        self.velocity_limit_rad_s = self.params.velocity_limit_rad_s;
+        self.accel_limit_rad_s2 = self.params.accel_limit_rad_s2;
         if target_rad != self.profile.target_rad {
             self.profile.target_rad = target_rad;
             // The offset the integral found belongs to the old target.
@@ -174,7 +251,7 @@ impl Controller {
     pub fn step(&mut self, inputs: &Inputs, dt: f64) -> Outputs {
         let p = self.params;
         let n = p.n_drives.min(MAX_DRIVES);
-        self.profile.step(p.velocity_limit_rad_s, p.accel_limit_rad_s2, dt);
+        self.profile.step(self.velocity_limit_rad_s, self.accel_limit_rad_s2, dt);
         let s = self.profile.position_rad;
         let v_ref = self.profile.velocity_rad_s;
         let done = self.profile.done();
@@ -200,26 +277,31 @@ impl Controller {
         self.primed = true;
 
         let mut out = Outputs { setpoint_rad: s, profile_done: done, ..Outputs::default() };
-        match p.mode {
+        match self.mode {
             Mode::Single => {
-                let e = s - inputs.actuator_rad[0];
-                let lim = p.torque_limit_nm[0];
-                let unsat = p.kp_nm_per_rad * e + p.kd_nms_per_rad * (v_ref - self.velocity_rad_s[0]);
+                let k = self.single_drive.min(MAX_DRIVES - 1);
+                if !self.active[k] {
+                    return out;
+                }
+                let e = s - inputs.actuator_rad[k];
+                let lim = p.torque_limit_nm[k];
+                let unsat = p.kp_nm_per_rad * e + p.kd_nms_per_rad * (v_ref - self.velocity_rad_s[k]);
                 // Integrate only while the result is not saturated (anti-windup).
                 let candidate = self.single_integral + p.ki_single_nm_per_rad_s * e * dt;
                 if (unsat + candidate).abs() < lim {
                     self.single_integral = candidate;
                 }
-                out.reference_rad[0] = s;
-                out.torque_nm[0] = (unsat + self.single_integral).clamp(-lim, lim);
+                out.reference_rad[k] = s;
+                out.torque_nm[k] = (unsat + self.single_integral).clamp(-lim, lim);
             }
             Mode::Preload | Mode::PreloadBias => {
-                if p.mode == Mode::PreloadBias && done {
+                let bias = self.mode == Mode::PreloadBias;
+                if bias && done {
                     let e = s - inputs.output_rad;
                     self.delta_rad =
                         (self.delta_rad + p.alpha_per_s * e * dt).clamp(-p.delta_limit_rad, p.delta_limit_rad);
                 }
-                let delta = if p.mode == Mode::PreloadBias {
+                let delta = if bias {
                     let e = s - inputs.output_rad;
                     let ev = v_ref - self.output_velocity_rad_s;
                     self.delta_rad + p.delta_kp * e + p.delta_kd_s * ev
@@ -227,12 +309,16 @@ impl Controller {
                     0.0
                 };
                 for i in 0..n {
-                    let r = s + p.eps_rad[i] + delta;
+                    if !self.active[i] {
+                        continue;
+                    }
+                    let eps = p.eps_rad[i] * self.preload_scale;
+                    let r = s + eps + delta;
                     let lim = p.torque_limit_nm[i];
                     let u = p.kp_nm_per_rad * (r - inputs.actuator_rad[i])
                         + p.kd_nms_per_rad * (v_ref - self.velocity_rad_s[i]);
                     out.reference_rad[i] = r;
-                    out.eps_rad[i] = p.eps_rad[i];
+                    out.eps_rad[i] = eps;
                     out.torque_nm[i] = u.clamp(-lim, lim);
                 }
                 out.delta_rad = delta;

@@ -28,12 +28,25 @@ impl EmbeddedSim {
         &mut self.emu
     }
 
-    /// Raise a drive fault with its EMCY on the bus (fault injection from tests).
-    pub fn raise_fault(&mut self, drive: usize, emcy_code: u16) {
+    /// Put a fault in force (fault injection from tests).
+    pub fn inject(&mut self, fault: tandem_sim::faults::Fault) {
         let Self { emu, bus, .. } = self;
-        emu.raise_fault(drive, emcy_code, &mut |f| {
+        emu.inject(fault, &mut |f| {
             let _ = bus.send(&f);
         });
+        self.apply_bus_faults();
+    }
+
+    /// End every injected fault.
+    pub fn clear_faults(&mut self) {
+        self.emu.clear_faults();
+        self.apply_bus_faults();
+    }
+
+    fn apply_bus_faults(&mut self) {
+        let (tx_full, bus_off) = self.emu.bus_faults();
+        self.bus.set_tx_queue_full(tx_full);
+        self.bus.set_bus_off(bus_off);
     }
 }
 
@@ -41,9 +54,11 @@ impl CoSim for EmbeddedSim {
     fn poll(&mut self, now_ns: u64) {
         let epoch = *self.epoch_ns.get_or_insert(now_ns);
         let now_ns = now_ns.saturating_sub(epoch);
+        // Bus faults model the daemon's controller: the emulated devices still send.
+        self.bus.set_tx_queue_full(false);
+        self.bus.set_bus_off(false);
         let Self { emu, bus, .. } = self;
         let mut out = |f| {
-            // The in-memory bus cannot fail a send.
             let _ = bus.send(&f);
         };
         emu.advance_to(now_ns, &mut out);
@@ -53,6 +68,7 @@ impl CoSim for EmbeddedSim {
                 let _ = bus.send(&f);
             });
         }
+        self.apply_bus_faults();
     }
 }
 

@@ -14,4 +14,5 @@ pub mod embedded;
 pub mod recorder;
 pub mod recording;
 pub mod runner;
+pub mod service_config;
 pub mod telemetry;

@@ -119,6 +119,12 @@ const SCHEMA_CYCLE: &str = r#"{
     "output_rad": {"type": ["number", "null"], "description": "Output encoder position, rad"},
     "delta_rad": {"type": ["number", "null"], "description": "Preload offset delta, rad"},
     "missed_frames": {"type": "integer", "minimum": 0, "description": "TPDOs that did not arrive in this cycle's window"},
+    "axis_state": {"type": "string", "enum": ["starting", "enabling", "enabled", "degraded", "holding", "faulted", "disabling", "shutting_down", "disabled"]},
+    "torque_difference_nm": {"type": ["number", "null"], "description": "Largest minus smallest actual torque of the active members, N m"},
+    "backlash_crossings": {"type": "integer", "minimum": 0, "description": "Torque sign changes of members since start"},
+    "preload_torque_nm": {"type": ["number", "null"], "description": "Torque the members spend against each other, N m"},
+    "preload_loss_w": {"type": ["number", "null"], "description": "Copper loss of the preload torque, W"},
+    "preload_energy_j": {"type": ["number", "null"], "description": "Integral of the preload loss since start, J"},
     "drives": {
       "type": "array",
       "maxItems": 8,
@@ -138,7 +144,7 @@ const SCHEMA_CYCLE: &str = r#"{
       }
     }
   },
-  "required": ["cycle", "t_ns", "wake_late_ns", "compute_ns", "mode", "target_rad", "setpoint_rad", "output_rad", "delta_rad", "missed_frames", "drives"]
+  "required": ["cycle", "t_ns", "wake_late_ns", "compute_ns", "mode", "target_rad", "setpoint_rad", "output_rad", "delta_rad", "missed_frames", "axis_state", "torque_difference_nm", "backlash_crossings", "preload_torque_nm", "preload_loss_w", "preload_energy_j", "drives"]
 }"#;
 
 const SCHEMA_EVENT: &str = r#"{
@@ -147,14 +153,17 @@ const SCHEMA_EVENT: &str = r#"{
   "type": "object",
   "properties": {
     "t_ns": {"type": "integer", "minimum": 0, "description": "Daemon clock, ns"},
-    "kind": {"type": "string", "enum": ["drives_enabled", "drives_disabled", "move_accepted", "fault"]},
-    "node_id": {"type": ["integer", "null"], "minimum": 0, "maximum": 255, "description": "Node that faulted"},
-    "code": {"type": ["string", "null"], "enum": ["tpdo_timeout", "encoder_timeout", "drive_fault", "unexpected_state", "bus_off", "tx_queue_full", "following_error", null]},
-    "emcy_code": {"type": ["integer", "null"], "minimum": 0, "maximum": 65535, "description": "EMCY error code of a drive fault"},
+    "kind": {"type": "string", "enum": ["drives_enabled", "drives_disabled", "move_accepted", "fault", "emcy", "torque_difference", "fault_reset", "mode_changed", "bus_error_frame"]},
+    "node_id": {"type": ["integer", "null"], "minimum": 0, "maximum": 255, "description": "Node concerned"},
+    "code": {"type": ["string", "null"], "enum": ["tpdo_timeout", "encoder_timeout", "drive_fault", "unexpected_state", "bus_off", "tx_queue_full", "following_error", "heartbeat_timeout", "encoder_mismatch", null]},
+    "emcy_code": {"type": ["integer", "null"], "minimum": 0, "maximum": 65535, "description": "EMCY error code"},
+    "emcy_register": {"type": ["integer", "null"], "minimum": 0, "maximum": 255, "description": "EMCY error register (0x1001)"},
+    "policy": {"type": ["string", "null"], "enum": ["stop_all", "degrade", "hold", null], "description": "What the axis did about a fault"},
+    "value": {"type": ["number", "null"], "description": "Torque difference (N m) or error-frame class, where the kind has one"},
     "target_rad": {"type": ["number", "null"], "description": "Accepted move target, rad"},
     "message": {"type": "string", "description": "One line for people"}
   },
-  "required": ["t_ns", "kind", "node_id", "code", "emcy_code", "target_rad", "message"]
+  "required": ["t_ns", "kind", "node_id", "code", "emcy_code", "emcy_register", "policy", "value", "target_rad", "message"]
 }"#;
 
 /// The three channels, in the order they are added to the file.
@@ -580,6 +589,12 @@ struct CycleMsg<'a> {
     output_rad: f64,
     delta_rad: f64,
     missed_frames: u32,
+    axis_state: &'static str,
+    torque_difference_nm: f64,
+    backlash_crossings: u64,
+    preload_torque_nm: f64,
+    preload_loss_w: f64,
+    preload_energy_j: f64,
     drives: &'a [DriveMsg],
 }
 
@@ -615,6 +630,9 @@ struct EventMsg<'a> {
     node_id: Option<u8>,
     code: Option<&'static str>,
     emcy_code: Option<u16>,
+    emcy_register: Option<u8>,
+    policy: Option<&'static str>,
+    value: Option<f64>,
     target_rad: Option<f64>,
     message: &'a str,
 }
@@ -668,13 +686,16 @@ impl Encoder {
 
     fn encode_event(&mut self, e: &Event, out: &mut Vec<u8>) -> serde_json::Result<()> {
         self.text.clear();
+        let mut emcy: Option<(u16, Option<u8>)> = None;
+        let mut policy = None;
+        let mut value = None;
         let (kind, node_id, code, target_rad) = match e.kind {
             EventKind::DrivesEnabled => {
-                self.text.push_str("bring-up finished: all drives in operation enabled");
+                self.text.push_str("all drives in operation enabled");
                 ("drives_enabled", None, None, None)
             }
             EventKind::DrivesDisabled => {
-                self.text.push_str("drives disabled on a shutdown request");
+                self.text.push_str("drives disabled");
                 ("drives_disabled", None, None, None)
             }
             EventKind::MoveAccepted { target_rad } => {
@@ -682,24 +703,55 @@ impl Encoder {
                 let _ = write!(self.text, "move to {target_rad:.6} rad accepted");
                 ("move_accepted", None, None, Some(target_rad))
             }
-            EventKind::Fault { node_id, code } => {
+            EventKind::Fault { node_id, code, policy: p } => {
                 let _ = write!(self.text, "fault on node {node_id}: {}", fault_text(code));
                 if let FaultCode::DriveFault { emcy_code } = code {
-                    let _ = write!(self.text, " (EMCY 0x{emcy_code:04X})");
+                    let _ = write!(self.text, " (EMCY 0x{emcy_code:04X}: {})", tandem_drivers::cia301::emcy_code_text(emcy_code));
+                    emcy = Some((emcy_code, None));
                 }
+                let _ = write!(self.text, "; policy {}", p.name());
+                policy = Some(p.name());
                 ("fault", Some(node_id), Some(code), None)
             }
+            EventKind::Emcy { node_id, code, register } => {
+                let _ = write!(
+                    self.text,
+                    "EMCY from node {node_id}: 0x{code:04X} ({}), error register 0x{register:02X}",
+                    tandem_drivers::cia301::emcy_code_text(code)
+                );
+                emcy = Some((code, Some(register)));
+                ("emcy", Some(node_id), None, None)
+            }
+            EventKind::TorqueDifference { torque_nm } => {
+                let _ = write!(self.text, "torque difference between members {torque_nm:.3} N m is over its limit");
+                value = Some(torque_nm);
+                ("torque_difference", None, None, None)
+            }
+            EventKind::FaultReset => {
+                self.text.push_str("fault reset requested; re-enabling through the CiA 402 sequence");
+                ("fault_reset", None, None, None)
+            }
+            EventKind::ModeChanged { mode } => {
+                let _ = write!(self.text, "mode is now {}", mode.name());
+                ("mode_changed", None, None, None)
+            }
+            EventKind::BusErrorFrame { class } => {
+                let _ = write!(self.text, "CAN error frame, class 0x{class:03X}");
+                value = Some(f64::from(class));
+                ("bus_error_frame", None, None, None)
+            }
         };
-        let emcy_code = match code {
-            Some(FaultCode::DriveFault { emcy_code }) => Some(emcy_code),
-            _ => None,
-        };
+        let emcy_code = emcy.map(|(c, _)| c);
+        let emcy_register = emcy.and_then(|(_, r)| r);
         let msg = EventMsg {
             t_ns: e.t_ns,
             kind,
             node_id,
             code: code.map(FaultCode::name),
             emcy_code,
+            emcy_register,
+            policy,
+            value,
             target_rad,
             message: &self.text,
         };
@@ -721,6 +773,12 @@ fn encode_cycle(c: &CycleRecord, out: &mut Vec<u8>) -> serde_json::Result<()> {
         output_rad: c.output_rad,
         delta_rad: c.delta_rad,
         missed_frames: c.missed_frames,
+        axis_state: c.axis_state.name(),
+        torque_difference_nm: c.health.torque_difference_nm,
+        backlash_crossings: c.health.backlash_crossings,
+        preload_torque_nm: c.health.preload_torque_nm,
+        preload_loss_w: c.health.preload_loss_w,
+        preload_energy_j: c.health.preload_energy_j,
         drives: &drives[..n],
     };
     serde_json::to_writer(out, &msg)
@@ -735,6 +793,8 @@ fn fault_text(code: FaultCode) -> &'static str {
         FaultCode::BusOff => "CAN bus-off or interface down",
         FaultCode::TxQueueFull => "CAN transmit queue full",
         FaultCode::FollowingError => "following error above its limit",
+        FaultCode::HeartbeatTimeout => "heartbeat not received within its timeout",
+        FaultCode::EncoderMismatch => "output encoder disagrees with every actuator",
     }
 }
 
@@ -758,7 +818,7 @@ pub(crate) fn remove_quietly(path: &std::path::Path) {
 pub(crate) mod tests {
     use super::*;
     use crate::recording;
-    use crate::telemetry::{Direction, MAX_DRIVES, Mode};
+    use crate::telemetry::{AxisState, Direction, Health, MAX_DRIVES, Mode, Policy};
     use tandem_drivers::cia402::State402;
     use tandem_drivers::frame::EFF_FLAG;
 
@@ -832,13 +892,19 @@ pub(crate) mod tests {
                             n_drives,
                             drives,
                             missed_frames: (r % 3) as u32,
+                            axis_state: AxisState::Enabled,
+                            health: Health { backlash_crossings: r % 7, preload_torque_nm: 1.5, ..Health::default() },
                         })
                     }
                     _ => {
                         let kind = match (i / 10) % 4 {
                             0 => EventKind::DrivesEnabled,
                             1 => EventKind::MoveAccepted { target_rad: -0.5 },
-                            2 => EventKind::Fault { node_id: (1 + r % 4) as u8, code: faults[(i / 40) % faults.len()] },
+                            2 => EventKind::Fault {
+                                node_id: (1 + r % 4) as u8,
+                                code: faults[(i / 40) % faults.len()],
+                                policy: Policy::Degrade,
+                            },
                             _ => EventKind::DrivesDisabled,
                         };
                         Record::Event(Event { t_ns, kind })
@@ -939,8 +1005,9 @@ pub(crate) mod tests {
             kinds.insert(got["kind"].as_str().unwrap().to_owned());
             assert!(!got["message"].as_str().unwrap().is_empty());
             match want.kind {
-                EventKind::Fault { node_id, code } => {
+                EventKind::Fault { node_id, code, policy } => {
                     assert_eq!(got["kind"], "fault");
+                    assert_eq!(got["policy"], policy.name());
                     assert_eq!(got["node_id"], node_id);
                     assert_eq!(got["code"], code.name());
                     match code {

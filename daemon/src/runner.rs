@@ -26,7 +26,7 @@ use crate::control::{Controller, Inputs};
 use crate::recorder::RecordSink;
 use crate::telemetry::{
     AxisState, Command, CycleRecord, Direction, DriveCycle, DriveStatus, Event, EventKind, FaultCode, FrameRecord,
-    MAX_DRIVES, Record, StatusSnapshot,
+    Health, MAX_DRIVES, Mode, Policy, Record, StatusSnapshot,
 };
 
 /// Something that runs alongside the bus in the control thread: the embedded emulator.
@@ -123,6 +123,27 @@ struct Timing {
     bringup_timeout_ns: u64,
     in_position_rad: f64,
     master: NodeId,
+    policy: Policy,
+    /// Fraction of a ramp done per cycle (1 = no ramp).
+    ramp_step: f64,
+    following_limit_rad: f64,
+    encoder_mismatch_limit_rad: f64,
+    torque_difference_limit_nm: f64,
+    device_hb_timeout_ns: u64,
+}
+
+/// A transition in progress.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Ramp {
+    None,
+    /// Torque and preload ramp in after enable.
+    In,
+    /// Torque and preload ramp out before disable.
+    Out,
+    /// Preload ramps out, then the law switches to `single`.
+    ToSingle,
+    /// The law switched to a preload mode; the preload ramps in.
+    PreloadIn,
 }
 
 /// The control thread's state.
@@ -149,6 +170,33 @@ pub struct Runner<B: CanBus, C: Clock, S: CoSim> {
     unexpected_frames: u64,
     tx_errors: u64,
     last_wake_late_ns: u64,
+    /// Configured mode (what enable and reset return to).
+    mode: Mode,
+    /// Drives carrying the axis; a lost drive is inactive and has its torque off.
+    active: [bool; MAX_DRIVES],
+    lost: [bool; MAX_DRIVES],
+    encoder_lost: bool,
+    last_cw: [u16; MAX_DRIVES],
+    last_cmd_nm: [f64; MAX_DRIVES],
+    torque_limit_nm: [f64; MAX_DRIVES],
+    /// R / (gear * kt)^2: copper loss per output torque squared, W/(N m)^2.
+    loss_coeff: [f64; MAX_DRIVES],
+    torque_scale: f64,
+    ramp: Ramp,
+    /// The torque slew limit is on (during and right after transitions).
+    slew: bool,
+    /// In `Enabling`: the drives are still being stepped through CiA 402 (false once they are
+    /// all in Operation enabled and the torque ramps in).
+    enabling_drives: bool,
+    enable_started_ns: u64,
+    last_hb_ns: [u64; MAX_DRIVES + 1],
+    health: Health,
+    crossing_sign: [i8; MAX_DRIVES],
+    torque_alarm: bool,
+    tx_failed_this_cycle: bool,
+    tx_full_in_row: u32,
+    tx_full_total: u64,
+    last_error_class: u32,
 }
 
 impl<B: CanBus, C: Clock, S: CoSim> std::fmt::Debug for Runner<B, C, S> {
@@ -202,7 +250,25 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             bringup_timeout_ns: s.bringup_timeout_ns,
             in_position_rad: f64::from(cfg.axis.in_position_counts) * cfg.output_count_rad(),
             master: node(cfg.daemon.node_id)?,
+            policy: s.policy,
+            ramp_step: if s.preload_ramp_ns == 0 {
+                1.0
+            } else {
+                (cfg.daemon.period_ns as f64 / s.preload_ramp_ns as f64).min(1.0)
+            },
+            following_limit_rad: s.following_error_limit_rad,
+            encoder_mismatch_limit_rad: s.following_error_limit_rad,
+            torque_difference_limit_nm: s.torque_difference_limit_nm,
+            device_hb_timeout_ns: s.device_heartbeat_timeout_ns,
         };
+        let mut torque_limit_nm = [0.0; MAX_DRIVES];
+        let mut loss_coeff = [0.0; MAX_DRIVES];
+        let mut active = [false; MAX_DRIVES];
+        for (i, d) in cfg.axis.drives.iter().enumerate().take(MAX_DRIVES) {
+            torque_limit_nm[i] = d.torque_limit_nm;
+            loss_coeff[i] = d.motor_resistance_ohm / (d.gear_ratio * d.motor_torque_constant_nm_per_a).powi(2);
+            active[i] = true;
+        }
         let start = clock.now_ns();
         Ok(Self {
             bus,
@@ -234,6 +300,27 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             unexpected_frames: 0,
             tx_errors: 0,
             last_wake_late_ns: 0,
+            mode: cfg.axis.mode,
+            active,
+            lost: [false; MAX_DRIVES],
+            encoder_lost: false,
+            last_cw: [0; MAX_DRIVES],
+            last_cmd_nm: [0.0; MAX_DRIVES],
+            torque_limit_nm,
+            loss_coeff,
+            torque_scale: 0.0,
+            ramp: Ramp::None,
+            slew: false,
+            enabling_drives: false,
+            enable_started_ns: 0,
+            last_hb_ns: [start; MAX_DRIVES + 1],
+            health: Health::default(),
+            crossing_sign: [0; MAX_DRIVES],
+            torque_alarm: false,
+            tx_failed_this_cycle: false,
+            tx_full_in_row: 0,
+            tx_full_total: 0,
+            last_error_class: 0,
         })
     }
 
@@ -290,10 +377,14 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
 
     /// Set a new target directly (tests; the daemon uses the command ring).
     pub fn set_target(&mut self, target_rad: f64) -> bool {
-        if self.axis_state != AxisState::Enabled {
+        self.move_to(target_rad, 0.0, 0.0)
+    }
+
+    fn move_to(&mut self, target_rad: f64, v: f64, a: f64) -> bool {
+        if !self.axis_state.accepts_moves() {
             return false;
         }
-        let ok = self.ctl.set_target(target_rad);
+        let ok = self.ctl.set_target_limited(target_rad, v, a);
         if ok {
             self.event(EventKind::MoveAccepted { target_rad });
         }
@@ -330,6 +421,11 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             Err(BusError::BusOff) => {
                 self.tx_errors += 1;
                 self.fault(0, FaultCode::BusOff);
+            }
+            Err(BusError::TxQueueFull(_)) => {
+                self.tx_errors += 1;
+                self.tx_full_total += 1;
+                self.tx_failed_this_cycle = true;
             }
             Err(_) => self.tx_errors += 1,
         }
@@ -396,6 +492,10 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             frame,
             kernel_ts_ns: rx.timestamp_ns,
         }));
+        if frame.is_error() {
+            self.on_error_frame(frame.raw_id());
+            return;
+        }
         let Some(id) = frame.standard_id() else {
             self.unexpected_frames += 1;
             return;
@@ -427,16 +527,28 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
                 }
                 Err(_) => self.unexpected_frames += 1,
             },
-            CobKind::Emcy(node) => {
-                if let Ok(e) = cia301::decode_emcy(payload)
-                    && let Some(d) = self.drives.iter_mut().take(self.n).flatten().find(|d| d.node.get() == node)
-                    && !e.is_reset()
-                {
-                    d.last_emcy = Some(e.code);
+            CobKind::Emcy(node) if self.is_our_node(node) => match cia301::decode_emcy(payload) {
+                Ok(e) => {
+                    if let Some(d) = self.drives.iter_mut().take(self.n).flatten().find(|d| d.node.get() == node)
+                        && !e.is_reset()
+                    {
+                        d.last_emcy = Some(e.code);
+                    }
+                    self.event(EventKind::Emcy { node_id: node, code: e.code, register: e.register });
+                }
+                Err(_) => self.unexpected_frames += 1,
+            },
+            CobKind::SdoTx(node) if self.is_our_node(node) => self.sdo_reply(node, &frame),
+            CobKind::Heartbeat(node) if self.is_our_node(node) => {
+                if cia301::decode_heartbeat(payload).is_ok() {
+                    let now = self.now();
+                    if let Some(i) = self.slot_of(node) {
+                        self.last_hb_ns[i] = now;
+                    }
+                } else {
+                    self.unexpected_frames += 1;
                 }
             }
-            CobKind::SdoTx(node) => self.sdo_reply(node, &frame),
-            CobKind::Heartbeat(_) | CobKind::Sync | CobKind::Nmt => {}
             _ => self.unexpected_frames += 1,
         }
     }
@@ -635,9 +747,18 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
                 return Err(RunError::BringUpTimeout(self.bring_up_progress()));
             }
         }
-        self.ctl.reset_at(self.encoder.position_rad);
-        self.axis_state = AxisState::Enabled;
-        self.event(EventKind::DrivesEnabled);
+        self.became_enabled();
+        // Ramp the torque and the preload in before accepting moves.
+        let per_s = (1e9 / self.timing.period_ns as f64) as u64;
+        for _ in 0..2 * per_s {
+            if self.axis_state != AxisState::Enabling {
+                break;
+            }
+            self.run_cycle();
+        }
+        if self.axis_state != AxisState::Enabled {
+            return Err(RunError::BringUpTimeout(format!("ramp-in ended in {}", self.axis_state.name())));
+        }
         Ok(())
     }
 
@@ -684,29 +805,231 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         t
     }
 
-    /// One cycle while running.
-    pub fn run_cycle(&mut self) {
-        let started = self.t_next_ns;
-        // Commands first: a new target takes effect in this cycle's profile step.
-        while let Some(cmd) = self.commands.as_mut().and_then(|c| c.pop().ok()) {
-            match cmd {
-                Command::Move { target_rad } => {
-                    self.set_target(target_rad);
+    fn is_our_node(&self, node: u8) -> bool {
+        self.slot_of(node).is_some()
+    }
+
+    /// Index of a node in `last_hb_ns`: drives first, the encoder last.
+    fn slot_of(&self, node: u8) -> Option<usize> {
+        if node == self.encoder.node.get() {
+            return Some(MAX_DRIVES);
+        }
+        self.drives.iter().take(self.n).position(|d| d.is_some_and(|d| d.node.get() == node))
+    }
+
+    fn on_error_frame(&mut self, class: u32) {
+        const BUSOFF: u32 = 0x040;
+        if class & BUSOFF != 0 {
+            self.fault(0, FaultCode::BusOff);
+        }
+        if class != self.last_error_class {
+            self.last_error_class = class;
+            self.event(EventKind::BusErrorFrame { class });
+        }
+    }
+
+    /// The drives are enabled and the law's torque goes out.
+    fn running(&self) -> bool {
+        match self.axis_state {
+            AxisState::Enabled | AxisState::Degraded | AxisState::Holding | AxisState::Disabling => true,
+            AxisState::Enabling => !self.enabling_drives,
+            _ => false,
+        }
+    }
+
+    fn handle_command(&mut self, cmd: Command) {
+        match cmd {
+            Command::Move { target_rad, velocity_limit_rad_s, accel_limit_rad_s2 } => {
+                self.move_to(target_rad, velocity_limit_rad_s, accel_limit_rad_s2);
+            }
+            Command::Stop => {
+                if self.running() {
+                    self.ctl.stop(1.0);
                 }
             }
+            Command::QuickStop => {
+                if self.running() {
+                    self.ctl.stop(4.0);
+                }
+            }
+            Command::Enable => {
+                if self.axis_state == AxisState::Disabled {
+                    self.start_enabling();
+                }
+            }
+            Command::Disable => {
+                if matches!(self.axis_state, AxisState::Enabled | AxisState::Degraded | AxisState::Holding) {
+                    self.ctl.stop(1.0);
+                    self.axis_state = AxisState::Disabling;
+                    self.ramp = Ramp::Out;
+                    self.slew = true;
+                }
+            }
+            Command::FaultReset => {
+                if matches!(self.axis_state, AxisState::Faulted | AxisState::Degraded | AxisState::Holding) {
+                    self.event(EventKind::FaultReset);
+                    self.start_enabling();
+                }
+            }
+            Command::SetMode(mode) => self.set_mode(mode),
         }
-        // Measurements of this cycle arrive inside `exchange`, so the law runs on the
-        // previous cycle's torques being applied; compute after collecting.
+    }
+
+    /// Change the mode with the preload ramped, never stepped.
+    fn set_mode(&mut self, mode: Mode) {
+        if !matches!(self.axis_state, AxisState::Enabled | AxisState::Degraded) || mode == self.ctl.mode() {
+            return;
+        }
+        let healthy = self.active.iter().take(self.n).filter(|a| **a).count();
+        if mode != Mode::Single && (healthy < 2 || (mode == Mode::PreloadBias && self.encoder_lost)) {
+            return;
+        }
+        if mode == Mode::Single {
+            self.ramp = Ramp::ToSingle;
+        } else {
+            self.ctl.set_mode(mode);
+            self.ctl.set_preload_scale(0.0);
+            self.ramp = Ramp::PreloadIn;
+        }
+        self.slew = true;
+        self.event(EventKind::ModeChanged { mode });
+    }
+
+    /// Start the CiA 402 enable sequence (after `enable` or `fault_reset`).
+    fn start_enabling(&mut self) {
+        self.axis_state = AxisState::Enabling;
+        self.enabling_drives = true;
+        self.enable_started_ns = self.now();
+        self.ramp = Ramp::None;
+        self.torque_scale = 0.0;
+    }
+
+    /// Every drive is in Operation enabled: restart the law where the output is, and ramp the
+    /// torque and the preload in.
+    fn became_enabled(&mut self) {
+        self.axis_state = AxisState::Enabling;
+        self.enabling_drives = false;
+        self.ctl.reset_at(self.encoder.position_rad);
+        let mut active = [false; MAX_DRIVES];
+        for a in active.iter_mut().take(self.n) {
+            *a = true;
+        }
+        self.active = active;
+        self.lost = [false; MAX_DRIVES];
+        self.encoder_lost = false;
+        self.ctl.set_active(active);
+        self.ctl.set_mode(self.mode);
+        self.ctl.set_preload_scale(0.0);
+        self.torque_scale = 0.0;
+        self.ramp = Ramp::In;
+        self.slew = true;
+        self.last_fault = None;
+        let now = self.now();
+        self.last_hb_ns = [now; MAX_DRIVES + 1];
+        for d in self.drives.iter_mut().flatten() {
+            d.missed_in_row = 0;
+            d.last_emcy = None;
+        }
+        self.encoder.missed_in_row = 0;
+        self.event(EventKind::DrivesEnabled);
+    }
+
+    /// The controlword that moves drive `i` one step towards Operation enabled; from Fault,
+    /// a rising edge of bit 7 (0x0000, then 0x0080).
+    fn enable_controlword(&self, i: usize, state: State402) -> Controlword {
+        if state.is_fault() {
+            if self.last_cw[i] & Controlword::FAULT_RESET.0 != 0 {
+                Controlword::DISABLE_VOLTAGE
+            } else {
+                Controlword::FAULT_RESET
+            }
+        } else {
+            cia402::next_controlword(state, true)
+        }
+    }
+
+    /// Progress of enabling, ramps and disabling, once per cycle.
+    fn advance_state(&mut self) {
+        let step = self.timing.ramp_step;
+        match self.axis_state {
+            AxisState::Enabling if self.enabling_drives => {
+                let all = self.drives.iter().take(self.n).flatten().all(|d| d.state == State402::OperationEnabled);
+                if all && self.encoder.fresh {
+                    self.became_enabled();
+                } else if self.now().saturating_sub(self.enable_started_ns) > self.timing.bringup_timeout_ns {
+                    let node = self
+                        .drives
+                        .iter()
+                        .take(self.n)
+                        .flatten()
+                        .find(|d| d.state != State402::OperationEnabled)
+                        .map_or(self.encoder.node.get(), |d| d.node.get());
+                    self.axis_state = AxisState::Enabled; // let `fault` record it
+                    self.stop_all(node, FaultCode::UnexpectedState);
+                }
+            }
+            AxisState::Disabling => {
+                self.torque_scale = (self.torque_scale - step).max(0.0);
+                let scale = (self.ctl.preload_scale() - step).max(0.0);
+                self.ctl.set_preload_scale(scale);
+                if self.torque_scale == 0.0 && self.last_cmd_nm.iter().all(|t| *t == 0.0) {
+                    self.axis_state = AxisState::Disabled;
+                    self.ramp = Ramp::None;
+                    self.slew = false;
+                    self.event(EventKind::DrivesDisabled);
+                }
+            }
+            _ => {}
+        }
+        match self.ramp {
+            Ramp::In => {
+                self.torque_scale = (self.torque_scale + step).min(1.0);
+                let scale = (self.ctl.preload_scale() + step).min(1.0);
+                self.ctl.set_preload_scale(scale);
+                if self.torque_scale >= 1.0 && scale >= 1.0 {
+                    self.ramp = Ramp::None;
+                    if self.axis_state == AxisState::Enabling {
+                        self.axis_state = AxisState::Enabled;
+                    }
+                }
+            }
+            Ramp::PreloadIn => {
+                let scale = (self.ctl.preload_scale() + step).min(1.0);
+                self.ctl.set_preload_scale(scale);
+                if scale >= 1.0 {
+                    self.ramp = Ramp::None;
+                }
+            }
+            Ramp::ToSingle => {
+                let scale = (self.ctl.preload_scale() - step).max(0.0);
+                self.ctl.set_preload_scale(scale);
+                if scale <= 0.0 {
+                    self.ctl.set_mode(Mode::Single);
+                    self.ramp = Ramp::None;
+                }
+            }
+            Ramp::Out | Ramp::None => {}
+        }
+    }
+
+    /// One cycle while running.
+    pub fn run_cycle(&mut self) {
+        // Commands first: a new target takes effect in this cycle's profile step.
+        while let Some(cmd) = self.commands.as_mut().and_then(|c| c.pop().ok()) {
+            self.handle_command(cmd);
+        }
         let t = self.wait_next();
         for d in self.drives.iter_mut().flatten() {
             d.fresh = false;
         }
         self.encoder.fresh = false;
+        self.tx_failed_this_cycle = false;
         self.send(cia301::encode_sync(None));
         self.send_heartbeat_if_due();
         self.sim.poll(t);
         self.collect(t + self.timing.window_ns, true);
         self.supervise();
+        self.advance_state();
 
         let mut inputs = Inputs { output_rad: self.encoder.position_rad, ..Inputs::default() };
         for i in 0..self.n {
@@ -717,31 +1040,59 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         let dt = self.timing.period_ns as f64 * 1e-9;
         let out = self.ctl.step(&inputs, dt);
         let mut missed = 0u32;
+        let mut settled = true;
         for i in 0..self.n {
             let Some(d) = self.drives[i] else { continue };
             if !d.fresh {
                 missed += 1;
             }
-            let enabled = self.axis_state == AxisState::Enabled;
-            let (cw, torque_nm) = if enabled {
-                (Controlword::ENABLE_OPERATION, out.torque_nm[i])
-            } else {
-                (Controlword::DISABLE_VOLTAGE, 0.0)
+            let (cw, wanted) = match self.axis_state {
+                _ if self.running() => {
+                    if self.lost[i] {
+                        (Controlword::DISABLE_VOLTAGE, 0.0)
+                    } else if self.active[i] {
+                        (Controlword::ENABLE_OPERATION, out.torque_nm[i] * self.torque_scale)
+                    } else {
+                        (Controlword::ENABLE_OPERATION, 0.0)
+                    }
+                }
+                AxisState::Enabling => (self.enable_controlword(i, d.state), 0.0),
+                _ => (Controlword::DISABLE_VOLTAGE, 0.0),
             };
-            let pm = PerMille::from_nm(torque_nm / d.gear_ratio, d.rated_torque_mnm);
-            if let Some(slot) = self.drives[i].as_mut() {
-                slot.torque_cmd_nm = pm.to_nm(slot.rated_torque_mnm) * slot.gear_ratio;
+            let mut torque_nm = wanted;
+            if self.slew && cw == Controlword::ENABLE_OPERATION {
+                let max_step = self.torque_limit_nm[i] * self.timing.ramp_step;
+                let last = self.last_cmd_nm[i];
+                torque_nm = wanted.clamp(last - max_step, last + max_step);
+                if (wanted - torque_nm).abs() > 0.0 {
+                    settled = false;
+                }
             }
+            let pm = PerMille::from_nm(torque_nm / d.gear_ratio, d.rated_torque_mnm);
+            let sent_nm = if cw == Controlword::ENABLE_OPERATION { pm.to_nm(d.rated_torque_mnm) * d.gear_ratio } else { 0.0 };
+            if let Some(slot) = self.drives[i].as_mut() {
+                slot.torque_cmd_nm = sent_nm;
+            }
+            // Remember the exact torque (not the quantised one) so the slew limit stays exact.
+            self.last_cmd_nm[i] = if cw == Controlword::ENABLE_OPERATION { torque_nm } else { 0.0 };
+            self.last_cw[i] = cw.0;
             self.send(DriveRpdo { controlword: cw.0, target_torque: pm }.encode(d.node));
+        }
+        if self.slew && self.ramp == Ramp::None && settled && self.axis_state != AxisState::Disabling {
+            self.slew = false;
         }
         if !self.encoder.fresh {
             missed += 1;
         }
         self.missed_total += u64::from(missed);
+        self.tx_full_in_row = if self.tx_failed_this_cycle { self.tx_full_in_row + 1 } else { 0 };
+        if self.tx_full_in_row >= self.timing.missed_limit && self.running() {
+            self.fault(0, FaultCode::TxQueueFull);
+        }
+        self.update_health(dt);
         let stepped = self.clock.is_stepped();
         let compute_ns = if stepped { 0 } else { self.now().saturating_sub(t) };
         let wake_late_ns = if stepped { 0 } else { self.last_wake_late_ns };
-        let _ = started;
 
         let mut rec = CycleRecord {
             cycle: self.cycle,
@@ -756,6 +1107,8 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             n_drives: self.n as u8,
             drives: [DriveCycle::default(); MAX_DRIVES],
             missed_frames: missed,
+            axis_state: self.axis_state,
+            health: self.health,
         };
         for i in 0..self.n {
             if let Some(d) = self.drives[i] {
@@ -775,9 +1128,71 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         self.cycle += 1;
     }
 
+    fn update_health(&mut self, dt: f64) {
+        let mut min = f64::INFINITY;
+        let mut max = f64::NEG_INFINITY;
+        let mut sum = 0.0;
+        let mut sum_abs = 0.0;
+        let mut coeff = 0.0;
+        let mut members = 0;
+        for i in 0..self.n {
+            let Some(d) = self.drives[i] else { continue };
+            if !self.active[i] || self.lost[i] {
+                continue;
+            }
+            let t = d.torque_actual_nm;
+            min = min.min(t);
+            max = max.max(t);
+            sum += t;
+            sum_abs += t.abs();
+            coeff += self.loss_coeff[i];
+            members += 1;
+            let threshold = 0.02 * self.torque_limit_nm[i];
+            let sign = if t > threshold {
+                1
+            } else if t < -threshold {
+                -1
+            } else {
+                0
+            };
+            if sign != 0 {
+                if self.crossing_sign[i] != 0 && sign != self.crossing_sign[i] {
+                    self.health.backlash_crossings += 1;
+                }
+                self.crossing_sign[i] = sign;
+            }
+        }
+        if members == 0 {
+            self.health.torque_difference_nm = 0.0;
+            self.health.preload_torque_nm = 0.0;
+            self.health.preload_loss_w = 0.0;
+            return;
+        }
+        let diff = max - min;
+        let preload = 0.5 * (sum_abs - f64::abs(sum));
+        self.health.torque_difference_nm = diff;
+        self.health.preload_torque_nm = preload;
+        // Each member carries the preload torque against the others.
+        self.health.preload_loss_w = coeff * preload * preload;
+        self.health.preload_energy_j += self.health.preload_loss_w * dt;
+        let limit = self.timing.torque_difference_limit_nm;
+        if diff > limit && !self.torque_alarm {
+            self.torque_alarm = true;
+            self.event(EventKind::TorqueDifference { torque_nm: diff });
+        } else if diff < 0.8 * limit {
+            self.torque_alarm = false;
+        }
+    }
+
     fn publish(&mut self, out: &crate::control::Outputs) {
         if self.status.is_none() {
             return;
+        }
+        let mut active_drives = 0u8;
+        for (i, a) in self.active.iter().enumerate().take(self.n) {
+            if *a && !self.lost[i] {
+                active_drives |= 1 << i;
+            }
         }
         let mut s = StatusSnapshot {
             cycle: self.cycle,
@@ -794,6 +1209,11 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             last_fault: self.last_fault,
             missed_frames_total: self.missed_total,
             recorder_dropped: self.sink.as_ref().map_or(0, RecordSink::dropped),
+            policy: self.timing.policy,
+            health: self.health,
+            unexpected_frames: self.unexpected_frames,
+            tx_queue_full: self.tx_full_total,
+            active_drives,
         };
         for i in 0..self.n {
             if let Some(d) = self.drives[i] {
@@ -802,6 +1222,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
                     position_rad: d.position_rad,
                     torque_nm: d.torque_actual_nm,
                     state: d.state,
+                    last_emcy: d.last_emcy.unwrap_or(0),
                 };
             }
         }
@@ -810,52 +1231,160 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         }
     }
 
-    /// Check every device after the cycle's frames came in. Any problem: stop all.
+    /// Check every device after the cycle's frames came in.
     fn supervise(&mut self) {
-        if self.axis_state != AxisState::Enabled {
+        if !self.running() {
             return;
         }
         let limit = self.timing.missed_limit;
-        let mut fault: Option<(u8, FaultCode)> = None;
-        for d in self.drives.iter_mut().take(self.n).flatten() {
+        let now = self.now();
+        let hb_timeout = self.timing.device_hb_timeout_ns;
+        for i in 0..self.n {
+            let Some(d) = self.drives[i].as_mut() else { continue };
             if d.fresh {
                 d.missed_in_row = 0;
             } else {
                 d.missed_in_row += 1;
-                if d.missed_in_row >= limit && fault.is_none() {
-                    fault = Some((d.node.get(), FaultCode::TpdoTimeout));
-                }
             }
-            if fault.is_none() && d.fresh && d.state != State402::OperationEnabled {
+            if self.lost[i] {
+                continue;
+            }
+            let d = *d;
+            let node = d.node.get();
+            if d.missed_in_row >= limit {
+                self.drive_fault(i, node, FaultCode::TpdoTimeout);
+            } else if d.fresh && d.state != State402::OperationEnabled {
                 let code = if d.state.is_fault() {
                     FaultCode::DriveFault { emcy_code: d.last_emcy.unwrap_or(0) }
                 } else {
                     FaultCode::UnexpectedState
                 };
-                fault = Some((d.node.get(), code));
+                self.drive_fault(i, node, code);
+            } else if hb_timeout > 0 && now.saturating_sub(self.last_hb_ns[i]) > hb_timeout {
+                self.drive_fault(i, node, FaultCode::HeartbeatTimeout);
+            }
+            if self.axis_state == AxisState::Faulted {
+                return;
             }
         }
         if self.encoder.fresh {
             self.encoder.missed_in_row = 0;
         } else {
             self.encoder.missed_in_row += 1;
-            if self.encoder.missed_in_row >= limit && fault.is_none() {
-                fault = Some((self.encoder.node.get(), FaultCode::EncoderTimeout));
-            }
         }
-        if let Some((node, code)) = fault {
-            self.fault(node, code);
+        if !self.encoder_lost {
+            let node = self.encoder.node.get();
+            if self.encoder.missed_in_row >= limit {
+                self.encoder_fault(node, FaultCode::EncoderTimeout);
+            } else if hb_timeout > 0 && now.saturating_sub(self.last_hb_ns[MAX_DRIVES]) > hb_timeout {
+                self.encoder_fault(node, FaultCode::HeartbeatTimeout);
+            } else if self.encoder_mismatch() {
+                self.encoder_fault(node, FaultCode::EncoderMismatch);
+            } else if (self.ctl.profile().position_rad - self.encoder.position_rad).abs() > self.timing.following_limit_rad {
+                self.fault(node, FaultCode::FollowingError);
+            }
         }
     }
 
-    /// Stop all: from now on every RPDO carries Disable voltage and zero torque.
-    fn fault(&mut self, node: u8, code: FaultCode) {
+    /// The output encoder disagrees with every active actuator by more than the limit.
+    fn encoder_mismatch(&self) -> bool {
+        let y = self.encoder.position_rad;
+        let lim = self.timing.encoder_mismatch_limit_rad;
+        let mut any = false;
+        for i in 0..self.n {
+            if let Some(d) = self.drives[i]
+                && self.active[i]
+                && !self.lost[i]
+            {
+                if (d.position_rad - y).abs() <= lim {
+                    return false;
+                }
+                any = true;
+            }
+        }
+        any
+    }
+
+    /// Every drive to torque off, from this cycle on.
+    fn stop_all(&mut self, node: u8, code: FaultCode) {
         if self.axis_state == AxisState::Faulted {
             return;
         }
         self.axis_state = AxisState::Faulted;
+        self.ramp = Ramp::None;
+        self.slew = false;
         self.last_fault = Some((node, code));
-        self.event(EventKind::Fault { node_id: node, code });
+        self.event(EventKind::Fault { node_id: node, code, policy: Policy::StopAll });
+    }
+
+    /// A fault with no member to blame (bus, following error): stop all, or hold.
+    fn fault(&mut self, node: u8, code: FaultCode) {
+        if self.axis_state == AxisState::Faulted {
+            return;
+        }
+        let critical = matches!(code, FaultCode::BusOff | FaultCode::TxQueueFull);
+        if self.timing.policy == Policy::StopAll || critical || !self.running() {
+            self.stop_all(node, code);
+            return;
+        }
+        self.hold(node, code);
+    }
+
+    fn hold(&mut self, node: u8, code: FaultCode) {
+        self.ctl.stop(4.0);
+        self.axis_state = AxisState::Holding;
+        self.last_fault = Some((node, code));
+        self.event(EventKind::Fault { node_id: node, code, policy: Policy::Hold });
+    }
+
+    /// Member `i` failed: stop all, or carry on without it.
+    fn drive_fault(&mut self, i: usize, node: u8, code: FaultCode) {
+        if self.timing.policy == Policy::StopAll || self.axis_state == AxisState::Disabling {
+            self.stop_all(node, code);
+            return;
+        }
+        self.lost[i] = true;
+        self.active[i] = false;
+        let healthy = self.active.iter().take(self.n).filter(|a| **a).count();
+        if healthy == 0 {
+            self.stop_all(node, code);
+            return;
+        }
+        let eps = self.ctl.params().eps_rad;
+        let pos = (0..self.n).any(|k| self.active[k] && eps[k] > 0.0);
+        let neg = (0..self.n).any(|k| self.active[k] && eps[k] < 0.0);
+        self.ctl.set_active(self.active);
+        if self.ctl.mode() != Mode::Single && !(healthy >= 2 && pos && neg) {
+            self.ramp = Ramp::ToSingle;
+        }
+        self.slew = true;
+        if self.timing.policy == Policy::Hold {
+            self.hold(node, code);
+        } else {
+            self.axis_state = AxisState::Degraded;
+            self.last_fault = Some((node, code));
+            self.event(EventKind::Fault { node_id: node, code, policy: Policy::Degrade });
+        }
+    }
+
+    /// The output encoder failed: stop all, or carry on without it (preload, no bias).
+    fn encoder_fault(&mut self, node: u8, code: FaultCode) {
+        if self.timing.policy == Policy::StopAll {
+            self.stop_all(node, code);
+            return;
+        }
+        self.encoder_lost = true;
+        if self.ctl.mode() == Mode::PreloadBias {
+            self.ctl.set_mode(Mode::Preload);
+        }
+        self.slew = true;
+        if self.timing.policy == Policy::Hold {
+            self.hold(node, code);
+        } else {
+            self.axis_state = AxisState::Degraded;
+            self.last_fault = Some((node, code));
+            self.event(EventKind::Fault { node_id: node, code, policy: Policy::Degrade });
+        }
     }
 
     /// Run until `stop` is set, then shut down. Returns when the drives are disabled.
@@ -863,7 +1392,30 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         while !stop.load(Ordering::Relaxed) {
             self.run_cycle();
         }
+        self.stop_and_disable();
         self.shutdown();
+    }
+
+    /// A profiled stop, then the torque and preload ramped out, then disabled. Bounded: at
+    /// most 3 s of stopping and 2 s of ramping.
+    pub fn stop_and_disable(&mut self) {
+        let per_s = (1e9 / self.timing.period_ns as f64) as u64;
+        if self.running() && self.axis_state != AxisState::Disabling {
+            self.handle_command(Command::Stop);
+            for _ in 0..3 * per_s {
+                if self.ctl.profile().done() || !self.running() {
+                    break;
+                }
+                self.run_cycle();
+            }
+        }
+        self.handle_command(Command::Disable);
+        for _ in 0..2 * per_s {
+            if !self.running() {
+                break;
+            }
+            self.run_cycle();
+        }
     }
 
     /// Torque to zero, then Disable voltage until every drive reports Switch on disabled (or

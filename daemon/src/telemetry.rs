@@ -96,6 +96,8 @@ pub struct CycleRecord {
     pub drives: [DriveCycle; MAX_DRIVES],
     /// TPDOs that did not arrive in this cycle's window.
     pub missed_frames: u32,
+    pub axis_state: AxisState,
+    pub health: Health,
 }
 
 /// Why something notable happened. Numbers only: the recorder writes the text.
@@ -107,8 +109,56 @@ pub enum EventKind {
     DrivesDisabled,
     /// A new target was accepted.
     MoveAccepted { target_rad: f64 },
-    /// A fault stopped the axis.
-    Fault { node_id: u8, code: FaultCode },
+    /// A fault was detected; `policy` is what the axis did about it.
+    Fault { node_id: u8, code: FaultCode, policy: Policy },
+    /// A drive sent an EMCY (error code and error register).
+    Emcy { node_id: u8, code: u16, register: u8 },
+    /// The torque difference between the members went over its limit.
+    TorqueDifference { torque_nm: f64 },
+    /// A fault reset was requested; the enable sequence starts.
+    FaultReset,
+    /// The mode changed.
+    ModeChanged { mode: Mode },
+    /// The bus reported an error frame (class bits of the Linux error id).
+    BusErrorFrame { class: u32 },
+}
+
+/// What the axis does when one of its members fails (`[supervision] policy`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Policy {
+    /// Every drive goes to torque off.
+    #[default]
+    StopAll,
+    /// The healthy drives carry on (single, or preload among the rest), preload ramped out.
+    Degrade,
+    /// The healthy drives hold position; no new moves until reset.
+    Hold,
+}
+
+impl Policy {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::StopAll => "stop_all",
+            Self::Degrade => "degrade",
+            Self::Hold => "hold",
+        }
+    }
+}
+
+/// Figures worth watching on a preloaded axis, per cycle and accumulated.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Health {
+    /// Largest minus smallest actual torque among the active members, output-referred.
+    pub torque_difference_nm: f64,
+    /// Times a member's torque changed sign (its pinion crossed the backlash), since start.
+    pub backlash_crossings: u64,
+    /// Torque the members spend pushing against each other this cycle, output-referred.
+    pub preload_torque_nm: f64,
+    /// Copper loss of that preload torque this cycle.
+    pub preload_loss_w: f64,
+    /// Its integral since start.
+    pub preload_energy_j: f64,
 }
 
 /// Fault causes the supervision can name.
@@ -128,6 +178,11 @@ pub enum FaultCode {
     TxQueueFull,
     /// Following error above its limit.
     FollowingError,
+    /// A device's heartbeat did not come within its timeout.
+    HeartbeatTimeout,
+    /// The output encoder disagrees with every actuator by more than the limit (frozen or
+    /// slipped encoder).
+    EncoderMismatch,
 }
 
 impl FaultCode {
@@ -140,6 +195,8 @@ impl FaultCode {
             Self::BusOff => "bus_off",
             Self::TxQueueFull => "tx_queue_full",
             Self::FollowingError => "following_error",
+            Self::HeartbeatTimeout => "heartbeat_timeout",
+            Self::EncoderMismatch => "encoder_mismatch",
         }
     }
 }
@@ -167,6 +224,8 @@ pub struct DriveStatus {
     pub position_rad: f64,
     pub torque_nm: f64,
     pub state: State402,
+    /// The last EMCY error code this drive sent (0 = none).
+    pub last_emcy: u16,
 }
 
 /// Overall axis state, as the API reports it.
@@ -174,18 +233,36 @@ pub struct DriveStatus {
 pub enum AxisState {
     #[default]
     Starting,
+    /// Running the CiA 402 enable sequence (after `enable` or `fault_reset`).
+    Enabling,
     Enabled,
+    /// A drive was lost; the healthy ones carry on (policy `degrade`). Moves are accepted.
+    Degraded,
+    /// The healthy drives hold position (policy `hold`); no moves until a reset.
+    Holding,
+    /// Every drive has its torque off (policy `stop_all`, or a fault no policy can survive).
     Faulted,
+    /// Ramping the torque out before disabling.
+    Disabling,
     ShuttingDown,
     Disabled,
 }
 
 impl AxisState {
+    /// Whether the axis accepts new moves in this state.
+    pub fn accepts_moves(self) -> bool {
+        matches!(self, Self::Enabled | Self::Degraded)
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             Self::Starting => "starting",
+            Self::Enabling => "enabling",
             Self::Enabled => "enabled",
+            Self::Degraded => "degraded",
+            Self::Holding => "holding",
             Self::Faulted => "faulted",
+            Self::Disabling => "disabling",
             Self::ShuttingDown => "shutting_down",
             Self::Disabled => "disabled",
         }
@@ -210,11 +287,39 @@ pub struct StatusSnapshot {
     pub last_fault: Option<(u8, FaultCode)>,
     pub missed_frames_total: u64,
     pub recorder_dropped: u64,
+    pub policy: Policy,
+    pub health: Health,
+    /// Frames that matched no device of the axis (garbage, other nodes).
+    pub unexpected_frames: u64,
+    /// Sends refused with a full transmit queue.
+    pub tx_queue_full: u64,
+    /// Drives still carrying the axis, as a bit mask of drive indices.
+    pub active_drives: u8,
 }
 
 /// Commands from the API to the control thread, through a bounded ring.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Command {
-    /// Move to an absolute output position (already checked against the limits).
-    Move { target_rad: f64 },
+    /// Move to an absolute output position (already checked against the limits). Limits of 0
+    /// or less mean the axis defaults; larger ones are capped at the axis defaults.
+    Move { target_rad: f64, velocity_limit_rad_s: f64, accel_limit_rad_s2: f64 },
+    /// Profiled stop at the axis deceleration; the drives stay enabled.
+    Stop,
+    /// Stop at the quick-stop deceleration (4x the axis deceleration); the drives stay enabled.
+    QuickStop,
+    /// Enable the drives through the CiA 402 sequence, preload ramped in.
+    Enable,
+    /// Ramp the preload and torque out, then disable the drives.
+    Disable,
+    /// Clear a fault: rising edge on the fault-reset bit, then the full enable sequence.
+    FaultReset,
+    /// Change the control mode (at rest or in motion; delta restarts).
+    SetMode(Mode),
+}
+
+impl Command {
+    /// A plain move with the axis' own limits.
+    pub fn move_to(target_rad: f64) -> Self {
+        Self::Move { target_rad, velocity_limit_rad_s: 0.0, accel_limit_rad_s2: 0.0 }
+    }
 }

@@ -92,6 +92,10 @@ struct Port {
 #[derive(Debug, Default)]
 struct Hub {
     ports: Vec<Port>,
+    /// Fault injection: every send is refused as if the transmit queue were full.
+    tx_full: bool,
+    /// Fault injection: the bus is off; sends and receives fail.
+    bus_off: bool,
     /// Every frame delivered to the bus, in order, when logging is on (tests only).
     log: Option<Vec<Frame>>,
     frames: u64,
@@ -174,6 +178,17 @@ impl MemEndpoint {
         lock(&self.hub).ports[self.port].rx.len()
     }
 
+    /// Fault injection: make every send on this bus fail with [`BusError::TxQueueFull`].
+    pub fn set_tx_queue_full(&mut self, full: bool) {
+        lock(&self.hub).tx_full = full;
+    }
+
+    /// Fault injection: put the whole bus off (sends and receives fail with
+    /// [`BusError::BusOff`]); `false` recovers it.
+    pub fn set_bus_off(&mut self, off: bool) {
+        lock(&self.hub).bus_off = off;
+    }
+
     /// Take the next queued frame, if any.
     pub fn try_recv(&mut self) -> Option<Frame> {
         lock(&self.hub).ports[self.port].rx.pop_front()
@@ -192,6 +207,12 @@ impl Drop for MemEndpoint {
 impl CanBus for MemEndpoint {
     fn send(&mut self, frame: &Frame) -> Result<(), BusError> {
         let mut hub = lock(&self.hub);
+        if hub.bus_off {
+            return Err(BusError::BusOff);
+        }
+        if hub.tx_full {
+            return Err(BusError::TxQueueFull(*frame));
+        }
         hub.frames += 1;
         if let Some(log) = hub.log.as_mut() {
             log.push(*frame);
@@ -213,6 +234,9 @@ impl CanBus for MemEndpoint {
     }
 
     fn recv(&mut self, _deadline_ns: u64) -> Result<Option<Received>, BusError> {
+        if lock(&self.hub).bus_off {
+            return Err(BusError::BusOff);
+        }
         Ok(self.try_recv().map(|frame| Received { frame, timestamp_ns: None }))
     }
 }

@@ -38,6 +38,9 @@ pub struct RawPlant {
     pub output: RawOutput,
     pub drives: Vec<RawDrive>,
     pub encoder: RawEncoder,
+    /// Scripted faults (see [`crate::faults`]).
+    #[serde(default)]
+    pub faults: Vec<crate::faults::RawFault>,
 }
 
 fn default_heartbeat_ms() -> u16 {
@@ -111,6 +114,8 @@ pub struct PlantConfig {
     pub encoder_node_id: u8,
     pub seed: u64,
     pub heartbeat_ms: u16,
+    /// The fault plan, sorted by start time.
+    pub faults: Vec<crate::faults::PlannedFault>,
 }
 
 fn positive(name: &str, v: f64) -> Result<f64, SpannedError> {
@@ -204,7 +209,12 @@ impl RawPlant {
             friction_ripple: non_negative("friction_ripple", self.friction_ripple)?,
             initial_position_rad: self.initial_position_deg.to_radians(),
         };
-        Ok(PlantConfig { params, drives, encoder_node_id, seed: self.seed, heartbeat_ms: self.heartbeat_ms })
+        let mut faults = Vec::new();
+        for f in &self.faults {
+            faults.push(f.validate().map_err(|m| SpannedError::new(m, None))?);
+        }
+        faults.sort_by_key(|f| f.at_ns);
+        Ok(PlantConfig { params, drives, encoder_node_id, seed: self.seed, heartbeat_ms: self.heartbeat_ms, faults })
     }
 }
 

@@ -22,8 +22,11 @@ use tandem_drivers::cia402::{self, AbortConnectionOption, DriveRpdo, DriveStateM
 use tandem_drivers::cia406::EncoderTpdo;
 use tandem_drivers::units::{EncoderCounts, NodeId, PerMille};
 
+use std::collections::VecDeque;
+
 use crate::config::{DriveSpec, PlantConfig};
-use crate::plant::Plant;
+use crate::faults::{Fault, FaultKind, FaultTarget, PlannedFault};
+use crate::plant::{Plant, SplitMix64};
 
 const DEVICE_TYPE_DRIVE: u32 = 0x0002_0192;
 
@@ -79,6 +82,41 @@ pub struct Emulator {
     encoder_cpr: u32,
     time_ns: u64,
     started: bool,
+    /// Faults in force, each with its end time (None = until cleared).
+    faults: Vec<(Fault, Option<u64>)>,
+    plan: Vec<PlannedFault>,
+    next_planned: usize,
+    rng: SplitMix64,
+    /// Frames held back by a `delay` fault, with their release time.
+    delayed: VecDeque<(u64, Frame)>,
+    frozen_actuator: Vec<Option<i64>>,
+    frozen_output: Option<i64>,
+    garbage_sent: u64,
+    frames_dropped: u64,
+}
+
+/// Most frames one emulator call can produce (boot-ups, heartbeats, TPDOs, EMCYs, garbage).
+const STAGE_FRAMES: usize = 64;
+/// Most faults in force at once.
+const MAX_FAULTS: usize = 16;
+
+/// Frames produced by one call, before the faults see them. A fixed array: the embedded
+/// emulator runs on the control thread, which must not allocate.
+struct Staged {
+    frames: [Frame; STAGE_FRAMES],
+    n: usize,
+}
+
+impl Staged {
+    fn new() -> Self {
+        Self { frames: [Frame::default(); STAGE_FRAMES], n: 0 }
+    }
+    fn push(&mut self, f: Frame) {
+        if let Some(slot) = self.frames.get_mut(self.n) {
+            *slot = f;
+            self.n += 1;
+        }
+    }
 }
 
 impl Emulator {
@@ -117,7 +155,206 @@ impl Emulator {
             encoder_cpr: cfg.params.output.encoder_counts_per_rev,
             time_ns: 0,
             started: false,
+            faults: Vec::with_capacity(MAX_FAULTS),
+            plan: cfg.faults.clone(),
+            next_planned: 0,
+            rng: SplitMix64::new(cfg.seed ^ 0xFA17_FA17),
+            delayed: VecDeque::with_capacity(4096),
+            frozen_actuator: vec![None; cfg.drives.len()],
+            frozen_output: None,
+            garbage_sent: 0,
+            frames_dropped: 0,
         })
+    }
+
+    /// Put a fault in force now (until [`Emulator::clear_faults`]).
+    pub fn inject(&mut self, fault: Fault, out: &mut impl FnMut(Frame)) {
+        self.inject_until(fault, None, out);
+    }
+
+    fn inject_until(&mut self, fault: Fault, until_ns: Option<u64>, out: &mut impl FnMut(Frame)) {
+        match (fault.target, fault.kind) {
+            (FaultTarget::Node(node), FaultKind::Emcy { code }) => {
+                if let Some(i) = self.drive_index(node) {
+                    self.raise_fault(i, code, out);
+                }
+                return;
+            }
+            (FaultTarget::Node(node), FaultKind::FreezeEncoder) => {
+                if let Some(i) = self.drive_index(node) {
+                    let c = self.plant.actuator_encoder_counts(i);
+                    if let Some(f) = self.frozen_actuator.get_mut(i) {
+                        *f = Some(c);
+                    }
+                } else if node == self.encoder.node.get() {
+                    self.frozen_output = Some(self.plant.output_encoder_counts());
+                }
+            }
+            _ => {}
+        }
+        if self.faults.len() < MAX_FAULTS {
+            self.faults.push((fault, until_ns));
+        }
+    }
+
+    /// End every fault (a faulted drive stays in Fault until the master resets it).
+    pub fn clear_faults(&mut self) {
+        self.faults.clear();
+        for f in &mut self.frozen_actuator {
+            *f = None;
+        }
+        self.frozen_output = None;
+    }
+
+    /// Faults in force now.
+    pub fn faults(&self) -> impl Iterator<Item = &Fault> + '_ {
+        self.faults.iter().map(|(f, _)| f)
+    }
+
+    /// (transmit queue full, bus off) as the bus-level faults say now.
+    pub fn bus_faults(&self) -> (bool, bool) {
+        let has = |k: fn(&FaultKind) -> bool| self.faults.iter().any(|(f, _)| f.target == FaultTarget::Bus && k(&f.kind));
+        (has(|k| matches!(k, FaultKind::FillTxQueue)), has(|k| matches!(k, FaultKind::BusOff)))
+    }
+
+    /// Garbage frames sent so far.
+    pub fn garbage_sent(&self) -> u64 {
+        self.garbage_sent
+    }
+
+    /// Frames the faults dropped so far.
+    pub fn frames_dropped(&self) -> u64 {
+        self.frames_dropped
+    }
+
+    fn drive_index(&self, node: u8) -> Option<usize> {
+        self.drives.iter().position(|d| d.dev.node.get() == node)
+    }
+
+    fn actuator_counts(&self, i: usize) -> i64 {
+        match self.frozen_actuator.get(i) {
+            Some(Some(c)) => *c,
+            _ => self.plant.actuator_encoder_counts(i),
+        }
+    }
+
+    /// Start and end planned faults due by `now`.
+    fn run_plan(&mut self, now_ns: u64, out: &mut impl FnMut(Frame)) {
+        while let Some(p) = self.plan.get(self.next_planned).copied() {
+            if p.at_ns > now_ns {
+                break;
+            }
+            self.next_planned += 1;
+            let until = p.duration_ns.map(|d| p.at_ns + d);
+            self.inject_until(p.fault, until, out);
+        }
+        let before = self.faults.len();
+        self.faults.retain(|(_, until)| until.is_none_or(|u| u > now_ns));
+        if self.faults.len() != before {
+            // A freeze that ended thaws its encoder.
+            let still = |faults: &Vec<(Fault, Option<u64>)>, node: u8| {
+                faults.iter().any(|(f, _)| f.target == FaultTarget::Node(node) && f.kind == FaultKind::FreezeEncoder)
+            };
+            for i in 0..self.drives.len() {
+                let node = self.drives[i].dev.node.get();
+                if !still(&self.faults, node) {
+                    self.frozen_actuator[i] = None;
+                }
+            }
+            if !still(&self.faults, self.encoder.node.get()) {
+                self.frozen_output = None;
+            }
+        }
+    }
+
+    /// Pass staged frames through the faults in force and out.
+    fn emit(&mut self, staged: &Staged, out: &mut impl FnMut(Frame)) {
+        for f in &staged.frames[..staged.n] {
+            let node = frame_node(f);
+            let mut frame = *f;
+            let mut send = true;
+            for (fault, _) in &self.faults {
+                if fault.target != FaultTarget::Node(node) || node == 0 {
+                    continue;
+                }
+                match fault.kind {
+                    FaultKind::Drop { fraction } => {
+                        if self.rng.next_f64() < fraction {
+                            send = false;
+                        }
+                    }
+                    FaultKind::Corrupt { fraction } => {
+                        if self.rng.next_f64() < fraction {
+                            frame.len = if frame.len > 0 { frame.len - 1 } else { 1 };
+                            frame.data[0] ^= 0xA5;
+                        }
+                    }
+                    FaultKind::Delay { delay_ms } => {
+                        if self.delayed.len() < self.delayed.capacity() {
+                            self.delayed.push_back((self.time_ns + (delay_ms * 1e6) as u64, frame));
+                        }
+                        send = false;
+                    }
+                    _ => {}
+                }
+            }
+            if send {
+                out(frame);
+            } else {
+                self.frames_dropped += 1;
+            }
+        }
+    }
+
+    fn release_delayed(&mut self, out: &mut impl FnMut(Frame)) {
+        while let Some((t, f)) = self.delayed.front().copied() {
+            if t > self.time_ns {
+                break;
+            }
+            self.delayed.pop_front();
+            out(f);
+        }
+    }
+
+    /// Garbage for one SYNC period: foreign ids, or our ids with wrong lengths.
+    fn garbage(&mut self, out: &mut impl FnMut(Frame)) {
+        let fraction = self.faults.iter().find_map(|(f, _)| match f.kind {
+            FaultKind::Garbage { fraction } => Some(fraction),
+            _ => None,
+        });
+        let Some(fraction) = fraction else { return };
+        // Normal traffic per cycle: SYNC, one TPDO and one RPDO per drive, the encoder TPDO.
+        let normal = 2.0 * self.drives.len() as f64 + 2.0;
+        let want = normal * fraction / (1.0 - fraction);
+        let mut n = want.floor() as u32;
+        if self.rng.next_f64() < want.fract() {
+            n += 1;
+        }
+        for _ in 0..n {
+            let r = self.rng.next_u64();
+            let frame = if r & 1 == 0 {
+                // A foreign id: not NMT, SYNC or any of our nodes.
+                let mut id = ((r >> 8) % 0x7FF) as u16 + 1;
+                let node = (id & 0x7F) as u8;
+                if id == 0x080 || self.drive_index(node).is_some() || node == self.encoder.node.get() || node == 127 {
+                    id = 0x7F0 | (id & 0x7); // 0x7F0..0x7F7: heartbeats of nodes 112..119, unused here
+                }
+                let len = ((r >> 24) % 9) as usize;
+                let bytes = (r >> 32).to_le_bytes();
+                Frame::new(id, &bytes[..len]).unwrap_or_default()
+            } else {
+                // One of our TPDO ids with a length no decoder accepts.
+                let k = ((r >> 8) as usize) % (self.drives.len() + 1);
+                let (id, len) = match self.drives.get(k) {
+                    Some(d) => (0x180 + u16::from(d.dev.node.get()), 3),
+                    None => (0x280 + u16::from(self.encoder.node.get()), 7),
+                };
+                let bytes = (r >> 16).to_le_bytes();
+                Frame::new(id, &bytes[..len]).unwrap_or_default()
+            };
+            self.garbage_sent += 1;
+            out(frame);
+        }
     }
 
     pub fn plant(&self) -> &Plant {
@@ -149,8 +386,26 @@ impl Emulator {
     }
 
     /// Advance the mechanics to `now_ns` and send what is due by time (boot-up, heartbeats,
-    /// heartbeat-consumer timeouts).
+    /// heartbeat-consumer timeouts, delayed frames, planned faults).
     pub fn advance_to(&mut self, now_ns: u64, out: &mut impl FnMut(Frame)) {
+        self.run_plan(now_ns, out);
+        let mut staged = Staged::new();
+        self.advance_inner(now_ns, &mut |f| staged.push(f));
+        self.emit(&staged, out);
+        self.release_delayed(out);
+    }
+
+    /// Handle one frame from the bus at the current time.
+    pub fn on_frame(&mut self, frame: &Frame, out: &mut impl FnMut(Frame)) {
+        let mut staged = Staged::new();
+        self.on_frame_inner(frame, &mut |f| staged.push(f));
+        self.emit(&staged, out);
+        if frame.standard_id() == Some(cia301::cob::SYNC) {
+            self.garbage(out);
+        }
+    }
+
+    fn advance_inner(&mut self, now_ns: u64, out: &mut impl FnMut(Frame)) {
         if !self.started {
             self.started = true;
             for d in &mut self.drives {
@@ -187,8 +442,7 @@ impl Emulator {
         self.apply_torques();
     }
 
-    /// Handle one frame from the bus at the current time.
-    pub fn on_frame(&mut self, frame: &Frame, out: &mut impl FnMut(Frame)) {
+    fn on_frame_inner(&mut self, frame: &Frame, out: &mut impl FnMut(Frame)) {
         let Some(id) = frame.standard_id() else { return };
         let payload = frame.payload();
         match cia301::classify(id) {
@@ -252,7 +506,8 @@ impl Emulator {
                 d.sm.on_controlword(r.controlword);
                 d.target_torque = r.target_torque;
             }
-            let counts = self.plant.actuator_encoder_counts(i);
+            let counts = self.actuator_counts(i);
+            let d = &mut self.drives[i];
             let tpdo = DriveTpdo {
                 statusword: d.sm.statusword().0,
                 position: EncoderCounts(wrap_i32(counts)),
@@ -268,7 +523,7 @@ impl Emulator {
     }
 
     fn output_encoder_position(&self) -> u32 {
-        let counts = self.plant.output_encoder_counts();
+        let counts = self.frozen_output.unwrap_or_else(|| self.plant.output_encoder_counts());
         counts.rem_euclid(i64::from(self.encoder_cpr)) as u32
     }
 
@@ -466,5 +721,13 @@ fn sdo_encoder(dev: &mut Device, plant: &Plant, cpr: u32, req: &SdoRequest) -> O
             _ => abort(index, sub, SdoAbortCode::UNSUPPORTED_ACCESS),
         }),
         SdoRequest::Abort { .. } => None,
+    }
+}
+
+/// The node a frame comes from, by its COB-ID (0 for NMT, SYNC and unknown ids).
+fn frame_node(f: &Frame) -> u8 {
+    match f.standard_id().map(cia301::classify) {
+        Some(CobKind::Emcy(n) | CobKind::Tpdo { node: n, .. } | CobKind::SdoTx(n) | CobKind::Heartbeat(n)) => n,
+        _ => 0,
     }
 }

@@ -6,5 +6,6 @@
 
 pub mod config;
 pub mod emulator;
+pub mod faults;
 pub mod plant;
 pub mod realtime;

@@ -22,7 +22,7 @@ fn errors(mode: Mode) -> Stats {
         let approach = if k % 2 == 0 { -3.0f64 } else { 3.0 }.to_radians();
         assert!(r.set_target(target + approach));
         run(&mut r, 1000);
-        assert!(r.set_target(target));
+        assert!(r.set_target(target), "fault {:?} state {:?}", r.last_fault(), r.axis_state());
         run(&mut r, 2000);
         errs.push((true_output_rad(&r) - target) / COUNT_RAD);
     }
