@@ -274,7 +274,7 @@ fn handle_move(obj: &Map<String, Value>, status: &StatusSnapshot, limits: &ApiLi
     }
     let mut fields = Map::new();
     fields.insert("target_rad".into(), json!(target_rad));
-    Ok((fields, Some(Command::Move { target_rad })))
+    Ok((fields, Some(Command::move_to(target_rad))))
 }
 
 /// Parses an angle with a unit into radians: `30deg`, `30 deg`, `30°`, `-5.5deg`, `0.52rad`.
@@ -749,8 +749,8 @@ mod tests {
             recorder_dropped: 4,
             ..Default::default()
         };
-        s.drives[0] = DriveStatus { node_id: 1, position_rad: 0.24, torque_nm: 1.5, state: State402::default() };
-        s.drives[1] = DriveStatus { node_id: 2, position_rad: 0.26, torque_nm: -1.5, state: State402::default() };
+        s.drives[0] = DriveStatus { node_id: 1, position_rad: 0.24, torque_nm: 1.5, state: State402::default(), last_emcy: 0 };
+        s.drives[1] = DriveStatus { node_id: 2, position_rad: 0.26, torque_nm: -1.5, state: State402::default(), last_emcy: 0 };
         s
     }
 
@@ -772,7 +772,7 @@ mod tests {
         let (reply, cmd) = req(r#"{"id":"a1","cmd":"move","position":30.0,"unit":"deg"}"#);
         let target = 30f64.to_radians();
         assert_eq!(reply, json!({"ok": true, "id": "a1", "target_rad": target}));
-        assert_eq!(cmd, Some(Command::Move { target_rad: target }));
+        assert_eq!(cmd, Some(Command::move_to(target)));
     }
 
     #[test]
@@ -780,12 +780,12 @@ mod tests {
         let (reply, cmd) = req(r#"{"cmd":"move","position":-0.5,"unit":"rad"}"#);
         assert_eq!(reply["ok"], true);
         assert_eq!(reply["id"], Value::Null);
-        assert_eq!(cmd, Some(Command::Move { target_rad: -0.5 }));
+        assert_eq!(cmd, Some(Command::move_to(-0.5)));
         for edge in [LIMITS.position_min_rad, LIMITS.position_max_rad] {
             let line = json!({"cmd": "move", "position": edge, "unit": "rad"}).to_string();
             let (reply, cmd) = req(&line);
             assert_eq!(reply["ok"], true, "{reply}");
-            assert_eq!(cmd, Some(Command::Move { target_rad: edge }));
+            assert_eq!(cmd, Some(Command::move_to(edge)));
         }
     }
 
@@ -958,7 +958,7 @@ mod tests {
             let (reply, command) = handle_request(&obj.to_string(), &s, &LIMITS);
             prop_assert!(reply["ok"].is_boolean());
             prop_assert_eq!(&reply["id"], &id.map_or(Value::Null, |i| json!(i)));
-            if let Some(Command::Move { target_rad }) = command {
+            if let Some(Command::Move { target_rad, .. }) = command {
                 prop_assert!(target_rad.is_finite());
                 prop_assert!((LIMITS.position_min_rad..=LIMITS.position_max_rad).contains(&target_rad));
                 prop_assert_eq!(s.axis_state, AxisState::Enabled);
@@ -1027,7 +1027,7 @@ mod tests {
 
         let target = client.move_to(0.75).unwrap();
         assert_eq!(target, 0.75);
-        assert_eq!(h.commands.pop(), Ok(Command::Move { target_rad: 0.75 }));
+        assert_eq!(h.commands.pop(), Ok(Command::move_to(0.75)));
 
         // Malformed input gets an error and the connection stays usable.
         let reply = client.request(&json!("not an object")).unwrap();
@@ -1076,7 +1076,7 @@ mod tests {
             Err(ApiError::Refused { code, .. }) => assert_eq!(code, "busy"),
             other => panic!("{other:?}"),
         }
-        assert_eq!(h.commands.pop(), Ok(Command::Move { target_rad: 0.1 }));
+        assert_eq!(h.commands.pop(), Ok(Command::move_to(0.1)));
         assert_eq!(client.move_to(0.3).unwrap(), 0.3);
     }
 

@@ -163,6 +163,9 @@ struct RawSupervision {
     /// Setpoint minus output above this is a fault.
     #[serde(default = "d_following")]
     following_error_limit_deg: f64,
+    /// The output encoder disagreeing with every actuator by more than this is a fault.
+    #[serde(default = "d_mismatch")]
+    encoder_mismatch_limit_deg: f64,
     /// Torque difference between members above this raises an event (an alarm, not a fault).
     #[serde(default = "d_torque_diff")]
     torque_difference_limit_nm: f64,
@@ -176,6 +179,9 @@ fn d_ramp() -> u32 {
 }
 fn d_following() -> f64 {
     5.0
+}
+fn d_mismatch() -> f64 {
+    3.0
 }
 fn d_torque_diff() -> f64 {
     15.0
@@ -195,6 +201,7 @@ impl Default for RawSupervision {
             policy: Policy::default(),
             preload_ramp_ms: d_ramp(),
             following_error_limit_deg: d_following(),
+            encoder_mismatch_limit_deg: d_mismatch(),
             torque_difference_limit_nm: d_torque_diff(),
             device_heartbeat_timeout_ms: d_device_hb(),
         }
@@ -274,6 +281,7 @@ pub struct SupervisionConfig {
     pub policy: Policy,
     pub preload_ramp_ns: u64,
     pub following_error_limit_rad: f64,
+    pub encoder_mismatch_limit_rad: f64,
     pub torque_difference_limit_nm: f64,
     pub device_heartbeat_timeout_ns: u64,
 }
@@ -466,6 +474,8 @@ impl Config {
             policy: s.policy,
             preload_ramp_ns: u64::from(s.preload_ramp_ms) * 1_000_000,
             following_error_limit_rad: positive("supervision.following_error_limit_deg", s.following_error_limit_deg)?
+                .to_radians(),
+            encoder_mismatch_limit_rad: positive("supervision.encoder_mismatch_limit_deg", s.encoder_mismatch_limit_deg)?
                 .to_radians(),
             torque_difference_limit_nm: positive("supervision.torque_difference_limit_nm", s.torque_difference_limit_nm)?,
             device_heartbeat_timeout_ns: u64::from(s.device_heartbeat_timeout_ms) * 1_000_000,

@@ -188,6 +188,8 @@ pub struct Runner<B: CanBus, C: Clock, S: CoSim> {
     /// In `Enabling`: the drives are still being stepped through CiA 402 (false once they are
     /// all in Operation enabled and the torque ramps in).
     enabling_drives: bool,
+    /// Cycles the slew limit may still stay on after its ramp ended.
+    slew_grace: u32,
     enable_started_ns: u64,
     last_hb_ns: [u64; MAX_DRIVES + 1],
     health: Health,
@@ -257,7 +259,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
                 (cfg.daemon.period_ns as f64 / s.preload_ramp_ns as f64).min(1.0)
             },
             following_limit_rad: s.following_error_limit_rad,
-            encoder_mismatch_limit_rad: s.following_error_limit_rad,
+            encoder_mismatch_limit_rad: s.encoder_mismatch_limit_rad,
             torque_difference_limit_nm: s.torque_difference_limit_nm,
             device_hb_timeout_ns: s.device_heartbeat_timeout_ns,
         };
@@ -312,6 +314,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             ramp: Ramp::None,
             slew: false,
             enabling_drives: false,
+            slew_grace: 0,
             enable_started_ns: 0,
             last_hb_ns: [start; MAX_DRIVES + 1],
             health: Health::default(),
@@ -385,6 +388,10 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             return false;
         }
         let ok = self.ctl.set_target_limited(target_rad, v, a);
+        if ok && self.ramp == Ramp::None {
+            // A move starts from rest on the law's own torque; a slew limit would only lag it.
+            self.slew = false;
+        }
         if ok {
             self.event(EventKind::MoveAccepted { target_rad });
         }
@@ -1023,11 +1030,17 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             d.fresh = false;
         }
         self.encoder.fresh = false;
-        self.tx_failed_this_cycle = false;
         self.send(cia301::encode_sync(None));
         self.send_heartbeat_if_due();
         self.sim.poll(t);
         self.collect(t + self.timing.window_ns, true);
+        // Sends refused since the last check (last cycle's RPDOs, this SYNC): a full queue
+        // explains missing TPDOs, so it is judged first.
+        self.tx_full_in_row = if self.tx_failed_this_cycle { self.tx_full_in_row + 1 } else { 0 };
+        self.tx_failed_this_cycle = false;
+        if self.tx_full_in_row >= self.timing.missed_limit && self.running() {
+            self.fault(0, FaultCode::TxQueueFull);
+        }
         self.supervise();
         self.advance_state();
 
@@ -1078,17 +1091,20 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             self.last_cw[i] = cw.0;
             self.send(DriveRpdo { controlword: cw.0, target_torque: pm }.encode(d.node));
         }
-        if self.slew && self.ramp == Ramp::None && settled && self.axis_state != AxisState::Disabling {
-            self.slew = false;
+        // After a ramp the limit stays until the law's torque is reached, for at most one more
+        // ramp time (a moving axis never "reaches" it, and must not stay slowed down).
+        if self.slew && self.ramp == Ramp::None && self.axis_state != AxisState::Disabling {
+            self.slew_grace = self.slew_grace.saturating_sub(1);
+            if settled || self.slew_grace == 0 {
+                self.slew = false;
+            }
+        } else {
+            self.slew_grace = (1.0 / self.timing.ramp_step).ceil() as u32;
         }
         if !self.encoder.fresh {
             missed += 1;
         }
         self.missed_total += u64::from(missed);
-        self.tx_full_in_row = if self.tx_failed_this_cycle { self.tx_full_in_row + 1 } else { 0 };
-        if self.tx_full_in_row >= self.timing.missed_limit && self.running() {
-            self.fault(0, FaultCode::TxQueueFull);
-        }
         self.update_health(dt);
         let stepped = self.clock.is_stepped();
         let compute_ns = if stepped { 0 } else { self.now().saturating_sub(t) };

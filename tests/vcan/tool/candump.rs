@@ -1,0 +1,141 @@
+//! Reads `candump -L` logs: one frame a line, `(seconds.micros) iface ID#DATA`.
+//!
+//! ```text
+//! (1700000000.123456) vcan0 181#2700A00F00000000   standard frame, 3 hex digits
+//! (1700000000.123457) vcan0 12345678#01            extended frame, 8 hex digits
+//! (1700000000.123458) vcan0 20000040#0000000000000000   error frame (ERR flag in the id)
+//! (1700000000.123459) vcan0 181#R                  remote frame (optionally #R<dlc>)
+//! ```
+//!
+//! The timestamp is the kernel's receive timestamp (CLOCK_REALTIME), which SocketCAN gives
+//! every socket that receives the same frame: the daemon's recording carries it too.
+
+use tandem_drivers::Frame;
+use tandem_drivers::frame::{EFF_FLAG, ERR_FLAG, RTR_FLAG};
+
+/// One frame of the log.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct WireFrame {
+    /// Kernel receive timestamp, ns since the epoch (microsecond resolution).
+    pub t_ns: u64,
+    pub frame: Frame,
+}
+
+/// Parses a whole log. Lines that are not frames are errors naming the line.
+pub fn parse(text: &str) -> Result<Vec<WireFrame>, String> {
+    let mut out = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() {
+            continue;
+        }
+        out.push(parse_line(line).map_err(|e| format!("candump line {}: {e}: {line:?}", i + 1))?);
+    }
+    Ok(out)
+}
+
+/// Parses one `(ts) iface ID#DATA` line.
+pub fn parse_line(line: &str) -> Result<WireFrame, String> {
+    let mut parts = line.split_whitespace();
+    let (Some(ts), Some(_iface), Some(body), None) = (parts.next(), parts.next(), parts.next(), parts.next()) else {
+        return Err("not three fields".into());
+    };
+    let t_ns = parse_ts(ts).ok_or("bad timestamp")?;
+    let (id_text, data_text) = body.split_once('#').ok_or("no '#'")?;
+    if data_text.starts_with('#') {
+        return Err("CAN FD frames are not expected here".into());
+    }
+    let id_num = u32::from_str_radix(id_text, 16).map_err(|_| "bad id")?;
+    let mut id = match id_text.len() {
+        3 if id_num <= 0x7FF => id_num,
+        // 8 digits: extended, unless it is an error frame (candump prints ERR flag + class).
+        8 if id_num & ERR_FLAG != 0 => id_num & (ERR_FLAG | 0x1FFF_FFFF),
+        8 => (id_num & 0x1FFF_FFFF) | EFF_FLAG,
+        _ => return Err("id is neither 3 nor 8 hex digits".into()),
+    };
+    let mut data = [0u8; 8];
+    let len;
+    if let Some(dlc) = data_text.strip_prefix('R') {
+        id |= RTR_FLAG;
+        len = if dlc.is_empty() { 0 } else { dlc.parse::<u8>().map_err(|_| "bad remote dlc")?.min(8) };
+    } else {
+        let hex = data_text.replace('.', "");
+        if !hex.len().is_multiple_of(2) || hex.len() > 16 {
+            return Err("data is not 0-8 hex bytes".into());
+        }
+        for (k, b) in data.iter_mut().enumerate().take(hex.len() / 2) {
+            *b = u8::from_str_radix(&hex[2 * k..2 * k + 2], 16).map_err(|_| "bad data hex")?;
+        }
+        len = (hex.len() / 2) as u8;
+    }
+    Ok(WireFrame { t_ns, frame: Frame { id, len, data } })
+}
+
+fn parse_ts(ts: &str) -> Option<u64> {
+    let inner = ts.strip_prefix('(')?.strip_suffix(')')?;
+    let (s, us) = inner.split_once('.')?;
+    if us.len() != 6 {
+        return None;
+    }
+    let s: u64 = s.parse().ok()?;
+    let us: u64 = us.parse().ok()?;
+    Some(s * 1_000_000_000 + us * 1000)
+}
+
+/// `ID#DATA` as candump prints it, for messages.
+pub fn show(f: &Frame) -> String {
+    let id = if f.is_error() {
+        format!("{:08X}", f.id & (ERR_FLAG | 0x1FFF_FFFF))
+    } else if f.is_extended() {
+        format!("{:08X}", f.raw_id())
+    } else {
+        format!("{:03X}", f.raw_id())
+    };
+    if f.is_remote() {
+        return format!("{id}#R");
+    }
+    let data: String = f.payload().iter().map(|b| format!("{b:02X}")).collect();
+    format!("{id}#{data}")
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)]
+    use super::*;
+
+    #[test]
+    fn parses_every_kind_of_line() {
+        let log = "(1700000000.123456) vcan0 181#2700A00F00000000\n\
+                   (1700000000.000001) vcan0 080#\n\
+                   (1700000000.000002) vcan0 12345678#01\n\
+                   (1700000000.000003) vcan0 20000040#0000000000000000\n\
+                   (1700000000.000004) vcan0 7FF#R\n";
+        let f = parse(log).unwrap();
+        assert_eq!(f.len(), 5);
+        assert_eq!(f[0].t_ns, 1_700_000_000_123_456_000);
+        assert_eq!(f[0].frame, Frame::new(0x181, &[0x27, 0, 0xA0, 0x0F, 0, 0, 0, 0]).unwrap());
+        assert_eq!(f[1].frame, Frame::new(0x080, &[]).unwrap());
+        assert_eq!(f[2].frame, Frame::from_raw(EFF_FLAG | 0x1234_5678, &[1]).unwrap());
+        assert!(f[3].frame.is_error() && !f[3].frame.is_extended());
+        assert_eq!(f[3].frame.id, ERR_FLAG | 0x40);
+        assert!(f[4].frame.is_remote());
+        for w in &f {
+            assert_eq!(parse_line(&format!("(1.000000) vcan0 {}", show(&w.frame))).unwrap().frame, w.frame);
+        }
+    }
+
+    #[test]
+    fn rejects_garbage() {
+        for bad in [
+            "",
+            "(1.0) vcan0 181#00",
+            "(1.000000) vcan0 1811#00",
+            "(1.000000) vcan0 181#0",
+            "(1.000000) vcan0 181##100",
+            "(1.000000) vcan0 181#001122334455667788",
+            "(1.000000) vcan0 181",
+        ] {
+            assert!(parse_line(bad).is_err(), "{bad:?}");
+        }
+    }
+}

@@ -1,0 +1,341 @@
+//! The cross-check: the wire (`candump -L`) against the daemon's MCAP recording.
+//!
+//! The wire is split by direction as the daemon sees it:
+//! - tx: the identifiers only the daemon sends (NMT 0x000, SYNC 0x080, RPDO1 0x200+n, SDO
+//!   requests 0x600+n, its heartbeat 0x700+own id);
+//! - rx: what the daemon's kernel filters accept (the same list as `filters()` in
+//!   `daemon/src/bin/tandemd.rs`: 0x080/0x180/0x580/0x700 + drive, 0x080/0x280/0x580/0x700 +
+//!   encoder) plus error frames (its socket asks for every error class);
+//! - everything else is for other nodes: the kernel drops it before the daemon, so it must not
+//!   be in the recording.
+//!
+//! Each recorded frame is matched in order to the next equal wire frame of its direction (same
+//! identifier, flags, length and data). Unmatched wire frames are *missing*, except rx frames
+//! from before the daemon's first frame or after its last (its socket was not open or no longer
+//! read) and, for a killed daemon, frames after the last closed MCAP chunk (*after the cut*).
+//! Unmatched recorded frames are *extra*. Matched rx frames must carry a kernel timestamp equal
+//! to candump's (the kernel stamps the frame once; candump prints microseconds).
+
+use tandem_daemon::config::Config;
+use tandem_daemon::recording::RecordedFrame;
+use tandem_daemon::telemetry::Direction;
+use tandem_drivers::{Frame, IdFilter};
+
+use crate::candump::{WireFrame, show};
+
+/// How far ahead of the last match a recorded frame is looked for on the wire.
+const LOOKAHEAD: usize = 256;
+
+/// The identifiers of one axis, seen from the daemon.
+#[derive(Debug, Clone)]
+pub struct AxisIds {
+    tx: Vec<u32>,
+    rx: Vec<IdFilter>,
+}
+
+impl AxisIds {
+    pub fn from_config(cfg: &Config) -> Self {
+        let master = u32::from(cfg.daemon.node_id);
+        let enc = u16::from(cfg.axis.output_encoder.node_id);
+        let mut tx = vec![0x000, 0x080, 0x700 + master, 0x600 + u32::from(enc)];
+        let mut rx = Vec::new();
+        for d in &cfg.axis.drives {
+            let n = u16::from(d.node_id);
+            tx.push(0x200 + u32::from(n));
+            tx.push(0x600 + u32::from(n));
+            for base in [0x080, 0x180, 0x580, 0x700] {
+                rx.push(IdFilter::exact(base + n));
+            }
+        }
+        for base in [0x080, 0x280, 0x580, 0x700] {
+            rx.push(IdFilter::exact(base + enc));
+        }
+        Self { tx, rx }
+    }
+
+    /// Direction of a wire frame for the daemon; `None` = for other nodes (kernel-filtered).
+    pub fn direction(&self, f: &Frame) -> Option<Direction> {
+        if f.is_error() {
+            return Some(Direction::Rx);
+        }
+        if let Some(id) = f.standard_id()
+            && self.tx.contains(&u32::from(id))
+        {
+            return Some(Direction::Tx);
+        }
+        self.rx.iter().any(|flt| flt.matches(f)).then_some(Direction::Rx)
+    }
+
+    /// True for the frames the daemon sends.
+    pub fn is_tx(&self, f: &Frame) -> bool {
+        self.direction(f) == Some(Direction::Tx)
+    }
+}
+
+/// Whether the recording was finished, or cut short by a kill.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Ending {
+    Finished,
+    Killed,
+}
+
+/// The outcome of one comparison.
+#[derive(Debug, Default, Clone)]
+pub struct Report {
+    pub wire: usize,
+    pub wire_tx: usize,
+    pub wire_rx: usize,
+    pub wire_other: usize,
+    pub recorded: usize,
+    pub recorded_tx: usize,
+    pub recorded_rx: usize,
+    pub matched: usize,
+    pub missing: usize,
+    pub extra: usize,
+    /// rx frames on the wire before the daemon's first frame or after its last.
+    pub outside: usize,
+    /// Wire frames after the last recorded one of their direction, for a killed daemon.
+    pub after_cut: usize,
+    pub rx_without_timestamp: usize,
+    pub timestamp_mismatch: usize,
+    /// Recorded frames whose identifier the kernel filters should have dropped.
+    pub recorded_other: usize,
+    /// The first few problems, described.
+    pub problems: Vec<String>,
+}
+
+impl Report {
+    pub fn ok(&self) -> bool {
+        self.missing == 0
+            && self.extra == 0
+            && self.rx_without_timestamp == 0
+            && self.timestamp_mismatch == 0
+            && self.recorded_other == 0
+            && self.matched > 0
+    }
+
+    /// The one-line summary: `N frames on the wire, M in the recording, 0 missing, 0 extra`.
+    pub fn line(&self) -> String {
+        let mut s = format!(
+            "{} frames on the wire, {} in the recording, {} missing, {} extra \
+             (wire: {} from the daemon, {} for it, {} for other nodes; {} outside the daemon's lifetime",
+            self.wire,
+            self.recorded,
+            self.missing,
+            self.extra,
+            self.wire_tx,
+            self.wire_rx,
+            self.wire_other,
+            self.outside
+        );
+        if self.after_cut > 0 {
+            s.push_str(&format!(", {} after the last closed chunk", self.after_cut));
+        }
+        s.push_str(&format!(
+            "; recording: {} tx, {} rx, {} with a timestamp differing from candump's)",
+            self.recorded_tx, self.recorded_rx, self.timestamp_mismatch
+        ));
+        s
+    }
+}
+
+/// Compares `wire` (already cut at the end of the scenario) with the recorded frames.
+pub fn compare(ids: &AxisIds, wire: &[WireFrame], recorded: &[RecordedFrame], ending: Ending) -> Report {
+    let mut r = Report { wire: wire.len(), recorded: recorded.len(), ..Report::default() };
+    let problem = |r: &mut Report, p: String| {
+        if r.problems.len() < 8 {
+            r.problems.push(p);
+        }
+    };
+    // Wire positions per direction.
+    let mut wire_dir: [Vec<usize>; 2] = [Vec::new(), Vec::new()];
+    for (i, w) in wire.iter().enumerate() {
+        match ids.direction(&w.frame) {
+            Some(Direction::Tx) => wire_dir[0].push(i),
+            Some(Direction::Rx) => wire_dir[1].push(i),
+            None => r.wire_other += 1,
+        }
+    }
+    r.wire_tx = wire_dir[0].len();
+    r.wire_rx = wire_dir[1].len();
+    let first_tx = wire_dir[0].first().copied().unwrap_or(usize::MAX);
+    let last_tx = wire_dir[0].last().copied().unwrap_or(0);
+
+    for (k, dir) in [Direction::Tx, Direction::Rx].into_iter().enumerate() {
+        let rec: Vec<&RecordedFrame> = recorded.iter().filter(|f| f.direction == dir).collect();
+        match dir {
+            Direction::Tx => r.recorded_tx = rec.len(),
+            Direction::Rx => r.recorded_rx = rec.len(),
+        }
+        let positions = &wire_dir[k];
+        let mut matched = vec![false; positions.len()];
+        let mut cursor = 0usize;
+        let mut last_match: Option<usize> = None;
+        for f in &rec {
+            if ids.direction(&f.frame).is_none_or(|d| d != dir) {
+                r.recorded_other += 1;
+            }
+            // The first rx frame may come after any number of frames the daemon never saw.
+            let window = if last_match.is_none() { positions.len() } else { LOOKAHEAD };
+            let end = (cursor + window).min(positions.len());
+            // Identical frames repeat (heartbeats): where the recording has the kernel's
+            // timestamp, prefer the wire frame that carries the same one.
+            let same_time = |j: usize| {
+                f.kernel_ts_ns.is_some_and(|ts| (ts / 1000).abs_diff(wire[positions[j]].t_ns / 1000) <= 1)
+            };
+            let found = (cursor..end)
+                .find(|&j| wire[positions[j]].frame == f.frame && same_time(j))
+                .or_else(|| (cursor..end).find(|&j| wire[positions[j]].frame == f.frame));
+            match found {
+                Some(j) => {
+                    matched[j] = true;
+                    last_match = Some(j);
+                    cursor = j + 1;
+                    r.matched += 1;
+                    if dir == Direction::Rx {
+                        let wire_us = wire[positions[j]].t_ns / 1000;
+                        match f.kernel_ts_ns {
+                            None => r.rx_without_timestamp += 1,
+                            Some(ts) if (ts / 1000).abs_diff(wire_us) > 1 => {
+                                r.timestamp_mismatch += 1;
+                                let p = format!(
+                                    "rx {}: kernel timestamp {} us, candump {} us",
+                                    show(&f.frame),
+                                    ts / 1000,
+                                    wire_us
+                                );
+                                problem(&mut r, p);
+                            }
+                            Some(_) => {}
+                        }
+                    }
+                }
+                None => {
+                    r.extra += 1;
+                    let near = positions.get(cursor).map_or("nothing".to_string(), |&p| show(&wire[p].frame));
+                    let p = format!(
+                        "{} {} is in the recording but not on the wire (next on the wire: {near})",
+                        dir.name(),
+                        show(&f.frame)
+                    );
+                    problem(&mut r, p);
+                }
+            }
+        }
+        for (j, &pos) in positions.iter().enumerate() {
+            if matched[j] {
+                continue;
+            }
+            let rx = dir == Direction::Rx;
+            if rx && pos < first_tx {
+                r.outside += 1;
+            } else if ending == Ending::Killed && last_match.is_none_or(|m| j > m) {
+                r.after_cut += 1;
+            } else if rx && ending == Ending::Finished && pos > last_tx {
+                r.outside += 1;
+            } else {
+                r.missing += 1;
+                let p = format!(
+                    "{} {} (wire line {}) is on the wire but not in the recording",
+                    dir.name(),
+                    show(&wire[pos].frame),
+                    pos + 1
+                );
+                problem(&mut r, p);
+            }
+        }
+    }
+    r
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)]
+    use super::*;
+    use tandem_daemon::config::EMBEDDED_SIM_TOML;
+
+    fn ids() -> AxisIds {
+        AxisIds::from_config(&Config::from_toml(EMBEDDED_SIM_TOML, "sim.toml").unwrap())
+    }
+
+    fn w(t_us: u64, id: u16, data: &[u8]) -> WireFrame {
+        WireFrame { t_ns: t_us * 1000, frame: Frame::new(id, data).unwrap() }
+    }
+
+    fn rec(w: &WireFrame, dir: Direction) -> RecordedFrame {
+        let kernel_ts_ns = (dir == Direction::Rx).then_some(w.t_ns + 123);
+        RecordedFrame { t_ns: 0, direction: dir, frame: w.frame, kernel_ts_ns }
+    }
+
+    fn wire() -> Vec<WireFrame> {
+        vec![
+            w(1, 0x701, &[0]),
+            w(2, 0x000, &[0x80, 1]),
+            w(3, 0x080, &[]),
+            w(4, 0x185, &[1]),
+            w(5, 0x181, &[0x27, 0, 1, 2, 3, 4, 5, 6]),
+            w(6, 0x201, &[0x0F, 0, 1, 0]),
+            w(7, 0x77F, &[5]),
+            w(8, 0x702, &[5]),
+        ]
+    }
+
+    fn full(wire: &[WireFrame]) -> Vec<RecordedFrame> {
+        let ids = ids();
+        wire.iter()
+            .filter_map(|f| ids.direction(&f.frame).map(|d| rec(f, d)))
+            .filter(|r| r.frame.raw_id() != 0x701 && r.frame.raw_id() != 0x702)
+            .collect()
+    }
+
+    #[test]
+    fn a_faithful_recording_passes() {
+        let wire = wire();
+        let r = compare(&ids(), &wire, &full(&wire), Ending::Finished);
+        assert!(r.ok(), "{r:?}");
+        assert_eq!((r.wire, r.wire_other, r.outside, r.matched), (8, 1, 2, 5));
+    }
+
+    #[test]
+    fn a_changed_byte_is_one_missing_and_one_extra() {
+        let wire = wire();
+        let mut recorded = full(&wire);
+        recorded[2].frame.data[1] ^= 0xFF;
+        let r = compare(&ids(), &wire, &recorded, Ending::Finished);
+        assert!(!r.ok());
+        assert_eq!((r.missing, r.extra), (1, 1), "{r:?}");
+    }
+
+    #[test]
+    fn a_frame_for_another_node_in_the_recording_fails() {
+        let wire = wire();
+        let mut recorded = full(&wire);
+        recorded.push(rec(&wire[3], Direction::Rx));
+        let r = compare(&ids(), &wire, &recorded, Ending::Finished);
+        assert_eq!((r.extra, r.recorded_other), (1, 1), "{r:?}");
+    }
+
+    #[test]
+    fn a_killed_daemon_may_lose_the_tail_but_not_the_middle() {
+        let wire = wire();
+        let recorded = full(&wire);
+        let r = compare(&ids(), &wire, &recorded[..2], Ending::Killed);
+        assert!(r.ok(), "{r:?}");
+        assert_eq!((r.after_cut, r.outside), (4, 1));
+        let mut gap = recorded.clone();
+        gap.remove(1);
+        assert!(!compare(&ids(), &wire, &gap, Ending::Killed).ok());
+    }
+
+    #[test]
+    fn timestamps_must_agree() {
+        let wire = wire();
+        let mut recorded = full(&wire);
+        let rx = recorded.iter_mut().find(|f| f.direction == Direction::Rx).unwrap();
+        rx.kernel_ts_ns = Some(rx.kernel_ts_ns.unwrap() + 5000);
+        assert_eq!(compare(&ids(), &wire, &recorded, Ending::Finished).timestamp_mismatch, 1);
+        let rx = recorded.iter_mut().find(|f| f.direction == Direction::Rx).unwrap();
+        rx.kernel_ts_ns = None;
+        assert_eq!(compare(&ids(), &wire, &recorded, Ending::Finished).rx_without_timestamp, 1);
+    }
+}
