@@ -126,6 +126,8 @@ pub struct Controller {
     last_output_rad: f64,
     output_velocity_rad_s: f64,
     primed: bool,
+    /// Offset kept in `preload` after the output encoder was lost (see `freeze_bias`).
+    frozen_delta_rad: f64,
 }
 
 impl Controller {
@@ -150,6 +152,7 @@ impl Controller {
             last_output_rad: start_rad,
             output_velocity_rad_s: 0.0,
             primed: false,
+            frozen_delta_rad: 0.0,
         }
     }
 
@@ -167,8 +170,31 @@ impl Controller {
             self.mode = mode;
             self.delta_rad = 0.0;
             self.single_integral = 0.0;
+            self.frozen_delta_rad = 0.0;
         }
         self.single_drive = self.active.iter().position(|a| *a).unwrap_or(0);
+    }
+
+    /// Change the mode so the torque of the single drive does not jump: its integral starts
+    /// at the torque it has now minus what the P and D terms give (bumpless transfer).
+    pub fn set_mode_bumpless(&mut self, mode: Mode, torque_now_nm: &[f64; MAX_DRIVES]) {
+        self.set_mode(mode);
+        if mode == Mode::Single {
+            let k = self.single_drive.min(MAX_DRIVES - 1);
+            let p = &self.params;
+            let e = self.profile.position_rad - self.last_actuator_rad[k];
+            let pd = p.kp_nm_per_rad * e + p.kd_nms_per_rad * (self.profile.velocity_rad_s - self.velocity_rad_s[k]);
+            self.single_integral = torque_now_nm[k] - pd;
+        }
+    }
+
+    /// Lose the output encoder: `preload_bias` becomes `preload` with the integral part of
+    /// delta kept as a constant offset, so the torque does not jump.
+    pub fn freeze_bias(&mut self) {
+        if self.mode == Mode::PreloadBias {
+            self.frozen_delta_rad = self.delta_rad;
+            self.mode = Mode::Preload;
+        }
     }
 
     /// Which drives carry the axis; the others get zero torque. `single` works on the first
@@ -244,6 +270,7 @@ impl Controller {
     pub fn reset_at(&mut self, position_rad: f64) {
         self.profile = Profile::at(position_rad);
         self.delta_rad = 0.0;
+        self.frozen_delta_rad = 0.0;
         self.single_integral = 0.0;
         self.primed = false;
     }
@@ -306,7 +333,7 @@ impl Controller {
                     let ev = v_ref - self.output_velocity_rad_s;
                     self.delta_rad + p.delta_kp * e + p.delta_kd_s * ev
                 } else {
-                    0.0
+                    self.frozen_delta_rad
                 };
                 for i in 0..n {
                     if !self.active[i] {

@@ -125,6 +125,7 @@ const SCHEMA_CYCLE: &str = r#"{
     "preload_torque_nm": {"type": ["number", "null"], "description": "Torque the members spend against each other, N m"},
     "preload_loss_w": {"type": ["number", "null"], "description": "Copper loss of the preload torque, W"},
     "preload_energy_j": {"type": ["number", "null"], "description": "Integral of the preload loss since start, J"},
+    "ramping": {"type": "boolean", "description": "A ramp's torque slew limit was on this cycle"},
     "drives": {
       "type": "array",
       "maxItems": 8,
@@ -144,7 +145,7 @@ const SCHEMA_CYCLE: &str = r#"{
       }
     }
   },
-  "required": ["cycle", "t_ns", "wake_late_ns", "compute_ns", "mode", "target_rad", "setpoint_rad", "output_rad", "delta_rad", "missed_frames", "axis_state", "torque_difference_nm", "backlash_crossings", "preload_torque_nm", "preload_loss_w", "preload_energy_j", "drives"]
+  "required": ["cycle", "t_ns", "wake_late_ns", "compute_ns", "mode", "target_rad", "setpoint_rad", "output_rad", "delta_rad", "missed_frames", "axis_state", "torque_difference_nm", "backlash_crossings", "preload_torque_nm", "preload_loss_w", "preload_energy_j", "ramping", "drives"]
 }"#;
 
 const SCHEMA_EVENT: &str = r#"{
@@ -595,6 +596,7 @@ struct CycleMsg<'a> {
     preload_torque_nm: f64,
     preload_loss_w: f64,
     preload_energy_j: f64,
+    ramping: bool,
     drives: &'a [DriveMsg],
 }
 
@@ -779,6 +781,7 @@ fn encode_cycle(c: &CycleRecord, out: &mut Vec<u8>) -> serde_json::Result<()> {
         preload_torque_nm: c.health.preload_torque_nm,
         preload_loss_w: c.health.preload_loss_w,
         preload_energy_j: c.health.preload_energy_j,
+        ramping: c.ramping,
         drives: &drives[..n],
     };
     serde_json::to_writer(out, &msg)

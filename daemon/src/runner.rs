@@ -132,6 +132,9 @@ struct Timing {
     device_hb_timeout_ns: u64,
 }
 
+/// Most cycles the torque slew limit stays on after a ramp, waiting for the law's torque.
+const SLEW_GRACE_CYCLES: u32 = 20;
+
 /// A transition in progress.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Ramp {
@@ -190,6 +193,10 @@ pub struct Runner<B: CanBus, C: Clock, S: CoSim> {
     enabling_drives: bool,
     /// Cycles the slew limit may still stay on after its ramp ended.
     slew_grace: u32,
+    /// Offset left when a slew limit ends, fading to zero (bumpless release).
+    transfer_nm: [f64; MAX_DRIVES],
+    /// The law's torques of the last cycle.
+    last_law_nm: [f64; MAX_DRIVES],
     enable_started_ns: u64,
     last_hb_ns: [u64; MAX_DRIVES + 1],
     health: Health,
@@ -315,6 +322,8 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             slew: false,
             enabling_drives: false,
             slew_grace: 0,
+            transfer_nm: [0.0; MAX_DRIVES],
+            last_law_nm: [0.0; MAX_DRIVES],
             enable_started_ns: 0,
             last_hb_ns: [start; MAX_DRIVES + 1],
             health: Health::default(),
@@ -388,9 +397,10 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             return false;
         }
         let ok = self.ctl.set_target_limited(target_rad, v, a);
-        if ok && self.ramp == Ramp::None {
-            // A move starts from rest on the law's own torque; a slew limit would only lag it.
-            self.slew = false;
+        if ok && self.ramp == Ramp::None && self.slew {
+            // A slew limit would only lag the move; what it still holds back fades instead.
+            let law = self.last_law_nm;
+            self.release_slew(&law);
         }
         if ok {
             self.event(EventKind::MoveAccepted { target_rad });
@@ -1011,7 +1021,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
                 let scale = (self.ctl.preload_scale() - step).max(0.0);
                 self.ctl.set_preload_scale(scale);
                 if scale <= 0.0 {
-                    self.ctl.set_mode(Mode::Single);
+                    self.ctl.set_mode_bumpless(Mode::Single, &self.last_cmd_nm);
                     self.ramp = Ramp::None;
                 }
             }
@@ -1052,6 +1062,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         }
         let dt = self.timing.period_ns as f64 * 1e-9;
         let out = self.ctl.step(&inputs, dt);
+        self.last_law_nm = out.torque_nm;
         let mut missed = 0u32;
         let mut settled = true;
         for i in 0..self.n {
@@ -1072,7 +1083,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
                 AxisState::Enabling => (self.enable_controlword(i, d.state), 0.0),
                 _ => (Controlword::DISABLE_VOLTAGE, 0.0),
             };
-            let mut torque_nm = wanted;
+            let mut torque_nm = wanted + self.transfer_nm[i];
             if self.slew && cw == Controlword::ENABLE_OPERATION {
                 let max_step = self.torque_limit_nm[i] * self.timing.ramp_step;
                 let last = self.last_cmd_nm[i];
@@ -1091,15 +1102,23 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             self.last_cw[i] = cw.0;
             self.send(DriveRpdo { controlword: cw.0, target_torque: pm }.encode(d.node));
         }
-        // After a ramp the limit stays until the law's torque is reached, for at most one more
-        // ramp time (a moving axis never "reaches" it, and must not stay slowed down).
+        // After a ramp the limit stays until the law's torque is reached, for at most
+        // SLEW_GRACE_CYCLES (a move ends it at once: see `move_to`). Rate-limiting a feedback
+        // loop for long makes it lag and oscillate, so the limit is only for transitions.
+        let ramping = self.slew;
         if self.slew && self.ramp == Ramp::None && self.axis_state != AxisState::Disabling {
             self.slew_grace = self.slew_grace.saturating_sub(1);
             if settled || self.slew_grace == 0 {
-                self.slew = false;
+                self.release_slew(&out.torque_nm);
             }
         } else {
-            self.slew_grace = (1.0 / self.timing.ramp_step).ceil() as u32;
+            self.slew_grace = SLEW_GRACE_CYCLES;
+        }
+        // The offset left by a release fades at the ramp's rate.
+        for i in 0..self.n {
+            let fade = self.torque_limit_nm[i] * self.timing.ramp_step;
+            let t = self.transfer_nm[i];
+            self.transfer_nm[i] = if t.abs() <= fade { 0.0 } else { t - fade * t.signum() };
         }
         if !self.encoder.fresh {
             missed += 1;
@@ -1125,6 +1144,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             missed_frames: missed,
             axis_state: self.axis_state,
             health: self.health,
+            ramping,
         };
         for i in 0..self.n {
             if let Some(d) = self.drives[i] {
@@ -1142,6 +1162,19 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         self.record(Record::Cycle(rec));
         self.publish(&out);
         self.cycle += 1;
+    }
+
+    /// End the slew limit without a step: the difference between what was sent and what the
+    /// law wants becomes an offset that fades at the ramp's rate.
+    fn release_slew(&mut self, law_nm: &[f64; MAX_DRIVES]) {
+        self.slew = false;
+        for i in 0..self.n {
+            self.transfer_nm[i] = if self.active[i] && !self.lost[i] {
+                self.last_cmd_nm[i] - law_nm[i] * self.torque_scale
+            } else {
+                0.0
+            };
+        }
     }
 
     fn update_health(&mut self, dt: f64) {
@@ -1372,8 +1405,8 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         self.ctl.set_active(self.active);
         if self.ctl.mode() != Mode::Single && !(healthy >= 2 && pos && neg) {
             self.ramp = Ramp::ToSingle;
+            self.slew = true;
         }
-        self.slew = true;
         if self.timing.policy == Policy::Hold {
             self.hold(node, code);
         } else {
@@ -1391,9 +1424,9 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         }
         self.encoder_lost = true;
         if self.ctl.mode() == Mode::PreloadBias {
-            self.ctl.set_mode(Mode::Preload);
+            // The bias found so far stays (frozen); only its output-encoder terms go.
+            self.ctl.freeze_bias();
         }
-        self.slew = true;
         if self.timing.policy == Policy::Hold {
             self.hold(node, code);
         } else {

@@ -98,6 +98,8 @@ pub struct CycleRecord {
     pub missed_frames: u32,
     pub axis_state: AxisState,
     pub health: Health,
+    /// The torque slew limit of a ramp (enable, disable, degrade, mode change) was on.
+    pub ramping: bool,
 }
 
 /// Why something notable happened. Numbers only: the recorder writes the text.
