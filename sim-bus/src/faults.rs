@@ -134,6 +134,42 @@ pub fn parse_fault(kind: &str, node_id: Option<u8>, value: Option<f64>) -> Resul
     Ok(Fault::node(need_node()?, kind_v))
 }
 
+/// A command to a running emulator (one line on `tandem-sim`'s standard input).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SimCommand {
+    Inject(Fault),
+    Clear,
+}
+
+/// Parse `fault <kind> [node|-] [value]` or `clear`.
+pub fn parse_command(line: &str) -> Result<SimCommand, String> {
+    let mut w = line.split_whitespace();
+    match w.next() {
+        Some("clear") => Ok(SimCommand::Clear),
+        Some("fault") => {
+            let kind = w.next().ok_or("fault: give a kind, e.g. `fault drop 2 1.0`")?;
+            let node = match w.next() {
+                None | Some("-") => None,
+                Some(n) => Some(n.parse::<u8>().map_err(|_| format!("fault {kind}: node id '{n}' is not a number"))?),
+            };
+            let value = match w.next() {
+                None => None,
+                Some(v) => Some(parse_value(v).ok_or_else(|| format!("fault {kind}: value '{v}' is not a number"))?),
+            };
+            parse_fault(kind, node, value).map(SimCommand::Inject)
+        }
+        Some(other) => Err(format!("unknown command '{other}': use `fault <kind> [node|-] [value]` or `clear`")),
+        None => Err("empty command".into()),
+    }
+}
+
+fn parse_value(v: &str) -> Option<f64> {
+    match v.strip_prefix("0x") {
+        Some(hex) => u32::from_str_radix(hex, 16).ok().map(f64::from),
+        None => v.parse().ok(),
+    }
+}
+
 impl RawFault {
     pub fn validate(&self) -> Result<PlannedFault, String> {
         if !(self.at_s.is_finite() && self.at_s >= 0.0) {
@@ -157,6 +193,22 @@ impl RawFault {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn parses_commands() {
+        assert_eq!(parse_command("clear"), Ok(SimCommand::Clear));
+        assert_eq!(
+            parse_command("fault drop 2 0.5"),
+            Ok(SimCommand::Inject(Fault::node(2, FaultKind::Drop { fraction: 0.5 })))
+        );
+        assert_eq!(
+            parse_command("fault emcy 1 0x2310"),
+            Ok(SimCommand::Inject(Fault::node(1, FaultKind::Emcy { code: 0x2310 })))
+        );
+        assert_eq!(parse_command("fault bus_off"), Ok(SimCommand::Inject(Fault::bus(FaultKind::BusOff))));
+        assert!(parse_command("fault drop x").is_err());
+        assert!(parse_command("explode").is_err());
+    }
 
     #[test]
     fn parses_every_kind_and_refuses_nonsense() {

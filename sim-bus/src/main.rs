@@ -81,7 +81,27 @@ fn run(args: &Args) -> Result<(), String> {
     let mut bus = SocketCanBus::open(iface, no_filters, true).map_err(|e| bus_error(iface, &e))?;
     println!("tandem-sim: emulating {} on {iface}", device_list(&cfg));
 
-    let stats = realtime::run(&mut emu, &mut bus, &stop, monotonic_now_ns).map_err(|e| bus_error(iface, &e))?;
+    println!("tandem-sim: type `fault <kind> [node|-] [value]` or `clear` to inject faults (see docs/faults.md)");
+    let (tx, rx) = std::sync::mpsc::sync_channel(16);
+    // Reads commands until stdin closes; a closed stdin (CI, systemd) just ends the thread.
+    let _ = std::thread::Builder::new().name("tandem-sim-stdin".into()).spawn(move || {
+        for line in std::io::stdin().lines().map_while(Result::ok) {
+            if line.trim().is_empty() {
+                continue;
+            }
+            match tandem_sim::faults::parse_command(&line) {
+                Ok(cmd) => {
+                    if tx.send(cmd).is_err() {
+                        break;
+                    }
+                    eprintln!("tandem-sim: {}", line.trim());
+                }
+                Err(e) => eprintln!("tandem-sim: {e}"),
+            }
+        }
+    });
+    let stats = realtime::run_with_commands(&mut emu, &mut bus, &stop, monotonic_now_ns, Some(&rx))
+        .map_err(|e| bus_error(iface, &e))?;
     println!(
         "tandem-sim: stopped: {} frames in, {} out, {} dropped (tx queue full), {} error frames, {} extended/remote frames ignored",
         stats.frames_in, stats.frames_out, stats.frames_dropped, stats.error_frames, stats.foreign_frames

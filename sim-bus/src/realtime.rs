@@ -14,6 +14,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use tandem_drivers::{BusError, CanBus, Frame};
 
 use crate::emulator::Emulator;
+use crate::faults::SimCommand;
 
 /// The longest the emulator goes without being advanced, ns.
 pub const TICK_NS: u64 = 1_000_000;
@@ -43,6 +44,17 @@ pub fn run<B: CanBus>(
     stop: &AtomicBool,
     clock: impl Fn() -> u64,
 ) -> Result<RunStats, BusError> {
+    run_with_commands(emu, bus, stop, clock, None)
+}
+
+/// [`run`], also taking fault commands (`tandem-sim`'s standard input) between frames.
+pub fn run_with_commands<B: CanBus>(
+    emu: &mut Emulator,
+    bus: &mut B,
+    stop: &AtomicBool,
+    clock: impl Fn() -> u64,
+    commands: Option<&std::sync::mpsc::Receiver<SimCommand>>,
+) -> Result<RunStats, BusError> {
     let mut stats = RunStats::default();
     // Filled by the emulator's callback, drained to the bus after each call; the emulator
     // sends at most a few frames per device per call, so this never grows past its start size.
@@ -50,6 +62,13 @@ pub fn run<B: CanBus>(
     let t0 = clock();
     let mut next_tick_ns = t0;
     while !stop.load(Ordering::Relaxed) {
+        while let Some(cmd) = commands.and_then(|c| c.try_recv().ok()) {
+            match cmd {
+                SimCommand::Inject(f) => emu.inject(f, &mut |fr| outbox.push(fr)),
+                SimCommand::Clear => emu.clear_faults(),
+            }
+            flush(bus, &mut outbox, &mut stats)?;
+        }
         let now = clock();
         if now >= next_tick_ns {
             emu.advance_to(now.saturating_sub(t0), &mut |f| outbox.push(f));
@@ -125,6 +144,31 @@ mod tests {
             t
         };
         run(emu, bus, &stop, clock).unwrap()
+    }
+
+    #[test]
+    fn a_fault_command_reaches_the_running_emulator() {
+        let mut emu = emulator();
+        let bus = MemBus::new();
+        let mut sim_end = bus.endpoint();
+        let mut master = bus.endpoint();
+        let (tx, rx) = std::sync::mpsc::sync_channel(4);
+        tx.send(crate::faults::parse_command("fault emcy 2 0x2310").unwrap()).unwrap();
+        let stop = AtomicBool::new(false);
+        let now = Cell::new(T0_NS);
+        let clock = || {
+            let t = now.get();
+            now.set(t + 100_000);
+            if t >= T0_NS + 20_000_000 {
+                stop.store(true, Ordering::Relaxed);
+            }
+            t
+        };
+        run_with_commands(&mut emu, &mut sim_end, &stop, clock, Some(&rx)).unwrap();
+        let emcy: Vec<Frame> = drain(&mut master).into_iter().filter(|f| f.raw_id() == 0x082).collect();
+        assert_eq!(emcy.len(), 1, "one EMCY from node 2");
+        assert_eq!(&emcy[0].payload()[..2], &[0x10, 0x23]);
+        assert_eq!(emu.drive_state(1).map(|s| s.is_fault()), Some(true));
     }
 
     fn drain(ep: &mut MemEndpoint) -> Vec<Frame> {

@@ -242,3 +242,28 @@ fn every_fault_under_every_policy() {
         );
     }
 }
+
+/// The scripted plan of config/sim-faults.toml, run in the embedded emulator: drive 2 goes
+/// silent at 5 s of emulator time and the degrade policy carries on with drive 1.
+#[test]
+fn the_fault_plan_in_the_example_config_runs_in_the_embedded_emulator() {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../config/sim-faults.toml");
+    let cfg = Config::from_path(std::path::Path::new(path)).unwrap();
+    assert_eq!(cfg.supervision.policy, Policy::Degrade);
+    let mut r = embedded::runner(&cfg, StepClock::new(), None).unwrap();
+    r.bring_up().unwrap();
+    assert!(r.set_target(20f64.to_radians()));
+    let mut detected_at_s = None;
+    for _ in 0..6000 {
+        r.run_cycle();
+        if detected_at_s.is_none() && r.last_fault().is_some() {
+            detected_at_s = Some(r.sim().emulator().time_ns() as f64 * 1e-9);
+        }
+    }
+    let t = detected_at_s.expect("the planned fault was detected");
+    assert!((5.0..=5.004).contains(&t), "detected at {t} s of emulator time");
+    assert_eq!(r.last_fault(), Some((2, FaultCode::TpdoTimeout)));
+    assert_eq!(r.axis_state(), AxisState::Degraded);
+    assert_eq!(r.controller().mode(), tandem_daemon::telemetry::Mode::Single);
+    assert!(r.set_target(25f64.to_radians()), "degraded moves are accepted");
+}
