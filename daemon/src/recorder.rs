@@ -897,6 +897,7 @@ pub(crate) mod tests {
                             missed_frames: (r % 3) as u32,
                             axis_state: AxisState::Enabled,
                             health: Health { backlash_crossings: r % 7, preload_torque_nm: 1.5, ..Health::default() },
+                            ramping: r % 2 == 0,
                         })
                     }
                     _ => {

@@ -1168,12 +1168,9 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
     /// law wants becomes an offset that fades at the ramp's rate.
     fn release_slew(&mut self, law_nm: &[f64; MAX_DRIVES]) {
         self.slew = false;
-        for i in 0..self.n {
-            self.transfer_nm[i] = if self.active[i] && !self.lost[i] {
-                self.last_cmd_nm[i] - law_nm[i] * self.torque_scale
-            } else {
-                0.0
-            };
+        for (i, law) in law_nm.iter().enumerate().take(self.n) {
+            self.transfer_nm[i] =
+                if self.active[i] && !self.lost[i] { self.last_cmd_nm[i] - law * self.torque_scale } else { 0.0 };
         }
     }
 

@@ -278,17 +278,15 @@ impl Emulator {
                     continue;
                 }
                 match fault.kind {
-                    FaultKind::Drop { fraction } => {
-                        if self.rng.next_f64() < fraction {
+                    FaultKind::Drop { fraction }
+                        if self.rng.next_f64() < fraction => {
                             send = false;
                         }
-                    }
-                    FaultKind::Corrupt { fraction } => {
-                        if self.rng.next_f64() < fraction {
+                    FaultKind::Corrupt { fraction }
+                        if self.rng.next_f64() < fraction => {
                             frame.len = if frame.len > 0 { frame.len - 1 } else { 1 };
                             frame.data[0] ^= 0xA5;
                         }
-                    }
                     FaultKind::Delay { delay_ms } => {
                         if self.delayed.len() < self.delayed.capacity() {
                             self.delayed.push_back((self.time_ns + (delay_ms * 1e6) as u64, frame));

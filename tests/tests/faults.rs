@@ -122,7 +122,7 @@ fn scenario(fault: Fault, blamed: u8, policy: Policy) -> Row {
     assert_eq!(node, blamed, "{tag}: blames node {node} with {code:?} after {detect_cycles} cycles");
     // Which drives must lose their torque: all for stop_all and bus faults, else the faulty one.
     let bus_fault = blamed == 0;
-    let all_off = policy == Policy::StopAll || bus_fault || blamed == 10 && policy == Policy::StopAll;
+    let all_off = policy == Policy::StopAll || bus_fault;
     let must_be_off: Vec<usize> = if all_off {
         vec![0, 1]
     } else if blamed == 2 {
