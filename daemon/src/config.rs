@@ -316,7 +316,28 @@ fn non_negative(key: &str, v: f64) -> Result<f64, SpannedError> {
     if v.is_finite() && v >= 0.0 { Ok(v) } else { Err(err(format!("{key} must be zero or more, got {v}"), None)) }
 }
 
+/// Worst-case bits on the wire per cycle with `n` drives: SYNC, one TPDO (8 bytes) and one
+/// RPDO (4 bytes) per drive, the encoder TPDO (4 bytes), and the daemon's heartbeat as if it
+/// came every cycle. Worst-case bit stuffing, 11-bit ids, intermission included.
+pub fn bits_per_cycle(n: usize) -> u32 {
+    use tandem_drivers::Frame;
+    let bits = |len: usize| Frame::from_raw(0x7FF, &[0xFF; 8][..len]).map_or(0, |f| f.bit_length(true));
+    let n = u32::try_from(n).unwrap_or(u32::MAX);
+    bits(0) + n * (bits(8) + bits(4)) + bits(4) + bits(1)
+}
+
+/// Fraction of the bus a configuration needs in the worst case (1.0 = the whole period).
+pub fn bus_load(bitrate: u32, period_ns: u64, n_drives: usize) -> f64 {
+    let bit_ns = 1e9 / f64::from(bitrate.max(1));
+    f64::from(bits_per_cycle(n_drives)) * bit_ns / period_ns as f64
+}
+
 impl Config {
+    /// Worst-case bus load of this configuration, if it has a bus.
+    pub fn bus_load(&self) -> Option<f64> {
+        self.bus.as_ref().map(|b| bus_load(b.bitrate, self.daemon.period_ns, self.axis.drives.len()))
+    }
+
     /// The embedded default.
     pub fn embedded() -> Result<Self, ConfigError> {
         Self::from_toml("embedded config/sim.toml", EMBEDDED_SIM_TOML)
@@ -488,6 +509,21 @@ impl Config {
         }
         if supervision.receive_window_ns >= daemon.period_ns {
             return Err(err("supervision.receive_window_us must be shorter than daemon.period_us", None));
+        }
+        if let Some(b) = &bus {
+            let load = bus_load(b.bitrate, daemon.period_ns, axis.drives.len());
+            if load > 1.0 {
+                return Err(err(
+                    format!(
+                        "bus.bitrate: {} drives at {} us need {:.0} % of a {} bit/s bus in the worst case; raise the bitrate or daemon.period_us",
+                        axis.drives.len(),
+                        daemon.period_ns / 1000,
+                        load * 100.0,
+                        b.bitrate
+                    ),
+                    None,
+                ));
+            }
         }
         let has_plant = raw.plant.is_some();
         if bus.is_none() && !has_plant {

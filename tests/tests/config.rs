@@ -479,3 +479,19 @@ proptest! {
         check_total(&String::from_utf8_lossy(&out))?;
     }
 }
+
+#[test]
+fn a_configuration_the_bus_cannot_carry_is_refused() {
+    use tandem_daemon::config::{bits_per_cycle, bus_load};
+    // can-protocols.md §5.1: 2 drives + encoder at 1 ms is 610 worst-case bits without the
+    // heartbeat; ours adds a 1-byte heartbeat (65 bits).
+    assert_eq!(bits_per_cycle(2), 610 + 65);
+    assert!((bus_load(1_000_000, 1_000_000, 2) - 0.675).abs() < 1e-9);
+    let hw = tandem_daemon::config::EMBEDDED_SIM_TOML.replace("[plant]\n", "[bus]\ninterface = \"can0\"\nbitrate = 500000\n\n[plant]\n");
+    let e = Config::from_toml("bad.toml", &hw).unwrap_err().to_string();
+    assert!(!e.contains('\n'), "{e}");
+    assert!(e.contains("bus.bitrate") && e.contains("135 %"), "{e}");
+    let ok = hw.replace("bitrate = 500000", "bitrate = 1000000");
+    let cfg = Config::from_toml("ok.toml", &ok).unwrap();
+    assert!((cfg.bus_load().unwrap() - 0.675).abs() < 1e-9);
+}

@@ -147,3 +147,38 @@ fn torque_never_steps_at_enable_degrade_or_disable() {
     eprintln!("ramps: {checked:?} drive-cycles checked (enable, degrade, disable), worst step {worst:.4} N m, allowed {allowed:.4}");
     assert!(checked.iter().all(|c| *c > 50), "each ramp was seen: {checked:?}");
 }
+
+#[test]
+fn error_frames_are_events_and_bus_off_stops_all() {
+    use tandem_drivers::{CanBus, Frame};
+    let cfg = policy_config(Policy::Degrade);
+    let plant = embedded::plant_for(&cfg).unwrap();
+    let path = std::env::temp_dir().join(format!("tandem-errframes-{}.mcap", std::process::id()));
+    let (mut sink, rec) = recorder::start(RecorderConfig::new(&path), &[]).unwrap();
+    sink.set_lossless(true);
+    let bus = MemBus::new();
+    let mut kernel = bus.endpoint(); // stands in for the controller reporting errors
+    let mut r = embedded::runner_on(&cfg, StepClock::new(), &plant, &bus).unwrap().with_recorder(sink);
+    r.bring_up().unwrap();
+    run(&mut r, 100);
+    // Error warning (controller class 0x004, data[1] = TX_WARNING): an event, not a fault.
+    let warn = Frame::from_raw(tandem_drivers::frame::ERR_FLAG | 0x004, &[0, 0x08, 0, 0, 0, 0, 0, 0]).unwrap();
+    kernel.send(&warn).unwrap();
+    run(&mut r, 10);
+    assert_eq!(r.last_fault(), None);
+    assert_eq!(r.axis_state(), AxisState::Enabled);
+    // Bus-off (class 0x040): no policy survives it.
+    let off = Frame::from_raw(tandem_drivers::frame::ERR_FLAG | 0x040, &[0; 8]).unwrap();
+    kernel.send(&off).unwrap();
+    run(&mut r, 2);
+    assert_eq!(r.last_fault().map(|f| f.1), Some(tandem_daemon::telemetry::FaultCode::BusOff));
+    assert_eq!(r.axis_state(), AxisState::Faulted);
+    r.shutdown();
+    drop(r);
+    rec.finish().unwrap();
+    let file = recording::read(&path).unwrap();
+    std::fs::remove_file(&path).ok();
+    let classes: Vec<f64> =
+        file.events.iter().filter(|e| e["kind"] == "bus_error_frame").filter_map(|e| e["value"].as_f64()).collect();
+    assert_eq!(classes, vec![4.0, 64.0], "one event per error class");
+}
