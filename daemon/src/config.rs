@@ -300,6 +300,8 @@ pub struct Config {
     pub supervision: SupervisionConfig,
     pub api: ApiConfig,
     pub realtime: RealtimeConfig,
+    /// eps(y*) / delta(y*) tables from `axis.calibration_file`, if given.
+    pub calibration: Option<crate::calibration::Table>,
     /// Whether the file has a `[plant]` section (needed when no bus is configured).
     pub has_plant: bool,
 }
@@ -540,6 +542,7 @@ impl Config {
             axis,
             control,
             supervision,
+            calibration: None,
             api: raw.api.validate()?,
             realtime: raw.realtime.validate()?,
             has_plant,

@@ -128,6 +128,10 @@ pub struct Controller {
     primed: bool,
     /// Offset kept in `preload` after the output encoder was lost (see `freeze_bias`).
     frozen_delta_rad: f64,
+    /// eps per drive from a calibration table, for the current target.
+    eps_override: Option<[f64; MAX_DRIVES]>,
+    /// Delta feed-forward from a calibration table, for the current target.
+    delta_ff_rad: f64,
 }
 
 impl Controller {
@@ -153,6 +157,8 @@ impl Controller {
             output_velocity_rad_s: 0.0,
             primed: false,
             frozen_delta_rad: 0.0,
+            eps_override: None,
+            delta_ff_rad: 0.0,
         }
     }
 
@@ -186,6 +192,19 @@ impl Controller {
             let pd = p.kp_nm_per_rad * e + p.kd_nms_per_rad * (self.profile.velocity_rad_s - self.velocity_rad_s[k]);
             self.single_integral = torque_now_nm[k] - pd;
         }
+    }
+
+    /// Offsets of a calibration table for the move just accepted: eps per drive (replacing the
+    /// configured ones) and a delta feed-forward the eq. 15 integral adds to.
+    pub fn set_offsets(&mut self, eps_rad: [f64; MAX_DRIVES], delta_ff_rad: f64) {
+        self.eps_override = Some(eps_rad);
+        self.delta_ff_rad = delta_ff_rad;
+    }
+
+    /// Back to the configured eps and no feed-forward.
+    pub fn clear_offsets(&mut self) {
+        self.eps_override = None;
+        self.delta_ff_rad = 0.0;
     }
 
     /// Lose the output encoder: `preload_bias` becomes `preload` with the integral part of
@@ -331,7 +350,7 @@ impl Controller {
                 let delta = if bias {
                     let e = s - inputs.output_rad;
                     let ev = v_ref - self.output_velocity_rad_s;
-                    self.delta_rad + p.delta_kp * e + p.delta_kd_s * ev
+                    self.delta_ff_rad + self.delta_rad + p.delta_kp * e + p.delta_kd_s * ev
                 } else {
                     self.frozen_delta_rad
                 };
@@ -339,7 +358,7 @@ impl Controller {
                     if !self.active[i] {
                         continue;
                     }
-                    let eps = p.eps_rad[i] * self.preload_scale;
+                    let eps = self.eps_override.map_or(p.eps_rad[i], |e| e[i]) * self.preload_scale;
                     let r = s + eps + delta;
                     let lim = p.torque_limit_nm[i];
                     let u = p.kp_nm_per_rad * (r - inputs.actuator_rad[i])

@@ -6,6 +6,7 @@
 //! thread only through bounded lock-free queues carrying the plain records of [`telemetry`].
 
 pub mod api;
+pub mod calibration;
 pub mod clock;
 pub mod config;
 pub mod control;

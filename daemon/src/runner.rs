@@ -197,6 +197,8 @@ pub struct Runner<B: CanBus, C: Clock, S: CoSim> {
     transfer_nm: [f64; MAX_DRIVES],
     /// The law's torques of the last cycle.
     last_law_nm: [f64; MAX_DRIVES],
+    /// eps(y*) and delta(y*) tables, if the axis is calibrated.
+    calibration: Option<crate::calibration::Table>,
     enable_started_ns: u64,
     last_hb_ns: [u64; MAX_DRIVES + 1],
     health: Health,
@@ -324,6 +326,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             slew_grace: 0,
             transfer_nm: [0.0; MAX_DRIVES],
             last_law_nm: [0.0; MAX_DRIVES],
+            calibration: cfg.calibration.clone(),
             enable_started_ns: 0,
             last_hb_ns: [start; MAX_DRIVES + 1],
             health: Health::default(),
@@ -334,6 +337,12 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             tx_full_total: 0,
             last_error_class: 0,
         })
+    }
+
+    /// Use `table` for eps(y*) and the delta feed-forward of every move from now on (None:
+    /// the configured constant eps, no feed-forward).
+    pub fn set_calibration(&mut self, table: Option<crate::calibration::Table>) {
+        self.calibration = table;
     }
 
     /// Record every frame and cycle into `sink`.
@@ -397,6 +406,12 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             return false;
         }
         let ok = self.ctl.set_target_limited(target_rad, v, a);
+        if ok {
+            match self.calibration.as_ref().and_then(|t| t.offsets(target_rad)) {
+                Some(o) => self.ctl.set_offsets(o.eps_rad, o.delta_rad),
+                None => self.ctl.clear_offsets(),
+            }
+        }
         if ok && self.ramp == Ramp::None && self.slew {
             // A slew limit would only lag the move; what it still holds back fades instead.
             let law = self.last_law_nm;
