@@ -350,7 +350,10 @@ impl Controller {
                 let delta = if bias {
                     let e = s - inputs.output_rad;
                     let ev = v_ref - self.output_velocity_rad_s;
-                    self.delta_ff_rad + self.delta_rad + p.delta_kp * e + p.delta_kd_s * ev
+                    // The whole bias is bounded, not only its integral: an unstable loop must
+                    // not be able to push the references anywhere.
+                    let lim = p.delta_limit_rad;
+                    self.delta_ff_rad + (self.delta_rad + p.delta_kp * e + p.delta_kd_s * ev).clamp(-lim, lim)
                 } else {
                     self.frozen_delta_rad
                 };

@@ -127,6 +127,8 @@ pack_initramfs() {
   for b in "${BINS[@]}"; do cp "$BIN_DIR/$b" "$root/bin/"; done
   add_program "$(command -v candump)" "$root"
   add_program "$(command -v cansend)" "$root"
+  # busybox-static has no chrt; util-linux's needs only libc.
+  add_program "$(command -v chrt)" "$root"
   # can-dev before vcan (vcan depends on it), can before can-raw.
   for m in can can-dev can-raw vcan; do add_module "$kver" "$m" "$root/lib/modules"; done
   cp "$HERE/vcan0.toml" "$root/etc/vcan0.toml"

@@ -29,6 +29,9 @@ pub fn parse(text: &str) -> Result<Vec<WireFrame>, String> {
         if line.is_empty() {
             continue;
         }
+        if line.starts_with("DROPCOUNT") {
+            return Err(format!("candump lost frames (line {}): {line}", i + 1));
+        }
         out.push(parse_line(line).map_err(|e| format!("candump line {}: {e}: {line:?}", i + 1))?);
     }
     Ok(out)

@@ -180,9 +180,8 @@ pub fn compare(ids: &AxisIds, wire: &[WireFrame], recorded: &[RecordedFrame], en
             let end = (cursor + window).min(positions.len());
             // Identical frames repeat (heartbeats): where the recording has the kernel's
             // timestamp, prefer the wire frame that carries the same one.
-            let same_time = |j: usize| {
-                f.kernel_ts_ns.is_some_and(|ts| (ts / 1000).abs_diff(wire[positions[j]].t_ns / 1000) <= 1)
-            };
+            let same_time =
+                |j: usize| f.kernel_ts_ns.is_some_and(|ts| (ts / 1000).abs_diff(wire[positions[j]].t_ns / 1000) <= 1);
             let found = (cursor..end)
                 .find(|&j| wire[positions[j]].frame == f.frame && same_time(j))
                 .or_else(|| (cursor..end).find(|&j| wire[positions[j]].frame == f.frame));
@@ -255,7 +254,7 @@ mod tests {
     use tandem_daemon::config::EMBEDDED_SIM_TOML;
 
     fn ids() -> AxisIds {
-        AxisIds::from_config(&Config::from_toml(EMBEDDED_SIM_TOML, "sim.toml").unwrap())
+        AxisIds::from_config(&Config::from_toml("sim.toml", EMBEDDED_SIM_TOML).unwrap())
     }
 
     fn w(t_us: u64, id: u16, data: &[u8]) -> WireFrame {

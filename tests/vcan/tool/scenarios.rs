@@ -88,6 +88,9 @@ impl Checks {
     }
 }
 
+/// One run: the environment, the config text, the checks to add to.
+type RunFn = fn(&Env, &str, &mut Checks);
+
 /// Runs every scenario (or those named in `only`) and prints one line per check.
 pub fn run_all(env: &Env, only: &[String]) -> Checks {
     let mut c = Checks::default();
@@ -98,7 +101,7 @@ pub fn run_all(env: &Env, only: &[String]) -> Checks {
             return c;
         }
     };
-    let runs: [(&str, fn(&Env, &str, &mut Checks)); 5] = [
+    let runs: [(&str, RunFn); 5] = [
         ("term", run_term),
         ("fault", run_fault),
         ("kill", run_kill),
@@ -163,6 +166,39 @@ fn wait_exit(child: &mut Child, timeout: Duration) -> Result<ExitStatus, String>
     }
 }
 
+/// SCHED_FIFO priorities, as a robot PC would run them: the daemon's control thread above the
+/// drives' emulator; the recorder, the API, candump and tandemctl stay at normal priority.
+const CONTROL_PRIORITY: u32 = 50;
+const SIM_PRIORITY: u32 = 40;
+
+fn realtime_priority(tid: u32, prio: u32) -> Result<(), String> {
+    let st = Command::new("chrt")
+        .args(["-f", "-p", &prio.to_string(), &tid.to_string()])
+        .stdout(Stdio::null())
+        .status()
+        .map_err(|e| format!("cannot run chrt: {e}"))?;
+    if st.success() { Ok(()) } else { Err(format!("chrt -f -p {prio} {tid}: {st}")) }
+}
+
+/// The thread of `pid` named `name` (its tid), once it exists.
+fn wait_thread(pid: u32, name: &str) -> Result<u32, String> {
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(2) {
+        if let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) {
+            for t in tasks.flatten() {
+                let comm = std::fs::read_to_string(t.path().join("comm")).unwrap_or_default();
+                if comm.trim() == name
+                    && let Some(tid) = t.file_name().to_str().and_then(|s| s.parse().ok())
+                {
+                    return Ok(tid);
+                }
+            }
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    Err(format!("tandemd has no {name} thread after 2 s"))
+}
+
 fn realtime_ns() -> u64 {
     SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
 }
@@ -204,19 +240,32 @@ impl Run {
         };
         // Every frame, and every error class (`#FFFFFFFF`), with kernel timestamps.
         let mut cd = Command::new("candump");
-        cd.arg("-L").arg(format!("{},0:0,#FFFFFFFF", run.iface));
+        // A 32 MiB receive buffer: on the VM's one slow CPU candump runs behind the real-time
+        // processes and catches up later; -d reports any frame it lost anyway.
+        cd.args(["-L", "-d", "-r", "33554432"]).arg(format!("{},0:0,#FFFFFFFF", run.iface));
         let log = File::create(&run.candump_log).map_err(|e| e.to_string())?;
         let err = File::create(run.dir.join("candump.err")).map_err(|e| e.to_string())?;
-        run.candump =
-            Some(cd.stdin(Stdio::null()).stdout(log).stderr(err).spawn().map_err(|e| format!("cannot start candump: {e}"))?);
+        run.candump = Some(
+            cd.stdin(Stdio::null())
+                .stdout(log)
+                .stderr(err)
+                .spawn()
+                .map_err(|e| format!("cannot start candump: {e}"))?,
+        );
         std::thread::sleep(Duration::from_millis(300));
         let mut sim = Command::new(run.bin("tandem-sim"));
         sim.arg("--iface").arg(&run.iface).arg("--config").arg(&run.cfg_path);
-        run.sim = Some(spawn(&mut sim, &run.dir.join("tandem-sim.log"))?);
+        let sim = spawn(&mut sim, &run.dir.join("tandem-sim.log"))?;
+        realtime_priority(sim.id(), SIM_PRIORITY)?;
+        run.sim = Some(sim);
         std::thread::sleep(Duration::from_millis(300));
         let mut d = Command::new(run.bin("tandemd"));
         d.env("NO_COLOR", "1").arg("--config").arg(&run.cfg_path).arg("--record").arg(&run.record);
-        run.daemon = Some(spawn(&mut d, &run.dir.join("tandemd.log"))?);
+        let daemon = spawn(&mut d, &run.dir.join("tandemd.log"))?;
+        let pid = daemon.id();
+        run.daemon = Some(daemon);
+        let tid = wait_thread(pid, "tandem-control")?;
+        realtime_priority(tid, CONTROL_PRIORITY)?;
         Ok(run)
     }
 
@@ -271,8 +320,10 @@ impl Run {
                 && s["axis_state"] == "enabled"
             {
                 let drives = s["drives"].as_array().cloned().unwrap_or_default();
-                let states: Vec<String> =
-                    drives.iter().map(|d| format!("node {} {}", d["node_id"], d["state"].as_str().unwrap_or("?"))).collect();
+                let states: Vec<String> = drives
+                    .iter()
+                    .map(|d| format!("node {} {}", d["node_id"], d["state"].as_str().unwrap_or("?")))
+                    .collect();
                 if drives.len() != self.cfg.axis.drives.len()
                     || drives.iter().any(|d| d["state"] != "operation_enabled")
                 {
@@ -302,7 +353,8 @@ impl Run {
             self.ctl(&["move", angle.as_str(), "--tolerance-counts", tol_s.as_str(), "--timeout", timeout.as_str()])?;
         let wall = t0.elapsed().as_secs_f64();
         if code != 0 {
-            return Err(format!("tandemctl move exit {code} after {wall:.2} s: {out} {err}"));
+            let st = self.status().map_or_else(|e| e, |s| s.to_string());
+            return Err(format!("tandemctl move exit {code} after {wall:.2} s: {out} {err}; status {st}"));
         }
         let s = self.status()?;
         let pos = s["output_position_rad"].as_f64().ok_or("no output_position_rad")?;
@@ -373,11 +425,7 @@ impl Run {
 
     fn cross_check(&self, wire: &[WireFrame], rec: &Recording, ending: Ending) -> Result<String, String> {
         let r = compare::compare(&self.ids, wire, &rec.frames, ending);
-        if r.ok() {
-            Ok(r.line())
-        } else {
-            Err(format!("{}; {}", r.line(), r.problems.join("; ")))
-        }
+        if r.ok() { Ok(r.line()) } else { Err(format!("{}; {}", r.line(), r.problems.join("; "))) }
     }
 }
 
@@ -472,8 +520,9 @@ fn run_term(env: &Env, text: &str, c: &mut Checks) {
     if !c.essential("term/bringup", || run.bring_up()) {
         run.dump();
     }
-    // Frames for nodes the axis does not have, and an error frame (bus-off class).
-    let injected = ["185#0102030405060708", "7FF#AA55", "20000040#0000000000000000"];
+    // Frames for nodes the axis does not have, and an error frame of the controller class with
+    // RX warning (a bus-off class frame would stop the axis, as it should).
+    let injected = ["185#0102030405060708", "7FF#AA55", "20000004#0004000000000000"];
     c.essential("term/inject", || {
         for f in injected {
             run.cansend(f)?;
@@ -606,7 +655,10 @@ fn run_fault(env: &Env, text: &str, c: &mut Checks) {
         let cw_off = Controlword::DISABLE_VOLTAGE.0.to_le_bytes();
         let bad = after.iter().filter(|f| f.frame.payload() != [cw_off[0], cw_off[1], 0, 0]).count();
         if after.is_empty() || bad > 0 {
-            return Err(format!("{bad} of {} RPDOs after the fault are not Disable voltage with 0 torque", after.len()));
+            return Err(format!(
+                "{bad} of {} RPDOs after the fault are not Disable voltage with 0 torque",
+                after.len()
+            ));
         }
         Ok(format!("all {} RPDOs after the fault: Disable voltage, torque 0", after.len()))
     });
