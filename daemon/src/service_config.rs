@@ -59,8 +59,7 @@ pub struct RawApi {
 #[serde(deny_unknown_fields)]
 pub struct RawRealtime {
     priority: Option<toml::Spanned<i64>>,
-    #[serde(default)]
-    cpus: toml::Spanned<Vec<i64>>,
+    cpus: Option<toml::Spanned<Vec<i64>>>,
     #[serde(default)]
     lock_memory: bool,
     prefault_stack_kib: Option<toml::Spanned<i64>>,
@@ -192,10 +191,7 @@ fn in_range(key: &str, v: &toml::Spanned<i64>, range: std::ops::RangeInclusive<i
     if range.contains(&x) {
         Ok(x)
     } else {
-        Err(SpannedError::new(
-            format!("{key} must be in {}..={}, got {x}", range.start(), range.end()),
-            Some(v.span()),
-        ))
+        Err(SpannedError::new(format!("{key} must be in {}..={}, got {x}", range.start(), range.end()), Some(v.span())))
     }
 }
 
@@ -239,14 +235,16 @@ impl RawRealtime {
             None => None,
         };
         let mut cpus = Vec::new();
-        for &c in self.cpus.get_ref() {
-            if !(0..1024).contains(&c) {
-                return Err(SpannedError::new(
-                    format!("realtime.cpus: CPU {c} is out of range 0..=1023"),
-                    Some(self.cpus.span()),
-                ));
+        if let Some(list) = &self.cpus {
+            for &c in list.get_ref() {
+                if !(0..1024).contains(&c) {
+                    return Err(SpannedError::new(
+                        format!("realtime.cpus: CPU {c} is out of range 0..=1023"),
+                        Some(list.span()),
+                    ));
+                }
+                cpus.push(c as usize);
             }
-            cpus.push(c as usize);
         }
         let max_kib = i64::from(CONTROL_STACK_KIB / 2);
         let prefault_stack_kib = match &self.prefault_stack_kib {
@@ -405,7 +403,10 @@ mod tests {
     #[test]
     fn realtime_ranges() {
         let c = rt("priority = 80\ncpus = [1, 3]\nlock_memory = true\nprefault_stack_kib = 512").unwrap();
-        assert_eq!(c, RealtimeConfig { priority: Some(80), cpus: vec![1, 3], lock_memory: true, prefault_stack_kib: 512 });
+        assert_eq!(
+            c,
+            RealtimeConfig { priority: Some(80), cpus: vec![1, 3], lock_memory: true, prefault_stack_kib: 512 }
+        );
         assert!(rt("priority = 0").unwrap_err().message.contains("realtime.priority must be in 1..=99"));
         assert!(rt("priority = 100").is_err());
         assert!(rt("cpus = [-1]").unwrap_err().message.contains("realtime.cpus"));

@@ -1,18 +1,25 @@
 //! `tandemd`: the daemon. Loads a config, brings up the drives, runs the control thread, serves
 //! the Unix-socket API and records every frame and cycle to MCAP. SIGINT or SIGTERM stop it
-//! with torque off, drives disabled and the recording finished.
+//! with torque off, drives disabled and the recording finished; SIGHUP re-reads the config.
+//!
+//! Under systemd (`systemd/tandemd.service`) it is a `Type=notify` service: `READY=1` once the
+//! drives are enabled, `WATCHDOG=1` only while the control cycle counter advances, and the API
+//! listener taken from socket activation (`LISTEN_FDS`) when there is one.
 
+use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
-use std::sync::atomic::AtomicBool;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
 
 use clap::Parser;
-use tandem_daemon::api::{self, ApiLimits};
+use tandem_daemon::api::{self, ApiLimits, ConfigView, Listen, ServerSettings};
 use tandem_daemon::clock::RealClock;
 use tandem_daemon::config::Config;
 use tandem_daemon::recorder::{self, RecordSink, Recorder, RecorderConfig};
 use tandem_daemon::runner::{CoSim, NoSim, Runner};
+use tandem_daemon::service_config::{self, CONTROL_STACK_KIB, RealtimeConfig};
 use tandem_daemon::telemetry::{Command, StatusSnapshot};
 use tandem_drivers::socketcan_bus::SocketCanBus;
 use tandem_drivers::{CanBus, IdFilter};
@@ -36,7 +43,17 @@ struct Args {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt().with_writer(std::io::stderr).with_target(false).init();
+    // No colour codes unless a person watches; no timestamps of our own under journald, which
+    // stamps every line itself (systemd sets JOURNAL_STREAM for a service's stderr).
+    let fmt = tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .with_ansi(std::io::stderr().is_terminal());
+    if std::env::var_os("JOURNAL_STREAM").is_some() {
+        fmt.without_time().init();
+    } else {
+        fmt.init();
+    }
     let args = Args::parse();
     match run(&args) {
         Ok(()) => ExitCode::SUCCESS,
@@ -109,6 +126,12 @@ fn run(args: &Args) -> Result<(), String> {
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(sig, Arc::clone(&stop)).map_err(|e| format!("cannot handle signal {sig}: {e}"))?;
     }
+    let reload = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGHUP, Arc::clone(&reload))
+        .map_err(|e| format!("cannot handle SIGHUP: {e}"))?;
+    if cfg.realtime.lock_memory {
+        lock_memory();
+    }
 
     // Open the bus before anything else, so a missing interface is the one line printed.
     enum Plant {
@@ -141,15 +164,37 @@ fn run(args: &Args) -> Result<(), String> {
 
     let (status_in, status_out) = triple_buffer::triple_buffer(&StatusSnapshot::default());
     let (cmd_tx, cmd_rx) = rtrb::RingBuffer::<Command>::new(64);
-    let limits = ApiLimits { position_min_rad: cfg.axis.position_min_rad, position_max_rad: cfg.axis.position_max_rad };
-    let server = api::spawn(&cfg.daemon.socket_path, status_out, cmd_tx, limits).map_err(|e| e.to_string())?;
+    let listen = match listenfd::ListenFd::from_env().take_unix_listener(0) {
+        Ok(Some(l)) => Listen::Inherited(l),
+        Ok(None) => Listen::Path(cfg.daemon.socket_path.clone()),
+        Err(e) => {
+            return Err(format!("socket activation: LISTEN_FDS names fd 3, but it is not a Unix stream listener: {e}"));
+        }
+    };
+    // Ping at a third of the service manager's timeout, so one late ping is not a restart.
+    let watchdog_interval = sd_notify::watchdog_enabled().map(|t| t / 3);
+    let settings = ServerSettings {
+        limits: ApiLimits::from_config(&cfg),
+        api: cfg.api.clone(),
+        own_uid: nix::unistd::geteuid().as_raw(),
+        period_ns: cfg.daemon.period_ns,
+        config: ConfigView::from_config(&cfg),
+        watchdog_interval,
+    };
+    let server = api::spawn(listen, status_out, cmd_tx, settings).map_err(|e| e.to_string())?;
     tracing::info!("{}", summary(&cfg));
+    if let Some(t) = watchdog_interval {
+        tracing::info!("systemd watchdog: pinging every {} ms while the control thread cycles", t.as_millis());
+    }
 
     let stop_c = Arc::clone(&stop);
     let cfg_c = cfg.clone();
     let control = std::thread::Builder::new()
         .name("tandem-control".into())
+        .stack_size(CONTROL_STACK_KIB as usize * 1024)
         .spawn(move || -> Result<(), String> {
+            apply_realtime(&cfg_c.realtime);
+            prefault_stack(cfg_c.realtime.prefault_stack_kib);
             match plant {
                 Plant::Hardware(bus) => {
                     let r = Runner::new(&cfg_c, bus, RealClock, NoSim).map_err(|e| e.to_string())?;
@@ -163,10 +208,130 @@ fn run(args: &Args) -> Result<(), String> {
             }
         })
         .map_err(|e| format!("cannot start the control thread: {e}"))?;
+
+    let mut stopping_told = false;
+    while !control.is_finished() {
+        std::thread::sleep(Duration::from_millis(20));
+        if stop.load(Ordering::Relaxed) && !stopping_told {
+            stopping_told = true;
+            notify(&[sd_notify::NotifyState::Stopping]);
+        }
+        if reload.swap(false, Ordering::Relaxed) {
+            reload_config(args, &cfg.text);
+        }
+    }
     let result = control.join().unwrap_or_else(|_| Err("the control thread panicked".into()));
     server.shutdown();
     finish_recording(recorder, record_path);
     result
+}
+
+fn notify(state: &[sd_notify::NotifyState<'_>]) {
+    if let Err(e) = sd_notify::notify(state) {
+        tracing::warn!("cannot notify the service manager: {e}");
+    }
+}
+
+/// SIGHUP: re-read the file, report each changed key, refuse those that need a restart.
+///
+/// Applying gains and limits in motion needs a command to the control thread that does not
+/// exist yet (`Command::SetParams`); until then the safe changes are reported as "would apply"
+/// and the running config stays as it was, so the next SIGHUP compares against it again.
+fn reload_config(args: &Args, running_text: &str) {
+    let Some(path) = &args.config else {
+        tracing::info!("SIGHUP: running the embedded config; there is no file to reload");
+        return;
+    };
+    notify(&[sd_notify::NotifyState::Reloading]);
+    match Config::from_path(path) {
+        Err(e) => tracing::error!("SIGHUP: keeping the running config: {e}"),
+        Ok(new) => match service_config::reload_plan(running_text, &new.text) {
+            Err(e) => tracing::error!("SIGHUP: keeping the running config: {}: {e}", path.display()),
+            Ok(plan) if plan.is_empty() => tracing::info!("SIGHUP: {} has no changes", path.display()),
+            Ok(plan) => {
+                for line in &plan.refused {
+                    tracing::warn!("SIGHUP: refused {line}: needs a restart (systemctl restart tandemd)");
+                }
+                for line in &plan.apply {
+                    tracing::info!("SIGHUP: would apply {line} (live parameter update not implemented yet)");
+                }
+            }
+        },
+    }
+    notify(&[sd_notify::NotifyState::Ready]);
+}
+
+fn lock_memory() {
+    use nix::sys::mman::{MlockAllFlags, mlockall};
+    match mlockall(MlockAllFlags::MCL_CURRENT | MlockAllFlags::MCL_FUTURE) {
+        Ok(()) => tracing::info!("realtime: memory locked (mlockall)"),
+        Err(e) => tracing::warn!(
+            "realtime.lock_memory: mlockall failed ({e}); memory may be paged out. \
+             Grant CAP_IPC_LOCK or raise RLIMIT_MEMLOCK (systemd: LimitMEMLOCK=infinity)"
+        ),
+    }
+}
+
+/// CPU affinity and SCHED_FIFO for the calling (control) thread, each only when permitted.
+fn apply_realtime(rt: &RealtimeConfig) {
+    if !rt.cpus.is_empty() {
+        let mut set = nix::sched::CpuSet::new();
+        let mut ok = true;
+        for &cpu in &rt.cpus {
+            if set.set(cpu).is_err() {
+                ok = false;
+            }
+        }
+        match (ok, nix::sched::sched_setaffinity(nix::unistd::Pid::from_raw(0), &set)) {
+            (true, Ok(())) => tracing::info!("realtime: control thread pinned to CPUs {:?}", rt.cpus),
+            (_, Err(e)) => tracing::warn!(
+                "realtime.cpus {:?}: cannot set the control thread's CPU affinity ({e}); it runs on any CPU",
+                rt.cpus
+            ),
+            (false, Ok(())) => tracing::warn!("realtime.cpus {:?}: some CPUs are out of range", rt.cpus),
+        }
+    }
+    if let Some(priority) = rt.priority {
+        use thread_priority::{
+            RealtimeThreadSchedulePolicy, ThreadPriority, ThreadPriorityValue, ThreadSchedulePolicy,
+            set_thread_priority_and_policy, thread_native_id,
+        };
+        let result = ThreadPriorityValue::try_from(priority).map_err(|e| e.to_string()).and_then(|v| {
+            set_thread_priority_and_policy(
+                thread_native_id(),
+                ThreadPriority::Crossplatform(v),
+                ThreadSchedulePolicy::Realtime(RealtimeThreadSchedulePolicy::Fifo),
+            )
+            .map_err(|e| match e {
+                thread_priority::Error::OS(code) => nix::errno::Errno::from_raw(code).to_string(),
+                other => format!("{other:?}"),
+            })
+        });
+        match result {
+            Ok(()) => tracing::info!("realtime: control thread runs SCHED_FIFO priority {priority}"),
+            Err(e) => tracing::warn!(
+                "realtime.priority {priority}: SCHED_FIFO not permitted ({e}); the control thread runs with \
+                 normal scheduling. Grant CAP_SYS_NICE or RLIMIT_RTPRIO >= {priority} (systemd: LimitRTPRIO={priority})"
+            ),
+        }
+    }
+}
+
+/// Touches `kib` KiB of the stack now, so the first cycles take no page faults on it.
+fn prefault_stack(kib: u32) {
+    const CHUNK: usize = 16 * 1024;
+    #[inline(never)]
+    fn touch(depth: u32) -> u8 {
+        let mut buf = [0u8; CHUNK];
+        for i in (0..CHUNK).step_by(4096) {
+            buf[i] = depth as u8;
+        }
+        std::hint::black_box(&mut buf);
+        // Using buf after the call keeps this frame alive while the deeper ones are touched.
+        let deeper = if depth == 0 { 0 } else { touch(depth - 1) };
+        deeper ^ buf[CHUNK - 1]
+    }
+    std::hint::black_box(touch(kib / 16));
 }
 
 fn control_loop<B: CanBus, S: CoSim>(
@@ -185,6 +350,7 @@ fn control_loop<B: CanBus, S: CoSim>(
         return Err(e.to_string());
     }
     tracing::info!("drives enabled; output at {:.4} deg", r.output_position_rad().to_degrees());
+    notify(&[sd_notify::NotifyState::Ready, sd_notify::NotifyState::Status("drives enabled")]);
     r.run(stop);
     let states: Vec<&str> = r.drive_states().map(|s| s.name()).collect();
     tracing::info!("stopped: torque off, drives {}", states.join(", "));
