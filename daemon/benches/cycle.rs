@@ -46,7 +46,7 @@ fn law(c: &mut Criterion) {
             b.iter(|| {
                 k += 1;
                 let x = 0.2 + (k % 1000) as f64 * 1e-4;
-                let mut inputs = Inputs { output_rad: x, ..Inputs::default() };
+                let mut inputs = Inputs { output_rad: x, output_fresh: true, actuator_fresh: [true; MAX_DRIVES], ..Inputs::default() };
                 for a in inputs.actuator_rad.iter_mut().take(n) {
                     *a = x;
                 }

@@ -232,6 +232,14 @@ pub fn status_json(s: &StatusSnapshot) -> Value {
             "preload_loss_w": h.preload_loss_w,
             "preload_energy_j": h.preload_energy_j,
         },
+        "encoder_ok": s.encoder_ok,
+        "timing": {
+            "wake_late_ns": s.timing.wake_late_ns,
+            "wake_late_max_ns": s.timing.wake_late_max_ns,
+            "compute_ns": s.timing.compute_ns,
+            "compute_max_ns": s.timing.compute_max_ns,
+            "overruns": s.timing.overruns,
+        },
         "drives": drives,
     })
 }

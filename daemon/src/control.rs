@@ -45,6 +45,10 @@ pub struct Inputs {
     pub actuator_rad: [f64; MAX_DRIVES],
     /// Output encoder position.
     pub output_rad: f64,
+    /// Which actuator positions are new this cycle (their TPDO came in the window). A stale
+    /// one holds its velocity estimate; the next fresh one spans the whole gap.
+    pub actuator_fresh: [bool; MAX_DRIVES],
+    pub output_fresh: bool,
 }
 
 /// What the law decided this cycle.
@@ -128,6 +132,9 @@ pub struct Controller {
     primed: bool,
     /// Offset kept in `preload` after the output encoder was lost (see `freeze_bias`).
     frozen_delta_rad: f64,
+    /// Cycles since each actuator's last fresh sample (velocity estimates span the gap).
+    sample_age: [u32; MAX_DRIVES],
+    output_age: u32,
     /// eps per drive from a calibration table, for the current target.
     eps_override: Option<[f64; MAX_DRIVES]>,
     /// Delta feed-forward from a calibration table, for the current target.
@@ -159,6 +166,8 @@ impl Controller {
             frozen_delta_rad: 0.0,
             eps_override: None,
             delta_ff_rad: 0.0,
+            sample_age: [0; MAX_DRIVES],
+            output_age: 0,
         }
     }
 
@@ -308,18 +317,27 @@ impl Controller {
             dt / (tau + dt)
         };
         for i in 0..n {
+            self.sample_age[i] = self.sample_age[i].saturating_add(1);
+            if !inputs.actuator_fresh[i] {
+                continue;
+            }
             let x = inputs.actuator_rad[i];
             if self.primed {
-                let raw = (x - self.last_actuator_rad[i]) / dt;
+                let raw = (x - self.last_actuator_rad[i]) / (dt * f64::from(self.sample_age[i]));
                 self.velocity_rad_s[i] += a * (raw - self.velocity_rad_s[i]);
             }
             self.last_actuator_rad[i] = x;
+            self.sample_age[i] = 0;
         }
-        if self.primed {
-            let raw = (inputs.output_rad - self.last_output_rad) / dt;
-            self.output_velocity_rad_s += a * (raw - self.output_velocity_rad_s);
+        self.output_age = self.output_age.saturating_add(1);
+        if inputs.output_fresh {
+            if self.primed {
+                let raw = (inputs.output_rad - self.last_output_rad) / (dt * f64::from(self.output_age));
+                self.output_velocity_rad_s += a * (raw - self.output_velocity_rad_s);
+            }
+            self.last_output_rad = inputs.output_rad;
+            self.output_age = 0;
         }
-        self.last_output_rad = inputs.output_rad;
         self.primed = true;
 
         let mut out = Outputs { setpoint_rad: s, profile_done: done, ..Outputs::default() };

@@ -26,7 +26,7 @@ use crate::control::{Controller, Inputs};
 use crate::recorder::RecordSink;
 use crate::telemetry::{
     AxisState, Command, CycleRecord, Direction, DriveCycle, DriveStatus, Event, EventKind, FaultCode, FrameRecord,
-    Health, MAX_DRIVES, Mode, Policy, Record, StatusSnapshot,
+    Health, LatenessHistogram, MAX_DRIVES, Mode, Policy, Record, StatusSnapshot, TimingSnapshot,
 };
 
 /// Something that runs alongside the bus in the control thread: the embedded emulator.
@@ -199,6 +199,8 @@ pub struct Runner<B: CanBus, C: Clock, S: CoSim> {
     last_law_nm: [f64; MAX_DRIVES],
     /// eps(y*) and delta(y*) tables, if the axis is calibrated.
     calibration: Option<crate::calibration::Table>,
+    timing_now: TimingSnapshot,
+    lateness: LatenessHistogram,
     enable_started_ns: u64,
     last_hb_ns: [u64; MAX_DRIVES + 1],
     health: Health,
@@ -327,6 +329,8 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             transfer_nm: [0.0; MAX_DRIVES],
             last_law_nm: [0.0; MAX_DRIVES],
             calibration: cfg.calibration.clone(),
+            timing_now: TimingSnapshot::default(),
+            lateness: LatenessHistogram::default(),
             enable_started_ns: 0,
             last_hb_ns: [start; MAX_DRIVES + 1],
             health: Health::default(),
@@ -389,6 +393,21 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
 
     pub fn output_position_rad(&self) -> f64 {
         self.encoder.position_rad
+    }
+
+    /// The cycle period, ns.
+    pub fn period_ns(&self) -> u64 {
+        self.timing.period_ns
+    }
+
+    /// Wake-up lateness of every cycle since start (real-time clock only).
+    pub fn lateness(&self) -> &LatenessHistogram {
+        &self.lateness
+    }
+
+    /// Loop timing, last and worst.
+    pub fn timing(&self) -> TimingSnapshot {
+        self.timing_now
     }
 
     /// Frames that matched no device of the axis.
@@ -481,6 +500,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         self.last_wake_late_ns = now.saturating_sub(t);
         self.t_next_ns = t + self.timing.period_ns;
         if now >= self.t_next_ns {
+            self.timing_now.overruns += 1;
             // Overran a whole period: skip the missed deadlines rather than burst.
             let behind = (now - t) / self.timing.period_ns;
             self.t_next_ns = t + (behind + 1) * self.timing.period_ns;
@@ -1069,10 +1089,12 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         self.supervise();
         self.advance_state();
 
-        let mut inputs = Inputs { output_rad: self.encoder.position_rad, ..Inputs::default() };
+        let mut inputs =
+            Inputs { output_rad: self.encoder.position_rad, output_fresh: self.encoder.fresh, ..Inputs::default() };
         for i in 0..self.n {
             if let Some(d) = self.drives[i] {
                 inputs.actuator_rad[i] = d.position_rad;
+                inputs.actuator_fresh[i] = d.fresh;
             }
         }
         let dt = self.timing.period_ns as f64 * 1e-9;
@@ -1108,7 +1130,8 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
                 }
             }
             let pm = PerMille::from_nm(torque_nm / d.gear_ratio, d.rated_torque_mnm);
-            let sent_nm = if cw == Controlword::ENABLE_OPERATION { pm.to_nm(d.rated_torque_mnm) * d.gear_ratio } else { 0.0 };
+            let sent_nm =
+                if cw == Controlword::ENABLE_OPERATION { pm.to_nm(d.rated_torque_mnm) * d.gear_ratio } else { 0.0 };
             if let Some(slot) = self.drives[i].as_mut() {
                 slot.torque_cmd_nm = sent_nm;
             }
@@ -1143,6 +1166,14 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         let stepped = self.clock.is_stepped();
         let compute_ns = if stepped { 0 } else { self.now().saturating_sub(t) };
         let wake_late_ns = if stepped { 0 } else { self.last_wake_late_ns };
+        if !stepped {
+            let tn = &mut self.timing_now;
+            tn.wake_late_ns = wake_late_ns;
+            tn.wake_late_max_ns = tn.wake_late_max_ns.max(wake_late_ns);
+            tn.compute_ns = compute_ns;
+            tn.compute_max_ns = tn.compute_max_ns.max(compute_ns);
+            self.lateness.add(wake_late_ns);
+        }
 
         let mut rec = CycleRecord {
             cycle: self.cycle,
@@ -1275,6 +1306,8 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             unexpected_frames: self.unexpected_frames,
             tx_queue_full: self.tx_full_total,
             active_drives,
+            encoder_ok: !self.encoder_lost,
+            timing: self.timing_now,
         };
         for i in 0..self.n {
             if let Some(d) = self.drives[i] {
@@ -1341,7 +1374,9 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
                 self.encoder_fault(node, FaultCode::HeartbeatTimeout);
             } else if self.encoder_mismatch() {
                 self.encoder_fault(node, FaultCode::EncoderMismatch);
-            } else if (self.ctl.profile().position_rad - self.encoder.position_rad).abs() > self.timing.following_limit_rad {
+            } else if (self.ctl.profile().position_rad - self.encoder.position_rad).abs()
+                > self.timing.following_limit_rad
+            {
                 self.fault(node, FaultCode::FollowingError);
             }
         }

@@ -297,6 +297,71 @@ pub struct StatusSnapshot {
     pub tx_queue_full: u64,
     /// Drives still carrying the axis, as a bit mask of drive indices.
     pub active_drives: u8,
+    /// The output encoder is in use (false after it was lost, until a reset).
+    pub encoder_ok: bool,
+    /// Cycle timing (0 under the stepped clock).
+    pub timing: TimingSnapshot,
+}
+
+/// Loop timing, last and worst since start, ns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct TimingSnapshot {
+    pub wake_late_ns: u64,
+    pub wake_late_max_ns: u64,
+    pub compute_ns: u64,
+    pub compute_max_ns: u64,
+    /// Cycles whose deadline had already passed when the previous one ended (overruns).
+    pub overruns: u64,
+}
+
+/// Wake-up lateness histogram of the control thread, 1 µs bins up to 10 ms. Fixed size, so the
+/// control thread can fill it without allocating.
+#[derive(Debug, Clone)]
+pub struct LatenessHistogram {
+    bins: Box<[u32; LatenessHistogram::BINS]>,
+    count: u64,
+    max_ns: u64,
+}
+
+impl Default for LatenessHistogram {
+    fn default() -> Self {
+        Self { bins: Box::new([0; Self::BINS]), count: 0, max_ns: 0 }
+    }
+}
+
+impl LatenessHistogram {
+    pub const BINS: usize = 10_000;
+
+    pub fn add(&mut self, late_ns: u64) {
+        let bin = ((late_ns / 1000) as usize).min(Self::BINS - 1);
+        self.bins[bin] = self.bins[bin].saturating_add(1);
+        self.count += 1;
+        self.max_ns = self.max_ns.max(late_ns);
+    }
+
+    pub fn count(&self) -> u64 {
+        self.count
+    }
+
+    pub fn max_ns(&self) -> u64 {
+        self.max_ns
+    }
+
+    /// The `q`-quantile (0..=1), as the upper edge of its 1 µs bin, ns.
+    pub fn quantile_ns(&self, q: f64) -> u64 {
+        if self.count == 0 {
+            return 0;
+        }
+        let rank = ((q.clamp(0.0, 1.0) * self.count as f64).ceil() as u64).max(1);
+        let mut seen = 0u64;
+        for (i, n) in self.bins.iter().enumerate() {
+            seen += u64::from(*n);
+            if seen >= rank {
+                return (i as u64 + 1) * 1000;
+            }
+        }
+        self.max_ns
+    }
 }
 
 /// Commands from the API to the control thread, through a bounded ring.

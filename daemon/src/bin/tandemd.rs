@@ -40,6 +40,12 @@ struct Args {
     /// Write the recording to this file instead of a new file in daemon.recording_dir.
     #[arg(long)]
     record: Option<PathBuf>,
+    /// On exit, print the control thread's wake-up lateness (p50, p99, max) and compute time.
+    #[arg(long)]
+    report_timing: bool,
+    /// Stop by itself after this many seconds of running (benchmarks).
+    #[arg(long, value_name = "SECS")]
+    run_for: Option<f64>,
 }
 
 fn main() -> ExitCode {
@@ -132,6 +138,8 @@ fn run(args: &Args) -> Result<(), String> {
     if cfg.realtime.lock_memory {
         lock_memory();
     }
+    // Kept open for the daemon's life: closing it gives the idle states back.
+    let _cpu_dma_latency = if cfg.realtime.priority.is_some() { hold_cpu_dma_latency() } else { None };
 
     // Open the bus before anything else, so a missing interface is the one line printed.
     enum Plant {
@@ -188,6 +196,7 @@ fn run(args: &Args) -> Result<(), String> {
     }
 
     let stop_c = Arc::clone(&stop);
+    let opts = LoopOptions { report_timing: args.report_timing, run_for_s: args.run_for };
     let cfg_c = cfg.clone();
     let control = std::thread::Builder::new()
         .name("tandem-control".into())
@@ -198,12 +207,12 @@ fn run(args: &Args) -> Result<(), String> {
             match plant {
                 Plant::Hardware(bus) => {
                     let r = Runner::new(&cfg_c, bus, RealClock, NoSim).map_err(|e| e.to_string())?;
-                    control_loop(r, sink, status_in, cmd_rx, &stop_c)
+                    control_loop(r, sink, status_in, cmd_rx, &stop_c, opts)
                 }
                 #[cfg(feature = "sim")]
                 Plant::Embedded => {
                     let r = tandem_daemon::embedded::runner(&cfg_c, RealClock, None).map_err(|e| e.to_string())?;
-                    control_loop(r, sink, status_in, cmd_rx, &stop_c)
+                    control_loop(r, sink, status_in, cmd_rx, &stop_c, opts)
                 }
             }
         })
@@ -272,8 +281,34 @@ fn lock_memory() {
     }
 }
 
-/// CPU affinity and SCHED_FIFO for the calling (control) thread, each only when permitted.
+/// Hold the CPU out of deep idle states while the daemon runs (PM QoS: write 0 to
+/// /dev/cpu_dma_latency and keep the file open). None, with a warning, when not permitted.
+fn hold_cpu_dma_latency() -> Option<std::fs::File> {
+    use std::io::Write;
+    match std::fs::OpenOptions::new().write(true).open("/dev/cpu_dma_latency") {
+        Ok(mut f) => match f.write_all(&0i32.to_ne_bytes()) {
+            Ok(()) => {
+                tracing::info!("realtime: /dev/cpu_dma_latency held at 0 us");
+                Some(f)
+            }
+            Err(e) => {
+                tracing::warn!("realtime: cannot write /dev/cpu_dma_latency ({e}); CPU idle states may add latency");
+                None
+            }
+        },
+        Err(e) => {
+            tracing::warn!("realtime: cannot open /dev/cpu_dma_latency ({e}); CPU idle states may add latency");
+            None
+        }
+    }
+}
+
+/// CPU affinity and SCHED_FIFO for the calling (control) thread, each only when permitted, and
+/// the least timer slack (a normal thread's sleeps may end up to 50 us late otherwise).
 fn apply_realtime(rt: &RealtimeConfig) {
+    if let Err(e) = nix::sys::prctl::set_timerslack(1) {
+        tracing::warn!("realtime: cannot set the timer slack to 1 ns ({e})");
+    }
     if !rt.cpus.is_empty() {
         let mut set = nix::sched::CpuSet::new();
         let mut ok = true;
@@ -340,6 +375,7 @@ fn control_loop<B: CanBus, S: CoSim>(
     status: triple_buffer::Input<StatusSnapshot>,
     commands: rtrb::Consumer<Command>,
     stop: &AtomicBool,
+    opts: LoopOptions,
 ) -> Result<(), String> {
     let mut r = runner.with_status(status).with_commands(commands);
     if let Some(s) = sink {
@@ -351,10 +387,43 @@ fn control_loop<B: CanBus, S: CoSim>(
     }
     tracing::info!("drives enabled; output at {:.4} deg", r.output_position_rad().to_degrees());
     notify(&[sd_notify::NotifyState::Ready, sd_notify::NotifyState::Status("drives enabled")]);
-    r.run(stop);
+    match opts.run_for_s {
+        Some(secs) => {
+            let cycles = (secs * 1e9 / r.period_ns() as f64) as u64;
+            for _ in 0..cycles {
+                if stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    break;
+                }
+                r.run_cycle();
+            }
+            r.stop_and_disable();
+            r.shutdown();
+        }
+        None => r.run(stop),
+    }
+    if opts.report_timing {
+        let h = r.lateness();
+        let t = r.timing();
+        println!(
+            "timing: {} cycles, wake-up lateness p50 {} us, p99 {} us, max {} us; compute max {} us; overruns {}",
+            h.count(),
+            h.quantile_ns(0.5) / 1000,
+            h.quantile_ns(0.99) / 1000,
+            h.max_ns() / 1000,
+            t.compute_max_ns / 1000,
+            t.overruns
+        );
+    }
     let states: Vec<&str> = r.drive_states().map(|s| s.name()).collect();
     tracing::info!("stopped: torque off, drives {}", states.join(", "));
     Ok(())
+}
+
+/// What the control loop is asked to do besides running.
+#[derive(Debug, Clone, Copy)]
+struct LoopOptions {
+    report_timing: bool,
+    run_for_s: Option<f64>,
 }
 
 fn finish_recording(recorder: Option<Recorder>, path: Option<PathBuf>) {

@@ -529,8 +529,8 @@ fn run_term(env: &Env, text: &str, c: &mut Checks) {
         }
         Ok(format!("cansend {}", injected.join(", ")))
     });
-    c.check("term/move_30deg", || run.move_to(30.0, 3, 10));
-    c.check("term/move_12.5deg", || run.move_to(12.5, 3, 10));
+    c.check("term/move_30deg", || run.move_to(30.0, VM_BIAS_TOL, 10));
+    c.check("term/move_12.5deg", || run.move_to(12.5, VM_BIAS_TOL, 10));
     c.essential("term/sigterm", || {
         let st = run.stop_daemon(Signal::SIGTERM)?;
         if st.success() {
@@ -691,7 +691,7 @@ fn run_kill(env: &Env, text: &str, c: &mut Checks) {
     };
     c.essential("kill/bringup", || run.bring_up());
     // Long enough for several recording chunks to close before the kill.
-    c.check("kill/move_30deg", || run.move_to(30.0, 3, 10));
+    c.check("kill/move_30deg", || run.move_to(30.0, VM_BIAS_TOL, 10));
     c.essential("kill/sigkill", || {
         let st = run.stop_daemon(Signal::SIGKILL)?;
         Ok(format!("tandemd {st}"))
@@ -759,13 +759,18 @@ fn run_kill(env: &Env, text: &str, c: &mut Checks) {
     });
 }
 
+/// preload_bias tolerance in the VM, in output counts: 3 in process (tests/tests/precision.rs);
+/// in the VM the period is 2 ms, TPDOs are late now and then, and the gains are lowered to stay
+/// stable with that delay (tests/vcan/README.md).
+const VM_BIAS_TOL: u32 = 30;
+
 fn run_mode(env: &Env, text: &str, c: &mut Checks, mode: &str) {
     // The in-position band each mode reaches on the default plant (tests/tests/precision.rs:
     // sd 124 counts single, 29 preload); the daemon waits for it before it reports arrival.
     let tol: u32 = if mode == "single" { 1200 } else { 300 };
     let text = text
         .replace("mode = \"preload_bias\"", &format!("mode = \"{mode}\""))
-        .replace("in_position_counts = 3", &format!("in_position_counts = {tol}"));
+        .replace("in_position_counts = 30", &format!("in_position_counts = {tol}"));
     let name = format!("mode_{mode}");
     let mut run = match Run::start(env, &name, &text) {
         Ok(r) => r,
