@@ -46,7 +46,12 @@ fn law(c: &mut Criterion) {
             b.iter(|| {
                 k += 1;
                 let x = 0.2 + (k % 1000) as f64 * 1e-4;
-                let mut inputs = Inputs { output_rad: x, output_fresh: true, actuator_fresh: [true; MAX_DRIVES], ..Inputs::default() };
+                let mut inputs = Inputs {
+                    output_rad: x,
+                    output_fresh: true,
+                    actuator_fresh: [true; MAX_DRIVES],
+                    ..Inputs::default()
+                };
                 for a in inputs.actuator_rad.iter_mut().take(n) {
                     *a = x;
                 }
@@ -72,8 +77,8 @@ fn whole_cycle(c: &mut Criterion) {
     c.bench_function("whole_cycle/2_drives_embedded_emulator", |b| {
         b.iter(|| {
             k += 1;
-            if k % 3000 == 0 {
-                let t = if (k / 3000) % 2 == 0 { 30.0f64 } else { 40.0 };
+            if k.is_multiple_of(3000) {
+                let t = if (k / 3000).is_multiple_of(2) { 30.0f64 } else { 40.0 };
                 r.set_target(t.to_radians());
             }
             r.run_cycle();

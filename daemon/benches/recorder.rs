@@ -31,7 +31,13 @@ fn cycle_records(k: u64, out: &mut Vec<Record>) {
     out.push(f(frame(0x28A, 4, k), Direction::Rx));
     out.push(f(frame(0x201, 4, k), Direction::Tx));
     out.push(f(frame(0x202, 4, k), Direction::Tx));
-    out.push(Record::Cycle(CycleRecord { cycle: k, t_ns, n_drives: 2, output_rad: k as f64 * 1e-6, ..CycleRecord::default() }));
+    out.push(Record::Cycle(CycleRecord {
+        cycle: k,
+        t_ns,
+        n_drives: 2,
+        output_rad: k as f64 * 1e-6,
+        ..CycleRecord::default()
+    }));
 }
 
 fn temp(name: &str) -> std::path::PathBuf {
@@ -92,7 +98,8 @@ fn main() {
     let bare_path = temp("bare");
     let t1 = Instant::now();
     {
-        let out = BufWriter::with_capacity(64 * 1024, std::fs::File::create(&bare_path).unwrap_or_else(|e| panic!("{e}")));
+        let out =
+            BufWriter::with_capacity(64 * 1024, std::fs::File::create(&bare_path).unwrap_or_else(|e| panic!("{e}")));
         let mut w = mcap::WriteOptions::new()
             .use_chunks(true)
             .chunk_size(Some(1024 * 1024))
@@ -119,11 +126,31 @@ fn main() {
     }
     let bare_s = t1.elapsed().as_secs_f64();
     let n = stats.messages as f64;
-    println!("recorder: {} messages ({} frames) in {:.3} s = {:.0} messages/s, {:.0} frames/s, {} dropped", stats.messages, frames, tandem_s, n / tandem_s, frames as f64 / tandem_s, stats.dropped);
-    println!("recorder: {:.1} bytes per frame on disk (file {} bytes, zstd, 1 MiB chunks)", size as f64 / frames as f64, size);
-    println!("bare mcap loop: {} messages in {:.3} s = {:.0} messages/s", file.messages.len(), bare_s, file.messages.len() as f64 / bare_s);
+    println!(
+        "recorder: {} messages ({} frames) in {:.3} s = {:.0} messages/s, {:.0} frames/s, {} dropped",
+        stats.messages,
+        frames,
+        tandem_s,
+        n / tandem_s,
+        frames as f64 / tandem_s,
+        stats.dropped
+    );
+    println!(
+        "recorder: {:.1} bytes per frame on disk (file {} bytes, zstd, 1 MiB chunks)",
+        size as f64 / frames as f64,
+        size
+    );
+    println!(
+        "bare mcap loop: {} messages in {:.3} s = {:.0} messages/s",
+        file.messages.len(),
+        bare_s,
+        file.messages.len() as f64 / bare_s
+    );
     println!("ratio tandem / bare: {:.2}", (n / tandem_s) / (file.messages.len() as f64 / bare_s));
-    println!("saturated 1 Mbit/s bus: about 9009 frames/s (8-byte frames, no stuffing); recorder margin {:.0}x", frames as f64 / tandem_s / 9009.0);
+    println!(
+        "saturated 1 Mbit/s bus: about 9009 frames/s (8-byte frames, no stuffing); recorder margin {:.0}x",
+        frames as f64 / tandem_s / 9009.0
+    );
 
     // 3. CPU share at the default cycle rate, 5 s of 1 kHz cycles.
     let path3 = temp("rate");
@@ -151,7 +178,13 @@ fn main() {
     let dropped = sink.dropped();
     let _ = rec.finish();
     let tck = 100.0; // USER_HZ on Linux
-    println!("recorder thread at 1 kHz: {:.2} s CPU in {:.2} s = {:.1} % of one core, {} dropped", ticks as f64 / tck, wall, ticks as f64 / tck / wall * 100.0, dropped);
+    println!(
+        "recorder thread at 1 kHz: {:.2} s CPU in {:.2} s = {:.1} % of one core, {} dropped",
+        ticks as f64 / tck,
+        wall,
+        ticks as f64 / tck / wall * 100.0,
+        dropped
+    );
     for p in [path, bare_path, path3] {
         std::fs::remove_file(p).ok();
     }

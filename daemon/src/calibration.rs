@@ -1,8 +1,26 @@
 //! Calibration tables: eps_i(y*) and a delta feed-forward delta(y*), learned by repeated
 //! positioning (paper section 6) and interpolated. The runner asks the table for the offsets of
 //! each accepted target; the eq. 15 integral then works on top of the feed-forward.
+//!
+//! - [`job`]: the calibration job, on any [`crate::runner::Runner`] (emulator or hardware);
+//! - [`spline`] and [`mlp`]: the two fits of the paper (least-squares cubic spline, 3-layer MLP);
+//! - [`file`]: the calibration file (TOML), its validation and loading;
+//! - `bench` (with the `sim` feature): evaluations on the embedded emulator.
+//!
+//! A table stores one eps magnitude per target; drive `i` gets `eps(y*) * pattern[i]`, where the
+//! pattern is the configured `eps_deg` of each drive divided by the largest of them, so a table
+//! works unchanged for 2 or 3 drives.
 
 use crate::telemetry::MAX_DRIVES;
+
+#[cfg(feature = "sim")]
+pub mod bench;
+pub mod file;
+pub mod job;
+pub mod mlp;
+pub mod spline;
+
+pub use file::{CalibrationFile, load_for_axis};
 
 /// Offsets for one target.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -13,14 +31,153 @@ pub struct Offsets {
     pub delta_rad: f64,
 }
 
+/// How a table computes eps and delta from the target.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub enum Model {
+    /// No offsets anywhere (the default table).
+    #[default]
+    Empty,
+    /// The same eps magnitude and delta at every target (used by the calibration job to try
+    /// one eps candidate).
+    Constant { eps_rad: f64, delta_rad: f64 },
+    /// Least-squares cubic splines of eps and delta.
+    Spline { eps: spline::Spline, delta: spline::Spline },
+    /// A 3-layer perceptron with two outputs (eps, delta).
+    Mlp(mlp::Mlp),
+}
+
 /// A calibration table, as loaded from a calibration file.
 #[derive(Debug, Clone, PartialEq, Default)]
-pub struct Table {}
+pub struct Table {
+    n_drives: usize,
+    /// Sign and relative size of eps per drive (largest magnitude 1).
+    pattern: [f64; MAX_DRIVES],
+    min_rad: f64,
+    max_rad: f64,
+    model: Model,
+}
 
 impl Table {
+    /// A table from its parts. `pattern` is normalised so its largest magnitude is 1.
+    pub fn new(n_drives: usize, pattern: [f64; MAX_DRIVES], min_rad: f64, max_rad: f64, model: Model) -> Self {
+        Self { n_drives: n_drives.min(MAX_DRIVES), pattern: normalise(pattern, n_drives), min_rad, max_rad, model }
+    }
+
+    /// The same offsets at every target.
+    pub fn constant(n_drives: usize, pattern: [f64; MAX_DRIVES], eps_rad: f64, delta_rad: f64) -> Self {
+        Self::new(n_drives, pattern, f64::NEG_INFINITY, f64::INFINITY, Model::Constant { eps_rad, delta_rad })
+    }
+
+    pub fn model(&self) -> &Model {
+        &self.model
+    }
+
+    pub fn n_drives(&self) -> usize {
+        self.n_drives
+    }
+
+    pub fn pattern(&self) -> &[f64; MAX_DRIVES] {
+        &self.pattern
+    }
+
+    /// The calibrated range, rad.
+    pub fn range_rad(&self) -> (f64, f64) {
+        (self.min_rad, self.max_rad)
+    }
+
+    /// eps magnitude and delta at `target_rad`, without the range check.
+    pub fn eval(&self, target_rad: f64) -> Option<(f64, f64)> {
+        match &self.model {
+            Model::Empty => None,
+            Model::Constant { eps_rad, delta_rad } => Some((*eps_rad, *delta_rad)),
+            Model::Spline { eps, delta } => Some((eps.eval(target_rad), delta.eval(target_rad))),
+            Model::Mlp(m) => Some(m.eval(target_rad)),
+        }
+    }
+
     /// The offsets for `target_rad`, or None outside the calibrated range. Must not allocate:
-    /// it runs on the control thread.
-    pub fn offsets(&self, _target_rad: f64) -> Option<Offsets> {
-        None
+    /// it runs on the control thread (the spline evaluation is a binary search and a
+    /// fixed-size de Boor recursion, the MLP a loop over its weights).
+    pub fn offsets(&self, target_rad: f64) -> Option<Offsets> {
+        if !(target_rad >= self.min_rad && target_rad <= self.max_rad) {
+            return None;
+        }
+        let (eps, delta) = self.eval(target_rad)?;
+        if !(eps.is_finite() && delta.is_finite()) {
+            return None;
+        }
+        let mut o = Offsets { eps_rad: [0.0; MAX_DRIVES], delta_rad: delta };
+        for (e, p) in o.eps_rad.iter_mut().zip(&self.pattern).take(self.n_drives) {
+            *e = eps * p;
+        }
+        Some(o)
+    }
+}
+
+/// Scale a per-drive eps pattern so its largest magnitude is 1 (unchanged if all zero).
+pub fn normalise(mut pattern: [f64; MAX_DRIVES], n_drives: usize) -> [f64; MAX_DRIVES] {
+    let n = n_drives.min(MAX_DRIVES);
+    for p in pattern.iter_mut().skip(n) {
+        *p = 0.0;
+    }
+    let m = pattern.iter().fold(0.0f64, |m, p| m.max(p.abs()));
+    if m > 0.0 && m.is_finite() {
+        for p in pattern.iter_mut() {
+            *p /= m;
+        }
+    }
+    pattern
+}
+
+/// Each value above the one before (false if any is NaN).
+pub fn strictly_increasing(v: impl IntoIterator<Item = f64>) -> bool {
+    let mut last: Option<f64> = None;
+    for x in v {
+        if x.is_nan() || last.is_some_and(|l| x.partial_cmp(&l) != Some(std::cmp::Ordering::Greater)) {
+            return false;
+        }
+        last = Some(x);
+    }
+    true
+}
+
+/// A small seeded generator (SplitMix64) for the MLP's initial weights and the benches.
+#[derive(Debug, Clone)]
+pub struct Rng(u64);
+
+impl Rng {
+    pub fn new(seed: u64) -> Self {
+        Self(seed)
+    }
+
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in [0, 1).
+    pub fn next_f64(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn constant_table_applies_pattern() {
+        let mut p = [0.0; MAX_DRIVES];
+        p[0] = 2.0;
+        p[1] = -2.0;
+        let t = Table::constant(2, p, 0.01, 0.002);
+        let o = t.offsets(0.3).unwrap_or_default();
+        assert_eq!(o.eps_rad[0], 0.01);
+        assert_eq!(o.eps_rad[1], -0.01);
+        assert_eq!(o.delta_rad, 0.002);
+        assert_eq!(Table::default().offsets(0.0), None);
     }
 }

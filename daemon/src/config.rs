@@ -90,6 +90,9 @@ struct RawAxis {
     in_position_counts: u32,
     output_encoder: RawEncoder,
     drives: toml::Spanned<Vec<RawDrive>>,
+    /// eps(y*) / delta(y*) tables (`tandem-calibrate`), relative to this file's directory.
+    #[serde(default)]
+    calibration_file: Option<std::path::PathBuf>,
 }
 
 fn d_axis_name() -> String {
@@ -498,9 +501,15 @@ impl Config {
             preload_ramp_ns: u64::from(s.preload_ramp_ms) * 1_000_000,
             following_error_limit_rad: positive("supervision.following_error_limit_deg", s.following_error_limit_deg)?
                 .to_radians(),
-            encoder_mismatch_limit_rad: positive("supervision.encoder_mismatch_limit_deg", s.encoder_mismatch_limit_deg)?
-                .to_radians(),
-            torque_difference_limit_nm: positive("supervision.torque_difference_limit_nm", s.torque_difference_limit_nm)?,
+            encoder_mismatch_limit_rad: positive(
+                "supervision.encoder_mismatch_limit_deg",
+                s.encoder_mismatch_limit_deg,
+            )?
+            .to_radians(),
+            torque_difference_limit_nm: positive(
+                "supervision.torque_difference_limit_nm",
+                s.torque_difference_limit_nm,
+            )?,
             device_heartbeat_timeout_ns: u64::from(s.device_heartbeat_timeout_ms) * 1_000_000,
         };
         if !(0..=3).contains(&supervision.abort_connection_option) {
@@ -542,7 +551,20 @@ impl Config {
             axis,
             control,
             supervision,
-            calibration: None,
+            calibration: match raw.axis.calibration_file.as_deref() {
+                None => None,
+                Some(f) => Some(
+                    crate::calibration::load_for_axis(
+                        source,
+                        f,
+                        &raw.axis.name,
+                        raw.axis.drives.get_ref().len(),
+                        raw.axis.position_min_deg,
+                        raw.axis.position_max_deg,
+                    )
+                    .map_err(|e| err(e, None))?,
+                ),
+            },
             api: raw.api.validate()?,
             realtime: raw.realtime.validate()?,
             has_plant,

@@ -14,6 +14,7 @@ pub mod control;
 pub mod embedded;
 pub mod recorder;
 pub mod recording;
+pub mod replay;
 pub mod runner;
 pub mod service_config;
 pub mod telemetry;

@@ -66,6 +66,7 @@ use tandem_drivers::Frame;
 use tandem_drivers::frame::{EFF_MASK, ERR_FLAG, RTR_FLAG};
 use thiserror::Error;
 
+use crate::recording::Recording;
 use crate::telemetry::{CycleRecord, DriveCycle, Event, EventKind, FaultCode, FrameRecord, Record};
 
 /// Topic of the CAN frame channel.
@@ -76,6 +77,9 @@ pub const TOPIC_CYCLE: &str = "/control/cycle";
 pub const TOPIC_EVENTS: &str = "/events";
 /// Name of the MCAP Metadata record holding the run's metadata pairs.
 pub const METADATA_NAME: &str = "tandem";
+
+/// Name of the MCAP Metadata record the recorder writes last, with its counts.
+pub const STATS_METADATA_NAME: &str = "tandem_stats";
 
 /// Name of the recorder thread.
 pub const THREAD_NAME: &str = "tandem-recorder";
@@ -307,6 +311,13 @@ impl RecordSink {
     pub fn dropped(&self) -> u64 {
         self.dropped.load(Ordering::Relaxed)
     }
+}
+
+/// A sink whose records go to `consumer` instead of a file: for replay, which compares what a
+/// re-run control law records with what the file holds, in the same process.
+pub(crate) fn memory_sink(capacity: usize) -> (RecordSink, rtrb::Consumer<Record>) {
+    let (producer, consumer) = rtrb::RingBuffer::new(capacity.max(1));
+    (RecordSink { producer, dropped: Arc::new(AtomicU64::new(0)), lossless: false }, consumer)
 }
 
 /// The handle that owns the recorder thread. Dropping it finishes the file, best effort.
@@ -541,6 +552,12 @@ impl<W: Output> Worker<W> {
         }
         let path = self.path;
         let messages = self.stats.messages;
+        let trailer = stats_metadata(&self.stats);
+        self.writer.write_metadata(&trailer).map_err(|source| RecorderError::Write {
+            path: path.clone(),
+            messages,
+            source,
+        })?;
         self.writer.finish().map_err(|source| RecorderError::Write { path: path.clone(), messages, source })?;
         let mut out = self.writer.into_inner();
         let close = |source| RecorderError::Close { path: path.clone(), source };
@@ -548,6 +565,75 @@ impl<W: Output> Worker<W> {
         out.close().map_err(close)?;
         Ok(self.stats)
     }
+}
+
+/// The `tandem_stats` Metadata record written last: what the recorder counted, so a reader can
+/// tell a complete recording from one that lost records to a full ring.
+fn stats_metadata(stats: &RecorderStats) -> Metadata {
+    let pairs = [
+        ("messages", stats.messages),
+        ("frames", stats.frames),
+        ("cycles", stats.cycles),
+        ("events", stats.events),
+        ("dropped", stats.dropped),
+    ];
+    Metadata {
+        name: STATS_METADATA_NAME.to_owned(),
+        metadata: pairs.iter().map(|(k, v)| ((*k).to_owned(), v.to_string())).collect(),
+    }
+}
+
+/// Writes `rec` as a new, finished MCAP file at `path`: the `tandem` metadata, the three channels
+/// and every message with its original log time and sequence number, chunked and compressed as
+/// `cfg` says. This is how a file cut short by a crash becomes one that strict readers accept.
+pub fn rewrite(rec: &Recording, cfg: &RecorderConfig) -> Result<RecorderStats, RecorderError> {
+    validate(cfg)?;
+    let path = &cfg.path;
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|source| RecorderError::CreateDir { path: path.clone(), source })?;
+    }
+    let file = File::create(path).map_err(|source| RecorderError::Create { path: path.clone(), source })?;
+    let start_err = |source| RecorderError::Start { path: path.clone(), source };
+    let mut writer = write_options(cfg).create(BufWriter::with_capacity(FILE_BUFFER_BYTES, file)).map_err(start_err)?;
+    let metadata = Metadata { name: METADATA_NAME.to_owned(), metadata: rec.metadata.clone() };
+    writer.write_metadata(&metadata).map_err(start_err)?;
+    let mut channel_ids = [0u16; 3];
+    for (id, (topic, schema_name, schema)) in channel_ids.iter_mut().zip(CHANNELS) {
+        let schema_id = writer.add_schema(schema_name, "jsonschema", schema.as_bytes()).map_err(start_err)?;
+        *id = writer.add_channel(schema_id, topic, "json", &BTreeMap::new()).map_err(start_err)?;
+    }
+    let mut stats = RecorderStats::default();
+    for m in &rec.messages {
+        let (i, count) = match m.topic.as_str() {
+            TOPIC_FRAMES => (0, &mut stats.frames),
+            TOPIC_CYCLE => (1, &mut stats.cycles),
+            TOPIC_EVENTS => (2, &mut stats.events),
+            _ => continue,
+        };
+        let header = MessageHeader {
+            channel_id: channel_ids[i],
+            sequence: m.sequence,
+            log_time: m.log_time,
+            publish_time: m.log_time,
+        };
+        writer.write_to_known_channel(&header, &m.data).map_err(|source| RecorderError::Write {
+            path: path.clone(),
+            messages: stats.messages,
+            source,
+        })?;
+        *count += 1;
+        stats.messages += 1;
+    }
+    let write_err = |source| RecorderError::Write { path: path.clone(), messages: stats.messages, source };
+    let mut trailer = stats_metadata(&stats);
+    trailer.metadata.insert("recovered".to_owned(), "true".to_owned());
+    writer.write_metadata(&trailer).map_err(write_err)?;
+    writer.finish().map_err(write_err)?;
+    let mut out = writer.into_inner();
+    let close = |source| RecorderError::Close { path: path.clone(), source };
+    stats.bytes = out.stream_position().map_err(close)?;
+    out.close().map_err(close)?;
+    Ok(stats)
 }
 
 /// Index of a channel in [`CHANNELS`].
@@ -708,7 +794,11 @@ impl Encoder {
             EventKind::Fault { node_id, code, policy: p } => {
                 let _ = write!(self.text, "fault on node {node_id}: {}", fault_text(code));
                 if let FaultCode::DriveFault { emcy_code } = code {
-                    let _ = write!(self.text, " (EMCY 0x{emcy_code:04X}: {})", tandem_drivers::cia301::emcy_code_text(emcy_code));
+                    let _ = write!(
+                        self.text,
+                        " (EMCY 0x{emcy_code:04X}: {})",
+                        tandem_drivers::cia301::emcy_code_text(emcy_code)
+                    );
                     emcy = Some((emcy_code, None));
                 }
                 let _ = write!(self.text, "; policy {}", p.name());
@@ -1051,7 +1141,7 @@ pub(crate) mod tests {
         let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
         assert!(summary.chunk_indexes.len() > 1);
         assert!(summary.chunk_indexes.iter().all(|c| c.compression == "zstd"));
-        assert_eq!(summary.metadata_indexes.len(), 1);
+        assert_eq!(summary.metadata_indexes.len(), 2, "tandem and tandem_stats");
         assert_eq!(summary.stats.unwrap().message_count, records.len() as u64);
         let mut channels: Vec<_> = summary.channels.values().collect();
         channels.sort_by_key(|c| c.id);

@@ -21,7 +21,7 @@ use tandem_drivers::Frame;
 use tandem_drivers::frame::{EFF_FLAG, EFF_MASK, ERR_FLAG, RTR_FLAG};
 use thiserror::Error;
 
-use crate::recorder::{METADATA_NAME, TOPIC_CYCLE, TOPIC_EVENTS, TOPIC_FRAMES};
+use crate::recorder::{METADATA_NAME, STATS_METADATA_NAME, TOPIC_CYCLE, TOPIC_EVENTS, TOPIC_FRAMES};
 use crate::telemetry::Direction;
 
 /// Everything in one recording.
@@ -37,6 +37,9 @@ pub struct Recording {
     pub metadata: BTreeMap<String, String>,
     /// Every message of every topic, in file order.
     pub messages: Vec<RawMessage>,
+    /// The pairs of the `tandem_stats` Metadata record the recorder writes when it finishes
+    /// (`messages`, `frames`, `cycles`, `events`, `dropped`); empty for a file cut short.
+    pub stats: BTreeMap<String, String>,
 }
 
 /// One recorded CAN frame.
@@ -139,6 +142,9 @@ fn parse(path: &Path, bytes: &[u8], truncated_ok: bool, rec: &mut Recording) -> 
             }
             McapRecord::Metadata(m) if m.name == METADATA_NAME => {
                 rec.metadata.extend(m.metadata);
+            }
+            McapRecord::Metadata(m) if m.name == STATS_METADATA_NAME => {
+                rec.stats.extend(m.metadata);
             }
             McapRecord::Message { header, data } => {
                 let sequence = header.sequence;

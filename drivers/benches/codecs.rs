@@ -26,7 +26,9 @@ fn codecs(c: &mut Criterion) {
         })
     });
     c.bench_function("codec/drive_rpdo_encode", |b| b.iter(|| black_box(black_box(rpdo).encode(node))));
-    c.bench_function("codec/encoder_tpdo_decode", |b| b.iter(|| black_box(EncoderTpdo::decode(black_box(enc.payload())))));
+    c.bench_function("codec/encoder_tpdo_decode", |b| {
+        b.iter(|| black_box(EncoderTpdo::decode(black_box(enc.payload()))))
+    });
     c.bench_function("codec/sync_encode", |b| b.iter(|| black_box(cia301::encode_sync(black_box(None)))));
     c.bench_function("codec/classify", |b| b.iter(|| black_box(cia301::classify(black_box(0x182)))));
 }

@@ -213,7 +213,8 @@ impl Emulator {
 
     /// (transmit queue full, bus off) as the bus-level faults say now.
     pub fn bus_faults(&self) -> (bool, bool) {
-        let has = |k: fn(&FaultKind) -> bool| self.faults.iter().any(|(f, _)| f.target == FaultTarget::Bus && k(&f.kind));
+        let has =
+            |k: fn(&FaultKind) -> bool| self.faults.iter().any(|(f, _)| f.target == FaultTarget::Bus && k(&f.kind));
         (has(|k| matches!(k, FaultKind::FillTxQueue)), has(|k| matches!(k, FaultKind::BusOff)))
     }
 
@@ -278,15 +279,13 @@ impl Emulator {
                     continue;
                 }
                 match fault.kind {
-                    FaultKind::Drop { fraction }
-                        if self.rng.next_f64() < fraction => {
-                            send = false;
-                        }
-                    FaultKind::Corrupt { fraction }
-                        if self.rng.next_f64() < fraction => {
-                            frame.len = if frame.len > 0 { frame.len - 1 } else { 1 };
-                            frame.data[0] ^= 0xA5;
-                        }
+                    FaultKind::Drop { fraction } if self.rng.next_f64() < fraction => {
+                        send = false;
+                    }
+                    FaultKind::Corrupt { fraction } if self.rng.next_f64() < fraction => {
+                        frame.len = if frame.len > 0 { frame.len - 1 } else { 1 };
+                        frame.data[0] ^= 0xA5;
+                    }
                     FaultKind::Delay { delay_ms } => {
                         if self.delayed.len() < self.delayed.capacity() {
                             self.delayed.push_back((self.time_ns + (delay_ms * 1e6) as u64, frame));

@@ -112,6 +112,12 @@ fn every_file_under_config_parses() {
     let files = config_files();
     assert!(files.iter().any(|p| p.ends_with("sim.toml")), "config/sim.toml not found in {files:?}");
     for path in &files {
+        // Calibration files are another format: they must load as one, and fit their axis.
+        if path.file_name().is_some_and(|n| n.to_string_lossy().starts_with("calibration-")) {
+            let file = tandem_daemon::calibration::file::CalibrationFile::read(path).unwrap_or_else(|e| panic!("{e}"));
+            file.table(None).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            continue;
+        }
         let cfg = Config::from_path(path).unwrap_or_else(|e| panic!("{e}"));
         if cfg.has_plant {
             plant_for(&cfg).unwrap_or_else(|e| panic!("{e}"));
@@ -487,7 +493,8 @@ fn a_configuration_the_bus_cannot_carry_is_refused() {
     // heartbeat; ours adds a 1-byte heartbeat (65 bits).
     assert_eq!(bits_per_cycle(2), 610 + 65);
     assert!((bus_load(1_000_000, 1_000_000, 2) - 0.675).abs() < 1e-9);
-    let hw = tandem_daemon::config::EMBEDDED_SIM_TOML.replace("[plant]\n", "[bus]\ninterface = \"can0\"\nbitrate = 500000\n\n[plant]\n");
+    let hw = tandem_daemon::config::EMBEDDED_SIM_TOML
+        .replace("[plant]\n", "[bus]\ninterface = \"can0\"\nbitrate = 500000\n\n[plant]\n");
     let e = Config::from_toml("bad.toml", &hw).unwrap_err().to_string();
     assert!(!e.contains('\n'), "{e}");
     assert!(e.contains("bus.bitrate") && e.contains("135 %"), "{e}");

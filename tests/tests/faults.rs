@@ -206,7 +206,11 @@ fn scenario(fault: Fault, blamed: u8, policy: Policy) -> Row {
     }
     assert!(enabled, "{tag}: not re-enabled, state {:?} fault {:?}", r.axis_state(), r.last_fault());
     let y = settle(r, 40.0, 2500);
-    assert!(((y - 40f64.to_radians()) / COUNT_RAD).abs() <= 5.0, "{tag}: after reset reached {:.4} deg", y.to_degrees());
+    assert!(
+        ((y - 40f64.to_radians()) / COUNT_RAD).abs() <= 5.0,
+        "{tag}: after reset reached {:.4} deg",
+        y.to_degrees()
+    );
     // The recording has the event with its cause.
     r.shutdown();
     let rec = g.rec.take().unwrap().finish().unwrap();

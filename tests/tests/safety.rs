@@ -66,7 +66,9 @@ fn garbage_on_the_bus_moves_nothing_and_is_counted() {
     let garbage = r.sim().emulator().garbage_sent();
     let counted = r.unexpected_frames() - unexpected_before;
     let dev_counts = max_dev / COUNT_RAD;
-    eprintln!("garbage: {garbage} frames in 10 s, {counted} counted by the daemon, output moved {dev_counts:.2} counts at most");
+    eprintln!(
+        "garbage: {garbage} frames in 10 s, {counted} counted by the daemon, output moved {dev_counts:.2} counts at most"
+    );
     // 10 % of the traffic: 6 normal frames per cycle, so at least 0.6 garbage frames per cycle.
     assert!(garbage as f64 >= 0.1 / 0.9 * 6.0 * 10_000.0 * 0.9, "garbage was {garbage} frames");
     assert_eq!(counted, garbage, "every garbage frame is counted");
@@ -91,7 +93,8 @@ fn torque_never_steps_at_enable_degrade_or_disable() {
     sink.set_lossless(true);
     let (mut tx, rx) = rtrb::RingBuffer::new(8);
     let bus = MemBus::new();
-    let mut r = embedded::runner_on(&cfg, StepClock::new(), &plant, &bus).unwrap().with_recorder(sink).with_commands(rx);
+    let mut r =
+        embedded::runner_on(&cfg, StepClock::new(), &plant, &bus).unwrap().with_recorder(sink).with_commands(rx);
     r.bring_up().unwrap();
     assert!(r.set_target(30f64.to_radians()));
     run(&mut r, 1500);
@@ -139,12 +142,18 @@ fn torque_never_steps_at_enable_degrade_or_disable() {
         for &i in drives {
             let step = (torque(b, i) - torque(a, i)).abs();
             worst = worst.max(step);
-            assert!(step <= allowed, "{sb}: drive {i} torque stepped by {step:.4} N m (allowed {allowed:.4}) at cycle {}", b["cycle"]);
+            assert!(
+                step <= allowed,
+                "{sb}: drive {i} torque stepped by {step:.4} N m (allowed {allowed:.4}) at cycle {}",
+                b["cycle"]
+            );
             checked[which] += 1;
         }
     }
     assert!(lost_drive_cut, "the lost drive has its torque off");
-    eprintln!("ramps: {checked:?} drive-cycles checked (enable, degrade, disable), worst step {worst:.4} N m, allowed {allowed:.4}");
+    eprintln!(
+        "ramps: {checked:?} drive-cycles checked (enable, degrade, disable), worst step {worst:.4} N m, allowed {allowed:.4}"
+    );
     assert!(checked.iter().all(|c| *c > 50), "each ramp was seen: {checked:?}");
 }
 

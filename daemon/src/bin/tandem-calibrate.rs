@@ -1,0 +1,675 @@
+//! tandem-calibrate: learn eps(y*) and delta(y*) on the embedded emulator in stepped time,
+//! evaluate a calibration over random targets, and reproduce the paper's figures.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+
+use anyhow::{Context, Result, anyhow, bail};
+use clap::{Parser, Subcommand};
+use tandem_daemon::calibration::Table;
+use tandem_daemon::calibration::bench::{self, Law, Outcome, Stats, Window};
+use tandem_daemon::calibration::file::{CalibrationFile, FitParams, load_for_config};
+use tandem_daemon::calibration::job::{Approach, EpsSearch, JobParams, Progress};
+use tandem_daemon::calibration::mlp::MlpParams;
+use tandem_daemon::config::Config;
+use tandem_daemon::telemetry::Mode;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "tandem-calibrate",
+    version,
+    about = "Learn the preload eps(y*) and the delta feed-forward delta(y*) of a tandem axis by repeated positioning \
+             (paper sections 5-6), on the embedded emulator in stepped time; evaluate a calibration; reproduce the paper.",
+    after_help = "Examples:\n  tandem-calibrate calibrate --config config/sim.toml --out config/calibration-sim.toml\n  \
+                  tandem-calibrate calibrate --config config/sim.toml --out cal.toml --paper-grid --repeats 30\n  \
+                  tandem-calibrate evaluate --config config/sim.toml --calibration cal.toml --targets 1000 --seed 7 --plot hist.png\n  \
+                  tandem-calibrate paper --out docs/"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(clap::Args, Debug, Clone)]
+struct CalArgs {
+    /// Reference grid START:STOP:STEP in degrees.
+    #[arg(long, default_value = "5:90:5", value_name = "START:STOP:STEP")]
+    grid: String,
+    /// The paper's grid, 5:90:0.5 (171 points); overrides --grid.
+    #[arg(long)]
+    paper_grid: bool,
+    /// eps candidates in degrees (the paper's least-variance pick), comma separated.
+    #[arg(long, default_value = "0.3,0.5,0.75,1.0,1.3,1.8", value_name = "DEG,...")]
+    eps_candidates: String,
+    /// Golden-section search of the spread instead: LO:HI:EVALUATIONS in degrees.
+    #[arg(long, value_name = "LO:HI:N")]
+    golden: Option<String>,
+    /// Positionings per eps trial.
+    #[arg(long, default_value_t = 10)]
+    repeats: usize,
+    /// Approach directions, cycled over the repeats: below, above (comma separated).
+    #[arg(long, default_value = "below,above")]
+    approach: String,
+    /// Distance of the approach point from the target, degrees.
+    #[arg(long, default_value_t = 2.0)]
+    approach_distance_deg: f64,
+    /// Spline breakpoints, ends included (clamped to points - 2, which interpolates).
+    #[arg(long, default_value_t = 60)]
+    knots: usize,
+    /// MLP hidden units.
+    #[arg(long, default_value_t = 12)]
+    mlp_hidden: usize,
+    /// MLP back-propagation iterations.
+    #[arg(long, default_value_t = 35_000)]
+    mlp_iterations: usize,
+    /// The fit the file tells the daemon to use.
+    #[arg(long, default_value = "spline", value_parser = ["spline", "mlp"])]
+    model: String,
+    /// Emulator seed (the plant's friction ripple depends on it; keep it for evaluation).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Emulator threads (the grid is split; each thread runs its own emulator of the same plant).
+    #[arg(long, default_value_t = 2)]
+    jobs: usize,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Measure eps and delta on a grid and write a calibration file (spline and MLP fits).
+    Calibrate {
+        /// Config with a [plant] (default: the embedded config/sim.toml).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Calibration file to write.
+        #[arg(long)]
+        out: PathBuf,
+        #[command(flatten)]
+        cal: CalArgs,
+    },
+    /// Position at N random targets in [5, 90] deg and report the error of the true output:
+    /// mean, variance, standard deviation, max, time to settle, and a histogram (paper fig. 7).
+    Evaluate {
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Calibration file (default: the config's axis.calibration_file, if any).
+        #[arg(long)]
+        calibration: Option<PathBuf>,
+        /// Use this fit of the file instead of the one it names.
+        #[arg(long, value_parser = ["spline", "mlp"])]
+        model: Option<String>,
+        #[arg(long, default_value_t = 200)]
+        targets: usize,
+        /// Seed of the targets and of the emulator.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Control mode (default: the config's).
+        #[arg(long, value_parser = ["single", "preload", "preload_bias"])]
+        mode: Option<String>,
+        /// paper: pure eq. 15 (delta_kp = delta_kd_s = 0); config: the config's gains.
+        #[arg(long, default_value = "config", value_parser = ["config", "paper"])]
+        law: String,
+        /// No eq. 15 integral (alpha = 0, and no P/D on delta): the table alone.
+        #[arg(long)]
+        no_integral: bool,
+        /// Write the histogram as a PNG.
+        #[arg(long)]
+        plot: Option<PathBuf>,
+        #[arg(long, default_value_t = 2)]
+        jobs: usize,
+    },
+    /// Reproduce the paper (figs. 3, 4, 5 and 7) and the comparisons beyond it; writes
+    /// results.md and img/*.png under DIR.
+    Paper {
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Output directory (docs/).
+        #[arg(long)]
+        out: PathBuf,
+        /// Repeats per grid point of the full calibration (the paper: 30).
+        #[arg(long, default_value_t = 30)]
+        repeats: usize,
+        /// Grid step of the full calibration, deg (the paper: 0.5).
+        #[arg(long, default_value_t = 0.5)]
+        step_deg: f64,
+        /// Random targets for fig. 7 (the paper: 1000).
+        #[arg(long, default_value_t = 1000)]
+        targets: usize,
+        #[arg(long, default_value_t = 2)]
+        jobs: usize,
+        /// Also write the full calibration (paper's pick) to this file.
+        #[arg(long)]
+        save_calibration: Option<PathBuf>,
+    },
+}
+
+fn load_config(path: &Option<PathBuf>) -> Result<Config> {
+    match path {
+        Some(p) => Config::from_path(p).map_err(|e| anyhow!("{}", e.0)),
+        None => Config::embedded().map_err(|e| anyhow!("{}", e.0)),
+    }
+}
+
+fn triple(s: &str, what: &str) -> Result<(f64, f64, f64)> {
+    let v: Vec<f64> = s
+        .split(':')
+        .map(|x| x.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("{what}: {s}"))?;
+    match v[..] {
+        [a, b, c] => Ok((a, b, c)),
+        _ => bail!("{what}: expected A:B:C, got {s}"),
+    }
+}
+
+fn job_params(a: &CalArgs) -> Result<JobParams> {
+    let (start, stop, step) = if a.paper_grid { (5.0, 90.0, 0.5) } else { triple(&a.grid, "--grid")? };
+    let eps = match &a.golden {
+        Some(g) => {
+            let (lo, hi, n) = triple(g, "--golden")?;
+            EpsSearch::Golden { lo_rad: lo.to_radians(), hi_rad: hi.to_radians(), evaluations: n as usize }
+        }
+        None => EpsSearch::Candidates(
+            a.eps_candidates
+                .split(',')
+                .map(|x| x.trim().parse::<f64>().map(f64::to_radians))
+                .collect::<Result<_, _>>()
+                .context("--eps-candidates")?,
+        ),
+    };
+    let approaches = a
+        .approach
+        .split(',')
+        .map(|x| Approach::parse(x.trim()).ok_or_else(|| anyhow!("--approach: {x} is not below or above")))
+        .collect::<Result<_>>()?;
+    Ok(JobParams {
+        grid_rad: JobParams::grid_deg(start, stop, step),
+        eps,
+        repeats: a.repeats,
+        approaches,
+        approach_distance_rad: a.approach_distance_deg.to_radians(),
+        ..JobParams::modest()
+    })
+}
+
+fn fit_params(a: &CalArgs) -> FitParams {
+    FitParams {
+        n_knots: a.knots,
+        mlp: MlpParams { hidden: a.mlp_hidden, iterations: a.mlp_iterations, ..MlpParams::default() },
+        use_mlp: a.model == "mlp",
+    }
+}
+
+/// Progress on stderr, at most twice a second.
+fn progress_printer() -> impl Fn(&Progress) + Sync {
+    let last = std::sync::Mutex::new(Instant::now());
+    move |p: &Progress| {
+        let Ok(mut l) = last.lock() else { return };
+        if l.elapsed().as_millis() < 500 && p.positionings_done < p.positionings_total {
+            return;
+        }
+        *l = Instant::now();
+        let eta = p.eta.map_or("?".to_string(), |d| format!("{:.0} s", d.as_secs_f64()));
+        eprint!(
+            "\r  {:5.1} %  {}/{} positionings  elapsed {:.0} s  left {eta}     ",
+            100.0 * p.positionings_done as f64 / p.positionings_total.max(1) as f64,
+            p.positionings_done,
+            p.positionings_total,
+            p.elapsed.as_secs_f64()
+        );
+        if p.positionings_done >= p.positionings_total {
+            eprintln!();
+        }
+    }
+}
+
+/// Calibrate; returns the file and the wall time.
+fn calibrate(cfg: &Config, job: &JobParams, fit: &FitParams, seed: u64, jobs: usize) -> Result<(CalibrationFile, f64)> {
+    eprintln!(
+        "calibrating {} grid points x {} eps trials x {} repeats = {} positionings on {} thread(s)",
+        job.grid_rad.len(),
+        match &job.eps {
+            EpsSearch::Candidates(c) => c.len(),
+            EpsSearch::Golden { evaluations, .. } => *evaluations,
+        },
+        job.repeats,
+        job.positionings(),
+        jobs
+    );
+    let t0 = Instant::now();
+    let cancel = AtomicBool::new(false);
+    let printer = progress_printer();
+    let results = bench::calibrate(cfg, job, seed, jobs, &cancel, &printer).map_err(|e| anyhow!(e))?;
+    let wall = t0.elapsed().as_secs_f64();
+    let file =
+        CalibrationFile::build(cfg, job, &results, fit, job.positionings(), wall).map_err(|e| anyhow!("fit: {e}"))?;
+    // The file must pass the same validation the daemon applies.
+    file.table(Some("spline")).map_err(|e| anyhow!("the spline fit is not usable: {e}"))?;
+    Ok((file, wall))
+}
+
+fn print_stats(name: &str, s: &Stats, count_deg: f64) {
+    println!(
+        "{name:32} n {:4}  mean {:+.5} deg  var {:.3e} deg^2  sd {:.5} deg ({:.2} counts)  max {:.5} deg  settle {:.3} s (max {:.3})",
+        s.n,
+        s.mean_deg,
+        s.var_deg2,
+        s.sd_deg,
+        s.sd_deg / count_deg,
+        s.max_abs_deg,
+        s.settle_mean_s,
+        s.settle_max_s
+    );
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.cmd {
+        Cmd::Calibrate { config, out, cal } => {
+            let cfg = load_config(&config)?;
+            let (file, wall) = calibrate(&cfg, &job_params(&cal)?, &fit_params(&cal), cal.seed, cal.jobs)?;
+            file.save(&out).map_err(|e| anyhow!(e))?;
+            if let Some(s) = &file.spline {
+                eprintln!(
+                    "spline: {} knots, residual rms eps {:.4} deg, delta {:.4} deg",
+                    s.n_knots, s.residual_rms_eps_deg, s.residual_rms_delta_deg
+                );
+            }
+            if let Some(m) = &file.mlp {
+                eprintln!(
+                    "mlp: {} hidden, residual rms eps {:.4} deg, delta {:.4} deg",
+                    m.hidden, m.residual_rms_eps_deg, m.residual_rms_delta_deg
+                );
+            }
+            eprintln!("wrote {} in {wall:.1} s", out.display());
+        }
+        Cmd::Evaluate { config, calibration, model, targets, seed, mode, law, no_integral, plot, jobs } => {
+            let base = load_config(&config)?;
+            let mode = match mode.as_deref() {
+                None => base.axis.mode,
+                Some("single") => Mode::Single,
+                Some("preload") => Mode::Preload,
+                Some(_) => Mode::PreloadBias,
+            };
+            let mut l = if law == "paper" { Law::paper(mode) } else { Law { mode: Some(mode), ..Law::default() } };
+            if no_integral {
+                l = Law { mode: Some(mode), ..Law::table_alone() };
+            }
+            let cfg = bench::variant(&base, &l).map_err(|e| anyhow!(e))?;
+            let table = match &calibration {
+                Some(p) => Some(load_for_config(p, &cfg, model.as_deref()).map_err(|e| anyhow!(e))?),
+                None => cfg.calibration.clone(),
+            };
+            let trials = bench::random_trials(targets, seed, 5.0, 90.0, 3.0);
+            let t0 = Instant::now();
+            let out = bench::run_trials_parallel(&cfg, table.as_ref(), seed, &trials, &Window::default(), jobs)
+                .map_err(|e| anyhow!(e))?;
+            let s = bench::stats(&out);
+            let count_deg = cfg.output_count_rad().to_degrees();
+            print_stats(&format!("{}{}", mode.name(), if table.is_some() { " + table" } else { "" }), &s, count_deg);
+            let range = (s.max_abs_deg * 1.05).max(count_deg * 5.0);
+            print!("{}", bench::histogram_text(&out, 21, range));
+            eprintln!("{} positionings in {:.1} s", out.len(), t0.elapsed().as_secs_f64());
+            if let Some(p) = plot {
+                let fonts = plot::fonts();
+                plot::histograms(&p, &[("error", &out)], range, &fonts)?;
+                eprintln!("wrote {}", p.display());
+            }
+        }
+        Cmd::Paper { config, out, repeats, step_deg, targets, jobs, save_calibration } => {
+            paper(&load_config(&config)?, &out, repeats, step_deg, targets, jobs, save_calibration.as_deref())?;
+        }
+    }
+    Ok(())
+}
+
+struct Row {
+    name: String,
+    paper: String,
+    stats: Stats,
+}
+
+fn paper(
+    base: &Config,
+    out: &Path,
+    repeats: usize,
+    step_deg: f64,
+    n_targets: usize,
+    jobs: usize,
+    save: Option<&Path>,
+) -> Result<()> {
+    let t_all = Instant::now();
+    std::fs::create_dir_all(out.join("img")).with_context(|| out.display().to_string())?;
+    let fonts = plot::fonts();
+    let count_deg = base.output_count_rad().to_degrees();
+    let run = |cfg: &Config, table: Option<&Table>, trials: &[bench::Trial]| -> Result<(Vec<Outcome>, f64)> {
+        let t0 = Instant::now();
+        let o = bench::run_trials_parallel(cfg, table, 1, trials, &Window::default(), jobs).map_err(|e| anyhow!(e))?;
+        Ok((o, t0.elapsed().as_secs_f64()))
+    };
+    let paper_law = |m: Mode| bench::variant(base, &Law::paper(m)).map_err(|e| anyhow!(e));
+    let table_alone = bench::variant(base, &Law::table_alone()).map_err(|e| anyhow!(e))?;
+    let mut log = String::new();
+
+    // Figs. 3-5: [0, 20] deg every 2 deg, 30 repeats from 0, 45, 90 deg.
+    let fig_targets: Vec<f64> = (0..=10).map(|k| 2.0 * k as f64).collect();
+    let fig_trials = bench::figure_trials(&fig_targets, 30, &[0.0, 45.0, 90.0]);
+    eprintln!("fig. 3 (single)");
+    let (f3, _) = run(&paper_law(Mode::Single)?, None, &fig_trials)?;
+    eprintln!("fig. 4 (preload, fixed eps)");
+    let (f4, _) = run(&paper_law(Mode::Preload)?, None, &fig_trials)?;
+    eprintln!("fig. 5: calibrating eps and delta at each of its targets (paper section 5)");
+    let job5 = JobParams { grid_rad: JobParams::grid_deg(0.0, 20.0, 2.0), repeats: 30, ..JobParams::modest() };
+    let (cal5, wall5) = calibrate(base, &job5, &FitParams::default(), 1, jobs)?;
+    let t5 = cal5.table(Some("spline")).map_err(|e| anyhow!(e))?;
+    eprintln!("fig. 5 (preload + delta from the table)");
+    let (f5, _) = run(&table_alone, Some(&t5), &fig_trials)?;
+    log.push_str(&format!("- Fig. 5 table: 11 points x 6 eps x 30 repeats, {wall5:.1} s wall\n"));
+    for (name, o, file) in [
+        ("Fig. 3: single", &f3, "fig3-single.png"),
+        ("Fig. 4: preload, fixed eps", &f4, "fig4-preload.png"),
+        ("Fig. 5: preload + delta (table)", &f5, "fig5-preload-delta.png"),
+    ] {
+        plot::scatter(&out.join("img").join(file), name, o, &fonts)?;
+    }
+
+    // Fig. 7: the full calibration, then 1000 random targets.
+    let job = JobParams { grid_rad: JobParams::grid_deg(5.0, 90.0, step_deg), repeats, ..JobParams::modest() };
+    let (cal, wall) = calibrate(base, &job, &FitParams::default(), 1, jobs)?;
+    if let Some(p) = save {
+        cal.save(p).map_err(|e| anyhow!(e))?;
+    }
+    log.push_str(&format!(
+        "- full calibration (paper's pick): {} points x 6 eps x {repeats} repeats = {} positionings, {wall:.1} s wall on {jobs} threads\n",
+        job.grid_rad.len(),
+        job.positionings()
+    ));
+    let gjob = JobParams {
+        eps: EpsSearch::Golden { lo_rad: 0.2f64.to_radians(), hi_rad: 2.0f64.to_radians(), evaluations: 6 },
+        ..job.clone()
+    };
+    let (gcal, gwall) = calibrate(base, &gjob, &FitParams::default(), 1, jobs)?;
+    log.push_str(&format!(
+        "- full calibration (golden section, 6 evaluations): {} positionings, {gwall:.1} s wall\n",
+        gjob.positionings()
+    ));
+    let geps: Vec<f64> = gcal.points.iter().map(|p| p.eps_deg).collect();
+    log.push_str(&format!(
+        "- golden-section eps: {:.3} .. {:.3} deg (mean {:.3}); the paper's pick chose {:.3} .. {:.3} deg\n",
+        geps.iter().copied().fold(f64::INFINITY, f64::min),
+        geps.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+        geps.iter().sum::<f64>() / geps.len().max(1) as f64,
+        cal.points.iter().map(|p| p.eps_deg).fold(f64::INFINITY, f64::min),
+        cal.points.iter().map(|p| p.eps_deg).fold(f64::NEG_INFINITY, f64::max),
+    ));
+    let spline = cal.table(Some("spline")).map_err(|e| anyhow!(e))?;
+    let mlp = cal.table(Some("mlp")).map_err(|e| anyhow!(e))?;
+    let gspline = gcal.table(Some("spline")).map_err(|e| anyhow!(e))?;
+    plot::fit(&out.join("img").join("fig6-spline.png"), &cal, &spline, &mlp, &fonts)?;
+
+    let trials = bench::random_trials(n_targets, 2026, 5.0, 90.0, 3.0);
+    let tandem_bias =
+        bench::variant(base, &Law { mode: Some(Mode::PreloadBias), ..Law::default() }).map_err(|e| anyhow!(e))?;
+    let variants: Vec<(&str, &str, Config, Option<&Table>)> = vec![
+        ("single (paper's law)", "spread of Fig. 3 (no number given)", paper_law(Mode::Single)?, None),
+        ("preload, fixed eps", "Fig. 4 (no number given)", paper_law(Mode::Preload)?, None),
+        ("MLP table alone", "0.0204", table_alone.clone(), Some(&mlp)),
+        ("spline table alone", "0.0087", table_alone.clone(), Some(&spline)),
+        ("spline table alone (golden-section eps)", "-", table_alone.clone(), Some(&gspline)),
+        ("eq. 15 integral alone (paper's law)", "-", paper_law(Mode::PreloadBias)?, None),
+        ("spline table + eq. 15 integral (paper's law)", "-", paper_law(Mode::PreloadBias)?, Some(&spline)),
+        ("tandem law: integral + P + D, no table", "-", tandem_bias.clone(), None),
+        ("tandem law + spline table", "-", tandem_bias, Some(&spline)),
+    ];
+    let mut rows = Vec::new();
+    let mut hist: Vec<(String, Vec<Outcome>)> = Vec::new();
+    for (name, p, cfg, table) in &variants {
+        eprintln!("fig. 7 evaluation: {name}");
+        let (o, w) = run(cfg, *table, &trials)?;
+        let s = bench::stats(&o);
+        print_stats(name, &s, count_deg);
+        log.push_str(&format!("- evaluation \"{name}\": {} positionings, {w:.1} s wall\n", o.len()));
+        rows.push(Row { name: name.to_string(), paper: p.to_string(), stats: s });
+        hist.push((name.to_string(), o));
+    }
+    let pick = |n: &str| hist.iter().find(|(k, _)| k == n).map(|(_, o)| o.as_slice()).unwrap_or(&[]);
+    let max_of = |o: &[Outcome]| o.iter().fold(0.0f64, |m, x| m.max(x.error_rad.to_degrees().abs()));
+    let range = (max_of(pick("MLP table alone")).max(max_of(pick("spline table alone"))) * 1.05).max(0.01);
+    plot::histograms(
+        &out.join("img").join("fig7-mlp-vs-spline.png"),
+        &[("(a) MLP table alone", pick("MLP table alone")), ("(b) spline table alone", pick("spline table alone"))],
+        range,
+        &fonts,
+    )?;
+    for (file, a, b) in [
+        ("beyond-paper-law.png", "eq. 15 integral alone (paper's law)", "spline table + eq. 15 integral (paper's law)"),
+        ("beyond-tandem-law.png", "tandem law: integral + P + D, no table", "tandem law + spline table"),
+    ] {
+        let range = (max_of(pick(a)).max(max_of(pick(b))) * 1.05).max(0.005);
+        plot::histograms(&out.join("img").join(file), &[(a, pick(a)), (b, pick(b))], range, &fonts)?;
+    }
+    let fig_stats = [
+        ("Fig. 3 single", bench::stats(&f3)),
+        ("Fig. 4 preload, fixed eps", bench::stats(&f4)),
+        ("Fig. 5 preload + delta", bench::stats(&f5)),
+    ];
+    let md = results_md(base, &rows, &fig_stats, &cal, &log, t_all.elapsed().as_secs_f64(), count_deg);
+    std::fs::write(out.join("results.md"), md).with_context(|| out.join("results.md").display().to_string())?;
+    eprintln!("wrote {} in {:.0} s", out.join("results.md").display(), t_all.elapsed().as_secs_f64());
+    Ok(())
+}
+
+fn results_md(
+    base: &Config,
+    rows: &[Row],
+    figs: &[(&str, Stats)],
+    cal: &CalibrationFile,
+    log: &str,
+    total_s: f64,
+    count_deg: f64,
+) -> String {
+    let mut s = String::new();
+    s.push_str("# The paper reproduced on the emulator\n\n");
+    s.push_str(&format!(
+        "Generated by `tandem-calibrate paper --out docs/` on `{}` ({}), {} UTC, in {:.0} s wall. \
+         Errors are the plant's true output minus the target after 3 s, in degrees; variances in deg^2; \
+         one output-encoder count is {:.5} deg. \"Settle\" is the time from the move command until the \
+         output encoder stays within 3 counts of its final reading. The paper's law means delta_kp = \
+         delta_kd_s = 0 (pure eq. 15); the table alone means alpha = 0 too.\n\n",
+        base.source,
+        tandem_daemon::calibration::file::fnv1a_hex(&base.text),
+        cal.created,
+        total_s,
+        count_deg
+    ));
+    s.push_str("## Figs. 3-5: [0, 20] deg every 2 deg, 30 repeats from 0, 45 and 90 deg\n\n");
+    s.push_str("| figure | mean (deg) | variance (deg^2) | sd (deg) | max abs (deg) | settle mean / max (s) |\n|---|---|---|---|---|---|\n");
+    for (n, st) in figs {
+        s.push_str(&format!(
+            "| {n} | {:+.5} | {:.3e} | {:.5} | {:.5} | {:.3} / {:.3} |\n",
+            st.mean_deg, st.var_deg2, st.sd_deg, st.max_abs_deg, st.settle_mean_s, st.settle_max_s
+        ));
+    }
+    s.push_str(
+        "\n![fig3](img/fig3-single.png)\n![fig4](img/fig4-preload.png)\n![fig5](img/fig5-preload-delta.png)\n\n",
+    );
+    s.push_str(&format!(
+        "## Fig. 7: {} random targets in [5, 90] deg\n\nCalibration: {} points, {} repeats, {} knots.\n\n",
+        rows.first().map_or(0, |r| r.stats.n),
+        cal.points.len(),
+        cal.search.repeats,
+        cal.spline.as_ref().map_or(0, |sp| sp.n_knots)
+    ));
+    s.push_str("| variant | paper variance (deg^2) | tandem variance (deg^2) | sd (deg) | sd (counts) | mean (deg) | max abs (deg) | settle mean / max (s) |\n|---|---|---|---|---|---|---|---|\n");
+    for r in rows {
+        let st = &r.stats;
+        s.push_str(&format!(
+            "| {} | {} | {:.3e} | {:.5} | {:.2} | {:+.5} | {:.5} | {:.3} / {:.3} |\n",
+            r.name,
+            r.paper,
+            st.var_deg2,
+            st.sd_deg,
+            st.sd_deg / count_deg,
+            st.mean_deg,
+            st.max_abs_deg,
+            st.settle_mean_s,
+            st.settle_max_s
+        ));
+    }
+    s.push_str("\n![fig6](img/fig6-spline.png)\n![fig7](img/fig7-mlp-vs-spline.png)\n![beyond, paper law](img/beyond-paper-law.png)\n![beyond, tandem law](img/beyond-tandem-law.png)\n\n");
+    s.push_str("What these numbers mean, and where tandem is worse than the paper or than hoped: see [calibration.md](calibration.md).\n\n## Run times\n\n");
+    s.push_str(log);
+    s
+}
+
+mod plot {
+    use std::path::Path;
+
+    use anyhow::{Result, anyhow};
+    use plotters::prelude::*;
+    use tandem_daemon::calibration::Table;
+    use tandem_daemon::calibration::bench::Outcome;
+    use tandem_daemon::calibration::file::CalibrationFile;
+
+    /// Whether text can be drawn: a TTF loaded at run time from /usr/share/fonts.
+    pub struct Fonts {
+        pub ok: bool,
+    }
+
+    pub fn fonts() -> Fonts {
+        const CANDIDATES: [&str; 3] = [
+            "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+            "/usr/share/fonts/TTF/DejaVuSans.ttf",
+            "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+        ];
+        for p in CANDIDATES {
+            if let Ok(bytes) = std::fs::read(p) {
+                // Registered once per process; plotters wants 'static bytes.
+                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok() {
+                    return Fonts { ok: true };
+                }
+            }
+        }
+        eprintln!(
+            "warning: no DejaVuSans.ttf under /usr/share/fonts (apt-get install fonts-dejavu-core): plots without labels"
+        );
+        Fonts { ok: false }
+    }
+
+    fn e<E: std::fmt::Debug>(x: E) -> anyhow::Error {
+        anyhow!("plot: {x:?}")
+    }
+
+    /// Error against target, one dot per positioning (figs. 3-5).
+    pub fn scatter(path: &Path, title: &str, o: &[Outcome], f: &Fonts) -> Result<()> {
+        let root = BitMapBackend::new(path, (900, 600)).into_drawing_area();
+        root.fill(&WHITE).map_err(e)?;
+        let ymax = o.iter().fold(0.01f64, |m, x| m.max(x.error_rad.to_degrees().abs())) * 1.1;
+        let mut b = ChartBuilder::on(&root);
+        b.margin(15);
+        if f.ok {
+            b.caption(title, ("sans-serif", 24)).x_label_area_size(45).y_label_area_size(80);
+        }
+        let mut c = b.build_cartesian_2d(-1.0f64..21.0, -ymax..ymax).map_err(e)?;
+        let mut mesh = c.configure_mesh();
+        if f.ok {
+            mesh.x_desc("target (deg)").y_desc("error (deg)").label_style(("sans-serif", 16));
+        } else {
+            mesh.x_labels(0).y_labels(0);
+        }
+        mesh.draw().map_err(e)?;
+        c.draw_series(o.iter().map(|x| {
+            Circle::new((x.trial.target_rad.to_degrees(), x.error_rad.to_degrees()), 3, BLUE.mix(0.5).filled())
+        }))
+        .map_err(e)?;
+        root.present().map_err(e)?;
+        Ok(())
+    }
+
+    /// Histograms side by side (fig. 7).
+    pub fn histograms(path: &Path, sets: &[(&str, &[Outcome])], range_deg: f64, f: &Fonts) -> Result<()> {
+        let root = BitMapBackend::new(path, (600 * sets.len().max(1) as u32, 500)).into_drawing_area();
+        root.fill(&WHITE).map_err(e)?;
+        let panels = root.split_evenly((1, sets.len().max(1)));
+        let bins = 41usize;
+        let w = 2.0 * range_deg / bins as f64;
+        for (area, (name, o)) in panels.iter().zip(sets) {
+            let mut count = vec![0u32; bins];
+            for x in o.iter() {
+                let k = ((x.error_rad.to_degrees() + range_deg) / w).floor();
+                if k >= 0.0 && (k as usize) < bins {
+                    count[k as usize] += 1;
+                }
+            }
+            let top = count.iter().copied().max().unwrap_or(1).max(1);
+            let mut b = ChartBuilder::on(area);
+            b.margin(15);
+            if f.ok {
+                b.caption(*name, ("sans-serif", 20)).x_label_area_size(45).y_label_area_size(60);
+            }
+            let mut c = b.build_cartesian_2d(-range_deg..range_deg, 0u32..(top + top / 10 + 1)).map_err(e)?;
+            let mut mesh = c.configure_mesh();
+            if f.ok {
+                mesh.x_desc("error (deg)").y_desc("count").x_labels(5).label_style(("sans-serif", 14));
+            } else {
+                mesh.x_labels(0).y_labels(0);
+            }
+            mesh.draw().map_err(e)?;
+            c.draw_series(count.iter().enumerate().map(|(k, n)| {
+                let x0 = -range_deg + w * k as f64;
+                Rectangle::new([(x0, 0), (x0 + w * 0.9, *n)], BLUE.mix(0.6).filled())
+            }))
+            .map_err(e)?;
+        }
+        root.present().map_err(e)?;
+        Ok(())
+    }
+
+    /// The learned eps and delta with the spline and MLP fits (fig. 6).
+    pub fn fit(path: &Path, cal: &CalibrationFile, spline: &Table, mlp: &Table, f: &Fonts) -> Result<()> {
+        let root = BitMapBackend::new(path, (1000, 700)).into_drawing_area();
+        root.fill(&WHITE).map_err(e)?;
+        let panels = root.split_evenly((2, 1));
+        let (lo, hi) = (cal.range_deg[0], cal.range_deg[1]);
+        for (k, area) in panels.iter().enumerate() {
+            let pts: Vec<(f64, f64)> =
+                cal.points.iter().map(|p| (p.target_deg, if k == 0 { p.eps_deg } else { p.delta_deg })).collect();
+            let (ymin, ymax) =
+                pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.1), b.max(p.1)));
+            let pad = ((ymax - ymin) * 0.1).max(1e-3);
+            let mut b = ChartBuilder::on(area);
+            b.margin(12);
+            if f.ok {
+                b.caption(
+                    if k == 0 {
+                        "eps(y*): measured, spline (red), MLP (green)"
+                    } else {
+                        "delta(y*): measured, spline (red), MLP (green)"
+                    },
+                    ("sans-serif", 18),
+                )
+                .x_label_area_size(40)
+                .y_label_area_size(70);
+            }
+            let mut c = b.build_cartesian_2d(lo..hi, (ymin - pad)..(ymax + pad)).map_err(e)?;
+            let mut mesh = c.configure_mesh();
+            if f.ok {
+                mesh.x_desc("target (deg)").y_desc("deg").label_style(("sans-serif", 14));
+            } else {
+                mesh.x_labels(0).y_labels(0);
+            }
+            mesh.draw().map_err(e)?;
+            c.draw_series(pts.iter().map(|p| Circle::new(*p, 2, BLACK.filled()))).map_err(e)?;
+            for (t, col) in [(spline, RED), (mlp, GREEN)] {
+                let line = (0..=1000).filter_map(|i| {
+                    let x = lo + (hi - lo) * i as f64 / 1000.0;
+                    t.eval(x.to_radians()).map(|(ep, de)| (x, if k == 0 { ep } else { de }.to_degrees()))
+                });
+                c.draw_series(LineSeries::new(line, col.stroke_width(2))).map_err(e)?;
+            }
+        }
+        root.present().map_err(e)?;
+        Ok(())
+    }
+}

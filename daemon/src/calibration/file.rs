@@ -1,0 +1,441 @@
+//! The calibration file: TOML, degrees at this edge (a person reads it), radians inside.
+//!
+//! It holds what was measured (one row per grid point), both fits (spline and MLP) with their
+//! residuals, which of them the daemon uses, the config it was measured on (source name and an
+//! FNV-1a hash of its text), the date and the search settings. [`CalibrationFile::table`]
+//! validates it and builds the [`Table`] the control thread evaluates.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use super::job::{JobParams, PointResult};
+use super::mlp::{Mlp, MlpParams};
+use super::spline::Spline;
+use super::{Model, Table};
+use crate::config::Config;
+use crate::telemetry::MAX_DRIVES;
+
+/// Format version written and accepted.
+pub const FORMAT: u32 = 1;
+/// Largest eps magnitude a file may give anywhere in its range, deg.
+pub const MAX_EPS_DEG: f64 = 5.0;
+/// Largest delta feed-forward a file may give anywhere in its range, deg.
+pub const MAX_DELTA_DEG: f64 = 2.0;
+
+/// How the points were measured.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct SearchRecord {
+    /// "candidates" (the paper's least-variance pick) or "golden" (golden section on the spread).
+    pub method: String,
+    pub repeats: usize,
+    /// Approach directions, cycled over the repeats: "below" or "above".
+    pub approaches: Vec<String>,
+    pub approach_distance_deg: f64,
+    #[serde(default)]
+    pub candidates_deg: Vec<f64>,
+    #[serde(default)]
+    pub golden_range_deg: Vec<f64>,
+    #[serde(default)]
+    pub golden_evaluations: usize,
+    /// Positionings done and wall time taken.
+    pub positionings: u64,
+    pub wall_s: f64,
+}
+
+/// One grid point.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PointRecord {
+    pub target_deg: f64,
+    /// The chosen eps magnitude.
+    pub eps_deg: f64,
+    /// target - mean at that eps.
+    pub delta_deg: f64,
+    /// Spread (standard deviation) of the settled output at that eps.
+    pub sd_deg: f64,
+}
+
+/// The spline fit.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SplineRecord {
+    /// Breakpoints requested (ends included).
+    pub n_knots: usize,
+    /// Full clamped knot vector.
+    pub knots_deg: Vec<f64>,
+    pub eps_coef_deg: Vec<f64>,
+    pub delta_coef_deg: Vec<f64>,
+    pub residual_rms_eps_deg: f64,
+    pub residual_rms_delta_deg: f64,
+    pub residual_max_eps_deg: f64,
+    pub residual_max_delta_deg: f64,
+}
+
+/// The MLP fit (input in degrees, outputs in degrees).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MlpRecord {
+    pub hidden: usize,
+    pub iterations: usize,
+    pub learning_rate: f64,
+    pub x_lo_deg: f64,
+    pub x_hi_deg: f64,
+    pub w1: Vec<f64>,
+    pub b1: Vec<f64>,
+    pub w2: Vec<f64>,
+    pub b2: Vec<f64>,
+    pub y_mean_deg: Vec<f64>,
+    pub y_scale_deg: Vec<f64>,
+    pub residual_rms_eps_deg: f64,
+    pub residual_rms_delta_deg: f64,
+    pub residual_max_eps_deg: f64,
+    pub residual_max_delta_deg: f64,
+}
+
+/// A calibration file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CalibrationFile {
+    pub format: u32,
+    /// The axis it was measured on (`axis.name`).
+    pub axis: String,
+    /// UTC date and time of the measurement, RFC 3339.
+    pub created: String,
+    /// The config it was measured on: its source and the FNV-1a 64 hash of its text.
+    pub config_source: String,
+    pub config_hash: String,
+    pub n_drives: usize,
+    /// eps per drive relative to eps(y*) (largest magnitude 1).
+    pub eps_pattern: Vec<f64>,
+    /// Calibrated range [min, max], deg; outside it the configured eps and no feed-forward apply.
+    pub range_deg: Vec<f64>,
+    /// The fit the daemon uses: "spline" or "mlp".
+    pub model: String,
+    pub search: SearchRecord,
+    pub points: Vec<PointRecord>,
+    pub spline: Option<SplineRecord>,
+    pub mlp: Option<MlpRecord>,
+}
+
+/// FNV-1a, 64 bit, as 16 hex digits.
+pub fn fnv1a_hex(text: &str) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in text.bytes() {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    format!("fnv1a64:{h:016x}")
+}
+
+/// Now as RFC 3339 UTC (no external date crate: days to civil date, H. Hinnant's algorithm).
+pub fn now_rfc3339() -> String {
+    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs()) as i64;
+    let days = secs.div_euclid(86_400);
+    let rem = secs.rem_euclid(86_400);
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!("{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}Z", rem / 3600, rem % 3600 / 60, rem % 60)
+}
+
+/// Fit settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FitParams {
+    /// Spline breakpoints (ends included); clamped to what the points allow.
+    pub n_knots: usize,
+    pub mlp: MlpParams,
+    /// Which fit the file tells the daemon to use.
+    pub use_mlp: bool,
+}
+
+impl Default for FitParams {
+    fn default() -> Self {
+        Self { n_knots: 60, mlp: MlpParams::default(), use_mlp: false }
+    }
+}
+
+/// The most breakpoints `n_points` points can carry: a cubic B-spline with k breakpoints has
+/// k + 2 coefficients, so `n_points - 2` breakpoints interpolate the points exactly.
+pub fn max_knots(n_points: usize) -> usize {
+    n_points.saturating_sub(2).max(2)
+}
+
+impl CalibrationFile {
+    /// Fit both models to the job's results and describe the run.
+    pub fn build(
+        cfg: &Config,
+        job: &JobParams,
+        results: &[PointResult],
+        fit: &FitParams,
+        positionings: u64,
+        wall_s: f64,
+    ) -> Result<Self, String> {
+        if results.len() < 4 {
+            return Err(format!("a fit needs at least 4 grid points, got {}", results.len()));
+        }
+        let x: Vec<f64> = results.iter().map(|r| r.target_rad.to_degrees()).collect();
+        let eps: Vec<f64> = results.iter().map(|r| r.eps_rad.to_degrees()).collect();
+        let delta: Vec<f64> = results.iter().map(|r| r.delta_rad.to_degrees()).collect();
+        let n_knots = fit.n_knots.clamp(2, max_knots(x.len()));
+        let (se, re) = Spline::fit(&x, &eps, n_knots)?;
+        let (sd, rd) = Spline::fit(&x, &delta, n_knots)?;
+        let (net, rn) = Mlp::train(&x, &eps, &delta, &fit.mlp)?;
+        let n = cfg.axis.drives.len();
+        let mut pattern = [0.0; MAX_DRIVES];
+        for (p, d) in pattern.iter_mut().zip(&cfg.axis.drives) {
+            *p = d.eps_rad;
+        }
+        let pattern = super::normalise(pattern, n);
+        let (method, candidates_deg, golden_range_deg, golden_evaluations) = match &job.eps {
+            super::job::EpsSearch::Candidates(c) => {
+                ("candidates", c.iter().map(|v| v.to_degrees()).collect(), Vec::new(), 0)
+            }
+            super::job::EpsSearch::Golden { lo_rad, hi_rad, evaluations } => {
+                ("golden", Vec::new(), vec![lo_rad.to_degrees(), hi_rad.to_degrees()], *evaluations)
+            }
+        };
+        Ok(Self {
+            format: FORMAT,
+            axis: cfg.axis.name.clone(),
+            created: now_rfc3339(),
+            config_source: cfg.source.clone(),
+            config_hash: fnv1a_hex(&cfg.text),
+            n_drives: n,
+            eps_pattern: pattern[..n].to_vec(),
+            range_deg: vec![x[0], x[x.len() - 1]],
+            model: if fit.use_mlp { "mlp" } else { "spline" }.into(),
+            search: SearchRecord {
+                method: method.into(),
+                repeats: job.repeats,
+                approaches: job.approaches.iter().map(|a| a.name().to_string()).collect(),
+                approach_distance_deg: job.approach_distance_rad.to_degrees(),
+                candidates_deg,
+                golden_range_deg,
+                golden_evaluations,
+                positionings,
+                wall_s,
+            },
+            points: results
+                .iter()
+                .map(|r| PointRecord {
+                    target_deg: r.target_rad.to_degrees(),
+                    eps_deg: r.eps_rad.to_degrees(),
+                    delta_deg: r.delta_rad.to_degrees(),
+                    sd_deg: r.sd_rad.to_degrees(),
+                })
+                .collect(),
+            spline: Some(SplineRecord {
+                n_knots,
+                knots_deg: se.knots().to_vec(),
+                eps_coef_deg: se.coef().to_vec(),
+                delta_coef_deg: sd.coef().to_vec(),
+                residual_rms_eps_deg: re.rms,
+                residual_rms_delta_deg: rd.rms,
+                residual_max_eps_deg: re.max_abs,
+                residual_max_delta_deg: rd.max_abs,
+            }),
+            mlp: Some(MlpRecord {
+                hidden: fit.mlp.hidden,
+                iterations: fit.mlp.iterations,
+                learning_rate: fit.mlp.learning_rate,
+                x_lo_deg: net.x_lo,
+                x_hi_deg: net.x_hi,
+                w1: net.w1,
+                b1: net.b1,
+                w2: net.w2,
+                b2: net.b2.to_vec(),
+                y_mean_deg: net.y_mean.to_vec(),
+                y_scale_deg: net.y_scale.to_vec(),
+                residual_rms_eps_deg: rn.rms[0],
+                residual_rms_delta_deg: rn.rms[1],
+                residual_max_eps_deg: rn.max_abs[0],
+                residual_max_delta_deg: rn.max_abs[1],
+            }),
+        })
+    }
+
+    pub fn to_toml(&self) -> Result<String, String> {
+        let body = toml::to_string(self).map_err(|e| format!("cannot write the calibration file: {e}"))?;
+        Ok(format!("# tandem calibration file (written by tandem-calibrate); angles in degrees.\n{body}"))
+    }
+
+    pub fn from_toml(text: &str) -> Result<Self, String> {
+        toml::from_str(text).map_err(|e| e.message().to_string())
+    }
+
+    /// Write to `path`.
+    pub fn save(&self, path: &Path) -> Result<(), String> {
+        std::fs::write(path, self.to_toml()?).map_err(|e| format!("{}: {e}", path.display()))
+    }
+
+    /// Read `path` (not yet validated against an axis).
+    pub fn read(path: &Path) -> Result<Self, String> {
+        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        Self::from_toml(&text).map_err(|e| format!("{}: {e}", path.display()))
+    }
+
+    /// Check the file against an axis: name, number of drives, range within the position limits.
+    pub fn check_axis(&self, axis: &str, n_drives: usize, min_deg: f64, max_deg: f64) -> Result<(), String> {
+        if self.axis != axis {
+            return Err(format!("measured on axis \"{}\", not on axis \"{axis}\"", self.axis));
+        }
+        if self.n_drives != n_drives {
+            return Err(format!("measured with {} drives, the axis has {n_drives}", self.n_drives));
+        }
+        if let [lo, hi] = self.range_deg[..]
+            && (lo < min_deg || hi > max_deg)
+        {
+            return Err(format!("range [{lo}, {hi}] deg leaves the axis limits [{min_deg}, {max_deg}] deg"));
+        }
+        Ok(())
+    }
+
+    /// Validate and build the table, with the file's own model choice or `model` ("spline"/"mlp").
+    pub fn table(&self, model: Option<&str>) -> Result<Table, String> {
+        if self.format != FORMAT {
+            return Err(format!("format {} is not supported (expected {FORMAT})", self.format));
+        }
+        let n = self.n_drives;
+        if !(2..=MAX_DRIVES).contains(&n) || self.eps_pattern.len() != n {
+            return Err(format!(
+                "n_drives {} with {} eps_pattern values: need 2..={MAX_DRIVES} drives and one value each",
+                n,
+                self.eps_pattern.len()
+            ));
+        }
+        let mut pattern = [0.0; MAX_DRIVES];
+        pattern[..n].copy_from_slice(&self.eps_pattern);
+        if !(pattern.iter().any(|p| *p > 0.0) && pattern.iter().any(|p| *p < 0.0))
+            || pattern.iter().any(|p| !p.is_finite())
+        {
+            return Err("eps_pattern needs finite values of both signs".into());
+        }
+        let [lo, hi] = self.range_deg[..] else {
+            return Err(format!("range_deg needs 2 values, got {}", self.range_deg.len()));
+        };
+        if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+            return Err(format!("range_deg [{lo}, {hi}] is not an increasing pair"));
+        }
+        if !super::strictly_increasing(self.points.iter().map(|p| p.target_deg)) {
+            return Err("points: target_deg must be strictly increasing (the grid is not monotone)".into());
+        }
+        for p in &self.points {
+            if !(p.target_deg >= lo && p.target_deg <= hi) {
+                return Err(format!("points: target {} deg is outside range_deg [{lo}, {hi}]", p.target_deg));
+            }
+            if !allowed(p.eps_deg, p.delta_deg) {
+                return Err(format!(
+                    "points: at {} deg eps {} / delta {} deg is out of range (0 < eps <= {MAX_EPS_DEG}, |delta| <= {MAX_DELTA_DEG})",
+                    p.target_deg, p.eps_deg, p.delta_deg
+                ));
+            }
+        }
+        let which = model.unwrap_or(&self.model);
+        let r = f64::to_radians;
+        let m = match which {
+            "spline" => {
+                let s = self.spline.as_ref().ok_or("model is \"spline\" but the file has no [spline]")?;
+                let knots: Vec<f64> = s.knots_deg.iter().map(|k| r(*k)).collect();
+                let eps = Spline::from_parts(knots.clone(), s.eps_coef_deg.iter().map(|c| r(*c)).collect())
+                    .map_err(|e| format!("spline (eps): {e}"))?;
+                let delta = Spline::from_parts(knots, s.delta_coef_deg.iter().map(|c| r(*c)).collect())
+                    .map_err(|e| format!("spline (delta): {e}"))?;
+                let (a, b) = eps.range();
+                if a > r(lo) + 1e-12 || b < r(hi) - 1e-12 {
+                    return Err("spline knots do not cover range_deg".into());
+                }
+                Model::Spline { eps, delta }
+            }
+            "mlp" => {
+                let s = self.mlp.as_ref().ok_or("model is \"mlp\" but the file has no [mlp]")?;
+                let two = |v: &[f64], what: &str| -> Result<[f64; 2], String> {
+                    match v {
+                        [a, b] => Ok([*a, *b]),
+                        _ => Err(format!("mlp.{what} needs 2 values, got {}", v.len())),
+                    }
+                };
+                // The network works in degrees; convert its input and outputs at the edges.
+                let y_mean = two(&s.y_mean_deg, "y_mean_deg")?;
+                let y_scale = two(&s.y_scale_deg, "y_scale_deg")?;
+                let net = Mlp {
+                    x_lo: r(s.x_lo_deg),
+                    x_hi: r(s.x_hi_deg),
+                    w1: s.w1.clone(),
+                    b1: s.b1.clone(),
+                    w2: s.w2.clone(),
+                    b2: two(&s.b2, "b2")?,
+                    y_mean: [r(y_mean[0]), r(y_mean[1])],
+                    y_scale: [r(y_scale[0]), r(y_scale[1])],
+                };
+                net.validate()?;
+                Model::Mlp(net)
+            }
+            other => return Err(format!("model \"{other}\" is not one of spline, mlp")),
+        };
+        let table = Table::new(n, pattern, r(lo), r(hi), m);
+        // The fit must stay in range everywhere, not only at the points.
+        let steps = 2000;
+        for i in 0..=steps {
+            let y = r(lo + (hi - lo) * i as f64 / steps as f64);
+            let (e, d) = table.eval(y).ok_or("the model gives no value")?;
+            let (e, d) = (e.to_degrees(), d.to_degrees());
+            if !allowed(e, d) {
+                return Err(format!(
+                    "the {which} fit gives eps {e:.4} / delta {d:.4} deg at {:.3} deg (allowed: 0 < eps <= {MAX_EPS_DEG}, |delta| <= {MAX_DELTA_DEG})",
+                    y.to_degrees()
+                ));
+            }
+        }
+        Ok(table)
+    }
+}
+
+/// eps in (0, MAX_EPS_DEG] and |delta| <= MAX_DELTA_DEG (false for NaN).
+fn allowed(eps_deg: f64, delta_deg: f64) -> bool {
+    eps_deg > 0.0 && eps_deg <= MAX_EPS_DEG && delta_deg.abs() <= MAX_DELTA_DEG
+}
+
+/// Resolve `file` (relative to the directory of the config `config_source`), read, validate
+/// against the axis and build the table. The error is one line and names the file.
+pub fn load_for_axis(
+    config_source: &str,
+    file: &Path,
+    axis: &str,
+    n_drives: usize,
+    min_deg: f64,
+    max_deg: f64,
+) -> Result<Table, String> {
+    let path = resolve(config_source, file);
+    let f = CalibrationFile::read(&path).map_err(|e| format!("axis.calibration_file: {e}"))?;
+    f.check_axis(axis, n_drives, min_deg, max_deg)
+        .and_then(|()| f.table(None))
+        .map_err(|e| format!("axis.calibration_file: {}: {e}", path.display()))
+}
+
+/// Load a calibration file for a config already built (the API's "load a new table"). On an
+/// error the caller keeps the table in force.
+pub fn load_for_config(path: &Path, cfg: &Config, model: Option<&str>) -> Result<Table, String> {
+    let f = CalibrationFile::read(path)?;
+    let a = &cfg.axis;
+    f.check_axis(&a.name, a.drives.len(), a.position_min_rad.to_degrees(), a.position_max_rad.to_degrees())
+        .and_then(|()| f.table(model))
+        .map_err(|e| format!("{}: {e}", path.display()))
+}
+
+fn resolve(config_source: &str, file: &Path) -> PathBuf {
+    if file.is_absolute() {
+        return file.to_path_buf();
+    }
+    match Path::new(config_source).parent() {
+        Some(dir) if Path::new(config_source).exists() => dir.join(file),
+        _ => file.to_path_buf(),
+    }
+}

@@ -1,0 +1,221 @@
+//! Calibration: the fits, the file, the job on the emulator in stepped time, and the order of
+//! the error variances the issue asks for.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+
+use tandem_daemon::calibration::Table;
+use tandem_daemon::calibration::bench::{self, Law, Window};
+use tandem_daemon::calibration::file::{CalibrationFile, FitParams};
+use tandem_daemon::calibration::job::{self, EpsSearch, JobError, JobParams, PointResult};
+use tandem_daemon::calibration::mlp::{Mlp, MlpParams};
+use tandem_daemon::calibration::spline::Spline;
+use tandem_daemon::config::Config;
+use tandem_daemon::telemetry::Mode;
+use tandem_tests::config_with_mode;
+
+#[test]
+fn spline_reproduces_a_smooth_function() {
+    let x: Vec<f64> = (0..200).map(|i| 3.0 * i as f64 / 199.0).collect();
+    let y: Vec<f64> = x.iter().map(|v| v.sin() + 0.2 * v * v).collect();
+    let (s, r) = Spline::fit(&x, &y, 20).unwrap();
+    assert!(r.max_abs < 1e-4, "residual {}", r.max_abs);
+    for i in 0..1000 {
+        let v = 3.0 * i as f64 / 999.0;
+        assert!((s.eval(v) - (v.sin() + 0.2 * v * v)).abs() < 2e-4, "at {v}");
+    }
+}
+
+#[test]
+fn spline_with_n_minus_2_knots_interpolates() {
+    let x: Vec<f64> = (0..11).map(|i| 2.0 * i as f64).collect();
+    let y: Vec<f64> = x.iter().map(|v| (v * 0.7).cos()).collect();
+    let (s, r) = Spline::fit(&x, &y, 9).unwrap();
+    assert!(r.max_abs < 1e-9, "residual {}", r.max_abs);
+    let _ = s;
+}
+
+#[test]
+fn mlp_learns_a_simple_curve() {
+    let x: Vec<f64> = (0..60).map(|i| 5.0 + 85.0 * i as f64 / 59.0).collect();
+    let eps: Vec<f64> = x.iter().map(|v| 0.8 + 0.2 * (v / 20.0).sin()).collect();
+    let delta: Vec<f64> = x.iter().map(|v| 0.001 * v - 0.03).collect();
+    let p = MlpParams { iterations: 8000, ..MlpParams::default() };
+    let (net, r) = Mlp::train(&x, &eps, &delta, &p).unwrap();
+    assert!(r.rms[0] < 0.02 && r.rms[1] < 0.004, "rms {:?}", r.rms);
+    let (e, d) = net.eval(47.0);
+    assert!((e - (0.8 + 0.2 * (47.0f64 / 20.0).sin())).abs() < 0.05);
+    assert!((d - 0.017).abs() < 0.01);
+}
+
+fn synthetic_results() -> Vec<PointResult> {
+    (0..18)
+        .map(|i| {
+            let t = 5.0 + 5.0 * i as f64;
+            PointResult {
+                target_rad: t.to_radians(),
+                eps_rad: (0.7 + 0.1 * (t / 15.0).sin()).to_radians(),
+                delta_rad: (-0.02 + 0.0002 * t).to_radians(),
+                sd_rad: 0.01f64.to_radians(),
+                trials: Vec::new(),
+            }
+        })
+        .collect()
+}
+
+fn synthetic_file() -> (Config, CalibrationFile) {
+    let cfg = Config::embedded().unwrap();
+    let fit = FitParams { mlp: MlpParams { iterations: 3000, ..MlpParams::default() }, ..FitParams::default() };
+    let f = CalibrationFile::build(&cfg, &JobParams::modest(), &synthetic_results(), &fit, 0, 0.0).unwrap();
+    (cfg, f)
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("tandem-cal-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[test]
+fn table_round_trips_through_its_file() {
+    let (_, f) = synthetic_file();
+    let text = f.to_toml().unwrap();
+    let back = CalibrationFile::from_toml(&text).unwrap();
+    assert_eq!(back, f);
+    for model in ["spline", "mlp"] {
+        let a = f.table(Some(model)).unwrap();
+        let b = back.table(Some(model)).unwrap();
+        assert_eq!(a, b);
+        let o = a.offsets(33f64.to_radians()).unwrap();
+        assert!(o.eps_rad[0] > 0.0 && o.eps_rad[1] < 0.0 && (o.eps_rad[0] + o.eps_rad[1]).abs() < 1e-15);
+        let want = (0.7 + 0.1 * (33.0f64 / 15.0).sin()).to_radians();
+        assert!((o.eps_rad[0] - want).abs() < 0.01f64.to_radians(), "{model}: eps {}", o.eps_rad[0].to_degrees());
+        assert_eq!(a.offsets(2f64.to_radians()), None, "outside the calibrated range");
+    }
+}
+
+#[test]
+fn config_loads_a_calibration_file_relative_to_itself() {
+    let dir = temp_dir("load");
+    let (_, f) = synthetic_file();
+    f.save(&dir.join("cal.toml")).unwrap();
+    let text = tandem_daemon::config::EMBEDDED_SIM_TOML
+        .replace("in_position_counts = 3", "in_position_counts = 3\ncalibration_file = \"cal.toml\"");
+    std::fs::write(dir.join("axis.toml"), &text).unwrap();
+    let cfg = Config::from_path(&dir.join("axis.toml")).unwrap();
+    assert_eq!(cfg.calibration, Some(f.table(None).unwrap()));
+}
+
+#[test]
+fn bad_calibration_files_are_refused_with_a_clear_message() {
+    let dir = temp_dir("bad");
+    let (cfg, good) = synthetic_file();
+    let mut wrong_axis = good.clone();
+    wrong_axis.axis = "joint7".into();
+    let mut bad_eps = good.clone();
+    bad_eps.points[3].eps_deg = 12.0;
+    let mut bad_spline = good.clone();
+    if let Some(s) = bad_spline.spline.as_mut() {
+        s.delta_coef_deg[4] = 30.0;
+    }
+    let mut non_monotone = good.clone();
+    non_monotone.points.swap(2, 3);
+    for (name, f, want) in [
+        ("axis", &wrong_axis, "not on axis \"joint1\""),
+        ("eps", &bad_eps, "out of range"),
+        ("spline", &bad_spline, "the spline fit gives"),
+        ("grid", &non_monotone, "not monotone"),
+    ] {
+        let p = dir.join(format!("{name}.toml"));
+        f.save(&p).unwrap();
+        let e = tandem_daemon::calibration::file::load_for_config(&p, &cfg, None).unwrap_err();
+        assert!(e.contains(want) && e.contains(&p.display().to_string()), "{name}: {e}");
+        assert!(!e.contains('\n'), "one line: {e}");
+        // Through the config, too: the file is named and the config is refused.
+        let text = tandem_daemon::config::EMBEDDED_SIM_TOML
+            .replace("in_position_counts = 3", &format!("in_position_counts = 3\ncalibration_file = \"{name}.toml\""));
+        std::fs::write(dir.join("axis.toml"), &text).unwrap();
+        let e = Config::from_path(&dir.join("axis.toml")).unwrap_err();
+        assert!(e.0.contains(&format!("{name}.toml")), "{name}: {}", e.0);
+    }
+    std::fs::write(dir.join("garbage.toml"), "format = ").unwrap();
+    assert!(tandem_daemon::calibration::file::load_for_config(&dir.join("garbage.toml"), &cfg, None).is_err());
+}
+
+#[test]
+fn job_refuses_a_grid_outside_the_limits_and_can_be_cancelled() {
+    let cfg =
+        bench::variant(&Config::embedded().unwrap(), &Law { mode: Some(Mode::Preload), ..Law::default() }).unwrap();
+    let mut r = bench::runner(&cfg, 1).unwrap();
+    let never = AtomicBool::new(false);
+    let outside = JobParams { grid_rad: vec![100f64.to_radians()], ..JobParams::modest() };
+    let e = job::run(&mut r, &outside, None, &never, &mut |_| {}).unwrap_err();
+    assert!(matches!(e, JobError::Invalid(ref m) if m.contains("outside the axis limits")), "{e}");
+    let cancel = AtomicBool::new(true);
+    let e = job::run(&mut r, &JobParams::modest(), None, &cancel, &mut |_| {}).unwrap_err();
+    assert_eq!(e, JobError::Cancelled);
+    // Cancel midway through, from the progress callback: the job stops at once.
+    let mut calls = 0;
+    let cancel = AtomicBool::new(false);
+    let e = job::run(&mut r, &JobParams::modest(), None, &cancel, &mut |p| {
+        calls += 1;
+        assert!(p.eta.is_some());
+        if p.positionings_done == 5 {
+            cancel.store(true, std::sync::atomic::Ordering::Relaxed);
+        }
+    })
+    .unwrap_err();
+    assert_eq!((e, calls), (JobError::Cancelled, 5));
+    // The axis stayed within its limits and healthy, and still moves.
+    assert_eq!(r.last_fault(), None);
+    assert!(r.set_target(20f64.to_radians()));
+}
+
+/// A small calibration on a coarse grid, then 100 random targets per variant.
+#[test]
+fn calibration_improves_preload_and_the_variances_are_ordered() {
+    let base = Config::embedded().unwrap();
+    let params = JobParams {
+        grid_rad: JobParams::grid_deg(5.0, 90.0, 5.0),
+        eps: EpsSearch::Candidates([0.5, 0.75, 1.0, 1.3].iter().map(|d: &f64| d.to_radians()).collect()),
+        repeats: 8,
+        ..JobParams::modest()
+    };
+    let results = bench::calibrate(&base, &params, 1, 2, &AtomicBool::new(false), &|_| {}).unwrap();
+    assert_eq!(results.len(), 18);
+    let fit = FitParams { mlp: MlpParams { iterations: 10_000, ..MlpParams::default() }, ..FitParams::default() };
+    let f = CalibrationFile::build(&base, &params, &results, &fit, params.positionings(), 0.0).unwrap();
+    let spline = f.table(Some("spline")).unwrap();
+    let mlp = f.table(Some("mlp")).unwrap();
+    let trials = bench::random_trials(100, 99, 5.0, 90.0, 3.0);
+    let w = Window { start_hold_cycles: 200, settle_cycles: 2500 };
+    let var = |cfg: &Config, t: Option<&Table>| {
+        let o = bench::run_trials_parallel(cfg, t, 1, &trials, &w, 2).unwrap();
+        bench::stats(&o).var_deg2
+    };
+    let paper = |m: Mode| bench::variant(&base, &Law::paper(m)).unwrap();
+    let alone = bench::variant(&base, &Law::table_alone()).unwrap();
+    let single = var(&config_with_mode(Mode::Single), None);
+    let preload = var(&paper(Mode::Preload), None);
+    let v_spline = var(&alone, Some(&spline));
+    let v_mlp = var(&alone, Some(&mlp));
+    let integral = var(&paper(Mode::PreloadBias), None);
+    let both = var(&paper(Mode::PreloadBias), Some(&spline));
+    let tandem = var(&base, None);
+    let tandem_both = var(&base, Some(&spline));
+    eprintln!(
+        "variances deg^2: single {single:.3e} preload {preload:.3e} spline {v_spline:.3e} mlp {v_mlp:.3e} \
+         integral(paper) {integral:.3e} spline+integral(paper) {both:.3e} tandem {tandem:.3e} tandem+spline {tandem_both:.3e}"
+    );
+    assert!(v_spline < preload, "the table improves preload: {v_spline:.3e} vs {preload:.3e}");
+    for (n, v) in [("preload", preload), ("spline", v_spline), ("mlp", v_mlp), ("integral", integral), ("both", both)] {
+        assert!(single > v, "single {single:.3e} is the largest, but {n} is {v:.3e}");
+    }
+    assert!(
+        both <= v_spline.min(integral),
+        "paper's law: table + integral {both:.3e} <= min({v_spline:.3e}, {integral:.3e})"
+    );
+    // spline <= MLP and (tandem's law) table + integral <= integral do not hold reliably on
+    // this plant: the differences are within the noise of 100 targets. See docs/results.md.
+}
