@@ -367,6 +367,7 @@ pub struct Subscription {
 
 /// What the server does besides sending the reply.
 #[derive(Debug, Clone, PartialEq)]
+#[allow(clippy::large_enum_variant)] // carries a Command, which is Copy and ring-sized
 pub enum Action {
     None,
     /// Push this to the control thread (a full ring turns the reply into `busy`).

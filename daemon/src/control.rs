@@ -179,6 +179,21 @@ impl Controller {
         self.mode
     }
 
+    /// New gains and motion limits, in motion. The mode, drive count, eps and torque limits
+    /// stay as they are (they need a restart); the state (profile, delta, filters) is kept.
+    pub fn set_gains_and_limits(&mut self, p: &ControlParams) {
+        let keep = self.params;
+        self.params = ControlParams {
+            mode: keep.mode,
+            n_drives: keep.n_drives,
+            eps_rad: keep.eps_rad,
+            torque_limit_nm: keep.torque_limit_nm,
+            ..*p
+        };
+        self.velocity_limit_rad_s = self.velocity_limit_rad_s.min(p.velocity_limit_rad_s);
+        self.accel_limit_rad_s2 = self.accel_limit_rad_s2.min(p.accel_limit_rad_s2);
+    }
+
     /// Change the mode. `single` works on the first active drive. Delta restarts.
     pub fn set_mode(&mut self, mode: Mode) {
         if mode != self.mode {

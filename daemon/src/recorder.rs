@@ -158,7 +158,7 @@ const SCHEMA_EVENT: &str = r#"{
   "type": "object",
   "properties": {
     "t_ns": {"type": "integer", "minimum": 0, "description": "Daemon clock, ns"},
-    "kind": {"type": "string", "enum": ["drives_enabled", "drives_disabled", "move_accepted", "fault", "emcy", "torque_difference", "fault_reset", "mode_changed", "bus_error_frame"]},
+    "kind": {"type": "string", "enum": ["drives_enabled", "drives_disabled", "move_accepted", "fault", "emcy", "torque_difference", "fault_reset", "mode_changed", "params_changed", "bus_error_frame"]},
     "node_id": {"type": ["integer", "null"], "minimum": 0, "maximum": 255, "description": "Node concerned"},
     "code": {"type": ["string", "null"], "enum": ["tpdo_timeout", "encoder_timeout", "drive_fault", "unexpected_state", "bus_off", "tx_queue_full", "following_error", "heartbeat_timeout", "encoder_mismatch", null]},
     "emcy_code": {"type": ["integer", "null"], "minimum": 0, "maximum": 65535, "description": "EMCY error code"},
@@ -826,6 +826,10 @@ impl Encoder {
             EventKind::ModeChanged { mode } => {
                 let _ = write!(self.text, "mode is now {}", mode.name());
                 ("mode_changed", None, None, None)
+            }
+            EventKind::ParamsChanged => {
+                self.text.push_str("new gains and limits applied (reload)");
+                ("params_changed", None, None, None)
             }
             EventKind::BusErrorFrame { class } => {
                 let _ = write!(self.text, "CAN error frame, class 0x{class:03X}");

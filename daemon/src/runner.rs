@@ -132,6 +132,9 @@ struct Timing {
     device_hb_timeout_ns: u64,
 }
 
+/// How long the output must stay within tolerance before the axis reports in position.
+const IN_POSITION_SETTLE_NS: u64 = 50_000_000;
+
 /// Most cycles the torque slew limit stays on after a ramp, waiting for the law's torque.
 const SLEW_GRACE_CYCLES: u32 = 20;
 
@@ -164,6 +167,8 @@ pub struct Runner<B: CanBus, C: Clock, S: CoSim> {
     sink: Option<RecordSink>,
     status: Option<triple_buffer::Input<StatusSnapshot>>,
     commands: Option<rtrb::Consumer<Command>>,
+    /// A second command ring, for the daemon's own reloads (SIGHUP) beside the API's.
+    reloads: Option<rtrb::Consumer<Command>>,
     cycle: u64,
     t_next_ns: u64,
     next_heartbeat_ns: u64,
@@ -201,6 +206,8 @@ pub struct Runner<B: CanBus, C: Clock, S: CoSim> {
     calibration: Option<crate::calibration::Table>,
     timing_now: TimingSnapshot,
     lateness: LatenessHistogram,
+    /// Consecutive cycles with the output within the in-position tolerance.
+    in_tolerance_cycles: u32,
     enable_started_ns: u64,
     last_hb_ns: [u64; MAX_DRIVES + 1],
     health: Health,
@@ -304,6 +311,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             sink: None,
             status: None,
             commands: None,
+            reloads: None,
             cycle: 0,
             t_next_ns: start,
             next_heartbeat_ns: start,
@@ -331,6 +339,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             calibration: cfg.calibration.clone(),
             timing_now: TimingSnapshot::default(),
             lateness: LatenessHistogram::default(),
+            in_tolerance_cycles: 0,
             enable_started_ns: 0,
             last_hb_ns: [start; MAX_DRIVES + 1],
             health: Health::default(),
@@ -358,6 +367,12 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
     /// Publish the status into `status` every cycle.
     pub fn with_status(mut self, status: triple_buffer::Input<StatusSnapshot>) -> Self {
         self.status = Some(status);
+        self
+    }
+
+    /// Also take commands from `reloads` (the daemon's SIGHUP handler).
+    pub fn with_reloads(mut self, reloads: rtrb::Consumer<Command>) -> Self {
+        self.reloads = Some(reloads);
         self
     }
 
@@ -443,7 +458,14 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
     }
 
     /// True once the profile is done and the output is within the in-position tolerance.
+    /// True once the profile is done and the output has stayed within the in-position
+    /// tolerance for IN_POSITION_SETTLE_NS (so a hunting axis does not report arrival on a
+    /// single lucky cycle).
     pub fn in_position(&self) -> bool {
+        u64::from(self.in_tolerance_cycles) * self.timing.period_ns >= IN_POSITION_SETTLE_NS
+    }
+
+    fn within_tolerance(&self) -> bool {
         let p = self.ctl.profile();
         p.done() && (self.encoder.position_rad - p.target_rad).abs() <= self.timing.in_position_rad
     }
@@ -924,6 +946,13 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
                 }
             }
             Command::SetMode(mode) => self.set_mode(mode),
+            Command::SetParams(lp) => {
+                self.ctl.set_gains_and_limits(&lp.control);
+                self.timing.in_position_rad = lp.in_position_rad;
+                self.timing.following_limit_rad = lp.following_error_limit_rad;
+                self.timing.torque_difference_limit_nm = lp.torque_difference_limit_nm;
+                self.event(EventKind::ParamsChanged);
+            }
         }
     }
 
@@ -1070,6 +1099,9 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         while let Some(cmd) = self.commands.as_mut().and_then(|c| c.pop().ok()) {
             self.handle_command(cmd);
         }
+        while let Some(cmd) = self.reloads.as_mut().and_then(|c| c.pop().ok()) {
+            self.handle_command(cmd);
+        }
         let t = self.wait_next();
         for d in self.drives.iter_mut().flatten() {
             d.fresh = false;
@@ -1163,6 +1195,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         }
         self.missed_total += u64::from(missed);
         self.update_health(dt);
+        self.in_tolerance_cycles = if self.within_tolerance() { self.in_tolerance_cycles.saturating_add(1) } else { 0 };
         let stepped = self.clock.is_stepped();
         let compute_ns = if stepped { 0 } else { self.now().saturating_sub(t) };
         let wake_late_ns = if stepped { 0 } else { self.last_wake_late_ns };

@@ -121,6 +121,8 @@ pub enum EventKind {
     FaultReset,
     /// The mode changed.
     ModeChanged { mode: Mode },
+    /// New gains and limits were applied (SIGHUP).
+    ParamsChanged,
     /// The bus reported an error frame (class bits of the Linux error id).
     BusErrorFrame { class: u32 },
 }
@@ -365,6 +367,8 @@ impl LatenessHistogram {
 }
 
 /// Commands from the API to the control thread, through a bounded ring.
+// SetParams is the big one; boxing it would allocate on the way into a pre-allocated ring.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Command {
     /// Move to an absolute output position (already checked against the limits). Limits of 0
@@ -382,6 +386,18 @@ pub enum Command {
     FaultReset,
     /// Change the control mode (at rest or in motion; delta restarts).
     SetMode(Mode),
+    /// New gains and limits that are safe to change in motion (SIGHUP).
+    SetParams(LiveParams),
+}
+
+/// What a reload may change while the axis runs: the control law's gains and motion limits
+/// (its mode, drive count, eps and torque limits stay), and the in-position and alarm limits.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LiveParams {
+    pub control: crate::control::ControlParams,
+    pub in_position_rad: f64,
+    pub following_error_limit_rad: f64,
+    pub torque_difference_limit_nm: f64,
 }
 
 impl Command {

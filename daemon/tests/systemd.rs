@@ -120,12 +120,12 @@ fn sighup_reports_changes_refuses_unsafe_ones_and_keeps_running() {
     std::fs::write(&d.config, changed).unwrap();
     kill(Pid::from_raw(d.child.id() as i32), Signal::SIGHUP).unwrap();
     let t0 = Instant::now();
-    while !d.log_text().contains("SIGHUP: would apply") {
+    while !d.log_text().contains("SIGHUP: applied") {
         assert!(t0.elapsed() < Duration::from_secs(5), "no reload report: {}", d.log_text());
         std::thread::sleep(Duration::from_millis(20));
     }
     let log = d.log_text();
-    assert!(log.contains("would apply control.kp_nm_per_rad: 150.0 -> 160.0"), "{log}");
+    assert!(log.contains("applied control.kp_nm_per_rad: 150.0 -> 160.0"), "{log}");
     assert!(log.contains("refused daemon.heartbeat_ms: 50 -> 60"), "{log}");
     // A broken file is refused whole.
     std::fs::write(&d.config, "[daemon\n").unwrap();

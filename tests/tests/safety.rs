@@ -191,3 +191,35 @@ fn error_frames_are_events_and_bus_off_stops_all() {
         file.events.iter().filter(|e| e["kind"] == "bus_error_frame").filter_map(|e| e["value"].as_f64()).collect();
     assert_eq!(classes, vec![4.0, 64.0], "one event per error class");
 }
+
+#[test]
+fn live_parameters_apply_in_motion_and_keep_the_rest() {
+    use tandem_daemon::telemetry::LiveParams;
+    let cfg = policy_config(Policy::StopAll);
+    let (mut tx, rx) = rtrb::RingBuffer::new(4);
+    let mut r = embedded::runner(&cfg, StepClock::new(), Some(3)).unwrap().with_commands(rx);
+    r.bring_up().unwrap();
+    let mut slow = cfg.control;
+    slow.velocity_limit_rad_s = 30f64.to_radians();
+    slow.kp_nm_per_rad = 140.0;
+    slow.eps_rad[0] = 0.0; // not reloadable: must stay
+    let live = LiveParams {
+        control: slow,
+        in_position_rad: 5.0 * COUNT_RAD,
+        following_error_limit_rad: 10f64.to_radians(),
+        torque_difference_limit_nm: 20.0,
+    };
+    tx.push(Command::SetParams(live)).unwrap();
+    run(&mut r, 1);
+    assert_eq!(r.controller().params().kp_nm_per_rad, 140.0);
+    assert_eq!(r.controller().params().eps_rad[0], cfg.control.eps_rad[0], "eps is not changed in motion");
+    assert!(r.set_target(40f64.to_radians()));
+    let mut vmax: f64 = 0.0;
+    for _ in 0..1500 {
+        r.run_cycle();
+        vmax = vmax.max(r.controller().profile().velocity_rad_s.abs());
+    }
+    assert!(vmax <= 30f64.to_radians() + 1e-9, "profile velocity {} deg/s", vmax.to_degrees());
+    assert!(vmax > 29f64.to_radians());
+    assert_eq!(r.last_fault(), None);
+}

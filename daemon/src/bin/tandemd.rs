@@ -20,7 +20,7 @@ use tandem_daemon::config::Config;
 use tandem_daemon::recorder::{self, RecordSink, Recorder, RecorderConfig};
 use tandem_daemon::runner::{CoSim, NoSim, Runner};
 use tandem_daemon::service_config::{self, CONTROL_STACK_KIB, RealtimeConfig};
-use tandem_daemon::telemetry::{Command, StatusSnapshot};
+use tandem_daemon::telemetry::{Command, LiveParams, StatusSnapshot};
 use tandem_drivers::socketcan_bus::SocketCanBus;
 use tandem_drivers::{CanBus, IdFilter};
 
@@ -198,6 +198,8 @@ fn run(args: &Args) -> Result<(), String> {
     let stop_c = Arc::clone(&stop);
     let opts = LoopOptions { report_timing: args.report_timing, run_for_s: args.run_for };
     let cfg_c = cfg.clone();
+    // SIGHUP's live parameters reach the control thread through a ring of their own.
+    let (mut reload_tx, reload_rx) = rtrb::RingBuffer::<Command>::new(4);
     let control = std::thread::Builder::new()
         .name("tandem-control".into())
         .stack_size(CONTROL_STACK_KIB as usize * 1024)
@@ -207,12 +209,12 @@ fn run(args: &Args) -> Result<(), String> {
             match plant {
                 Plant::Hardware(bus) => {
                     let r = Runner::new(&cfg_c, bus, RealClock, NoSim).map_err(|e| e.to_string())?;
-                    control_loop(r, sink, status_in, cmd_rx, &stop_c, opts)
+                    control_loop(r.with_reloads(reload_rx), sink, status_in, cmd_rx, &stop_c, opts)
                 }
                 #[cfg(feature = "sim")]
                 Plant::Embedded => {
                     let r = tandem_daemon::embedded::runner(&cfg_c, RealClock, None).map_err(|e| e.to_string())?;
-                    control_loop(r, sink, status_in, cmd_rx, &stop_c, opts)
+                    control_loop(r.with_reloads(reload_rx), sink, status_in, cmd_rx, &stop_c, opts)
                 }
             }
         })
@@ -226,7 +228,7 @@ fn run(args: &Args) -> Result<(), String> {
             notify(&[sd_notify::NotifyState::Stopping]);
         }
         if reload.swap(false, Ordering::Relaxed) {
-            reload_config(args, &cfg.text);
+            reload_config(args, &cfg, &mut reload_tx);
         }
     }
     let result = control.join().unwrap_or_else(|_| Err("the control thread panicked".into()));
@@ -246,7 +248,8 @@ fn notify(state: &[sd_notify::NotifyState<'_>]) {
 /// Applying gains and limits in motion needs a command to the control thread that does not
 /// exist yet (`Command::SetParams`); until then the safe changes are reported as "would apply"
 /// and the running config stays as it was, so the next SIGHUP compares against it again.
-fn reload_config(args: &Args, running_text: &str) {
+fn reload_config(args: &Args, running: &Config, reloads: &mut rtrb::Producer<Command>) {
+    let running_text = running.text.as_str();
     let Some(path) = &args.config else {
         tracing::info!("SIGHUP: running the embedded config; there is no file to reload");
         return;
@@ -261,8 +264,23 @@ fn reload_config(args: &Args, running_text: &str) {
                 for line in &plan.refused {
                     tracing::warn!("SIGHUP: refused {line}: needs a restart (systemctl restart tandemd)");
                 }
-                for line in &plan.apply {
-                    tracing::info!("SIGHUP: would apply {line} (live parameter update not implemented yet)");
+                if !plan.apply.is_empty() {
+                    let live = LiveParams {
+                        control: new.control,
+                        in_position_rad: new.axis.in_position_counts as f64 * new.output_count_rad(),
+                        following_error_limit_rad: new.supervision.following_error_limit_rad,
+                        torque_difference_limit_nm: new.supervision.torque_difference_limit_nm,
+                    };
+                    match reloads.push(Command::SetParams(live)) {
+                        Ok(()) => {
+                            for line in &plan.apply {
+                                tracing::info!("SIGHUP: applied {line}");
+                            }
+                        }
+                        Err(_) => {
+                            tracing::error!("SIGHUP: the control thread has not taken the last reload yet; try again")
+                        }
+                    }
                 }
             }
         },
