@@ -4,7 +4,7 @@
 //!
 //! - [`job`]: the calibration job, on any [`crate::runner::Runner`] (emulator or hardware);
 //! - [`spline`] and [`mlp`]: the two fits of the paper (least-squares cubic spline, 3-layer MLP);
-//! - [`file`]: the calibration file (TOML), its validation and loading;
+//! - [`mod@file`]: the calibration file (TOML), its validation and loading;
 //! - `bench` (with the `sim` feature): evaluations on the embedded emulator.
 //!
 //! A table stores one eps magnitude per target; drive `i` gets `eps(y*) * pattern[i]`, where the

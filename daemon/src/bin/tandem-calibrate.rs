@@ -78,7 +78,7 @@ struct CalArgs {
 enum Cmd {
     /// Measure eps and delta on a grid and write a calibration file (spline and MLP fits).
     Calibrate {
-        /// Config with a [plant] (default: the embedded config/sim.toml).
+        /// Config with a `[plant]` (default: the embedded config/sim.toml).
         #[arg(long)]
         config: Option<PathBuf>,
         /// Calibration file to write.
