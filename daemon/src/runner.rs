@@ -850,10 +850,9 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         s
     }
 
-    /// One cycle of SYNC, TPDO collection and RPDO output. With `torques` the drives are kept
-    /// enabled and commanded; without, they are stepped towards Operation enabled with zero
-    /// torque (bring-up).
-    fn exchange(&mut self, torques: Option<&[f64; MAX_DRIVES]>) -> u64 {
+    /// The first half of every cycle: wait for the deadline, send SYNC (and the heartbeat when
+    /// due), let an embedded emulator run, collect the TPDOs. Returns the deadline.
+    fn sync_and_collect(&mut self) -> u64 {
         let t = self.wait_next();
         for d in self.drives.iter_mut().flatten() {
             d.fresh = false;
@@ -863,6 +862,14 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         self.send_heartbeat_if_due();
         self.sim.poll(t);
         self.collect(t + self.timing.window_ns, true);
+        t
+    }
+
+    /// One cycle of SYNC, TPDO collection and RPDO output. With `torques` the drives are kept
+    /// enabled and commanded; without, they are stepped towards Operation enabled with zero
+    /// torque (bring-up).
+    fn exchange(&mut self, torques: Option<&[f64; MAX_DRIVES]>) -> u64 {
+        let t = self.sync_and_collect();
         for i in 0..self.n {
             let Some(d) = self.drives[i] else { continue };
             let (cw, torque_nm) = match torques {
@@ -1102,15 +1109,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         while let Some(cmd) = self.reloads.as_mut().and_then(|c| c.pop().ok()) {
             self.handle_command(cmd);
         }
-        let t = self.wait_next();
-        for d in self.drives.iter_mut().flatten() {
-            d.fresh = false;
-        }
-        self.encoder.fresh = false;
-        self.send(cia301::encode_sync(None));
-        self.send_heartbeat_if_due();
-        self.sim.poll(t);
-        self.collect(t + self.timing.window_ns, true);
+        let t = self.sync_and_collect();
         // Sends refused since the last check (last cycle's RPDOs, this SYNC): a full queue
         // explains missing TPDOs, so it is judged first.
         self.tx_full_in_row = if self.tx_failed_this_cycle { self.tx_full_in_row + 1 } else { 0 };
