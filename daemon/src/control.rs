@@ -135,6 +135,8 @@ pub struct Controller {
     /// Cycles since each actuator's last fresh sample (velocity estimates span the gap).
     sample_age: [u32; MAX_DRIVES],
     output_age: u32,
+    /// Cycles the current output sample spans (1 when every sample is fresh).
+    output_age_at_sample: u32,
     /// eps per drive from a calibration table, for the current target.
     eps_override: Option<[f64; MAX_DRIVES]>,
     /// Delta feed-forward from a calibration table, for the current target.
@@ -168,6 +170,7 @@ impl Controller {
             delta_ff_rad: 0.0,
             sample_age: [0; MAX_DRIVES],
             output_age: 0,
+            output_age_at_sample: 1,
         }
     }
 
@@ -345,6 +348,7 @@ impl Controller {
             self.sample_age[i] = 0;
         }
         self.output_age = self.output_age.saturating_add(1);
+        self.output_age_at_sample = self.output_age;
         if inputs.output_fresh {
             if self.primed {
                 let raw = (inputs.output_rad - self.last_output_rad) / (dt * f64::from(self.output_age));
@@ -375,10 +379,13 @@ impl Controller {
             }
             Mode::Preload | Mode::PreloadBias => {
                 let bias = self.mode == Mode::PreloadBias;
-                if bias && done {
+                // Integrate only on a fresh output sample, over the time since the last one: a
+                // late encoder TPDO must not be counted twice.
+                if bias && done && inputs.output_fresh {
                     let e = s - inputs.output_rad;
+                    let span = dt * f64::from(self.output_age_at_sample.max(1));
                     self.delta_rad =
-                        (self.delta_rad + p.alpha_per_s * e * dt).clamp(-p.delta_limit_rad, p.delta_limit_rad);
+                        (self.delta_rad + p.alpha_per_s * e * span).clamp(-p.delta_limit_rad, p.delta_limit_rad);
                 }
                 let delta = if bias {
                     let e = s - inputs.output_rad;

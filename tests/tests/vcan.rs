@@ -13,12 +13,7 @@ use std::path::Path;
 use std::process::Command;
 use std::time::Instant;
 
-// Out of the default run until the preload_bias moves pass in the VM: 29 of 32 checks pass
-// there today, and the three preload_bias moves land 250-660 counts off (tests/vcan/README.md,
-// "Status"). Run it with `cargo test -p tandem-tests --test vcan -- --ignored` or
-// `tests/vcan/run.sh`.
 #[test]
-#[ignore = "vcan tier: 3 of 32 checks (preload_bias moves in the VM) still fail; run with --ignored"]
 fn vcan_tier() {
     let in_ci = std::env::var("CI").is_ok_and(|v| v == "true" || v == "1");
     if std::env::var("TANDEM_VCAN").is_ok_and(|v| v == "skip") {
