@@ -13,6 +13,7 @@ pub mod cia406;
 pub mod clock;
 pub mod config_text;
 pub mod frame;
+pub mod rng;
 pub mod socketcan_bus;
 pub mod units;
 
