@@ -12,6 +12,7 @@ pub mod config;
 pub mod control;
 #[cfg(feature = "sim")]
 pub mod embedded;
+pub mod playback;
 pub mod recorder;
 pub mod recording;
 pub mod replay;

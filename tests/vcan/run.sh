@@ -2,7 +2,7 @@
 # The vcan tier: tandemd, tandem-sim and candump as separate processes on a real kernel's
 # SocketCAN (tests/vcan/README.md).
 #
-#   tests/vcan/run.sh [RUN...]        runs: term fault kill mode_single mode_preload (default all)
+#   tests/vcan/run.sh [RUN...]        runs: term to_bus fault kill mode_single mode_preload (default all)
 #
 # Where the host kernel has vcan, the scenarios run here (as root). Otherwise a VM boots under
 # qemu/TCG from an initramfs holding busybox, the CAN modules, candump/cansend and statically
@@ -19,7 +19,7 @@ OUT="${TANDEM_VCAN_OUT:-$ROOT/target/vcan}"
 MODE="${TANDEM_VCAN_MODE:-auto}"
 TIMEOUT="${TANDEM_VCAN_TIMEOUT:-600}"
 TARGET=x86_64-unknown-linux-gnu
-BINS=(tandemd tandemctl tandem-sim tandem-vcan)
+BINS=(tandemd tandemctl tandem-sim tandem-replay tandem-vcan)
 
 fail() {
   # The tier's own verdict line, so CI shows a failure even when nothing ran.
@@ -44,7 +44,7 @@ build() {
   (cd "$ROOT" && CARGO_TARGET_DIR="$OUT" CARGO_PROFILE_RELEASE_DEBUG=0 \
     RUSTFLAGS="-C target-feature=+crt-static" \
     cargo build --release --locked --quiet --target "$TARGET" \
-      -p tandem-daemon --bin tandemd --bin tandemctl -p tandem-sim --bin tandem-sim \
+      -p tandem-daemon --bin tandemd --bin tandemctl --bin tandem-replay -p tandem-sim --bin tandem-sim \
       -p tandem-tests --bin tandem-vcan) >&2 || fail "the static build failed"
   BIN_DIR="$OUT/$TARGET/release"
   for b in "${BINS[@]}"; do

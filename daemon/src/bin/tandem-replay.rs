@@ -27,7 +27,8 @@ use tandem_daemon::replay;
     long_about = "Summarise, verify, export, plot or recover a tandemd MCAP recording.\n\n\
         With only FILE it prints a summary: duration, frames per CAN id, bus load, cycles and missed \
         cycles, loop-timing percentiles, events and faults, and tracking error per move. A file cut \
-        short by a crash is read up to its last complete chunk.\n\n\
+        short by a crash is read up to its last complete chunk. --to-bus IFACE plays the frames onto a \
+        SocketCAN interface with their recorded timing.\n\n\
         Exit status: 0 ok, 1 error, 2 --verify found a divergence.",
     args_conflicts_with_subcommands = true,
     subcommand_negates_reqs = true
@@ -89,9 +90,29 @@ struct RunArgs {
     /// End of the plotted window, s from the start of the recording.
     #[arg(long, value_name = "S", requires = "plot")]
     to: Option<f64>,
-    /// Print no summary (with --verify, --export or --plot).
+    /// Put the recorded frames back on a SocketCAN interface (e.g. vcan0) with their original
+    /// timing. Never on a bus with powered drives: the recorded RPDOs would command them.
+    #[arg(long, value_name = "IFACE")]
+    to_bus: Option<String>,
+    /// For --to-bus: a multiple of the recorded speed (2 = twice as fast).
+    #[arg(long, value_name = "X", default_value_t = 1.0, requires = "to_bus")]
+    speed: f64,
+    /// For --to-bus: which recorded frames to send.
+    #[arg(long, value_enum, value_name = "WHICH", default_value_t = Which::Both, requires = "to_bus")]
+    frames: Which,
+    /// Print no summary (with --verify, --export, --plot or --to-bus).
     #[arg(long, short)]
     quiet: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum Which {
+    /// Everything recorded.
+    Both,
+    /// What the daemon sent (SYNC, RPDOs, NMT, SDO requests, heartbeat).
+    Tx,
+    /// What the daemon received (TPDOs, EMCYs, SDO replies, heartbeats).
+    Rx,
 }
 
 fn main() -> ExitCode {
@@ -167,7 +188,7 @@ fn run(args: &RunArgs) -> Result<ExitCode, String> {
     let Some(path) = args.file.as_deref() else { return Err("no FILE given".into()) };
     let rec = load(path)?;
     let mut code = ExitCode::SUCCESS;
-    let quiet = args.quiet && (args.verify || !args.export.is_empty() || args.plot.is_some());
+    let quiet = args.quiet && (args.verify || !args.export.is_empty() || args.plot.is_some() || args.to_bus.is_some());
     if !quiet {
         let mut p = Progress::new("summary", rec.messages.len());
         let s = replay::summarize(&rec, args.bitrate, &mut |d, t| p.report(d, t));
@@ -193,6 +214,9 @@ fn run(args: &RunArgs) -> Result<ExitCode, String> {
         plot::plot(&rec, out, args.from, args.to)?;
         eprintln!("wrote {}", out.display());
     }
+    if let Some(iface) = &args.to_bus {
+        to_bus(&rec, iface, args)?;
+    }
     if args.verify {
         let text = match &args.config {
             Some(p) => Some(std::fs::read_to_string(p).map_err(|e| format!("cannot read {}: {e}", p.display()))?),
@@ -206,6 +230,37 @@ fn run(args: &RunArgs) -> Result<ExitCode, String> {
         }
     }
     Ok(code)
+}
+
+fn to_bus(rec: &Recording, iface: &str, args: &RunArgs) -> Result<(), String> {
+    use tandem_daemon::playback::{self, Monotonic, Options};
+    let which = match args.frames {
+        Which::Both => playback::Which::Both,
+        Which::Tx => playback::Which::Tx,
+        Which::Rx => playback::Which::Rx,
+    };
+    let opts = Options { speed: args.speed, which, ..Options::default() };
+    let mut bus = tandem_drivers::socketcan_bus::SocketCanBus::open(iface, &[], false)
+        .map_err(|e| format!("--to-bus {iface}: {e}"))?;
+    let mut p = Progress::new("to-bus", rec.frames.len());
+    p.on = std::io::stderr().is_terminal() && rec.frames.len() > 20_000;
+    let r = playback::play(&rec.frames, &mut bus, &mut Monotonic, &opts, &mut |d, t| p.report(d, t))
+        .map_err(|e| format!("--to-bus {iface}: {e}"))?;
+    eprintln!(
+        "sent {} frames to {iface} over {:.3} s (recorded {:.3} s at speed {}); late p50 {} us, p99 {} us, max {} us; \
+         {} retried on a full queue; skipped {} error frames and {} of the other direction",
+        r.sent,
+        r.wall_ns as f64 * 1e-9,
+        r.recorded_span_ns as f64 * 1e-9,
+        args.speed,
+        r.late_p50_ns / 1000,
+        r.late_p99_ns / 1000,
+        r.late_max_ns / 1000,
+        r.retried_frames,
+        r.skipped_error_frames,
+        r.skipped_direction
+    );
+    Ok(())
 }
 
 fn recover(input: &Path, output: &Path) -> Result<ExitCode, String> {

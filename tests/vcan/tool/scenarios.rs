@@ -11,6 +11,8 @@
 //! - `kill`: bring-up, a move, SIGKILL: each drive's heartbeat consumer trips (EMCY 0x8130 on
 //!   the wire) and the drive disables itself (statusword read back by SDO), the cross-check of
 //!   the recording cut short;
+//! - `to_bus`: `tandem-replay --to-bus` plays the `term` run's recording back onto the quiet
+//!   interface; candump must see every recorded frame, in order, at its recorded offset;
 //! - `mode_single`, `mode_preload`: a move in the two other control modes, with the tolerance
 //!   those modes reach on this plant (tests/vcan/README.md).
 
@@ -101,8 +103,9 @@ pub fn run_all(env: &Env, only: &[String]) -> Checks {
             return c;
         }
     };
-    let runs: [(&str, RunFn); 5] = [
+    let runs: [(&str, RunFn); 6] = [
         ("term", run_term),
+        ("to_bus", run_to_bus),
         ("fault", run_fault),
         ("kill", run_kill),
         ("mode_single", |e, t, c| run_mode(e, t, c, "single")),
@@ -589,6 +592,94 @@ fn run_term(env: &Env, text: &str, c: &mut Checks) {
             "all {} rx frames carry kernel_ts_ns, equal to candump's to the microsecond; {tx_with} tx frames carry one",
             rx.len()
         ))
+    });
+}
+
+/// How far from its recorded offset a played frame may reach the wire. Under TCG on one vCPU a
+/// wake-up can be late by milliseconds; the median is what shows the timing is kept.
+const TO_BUS_MEDIAN_LIMIT_NS: u64 = 2_000_000;
+const TO_BUS_SPAN_TOLERANCE: f64 = 0.01;
+
+/// `tandem-replay --to-bus`: the `term` recording onto the quiet bus, checked with candump.
+fn run_to_bus(env: &Env, _text: &str, c: &mut Checks) {
+    let dir = env.work.join("to_bus");
+    let record = env.work.join("term").join("recording.mcap");
+    let mut rec = Recording::default();
+    if !c.essential("to_bus/recording", || {
+        rec = read_recording(&record).map_err(|e| format!("{}: {e} (the term run makes it)", record.display()))?;
+        let n = rec.frames.iter().filter(|f| !f.frame.is_error()).count();
+        Ok(format!("{} frames to play from {}", n, record.display()))
+    }) {
+        return;
+    }
+    let iface = "vcan0";
+    let log = dir.join("candump.log");
+    let mut played = String::new();
+    c.essential("to_bus/play", || {
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).map_err(|e| e.to_string())?;
+        let out = File::create(&log).map_err(|e| e.to_string())?;
+        let mut cd = Command::new("candump")
+            .args(["-L", "-d", "-r", "33554432", iface])
+            .stdin(Stdio::null())
+            .stdout(out)
+            .stderr(Stdio::null())
+            .spawn()
+            .map_err(|e| format!("cannot start candump: {e}"))?;
+        std::thread::sleep(Duration::from_millis(300));
+        // At the daemon's priority, as a bench would play a log back.
+        let r = Command::new("chrt")
+            .args(["-f", &CONTROL_PRIORITY.to_string()])
+            .arg(env.bin_dir.join("tandem-replay"))
+            .arg(&record)
+            .args(["--quiet", "--to-bus", iface])
+            .stdin(Stdio::null())
+            .output()
+            .map_err(|e| format!("cannot run tandem-replay: {e}"));
+        std::thread::sleep(Duration::from_millis(200));
+        let _ = signal(&cd, Signal::SIGTERM);
+        let _ = wait_exit(&mut cd, Duration::from_secs(5));
+        let r = r?;
+        played = String::from_utf8_lossy(&r.stderr).trim().to_string();
+        if !r.status.success() {
+            return Err(format!("tandem-replay {}: {played}", r.status));
+        }
+        Ok(played.clone())
+    });
+    c.check("to_bus/wire", || {
+        let wire = candump::parse(&std::fs::read_to_string(&log).map_err(|e| e.to_string())?)?;
+        let want: Vec<_> = rec.frames.iter().filter(|f| !f.frame.is_error()).collect();
+        if wire.len() != want.len() {
+            return Err(format!("{} frames on the wire, {} recorded", wire.len(), want.len()));
+        }
+        if let Some(i) = (0..want.len()).find(|&i| wire[i].frame != want[i].frame) {
+            return Err(format!("frame {i}: {} on the wire, {} recorded", show(&wire[i].frame), show(&want[i].frame)));
+        }
+        let (w0, r0) = (wire[0].t_ns, want[0].t_ns);
+        let mut err: Vec<u64> = wire
+            .iter()
+            .zip(&want)
+            .map(|(w, r)| (w.t_ns.saturating_sub(w0) as i64 - r.t_ns.saturating_sub(r0) as i64).unsigned_abs())
+            .collect();
+        let span_wire = wire[wire.len() - 1].t_ns.saturating_sub(w0) as f64;
+        let span_rec = want[want.len() - 1].t_ns.saturating_sub(r0) as f64;
+        err.sort_unstable();
+        let q = |p: f64| err[((err.len() - 1) as f64 * p).round() as usize];
+        let line = format!(
+            "{} frames, same ids and data in the same order; offset error p50 {} us, p99 {} us, max {} us; \
+             span {:.3} s on the wire for {:.3} s recorded",
+            wire.len(),
+            q(0.5) / 1000,
+            q(0.99) / 1000,
+            q(1.0) / 1000,
+            span_wire * 1e-9,
+            span_rec * 1e-9
+        );
+        let span_ok = span_rec > 0.0 && (span_wire / span_rec - 1.0).abs() <= TO_BUS_SPAN_TOLERANCE;
+        if q(0.5) > TO_BUS_MEDIAN_LIMIT_NS || !span_ok {
+            return Err(format!("timing not kept: {line}"));
+        }
+        Ok(line)
     });
 }
 
