@@ -21,23 +21,45 @@ fn have(tool: &str) -> bool {
     Command::new("sh").arg("-c").arg(format!("command -v {tool}")).output().is_ok_and(|o| o.status.success())
 }
 
-/// Creates the group and users once; false (with the reason printed) if that is impossible.
-fn users() -> bool {
-    if !nix::unistd::geteuid().is_root() {
-        eprintln!("skipping: creating test users needs root");
-        return false;
-    }
-    for tool in ["useradd", "groupadd", "setpriv"] {
-        if !have(tool) {
-            eprintln!("skipping: {tool} is not installed");
-            return false;
+/// The test's group and users. Those this run created are removed again when it ends (also on
+/// a failed assertion), so the machine keeps no accounts from the tests; ones that already
+/// existed (a concurrent run's) are left to their creator.
+struct Users {
+    created_users: Vec<&'static str>,
+    created_group: bool,
+}
+
+impl Drop for Users {
+    fn drop(&mut self) {
+        for u in &self.created_users {
+            let _ = Command::new("userdel").arg(u).status();
+        }
+        if self.created_group {
+            let _ = Command::new("groupdel").arg(GROUP).status();
         }
     }
-    let exists =
-        |kind: &str, name: &str| Command::new("getent").args([kind, name]).output().is_ok_and(|o| o.status.success());
+}
+
+fn exists(kind: &str, name: &str) -> bool {
+    Command::new("getent").args([kind, name]).output().is_ok_and(|o| o.status.success())
+}
+
+/// Creates the group and users; `None` (with the reason printed) if that is impossible.
+fn users() -> Option<Users> {
+    if !nix::unistd::geteuid().is_root() {
+        eprintln!("skipping: creating test users needs root");
+        return None;
+    }
+    for tool in ["useradd", "groupadd", "userdel", "groupdel", "setpriv"] {
+        if !have(tool) {
+            eprintln!("skipping: {tool} is not installed");
+            return None;
+        }
+    }
+    let mut made = Users { created_users: Vec::new(), created_group: false };
     if !exists("group", GROUP) {
         // A concurrent run may have made it meanwhile; the check below decides.
-        let _ = Command::new("groupadd").arg("--system").arg(GROUP).status();
+        made.created_group = Command::new("groupadd").arg("--system").arg(GROUP).status().is_ok_and(|s| s.success());
     }
     for (user, in_group) in [(READ_ONLY, true), (STRANGER, true), (OUTSIDER, false)] {
         if !exists("passwd", user) {
@@ -46,12 +68,16 @@ fn users() -> bool {
             if in_group {
                 c.args(["--groups", GROUP]);
             }
-            let _ = c.arg(user).status();
+            if c.arg(user).status().is_ok_and(|s| s.success()) {
+                made.created_users.push(user);
+            }
         }
     }
-    [READ_ONLY, STRANGER, OUTSIDER].iter().all(|u| exists("passwd", u)) || {
+    if [READ_ONLY, STRANGER, OUTSIDER].iter().all(|u| exists("passwd", u)) {
+        Some(made)
+    } else {
         eprintln!("skipping: could not create the test users");
-        false
+        None
     }
 }
 
@@ -71,9 +97,7 @@ fn ctl_as(user: &str, bin: &Path, socket: &Path, args: &[&str]) -> (i32, String)
 
 #[test]
 fn strangers_are_refused_and_read_only_clients_cannot_move() {
-    if !users() {
-        return;
-    }
+    let Some(_users) = users() else { return };
     let extra = format!("[api]\nsocket_group = \"{GROUP}\"\nread_only_users = [\"{READ_ONLY}\"]\n");
     let d = Daemon::start("api-permissions", &extra);
     // The other users need a path they can reach, and a tandemctl they can run.
