@@ -358,6 +358,35 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         self.calibration = table;
     }
 
+    /// The table in force, if any.
+    pub fn calibration(&self) -> Option<&crate::calibration::Table> {
+        self.calibration.as_ref()
+    }
+
+    /// Put `table` in force and give back the one it replaces, so the caller can drop that off
+    /// the control thread (a move: nothing is allocated or freed here).
+    pub fn replace_calibration(
+        &mut self,
+        table: Option<crate::calibration::Table>,
+    ) -> Option<crate::calibration::Table> {
+        std::mem::replace(&mut self.calibration, table)
+    }
+
+    /// A move with these offsets instead of the table's (the calibration job's trial eps).
+    pub fn set_target_with_offsets(&mut self, target_rad: f64, eps_rad: [f64; MAX_DRIVES], delta_rad: f64) -> bool {
+        let ok = self.move_to(target_rad, 0.0, 0.0);
+        if ok {
+            self.ctl.set_offsets(eps_rad, delta_rad);
+        }
+        ok
+    }
+
+    /// Apply `cmd` now, as if it had come through the command ring (the daemon's calibration
+    /// job switches the mode and stops the axis this way).
+    pub fn command(&mut self, cmd: Command) {
+        self.handle_command(cmd);
+    }
+
     /// Record every frame and cycle into `sink`.
     pub fn with_recorder(mut self, sink: RecordSink) -> Self {
         self.sink = Some(sink);

@@ -2,20 +2,28 @@
 //! alternating directions with a trial eps, keep the eps of least spread and set
 //! `delta = target - mean` at that eps.
 //!
-//! It works on any [`Runner`]: it only moves the axis (`set_target`), runs cycles (`run_cycle`)
-//! and reads the output encoder (`output_position_rad`) and whether the profile has arrived, so
-//! it runs the emulator in stepped time as well as hardware in real time. The axis must be in
-//! `preload` mode (no integral: the job measures where the preload alone settles). Each trial eps
-//! goes in as a constant table; at the end, cancelled or not, the table in force before is put
-//! back (the caller installs the new one once it is fitted and validated).
+//! It works on any [`Runner`]: it only moves the axis (`set_target_with_offsets`), reads the
+//! output encoder (`output_position_rad`) and whether the profile has arrived, so it runs the
+//! emulator in stepped time as well as hardware in real time. The axis must be in `preload` mode
+//! (no integral: the job measures where the preload alone settles).
+//!
+//! The job is a per-cycle state machine, [`Job`]: [`Job::step`] is called between two control
+//! cycles and says whether to run another. Its storage (results, trials, samples) is allocated
+//! when it is built, so stepping it allocates nothing: the daemon builds it on the API thread
+//! and steps it on the control thread (see [`super::service`]); [`run`] steps it in a loop for
+//! `tandem-calibrate` and the benches. Each trial eps goes in with the move
+//! (`Runner::set_target_with_offsets`); the table in force is never touched by the job, so a
+//! cancelled or failed job leaves it in force (the caller installs the new one once it is
+//! fitted and validated).
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use super::Table;
 use crate::clock::Clock;
+use crate::control::ControlParams;
 use crate::runner::{CoSim, Runner};
-use crate::telemetry::{MAX_DRIVES, Mode};
+use crate::telemetry::{AxisState, MAX_DRIVES, Mode};
 use tandem_drivers::CanBus;
 
 /// How eps is searched at each grid point.
@@ -178,10 +186,16 @@ pub enum JobError {
     Invalid(String),
     #[error("the axis refused the move to {:.3} deg (state or fault); the previous calibration stays in force", .target_rad.to_degrees())]
     Refused { target_rad: f64 },
+    #[error("the axis left the enabled state (it is {state}); the previous calibration stays in force")]
+    AxisNotEnabled { state: &'static str },
+    #[error("the axis did not switch to preload mode; the previous calibration stays in force")]
+    ModeNotReached,
+    #[error("another calibration job is running")]
+    Busy,
 }
 
-/// Run the job on `runner`. `in_force` is the table to put back when the job ends (the caller's
-/// current calibration). `progress` is called after every positioning.
+/// Run the job on `runner` until it ends. `in_force` is the table to put back when the job ends
+/// (the caller's current calibration). `progress` is called after every positioning.
 pub fn run<B: CanBus, C: Clock, S: CoSim>(
     runner: &mut Runner<B, C, S>,
     params: &JobParams,
@@ -194,13 +208,59 @@ pub fn run<B: CanBus, C: Clock, S: CoSim>(
     r
 }
 
-/// Check the parameters against the axis: everything it will visit lies within the limits.
-pub fn check<B: CanBus, C: Clock, S: CoSim>(runner: &Runner<B, C, S>, params: &JobParams) -> Result<(), JobError> {
-    let p = runner.controller().params();
-    let bad = |m: String| Err(JobError::Invalid(m));
-    if runner.controller().mode() != Mode::Preload {
-        return bad(format!("the axis must be in preload mode, it is in {}", runner.controller().mode().name()));
+fn run_inner<B: CanBus, C: Clock, S: CoSim>(
+    runner: &mut Runner<B, C, S>,
+    params: &JobParams,
+    cancel: &AtomicBool,
+    progress: &mut dyn FnMut(&Progress),
+) -> Result<Vec<PointResult>, JobError> {
+    check(runner, params)?;
+    let mut job = Job::new(params.clone(), runner.controller().params())?;
+    let start = Instant::now();
+    let mut reported = 0;
+    loop {
+        // A step finishes at most one positioning, of the point being measured before it.
+        let point = job.point().min(job.points().saturating_sub(1));
+        let target_rad = job.current_target_rad();
+        let step = job.step(runner, cancel);
+        if job.positionings_done() > reported {
+            reported = job.positionings_done();
+            let elapsed = start.elapsed();
+            let left = job.positionings_total().saturating_sub(reported);
+            progress(&Progress {
+                point,
+                points: job.points(),
+                target_rad,
+                positionings_done: reported,
+                positionings_total: job.positionings_total(),
+                elapsed,
+                eta: Some(elapsed.mul_f64(left as f64 / reported as f64)),
+            });
+        }
+        match step {
+            Step::Cycle => runner.run_cycle(),
+            Step::Finished => break,
+        }
     }
+    job.into_results()
+}
+
+/// Check the parameters against the axis: it is in preload mode, and everything it will visit
+/// lies within the limits.
+pub fn check<B: CanBus, C: Clock, S: CoSim>(runner: &Runner<B, C, S>, params: &JobParams) -> Result<(), JobError> {
+    if runner.controller().mode() != Mode::Preload {
+        return Err(JobError::Invalid(format!(
+            "the axis must be in preload mode, it is in {}",
+            runner.controller().mode().name()
+        )));
+    }
+    check_params(params, runner.controller().params())
+}
+
+/// Check the parameters against the axis' control parameters (limits, eps bounds), whatever
+/// its mode.
+pub fn check_params(params: &JobParams, p: &ControlParams) -> Result<(), JobError> {
+    let bad = |m: String| Err(JobError::Invalid(m));
     if params.grid_rad.is_empty() {
         return bad("the grid is empty".into());
     }
@@ -261,114 +321,6 @@ fn approach_point(target: f64, dir: Approach, dist: f64, lo: f64, hi: f64) -> f6
     }
 }
 
-struct Counter<'a> {
-    start: Instant,
-    done: u64,
-    total: u64,
-    points: usize,
-    progress: &'a mut dyn FnMut(&Progress),
-}
-
-impl Counter<'_> {
-    fn tick(&mut self, point: usize, target_rad: f64) {
-        self.done += 1;
-        let elapsed = self.start.elapsed();
-        let left = self.total.saturating_sub(self.done);
-        let eta = (self.done > 0).then(|| elapsed.mul_f64(left as f64 / self.done as f64));
-        (self.progress)(&Progress {
-            point,
-            points: self.points,
-            target_rad,
-            positionings_done: self.done,
-            positionings_total: self.total,
-            elapsed,
-            eta,
-        });
-    }
-}
-
-fn run_inner<B: CanBus, C: Clock, S: CoSim>(
-    runner: &mut Runner<B, C, S>,
-    params: &JobParams,
-    cancel: &AtomicBool,
-    progress: &mut dyn FnMut(&Progress),
-) -> Result<Vec<PointResult>, JobError> {
-    check(runner, params)?;
-    let cp = *runner.controller().params();
-    let n = cp.n_drives.min(MAX_DRIVES);
-    let pattern = cp.eps_rad;
-    let mut counter = Counter {
-        start: Instant::now(),
-        done: 0,
-        total: params.positionings(),
-        points: params.grid_rad.len(),
-        progress,
-    };
-    let mut out = Vec::with_capacity(params.grid_rad.len());
-    let mut samples = Vec::with_capacity(params.repeats);
-    for (k, &target) in params.grid_rad.iter().enumerate() {
-        let mut trials: Vec<Trial> = Vec::new();
-        let mut measure = |eps: f64, trials: &mut Vec<Trial>, counter: &mut Counter<'_>| -> Result<f64, JobError> {
-            runner.set_calibration(Some(Table::constant(n, pattern, eps, 0.0)));
-            samples.clear();
-            for rep in 0..params.repeats {
-                let dir = params.approaches[rep % params.approaches.len()];
-                let from =
-                    approach_point(target, dir, params.approach_distance_rad, cp.position_min_rad, cp.position_max_rad);
-                samples.push(position(runner, target, from, &params.settle, cancel)?);
-                counter.tick(k, target);
-            }
-            let (mean, sd) = mean_sd(&samples);
-            trials.push(Trial { eps_rad: eps, mean_rad: mean, sd_rad: sd });
-            Ok(sd)
-        };
-        match &params.eps {
-            EpsSearch::Candidates(c) => {
-                for &e in c {
-                    measure(e, &mut trials, &mut counter)?;
-                }
-            }
-            EpsSearch::Golden { lo_rad, hi_rad, evaluations } => {
-                let g = (5f64.sqrt() - 1.0) / 2.0;
-                let (mut a, mut b) = (*lo_rad, *hi_rad);
-                let mut x1 = b - g * (b - a);
-                let mut x2 = a + g * (b - a);
-                let mut f1 = measure(x1, &mut trials, &mut counter)?;
-                let mut f2 = measure(x2, &mut trials, &mut counter)?;
-                for _ in 2..*evaluations {
-                    if f1 <= f2 {
-                        b = x2;
-                        x2 = x1;
-                        f2 = f1;
-                        x1 = b - g * (b - a);
-                        f1 = measure(x1, &mut trials, &mut counter)?;
-                    } else {
-                        a = x1;
-                        x1 = x2;
-                        f1 = f2;
-                        x2 = a + g * (b - a);
-                        f2 = measure(x2, &mut trials, &mut counter)?;
-                    }
-                }
-            }
-        }
-        // Least spread; ties go to the smaller eps (less preload, less heat).
-        let best = trials
-            .iter()
-            .copied()
-            .min_by(|p, q| p.sd_rad.total_cmp(&q.sd_rad).then(p.eps_rad.total_cmp(&q.eps_rad)))
-            .ok_or_else(|| JobError::Invalid("no eps was tried".into()))?;
-        out.push(PointResult {
-            target_rad: target,
-            eps_rad: best.eps_rad,
-            delta_rad: target - best.mean_rad,
-            sd_rad: best.sd_rad,
-            trials,
-        });
-    }
-    Ok(out)
-}
-
 fn mean_sd(v: &[f64]) -> (f64, f64) {
     let n = v.len() as f64;
     let mean = v.iter().sum::<f64>() / n;
@@ -376,67 +328,373 @@ fn mean_sd(v: &[f64]) -> (f64, f64) {
     (mean, var.sqrt())
 }
 
-/// Run cycles until the profile has arrived and then `hold` more cycles, checking the cancel flag.
-fn wait_arrived<B: CanBus, C: Clock, S: CoSim>(
-    runner: &mut Runner<B, C, S>,
-    cancel: &AtomicBool,
-    max_cycles: u32,
-) -> Result<(), JobError> {
-    for _ in 0..max_cycles {
-        if cancel.load(Ordering::Relaxed) {
-            return Err(JobError::Cancelled);
-        }
-        runner.run_cycle();
-        if runner.controller().profile().done() {
-            return Ok(());
-        }
-    }
-    Ok(())
+/// What the caller does after [`Job::step`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Step {
+    /// Run one control cycle, then call `step` again.
+    Cycle,
+    /// The job has ended ([`Job::outcome`] says how).
+    Finished,
 }
 
-/// One positioning: go to `from`, then to `target`; the settled output-encoder reading.
-fn position<B: CanBus, C: Clock, S: CoSim>(
-    runner: &mut Runner<B, C, S>,
-    target: f64,
-    from: f64,
-    settle: &Settle,
-    cancel: &AtomicBool,
-) -> Result<f64, JobError> {
-    // Generous bound on the profile time: the whole travel at a tenth of the velocity limit.
-    let p = *runner.controller().params();
-    let travel_cycles = |d: f64| -> u32 {
-        let period_s = 1e-4;
-        (20.0 + 10.0 * d.abs() / p.velocity_limit_rad_s.max(1e-6) / period_s).min(1e7) as u32
-    };
-    let here = runner.output_position_rad();
-    if !runner.set_target(from) {
-        return Err(JobError::Refused { target_rad: from });
+/// Where one positioning is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Phase {
+    /// Between positionings: the next one starts with the move to its approach point.
+    Start,
+    /// Moving to the approach point (until the profile arrived or `limit` cycles).
+    ToApproach,
+    /// Holding at the approach point.
+    Hold,
+    /// Moving to the target.
+    ToTarget,
+    /// Waiting for the output encoder to stay quiet.
+    Settle,
+}
+
+/// Which golden-section point is being measured.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Pending {
+    X1,
+    X2,
+}
+
+/// The eps search at one grid point.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Search {
+    Candidates { index: usize },
+    Golden { a: f64, b: f64, x1: f64, x2: f64, f1: f64, f2: f64, evaluated: usize, pending: Pending },
+}
+
+const GOLDEN: f64 = 0.618_033_988_749_894_9; // (sqrt 5 - 1) / 2
+
+/// The calibration job as a per-cycle state machine. Built (and its storage allocated) by
+/// [`Job::new`]; [`Job::step`] allocates nothing and never blocks.
+#[derive(Debug, Clone)]
+pub struct Job {
+    params: JobParams,
+    n_drives: usize,
+    /// Each drive's configured eps over the largest.
+    pattern: [f64; MAX_DRIVES],
+    position_min_rad: f64,
+    position_max_rad: f64,
+    velocity_limit_rad_s: f64,
+    /// One per grid point, trials pre-allocated; filled as the points are done.
+    results: Vec<PointResult>,
+    samples: Vec<f64>,
+    point: usize,
+    search: Search,
+    eps_rad: f64,
+    repeat: usize,
+    phase: Phase,
+    cycles: u32,
+    limit: u32,
+    from_rad: f64,
+    anchor_rad: f64,
+    quiet: u32,
+    done: u64,
+    total: u64,
+    outcome: Option<Result<(), JobError>>,
+}
+
+impl Job {
+    /// A job for an axis with these control parameters; the parameters are checked
+    /// ([`check_params`]). This is where all of the job's memory is allocated.
+    pub fn new(params: JobParams, axis: &ControlParams) -> Result<Self, JobError> {
+        check_params(&params, axis)?;
+        let n = axis.n_drives.min(MAX_DRIVES);
+        let evaluations = params.eps.evaluations();
+        let results = params
+            .grid_rad
+            .iter()
+            .map(|&t| PointResult {
+                target_rad: t,
+                eps_rad: 0.0,
+                delta_rad: 0.0,
+                sd_rad: 0.0,
+                trials: Vec::with_capacity(evaluations),
+            })
+            .collect();
+        let total = params.positionings();
+        let samples = Vec::with_capacity(params.repeats);
+        let mut job = Self {
+            n_drives: n,
+            pattern: super::normalise(axis.eps_rad, n),
+            position_min_rad: axis.position_min_rad,
+            position_max_rad: axis.position_max_rad,
+            velocity_limit_rad_s: axis.velocity_limit_rad_s,
+            results,
+            samples,
+            point: 0,
+            search: Search::Candidates { index: 0 },
+            eps_rad: 0.0,
+            repeat: 0,
+            phase: Phase::Start,
+            cycles: 0,
+            limit: 0,
+            from_rad: 0.0,
+            anchor_rad: 0.0,
+            quiet: 0,
+            done: 0,
+            total,
+            outcome: None,
+            params,
+        };
+        job.start_point();
+        Ok(job)
     }
-    wait_arrived(runner, cancel, travel_cycles(from - here))?;
-    for _ in 0..settle.approach_hold_cycles {
-        runner.run_cycle();
+
+    pub fn params(&self) -> &JobParams {
+        &self.params
     }
-    if !runner.set_target(target) {
-        return Err(JobError::Refused { target_rad: target });
+
+    pub fn positionings_done(&self) -> u64 {
+        self.done
     }
-    wait_arrived(runner, cancel, travel_cycles(target - from))?;
-    let mut anchor = runner.output_position_rad();
-    let mut quiet = 0u32;
-    for _ in 0..settle.max_cycles {
-        if cancel.load(Ordering::Relaxed) {
-            return Err(JobError::Cancelled);
+
+    pub fn positionings_total(&self) -> u64 {
+        self.total
+    }
+
+    /// The grid point being measured (0-based; `points()` once all are done).
+    pub fn point(&self) -> usize {
+        self.point
+    }
+
+    pub fn points(&self) -> usize {
+        self.results.len()
+    }
+
+    /// The target being measured (the last one once all are done).
+    pub fn current_target_rad(&self) -> f64 {
+        self.params.grid_rad.get(self.point).or(self.params.grid_rad.last()).copied().unwrap_or(0.0)
+    }
+
+    /// None while running; then done, or why it stopped.
+    pub fn outcome(&self) -> Option<&Result<(), JobError>> {
+        self.outcome.as_ref()
+    }
+
+    /// End the job now with `why` (the daemon's side: a mode that was not reached, a busy slot).
+    pub fn abort(&mut self, why: JobError) {
+        if self.outcome.is_none() {
+            self.outcome = Some(Err(why));
         }
-        runner.run_cycle();
-        let y = runner.output_position_rad();
-        if (y - anchor).abs() <= settle.quiet_band_rad {
-            quiet += 1;
-            if quiet >= settle.quiet_cycles {
-                break;
+    }
+
+    /// The results, once the job has ended well.
+    pub fn into_results(self) -> Result<Vec<PointResult>, JobError> {
+        match self.outcome {
+            Some(Ok(())) => Ok(self.results),
+            Some(Err(e)) => Err(e),
+            None => Err(JobError::Invalid("the job has not finished".into())),
+        }
+    }
+
+    fn fail(&mut self, why: JobError) -> Step {
+        self.outcome = Some(Err(why));
+        Step::Finished
+    }
+
+    fn start_point(&mut self) {
+        let Some(result) = self.results.get_mut(self.point) else { return };
+        result.trials.clear();
+        match &self.params.eps {
+            EpsSearch::Candidates(c) => {
+                self.search = Search::Candidates { index: 0 };
+                self.eps_rad = c.first().copied().unwrap_or(0.0);
             }
-        } else {
-            anchor = y;
-            quiet = 0;
+            EpsSearch::Golden { lo_rad, hi_rad, .. } => {
+                let (a, b) = (*lo_rad, *hi_rad);
+                let x1 = b - GOLDEN * (b - a);
+                let x2 = a + GOLDEN * (b - a);
+                self.search = Search::Golden { a, b, x1, x2, f1: 0.0, f2: 0.0, evaluated: 0, pending: Pending::X1 };
+                self.eps_rad = x1;
+            }
+        }
+        self.repeat = 0;
+        self.samples.clear();
+    }
+
+    /// The next eps to try after a trial gave spread `sd`, or None when the point is done.
+    fn next_eps(&mut self, sd: f64) -> Option<f64> {
+        let evaluations = self.params.eps.evaluations();
+        match (&mut self.search, &self.params.eps) {
+            (Search::Candidates { index }, EpsSearch::Candidates(c)) => {
+                *index += 1;
+                c.get(*index).copied()
+            }
+            (Search::Golden { a, b, x1, x2, f1, f2, evaluated, pending }, _) => {
+                match pending {
+                    Pending::X1 => *f1 = sd,
+                    Pending::X2 => *f2 = sd,
+                }
+                *evaluated += 1;
+                if *evaluated == 1 {
+                    *pending = Pending::X2;
+                    return Some(*x2);
+                }
+                if *evaluated >= evaluations {
+                    return None;
+                }
+                if *f1 <= *f2 {
+                    *b = *x2;
+                    *x2 = *x1;
+                    *f2 = *f1;
+                    *x1 = *b - GOLDEN * (*b - *a);
+                    *pending = Pending::X1;
+                    Some(*x1)
+                } else {
+                    *a = *x1;
+                    *x1 = *x2;
+                    *f1 = *f2;
+                    *x2 = *a + GOLDEN * (*b - *a);
+                    *pending = Pending::X2;
+                    Some(*x2)
+                }
+            }
+            _ => None,
         }
     }
-    Ok(runner.output_position_rad())
+
+    /// Generous bound on a profile's time: the whole travel at a tenth of the velocity limit.
+    fn travel_cycles(&self, d: f64) -> u32 {
+        let period_s = 1e-4;
+        (20.0 + 10.0 * d.abs() / self.velocity_limit_rad_s.max(1e-6) / period_s).min(1e7) as u32
+    }
+
+    /// A move with the trial eps on every drive and no feed-forward.
+    fn trial_move<B: CanBus, C: Clock, S: CoSim>(&self, runner: &mut Runner<B, C, S>, target: f64) -> bool {
+        let mut eps = [0.0; MAX_DRIVES];
+        for (e, p) in eps.iter_mut().zip(&self.pattern).take(self.n_drives) {
+            *e = self.eps_rad * p;
+        }
+        runner.set_target_with_offsets(target, eps, 0.0)
+    }
+
+    /// A positioning has settled: record it, and go on to the next repeat, eps or point.
+    fn positioned(&mut self, y: f64) {
+        self.samples.push(y);
+        self.done += 1;
+        self.repeat += 1;
+        self.phase = Phase::Start;
+        if self.repeat < self.params.repeats {
+            return;
+        }
+        let (mean, sd) = mean_sd(&self.samples);
+        let trial = Trial { eps_rad: self.eps_rad, mean_rad: mean, sd_rad: sd };
+        if let Some(r) = self.results.get_mut(self.point) {
+            r.trials.push(trial);
+        }
+        self.repeat = 0;
+        self.samples.clear();
+        if let Some(eps) = self.next_eps(sd) {
+            self.eps_rad = eps;
+            return;
+        }
+        if let Some(r) = self.results.get_mut(self.point) {
+            // Least spread; ties go to the smaller eps (less preload, less heat).
+            let best = r
+                .trials
+                .iter()
+                .copied()
+                .min_by(|p, q| p.sd_rad.total_cmp(&q.sd_rad).then(p.eps_rad.total_cmp(&q.eps_rad)))
+                .unwrap_or(trial);
+            r.eps_rad = best.eps_rad;
+            r.delta_rad = r.target_rad - best.mean_rad;
+            r.sd_rad = best.sd_rad;
+        }
+        self.point += 1;
+        self.start_point();
+    }
+
+    /// Called between two control cycles: decides what the axis does next. Returns whether
+    /// to run another cycle. Allocates nothing, blocks on nothing.
+    pub fn step<B: CanBus, C: Clock, S: CoSim>(&mut self, runner: &mut Runner<B, C, S>, cancel: &AtomicBool) -> Step {
+        if self.outcome.is_some() {
+            return Step::Finished;
+        }
+        let state = runner.axis_state();
+        if state != AxisState::Enabled && self.phase != Phase::Start {
+            return self.fail(JobError::AxisNotEnabled { state: state.name() });
+        }
+        let settle = self.params.settle;
+        loop {
+            match self.phase {
+                Phase::Start => {
+                    let Some(&target) = self.params.grid_rad.get(self.point) else {
+                        self.outcome = Some(Ok(()));
+                        return Step::Finished;
+                    };
+                    let dir = self.params.approaches[self.repeat % self.params.approaches.len()];
+                    let (lo, hi) = (self.position_min_rad, self.position_max_rad);
+                    self.from_rad = approach_point(target, dir, self.params.approach_distance_rad, lo, hi);
+                    let here = runner.output_position_rad();
+                    if !self.trial_move(runner, self.from_rad) {
+                        return self.fail(JobError::Refused { target_rad: self.from_rad });
+                    }
+                    self.limit = self.travel_cycles(self.from_rad - here);
+                    self.cycles = 0;
+                    self.phase = Phase::ToApproach;
+                }
+                Phase::ToApproach | Phase::ToTarget => {
+                    let arrived = self.cycles > 0 && runner.controller().profile().done();
+                    if arrived || self.cycles >= self.limit {
+                        self.cycles = 0;
+                        if self.phase == Phase::ToApproach {
+                            self.phase = Phase::Hold;
+                        } else {
+                            self.phase = Phase::Settle;
+                            self.anchor_rad = runner.output_position_rad();
+                            self.quiet = 0;
+                        }
+                        continue;
+                    }
+                    if cancel.load(Ordering::Relaxed) {
+                        return self.fail(JobError::Cancelled);
+                    }
+                    self.cycles += 1;
+                    return Step::Cycle;
+                }
+                Phase::Hold => {
+                    if self.cycles >= settle.approach_hold_cycles {
+                        let target = self.params.grid_rad[self.point];
+                        if !self.trial_move(runner, target) {
+                            return self.fail(JobError::Refused { target_rad: target });
+                        }
+                        self.limit = self.travel_cycles(target - self.from_rad);
+                        self.cycles = 0;
+                        self.phase = Phase::ToTarget;
+                        continue;
+                    }
+                    self.cycles += 1;
+                    return Step::Cycle;
+                }
+                Phase::Settle => {
+                    let y = runner.output_position_rad();
+                    if self.cycles > 0 {
+                        if (y - self.anchor_rad).abs() <= settle.quiet_band_rad {
+                            self.quiet += 1;
+                            if self.quiet >= settle.quiet_cycles {
+                                self.positioned(y);
+                                continue;
+                            }
+                        } else {
+                            self.anchor_rad = y;
+                            self.quiet = 0;
+                        }
+                    }
+                    if self.cycles >= settle.max_cycles {
+                        self.positioned(y);
+                        continue;
+                    }
+                    if cancel.load(Ordering::Relaxed) {
+                        return self.fail(JobError::Cancelled);
+                    }
+                    self.cycles += 1;
+                    return Step::Cycle;
+                }
+            }
+        }
+    }
 }
