@@ -39,6 +39,7 @@ use tokio::io::{AsyncBufRead, AsyncBufReadExt, AsyncWriteExt};
 use tokio::net::{UnixListener, UnixStream};
 use tokio::sync::mpsc;
 
+use crate::calibration::service::{self as calibration, Service as CalibrationService, Spec};
 use crate::config::Config;
 use crate::service_config::{Access, ApiConfig};
 use crate::telemetry::{AxisState, Command, FaultCode, MAX_DRIVES, Mode, StatusSnapshot};
@@ -141,9 +142,21 @@ pub mod code {
     pub const FORBIDDEN: &str = "forbidden";
     pub const BUSY: &str = "busy";
     pub const TOO_LARGE: &str = "too_large";
+    /// A calibration file was refused (unreadable, another axis, values out of range...).
+    pub const BAD_FILE: &str = "bad_file";
     /// Every code, for documentation tests.
-    pub const ALL: &[&str] =
-        &[BAD_JSON, BAD_REQUEST, UNKNOWN_CMD, OUT_OF_RANGE, NOT_ENABLED, BAD_STATE, FORBIDDEN, BUSY, TOO_LARGE];
+    pub const ALL: &[&str] = &[
+        BAD_JSON,
+        BAD_REQUEST,
+        UNKNOWN_CMD,
+        OUT_OF_RANGE,
+        NOT_ENABLED,
+        BAD_STATE,
+        FORBIDDEN,
+        BUSY,
+        TOO_LARGE,
+        BAD_FILE,
+    ];
 }
 
 /// Every command, with whether it needs command access.
@@ -160,6 +173,10 @@ pub const COMMANDS: &[(&str, bool)] = &[
     ("unsubscribe", false),
     ("config", false),
     ("version", false),
+    ("calibrate", true),
+    ("calibration_status", false),
+    ("calibration_cancel", true),
+    ("calibration_load", true),
 ];
 
 /// `{"ok":false,"id":..,"error":{"code":..,"message":..}}`. The message is kept to one line.
@@ -375,6 +392,17 @@ pub enum Action {
     /// Start (or replace) this connection's subscription.
     Subscribe(Subscription),
     Unsubscribe,
+    /// A calibration request, answered by the calibration service (the reply is its own).
+    Calibration(CalRequest),
+}
+
+/// A calibration request, parsed (see [`crate::calibration::service`]).
+#[derive(Debug, Clone, PartialEq)]
+pub enum CalRequest {
+    Start(Spec),
+    Status,
+    Cancel,
+    Load { file: PathBuf, model: Option<String> },
 }
 
 /// A refused request: error code and one-line message.
@@ -563,6 +591,36 @@ fn dispatch(obj: &Map<String, Value>, id: &Value, ctx: &RequestContext<'_>) -> R
                 Action::None,
             ))
         }
+        "calibrate" => {
+            only_fields(obj, calibration::CALIBRATE_FIELDS)?;
+            let spec = calibration::parse_spec(obj).map_err(|e| Refusal(e.code, e.message))?;
+            Ok((Map::new(), Action::Calibration(CalRequest::Start(spec))))
+        }
+        "calibration_status" => {
+            only_fields(obj, &["id", "cmd"])?;
+            Ok((Map::new(), Action::Calibration(CalRequest::Status)))
+        }
+        "calibration_cancel" => {
+            only_fields(obj, &["id", "cmd"])?;
+            Ok((Map::new(), Action::Calibration(CalRequest::Cancel)))
+        }
+        "calibration_load" => {
+            only_fields(obj, &["id", "cmd", "file", "model"])?;
+            let file = match obj.get("file") {
+                None => return Err(bad_request("missing field `file`")),
+                Some(Value::String(s)) if Path::new(s).is_absolute() => PathBuf::from(s),
+                Some(Value::String(s)) => {
+                    return Err(bad_request(format!("field `file` must be an absolute path, got {s:?}")));
+                }
+                Some(_) => return Err(bad_request("field `file` must be a string (a path)")),
+            };
+            let model = match obj.get("model") {
+                None => None,
+                Some(Value::String(s)) if s == "spline" || s == "mlp" => Some(s.clone()),
+                Some(_) => return Err(bad_request("field `model` must be \"spline\" or \"mlp\"")),
+            };
+            Ok((Map::new(), Action::Calibration(CalRequest::Load { file, model })))
+        }
         // COMMANDS and this match list the same names.
         other => Err(Refusal(code::UNKNOWN_CMD, format!("unknown cmd {}", Value::String(other.into())))),
     }
@@ -744,6 +802,8 @@ pub struct ServerSettings {
     pub config: ConfigView,
     /// Send `WATCHDOG=1` this often, and only while the status cycle counter advances.
     pub watchdog_interval: Option<Duration>,
+    /// The daemon's calibration job (None: the `calibrat*` commands answer `bad_state`).
+    pub calibration: Option<std::sync::Arc<CalibrationService>>,
 }
 
 impl ServerSettings {
@@ -756,6 +816,7 @@ impl ServerSettings {
             period_ns: 1_000_000,
             config: ConfigView::default(),
             watchdog_interval: None,
+            calibration: None,
         }
     }
 
@@ -1133,15 +1194,41 @@ fn answer(
         config: &s.settings.config,
     };
     let (reply, action) = handle_request(line, &ctx);
+    let cal = s.settings.calibration.as_deref();
     match action {
         Action::None => reply,
-        Action::Command(command) => match s.commands.push(command) {
-            Ok(()) => reply,
-            Err(rtrb::PushError::Full(_)) => {
-                let id = reply.get("id").cloned().unwrap_or(Value::Null);
-                error_reply(&id, code::BUSY, "command queue is full; the control thread has not caught up, try again")
+        Action::Calibration(req) => {
+            let id = reply.get("id").cloned().unwrap_or(Value::Null);
+            calibration_reply(cal, req, &status, &id)
+        }
+        Action::Command(command)
+            if cal.is_some_and(CalibrationService::moving) && !allowed_while_calibrating(&command) =>
+        {
+            let id = reply.get("id").cloned().unwrap_or(Value::Null);
+            error_reply(
+                &id,
+                code::BAD_STATE,
+                "a calibration job is moving the axis; calibration_cancel (or stop) ends it first",
+            )
+        }
+        Action::Command(command) => {
+            if let Some(c) = cal
+                && allowed_while_calibrating(&command)
+            {
+                c.cancel_quietly();
             }
-        },
+            match s.commands.push(command) {
+                Ok(()) => reply,
+                Err(rtrb::PushError::Full(_)) => {
+                    let id = reply.get("id").cloned().unwrap_or(Value::Null);
+                    error_reply(
+                        &id,
+                        code::BUSY,
+                        "command queue is full; the control thread has not caught up, try again",
+                    )
+                }
+            }
+        }
         Action::Subscribe(sub) => {
             s.subscribers.retain(|x| x.conn != conn);
             let period_ns = (sub.rate_hz > 0.0).then(|| (1e9 / sub.rate_hz) as u64);
@@ -1161,6 +1248,29 @@ fn answer(
             s.subscribers.retain(|x| x.conn != conn);
             reply
         }
+    }
+}
+
+/// Stop, quick stop and disable also end a calibration job; everything else that moves the
+/// axis waits until it is over.
+fn allowed_while_calibrating(command: &Command) -> bool {
+    matches!(command, Command::Stop | Command::QuickStop | Command::Disable)
+}
+
+/// Answers a calibration request through the service.
+fn calibration_reply(cal: Option<&CalibrationService>, req: CalRequest, status: &StatusSnapshot, id: &Value) -> Value {
+    let Some(cal) = cal else {
+        return error_reply(id, code::BAD_STATE, "this server has no calibration service");
+    };
+    let r = match req {
+        CalRequest::Start(spec) => cal.start(spec, status),
+        CalRequest::Status => Ok(cal.status()),
+        CalRequest::Cancel => cal.cancel(),
+        CalRequest::Load { file, model } => cal.load(&file, model.as_deref()),
+    };
+    match r {
+        Ok(fields) => ok_reply(id, fields),
+        Err(e) => error_reply(id, e.code, &e.message),
     }
 }
 

@@ -3,6 +3,7 @@
 //! each accepted target; the eq. 15 integral then works on top of the feed-forward.
 //!
 //! - [`job`]: the calibration job, on any [`crate::runner::Runner`] (emulator or hardware);
+//! - [`service`]: the same job run by the daemon, behind the socket API;
 //! - [`spline`] and [`mlp`]: the two fits of the paper (least-squares cubic spline, 3-layer MLP);
 //! - [`mod@file`]: the calibration file (TOML), its validation and loading;
 //! - `bench` (with the `sim` feature): evaluations on the embedded emulator.
@@ -18,6 +19,7 @@ pub mod bench;
 pub mod file;
 pub mod job;
 pub mod mlp;
+pub mod service;
 pub mod spline;
 
 pub use file::{CalibrationFile, load_for_axis};

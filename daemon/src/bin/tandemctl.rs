@@ -32,6 +32,7 @@ const TARGET_MATCH_RAD: f64 = 1e-9;
     after_help = "Examples:\n  tandemctl status\n  tandemctl move 30deg\n  \
         tandemctl move 45deg --velocity 90deg --accel 900deg\n  \
         tandemctl move -0.5rad --no-wait\n  tandemctl watch\n  tandemctl --json status\n  \
+        tandemctl calibrate --out /var/lib/tandem/joint1.toml\n  tandemctl calibration status\n  \
         tandemctl completions bash > /etc/bash_completion.d/tandemctl"
 )]
 struct Cli {
@@ -143,8 +144,93 @@ enum Cmd {
     /// Show the versions of tandemctl and of the daemon, and the protocol version
     Version,
 
+    /// Run a calibration job in the daemon (learn eps(y*) and delta(y*)) and wait for it
+    #[command(
+        long_about = "Run a calibration job in the daemon: at each grid point it positions \
+        the axis repeatedly from alternating directions with each trial eps, keeps the eps of \
+        least spread and sets delta = target - mean (the paper's section 5-6). Then it fits a \
+        least-squares cubic spline and a small MLP, writes the calibration file, validates it \
+        and puts it in force. It runs on whatever the daemon drives (the embedded emulator in \
+        real time, or hardware), within the axis limits, in preload mode (switched to and back).\n\n\
+        Progress and the estimated time left go to stderr while it runs. Ctrl-C cancels the job \
+        (the previous calibration stays in force); so does `tandemctl stop`. With --no-wait it \
+        returns once the job started; follow it with `tandemctl calibration status`.\n\n\
+        Angles are in degrees. Without options: 5..90 deg every 5 deg, candidates \
+        0.3,0.5,0.75,1.0,1.3,1.8 deg, 10 repeats, approaches below,above, 2 deg approach, 60 \
+        knots (at most points - 2), spline, the file calibration-<axis>.toml beside the socket.",
+        after_help = "Examples:\n  tandemctl calibrate --out /var/lib/tandem/joint1.toml\n  \
+        tandemctl calibrate --grid 5:90:0.5 --repeats 30 --golden 0.2:2.0:6\n  \
+        tandemctl calibrate --grid 10:40:10 --eps-candidates 0.75 --repeats 2 --no-wait"
+    )]
+    Calibrate(CalibrateArgs),
+
+    /// Calibration: the job's state and the calibration in force, cancel the job, load a file
+    Calibration {
+        #[command(subcommand)]
+        action: CalAction,
+    },
+
     /// Print a shell completion script (bash, zsh, fish, elvish, powershell)
     Completions { shell: clap_complete::Shell },
+}
+
+#[derive(Debug, Subcommand)]
+enum CalAction {
+    /// Show the job's state, progress and time left, and which calibration is in force
+    Status,
+    /// Cancel the running job; the previous calibration stays in force
+    Cancel,
+    /// Load a calibration file and put it in force (a bad file is refused, the old one stays)
+    Load {
+        /// The calibration file (TOML, as written by `calibrate` or tandem-calibrate)
+        file: PathBuf,
+        /// Which fit of the file to use (default: the file's own `model`)
+        #[arg(long, value_parser = ["spline", "mlp"])]
+        model: Option<String>,
+    },
+}
+
+#[derive(Debug, clap::Args)]
+struct CalibrateArgs {
+    /// Reference grid START:STOP:STEP in degrees
+    #[arg(long, value_name = "START:STOP:STEP", default_value = "5:90:5", conflicts_with = "paper_grid")]
+    grid: String,
+    /// The paper's grid: 5:90:0.5 (171 points)
+    #[arg(long)]
+    paper_grid: bool,
+    /// eps candidates in degrees (the paper's search: the one of least spread is kept)
+    #[arg(long, value_name = "LIST", default_value = "0.3,0.5,0.75,1.0,1.3,1.8", conflicts_with = "golden")]
+    eps_candidates: String,
+    /// Golden-section search of the spread over [LO, HI] degrees with N evaluations instead
+    #[arg(long, value_name = "LO:HI:N")]
+    golden: Option<String>,
+    /// Positionings per eps trial (at least 2)
+    #[arg(long, default_value_t = 10)]
+    repeats: usize,
+    /// Approach directions, cycled over the repeats: below, above or both
+    #[arg(long, value_name = "LIST", default_value = "below,above")]
+    approach: String,
+    /// Distance of the approach point from the target, degrees
+    #[arg(long, value_name = "DEG", default_value_t = 2.0)]
+    approach_distance_deg: f64,
+    /// Spline breakpoints (clamped to points - 2)
+    #[arg(long, default_value_t = 60)]
+    knots: usize,
+    /// The fit the daemon uses: spline or mlp (both are written)
+    #[arg(long, default_value = "spline", value_parser = ["spline", "mlp"])]
+    model: String,
+    /// MLP training iterations
+    #[arg(long, value_name = "N", default_value_t = 35_000)]
+    mlp_iterations: usize,
+    /// Where the daemon writes the calibration file (default: calibration-<axis>.toml beside the socket)
+    #[arg(long, value_name = "FILE")]
+    out: Option<PathBuf>,
+    /// Return as soon as the job started
+    #[arg(long)]
+    no_wait: bool,
+    /// Give up waiting after this many seconds (exit code 4; the job carries on)
+    #[arg(long, value_name = "SECS", value_parser = parse_timeout)]
+    timeout: Option<Duration>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -242,6 +328,20 @@ fn run(cli: &Cli) -> Result<(), Failure> {
         Cmd::Watch { rate } => cmd_watch(&mut client, cli.json, *rate),
         Cmd::Config { toml } => cmd_config(&mut client, cli.json, *toml),
         Cmd::Version => cmd_version(&mut client, cli.json),
+        Cmd::Calibrate(a) => cmd_calibrate(&mut client, cli.json, a),
+        Cmd::Calibration { action } => match action {
+            CalAction::Status => cmd_calibration_status(&mut client, cli.json),
+            CalAction::Cancel => {
+                let reply = raw_request(&mut client, cli.json, &json!({"id": 1, "cmd": "calibration_cancel"}))?;
+                if cli.json {
+                    println!("{reply}");
+                } else {
+                    println!("calibration job {}: cancelling", reply.get("job").unwrap_or(&Value::Null));
+                }
+                Ok(())
+            }
+            CalAction::Load { file, model } => cmd_calibration_load(&mut client, cli.json, file, model.as_deref()),
+        },
         Cmd::Completions { .. } => Ok(()),
     }
 }
@@ -635,6 +735,250 @@ fn cmd_version(client: &mut Client, json_out: bool) -> Result<(), Failure> {
         reply.get("protocol").and_then(Value::as_u64).unwrap_or(0)
     );
     Ok(())
+}
+
+/// A:B:C as three numbers.
+fn triple(s: &str, what: &str) -> Result<[f64; 3], Failure> {
+    let v: Vec<f64> =
+        s.split(':').map(|x| x.trim().parse::<f64>()).collect::<Result<_, _>>().map_err(|_| usage(what, s))?;
+    <[f64; 3]>::try_from(v).map_err(|_| usage(what, s))
+}
+
+fn usage(what: &str, s: &str) -> Failure {
+    Failure { exit: 2, message: format!("{what}: expected A:B:C (numbers), got {s:?}") }
+}
+
+/// A path the daemon can use: absolute (the daemon does not know our working directory).
+fn absolute(p: &std::path::Path) -> Result<PathBuf, Failure> {
+    std::path::absolute(p).map_err(|e| Failure { exit: 2, message: format!("{}: {e}", p.display()) })
+}
+
+fn calibrate_request(a: &CalibrateArgs) -> Result<Value, Failure> {
+    let grid = if a.paper_grid { [5.0, 90.0, 0.5] } else { triple(&a.grid, "--grid")? };
+    let eps = match &a.golden {
+        Some(g) => json!({"golden_deg": triple(g, "--golden")?}),
+        None => {
+            let c: Vec<f64> =
+                a.eps_candidates.split(',').map(|x| x.trim().parse::<f64>()).collect::<Result<_, _>>().map_err(
+                    |_| Failure {
+                        exit: 2,
+                        message: format!("--eps-candidates: expected numbers, got {:?}", a.eps_candidates),
+                    },
+                )?;
+            json!({"candidates_deg": c})
+        }
+    };
+    let approaches: Vec<&str> = a.approach.split(',').map(str::trim).collect();
+    if let Some(bad) = approaches.iter().find(|x| !matches!(**x, "below" | "above")) {
+        return Err(Failure { exit: 2, message: format!("--approach: {bad:?} is not below or above") });
+    }
+    let mut req = json!({
+        "id": 1,
+        "cmd": "calibrate",
+        "grid_deg": grid,
+        "eps": eps,
+        "repeats": a.repeats,
+        "approaches": approaches,
+        "approach_distance_deg": a.approach_distance_deg,
+        "knots": a.knots,
+        "model": a.model,
+        "mlp_iterations": a.mlp_iterations,
+    });
+    if let Some(out) = &a.out {
+        req["out"] = json!(absolute(out)?.display().to_string());
+    }
+    Ok(req)
+}
+
+fn calibration_status(client: &mut Client) -> Result<Value, Failure> {
+    Ok(api::check_ok(client.request(&json!({"id": 1, "cmd": "calibration_status"}))?)?)
+}
+
+fn progress_line(st: &Value) -> String {
+    let done = st.get("positionings_done").and_then(Value::as_u64).unwrap_or(0);
+    let total = st.get("positionings_total").and_then(Value::as_u64).unwrap_or(0);
+    let eta = match st.get("eta_s").and_then(Value::as_f64) {
+        Some(s) => format!("{s:.0} s"),
+        None => "?".into(),
+    };
+    format!(
+        "calibration {}: {done}/{total} positionings ({:.1} %), point {}/{}, elapsed {:.0} s, left {eta}",
+        text(st, "state"),
+        100.0 * done as f64 / total.max(1) as f64,
+        (st.get("point").and_then(Value::as_u64).unwrap_or(0) + 1)
+            .min(st.get("points").and_then(Value::as_u64).unwrap_or(0)),
+        st.get("points").and_then(Value::as_u64).unwrap_or(0),
+        num(st, "elapsed_s"),
+    )
+}
+
+fn in_force_text(st: &Value) -> String {
+    let f = st.get("in_force").cloned().unwrap_or(Value::Null);
+    match text(&f, "origin") {
+        "none" => "none (the configured eps, no feed-forward)".into(),
+        origin => format!(
+            "{} ({}; from {origin}{}, since {})",
+            f.get("file").and_then(Value::as_str).unwrap_or("axis.calibration_file"),
+            text(&f, "model"),
+            f.get("job").and_then(Value::as_u64).map_or(String::new(), |j| format!(" {j}")),
+            text(&f, "since")
+        ),
+    }
+}
+
+fn cmd_calibrate(client: &mut Client, json_out: bool, a: &CalibrateArgs) -> Result<(), Failure> {
+    let req = calibrate_request(a)?;
+    let reply = raw_request(client, json_out, &req)?;
+    let job = reply.get("job").and_then(Value::as_u64).unwrap_or(0);
+    if a.no_wait {
+        if json_out {
+            println!("{reply}");
+        } else {
+            println!(
+                "calibration job {job} started: {} points, {} positionings, to {}",
+                reply.get("points").unwrap_or(&Value::Null),
+                reply.get("positionings_total").unwrap_or(&Value::Null),
+                text(&reply, "out")
+            );
+        }
+        return Ok(());
+    }
+    let quit = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, Arc::clone(&quit)).map_err(|e| Failure::io(format!("signal {sig}: {e}")))?;
+    }
+    let tty = std::io::stderr().is_terminal();
+    let t0 = Instant::now();
+    let mut cancel_sent = false;
+    let mut last_line = String::new();
+    let mut last_print = Instant::now();
+    loop {
+        if quit.load(Ordering::Relaxed) && !cancel_sent {
+            cancel_sent = true;
+            eprintln!("\ncancelling calibration job {job}...");
+            // The job may have ended meanwhile; the status below tells.
+            let _ = client.request(&json!({"id": 2, "cmd": "calibration_cancel"}));
+        }
+        let st = calibration_status(client)?;
+        let state = text(&st, "state").to_owned();
+        let this_job = st.get("job").and_then(Value::as_u64) == Some(job);
+        if !this_job {
+            return Err(Failure::refused(format!(
+                "calibration job {job} was replaced by job {}",
+                st.get("job").unwrap_or(&Value::Null)
+            )));
+        }
+        match state.as_str() {
+            "running" | "fitting" => {
+                let line = progress_line(&st);
+                if tty {
+                    eprint!("\r{line}    ");
+                } else if line != last_line && last_print.elapsed() >= Duration::from_millis(500) {
+                    eprintln!("{line}");
+                    last_print = Instant::now();
+                }
+                last_line = line;
+            }
+            "done" => {
+                let installed = st.get("in_force").and_then(|f| f.get("job")).and_then(Value::as_u64) == Some(job);
+                if installed {
+                    if tty {
+                        eprintln!();
+                    }
+                    if json_out {
+                        print_pretty(&st);
+                    } else {
+                        println!(
+                            "calibration job {job} done: {} positionings in {:.1} s; written to {}",
+                            st.get("positionings_done").unwrap_or(&Value::Null),
+                            num(&st, "elapsed_s"),
+                            text(&st, "out")
+                        );
+                        println!("in force: {}", in_force_text(&st));
+                    }
+                    return Ok(());
+                }
+            }
+            "cancelled" | "failed" => {
+                if tty {
+                    eprintln!();
+                }
+                if json_out {
+                    print_pretty(&st);
+                }
+                return Err(Failure::refused(format!(
+                    "calibration job {job} {state}: {}",
+                    st.get("error").and_then(Value::as_str).unwrap_or("no reason given")
+                )));
+            }
+            _ => {}
+        }
+        if let Some(t) = a.timeout
+            && t0.elapsed() >= t
+        {
+            return Err(Failure::timeout(format!(
+                "calibration job {job} still {state} after {:.1} s; it carries on (tandemctl calibration status)",
+                t.as_secs_f64()
+            )));
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn cmd_calibration_status(client: &mut Client, json_out: bool) -> Result<(), Failure> {
+    let st = calibration_status(client)?;
+    if json_out {
+        print_pretty(&st);
+        return Ok(());
+    }
+    match text(&st, "state") {
+        "idle" => println!("calibration: no job has run"),
+        _ => {
+            println!("{} (job {})", progress_line(&st), st.get("job").unwrap_or(&Value::Null));
+            if let Some(e) = st.get("error").and_then(Value::as_str) {
+                println!("error: {e}");
+            }
+            println!("file: {}", text(&st, "out"));
+        }
+    }
+    println!("in force: {}", in_force_text(&st));
+    Ok(())
+}
+
+fn cmd_calibration_load(
+    client: &mut Client,
+    json_out: bool,
+    file: &std::path::Path,
+    model: Option<&str>,
+) -> Result<(), Failure> {
+    let file = absolute(file)?;
+    let mut req = json!({"id": 1, "cmd": "calibration_load", "file": file.display().to_string()});
+    if let Some(m) = model {
+        req["model"] = json!(m);
+    }
+    let reply = raw_request(client, json_out, &req)?;
+    // Wait (briefly) until the control thread has put it in force.
+    let t0 = Instant::now();
+    loop {
+        let st = calibration_status(client)?;
+        let f = st.get("in_force").cloned().unwrap_or(Value::Null);
+        if text(&f, "origin") == "load" && f.get("file").and_then(Value::as_str) == Some(&file.display().to_string()) {
+            if json_out {
+                print_pretty(&st);
+            } else {
+                println!("in force: {}", in_force_text(&st));
+            }
+            return Ok(());
+        }
+        if t0.elapsed() > Duration::from_secs(5) {
+            return Err(Failure::timeout(format!(
+                "{} ({}) was accepted but is not in force after 5 s",
+                file.display(),
+                text(&reply, "model")
+            )));
+        }
+        std::thread::sleep(POLL_INTERVAL);
+    }
 }
 
 fn print_pretty(v: &Value) {

@@ -15,6 +15,7 @@ use std::time::Duration;
 
 use clap::Parser;
 use tandem_daemon::api::{self, ApiLimits, ConfigView, Listen, ServerSettings};
+use tandem_daemon::calibration::service::{self as calibration, ControlSide};
 use tandem_daemon::clock::RealClock;
 use tandem_daemon::config::Config;
 use tandem_daemon::recorder::{self, RecordSink, Recorder, RecorderConfig};
@@ -181,7 +182,11 @@ fn run(args: &Args) -> Result<(), String> {
     };
     // Ping at a third of the service manager's timeout, so one late ping is not a restart.
     let watchdog_interval = sd_notify::watchdog_enabled().map(|t| t / 3);
+    // The calibration job: the API builds it, the control thread steps it between cycles,
+    // a worker thread fits and writes the result (see calibration::service).
+    let (cal_service, cal_control, cal_worker) = calibration::start(&cfg)?;
     let settings = ServerSettings {
+        calibration: Some(cal_service),
         limits: ApiLimits::from_config(&cfg),
         api: cfg.api.clone(),
         own_uid: nix::unistd::geteuid().as_raw(),
@@ -209,12 +214,12 @@ fn run(args: &Args) -> Result<(), String> {
             match plant {
                 Plant::Hardware(bus) => {
                     let r = Runner::new(&cfg_c, bus, RealClock, NoSim).map_err(|e| e.to_string())?;
-                    control_loop(r.with_reloads(reload_rx), sink, status_in, cmd_rx, &stop_c, opts)
+                    control_loop(r.with_reloads(reload_rx), sink, status_in, cmd_rx, cal_control, &stop_c, opts)
                 }
                 #[cfg(feature = "sim")]
                 Plant::Embedded => {
                     let r = tandem_daemon::embedded::runner(&cfg_c, RealClock, None).map_err(|e| e.to_string())?;
-                    control_loop(r.with_reloads(reload_rx), sink, status_in, cmd_rx, &stop_c, opts)
+                    control_loop(r.with_reloads(reload_rx), sink, status_in, cmd_rx, cal_control, &stop_c, opts)
                 }
             }
         })
@@ -233,6 +238,7 @@ fn run(args: &Args) -> Result<(), String> {
     }
     let result = control.join().unwrap_or_else(|_| Err("the control thread panicked".into()));
     server.shutdown();
+    drop(cal_worker);
     finish_recording(recorder, record_path);
     result
 }
@@ -392,6 +398,7 @@ fn control_loop<B: CanBus, S: CoSim>(
     sink: Option<RecordSink>,
     status: triple_buffer::Input<StatusSnapshot>,
     commands: rtrb::Consumer<Command>,
+    mut calibration: ControlSide,
     stop: &AtomicBool,
     opts: LoopOptions,
 ) -> Result<(), String> {
@@ -405,20 +412,21 @@ fn control_loop<B: CanBus, S: CoSim>(
     }
     tracing::info!("drives enabled; output at {:.4} deg", r.output_position_rad().to_degrees());
     notify(&[sd_notify::NotifyState::Ready, sd_notify::NotifyState::Status("drives enabled")]);
-    match opts.run_for_s {
-        Some(secs) => {
-            let cycles = (secs * 1e9 / r.period_ns() as f64) as u64;
-            for _ in 0..cycles {
-                if stop.load(std::sync::atomic::Ordering::Relaxed) {
-                    break;
-                }
-                r.run_cycle();
-            }
-            r.stop_and_disable();
-            r.shutdown();
+    // Runs until stopped (or for --run-for); the calibration job, if any, is stepped between
+    // cycles.
+    let cycles = opts.run_for_s.map_or(u64::MAX, |secs| (secs * 1e9 / r.period_ns() as f64) as u64);
+    for _ in 0..cycles {
+        if stop.load(std::sync::atomic::Ordering::Relaxed) {
+            break;
         }
-        None => r.run(stop),
+        calibration.before_cycle(&mut r);
+        r.run_cycle();
     }
+    if calibration.busy() {
+        tracing::info!("stopping: the calibration job in progress is abandoned; the previous calibration stays");
+    }
+    r.stop_and_disable();
+    r.shutdown();
     if opts.report_timing {
         let h = r.lateness();
         let t = r.timing();

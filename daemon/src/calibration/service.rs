@@ -1,0 +1,841 @@
+//! The daemon's calibration job: `calibrate`, `calibration_status`, `calibration_cancel` and
+//! `calibration_load` on the socket API, on whatever plant the daemon drives.
+//!
+//! Three threads take part, and only lock-free rings join them to the control thread:
+//!
+//! - the API thread ([`Service`]) checks a request, builds the [`Job`] (all its memory is
+//!   allocated there), and sends it to the control thread in a `Box` through a ring of
+//!   [`ToControl`] messages; a `calibration_load` reads and validates the file there too and
+//!   sends the [`Table`] the same way;
+//! - the control thread ([`ControlSide::before_cycle`], called between two cycles) switches the
+//!   axis to `preload`, steps the job once per cycle, publishes its progress in atomics, and
+//!   hands the job back when it ends (and, after a table swap, the table it replaced), through
+//!   a ring of [`FromControl`] messages. It never allocates, frees, blocks or formats: a message
+//!   is taken only when its answer has room, and anything it cannot hand back yet waits in a
+//!   slot for the next cycle;
+//! - the worker thread (`tandem-calibration`) takes what comes back: it fits the spline and the
+//!   MLP ([`CalibrationFile::build`], as `tandem-calibrate` does), writes the file, loads it back
+//!   through the same validation as `calibration_load` and sends the table to be installed; and
+//!   it drops the tables the control thread retired.
+//!
+//! A cancelled or failed job leaves the table in force untouched (the job never installs trial
+//! tables: its eps go in with each move). At its end the axis is stopped where it is, the mode
+//! it had is restored and its target re-issued, so the table in force applies again.
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU8, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use serde_json::{Map, Value, json};
+
+use super::Table;
+use super::file::{CalibrationFile, FitParams, load_for_config, now_rfc3339};
+use super::job::{Approach, EpsSearch, Job, JobError, JobParams, Step};
+use super::mlp::MlpParams;
+use crate::api::code;
+use crate::clock::Clock;
+use crate::config::Config;
+use crate::runner::{CoSim, Runner};
+use crate::telemetry::{AxisState, Command, Mode, StatusSnapshot};
+use tandem_drivers::CanBus;
+
+/// Messages to the control thread.
+#[derive(Debug)]
+pub enum ToControl {
+    /// Run this job.
+    Start(Box<Job>),
+    /// Put this table in force.
+    Install(Table),
+}
+
+/// Messages from the control thread.
+#[derive(Debug)]
+pub enum FromControl {
+    /// The job ended (its outcome says how).
+    Finished(Box<Job>),
+    /// A table was installed; this is the one it replaced, to be dropped here.
+    Retired(Option<Table>),
+}
+
+/// Ring sizes. The control thread takes a message only when the other ring has room for its
+/// answers, so neither ring can make it wait or drop.
+const TO_CONTROL_SLOTS: usize = 4;
+const FROM_CONTROL_SLOTS: usize = 8;
+/// How long the control thread waits for the switch to `preload` (its preload ramp).
+const MODE_SWITCH_TIMEOUT_NS: u64 = 5_000_000_000;
+/// The worker's poll of the ring from the control thread.
+const WORKER_POLL: Duration = Duration::from_millis(5);
+
+/// What the control thread is doing with a job (published for the API).
+const STAGE_IDLE: u8 = 0;
+const STAGE_PREPARING: u8 = 1;
+const STAGE_RUNNING: u8 = 2;
+
+/// Progress the control thread publishes, and the cancel flag it reads: atomics only.
+#[derive(Debug, Default)]
+struct Shared {
+    cancel: AtomicBool,
+    done: AtomicU64,
+    point: AtomicU64,
+    stage: AtomicU8,
+}
+
+/// A job the control thread is running.
+#[derive(Debug)]
+struct Active {
+    job: Box<Job>,
+    running: bool,
+    mode_asked: bool,
+    prev_mode: Mode,
+    cycles: u64,
+}
+
+/// The control thread's end: call [`ControlSide::before_cycle`] before every `run_cycle`.
+#[derive(Debug)]
+pub struct ControlSide {
+    rx: rtrb::Consumer<ToControl>,
+    tx: rtrb::Producer<FromControl>,
+    shared: Arc<Shared>,
+    active: Option<Active>,
+    /// A message the ring had no room for; sent first next time.
+    outbox: Option<FromControl>,
+}
+
+impl ControlSide {
+    fn send(&mut self, m: FromControl) {
+        if let Err(rtrb::PushError::Full(m)) = self.tx.push(m) {
+            self.outbox = Some(m);
+        }
+    }
+
+    /// Between two cycles: take a new job or table, step the job in progress. Allocates
+    /// nothing, frees nothing, never blocks.
+    pub fn before_cycle<B: CanBus, C: Clock, S: CoSim>(&mut self, r: &mut Runner<B, C, S>) {
+        if let Some(m) = self.outbox.take() {
+            self.send(m);
+        }
+        if self.outbox.is_none()
+            && self.tx.slots() >= 2
+            && let Ok(msg) = self.rx.pop()
+        {
+            match msg {
+                ToControl::Install(table) => {
+                    let old = r.replace_calibration(Some(table));
+                    self.send(FromControl::Retired(old));
+                }
+                ToControl::Start(mut job) => {
+                    if self.active.is_some() {
+                        job.abort(JobError::Busy);
+                        self.send(FromControl::Finished(job));
+                    } else {
+                        self.shared.done.store(0, Ordering::Relaxed);
+                        self.shared.point.store(0, Ordering::Relaxed);
+                        self.shared.stage.store(STAGE_PREPARING, Ordering::Relaxed);
+                        let prev_mode = r.controller().mode();
+                        self.active = Some(Active { job, running: false, mode_asked: false, prev_mode, cycles: 0 });
+                    }
+                }
+            }
+        }
+        let Some(a) = self.active.as_mut() else { return };
+        if !a.running {
+            a.cycles += 1;
+            if self.shared.cancel.load(Ordering::Relaxed) {
+                a.job.abort(JobError::Cancelled);
+            } else if r.axis_state() != AxisState::Enabled {
+                a.job.abort(JobError::AxisNotEnabled { state: r.axis_state().name() });
+            } else if r.controller().mode() != Mode::Preload {
+                if !a.mode_asked {
+                    r.command(Command::SetMode(Mode::Preload));
+                    a.mode_asked = true;
+                }
+            } else if r.controller().preload_scale() >= 1.0 {
+                a.running = true;
+                self.shared.stage.store(STAGE_RUNNING, Ordering::Relaxed);
+            }
+            if !a.running && a.cycles * r.period_ns() > MODE_SWITCH_TIMEOUT_NS {
+                a.job.abort(JobError::ModeNotReached);
+            }
+        }
+        let finished = if a.job.outcome().is_some() {
+            true
+        } else if a.running {
+            let step = a.job.step(r, &self.shared.cancel);
+            self.shared.done.store(a.job.positionings_done(), Ordering::Relaxed);
+            self.shared.point.store(a.job.point() as u64, Ordering::Relaxed);
+            step == Step::Finished
+        } else {
+            false
+        };
+        // The hand-back waits while the ring is full (the job stays finished meanwhile).
+        if finished && self.outbox.is_none() && self.tx.slots() >= 1 {
+            self.finish(r);
+        }
+    }
+
+    /// The job ended: stop where the axis is (unless it ended well, at rest on its target),
+    /// restore the mode, re-issue the target so the table in force applies, hand the job back.
+    fn finish<B: CanBus, C: Clock, S: CoSim>(&mut self, r: &mut Runner<B, C, S>) {
+        let Some(a) = self.active.take() else { return };
+        if r.axis_state().accepts_moves() {
+            if !matches!(a.job.outcome(), Some(Ok(()))) {
+                r.command(Command::Stop);
+            }
+            if r.controller().mode() != a.prev_mode {
+                r.command(Command::SetMode(a.prev_mode));
+            }
+            let target = r.controller().profile().target_rad;
+            r.set_target(target);
+        }
+        self.shared.stage.store(STAGE_IDLE, Ordering::Relaxed);
+        self.send(FromControl::Finished(a.job));
+    }
+
+    /// Whether a job is in progress on the control thread.
+    pub fn busy(&self) -> bool {
+        self.active.is_some()
+    }
+}
+
+/// A refused calibration request: an API error code and one line.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CalError {
+    pub code: &'static str,
+    pub message: String,
+}
+
+fn refuse(code: &'static str, message: impl Into<String>) -> CalError {
+    CalError { code, message: message.into() }
+}
+
+/// A `calibrate` request, parsed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Spec {
+    pub params: JobParams,
+    pub fit: FitParams,
+    /// Where the file goes (absolute); None: the default next to the socket.
+    pub out: Option<PathBuf>,
+}
+
+/// The fields `calibrate` takes.
+pub const CALIBRATE_FIELDS: &[&str] = &[
+    "id",
+    "cmd",
+    "grid_deg",
+    "eps",
+    "repeats",
+    "approaches",
+    "approach_distance_deg",
+    "knots",
+    "model",
+    "mlp_hidden",
+    "mlp_iterations",
+    "out",
+];
+
+fn triple(v: &Value, what: &str) -> Result<[f64; 3], CalError> {
+    match v.as_array().map(|a| a.iter().map(Value::as_f64).collect::<Option<Vec<f64>>>()) {
+        Some(Some(x)) if x.len() == 3 => Ok([x[0], x[1], x[2]]),
+        _ => Err(refuse(code::BAD_REQUEST, format!("field `{what}` must be an array of 3 numbers"))),
+    }
+}
+
+fn count(obj: &Map<String, Value>, key: &str, default: usize, max: usize) -> Result<usize, CalError> {
+    match obj.get(key) {
+        None => Ok(default),
+        Some(v) => match v.as_u64() {
+            Some(n) if n as usize <= max => Ok(n as usize),
+            Some(n) => Err(refuse(code::OUT_OF_RANGE, format!("field `{key}` is {n}, at most {max} is allowed"))),
+            None => Err(refuse(code::BAD_REQUEST, format!("field `{key}` must be a whole number"))),
+        },
+    }
+}
+
+/// Parse a `calibrate` request (fields as in `docs/api.md`; each missing one takes the
+/// `tandem-calibrate calibrate` default). Checks the form; the axis checks come at start.
+pub fn parse_spec(obj: &Map<String, Value>) -> Result<Spec, CalError> {
+    let defaults = JobParams::modest();
+    let grid_rad = match obj.get("grid_deg") {
+        None => defaults.grid_rad.clone(),
+        Some(v) => {
+            let [start, stop, step] = triple(v, "grid_deg")?;
+            if !(start.is_finite() && stop.is_finite() && step.is_finite() && step > 0.0 && stop >= start) {
+                return Err(refuse(
+                    code::BAD_REQUEST,
+                    "field `grid_deg` is [start, stop, step] with step > 0 and stop >= start",
+                ));
+            }
+            if (stop - start) / step > 100_000.0 {
+                return Err(refuse(code::OUT_OF_RANGE, "field `grid_deg` has more than 100000 points"));
+            }
+            JobParams::grid_deg(start, stop, step)
+        }
+    };
+    let eps = match obj.get("eps") {
+        None => defaults.eps.clone(),
+        Some(Value::Object(e)) => match (e.get("candidates_deg"), e.get("golden_deg"), e.len()) {
+            (Some(Value::Array(c)), None, 1) => EpsSearch::Candidates(
+                c.iter().map(|x| x.as_f64().map(f64::to_radians)).collect::<Option<Vec<f64>>>().ok_or_else(|| {
+                    refuse(code::BAD_REQUEST, "field `eps.candidates_deg` must be an array of numbers")
+                })?,
+            ),
+            (None, Some(g), 1) => {
+                let [lo, hi, n] = triple(g, "eps.golden_deg")?;
+                if !(n >= 0.0 && n <= 1000.0 && n.fract() == 0.0) {
+                    return Err(refuse(
+                        code::BAD_REQUEST,
+                        "eps.golden_deg is [lo, hi, evaluations], evaluations a whole number up to 1000",
+                    ));
+                }
+                EpsSearch::Golden { lo_rad: lo.to_radians(), hi_rad: hi.to_radians(), evaluations: n as usize }
+            }
+            _ => {
+                return Err(refuse(
+                    code::BAD_REQUEST,
+                    "field `eps` must be {\"candidates_deg\":[...]} or {\"golden_deg\":[lo,hi,n]}",
+                ));
+            }
+        },
+        Some(_) => return Err(refuse(code::BAD_REQUEST, "field `eps` must be an object")),
+    };
+    let repeats = count(obj, "repeats", defaults.repeats, 10_000)?;
+    let approaches = match obj.get("approaches") {
+        None => defaults.approaches.clone(),
+        Some(Value::Array(a)) => {
+            a.iter().map(|x| x.as_str().and_then(Approach::parse)).collect::<Option<Vec<Approach>>>().ok_or_else(
+                || refuse(code::BAD_REQUEST, "field `approaches` must be an array of \"below\" and \"above\""),
+            )?
+        }
+        Some(_) => return Err(refuse(code::BAD_REQUEST, "field `approaches` must be an array")),
+    };
+    let approach_distance_rad = match obj.get("approach_distance_deg") {
+        None => defaults.approach_distance_rad,
+        Some(v) => v
+            .as_f64()
+            .ok_or_else(|| refuse(code::BAD_REQUEST, "field `approach_distance_deg` must be a number"))?
+            .to_radians(),
+    };
+    let fit_default = FitParams::default();
+    let mlp_default = MlpParams::default();
+    let use_mlp = match obj.get("model") {
+        None => false,
+        Some(Value::String(s)) if s == "spline" => false,
+        Some(Value::String(s)) if s == "mlp" => true,
+        Some(_) => return Err(refuse(code::BAD_REQUEST, "field `model` must be \"spline\" or \"mlp\"")),
+    };
+    let fit = FitParams {
+        n_knots: count(obj, "knots", fit_default.n_knots, 10_000)?,
+        mlp: MlpParams {
+            hidden: count(obj, "mlp_hidden", mlp_default.hidden, 256)?.max(1),
+            iterations: count(obj, "mlp_iterations", mlp_default.iterations, 10_000_000)?,
+            ..mlp_default
+        },
+        use_mlp,
+    };
+    let out = match obj.get("out") {
+        None => None,
+        Some(Value::String(s)) => {
+            let p = PathBuf::from(s);
+            if !p.is_absolute() {
+                return Err(refuse(code::BAD_REQUEST, format!("field `out` must be an absolute path, got {s:?}")));
+            }
+            Some(p)
+        }
+        Some(_) => return Err(refuse(code::BAD_REQUEST, "field `out` must be a string (a path)")),
+    };
+    let params = JobParams { grid_rad, eps, repeats, approaches, approach_distance_rad, ..defaults };
+    Ok(Spec { params, fit, out })
+}
+
+/// Where a job is, as `calibration_status` names it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+enum JobState {
+    #[default]
+    Idle,
+    Running,
+    Fitting,
+    Done,
+    Cancelled,
+    Failed,
+}
+
+impl JobState {
+    fn name(self) -> &'static str {
+        match self {
+            Self::Idle => "idle",
+            Self::Running => "running",
+            Self::Fitting => "fitting",
+            Self::Done => "done",
+            Self::Cancelled => "cancelled",
+            Self::Failed => "failed",
+        }
+    }
+}
+
+/// Which calibration is in force.
+#[derive(Debug, Clone, PartialEq, Default)]
+struct InForce {
+    /// "none", "config" (axis.calibration_file at start), "job" or "load".
+    origin: &'static str,
+    file: Option<PathBuf>,
+    model: Option<String>,
+    job: Option<u64>,
+    /// When it was installed (RFC 3339 UTC).
+    since: Option<String>,
+}
+
+impl InForce {
+    fn json(&self) -> Value {
+        json!({
+            "origin": self.origin,
+            "file": self.file.as_ref().map(|p| p.display().to_string()),
+            "model": self.model,
+            "job": self.job,
+            "since": self.since,
+        })
+    }
+}
+
+#[derive(Debug, Default)]
+struct State {
+    job: u64,
+    state: JobState,
+    started: Option<Instant>,
+    /// Wall time of the ended job, s.
+    elapsed_s: f64,
+    error: Option<String>,
+    out: Option<PathBuf>,
+    spec: Option<Spec>,
+    total: u64,
+    points: usize,
+    /// Positionings done and the grid point reached when the job ended.
+    done: u64,
+    point: usize,
+    /// A cancel came while fitting: the result is not installed.
+    cancel_fit: bool,
+    in_force: InForce,
+    /// Installs sent to the control thread, not yet acknowledged (in order).
+    pending: VecDeque<InForce>,
+}
+
+/// The API and worker side of the calibration job.
+pub struct Service {
+    cfg: Config,
+    default_out: PathBuf,
+    to_control: Mutex<rtrb::Producer<ToControl>>,
+    shared: Arc<Shared>,
+    state: Mutex<State>,
+}
+
+impl std::fmt::Debug for Service {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Service").field("axis", &self.cfg.axis.name).finish()
+    }
+}
+
+/// The worker thread; stops (and is joined) when dropped.
+#[derive(Debug)]
+pub struct Worker {
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Drop for Worker {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take()
+            && t.join().is_err()
+        {
+            tracing::error!("the calibration thread panicked");
+        }
+    }
+}
+
+/// Build the service for `cfg`: the API's end, the control thread's end, and the worker
+/// thread. The default output file is `calibration-<axis>.toml` beside the socket.
+pub fn start(cfg: &Config) -> Result<(Arc<Service>, ControlSide, Worker), String> {
+    let (to_tx, to_rx) = rtrb::RingBuffer::new(TO_CONTROL_SLOTS);
+    let (from_tx, from_rx) = rtrb::RingBuffer::new(FROM_CONTROL_SLOTS);
+    let shared = Arc::new(Shared::default());
+    let dir = cfg.daemon.socket_path.parent().map_or_else(|| PathBuf::from("/tmp"), Path::to_path_buf);
+    let in_force = match &cfg.calibration {
+        Some(t) => InForce {
+            origin: "config",
+            model: Some(model_name(t).to_string()),
+            since: Some(now_rfc3339()),
+            ..InForce::default()
+        },
+        None => InForce { origin: "none", ..InForce::default() },
+    };
+    let service = Arc::new(Service {
+        cfg: cfg.clone(),
+        default_out: dir.join(format!("calibration-{}.toml", cfg.axis.name)),
+        to_control: Mutex::new(to_tx),
+        shared: Arc::clone(&shared),
+        state: Mutex::new(State { in_force, ..State::default() }),
+    });
+    let control = ControlSide { rx: to_rx, tx: from_tx, shared, active: None, outbox: None };
+    let stop = Arc::new(AtomicBool::new(false));
+    let thread = {
+        let service = Arc::clone(&service);
+        let stop = Arc::clone(&stop);
+        std::thread::Builder::new()
+            .name("tandem-calibration".into())
+            .spawn(move || worker(&service, from_rx, &stop))
+            .map_err(|e| format!("cannot start the calibration thread: {e}"))?
+    };
+    Ok((service, control, Worker { stop, thread: Some(thread) }))
+}
+
+fn model_name(t: &Table) -> &'static str {
+    match t.model() {
+        super::Model::Empty => "none",
+        super::Model::Constant { .. } => "constant",
+        super::Model::Spline { .. } => "spline",
+        super::Model::Mlp(_) => "mlp",
+    }
+}
+
+fn worker(service: &Service, mut rx: rtrb::Consumer<FromControl>, stop: &AtomicBool) {
+    while !stop.load(Ordering::Relaxed) {
+        match rx.pop() {
+            Ok(FromControl::Finished(job)) => service.job_ended(*job),
+            Ok(FromControl::Retired(old)) => {
+                drop(old);
+                let mut s = service.lock();
+                if let Some(next) = s.pending.pop_front() {
+                    tracing::info!(
+                        "calibration in force: {} ({})",
+                        next.file.as_ref().map_or("-".into(), |p| p.display().to_string()),
+                        next.model.as_deref().unwrap_or("-")
+                    );
+                    s.in_force = InForce { since: Some(now_rfc3339()), ..next };
+                }
+            }
+            Err(_) => std::thread::sleep(WORKER_POLL),
+        }
+    }
+}
+
+impl Service {
+    fn lock(&self) -> MutexGuard<'_, State> {
+        // A panic while holding it leaves plain data behind; carry on with it.
+        self.state.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    fn send(&self, m: ToControl) -> Result<(), CalError> {
+        let mut p = self.to_control.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        p.push(m).map_err(|_| {
+            refuse(code::BUSY, "the control thread has not taken the last calibration message yet; try again")
+        })
+    }
+
+    /// Whether a job is moving the axis (moves and mode changes are refused meanwhile).
+    pub fn moving(&self) -> bool {
+        self.lock().state == JobState::Running
+    }
+
+    /// `calibrate`: check against the axis and its state, build the job, send it.
+    pub fn start(&self, spec: Spec, status: &StatusSnapshot) -> Result<Map<String, Value>, CalError> {
+        let mut s = self.lock();
+        if matches!(s.state, JobState::Running | JobState::Fitting) {
+            return Err(refuse(
+                code::BAD_STATE,
+                format!("calibration job {} is {}; calibration_cancel stops it", s.job, s.state.name()),
+            ));
+        }
+        if status.axis_state != AxisState::Enabled {
+            return Err(refuse(
+                code::NOT_ENABLED,
+                format!("axis is {}; a calibration needs it enabled", status.axis_state.name()),
+            ));
+        }
+        let active = status.active_drives.count_ones();
+        if active < 2 {
+            return Err(refuse(code::BAD_STATE, format!("a calibration needs 2 active drives, the axis has {active}")));
+        }
+        let out = spec.out.clone().unwrap_or_else(|| self.default_out.clone());
+        match out.parent() {
+            Some(dir) if dir.is_dir() => {}
+            _ => {
+                return Err(refuse(
+                    code::BAD_REQUEST,
+                    format!("cannot write {}: its directory does not exist", out.display()),
+                ));
+            }
+        }
+        if out.is_dir() {
+            return Err(refuse(code::BAD_REQUEST, format!("cannot write {}: it is a directory", out.display())));
+        }
+        let job = Job::new(spec.params.clone(), &self.cfg.control).map_err(|e| match e {
+            JobError::Invalid(m) => refuse(code::OUT_OF_RANGE, m),
+            other => refuse(code::BAD_STATE, other.to_string()),
+        })?;
+        if spec.params.grid_rad.len() < 4 {
+            return Err(refuse(
+                code::OUT_OF_RANGE,
+                format!("a fit needs at least 4 grid points, the grid has {}", spec.params.grid_rad.len()),
+            ));
+        }
+        let (total, points) = (job.positionings_total(), job.points());
+        self.shared.cancel.store(false, Ordering::Relaxed);
+        self.shared.done.store(0, Ordering::Relaxed);
+        self.shared.point.store(0, Ordering::Relaxed);
+        self.send(ToControl::Start(Box::new(job)))?;
+        s.job += 1;
+        s.state = JobState::Running;
+        s.started = Some(Instant::now());
+        s.error = None;
+        s.out = Some(out.clone());
+        s.spec = Some(spec);
+        s.total = total;
+        s.points = points;
+        s.done = 0;
+        s.point = 0;
+        s.cancel_fit = false;
+        tracing::info!(
+            "calibration job {} started: {points} points, {total} positionings, to {}",
+            s.job,
+            out.display()
+        );
+        let mut m = Map::new();
+        m.insert("job".into(), json!(s.job));
+        m.insert("positionings_total".into(), json!(total));
+        m.insert("points".into(), json!(points));
+        m.insert("out".into(), json!(out.display().to_string()));
+        Ok(m)
+    }
+
+    /// `calibration_status`.
+    pub fn status(&self) -> Map<String, Value> {
+        let s = self.lock();
+        let running = s.state == JobState::Running;
+        let (done, elapsed_s) = if running {
+            (self.shared.done.load(Ordering::Relaxed), s.started.map_or(0.0, |t| t.elapsed().as_secs_f64()))
+        } else if s.state == JobState::Fitting {
+            (s.done, s.started.map_or(0.0, |t| t.elapsed().as_secs_f64()))
+        } else {
+            (s.done, s.elapsed_s)
+        };
+        let eta_s = match s.state {
+            JobState::Running if done > 0 => json!(elapsed_s * (s.total.saturating_sub(done)) as f64 / done as f64),
+            JobState::Done | JobState::Cancelled | JobState::Failed => json!(0.0),
+            _ => Value::Null,
+        };
+        let point = if running { self.shared.point.load(Ordering::Relaxed) as usize } else { s.point };
+        let stage = match self.shared.stage.load(Ordering::Relaxed) {
+            STAGE_PREPARING if running => "switching to preload",
+            STAGE_RUNNING if running => "positioning",
+            _ => "",
+        };
+        let mut m = Map::new();
+        m.insert("state".into(), json!(s.state.name()));
+        m.insert("job".into(), if s.job == 0 { Value::Null } else { json!(s.job) });
+        if !stage.is_empty() {
+            m.insert("stage".into(), json!(stage));
+        }
+        m.insert("positionings_done".into(), json!(done));
+        m.insert("positionings_total".into(), json!(s.total));
+        m.insert("point".into(), json!(point.min(s.points)));
+        m.insert("points".into(), json!(s.points));
+        m.insert("elapsed_s".into(), json!(elapsed_s));
+        m.insert("eta_s".into(), eta_s);
+        m.insert("error".into(), json!(s.error));
+        m.insert("out".into(), json!(s.out.as_ref().map(|p| p.display().to_string())));
+        m.insert("in_force".into(), s.in_force.json());
+        m
+    }
+
+    /// `calibration_cancel`.
+    pub fn cancel(&self) -> Result<Map<String, Value>, CalError> {
+        let mut s = self.lock();
+        match s.state {
+            JobState::Running => self.shared.cancel.store(true, Ordering::Relaxed),
+            JobState::Fitting => s.cancel_fit = true,
+            other => {
+                return Err(refuse(
+                    code::BAD_STATE,
+                    format!("no calibration is running (the last one is {})", other.name()),
+                ));
+            }
+        }
+        tracing::info!("calibration job {} cancelled by request", s.job);
+        let mut m = Map::new();
+        m.insert("job".into(), json!(s.job));
+        m.insert("state".into(), json!("cancelling"));
+        Ok(m)
+    }
+
+    /// Cancel a running job without a reply (the axis was told to stop or disable).
+    pub fn cancel_quietly(&self) {
+        let mut s = self.lock();
+        match s.state {
+            JobState::Running => self.shared.cancel.store(true, Ordering::Relaxed),
+            JobState::Fitting => s.cancel_fit = true,
+            _ => {}
+        }
+    }
+
+    /// `calibration_load`: read and validate the file; refused with its one-line message (the
+    /// table in force stays), or sent to the control thread to be installed.
+    pub fn load(&self, file: &Path, model: Option<&str>) -> Result<Map<String, Value>, CalError> {
+        let mut s = self.lock();
+        if matches!(s.state, JobState::Running | JobState::Fitting) {
+            return Err(refuse(
+                code::BAD_STATE,
+                format!("calibration job {} is {}; wait or cancel it", s.job, s.state.name()),
+            ));
+        }
+        let table = load_for_config(file, &self.cfg, model).map_err(|e| refuse(code::BAD_FILE, e))?;
+        let model = model_name(&table).to_string();
+        self.send(ToControl::Install(table))?;
+        s.pending.push_back(InForce {
+            origin: "load",
+            file: Some(file.to_path_buf()),
+            model: Some(model.clone()),
+            job: None,
+            since: None,
+        });
+        tracing::info!("calibration {} ({model}) loaded; installing", file.display());
+        let mut m = Map::new();
+        m.insert("file".into(), json!(file.display().to_string()));
+        m.insert("model".into(), json!(model));
+        m.insert("queued".into(), json!(true));
+        Ok(m)
+    }
+
+    /// The worker: a job came back. Fit, write, validate, install; or record why not.
+    fn job_ended(&self, job: Job) {
+        let (spec, out, started, id) = {
+            let mut s = self.lock();
+            s.done = job.positionings_done();
+            s.point = job.point();
+            s.elapsed_s = s.started.map_or(0.0, |t| t.elapsed().as_secs_f64());
+            (s.spec.clone(), s.out.clone(), s.started, s.job)
+        };
+        let positionings = job.positionings_done();
+        let results = match job.into_results() {
+            Ok(r) => r,
+            Err(e) => {
+                let mut s = self.lock();
+                s.state = if e == JobError::Cancelled { JobState::Cancelled } else { JobState::Failed };
+                tracing::info!("calibration job {id}: {e}");
+                s.error = Some(e.to_string());
+                return;
+            }
+        };
+        let (Some(spec), Some(out)) = (spec, out) else { return };
+        self.lock().state = JobState::Fitting;
+        let wall_s = started.map_or(0.0, |t| t.elapsed().as_secs_f64());
+        let fitted = CalibrationFile::build(&self.cfg, &spec.params, &results, &spec.fit, positionings, wall_s)
+            .map_err(|e| format!("fit: {e}"))
+            .and_then(|f| write_atomically(&f, &out))
+            .and_then(|()| load_for_config(&out, &self.cfg, None));
+        let mut s = self.lock();
+        s.elapsed_s = started.map_or(0.0, |t| t.elapsed().as_secs_f64());
+        if s.cancel_fit {
+            s.state = JobState::Cancelled;
+            s.error = Some(JobError::Cancelled.to_string());
+            return;
+        }
+        match fitted {
+            Err(e) => {
+                tracing::error!("calibration job {id}: {e}");
+                s.state = JobState::Failed;
+                s.error = Some(format!("{e}; the previous calibration stays in force"));
+            }
+            Ok(table) => {
+                let model = model_name(&table).to_string();
+                drop(s);
+                let sent = self.send(ToControl::Install(table));
+                let mut s = self.lock();
+                match sent {
+                    Ok(()) => {
+                        s.pending.push_back(InForce {
+                            origin: "job",
+                            file: Some(out.clone()),
+                            model: Some(model),
+                            job: Some(id),
+                            since: None,
+                        });
+                        s.state = JobState::Done;
+                        tracing::info!("calibration job {id}: written to {} and installed", out.display());
+                    }
+                    Err(e) => {
+                        s.state = JobState::Failed;
+                        s.error =
+                            Some(format!("{}; {} is written, load it with calibration_load", e.message, out.display()));
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Write the file beside its place and rename it there, so a crash never leaves half a file.
+fn write_atomically(f: &CalibrationFile, out: &Path) -> Result<(), String> {
+    let text = f.to_toml()?;
+    let mut tmp = out.as_os_str().to_owned();
+    tmp.push(".part");
+    let tmp = PathBuf::from(tmp);
+    std::fs::write(&tmp, text).map_err(|e| format!("{}: {e}", tmp.display()))?;
+    std::fs::rename(&tmp, out).map_err(|e| format!("{}: {e}", out.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn obj(s: &str) -> Map<String, Value> {
+        match serde_json::from_str(s) {
+            Ok(Value::Object(m)) => m,
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn spec_defaults_are_tandem_calibrates() {
+        let s = parse_spec(&obj(r#"{"cmd":"calibrate"}"#)).unwrap();
+        assert_eq!(s.params, JobParams::modest());
+        assert_eq!(s.fit, FitParams::default());
+        assert_eq!(s.out, None);
+    }
+
+    #[test]
+    fn spec_fields() {
+        let s = parse_spec(&obj(
+            r#"{"grid_deg":[10,40,10],"eps":{"golden_deg":[0.3,1.5,4]},"repeats":3,"approaches":["above"],
+                "approach_distance_deg":1.5,"knots":3,"model":"mlp","mlp_iterations":100,"out":"/tmp/x.toml"}"#,
+        ))
+        .unwrap();
+        assert_eq!(s.params.grid_rad.len(), 4);
+        assert_eq!(
+            s.params.eps,
+            EpsSearch::Golden { lo_rad: 0.3f64.to_radians(), hi_rad: 1.5f64.to_radians(), evaluations: 4 }
+        );
+        assert_eq!((s.params.repeats, s.params.approaches.clone()), (3, vec![Approach::Above]));
+        assert_eq!(s.params.approach_distance_rad, 1.5f64.to_radians());
+        assert_eq!((s.fit.n_knots, s.fit.use_mlp, s.fit.mlp.iterations), (3, true, 100));
+        assert_eq!(s.out, Some(PathBuf::from("/tmp/x.toml")));
+    }
+
+    #[test]
+    fn spec_errors_name_the_field() {
+        for (req, field) in [
+            (r#"{"grid_deg":[1,2]}"#, "grid_deg"),
+            (r#"{"grid_deg":[5,1,1]}"#, "grid_deg"),
+            (r#"{"eps":{"candidates_deg":[1,"a"]}}"#, "eps.candidates_deg"),
+            (r#"{"eps":{"both":1}}"#, "eps"),
+            (r#"{"eps":{"golden_deg":[0.3,1.5,2.5]}}"#, "golden_deg"),
+            (r#"{"repeats":-1}"#, "repeats"),
+            (r#"{"approaches":["sideways"]}"#, "approaches"),
+            (r#"{"model":"cubic"}"#, "model"),
+            (r#"{"out":"relative.toml"}"#, "out"),
+        ] {
+            let e = parse_spec(&obj(req)).unwrap_err();
+            assert!(e.message.contains(field), "{req}: {}", e.message);
+        }
+    }
+}
