@@ -72,6 +72,7 @@ const WORKER_POLL: Duration = Duration::from_millis(5);
 const STAGE_IDLE: u8 = 0;
 const STAGE_PREPARING: u8 = 1;
 const STAGE_RUNNING: u8 = 2;
+const STAGE_RESTORING: u8 = 3;
 
 /// Progress the control thread publishes, and the cancel flag it reads: atomics only.
 #[derive(Debug, Default)]
@@ -82,13 +83,25 @@ struct Shared {
     stage: AtomicU8,
 }
 
+/// Where the control thread is with a job.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Stage {
+    /// Switching the axis to `preload` and waiting for its preload ramp.
+    Prepare,
+    Run,
+    /// The job ended: back to the mode it had, waiting for that ramp before the target is
+    /// re-issued (a move during a preload ramp runs with the slew limit on).
+    Restore,
+}
+
 /// A job the control thread is running.
 #[derive(Debug)]
 struct Active {
     job: Box<Job>,
-    running: bool,
+    stage: Stage,
     mode_asked: bool,
     prev_mode: Mode,
+    /// Cycles in this stage.
     cycles: u64,
 }
 
@@ -101,6 +114,11 @@ pub struct ControlSide {
     active: Option<Active>,
     /// A message the ring had no room for; sent first next time.
     outbox: Option<FromControl>,
+}
+
+/// The mode is `mode` and its preload ramp is over.
+fn settled_in<B: CanBus, C: Clock, S: CoSim>(r: &Runner<B, C, S>, mode: Mode) -> bool {
+    r.controller().mode() == mode && (mode == Mode::Single || r.controller().preload_scale() >= 1.0)
 }
 
 impl ControlSide {
@@ -134,63 +152,75 @@ impl ControlSide {
                         self.shared.point.store(0, Ordering::Relaxed);
                         self.shared.stage.store(STAGE_PREPARING, Ordering::Relaxed);
                         let prev_mode = r.controller().mode();
-                        self.active = Some(Active { job, running: false, mode_asked: false, prev_mode, cycles: 0 });
+                        self.active =
+                            Some(Active { job, stage: Stage::Prepare, mode_asked: false, prev_mode, cycles: 0 });
                     }
                 }
             }
         }
+        let timeout_cycles = MODE_SWITCH_TIMEOUT_NS / r.period_ns().max(1);
         let Some(a) = self.active.as_mut() else { return };
-        if !a.running {
-            a.cycles += 1;
+        a.cycles += 1;
+        if a.stage == Stage::Prepare {
             if self.shared.cancel.load(Ordering::Relaxed) {
                 a.job.abort(JobError::Cancelled);
             } else if r.axis_state() != AxisState::Enabled {
                 a.job.abort(JobError::AxisNotEnabled { state: r.axis_state().name() });
-            } else if r.controller().mode() != Mode::Preload {
-                if !a.mode_asked {
-                    r.command(Command::SetMode(Mode::Preload));
-                    a.mode_asked = true;
-                }
-            } else if r.controller().preload_scale() >= 1.0 {
-                a.running = true;
+            } else if settled_in(r, Mode::Preload) {
+                a.stage = Stage::Run;
                 self.shared.stage.store(STAGE_RUNNING, Ordering::Relaxed);
-            }
-            if !a.running && a.cycles * r.period_ns() > MODE_SWITCH_TIMEOUT_NS {
+            } else if r.controller().mode() != Mode::Preload && !a.mode_asked {
+                r.command(Command::SetMode(Mode::Preload));
+                a.mode_asked = true;
+            } else if a.cycles > timeout_cycles {
                 a.job.abort(JobError::ModeNotReached);
             }
         }
-        let finished = if a.job.outcome().is_some() {
-            true
-        } else if a.running {
-            let step = a.job.step(r, &self.shared.cancel);
-            self.shared.done.store(a.job.positionings_done(), Ordering::Relaxed);
-            self.shared.point.store(a.job.point() as u64, Ordering::Relaxed);
-            step == Step::Finished
-        } else {
-            false
-        };
-        // The hand-back waits while the ring is full (the job stays finished meanwhile).
-        if finished && self.outbox.is_none() && self.tx.slots() >= 1 {
-            self.finish(r);
+        if a.stage == Stage::Run {
+            let ended = a.job.outcome().is_some() || {
+                let step = a.job.step(r, &self.shared.cancel);
+                self.shared.done.store(a.job.positionings_done(), Ordering::Relaxed);
+                self.shared.point.store(a.job.point() as u64, Ordering::Relaxed);
+                step == Step::Finished
+            };
+            if !ended {
+                return;
+            }
         }
-    }
-
-    /// The job ended: stop where the axis is (unless it ended well, at rest on its target),
-    /// restore the mode, re-issue the target so the table in force applies, hand the job back.
-    fn finish<B: CanBus, C: Clock, S: CoSim>(&mut self, r: &mut Runner<B, C, S>) {
-        let Some(a) = self.active.take() else { return };
-        if r.axis_state().accepts_moves() {
-            if !matches!(a.job.outcome(), Some(Ok(()))) {
+        if a.stage != Stage::Restore && a.job.outcome().is_some() {
+            // Stop where the axis is (unless the job ended well, at rest on its target) and go
+            // back to the mode it had.
+            a.stage = Stage::Restore;
+            a.cycles = 0;
+            self.shared.stage.store(STAGE_RESTORING, Ordering::Relaxed);
+            a.mode_asked = false;
+            if r.axis_state().accepts_moves() && !matches!(a.job.outcome(), Some(Ok(()))) {
                 r.command(Command::Stop);
             }
-            if r.controller().mode() != a.prev_mode {
-                r.command(Command::SetMode(a.prev_mode));
-            }
-            let target = r.controller().profile().target_rad;
-            r.set_target(target);
         }
-        self.shared.stage.store(STAGE_IDLE, Ordering::Relaxed);
-        self.send(FromControl::Finished(a.job));
+        if a.stage == Stage::Restore {
+            let moves = r.axis_state().accepts_moves();
+            // The mode changes only at rest: its preload ramp holds a slew limit on the torque.
+            if moves && !a.mode_asked && r.controller().profile().done() {
+                a.mode_asked = true;
+                if r.controller().mode() != a.prev_mode {
+                    r.command(Command::SetMode(a.prev_mode));
+                }
+            }
+            let back = (a.mode_asked && settled_in(r, a.prev_mode)) || !moves || a.cycles > timeout_cycles;
+            // The hand-back waits while the ring is full (the job stays ended meanwhile).
+            if back && self.outbox.is_none() && self.tx.slots() >= 1 {
+                if moves {
+                    // Re-issued, so the table in force applies at the target again.
+                    let target = r.controller().profile().target_rad;
+                    r.set_target(target);
+                }
+                if let Some(a) = self.active.take() {
+                    self.shared.stage.store(STAGE_IDLE, Ordering::Relaxed);
+                    self.send(FromControl::Finished(a.job));
+                }
+            }
+        }
     }
 
     /// Whether a job is in progress on the control thread.
@@ -628,6 +658,7 @@ impl Service {
         let stage = match self.shared.stage.load(Ordering::Relaxed) {
             STAGE_PREPARING if running => "switching to preload",
             STAGE_RUNNING if running => "positioning",
+            STAGE_RESTORING if running => "restoring the mode",
             _ => "",
         };
         let mut m = Map::new();

@@ -1,0 +1,218 @@
+//! The daemon's calibration job, as a user runs it: `tandemd` on the embedded emulator (real
+//! time), `tandemctl calibrate` with a small grid, progress on stderr, the file written and put
+//! in force; a second job cancelled midway leaves the first table in force and the axis
+//! enabled, within its limits and movable; bad files are refused and change nothing.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+use tandem_daemon::calibration::file::CalibrationFile;
+use tandem_daemon::config::EMBEDDED_SIM_TOML;
+
+struct Daemon {
+    child: Child,
+    dir: PathBuf,
+    socket: PathBuf,
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+        std::fs::remove_dir_all(&self.dir).ok();
+    }
+}
+
+fn start() -> Daemon {
+    let dir = std::env::temp_dir().join(format!("tandem-calibration-api-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let socket = dir.join("tandemd.sock");
+    let text = EMBEDDED_SIM_TOML
+        .replace("socket = \"/tmp/tandem/tandemd.sock\"", &format!("socket = \"{}\"", socket.display()))
+        .replace("recording_dir = \"/tmp/tandem/recordings\"\n", "");
+    let cfg = dir.join("sim.toml");
+    std::fs::write(&cfg, text).unwrap();
+    let child = Command::new(env!("CARGO_BIN_EXE_tandemd"))
+        .arg("--config")
+        .arg(&cfg)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    while !socket.exists() {
+        assert!(t0.elapsed() < Duration::from_secs(10), "tandemd did not open its socket");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    Daemon { child, dir, socket }
+}
+
+/// Exit code, stdout, stderr.
+fn ctl(socket: &Path, args: &[&str]) -> (i32, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_tandemctl")).arg("--socket").arg(socket).args(args).output().unwrap();
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+fn json(socket: &Path, args: &[&str]) -> Value {
+    let mut a = vec!["--json"];
+    a.extend_from_slice(args);
+    let (code, out, err) = ctl(socket, &a);
+    assert_eq!(code, 0, "tandemctl {args:?}: {out} {err}");
+    serde_json::from_str(&out).unwrap_or_else(|e| panic!("{e}: {out}"))
+}
+
+fn wait_for(what: &str, timeout_s: u64, mut f: impl FnMut() -> bool) {
+    let t0 = Instant::now();
+    while !f() {
+        assert!(t0.elapsed() < Duration::from_secs(timeout_s), "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+const SMALL: &[&str] =
+    &["calibrate", "--grid", "10:40:10", "--eps-candidates", "0.75", "--repeats", "2", "--mlp-iterations", "2000"];
+
+#[test]
+fn calibrate_cancel_and_refuse_bad_files_over_the_socket() {
+    let d = start();
+    let s = d.socket.as_path();
+    wait_for("the axis enabled", 10, || json(s, &["status"])["axis_state"] == "enabled");
+    let before = json(s, &["calibration", "status"]);
+    assert_eq!(before["state"], "idle");
+    assert_eq!(before["in_force"]["origin"], "none");
+
+    // 1. A small calibration, to the end: progress while it runs, then the file, in force.
+    let out = d.dir.join("cal.toml");
+    let mut args = SMALL.to_vec();
+    let out_s = out.display().to_string();
+    args.extend_from_slice(&["--out", &out_s]);
+    let t0 = Instant::now();
+    let (code, stdout, stderr) = ctl(s, &args);
+    let wall = t0.elapsed();
+    assert_eq!(code, 0, "{stdout} {stderr}");
+    assert!(stderr.contains("positionings") && stderr.contains("left"), "progress and ETA on stderr: {stderr}");
+    assert!(stdout.contains("done: 8 positionings") && stdout.contains(&out_s), "{stdout}");
+    eprintln!("calibration of 4 points x 2 repeats: {wall:?} wall\n{stderr}{stdout}");
+    let file = CalibrationFile::read(&out).unwrap();
+    assert_eq!(file.axis, "joint1");
+    assert_eq!(file.points.len(), 4);
+    assert_eq!(file.search.positionings, 8);
+    assert!(file.spline.is_some() && file.mlp.is_some());
+    let st = json(s, &["calibration", "status"]);
+    assert_eq!(st["state"], "done");
+    assert_eq!((st["positionings_done"].as_u64(), st["positionings_total"].as_u64()), (Some(8), Some(8)));
+    assert_eq!(st["in_force"]["origin"], "job");
+    assert_eq!(st["in_force"]["job"], 1);
+    assert_eq!(st["in_force"]["file"], out_s.as_str());
+    assert_eq!(st["in_force"]["model"], "spline");
+    // The axis is back in its configured mode and still takes moves.
+    wait_for("the mode restored", 5, || json(s, &["status"])["mode"] == "preload_bias");
+    let (code, o, e) = ctl(s, &["move", "25deg"]);
+    assert_eq!(code, 0, "{o} {e}");
+
+    // 2. A longer job, cancelled midway: the table of job 1 stays in force.
+    let out2 = d.dir.join("cal2.toml");
+    let out2_s = out2.display().to_string();
+    let (code, o, e) = ctl(
+        s,
+        &[
+            "calibrate",
+            "--grid",
+            "10:80:10",
+            "--eps-candidates",
+            "0.75,1.0",
+            "--repeats",
+            "3",
+            "--out",
+            &out2_s,
+            "--no-wait",
+        ],
+    );
+    assert_eq!(code, 0, "{o} {e}");
+    assert!(o.contains("job 2 started: 8 points, 48 positionings"), "{o}");
+    let (code, _, e) = ctl(s, &["calibrate", "--out", &out2_s, "--no-wait"]);
+    assert_eq!(code, 1, "a second job is refused while one runs");
+    assert!(e.contains("bad_state") && e.contains("calibration job 2 is running"), "{e}");
+    wait_for("2 positionings", 10, || json(s, &["calibration", "status"])["positionings_done"].as_u64() >= Some(2));
+    let running = json(s, &["calibration", "status"]);
+    assert_eq!(running["state"], "running");
+    assert!(running["eta_s"].as_f64().is_some_and(|t| t > 0.0), "an ETA while running: {running}");
+    assert_eq!(json(s, &["status"])["mode"], "preload", "the job runs in preload mode");
+    let (code, _, e) = ctl(s, &["move", "20deg", "--no-wait"]);
+    assert_eq!(code, 1, "moves are refused while the job moves the axis");
+    assert!(e.contains("bad_state"), "{e}");
+    let (code, o, e) = ctl(s, &["calibration", "cancel"]);
+    assert_eq!(code, 0, "{o} {e}");
+    wait_for("the job cancelled", 5, || json(s, &["calibration", "status"])["state"] == "cancelled");
+    let st = json(s, &["calibration", "status"]);
+    assert!(st["positionings_done"].as_u64().unwrap() < 48);
+    assert!(st["error"].as_str().unwrap().contains("previous calibration stays in force"), "{st}");
+    assert_eq!(st["in_force"]["job"], 1, "job 1's table stays in force: {st}");
+    assert_eq!(st["in_force"]["file"], out_s.as_str());
+    assert!(!out2.exists(), "a cancelled job writes no file");
+    // Safe: enabled, no fault, within the limits, back in preload_bias, and it still moves.
+    wait_for("the mode restored", 5, || json(s, &["status"])["mode"] == "preload_bias");
+    let status = json(s, &["status"]);
+    assert_eq!(status["axis_state"], "enabled", "{status}");
+    assert_eq!(status["last_fault"], Value::Null);
+    let y = status["output_position_rad"].as_f64().unwrap().to_degrees();
+    assert!((-5.0..=95.0).contains(&y), "output {y} deg within the limits");
+    let (code, o, e) = ctl(s, &["move", "30deg"]);
+    assert_eq!(code, 0, "{o} {e}");
+    let (code, _, e) = ctl(s, &["calibration", "cancel"]);
+    assert_eq!(code, 1, "nothing to cancel");
+    assert!(e.contains("no calibration is running"), "{e}");
+
+    // 3. Bad files are refused with one line naming the file; job 1's table stays.
+    let good = CalibrationFile::read(&out).unwrap();
+    let mut wrong_axis = good.clone();
+    wrong_axis.axis = "joint7".into();
+    let mut bad_eps = good.clone();
+    bad_eps.points[1].eps_deg = 12.0;
+    let mut non_monotone = good.clone();
+    non_monotone.points.swap(1, 2);
+    for (name, f, want) in [
+        ("axis", &wrong_axis, "not on axis \"joint1\""),
+        ("eps", &bad_eps, "out of range"),
+        ("grid", &non_monotone, "not monotone"),
+    ] {
+        let p = d.dir.join(format!("bad-{name}.toml"));
+        f.save(&p).unwrap();
+        let (code, o, e) = ctl(s, &["calibration", "load", &p.display().to_string()]);
+        assert_eq!(code, 1, "{name}: {o} {e}");
+        assert!(e.contains("bad_file") && e.contains(want) && e.contains(&p.display().to_string()), "{name}: {e}");
+        assert_eq!(e.trim_end().lines().count(), 1, "one line: {e}");
+        let st = json(s, &["calibration", "status"]);
+        assert_eq!(st["in_force"]["job"], 1, "{name}: the previous table stays: {st}");
+    }
+    let (code, _, e) = ctl(s, &["calibration", "load", "/nonexistent/cal.toml"]);
+    assert_eq!(code, 1);
+    assert!(e.contains("/nonexistent/cal.toml"), "{e}");
+
+    // 4. A good file loads and is in force.
+    let (code, o, e) = ctl(s, &["calibration", "load", &out_s, "--model", "mlp"]);
+    assert_eq!(code, 0, "{o} {e}");
+    let st = json(s, &["calibration", "status"]);
+    assert_eq!((st["in_force"]["origin"].as_str(), st["in_force"]["model"].as_str()), (Some("load"), Some("mlp")));
+
+    // SIGTERM: a clean exit (torque off, drives disabled).
+    let mut d = d;
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(d.child.id() as i32), nix::sys::signal::Signal::SIGTERM).unwrap();
+    let t1 = Instant::now();
+    let status = loop {
+        if let Some(st) = d.child.try_wait().unwrap() {
+            break st;
+        }
+        assert!(t1.elapsed() < Duration::from_secs(10), "tandemd did not stop on SIGTERM");
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    assert!(status.success(), "tandemd exit status {status}");
+}
