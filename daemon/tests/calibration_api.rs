@@ -33,7 +33,11 @@ fn start() -> Daemon {
     let socket = dir.join("tandemd.sock");
     let text = EMBEDDED_SIM_TOML
         .replace("socket = \"/tmp/tandem/tandemd.sock\"", &format!("socket = \"{}\"", socket.display()))
-        .replace("recording_dir = \"/tmp/tandem/recordings\"\n", "");
+        .replace("recording_dir = \"/tmp/tandem/recordings\"\n", "")
+        // The machine that runs the tests is shared: without SCHED_FIFO the control thread was
+        // seen starved for 66-445 ms (load 8 on 2 cores), and the drives rightly stopped on the
+        // daemon's late heartbeat. Where SCHED_FIFO is not permitted the daemon runs without it.
+        + "\n[realtime]\npriority = 50\n";
     let cfg = dir.join("sim.toml");
     std::fs::write(&cfg, text).unwrap();
     let child = Command::new(env!("CARGO_BIN_EXE_tandemd"))
@@ -97,7 +101,7 @@ fn calibrate_cancel_and_refuse_bad_files_over_the_socket() {
     let t0 = Instant::now();
     let (code, stdout, stderr) = ctl(s, &args);
     let wall = t0.elapsed();
-    assert_eq!(code, 0, "{stdout} {stderr}");
+    assert_eq!(code, 0, "{stdout} {stderr} {}", json(s, &["status"]));
     assert!(stderr.contains("positionings") && stderr.contains("left"), "progress and ETA on stderr: {stderr}");
     assert!(stdout.contains("done: 8 positionings") && stdout.contains(&out_s), "{stdout}");
     eprintln!("calibration of 4 points x 2 repeats: {wall:?} wall\n{stderr}{stdout}");
