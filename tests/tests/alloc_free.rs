@@ -1,12 +1,13 @@
 //! The control thread never allocates once running: a counting global allocator watches
 //! 100,000 steady-state cycles on the embedded emulator, with moves, mode changes, a fault, a
-//! reset, recording and status publishing all active.
+//! reset, recording and status publishing all active; and the daemon's calibration path (a job
+//! stepped between cycles, cancelled or run to the end, tables installed) neither allocates nor
+//! frees there.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
-use std::sync::atomic::{AtomicU64, Ordering};
 
 use tandem_daemon::clock::StepClock;
 use tandem_daemon::config::Config;
@@ -18,30 +19,35 @@ use tandem_sim::faults::{Fault, FaultKind};
 
 struct Counting;
 
-static ALLOCS: AtomicU64 = AtomicU64::new(0);
-
+// Counted per thread: the tests run in parallel, and one test's allocations (the_counter_counts
+// makes one on purpose) must not show up in another's count.
 thread_local! {
     static ARMED: Cell<bool> = const { Cell::new(false) };
+    static ALLOCS: Cell<u64> = const { Cell::new(0) };
+    static FREES: Cell<u64> = const { Cell::new(0) };
+}
+
+fn bump(counter: &'static std::thread::LocalKey<Cell<u64>>) {
+    if ARMED.with(Cell::get) {
+        counter.with(|c| c.set(c.get() + 1));
+    }
 }
 
 // SAFETY: forwards every call to the system allocator unchanged; it only counts.
 #[allow(unsafe_code)]
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if ARMED.with(Cell::get) {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-        }
+        bump(&ALLOCS);
         // SAFETY: same contract as the caller's.
         unsafe { System.alloc(layout) }
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        bump(&FREES);
         // SAFETY: same contract as the caller's.
         unsafe { System.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if ARMED.with(Cell::get) {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-        }
+        bump(&ALLOCS);
         // SAFETY: same contract as the caller's.
         unsafe { System.realloc(ptr, layout, new_size) }
     }
@@ -50,12 +56,21 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
-fn armed<T>(f: impl FnOnce() -> T) -> (T, u64) {
-    let before = ALLOCS.load(Ordering::Relaxed);
+/// Allocations and frees on this thread while `f` runs.
+fn armed_both<T>(f: impl FnOnce() -> T) -> (T, u64, u64) {
+    let (a0, f0) = (ALLOCS.with(Cell::get), FREES.with(Cell::get));
     ARMED.with(|a| a.set(true));
     let out = f();
     ARMED.with(|a| a.set(false));
-    (out, ALLOCS.load(Ordering::Relaxed) - before)
+    (out, ALLOCS.with(Cell::get) - a0, FREES.with(Cell::get) - f0)
+}
+
+fn armed<T>(f: impl FnOnce() -> T) -> (T, u64) {
+    let before = ALLOCS.with(Cell::get);
+    ARMED.with(|a| a.set(true));
+    let out = f();
+    ARMED.with(|a| a.set(false));
+    (out, ALLOCS.with(Cell::get) - before)
 }
 
 #[test]
@@ -143,4 +158,79 @@ fn no_allocation_in_100k_cycles_with_moves_modes_a_fault_and_a_reset() {
     drop(r);
     rec.finish().unwrap();
     std::fs::remove_file(&path).ok();
+}
+
+#[test]
+fn the_calibration_path_neither_allocates_nor_frees_on_the_control_thread() {
+    use tandem_daemon::calibration::service::{self, Spec};
+    use tandem_daemon::calibration::{file::FitParams, job::EpsSearch, job::JobParams, mlp::MlpParams};
+
+    let dir = std::env::temp_dir().join(format!("tandem-alloc-cal-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = Config::embedded().unwrap();
+    let plant = embedded::plant_for(&cfg).unwrap();
+    let bus = MemBus::new();
+    let (st_in, mut st_out) = triple_buffer::triple_buffer(&StatusSnapshot::default());
+    let (mut tx, rx) = rtrb::RingBuffer::new(64);
+    let mut r = embedded::runner_on(&cfg, StepClock::new(), &plant, &bus).unwrap().with_status(st_in).with_commands(rx);
+    r.bring_up().unwrap();
+    let (cal, mut control, worker) = service::start(&cfg).unwrap();
+    tx.push(Command::move_to(20f64.to_radians())).unwrap();
+    for _ in 0..1500 {
+        control.before_cycle(&mut r);
+        r.run_cycle();
+    }
+    let spec = |out: &str, repeats: usize| Spec {
+        params: JobParams {
+            grid_rad: JobParams::grid_deg(10.0, 40.0, 10.0),
+            eps: EpsSearch::Candidates(vec![0.75f64.to_radians()]),
+            repeats,
+            ..JobParams::modest()
+        },
+        fit: FitParams { mlp: MlpParams { iterations: 500, ..MlpParams::default() }, ..FitParams::default() },
+        out: Some(dir.join(out)),
+    };
+    let (mut allocs, mut frees, mut cycles) = (0, 0, 0u64);
+    // Run cycles in counted chunks of 1000 until the service reports `want` (the status is
+    // read between chunks, outside the count: it builds JSON).
+    let mut run_until = |r: &mut _, control: &mut service::ControlSide, want: &dyn Fn(&serde_json::Value) -> bool| {
+        for _ in 0..200 {
+            let ((), a, f) = armed_both(|| {
+                for _ in 0..1000 {
+                    control.before_cycle(r);
+                    tandem_daemon::runner::Runner::run_cycle(r);
+                }
+            });
+            allocs += a;
+            frees += f;
+            cycles += 1000;
+            // The worker fits and writes in real time while the stepped loop runs ahead.
+            std::thread::sleep(std::time::Duration::from_millis(2));
+            if want(&serde_json::Value::Object(cal.status())) {
+                return;
+            }
+        }
+        panic!("the calibration service never reached the state wanted: {:?}", cal.status());
+    };
+    // 1. A job cancelled midway: the mode is switched to preload, the job stepped, cancelled,
+    //    the mode restored.
+    cal.start(spec("never.toml", 6), st_out.read()).unwrap();
+    run_until(&mut r, &mut control, &|s| s["positionings_done"].as_u64() >= Some(3));
+    cal.cancel().unwrap();
+    run_until(&mut r, &mut control, &|s| s["state"] == "cancelled");
+    assert_eq!(cal.status()["in_force"]["origin"], "none");
+    // 2. A job to the end: fitted and written by the worker, its table installed here and the
+    //    previous one (none) handed back.
+    cal.start(spec("cal.toml", 2), st_out.read()).unwrap();
+    run_until(&mut r, &mut control, &|s| s["in_force"]["job"] == 2);
+    // 3. A file loaded over it: the job's table is handed back to be freed elsewhere.
+    cal.load(&dir.join("cal.toml"), Some("mlp")).unwrap();
+    run_until(&mut r, &mut control, &|s| s["in_force"]["origin"] == "load");
+    assert_eq!(r.axis_state(), AxisState::Enabled);
+    assert_eq!(r.controller().mode(), Mode::PreloadBias, "the configured mode is back");
+    assert!(r.calibration().is_some());
+    assert_eq!((allocs, frees), (0, 0), "{allocs} allocations and {frees} frees in {cycles} control cycles");
+    drop(worker);
+    r.shutdown();
+    std::fs::remove_dir_all(&dir).ok();
 }
