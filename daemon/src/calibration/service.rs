@@ -42,6 +42,9 @@ use crate::telemetry::{AxisState, Command, Mode, StatusSnapshot};
 use tandem_drivers::CanBus;
 
 /// Messages to the control thread.
+// A table travels by value: in a Box, the control thread would free the box when it moves the
+// table out.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug)]
 pub enum ToControl {
     /// Run this job.
@@ -51,6 +54,7 @@ pub enum ToControl {
 }
 
 /// Messages from the control thread.
+#[allow(clippy::large_enum_variant)] // as ToControl: boxing would allocate on the control thread
 #[derive(Debug)]
 pub enum FromControl {
     /// The job ended (its outcome says how).
@@ -313,7 +317,7 @@ pub fn parse_spec(obj: &Map<String, Value>) -> Result<Spec, CalError> {
             ),
             (None, Some(g), 1) => {
                 let [lo, hi, n] = triple(g, "eps.golden_deg")?;
-                if !(n >= 0.0 && n <= 1000.0 && n.fract() == 0.0) {
+                if !((0.0..=1000.0).contains(&n) && n.fract() == 0.0) {
                     return Err(refuse(
                         code::BAD_REQUEST,
                         "eps.golden_deg is [lo, hi, evaluations], evaluations a whole number up to 1000",
