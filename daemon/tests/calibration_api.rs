@@ -89,6 +89,15 @@ fn calibrate_cancel_and_refuse_bad_files_over_the_socket() {
     let d = start();
     let s = d.socket.as_path();
     wait_for("the axis enabled", 10, || json(s, &["status"])["axis_state"] == "enabled");
+    let (code, help, _) = ctl(s, &["calibrate", "--help"]);
+    assert_eq!(code, 0);
+    assert!(help.contains("--golden") && help.contains("Ctrl-C cancels"), "{help}");
+    let (code, _, e) = ctl(s, &["calibrate", "--grid", "5:90"]);
+    assert_eq!(code, 2, "a usage error: {e}");
+    assert!(e.contains("--grid") && e.trim_end().lines().count() == 1, "{e}");
+    let (code, _, e) = ctl(s, &["calibrate", "--grid", "50:120:10"]);
+    assert_eq!(code, 1, "refused by the daemon: {e}");
+    assert!(e.contains("out_of_range") && e.contains("outside the axis limits"), "{e}");
     let before = json(s, &["calibration", "status"]);
     assert_eq!(before["state"], "idle");
     assert_eq!(before["in_force"]["origin"], "none");

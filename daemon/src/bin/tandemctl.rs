@@ -308,6 +308,10 @@ fn run(cli: &Cli) -> Result<(), Failure> {
         clap_complete::generate(*shell, &mut Cli::command(), "tandemctl", &mut std::io::stdout());
         return Ok(());
     }
+    if let Cmd::Calibrate(a) = &cli.command {
+        // A usage error is reported as one, before any connection.
+        calibrate_request(a)?;
+    }
     let mut client = Client::connect(&cli.socket)?;
     match &cli.command {
         Cmd::Move { angle, no_wait, timeout, tolerance_counts, velocity, accel } => {
