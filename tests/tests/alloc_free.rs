@@ -180,13 +180,8 @@ fn the_calibration_path_neither_allocates_nor_frees_on_the_control_thread() {
         control.before_cycle(&mut r);
         r.run_cycle();
     }
-    let spec = |out: &str, repeats: usize| Spec {
-        params: JobParams {
-            grid_rad: JobParams::grid_deg(10.0, 40.0, 10.0),
-            eps: EpsSearch::Candidates(vec![0.75f64.to_radians()]),
-            repeats,
-            ..JobParams::modest()
-        },
+    let spec = |out: &str, repeats: usize, eps: EpsSearch| Spec {
+        params: JobParams { grid_rad: JobParams::grid_deg(10.0, 40.0, 10.0), eps, repeats, ..JobParams::modest() },
         fit: FitParams { mlp: MlpParams { iterations: 500, ..MlpParams::default() }, ..FitParams::default() },
         out: Some(dir.join(out)),
     };
@@ -214,14 +209,16 @@ fn the_calibration_path_neither_allocates_nor_frees_on_the_control_thread() {
     };
     // 1. A job cancelled midway: the mode is switched to preload, the job stepped, cancelled,
     //    the mode restored.
-    cal.start(spec("never.toml", 6), st_out.read()).unwrap();
+    let one = EpsSearch::Candidates(vec![0.75f64.to_radians()]);
+    cal.start(spec("never.toml", 6, one), st_out.read()).unwrap();
     run_until(&mut r, &mut control, &|s| s["positionings_done"].as_u64() >= Some(3));
     cal.cancel().unwrap();
     run_until(&mut r, &mut control, &|s| s["state"] == "cancelled");
     assert_eq!(cal.status()["in_force"]["origin"], "none");
-    // 2. A job to the end: fitted and written by the worker, its table installed here and the
-    //    previous one (none) handed back.
-    cal.start(spec("cal.toml", 2), st_out.read()).unwrap();
+    // 2. A job to the end, with the golden-section search: fitted and written by the worker,
+    //    its table installed here and the previous one (none) handed back.
+    let golden = EpsSearch::Golden { lo_rad: 0.3f64.to_radians(), hi_rad: 1.5f64.to_radians(), evaluations: 3 };
+    cal.start(spec("cal.toml", 2, golden), st_out.read()).unwrap();
     run_until(&mut r, &mut control, &|s| s["in_force"]["job"] == 2);
     // 3. A file loaded over it: the job's table is handed back to be freed elsewhere.
     cal.load(&dir.join("cal.toml"), Some("mlp")).unwrap();
@@ -229,6 +226,9 @@ fn the_calibration_path_neither_allocates_nor_frees_on_the_control_thread() {
     assert_eq!(r.axis_state(), AxisState::Enabled);
     assert_eq!(r.controller().mode(), Mode::PreloadBias, "the configured mode is back");
     assert!(r.calibration().is_some());
+    let file = tandem_daemon::calibration::file::CalibrationFile::read(&dir.join("cal.toml")).unwrap();
+    assert_eq!((file.search.method.as_str(), file.search.positionings), ("golden", 24));
+    eprintln!("calibration path: {allocs} allocations, {frees} frees in {cycles} control cycles");
     assert_eq!((allocs, frees), (0, 0), "{allocs} allocations and {frees} frees in {cycles} control cycles");
     drop(worker);
     r.shutdown();
