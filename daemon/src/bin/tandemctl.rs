@@ -222,7 +222,7 @@ struct CalibrateArgs {
     /// MLP training iterations
     #[arg(long, value_name = "N", default_value_t = 35_000)]
     mlp_iterations: usize,
-    /// Where the daemon writes the calibration file (default: calibration-<axis>.toml beside the socket)
+    /// Where the daemon writes the calibration file (default: calibration-AXIS.toml beside the socket)
     #[arg(long, value_name = "FILE")]
     out: Option<PathBuf>,
     /// Return as soon as the job started
