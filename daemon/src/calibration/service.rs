@@ -497,9 +497,10 @@ pub fn start(cfg: &Config) -> Result<(Arc<Service>, ControlSide, Worker), String
     let in_force = match &cfg.calibration {
         Some(t) => InForce {
             origin: "config",
+            file: configured_file(cfg),
             model: Some(model_name(t).to_string()),
             since: Some(now_rfc3339()),
-            ..InForce::default()
+            job: None,
         },
         None => InForce { origin: "none", ..InForce::default() },
     };
@@ -521,6 +522,18 @@ pub fn start(cfg: &Config) -> Result<(Arc<Service>, ControlSide, Worker), String
             .map_err(|e| format!("cannot start the calibration thread: {e}"))?
     };
     Ok((service, control, Worker { stop, thread: Some(thread) }))
+}
+
+/// `axis.calibration_file` of the config, resolved as the config loader does (relative to the
+/// config file's directory).
+fn configured_file(cfg: &Config) -> Option<PathBuf> {
+    let doc: toml::Table = toml::from_str(&cfg.text).ok()?;
+    let file = PathBuf::from(doc.get("axis")?.get("calibration_file")?.as_str()?);
+    let source = Path::new(&cfg.source);
+    match source.parent() {
+        Some(dir) if file.is_relative() && source.exists() => Some(dir.join(file)),
+        _ => Some(file),
+    }
 }
 
 fn model_name(t: &Table) -> &'static str {
@@ -828,6 +841,26 @@ mod tests {
             Ok(Value::Object(m)) => m,
             other => panic!("{other:?}"),
         }
+    }
+
+    #[test]
+    fn the_configured_file_is_named_in_force() {
+        let dir = std::env::temp_dir().join(format!("tandem-service-cfg-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let text = crate::config::EMBEDDED_SIM_TOML
+            .replace("in_position_counts = 3", "in_position_counts = 3\ncalibration_file = \"cal.toml\"");
+        std::fs::write(dir.join("axis.toml"), &text).unwrap();
+        let cfg = Config::from_toml(&dir.join("axis.toml").display().to_string(), &text).unwrap_or_else(|e| {
+            // The file does not exist: the loader refuses it, so check the resolution alone.
+            assert!(e.0.contains("cal.toml"), "{}", e.0);
+            let mut c = Config::embedded().unwrap();
+            c.text = text.clone();
+            c.source = dir.join("axis.toml").display().to_string();
+            c
+        });
+        assert_eq!(configured_file(&cfg), Some(dir.join("cal.toml")));
+        assert_eq!(configured_file(&Config::embedded().unwrap()), None);
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]
