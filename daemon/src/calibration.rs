@@ -10,6 +10,11 @@
 //! A table stores one eps magnitude per target; drive `i` gets `eps(y*) * pattern[i]`, where the
 //! pattern is the configured `eps_deg` of each drive divided by the largest of them, so a table
 //! works unchanged for 2 or 3 drives.
+//!
+//! A table may also hold delta per approach direction (a spline of delta for moves that arrive
+//! from below and one for moves from above): the actuator encoders' dead zone shifts where the
+//! preload settles by the direction of the last move, so one delta per target only removes the
+//! mean of the two. [`Table::offsets`] takes the position the move starts from for that.
 
 use crate::telemetry::MAX_DRIVES;
 
@@ -46,6 +51,15 @@ pub enum Model {
     Mlp(mlp::Mlp),
 }
 
+/// delta(y*) per approach direction.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Directional {
+    /// For moves that arrive from below (target above the start).
+    pub from_below: spline::Spline,
+    /// For moves that arrive from above (target below the start).
+    pub from_above: spline::Spline,
+}
+
 /// A calibration table, as loaded from a calibration file.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Table {
@@ -55,12 +69,30 @@ pub struct Table {
     min_rad: f64,
     max_rad: f64,
     model: Model,
+    /// delta per approach direction, used instead of the model's delta when the move has one.
+    directional: Option<Directional>,
 }
 
 impl Table {
     /// A table from its parts. `pattern` is normalised so its largest magnitude is 1.
     pub fn new(n_drives: usize, pattern: [f64; MAX_DRIVES], min_rad: f64, max_rad: f64, model: Model) -> Self {
-        Self { n_drives: n_drives.min(MAX_DRIVES), pattern: normalise(pattern, n_drives), min_rad, max_rad, model }
+        Self {
+            n_drives: n_drives.min(MAX_DRIVES),
+            pattern: normalise(pattern, n_drives),
+            min_rad,
+            max_rad,
+            model,
+            directional: None,
+        }
+    }
+
+    /// This table with delta per approach direction.
+    pub fn with_directional(self, directional: Option<Directional>) -> Self {
+        Self { directional, ..self }
+    }
+
+    pub fn directional(&self) -> Option<&Directional> {
+        self.directional.as_ref()
     }
 
     /// The same offsets at every target.
@@ -95,14 +127,27 @@ impl Table {
         }
     }
 
-    /// The offsets for `target_rad`, or None outside the calibrated range. Must not allocate:
-    /// it runs on the control thread (the spline evaluation is a binary search and a
-    /// fixed-size de Boor recursion, the MLP a loop over its weights).
-    pub fn offsets(&self, target_rad: f64) -> Option<Offsets> {
+    /// delta at `target_rad` for a move that starts at `from_rad`: the directional delta when
+    /// the table has one and the move has a direction, else the model's.
+    pub fn delta_for(&self, target_rad: f64, from_rad: f64, model_delta: f64) -> f64 {
+        match &self.directional {
+            Some(d) if target_rad > from_rad => d.from_below.eval(target_rad),
+            Some(d) if target_rad < from_rad => d.from_above.eval(target_rad),
+            _ => model_delta,
+        }
+    }
+
+    /// The offsets for a move to `target_rad` that starts at `from_rad` (the output position
+    /// when the move is accepted; it gives the approach direction), or None outside the
+    /// calibrated range. Must not allocate: it runs on the control thread (the spline
+    /// evaluation is a binary search and a fixed-size de Boor recursion, the MLP a loop over
+    /// its weights).
+    pub fn offsets(&self, target_rad: f64, from_rad: f64) -> Option<Offsets> {
         if !(target_rad >= self.min_rad && target_rad <= self.max_rad) {
             return None;
         }
         let (eps, delta) = self.eval(target_rad)?;
+        let delta = self.delta_for(target_rad, from_rad, delta);
         if !(eps.is_finite() && delta.is_finite()) {
             return None;
         }
@@ -154,10 +199,24 @@ mod tests {
         p[0] = 2.0;
         p[1] = -2.0;
         let t = Table::constant(2, p, 0.01, 0.002);
-        let o = t.offsets(0.3).unwrap_or_default();
+        let o = t.offsets(0.3, 0.0).unwrap_or_default();
         assert_eq!(o.eps_rad[0], 0.01);
         assert_eq!(o.eps_rad[1], -0.01);
         assert_eq!(o.delta_rad, 0.002);
-        assert_eq!(Table::default().offsets(0.0), None);
+        assert_eq!(Table::default().offsets(0.0, 0.1), None);
+    }
+
+    #[test]
+    fn directional_delta_follows_the_approach() {
+        let flat = |v: f64| spline::Spline::from_parts(vec![0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0], vec![v; 4]);
+        let (Ok(mean), Ok(below), Ok(above), Ok(eps)) = (flat(0.0), flat(-0.001), flat(0.001), flat(0.01)) else {
+            panic!("splines");
+        };
+        let t = Table::new(2, [1.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], 0.0, 1.0, Model::Spline { eps, delta: mean })
+            .with_directional(Some(Directional { from_below: below, from_above: above }));
+        let d = |from: f64| t.offsets(0.5, from).map(|o| o.delta_rad);
+        assert_eq!(d(0.4), Some(-0.001), "from below");
+        assert_eq!(d(0.6), Some(0.001), "from above");
+        assert_eq!(d(0.5), Some(0.0), "no direction: the mean");
     }
 }

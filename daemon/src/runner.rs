@@ -441,7 +441,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         }
         let ok = self.ctl.set_target_limited(target_rad, v, a);
         if ok {
-            match self.calibration.as_ref().and_then(|t| t.offsets(target_rad)) {
+            match self.calibration.as_ref().and_then(|t| t.offsets(target_rad, self.encoder.position_rad)) {
                 Some(o) => self.ctl.set_offsets(o.eps_rad, o.delta_rad),
                 None => self.ctl.clear_offsets(),
             }

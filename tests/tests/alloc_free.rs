@@ -144,3 +144,31 @@ fn no_allocation_in_100k_cycles_with_moves_modes_a_fault_and_a_reset() {
     rec.finish().unwrap();
     std::fs::remove_file(&path).ok();
 }
+
+/// `Table::offsets` runs on the control thread at each accepted move; with delta per approach
+/// direction it evaluates one more spline, still without allocating.
+#[test]
+fn direction_aware_table_offsets_do_not_allocate() {
+    use tandem_daemon::calibration::spline::Spline;
+    use tandem_daemon::calibration::{Directional, Model, Table};
+    let x: Vec<f64> = (0..18).map(|i| (5.0 + 5.0 * f64::from(i)).to_radians()).collect();
+    let fit = |f: &dyn Fn(f64) -> f64| Spline::fit(&x, &x.iter().map(|v| f(*v)).collect::<Vec<_>>(), 8).unwrap().0;
+    let mut pattern = [0.0; tandem_daemon::telemetry::MAX_DRIVES];
+    pattern[..2].copy_from_slice(&[1.0, -1.0]);
+    let table = Table::new(2, pattern, x[0], x[17], Model::Spline { eps: fit(&|_| 0.013), delta: fit(&|v| 1e-3 * v) })
+        .with_directional(Some(Directional {
+            from_below: fit(&|v| 1e-3 * v - 7e-4),
+            from_above: fit(&|v| 1e-3 * v + 7e-4),
+        }));
+    let (sum, allocs) = armed(|| {
+        let mut sum = 0.0;
+        for k in 0..10_000 {
+            let t = (5.0 + 85.0 * f64::from(k) / 9999.0).to_radians();
+            let from = if k % 2 == 0 { t - 0.05 } else { t + 0.05 };
+            sum += table.offsets(t, from).map_or(0.0, |o| o.delta_rad + o.eps_rad[0]);
+        }
+        sum
+    });
+    assert!(sum.is_finite() && sum != 0.0);
+    assert_eq!(allocs, 0, "Table::offsets allocated {allocs} times");
+}

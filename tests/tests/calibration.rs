@@ -88,11 +88,11 @@ fn table_round_trips_through_its_file() {
         let a = f.table(Some(model)).unwrap();
         let b = back.table(Some(model)).unwrap();
         assert_eq!(a, b);
-        let o = a.offsets(33f64.to_radians()).unwrap();
+        let o = a.offsets(33f64.to_radians(), 30f64.to_radians()).unwrap();
         assert!(o.eps_rad[0] > 0.0 && o.eps_rad[1] < 0.0 && (o.eps_rad[0] + o.eps_rad[1]).abs() < 1e-15);
         let want = (0.7 + 0.1 * (33.0f64 / 15.0).sin()).to_radians();
         assert!((o.eps_rad[0] - want).abs() < 0.01f64.to_radians(), "{model}: eps {}", o.eps_rad[0].to_degrees());
-        assert_eq!(a.offsets(2f64.to_radians()), None, "outside the calibrated range");
+        assert_eq!(a.offsets(2f64.to_radians(), 0.0), None, "outside the calibrated range");
     }
 }
 

@@ -23,6 +23,7 @@ use tandem_daemon::telemetry::Mode;
              (paper sections 5-6), on the embedded emulator in stepped time; evaluate a calibration; reproduce the paper.",
     after_help = "Examples:\n  tandem-calibrate calibrate --config config/sim.toml --out config/calibration-sim.toml\n  \
                   tandem-calibrate calibrate --config config/sim.toml --out cal.toml --paper-grid --repeats 30\n  \
+                  tandem-calibrate calibrate --config config/sim.toml --out cal-dir.toml --paper-grid --repeats 15 --per-direction\n  \
                   tandem-calibrate evaluate --config config/sim.toml --calibration cal.toml --targets 1000 --seed 7 --plot hist.png\n  \
                   tandem-calibrate paper --out docs/"
 )]
@@ -72,6 +73,10 @@ struct CalArgs {
     /// Emulator threads (the grid is split; each thread runs its own emulator of the same plant).
     #[arg(long, default_value_t = 2)]
     jobs: usize,
+    /// Also learn delta per approach direction: the job runs twice, every positioning from below,
+    /// then every one from above (twice the positionings; needs eps candidates, not --golden).
+    #[arg(long)]
+    per_direction: bool,
 }
 
 #[derive(Subcommand, Debug)]
@@ -98,6 +103,9 @@ enum Cmd {
         /// Use this fit of the file instead of the one it names.
         #[arg(long, value_parser = ["spline", "mlp"])]
         model: Option<String>,
+        /// Ignore the file's per-direction delta (use the one delta per target).
+        #[arg(long)]
+        no_direction: bool,
         #[arg(long, default_value_t = 200)]
         targets: usize,
         /// Seed of the targets and of the emulator.
@@ -223,6 +231,33 @@ fn progress_printer() -> impl Fn(&Progress) + Sync {
     }
 }
 
+/// Calibrate once from below and once from above, with delta per direction.
+fn calibrate_per_direction(
+    cfg: &Config,
+    job: &JobParams,
+    fit: &FitParams,
+    seed: u64,
+    jobs: usize,
+) -> Result<(CalibrationFile, f64)> {
+    if matches!(job.eps, EpsSearch::Golden { .. }) {
+        bail!("--per-direction needs eps candidates (both directions must try the same eps), not --golden");
+    }
+    let t0 = Instant::now();
+    let cancel = AtomicBool::new(false);
+    let mut runs = Vec::new();
+    for dir in [Approach::Below, Approach::Above] {
+        let one = JobParams { approaches: vec![dir], ..job.clone() };
+        eprintln!("calibrating from {}: {} positionings on {} thread(s)", dir.name(), one.positionings(), jobs);
+        let printer = progress_printer();
+        runs.push(bench::calibrate(cfg, &one, seed, jobs, &cancel, &printer).map_err(|e| anyhow!(e))?);
+    }
+    let wall = t0.elapsed().as_secs_f64();
+    let file = CalibrationFile::build_directional(cfg, job, &runs[0], &runs[1], fit, 2 * job.positionings(), wall)
+        .map_err(|e| anyhow!("fit: {e}"))?;
+    file.table(Some("spline")).map_err(|e| anyhow!("the spline fit is not usable: {e}"))?;
+    Ok((file, wall))
+}
+
 /// Calibrate; returns the file and the wall time.
 fn calibrate(cfg: &Config, job: &JobParams, fit: &FitParams, seed: u64, jobs: usize) -> Result<(CalibrationFile, f64)> {
     eprintln!(
@@ -267,7 +302,12 @@ fn main() -> Result<()> {
     match cli.cmd {
         Cmd::Calibrate { config, out, cal } => {
             let cfg = load_config(&config)?;
-            let (file, wall) = calibrate(&cfg, &job_params(&cal)?, &fit_params(&cal), cal.seed, cal.jobs)?;
+            let (job, fit) = (job_params(&cal)?, fit_params(&cal));
+            let (file, wall) = if cal.per_direction {
+                calibrate_per_direction(&cfg, &job, &fit, cal.seed, cal.jobs)?
+            } else {
+                calibrate(&cfg, &job, &fit, cal.seed, cal.jobs)?
+            };
             file.save(&out).map_err(|e| anyhow!(e))?;
             if let Some(s) = &file.spline {
                 eprintln!(
@@ -283,7 +323,19 @@ fn main() -> Result<()> {
             }
             eprintln!("wrote {} in {wall:.1} s", out.display());
         }
-        Cmd::Evaluate { config, calibration, model, targets, seed, mode, law, no_integral, plot, jobs } => {
+        Cmd::Evaluate {
+            config,
+            calibration,
+            model,
+            no_direction,
+            targets,
+            seed,
+            mode,
+            law,
+            no_integral,
+            plot,
+            jobs,
+        } => {
             let base = load_config(&config)?;
             let mode = match mode.as_deref() {
                 None => base.axis.mode,
@@ -300,13 +352,20 @@ fn main() -> Result<()> {
                 Some(p) => Some(load_for_config(p, &cfg, model.as_deref()).map_err(|e| anyhow!(e))?),
                 None => cfg.calibration.clone(),
             };
+            let table = if no_direction { table.map(|t| t.with_directional(None)) } else { table };
+            let directional = table.as_ref().is_some_and(|t| t.directional().is_some());
             let trials = bench::random_trials(targets, seed, 5.0, 90.0, 3.0);
             let t0 = Instant::now();
             let out = bench::run_trials_parallel(&cfg, table.as_ref(), seed, &trials, &Window::default(), jobs)
                 .map_err(|e| anyhow!(e))?;
             let s = bench::stats(&out);
             let count_deg = cfg.output_count_rad().to_degrees();
-            print_stats(&format!("{}{}", mode.name(), if table.is_some() { " + table" } else { "" }), &s, count_deg);
+            let what = match (&table, directional) {
+                (None, _) => "",
+                (Some(_), false) => " + table",
+                (Some(_), true) => " + table per direction",
+            };
+            print_stats(&format!("{}{what}", mode.name()), &s, count_deg);
             let range = (s.max_abs_deg * 1.05).max(count_deg * 5.0);
             print!("{}", bench::histogram_text(&out, 21, range));
             eprintln!("{} positionings in {:.1} s", out.len(), t0.elapsed().as_secs_f64());

@@ -4,6 +4,10 @@
 //! residuals, which of them the daemon uses, the config it was measured on (source name and an
 //! FNV-1a hash of its text), the date and the search settings. [`CalibrationFile::table`]
 //! validates it and builds the [`Table`] the control thread evaluates.
+//!
+//! Format 2 adds, optionally, delta per approach direction (`delta_below_deg` / `delta_above_deg`
+//! at each point and their spline coefficients), measured by running the job once from below
+//! and once from above ([`CalibrationFile::build_directional`]). Format 1 files still load.
 
 use std::path::{Path, PathBuf};
 
@@ -16,8 +20,10 @@ use super::{Model, Table};
 use crate::config::Config;
 use crate::telemetry::MAX_DRIVES;
 
-/// Format version written and accepted.
-pub const FORMAT: u32 = 1;
+/// Format version written.
+pub const FORMAT: u32 = 2;
+/// Format versions read (1: no per-direction delta).
+pub const FORMATS_READ: [u32; 2] = [1, 2];
 /// Largest eps magnitude a file may give anywhere in its range, deg.
 pub const MAX_EPS_DEG: f64 = 5.0;
 /// Largest delta feed-forward a file may give anywhere in its range, deg.
@@ -42,6 +48,9 @@ pub struct SearchRecord {
     /// Positionings done and wall time taken.
     pub positionings: u64,
     pub wall_s: f64,
+    /// Measured once from each direction, with delta per direction (format 2).
+    #[serde(default)]
+    pub per_direction: bool,
 }
 
 /// One grid point.
@@ -53,8 +62,14 @@ pub struct PointRecord {
     pub eps_deg: f64,
     /// target - mean at that eps.
     pub delta_deg: f64,
-    /// Spread (standard deviation) of the settled output at that eps.
+    /// Spread (standard deviation) of the settled output at that eps (with per-direction
+    /// delta: pooled within each direction).
     pub sd_deg: f64,
+    /// target - mean of the moves that arrived from below / from above (format 2).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub delta_below_deg: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub delta_above_deg: Option<f64>,
 }
 
 /// The spline fit.
@@ -71,6 +86,15 @@ pub struct SplineRecord {
     pub residual_rms_delta_deg: f64,
     pub residual_max_eps_deg: f64,
     pub residual_max_delta_deg: f64,
+    /// delta per approach direction on the same knots (format 2).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub delta_below_coef_deg: Option<Vec<f64>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub delta_above_coef_deg: Option<Vec<f64>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub residual_rms_delta_below_deg: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub residual_rms_delta_above_deg: Option<f64>,
 }
 
 /// The MLP fit (input in degrees, outputs in degrees).
@@ -222,6 +246,7 @@ impl CalibrationFile {
                 golden_evaluations,
                 positionings,
                 wall_s,
+                per_direction: false,
             },
             points: results
                 .iter()
@@ -230,6 +255,8 @@ impl CalibrationFile {
                     eps_deg: r.eps_rad.to_degrees(),
                     delta_deg: r.delta_rad.to_degrees(),
                     sd_deg: r.sd_rad.to_degrees(),
+                    delta_below_deg: None,
+                    delta_above_deg: None,
                 })
                 .collect(),
             spline: Some(SplineRecord {
@@ -241,6 +268,10 @@ impl CalibrationFile {
                 residual_rms_delta_deg: rd.rms,
                 residual_max_eps_deg: re.max_abs,
                 residual_max_delta_deg: rd.max_abs,
+                delta_below_coef_deg: None,
+                delta_above_coef_deg: None,
+                residual_rms_delta_below_deg: None,
+                residual_rms_delta_above_deg: None,
             }),
             mlp: Some(MlpRecord {
                 hidden: fit.mlp.hidden,
@@ -260,6 +291,42 @@ impl CalibrationFile {
                 residual_max_delta_deg: rn.max_abs[1],
             }),
         })
+    }
+
+    /// Fit from two runs of the job on the same grid and eps candidates, one with every
+    /// positioning from below and one from above. At each point the eps of least pooled
+    /// within-direction spread is kept (what is left once delta follows the direction); delta
+    /// is the mean of the two directions' and, per direction, target - that direction's mean.
+    pub fn build_directional(
+        cfg: &Config,
+        job: &JobParams,
+        from_below: &[PointResult],
+        from_above: &[PointResult],
+        fit: &FitParams,
+        positionings: u64,
+        wall_s: f64,
+    ) -> Result<Self, String> {
+        let (combined, per_dir) = combine_directions(from_below, from_above)?;
+        let job =
+            JobParams { approaches: vec![super::job::Approach::Below, super::job::Approach::Above], ..job.clone() };
+        let mut f = Self::build(cfg, &job, &combined, fit, positionings, wall_s)?;
+        f.search.per_direction = true;
+        for (p, (b, a)) in f.points.iter_mut().zip(&per_dir) {
+            p.delta_below_deg = Some(b.to_degrees());
+            p.delta_above_deg = Some(a.to_degrees());
+        }
+        let x: Vec<f64> = f.points.iter().map(|p| p.target_deg).collect();
+        let below: Vec<f64> = per_dir.iter().map(|(b, _)| b.to_degrees()).collect();
+        let above: Vec<f64> = per_dir.iter().map(|(_, a)| a.to_degrees()).collect();
+        if let Some(s) = f.spline.as_mut() {
+            let (sb, rb) = Spline::fit(&x, &below, s.n_knots)?;
+            let (sa, ra) = Spline::fit(&x, &above, s.n_knots)?;
+            s.delta_below_coef_deg = Some(sb.coef().to_vec());
+            s.delta_above_coef_deg = Some(sa.coef().to_vec());
+            s.residual_rms_delta_below_deg = Some(rb.rms);
+            s.residual_rms_delta_above_deg = Some(ra.rms);
+        }
+        Ok(f)
     }
 
     pub fn to_toml(&self) -> Result<String, String> {
@@ -300,8 +367,11 @@ impl CalibrationFile {
 
     /// Validate and build the table, with the file's own model choice or `model` ("spline"/"mlp").
     pub fn table(&self, model: Option<&str>) -> Result<Table, String> {
-        if self.format != FORMAT {
-            return Err(format!("format {} is not supported (expected {FORMAT})", self.format));
+        if !FORMATS_READ.contains(&self.format) {
+            return Err(format!("format {} is not supported (expected one of {FORMATS_READ:?})", self.format));
+        }
+        if self.format < 2 && self.points.iter().any(|p| p.delta_below_deg.is_some() || p.delta_above_deg.is_some()) {
+            return Err(format!("format {} has no per-direction delta, but the points give one", self.format));
         }
         let n = self.n_drives;
         if !(2..=MAX_DRIVES).contains(&n) || self.eps_pattern.len() != n {
@@ -331,6 +401,14 @@ impl CalibrationFile {
             if !(p.target_deg >= lo && p.target_deg <= hi) {
                 return Err(format!("points: target {} deg is outside range_deg [{lo}, {hi}]", p.target_deg));
             }
+            for d in [p.delta_below_deg, p.delta_above_deg].into_iter().flatten() {
+                if !allowed(p.eps_deg, d) {
+                    return Err(format!(
+                        "points: at {} deg the per-direction delta {d} deg is out of range (|delta| <= {MAX_DELTA_DEG})",
+                        p.target_deg
+                    ));
+                }
+            }
             if !allowed(p.eps_deg, p.delta_deg) {
                 return Err(format!(
                     "points: at {} deg eps {} / delta {} deg is out of range (0 < eps <= {MAX_EPS_DEG}, |delta| <= {MAX_DELTA_DEG})",
@@ -340,6 +418,7 @@ impl CalibrationFile {
         }
         let which = model.unwrap_or(&self.model);
         let r = f64::to_radians;
+        let mut directional = None;
         let m = match which {
             "spline" => {
                 let s = self.spline.as_ref().ok_or("model is \"spline\" but the file has no [spline]")?;
@@ -352,6 +431,26 @@ impl CalibrationFile {
                 if a > r(lo) + 1e-12 || b < r(hi) - 1e-12 {
                     return Err("spline knots do not cover range_deg".into());
                 }
+                directional = match (&s.delta_below_coef_deg, &s.delta_above_coef_deg) {
+                    (None, None) => None,
+                    (Some(below), Some(above)) => {
+                        if self.format < 2 {
+                            return Err(format!(
+                                "format {} has no per-direction delta, but [spline] gives one",
+                                self.format
+                            ));
+                        }
+                        let part = |c: &[f64], what: &str| {
+                            Spline::from_parts(eps.knots().to_vec(), c.iter().map(|v| r(*v)).collect())
+                                .map_err(|e| format!("spline ({what}): {e}"))
+                        };
+                        Some(super::Directional {
+                            from_below: part(below, "delta_below")?,
+                            from_above: part(above, "delta_above")?,
+                        })
+                    }
+                    _ => return Err("spline: delta_below_coef_deg and delta_above_coef_deg come together".into()),
+                };
                 Model::Spline { eps, delta }
             }
             "mlp" => {
@@ -380,13 +479,17 @@ impl CalibrationFile {
             }
             other => return Err(format!("model \"{other}\" is not one of spline, mlp")),
         };
-        let table = Table::new(n, pattern, r(lo), r(hi), m);
-        // The fit must stay in range everywhere, not only at the points.
+        let table = Table::new(n, pattern, r(lo), r(hi), m).with_directional(directional);
+        // The fit must stay in range everywhere, not only at the points (per-direction deltas
+        // too: from below is y - 1, from above y + 1).
         let steps = 2000;
         for i in 0..=steps {
             let y = r(lo + (hi - lo) * i as f64 / steps as f64);
             let (e, d) = table.eval(y).ok_or("the model gives no value")?;
-            let (e, d) = (e.to_degrees(), d.to_degrees());
+            let worst = [table.delta_for(y, y - 1.0, d), table.delta_for(y, y + 1.0, d)]
+                .into_iter()
+                .fold(d, |w, v| if v.abs() > w.abs() || v.is_nan() { v } else { w });
+            let (e, d) = (e.to_degrees(), worst.to_degrees());
             if !allowed(e, d) {
                 return Err(format!(
                     "the {which} fit gives eps {e:.4} / delta {d:.4} deg at {:.3} deg (allowed: 0 < eps <= {MAX_EPS_DEG}, |delta| <= {MAX_DELTA_DEG})",
@@ -396,6 +499,60 @@ impl CalibrationFile {
         }
         Ok(table)
     }
+}
+
+/// delta from below and from above at one point, rad.
+pub type DirectionalDelta = (f64, f64);
+
+/// Pair the results of a run from below with one from above (same grid, same eps candidates):
+/// per point the eps of least pooled spread sqrt((sd_b^2 + sd_a^2) / 2), ties to the smaller eps,
+/// delta = target - the mean of the two means; and per point (delta from below, from above), rad.
+pub fn combine_directions(
+    from_below: &[PointResult],
+    from_above: &[PointResult],
+) -> Result<(Vec<PointResult>, Vec<DirectionalDelta>), String> {
+    if from_below.len() != from_above.len() {
+        return Err(format!("{} points from below but {} from above", from_below.len(), from_above.len()));
+    }
+    let mut combined = Vec::with_capacity(from_below.len());
+    let mut per_dir = Vec::with_capacity(from_below.len());
+    for (b, a) in from_below.iter().zip(from_above) {
+        if b.target_rad != a.target_rad {
+            return Err(format!(
+                "the two directions measured different grids ({} and {} deg)",
+                b.target_rad.to_degrees(),
+                a.target_rad.to_degrees()
+            ));
+        }
+        let mut best: Option<(f64, f64, f64, f64)> = None; // (pooled sd, eps, mean below, mean above)
+        for tb in &b.trials {
+            let Some(ta) = a.trials.iter().find(|ta| (ta.eps_rad - tb.eps_rad).abs() <= 1e-12) else { continue };
+            let pooled = (0.5 * (tb.sd_rad.powi(2) + ta.sd_rad.powi(2))).sqrt();
+            let better = match best {
+                None => true,
+                Some((s, e, _, _)) => pooled < s || (pooled == s && tb.eps_rad < e),
+            };
+            if better {
+                best = Some((pooled, tb.eps_rad, tb.mean_rad, ta.mean_rad));
+            }
+        }
+        let Some((sd, eps, mb, ma)) = best else {
+            return Err(format!(
+                "at {} deg no eps was tried from both directions: per-direction calibration needs the same eps candidates both ways (not golden section)",
+                b.target_rad.to_degrees()
+            ));
+        };
+        let t = b.target_rad;
+        combined.push(PointResult {
+            target_rad: t,
+            eps_rad: eps,
+            delta_rad: t - 0.5 * (mb + ma),
+            sd_rad: sd,
+            trials: Vec::new(),
+        });
+        per_dir.push((t - mb, t - ma));
+    }
+    Ok((combined, per_dir))
 }
 
 /// eps in (0, MAX_EPS_DEG] and |delta| <= MAX_DELTA_DEG (false for NaN).
