@@ -8,7 +8,7 @@ use std::sync::atomic::AtomicBool;
 use tandem_daemon::calibration::Table;
 use tandem_daemon::calibration::bench::{self, Law, Window};
 use tandem_daemon::calibration::file::{CalibrationFile, FitParams};
-use tandem_daemon::calibration::job::{self, EpsSearch, JobError, JobParams, PointResult};
+use tandem_daemon::calibration::job::{self, Approach, EpsSearch, JobError, JobParams, PointResult};
 use tandem_daemon::calibration::mlp::{Mlp, MlpParams};
 use tandem_daemon::calibration::spline::Spline;
 use tandem_daemon::config::Config;
@@ -66,8 +66,7 @@ fn synthetic_results() -> Vec<PointResult> {
 
 fn synthetic_file() -> (Config, CalibrationFile) {
     let cfg = Config::embedded().unwrap();
-    let fit =
-        FitParams { n_knots: 6, mlp: MlpParams { iterations: 3000, ..MlpParams::default() }, ..FitParams::default() };
+    let fit = FitParams { mlp: MlpParams { iterations: 3000, ..MlpParams::default() }, ..FitParams::default() };
     let f = CalibrationFile::build(&cfg, &JobParams::modest(), &synthetic_results(), &fit, 0, 0.0).unwrap();
     (cfg, f)
 }
@@ -185,8 +184,7 @@ fn calibration_improves_preload_and_the_variances_are_ordered() {
     };
     let results = bench::calibrate(&base, &params, 1, 2, &AtomicBool::new(false), &|_| {}).unwrap();
     assert_eq!(results.len(), 18);
-    let fit =
-        FitParams { n_knots: 6, mlp: MlpParams { iterations: 10_000, ..MlpParams::default() }, ..FitParams::default() };
+    let fit = FitParams { mlp: MlpParams { iterations: 10_000, ..MlpParams::default() }, ..FitParams::default() };
     let f = CalibrationFile::build(&base, &params, &results, &fit, params.positionings(), 0.0).unwrap();
     let spline = f.table(Some("spline")).unwrap();
     let mlp = f.table(Some("mlp")).unwrap();
@@ -329,4 +327,128 @@ fn calibration_on_other_plants_is_within_2x_of_the_default_tandem_law() {
             base.tandem_law
         );
     }
+}
+
+/// Synthetic runs from below and from above: the same eps candidates, the means 0.08 deg apart.
+fn synthetic_directions() -> (Vec<PointResult>, Vec<PointResult>) {
+    let run = |shift_deg: f64, sd_at_1: f64| -> Vec<PointResult> {
+        (0..12)
+            .map(|i| {
+                let t = (5.0 + 7.0 * i as f64).to_radians();
+                let trials = [0.5f64, 0.75, 1.0]
+                    .iter()
+                    .map(|e| job::Trial {
+                        eps_rad: e.to_radians(),
+                        mean_rad: t + shift_deg.to_radians(),
+                        sd_rad: if *e == 1.0 { sd_at_1 } else { 0.01f64.to_radians() },
+                    })
+                    .collect();
+                PointResult { target_rad: t, eps_rad: 0.0, delta_rad: 0.0, sd_rad: 0.0, trials }
+            })
+            .collect()
+    };
+    (run(-0.04, 0.002f64.to_radians()), run(0.04, 0.004f64.to_radians()))
+}
+
+#[test]
+fn per_direction_delta_is_fitted_written_and_read_back() {
+    let cfg = Config::embedded().unwrap();
+    let (below, above) = synthetic_directions();
+    let fit =
+        FitParams { n_knots: 6, mlp: MlpParams { iterations: 500, ..MlpParams::default() }, ..FitParams::default() };
+    let f = CalibrationFile::build_directional(&cfg, &JobParams::modest(), &below, &above, &fit, 0, 0.0).unwrap();
+    assert_eq!(f.format, 2);
+    assert!(f.search.per_direction);
+    for p in &f.points {
+        // eps of least pooled spread, delta per direction and their mean.
+        assert!((p.eps_deg - 1.0).abs() < 1e-9, "eps {}", p.eps_deg);
+        assert!((p.delta_below_deg.unwrap() - 0.04).abs() < 1e-9);
+        assert!((p.delta_above_deg.unwrap() + 0.04).abs() < 1e-9);
+        assert!(p.delta_deg.abs() < 1e-9);
+        assert!((p.sd_deg - (0.5f64 * (0.002f64.powi(2) + 0.004f64.powi(2))).sqrt()).abs() < 1e-9);
+    }
+    let back = CalibrationFile::from_toml(&f.to_toml().unwrap()).unwrap();
+    assert_eq!(back, f);
+    let t = back.table(Some("spline")).unwrap();
+    assert!(t.directional().is_some());
+    let y = 40f64.to_radians();
+    let d = |from: f64| t.offsets(y, from).unwrap().delta_rad.to_degrees();
+    assert!((d(y - 0.05) - 0.04).abs() < 1e-6, "from below: {}", d(y - 0.05));
+    assert!((d(y + 0.05) + 0.04).abs() < 1e-6, "from above: {}", d(y + 0.05));
+    assert!(d(y).abs() < 1e-6, "no direction: the mean, {}", d(y));
+    // Golden section does not try the same eps both ways: refused with the reason.
+    let mut golden = above.clone();
+    for p in &mut golden {
+        for tr in &mut p.trials {
+            tr.eps_rad += 1e-3;
+        }
+    }
+    let e = CalibrationFile::build_directional(&cfg, &JobParams::modest(), &below, &golden, &fit, 0, 0.0).unwrap_err();
+    assert!(e.contains("same eps candidates"), "{e}");
+}
+
+#[test]
+fn format_1_files_still_load_and_cannot_carry_per_direction_delta() {
+    let dir = temp_dir("formats");
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/calibration-sim.toml");
+    let old = CalibrationFile::read(&path).unwrap();
+    assert_eq!(old.format, 1, "the committed default calibration is a format 1 file");
+    let t = tandem_daemon::calibration::file::load_for_config(&path, &Config::embedded().unwrap(), None).unwrap();
+    assert!(t.directional().is_none());
+    let cfg = Config::embedded().unwrap();
+    let (below, above) = synthetic_directions();
+    let fit =
+        FitParams { n_knots: 6, mlp: MlpParams { iterations: 500, ..MlpParams::default() }, ..FitParams::default() };
+    let good = CalibrationFile::build_directional(&cfg, &JobParams::modest(), &below, &above, &fit, 0, 0.0).unwrap();
+    let mut as_v1 = good.clone();
+    as_v1.format = 1;
+    let mut half = good.clone();
+    if let Some(s) = half.spline.as_mut() {
+        s.delta_above_coef_deg = None;
+    }
+    let mut wild = good.clone();
+    wild.points[4].delta_above_deg = Some(-3.0);
+    let mut future = good.clone();
+    future.format = 3;
+    for (name, f, want) in [
+        ("v1", &as_v1, "has no per-direction delta"),
+        ("half", &half, "come together"),
+        ("wild", &wild, "per-direction delta -3 deg is out of range"),
+        ("future", &future, "format 3 is not supported"),
+    ] {
+        let p = dir.join(format!("{name}.toml"));
+        f.save(&p).unwrap();
+        let e = tandem_daemon::calibration::file::load_for_config(&p, &cfg, None).unwrap_err();
+        assert!(e.contains(want) && e.contains(&p.display().to_string()) && !e.contains('\n'), "{name}: {e}");
+    }
+}
+
+/// On the default plant the error of the table alone is bimodal by approach direction (the
+/// actuator encoders' dead zone): a table with delta per direction, measured at the same cost
+/// (half the repeats each way), must at least halve its variance over the same targets.
+#[test]
+fn per_direction_table_halves_the_variance_of_the_table_alone() {
+    let base = Config::embedded().unwrap();
+    let fit =
+        FitParams { n_knots: 8, mlp: MlpParams { iterations: 500, ..MlpParams::default() }, ..FitParams::default() };
+    let never = AtomicBool::new(false);
+    let mixed = JobParams { repeats: 16, ..JobParams::modest() };
+    let results = bench::calibrate(&base, &mixed, 1, 2, &never, &|_| {}).unwrap();
+    let mean_table =
+        CalibrationFile::build(&base, &mixed, &results, &fit, 0, 0.0).unwrap().table(Some("spline")).unwrap();
+    let one = |dir: Approach| JobParams { repeats: 8, approaches: vec![dir], ..JobParams::modest() };
+    let below = bench::calibrate(&base, &one(Approach::Below), 1, 2, &never, &|_| {}).unwrap();
+    let above = bench::calibrate(&base, &one(Approach::Above), 1, 2, &never, &|_| {}).unwrap();
+    let f = CalibrationFile::build_directional(&base, &JobParams::modest(), &below, &above, &fit, 0, 0.0).unwrap();
+    let dir_table = f.table(Some("spline")).unwrap();
+    let alone = bench::variant(&base, &Law::table_alone()).unwrap();
+    let trials = bench::random_trials(200, 31, 5.0, 90.0, 3.0);
+    let w = Window { start_hold_cycles: 200, settle_cycles: 1000 };
+    let var =
+        |t: &Table| bench::stats(&bench::run_trials_parallel(&alone, Some(t), 1, &trials, &w, 2).unwrap()).var_deg2;
+    let (v_mean, v_dir) = (var(&mean_table), var(&dir_table));
+    eprintln!(
+        "table alone, 200 targets: one delta per target {v_mean:.3e} deg^2, delta per direction {v_dir:.3e} deg^2"
+    );
+    assert!(v_dir <= 0.5 * v_mean, "per direction {v_dir:.3e} vs {v_mean:.3e} deg^2");
 }

@@ -254,7 +254,8 @@ fn calibrate_per_direction(
     let wall = t0.elapsed().as_secs_f64();
     let file = CalibrationFile::build_directional(cfg, job, &runs[0], &runs[1], fit, 2 * job.positionings(), wall)
         .map_err(|e| anyhow!("fit: {e}"))?;
-    file.table(Some("spline")).map_err(|e| anyhow!("the spline fit is not usable (with few grid points, try fewer --knots): {e}"))?;
+    file.table(Some("spline"))
+        .map_err(|e| anyhow!("the spline fit is not usable (with few grid points, try fewer --knots): {e}"))?;
     Ok((file, wall))
 }
 
@@ -279,7 +280,8 @@ fn calibrate(cfg: &Config, job: &JobParams, fit: &FitParams, seed: u64, jobs: us
     let file =
         CalibrationFile::build(cfg, job, &results, fit, job.positionings(), wall).map_err(|e| anyhow!("fit: {e}"))?;
     // The file must pass the same validation the daemon applies.
-    file.table(Some("spline")).map_err(|e| anyhow!("the spline fit is not usable (with few grid points, try fewer --knots): {e}"))?;
+    file.table(Some("spline"))
+        .map_err(|e| anyhow!("the spline fit is not usable (with few grid points, try fewer --knots): {e}"))?;
     Ok((file, wall))
 }
 
