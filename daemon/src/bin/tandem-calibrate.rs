@@ -25,7 +25,7 @@ use tandem_daemon::telemetry::Mode;
                   tandem-calibrate calibrate --config config/sim.toml --out cal.toml --paper-grid --repeats 30\n  \
                   tandem-calibrate calibrate --config config/sim.toml --out cal-dir.toml --paper-grid --repeats 15 --per-direction\n  \
                   tandem-calibrate evaluate --config config/sim.toml --calibration cal.toml --targets 1000 --seed 7 --plot hist.png\n  \
-                  tandem-calibrate paper --out docs/"
+                  tandem-calibrate paper --out docs/ --plants config/sim-plant-b.toml,config/sim-3drives.toml"
 )]
 struct Cli {
     #[command(subcommand)]
@@ -148,6 +148,10 @@ enum Cmd {
         /// Also write the full calibration (paper's pick) to this file.
         #[arg(long)]
         save_calibration: Option<PathBuf>,
+        /// Other plants (configs with a [plant]) to calibrate with the same job and compare with
+        /// the default, in output-encoder counts (issue #6, "other plants"); comma separated.
+        #[arg(long, value_delimiter = ',', value_name = "CONFIG,...")]
+        plants: Vec<PathBuf>,
     },
 }
 
@@ -377,8 +381,10 @@ fn main() -> Result<()> {
                 eprintln!("wrote {}", p.display());
             }
         }
-        Cmd::Paper { config, out, repeats, step_deg, targets, jobs, save_calibration } => {
-            paper(&load_config(&config)?, &out, repeats, step_deg, targets, jobs, save_calibration.as_deref())?;
+        Cmd::Paper { config, out, repeats, step_deg, targets, jobs, save_calibration, plants } => {
+            let others = plants.iter().map(|p| load_config(&Some(p.clone()))).collect::<Result<Vec<_>>>()?;
+            let p = PaperArgs { repeats, step_deg, n_targets: targets, jobs, save: save_calibration.as_deref() };
+            paper(&load_config(&config)?, &out, &p, &others)?;
         }
     }
     Ok(())
@@ -390,15 +396,50 @@ struct Row {
     stats: Stats,
 }
 
-fn paper(
-    base: &Config,
-    out: &Path,
+struct PaperArgs<'a> {
     repeats: usize,
     step_deg: f64,
     n_targets: usize,
     jobs: usize,
-    save: Option<&Path>,
-) -> Result<()> {
+    save: Option<&'a Path>,
+}
+
+/// One plant of the other-plants comparison: error sd in output-encoder counts.
+struct PlantRow {
+    source: String,
+    what: String,
+    table_alone: f64,
+    paper_law: f64,
+    tandem_law: f64,
+    eps_deg: (f64, f64),
+    wall_s: f64,
+}
+
+/// What a plant is, from its config: drives, backlash, friction, dead zone.
+fn describe_plant(cfg: &Config) -> Result<String> {
+    let p = tandem_daemon::embedded::plant_for(cfg).map_err(|e| anyhow!("{}", e.0))?;
+    let a = p.params.actuators.first().ok_or_else(|| anyhow!("{}: no actuators", cfg.source))?;
+    let o = &p.params.output;
+    let eps: Vec<String> = cfg.axis.drives.iter().map(|d| format!("{:+}", d.eps_rad.to_degrees())).collect();
+    Ok(format!(
+        "{} drives (eps {} deg), backlash {} deg, Coulomb/stiction {}/{} Nm (output {}/{}), dead zone {} deg",
+        p.drives.len(),
+        eps.join(" "),
+        a.backlash_rad.to_degrees(),
+        a.coulomb_nm,
+        a.stiction_nm,
+        o.coulomb_nm,
+        o.stiction_nm,
+        a.encoder_dead_zone_rad.to_degrees()
+    ))
+}
+
+fn eps_range(f: &CalibrationFile) -> (f64, f64) {
+    f.points.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p.eps_deg), hi.max(p.eps_deg)))
+}
+
+fn paper(base: &Config, out: &Path, a: &PaperArgs<'_>, others: &[Config]) -> Result<()> {
+    let PaperArgs { repeats, step_deg, n_targets, jobs, save } = *a;
     let t_all = Instant::now();
     std::fs::create_dir_all(out.join("img")).with_context(|| out.display().to_string())?;
     let fonts = plot::fonts();
@@ -466,6 +507,18 @@ fn paper(
     let spline = cal.table(Some("spline")).map_err(|e| anyhow!(e))?;
     let mlp = cal.table(Some("mlp")).map_err(|e| anyhow!(e))?;
     let gspline = gcal.table(Some("spline")).map_err(|e| anyhow!(e))?;
+    // Per approach direction, at the same cost: half the repeats from below, half from above.
+    let djob = JobParams { repeats: (repeats / 2).max(2), ..job.clone() };
+    let (dcal, dwall) = calibrate_per_direction(base, &djob, &FitParams::default(), 1, jobs)?;
+    log.push_str(&format!(
+        "- full calibration per direction: {} points x 6 eps x {} repeats from below, the same from above = {} positionings, {dwall:.1} s wall\n",
+        djob.grid_rad.len(),
+        djob.repeats,
+        2 * djob.positionings()
+    ));
+    let (de0, de1) = eps_range(&dcal);
+    log.push_str(&format!("- per-direction eps (least pooled within-direction spread): {de0:.3} .. {de1:.3} deg\n"));
+    let dspline = dcal.table(Some("spline")).map_err(|e| anyhow!(e))?;
     plot::fit(&out.join("img").join("fig6-spline.png"), &cal, &spline, &mlp, &fonts)?;
 
     let trials = bench::random_trials(n_targets, 2026, 5.0, 90.0, 3.0);
@@ -480,7 +533,15 @@ fn paper(
         ("eq. 15 integral alone (paper's law)", "-", paper_law(Mode::PreloadBias)?, None),
         ("spline table + eq. 15 integral (paper's law)", "-", paper_law(Mode::PreloadBias)?, Some(&spline)),
         ("tandem law: integral + P + D, no table", "-", tandem_bias.clone(), None),
-        ("tandem law + spline table", "-", tandem_bias, Some(&spline)),
+        ("tandem law + spline table", "-", tandem_bias.clone(), Some(&spline)),
+        ("spline table alone, delta per direction", "-", table_alone.clone(), Some(&dspline)),
+        (
+            "spline table per direction + eq. 15 integral (paper's law)",
+            "-",
+            paper_law(Mode::PreloadBias)?,
+            Some(&dspline),
+        ),
+        ("tandem law + spline table per direction", "-", tandem_bias, Some(&dspline)),
     ];
     let mut rows = Vec::new();
     let mut hist: Vec<(String, Vec<Outcome>)> = Vec::new();
@@ -514,7 +575,49 @@ fn paper(
         ("Fig. 4 preload, fixed eps", bench::stats(&f4)),
         ("Fig. 5 preload + delta", bench::stats(&f5)),
     ];
-    let md = results_md(base, &rows, &fig_stats, &cal, &log, t_all.elapsed().as_secs_f64(), count_deg);
+    // Other plants: the same job (grid, candidates, repeats, fits), the same targets.
+    let sd_of = |name: &str| rows.iter().find(|r| r.name == name).map_or(f64::NAN, |r| r.stats.sd_deg / count_deg);
+    let mut plant_rows = vec![PlantRow {
+        source: base.source.clone(),
+        what: describe_plant(base)?,
+        table_alone: sd_of("spline table alone"),
+        paper_law: sd_of("spline table + eq. 15 integral (paper's law)"),
+        tandem_law: sd_of("tandem law + spline table"),
+        eps_deg: eps_range(&cal),
+        wall_s: wall,
+    }];
+    for other in others {
+        eprintln!("other plant: {}", other.source);
+        let (c, w) = calibrate(other, &job, &FitParams::default(), 1, jobs)?;
+        let t = c.table(Some("spline")).map_err(|e| anyhow!(e))?;
+        let count = other.output_count_rad().to_degrees();
+        let mut sd = |law: &Law| -> Result<f64> {
+            let cfg = bench::variant(other, law).map_err(|e| anyhow!(e))?;
+            let (o, ew) = run(&cfg, Some(&t), &trials)?;
+            log.push_str(&format!("- evaluation on {}: {} positionings, {ew:.1} s wall\n", other.source, o.len()));
+            Ok(bench::stats(&o).sd_deg / count)
+        };
+        let row = PlantRow {
+            source: other.source.clone(),
+            what: describe_plant(other)?,
+            table_alone: sd(&Law::table_alone())?,
+            paper_law: sd(&Law::paper(Mode::PreloadBias))?,
+            tandem_law: sd(&Law { mode: Some(Mode::PreloadBias), ..Law::default() })?,
+            eps_deg: eps_range(&c),
+            wall_s: w,
+        };
+        eprintln!(
+            "  sd (counts): table alone {:.2}, paper law {:.2}, tandem law {:.2}",
+            row.table_alone, row.paper_law, row.tandem_law
+        );
+        log.push_str(&format!(
+            "- full calibration of {}: {} positionings, {w:.1} s wall\n",
+            other.source,
+            job.positionings()
+        ));
+        plant_rows.push(row);
+    }
+    let md = results_md(base, &rows, &fig_stats, &cal, &log, t_all.elapsed().as_secs_f64(), &plant_rows);
     std::fs::write(out.join("results.md"), md).with_context(|| out.join("results.md").display().to_string())?;
     eprintln!("wrote {} in {:.0} s", out.join("results.md").display(), t_all.elapsed().as_secs_f64());
     Ok(())
@@ -527,16 +630,22 @@ fn results_md(
     cal: &CalibrationFile,
     log: &str,
     total_s: f64,
-    count_deg: f64,
+    plants: &[PlantRow],
 ) -> String {
+    let count_deg = base.output_count_rad().to_degrees();
     let mut s = String::new();
     s.push_str("# The paper reproduced on the emulator\n\n");
     s.push_str(&format!(
-        "Generated by `tandem-calibrate paper --out docs/` on `{}` ({}), {} UTC, in {:.0} s wall. \
+        "Generated by `tandem-calibrate paper --out docs/{}` on `{}` ({}), {} UTC, in {:.0} s wall. \
          Errors are the plant's true output minus the target after 3 s, in degrees; variances in deg^2; \
          one output-encoder count is {:.5} deg. \"Settle\" is the time from the move command until the \
          output encoder stays within 3 counts of its final reading. The paper's law means delta_kp = \
          delta_kd_s = 0 (pure eq. 15); the table alone means alpha = 0 too.\n\n",
+        if plants.len() > 1 {
+            format!(" --plants {}", plants[1..].iter().map(|p| p.source.as_str()).collect::<Vec<_>>().join(","))
+        } else {
+            String::new()
+        },
         base.source,
         tandem_daemon::calibration::file::fnv1a_hex(&base.text),
         cal.created,
@@ -578,6 +687,36 @@ fn results_md(
         ));
     }
     s.push_str("\n![fig6](img/fig6-spline.png)\n![fig7](img/fig7-mlp-vs-spline.png)\n![beyond, paper law](img/beyond-paper-law.png)\n![beyond, tandem law](img/beyond-tandem-law.png)\n\n");
+    if plants.len() > 1 {
+        s.push_str(&format!(
+            "## Other plants (issue #6)\n\nThe same job on each plant (the full calibration above: {} points, the same eps \
+             candidates, {} repeats, both approach directions, 60 knots), then the same {} random targets with its \
+             spline table. Error sd in output-encoder counts; in brackets the ratio to the default plant's (the issue \
+             asks for at most 2).\n\n",
+            cal.points.len(),
+            cal.search.repeats,
+            rows.first().map_or(0, |r| r.stats.n)
+        ));
+        s.push_str("| config | plant | eps picked (deg) | table alone | table + eq. 15 (paper's law) | tandem law + table | calibration wall (s) |\n|---|---|---|---|---|---|---|\n");
+        let b = &plants[0];
+        for p in plants {
+            s.push_str(&format!(
+                "| `{}` | {} | {:.2} .. {:.2} | {:.2} ({:.2}x) | {:.2} ({:.2}x) | {:.2} ({:.2}x) | {:.1} |\n",
+                p.source,
+                p.what,
+                p.eps_deg.0,
+                p.eps_deg.1,
+                p.table_alone,
+                p.table_alone / b.table_alone,
+                p.paper_law,
+                p.paper_law / b.paper_law,
+                p.tandem_law,
+                p.tandem_law / b.tandem_law,
+                p.wall_s
+            ));
+        }
+        s.push('\n');
+    }
     s.push_str("What these numbers mean, and where tandem is worse than the paper or than hoped: see [calibration.md](calibration.md).\n\n## Run times\n\n");
     s.push_str(log);
     s
