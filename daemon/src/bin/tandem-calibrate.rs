@@ -411,6 +411,10 @@ struct PlantRow {
     table_alone: f64,
     paper_law: f64,
     tandem_law: f64,
+    /// The same with the per-direction table.
+    dir_table_alone: f64,
+    dir_paper_law: f64,
+    dir_tandem_law: f64,
     eps_deg: (f64, f64),
     wall_s: f64,
 }
@@ -583,6 +587,9 @@ fn paper(base: &Config, out: &Path, a: &PaperArgs<'_>, others: &[Config]) -> Res
         table_alone: sd_of("spline table alone"),
         paper_law: sd_of("spline table + eq. 15 integral (paper's law)"),
         tandem_law: sd_of("tandem law + spline table"),
+        dir_table_alone: sd_of("spline table alone, delta per direction"),
+        dir_paper_law: sd_of("spline table per direction + eq. 15 integral (paper's law)"),
+        dir_tandem_law: sd_of("tandem law + spline table per direction"),
         eps_deg: eps_range(&cal),
         wall_s: wall,
     }];
@@ -590,19 +597,25 @@ fn paper(base: &Config, out: &Path, a: &PaperArgs<'_>, others: &[Config]) -> Res
         eprintln!("other plant: {}", other.source);
         let (c, w) = calibrate(other, &job, &FitParams::default(), 1, jobs)?;
         let t = c.table(Some("spline")).map_err(|e| anyhow!(e))?;
+        let (dc, _) = calibrate_per_direction(other, &djob, &FitParams::default(), 1, jobs)?;
+        let dt = dc.table(Some("spline")).map_err(|e| anyhow!(e))?;
         let count = other.output_count_rad().to_degrees();
-        let mut sd = |law: &Law| -> Result<f64> {
+        let mut sd = |law: &Law, table: &Table| -> Result<f64> {
             let cfg = bench::variant(other, law).map_err(|e| anyhow!(e))?;
-            let (o, ew) = run(&cfg, Some(&t), &trials)?;
+            let (o, ew) = run(&cfg, Some(table), &trials)?;
             log.push_str(&format!("- evaluation on {}: {} positionings, {ew:.1} s wall\n", other.source, o.len()));
             Ok(bench::stats(&o).sd_deg / count)
         };
+        let tandem = Law { mode: Some(Mode::PreloadBias), ..Law::default() };
         let row = PlantRow {
             source: other.source.clone(),
             what: describe_plant(other)?,
-            table_alone: sd(&Law::table_alone())?,
-            paper_law: sd(&Law::paper(Mode::PreloadBias))?,
-            tandem_law: sd(&Law { mode: Some(Mode::PreloadBias), ..Law::default() })?,
+            table_alone: sd(&Law::table_alone(), &t)?,
+            paper_law: sd(&Law::paper(Mode::PreloadBias), &t)?,
+            tandem_law: sd(&tandem, &t)?,
+            dir_table_alone: sd(&Law::table_alone(), &dt)?,
+            dir_paper_law: sd(&Law::paper(Mode::PreloadBias), &dt)?,
+            dir_tandem_law: sd(&tandem, &dt)?,
             eps_deg: eps_range(&c),
             wall_s: w,
         };
@@ -699,20 +712,32 @@ fn results_md(
         ));
         s.push_str("| config | plant | eps picked (deg) | table alone | table + eq. 15 (paper's law) | tandem law + table | calibration wall (s) |\n|---|---|---|---|---|---|---|\n");
         let b = &plants[0];
+        let cell = |v: f64, base: f64| format!("{v:.2} ({:.2}x)", v / base);
         for p in plants {
             s.push_str(&format!(
-                "| `{}` | {} | {:.2} .. {:.2} | {:.2} ({:.2}x) | {:.2} ({:.2}x) | {:.2} ({:.2}x) | {:.1} |\n",
+                "| `{}` | {} | {:.2} .. {:.2} | {} | {} | {} | {:.1} |\n",
                 p.source,
                 p.what,
                 p.eps_deg.0,
                 p.eps_deg.1,
-                p.table_alone,
-                p.table_alone / b.table_alone,
-                p.paper_law,
-                p.paper_law / b.paper_law,
-                p.tandem_law,
-                p.tandem_law / b.tandem_law,
+                cell(p.table_alone, b.table_alone),
+                cell(p.paper_law, b.paper_law),
+                cell(p.tandem_law, b.tandem_law),
                 p.wall_s
+            ));
+        }
+        s.push_str(
+            "\nThe same with delta per approach direction (`--per-direction`, half the repeats each way, the same \
+             positionings); ratios to the default plant's per-direction figures.\n\n\
+             | config | table alone | table + eq. 15 (paper's law) | tandem law + table |\n|---|---|---|---|\n",
+        );
+        for p in plants {
+            s.push_str(&format!(
+                "| `{}` | {} | {} | {} |\n",
+                p.source,
+                cell(p.dir_table_alone, b.dir_table_alone),
+                cell(p.dir_paper_law, b.dir_paper_law),
+                cell(p.dir_tandem_law, b.dir_tandem_law)
             ));
         }
         s.push('\n');
