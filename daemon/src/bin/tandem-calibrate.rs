@@ -424,7 +424,8 @@ fn describe_plant(cfg: &Config) -> Result<String> {
     let p = tandem_daemon::embedded::plant_for(cfg).map_err(|e| anyhow!("{}", e.0))?;
     let a = p.params.actuators.first().ok_or_else(|| anyhow!("{}: no actuators", cfg.source))?;
     let o = &p.params.output;
-    let eps: Vec<String> = cfg.axis.drives.iter().map(|d| format!("{:+}", d.eps_rad.to_degrees())).collect();
+    let eps: Vec<String> =
+        cfg.axis.drives.iter().map(|d| format!("{:+}", (d.eps_rad.to_degrees() * 1e6).round() / 1e6)).collect();
     Ok(format!(
         "{} drives (eps {} deg), backlash {} deg, Coulomb/stiction {}/{} Nm (output {}/{}), dead zone {} deg",
         p.drives.len(),
