@@ -311,8 +311,8 @@ fn calibration_on_other_plants_is_within_2x_of_the_default_paper_law() {
 
 /// The same requirement under tandem's own law. It does not hold: the delta P/D and integral
 /// gains of config/sim.toml are tuned on the default plant, and with more friction (plant B) or a
-/// third drive the output hunts longer through stiction; the table barely matters for this law.
-/// Figures in docs/calibration.md.
+/// third drive (1.5x the delta loop's gain through three kp) the output hunts longer through
+/// stiction. Figures in docs/calibration.md; run it with `--ignored` to see them.
 #[test]
 #[ignore = "fails: plant B 2.7x and 3 drives 5x the default's sd under tandem's law (docs/calibration.md)"]
 fn calibration_on_other_plants_is_within_2x_of_the_default_tandem_law() {
