@@ -23,8 +23,9 @@ use tandem_daemon::telemetry::Mode;
              (paper sections 5-6), on the embedded emulator in stepped time; evaluate a calibration; reproduce the paper.",
     after_help = "Examples:\n  tandem-calibrate calibrate --config config/sim.toml --out config/calibration-sim.toml\n  \
                   tandem-calibrate calibrate --config config/sim.toml --out cal.toml --paper-grid --repeats 30\n  \
+                  tandem-calibrate calibrate --config config/sim.toml --out cal-dir.toml --paper-grid --repeats 15 --per-direction\n  \
                   tandem-calibrate evaluate --config config/sim.toml --calibration cal.toml --targets 1000 --seed 7 --plot hist.png\n  \
-                  tandem-calibrate paper --out docs/"
+                  tandem-calibrate paper --out docs/ --plants config/sim-plant-b.toml,config/sim-3drives.toml"
 )]
 struct Cli {
     #[command(subcommand)]
@@ -72,6 +73,10 @@ struct CalArgs {
     /// Emulator threads (the grid is split; each thread runs its own emulator of the same plant).
     #[arg(long, default_value_t = 2)]
     jobs: usize,
+    /// Also learn delta per approach direction: the job runs twice, every positioning from below,
+    /// then every one from above (twice the positionings; needs eps candidates, not --golden).
+    #[arg(long)]
+    per_direction: bool,
 }
 
 #[derive(Subcommand, Debug)]
@@ -98,6 +103,9 @@ enum Cmd {
         /// Use this fit of the file instead of the one it names.
         #[arg(long, value_parser = ["spline", "mlp"])]
         model: Option<String>,
+        /// Ignore the file's per-direction delta (use the one delta per target).
+        #[arg(long)]
+        no_direction: bool,
         #[arg(long, default_value_t = 200)]
         targets: usize,
         /// Seed of the targets and of the emulator.
@@ -140,6 +148,10 @@ enum Cmd {
         /// Also write the full calibration (paper's pick) to this file.
         #[arg(long)]
         save_calibration: Option<PathBuf>,
+        /// Other plants (configs with a [plant]) to calibrate with the same job and compare with
+        /// the default, in output-encoder counts (issue #6, "other plants"); comma separated.
+        #[arg(long, value_delimiter = ',', value_name = "CONFIG,...")]
+        plants: Vec<PathBuf>,
     },
 }
 
@@ -223,6 +235,34 @@ fn progress_printer() -> impl Fn(&Progress) + Sync {
     }
 }
 
+/// Calibrate once from below and once from above, with delta per direction.
+fn calibrate_per_direction(
+    cfg: &Config,
+    job: &JobParams,
+    fit: &FitParams,
+    seed: u64,
+    jobs: usize,
+) -> Result<(CalibrationFile, f64)> {
+    if matches!(job.eps, EpsSearch::Golden { .. }) {
+        bail!("--per-direction needs eps candidates (both directions must try the same eps), not --golden");
+    }
+    let t0 = Instant::now();
+    let cancel = AtomicBool::new(false);
+    let mut runs = Vec::new();
+    for dir in [Approach::Below, Approach::Above] {
+        let one = JobParams { approaches: vec![dir], ..job.clone() };
+        eprintln!("calibrating from {}: {} positionings on {} thread(s)", dir.name(), one.positionings(), jobs);
+        let printer = progress_printer();
+        runs.push(bench::calibrate(cfg, &one, seed, jobs, &cancel, &printer).map_err(|e| anyhow!(e))?);
+    }
+    let wall = t0.elapsed().as_secs_f64();
+    let file = CalibrationFile::build_directional(cfg, job, &runs[0], &runs[1], fit, 2 * job.positionings(), wall)
+        .map_err(|e| anyhow!("fit: {e}"))?;
+    file.table(Some("spline"))
+        .map_err(|e| anyhow!("the spline fit is not usable (with few grid points, try fewer --knots): {e}"))?;
+    Ok((file, wall))
+}
+
 /// Calibrate; returns the file and the wall time.
 fn calibrate(cfg: &Config, job: &JobParams, fit: &FitParams, seed: u64, jobs: usize) -> Result<(CalibrationFile, f64)> {
     eprintln!(
@@ -244,7 +284,8 @@ fn calibrate(cfg: &Config, job: &JobParams, fit: &FitParams, seed: u64, jobs: us
     let file =
         CalibrationFile::build(cfg, job, &results, fit, job.positionings(), wall).map_err(|e| anyhow!("fit: {e}"))?;
     // The file must pass the same validation the daemon applies.
-    file.table(Some("spline")).map_err(|e| anyhow!("the spline fit is not usable: {e}"))?;
+    file.table(Some("spline"))
+        .map_err(|e| anyhow!("the spline fit is not usable (with few grid points, try fewer --knots): {e}"))?;
     Ok((file, wall))
 }
 
@@ -267,7 +308,12 @@ fn main() -> Result<()> {
     match cli.cmd {
         Cmd::Calibrate { config, out, cal } => {
             let cfg = load_config(&config)?;
-            let (file, wall) = calibrate(&cfg, &job_params(&cal)?, &fit_params(&cal), cal.seed, cal.jobs)?;
+            let (job, fit) = (job_params(&cal)?, fit_params(&cal));
+            let (file, wall) = if cal.per_direction {
+                calibrate_per_direction(&cfg, &job, &fit, cal.seed, cal.jobs)?
+            } else {
+                calibrate(&cfg, &job, &fit, cal.seed, cal.jobs)?
+            };
             file.save(&out).map_err(|e| anyhow!(e))?;
             if let Some(s) = &file.spline {
                 eprintln!(
@@ -283,7 +329,19 @@ fn main() -> Result<()> {
             }
             eprintln!("wrote {} in {wall:.1} s", out.display());
         }
-        Cmd::Evaluate { config, calibration, model, targets, seed, mode, law, no_integral, plot, jobs } => {
+        Cmd::Evaluate {
+            config,
+            calibration,
+            model,
+            no_direction,
+            targets,
+            seed,
+            mode,
+            law,
+            no_integral,
+            plot,
+            jobs,
+        } => {
             let base = load_config(&config)?;
             let mode = match mode.as_deref() {
                 None => base.axis.mode,
@@ -300,13 +358,20 @@ fn main() -> Result<()> {
                 Some(p) => Some(load_for_config(p, &cfg, model.as_deref()).map_err(|e| anyhow!(e))?),
                 None => cfg.calibration.clone(),
             };
+            let table = if no_direction { table.map(|t| t.with_directional(None)) } else { table };
+            let directional = table.as_ref().is_some_and(|t| t.directional().is_some());
             let trials = bench::random_trials(targets, seed, 5.0, 90.0, 3.0);
             let t0 = Instant::now();
             let out = bench::run_trials_parallel(&cfg, table.as_ref(), seed, &trials, &Window::default(), jobs)
                 .map_err(|e| anyhow!(e))?;
             let s = bench::stats(&out);
             let count_deg = cfg.output_count_rad().to_degrees();
-            print_stats(&format!("{}{}", mode.name(), if table.is_some() { " + table" } else { "" }), &s, count_deg);
+            let what = match (&table, directional) {
+                (None, _) => "",
+                (Some(_), false) => " + table",
+                (Some(_), true) => " + table per direction",
+            };
+            print_stats(&format!("{}{what}", mode.name()), &s, count_deg);
             let range = (s.max_abs_deg * 1.05).max(count_deg * 5.0);
             print!("{}", bench::histogram_text(&out, 21, range));
             eprintln!("{} positionings in {:.1} s", out.len(), t0.elapsed().as_secs_f64());
@@ -316,8 +381,10 @@ fn main() -> Result<()> {
                 eprintln!("wrote {}", p.display());
             }
         }
-        Cmd::Paper { config, out, repeats, step_deg, targets, jobs, save_calibration } => {
-            paper(&load_config(&config)?, &out, repeats, step_deg, targets, jobs, save_calibration.as_deref())?;
+        Cmd::Paper { config, out, repeats, step_deg, targets, jobs, save_calibration, plants } => {
+            let others = plants.iter().map(|p| load_config(&Some(p.clone()))).collect::<Result<Vec<_>>>()?;
+            let p = PaperArgs { repeats, step_deg, n_targets: targets, jobs, save: save_calibration.as_deref() };
+            paper(&load_config(&config)?, &out, &p, &others)?;
         }
     }
     Ok(())
@@ -329,15 +396,55 @@ struct Row {
     stats: Stats,
 }
 
-fn paper(
-    base: &Config,
-    out: &Path,
+struct PaperArgs<'a> {
     repeats: usize,
     step_deg: f64,
     n_targets: usize,
     jobs: usize,
-    save: Option<&Path>,
-) -> Result<()> {
+    save: Option<&'a Path>,
+}
+
+/// One plant of the other-plants comparison: error sd in output-encoder counts.
+struct PlantRow {
+    source: String,
+    what: String,
+    table_alone: f64,
+    paper_law: f64,
+    tandem_law: f64,
+    /// The same with the per-direction table.
+    dir_table_alone: f64,
+    dir_paper_law: f64,
+    dir_tandem_law: f64,
+    eps_deg: (f64, f64),
+    wall_s: f64,
+}
+
+/// What a plant is, from its config: drives, backlash, friction, dead zone.
+fn describe_plant(cfg: &Config) -> Result<String> {
+    let p = tandem_daemon::embedded::plant_for(cfg).map_err(|e| anyhow!("{}", e.0))?;
+    let a = p.params.actuators.first().ok_or_else(|| anyhow!("{}: no actuators", cfg.source))?;
+    let o = &p.params.output;
+    let eps: Vec<String> =
+        cfg.axis.drives.iter().map(|d| format!("{:+}", (d.eps_rad.to_degrees() * 1e6).round() / 1e6)).collect();
+    Ok(format!(
+        "{} drives (eps {} deg), backlash {} deg, Coulomb/stiction {}/{} Nm (output {}/{}), dead zone {} deg",
+        p.drives.len(),
+        eps.join(" "),
+        a.backlash_rad.to_degrees(),
+        a.coulomb_nm,
+        a.stiction_nm,
+        o.coulomb_nm,
+        o.stiction_nm,
+        a.encoder_dead_zone_rad.to_degrees()
+    ))
+}
+
+fn eps_range(f: &CalibrationFile) -> (f64, f64) {
+    f.points.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p.eps_deg), hi.max(p.eps_deg)))
+}
+
+fn paper(base: &Config, out: &Path, a: &PaperArgs<'_>, others: &[Config]) -> Result<()> {
+    let PaperArgs { repeats, step_deg, n_targets, jobs, save } = *a;
     let t_all = Instant::now();
     std::fs::create_dir_all(out.join("img")).with_context(|| out.display().to_string())?;
     let fonts = plot::fonts();
@@ -405,6 +512,18 @@ fn paper(
     let spline = cal.table(Some("spline")).map_err(|e| anyhow!(e))?;
     let mlp = cal.table(Some("mlp")).map_err(|e| anyhow!(e))?;
     let gspline = gcal.table(Some("spline")).map_err(|e| anyhow!(e))?;
+    // Per approach direction, at the same cost: half the repeats from below, half from above.
+    let djob = JobParams { repeats: (repeats / 2).max(2), ..job.clone() };
+    let (dcal, dwall) = calibrate_per_direction(base, &djob, &FitParams::default(), 1, jobs)?;
+    log.push_str(&format!(
+        "- full calibration per direction: {} points x 6 eps x {} repeats from below, the same from above = {} positionings, {dwall:.1} s wall\n",
+        djob.grid_rad.len(),
+        djob.repeats,
+        2 * djob.positionings()
+    ));
+    let (de0, de1) = eps_range(&dcal);
+    log.push_str(&format!("- per-direction eps (least pooled within-direction spread): {de0:.3} .. {de1:.3} deg\n"));
+    let dspline = dcal.table(Some("spline")).map_err(|e| anyhow!(e))?;
     plot::fit(&out.join("img").join("fig6-spline.png"), &cal, &spline, &mlp, &fonts)?;
 
     let trials = bench::random_trials(n_targets, 2026, 5.0, 90.0, 3.0);
@@ -419,7 +538,15 @@ fn paper(
         ("eq. 15 integral alone (paper's law)", "-", paper_law(Mode::PreloadBias)?, None),
         ("spline table + eq. 15 integral (paper's law)", "-", paper_law(Mode::PreloadBias)?, Some(&spline)),
         ("tandem law: integral + P + D, no table", "-", tandem_bias.clone(), None),
-        ("tandem law + spline table", "-", tandem_bias, Some(&spline)),
+        ("tandem law + spline table", "-", tandem_bias.clone(), Some(&spline)),
+        ("spline table alone, delta per direction", "-", table_alone.clone(), Some(&dspline)),
+        (
+            "spline table per direction + eq. 15 integral (paper's law)",
+            "-",
+            paper_law(Mode::PreloadBias)?,
+            Some(&dspline),
+        ),
+        ("tandem law + spline table per direction", "-", tandem_bias, Some(&dspline)),
     ];
     let mut rows = Vec::new();
     let mut hist: Vec<(String, Vec<Outcome>)> = Vec::new();
@@ -453,7 +580,58 @@ fn paper(
         ("Fig. 4 preload, fixed eps", bench::stats(&f4)),
         ("Fig. 5 preload + delta", bench::stats(&f5)),
     ];
-    let md = results_md(base, &rows, &fig_stats, &cal, &log, t_all.elapsed().as_secs_f64(), count_deg);
+    // Other plants: the same job (grid, candidates, repeats, fits), the same targets.
+    let sd_of = |name: &str| rows.iter().find(|r| r.name == name).map_or(f64::NAN, |r| r.stats.sd_deg / count_deg);
+    let mut plant_rows = vec![PlantRow {
+        source: base.source.clone(),
+        what: describe_plant(base)?,
+        table_alone: sd_of("spline table alone"),
+        paper_law: sd_of("spline table + eq. 15 integral (paper's law)"),
+        tandem_law: sd_of("tandem law + spline table"),
+        dir_table_alone: sd_of("spline table alone, delta per direction"),
+        dir_paper_law: sd_of("spline table per direction + eq. 15 integral (paper's law)"),
+        dir_tandem_law: sd_of("tandem law + spline table per direction"),
+        eps_deg: eps_range(&cal),
+        wall_s: wall,
+    }];
+    for other in others {
+        eprintln!("other plant: {}", other.source);
+        let (c, w) = calibrate(other, &job, &FitParams::default(), 1, jobs)?;
+        let t = c.table(Some("spline")).map_err(|e| anyhow!(e))?;
+        let (dc, _) = calibrate_per_direction(other, &djob, &FitParams::default(), 1, jobs)?;
+        let dt = dc.table(Some("spline")).map_err(|e| anyhow!(e))?;
+        let count = other.output_count_rad().to_degrees();
+        let mut sd = |law: &Law, table: &Table| -> Result<f64> {
+            let cfg = bench::variant(other, law).map_err(|e| anyhow!(e))?;
+            let (o, ew) = run(&cfg, Some(table), &trials)?;
+            log.push_str(&format!("- evaluation on {}: {} positionings, {ew:.1} s wall\n", other.source, o.len()));
+            Ok(bench::stats(&o).sd_deg / count)
+        };
+        let tandem = Law { mode: Some(Mode::PreloadBias), ..Law::default() };
+        let row = PlantRow {
+            source: other.source.clone(),
+            what: describe_plant(other)?,
+            table_alone: sd(&Law::table_alone(), &t)?,
+            paper_law: sd(&Law::paper(Mode::PreloadBias), &t)?,
+            tandem_law: sd(&tandem, &t)?,
+            dir_table_alone: sd(&Law::table_alone(), &dt)?,
+            dir_paper_law: sd(&Law::paper(Mode::PreloadBias), &dt)?,
+            dir_tandem_law: sd(&tandem, &dt)?,
+            eps_deg: eps_range(&c),
+            wall_s: w,
+        };
+        eprintln!(
+            "  sd (counts): table alone {:.2}, paper law {:.2}, tandem law {:.2}",
+            row.table_alone, row.paper_law, row.tandem_law
+        );
+        log.push_str(&format!(
+            "- full calibration of {}: {} positionings, {w:.1} s wall\n",
+            other.source,
+            job.positionings()
+        ));
+        plant_rows.push(row);
+    }
+    let md = results_md(base, &rows, &fig_stats, &cal, &log, t_all.elapsed().as_secs_f64(), &plant_rows);
     std::fs::write(out.join("results.md"), md).with_context(|| out.join("results.md").display().to_string())?;
     eprintln!("wrote {} in {:.0} s", out.join("results.md").display(), t_all.elapsed().as_secs_f64());
     Ok(())
@@ -466,16 +644,22 @@ fn results_md(
     cal: &CalibrationFile,
     log: &str,
     total_s: f64,
-    count_deg: f64,
+    plants: &[PlantRow],
 ) -> String {
+    let count_deg = base.output_count_rad().to_degrees();
     let mut s = String::new();
     s.push_str("# The paper reproduced on the emulator\n\n");
     s.push_str(&format!(
-        "Generated by `tandem-calibrate paper --out docs/` on `{}` ({}), {} UTC, in {:.0} s wall. \
+        "Generated by `tandem-calibrate paper --out docs/{}` on `{}` ({}), {} UTC, in {:.0} s wall. \
          Errors are the plant's true output minus the target after 3 s, in degrees; variances in deg^2; \
          one output-encoder count is {:.5} deg. \"Settle\" is the time from the move command until the \
          output encoder stays within 3 counts of its final reading. The paper's law means delta_kp = \
          delta_kd_s = 0 (pure eq. 15); the table alone means alpha = 0 too.\n\n",
+        if plants.len() > 1 {
+            format!(" --plants {}", plants[1..].iter().map(|p| p.source.as_str()).collect::<Vec<_>>().join(","))
+        } else {
+            String::new()
+        },
         base.source,
         tandem_daemon::calibration::file::fnv1a_hex(&base.text),
         cal.created,
@@ -517,6 +701,48 @@ fn results_md(
         ));
     }
     s.push_str("\n![fig6](img/fig6-spline.png)\n![fig7](img/fig7-mlp-vs-spline.png)\n![beyond, paper law](img/beyond-paper-law.png)\n![beyond, tandem law](img/beyond-tandem-law.png)\n\n");
+    if plants.len() > 1 {
+        s.push_str(&format!(
+            "## Other plants (issue #6)\n\nThe same job on each plant (the full calibration above: {} points, the same eps \
+             candidates, {} repeats, both approach directions, 60 knots), then the same {} random targets with its \
+             spline table. Error sd in output-encoder counts; in brackets the ratio to the default plant's (the issue \
+             asks for at most 2).\n\n",
+            cal.points.len(),
+            cal.search.repeats,
+            rows.first().map_or(0, |r| r.stats.n)
+        ));
+        s.push_str("| config | plant | eps picked (deg) | table alone | table + eq. 15 (paper's law) | tandem law + table | calibration wall (s) |\n|---|---|---|---|---|---|---|\n");
+        let b = &plants[0];
+        let cell = |v: f64, base: f64| format!("{v:.2} ({:.2}x)", v / base);
+        for p in plants {
+            s.push_str(&format!(
+                "| `{}` | {} | {:.2} .. {:.2} | {} | {} | {} | {:.1} |\n",
+                p.source,
+                p.what,
+                p.eps_deg.0,
+                p.eps_deg.1,
+                cell(p.table_alone, b.table_alone),
+                cell(p.paper_law, b.paper_law),
+                cell(p.tandem_law, b.tandem_law),
+                p.wall_s
+            ));
+        }
+        s.push_str(
+            "\nThe same with delta per approach direction (`--per-direction`, half the repeats each way, the same \
+             positionings); ratios to the default plant's per-direction figures.\n\n\
+             | config | table alone | table + eq. 15 (paper's law) | tandem law + table |\n|---|---|---|---|\n",
+        );
+        for p in plants {
+            s.push_str(&format!(
+                "| `{}` | {} | {} | {} |\n",
+                p.source,
+                cell(p.dir_table_alone, b.dir_table_alone),
+                cell(p.dir_paper_law, b.dir_paper_law),
+                cell(p.dir_tandem_law, b.dir_tandem_law)
+            ));
+        }
+        s.push('\n');
+    }
     s.push_str("What these numbers mean, and where tandem is worse than the paper or than hoped: see [calibration.md](calibration.md).\n\n## Run times\n\n");
     s.push_str(log);
     s
