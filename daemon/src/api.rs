@@ -176,6 +176,24 @@ fn ok_reply(id: &Value, fields: Map<String, Value>) -> Value {
     Value::Object(reply)
 }
 
+/// The recorder's health: `ok` false while an I/O error keeps it from writing.
+fn recording_json(r: &crate::telemetry::RecordingStatus) -> Value {
+    let error = (r.failures > 0).then(|| match r.last_errno {
+        0 => "not an OS error".to_string(),
+        e => std::io::Error::from_raw_os_error(e).to_string(),
+    });
+    json!({
+        "enabled": r.enabled,
+        "ok": r.ok || !r.enabled,
+        "error": if r.ok { None } else { error.clone() },
+        "last_error": error,
+        "dropped": r.dropped,
+        "lost": r.lost,
+        "files": r.files,
+        "failures": r.failures,
+    })
+}
+
 fn fault_json(fault: Option<(u8, FaultCode)>) -> Value {
     match fault {
         None => Value::Null,
@@ -223,6 +241,7 @@ pub fn status_json(s: &StatusSnapshot) -> Value {
         "last_fault": fault_json(s.last_fault),
         "missed_frames_total": s.missed_frames_total,
         "recorder_dropped": s.recorder_dropped,
+        "recording": recording_json(&s.recording),
         "unexpected_frames": s.unexpected_frames,
         "tx_queue_full": s.tx_queue_full,
         "health": {
@@ -1849,6 +1868,7 @@ mod tests {
             "last_fault",
             "missed_frames_total",
             "recorder_dropped",
+            "recording",
             "drives",
         ] {
             assert!(s.get(key).is_some(), "status lacks {key}");

@@ -49,25 +49,29 @@
 //! and [`Recorder::finish`] returns the error. Records pushed after `finish` are lost.
 //! [`crate::recording`] reads the files back, including files cut short by a crash.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::fmt::Write as _;
 use std::fs::File;
 use std::io::{self, BufWriter, Seek, Write};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI32, AtomicU64, Ordering};
 use std::thread::JoinHandle;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use mcap::records::{MessageHeader, Metadata};
 use mcap::{McapError, WriteOptions};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use tandem_drivers::Frame;
 use tandem_drivers::frame::{EFF_MASK, ERR_FLAG, RTR_FLAG};
 use thiserror::Error;
 
+use crate::control::ControlParams;
 use crate::recording::Recording;
-use crate::telemetry::{CycleRecord, DriveCycle, Event, EventKind, FaultCode, FrameRecord, Record};
+use crate::telemetry::{
+    Command, CommandRecord, CycleRecord, DriveCycle, Event, EventKind, FaultCode, FrameRecord, LiveParams, MAX_DRIVES,
+    Mode, Record, RecordingStatus,
+};
 
 /// Topic of the CAN frame channel.
 pub const TOPIC_FRAMES: &str = "/can/frames";
@@ -75,6 +79,10 @@ pub const TOPIC_FRAMES: &str = "/can/frames";
 pub const TOPIC_CYCLE: &str = "/control/cycle";
 /// Topic of the event channel.
 pub const TOPIC_EVENTS: &str = "/events";
+/// Topic of the command channel.
+pub const TOPIC_COMMANDS: &str = "/commands";
+/// Topic of the channel of frames the bus refused.
+pub const TOPIC_SEND_ERRORS: &str = "/can/send_errors";
 /// Name of the MCAP Metadata record holding the run's metadata pairs.
 pub const METADATA_NAME: &str = "tandem";
 
@@ -158,30 +166,68 @@ const SCHEMA_EVENT: &str = r#"{
   "type": "object",
   "properties": {
     "t_ns": {"type": "integer", "minimum": 0, "description": "Daemon clock, ns"},
-    "kind": {"type": "string", "enum": ["drives_enabled", "drives_disabled", "move_accepted", "fault", "emcy", "torque_difference", "fault_reset", "mode_changed", "params_changed", "bus_error_frame"]},
+    "kind": {"type": "string", "enum": ["drives_enabled", "drives_disabled", "move_accepted", "fault", "emcy", "torque_difference", "fault_reset", "mode_changed", "params_changed", "bus_error_frame", "recording_failed", "recording_resumed"]},
     "node_id": {"type": ["integer", "null"], "minimum": 0, "maximum": 255, "description": "Node concerned"},
     "code": {"type": ["string", "null"], "enum": ["tpdo_timeout", "encoder_timeout", "drive_fault", "unexpected_state", "bus_off", "tx_queue_full", "following_error", "heartbeat_timeout", "encoder_mismatch", null]},
     "emcy_code": {"type": ["integer", "null"], "minimum": 0, "maximum": 65535, "description": "EMCY error code"},
     "emcy_register": {"type": ["integer", "null"], "minimum": 0, "maximum": 255, "description": "EMCY error register (0x1001)"},
     "policy": {"type": ["string", "null"], "enum": ["stop_all", "degrade", "hold", null], "description": "What the axis did about a fault"},
-    "value": {"type": ["number", "null"], "description": "Torque difference (N m) or error-frame class, where the kind has one"},
+    "value": {"type": ["number", "null"], "description": "Torque difference (N m), error-frame class, errno (recording_failed) or records lost (recording_resumed), where the kind has one"},
     "target_rad": {"type": ["number", "null"], "description": "Accepted move target, rad"},
     "message": {"type": "string", "description": "One line for people"}
   },
   "required": ["t_ns", "kind", "node_id", "code", "emcy_code", "emcy_register", "policy", "value", "target_rad", "message"]
 }"#;
 
-/// The three channels, in the order they are added to the file.
-const CHANNELS: [(&str, &str, &str); 3] = [
+const SCHEMA_COMMAND: &str = r#"{
+  "title": "tandem.Command",
+  "description": "A command the control thread took (from the API, a reload, or its own shutdown), whether it changed anything or not.",
+  "type": "object",
+  "properties": {
+    "t_ns": {"type": "integer", "minimum": 0, "description": "Daemon clock when the control thread took the command, ns"},
+    "command": {"type": "string", "enum": ["move", "stop", "quick_stop", "enable", "disable", "fault_reset", "set_mode", "set_params"]},
+    "target_rad": {"type": ["number", "null"], "description": "move: target, rad"},
+    "velocity_limit_rad_s": {"type": ["number", "null"], "description": "move: velocity limit, rad/s (0 or less = the axis default)"},
+    "accel_limit_rad_s2": {"type": ["number", "null"], "description": "move: acceleration limit, rad/s^2 (0 or less = the axis default)"},
+    "mode": {"type": ["string", "null"], "enum": ["single", "preload", "preload_bias", null], "description": "set_mode: the mode asked for"},
+    "params": {"type": ["object", "null"], "description": "set_params: the control law's gains and limits (every field of ControlParams), in_position_rad, following_error_limit_rad, torque_difference_limit_nm"}
+  },
+  "required": ["t_ns", "command", "target_rad", "velocity_limit_rad_s", "accel_limit_rad_s2", "mode", "params"]
+}"#;
+
+const SCHEMA_SEND_ERROR: &str = r#"{
+  "title": "tandem.SendError",
+  "description": "A frame tandemd tried to send and the bus refused; it is not in /can/frames.",
+  "type": "object",
+  "properties": {
+    "t_ns": {"type": "integer", "minimum": 0, "description": "Daemon clock when the send was tried, ns"},
+    "reason": {"type": "string", "enum": ["tx_queue_full", "bus_off", "other"], "description": "tx_queue_full: ENOBUFS; bus_off: bus-off or interface down"},
+    "id": {"type": "integer", "minimum": 0, "maximum": 536870911, "description": "Identifier without the EFF/RTR/ERR flag bits"},
+    "extended": {"type": "boolean"},
+    "rtr": {"type": "boolean"},
+    "error": {"type": "boolean"},
+    "len": {"type": "integer", "minimum": 0, "maximum": 255},
+    "data": {"type": "string", "pattern": "^([0-9A-F]{2}){0,8}$", "description": "Payload bytes, upper-case hex"}
+  },
+  "required": ["t_ns", "reason", "id", "extended", "rtr", "error", "len", "data"]
+}"#;
+
+/// The channels, in the order they are added to each file.
+const CHANNELS: [(&str, &str, &str); N_CHANNELS] = [
     (TOPIC_FRAMES, "tandem.CanFrame", SCHEMA_FRAME),
     (TOPIC_CYCLE, "tandem.Cycle", SCHEMA_CYCLE),
     (TOPIC_EVENTS, "tandem.Event", SCHEMA_EVENT),
+    (TOPIC_COMMANDS, "tandem.Command", SCHEMA_COMMAND),
+    (TOPIC_SEND_ERRORS, "tandem.SendError", SCHEMA_SEND_ERROR),
 ];
+
+const N_CHANNELS: usize = 5;
 
 /// Where and how to record.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct RecorderConfig {
     /// The MCAP file to create (replaced if it exists). Missing parent folders are created.
+    /// With rotation on, the segments are named after it (see [`segment_path`]).
     pub path: PathBuf,
     /// Records the ring holds before [`RecordSink::push`] starts dropping.
     pub queue_capacity: usize,
@@ -189,6 +235,21 @@ pub struct RecorderConfig {
     pub chunk_size_bytes: u64,
     /// Compress chunks with zstd.
     pub compression: bool,
+    /// Start a new segment once the current file holds this many bytes on disk (the chunk
+    /// being filled is not counted, so a segment can pass it by up to one compressed chunk).
+    pub rotate_bytes: Option<u64>,
+    /// Start a new segment once the current one spans this much daemon-clock time.
+    pub rotate_ns: Option<u64>,
+    /// Keep at most this many segments of this recording, the current one included; the
+    /// oldest are deleted.
+    pub keep_files: Option<u64>,
+    /// Keep at most this many bytes of segments of this recording; the oldest are deleted,
+    /// never the current one.
+    pub keep_bytes: Option<u64>,
+    /// After a write error, how often (wall clock) the recorder tries to open a new segment.
+    pub retry: Duration,
+    /// Free space the file system must report before recording resumes on it.
+    pub resume_free_bytes: u64,
 }
 
 impl RecorderConfig {
@@ -196,29 +257,67 @@ impl RecorderConfig {
     pub const DEFAULT_QUEUE_CAPACITY: usize = 65_536;
     /// Default chunk size: 1 MiB.
     pub const DEFAULT_CHUNK_SIZE_BYTES: u64 = 1024 * 1024;
+    /// Default retry interval after a write error.
+    pub const DEFAULT_RETRY: Duration = Duration::from_secs(1);
 
-    /// The defaults: 65536 records queued, 1 MiB chunks, zstd on.
+    /// The defaults: 65536 records queued, 1 MiB chunks, zstd on, no rotation, no retention
+    /// limit, a retry every second after a write error once 2 chunks' worth of space is free.
     pub fn new(path: impl Into<PathBuf>) -> Self {
         Self {
             path: path.into(),
             queue_capacity: Self::DEFAULT_QUEUE_CAPACITY,
             chunk_size_bytes: Self::DEFAULT_CHUNK_SIZE_BYTES,
             compression: true,
+            rotate_bytes: None,
+            rotate_ns: None,
+            keep_files: None,
+            keep_bytes: None,
+            retry: Self::DEFAULT_RETRY,
+            resume_free_bytes: 2 * Self::DEFAULT_CHUNK_SIZE_BYTES,
         }
+    }
+
+    /// Whether the recording is split into numbered segments.
+    pub fn rotates(&self) -> bool {
+        self.rotate_bytes.is_some() || self.rotate_ns.is_some()
     }
 }
 
-/// Counts from a finished recording.
+/// The file of segment `index` of a recording at `base`. With rotation on, every segment is
+/// numbered: `run.mcap` gives `run_000000.mcap`, `run_000001.mcap`, ... Without it, segment 0
+/// is `base` itself, and the segments opened after a write error are `run_000001.mcap`, ...
+/// Six digits and a common stem, so the names sort in time order.
+pub fn segment_path(base: &Path, index: u64, rotates: bool) -> PathBuf {
+    if !rotates && index == 0 {
+        return base.to_owned();
+    }
+    let stem = base.file_stem().map_or_else(|| "recording".into(), |s| s.to_string_lossy().into_owned());
+    let name = match base.extension() {
+        Some(ext) => format!("{stem}_{index:06}.{}", ext.to_string_lossy()),
+        None => format!("{stem}_{index:06}"),
+    };
+    base.with_file_name(name)
+}
+
+/// Counts from a finished recording (all its segments).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct RecorderStats {
-    /// Messages written: `frames + cycles + events`.
+    /// Messages written: `frames + cycles + events + commands + send_errors`.
     pub messages: u64,
     pub frames: u64,
     pub cycles: u64,
     pub events: u64,
+    pub commands: u64,
+    pub send_errors: u64,
     /// Records dropped because the ring was full.
     pub dropped: u64,
-    /// Size of the finished file.
+    /// Records discarded while the recorder could not write (after an I/O error).
+    pub lost: u64,
+    /// Segment files opened.
+    pub files: u64,
+    /// Times writing failed.
+    pub failures: u64,
+    /// Bytes written to all segments (deleted ones included).
     pub bytes: u64,
 }
 
@@ -270,11 +369,38 @@ pub enum RecorderError {
     ThreadPanicked,
 }
 
+impl RecorderError {
+    /// The OS error number behind this error, where there is one.
+    pub fn errno(&self) -> Option<i32> {
+        match self {
+            Self::CreateDir { source, .. } | Self::Create { source, .. } | Self::Close { source, .. } => {
+                source.raw_os_error()
+            }
+            Self::Start { source, .. } | Self::Write { source, .. } => match source {
+                McapError::Io(e) => e.raw_os_error(),
+                _ => None,
+            },
+            _ => None,
+        }
+    }
+}
+
+/// What the recorder thread and the control thread share: counters and the health flag.
+#[derive(Debug, Default)]
+struct Shared {
+    dropped: AtomicU64,
+    failed: AtomicBool,
+    last_errno: AtomicI32,
+    lost: AtomicU64,
+    files: AtomicU64,
+    failures: AtomicU64,
+}
+
 /// The control thread's end of the recorder: push records, never wait.
 #[derive(Debug)]
 pub struct RecordSink {
     producer: rtrb::Producer<Record>,
-    dropped: Arc<AtomicU64>,
+    shared: Arc<Shared>,
     /// Wait for room instead of dropping: only for the stepped clock, where no deadline
     /// exists and a lost record would make a run irreproducible.
     lossless: bool,
@@ -294,7 +420,7 @@ impl RecordSink {
                     std::thread::yield_now();
                 }
                 Err(_) => {
-                    self.dropped.fetch_add(1, Ordering::Relaxed);
+                    self.shared.dropped.fetch_add(1, Ordering::Relaxed);
                     return;
                 }
             }
@@ -309,7 +435,21 @@ impl RecordSink {
 
     /// Records dropped so far because the ring was full.
     pub fn dropped(&self) -> u64 {
-        self.dropped.load(Ordering::Relaxed)
+        self.shared.dropped.load(Ordering::Relaxed)
+    }
+
+    /// The recorder's health now: a few relaxed atomic loads, nothing else.
+    pub fn status(&self) -> RecordingStatus {
+        let s = &self.shared;
+        RecordingStatus {
+            enabled: true,
+            ok: !s.failed.load(Ordering::Relaxed),
+            last_errno: s.last_errno.load(Ordering::Relaxed),
+            dropped: s.dropped.load(Ordering::Relaxed),
+            lost: s.lost.load(Ordering::Relaxed),
+            files: s.files.load(Ordering::Relaxed),
+            failures: s.failures.load(Ordering::Relaxed),
+        }
     }
 }
 
@@ -317,25 +457,26 @@ impl RecordSink {
 /// re-run control law records with what the file holds, in the same process.
 pub(crate) fn memory_sink(capacity: usize) -> (RecordSink, rtrb::Consumer<Record>) {
     let (producer, consumer) = rtrb::RingBuffer::new(capacity.max(1));
-    (RecordSink { producer, dropped: Arc::new(AtomicU64::new(0)), lossless: false }, consumer)
+    (RecordSink { producer, shared: Arc::new(Shared::default()), lossless: false }, consumer)
 }
 
 /// The handle that owns the recorder thread. Dropping it finishes the file, best effort.
 #[derive(Debug)]
 pub struct Recorder {
     running: Option<Running>,
+    shared: Arc<Shared>,
 }
 
 #[derive(Debug)]
 struct Running {
     stop: Arc<AtomicBool>,
-    write_failed: Arc<AtomicBool>,
     thread: JoinHandle<Result<RecorderStats, RecorderError>>,
 }
 
 impl Recorder {
-    /// Stops the thread after it has written everything still queued, finishes the file and
-    /// returns its counts, or the first error the thread met.
+    /// Stops the thread after it has written everything still queued, finishes the current
+    /// segment and returns the counts, or the error that keeps the recorder from writing now
+    /// (a failure it recovered from is only counted in [`RecorderStats::failures`]).
     pub fn finish(mut self) -> Result<RecorderStats, RecorderError> {
         match self.running.take() {
             Some(running) => running.finish(),
@@ -344,9 +485,14 @@ impl Recorder {
         }
     }
 
-    /// Whether a write has failed; from then on the thread discards what it drains.
+    /// Whether the recorder cannot write now (an I/O error it has not recovered from yet).
     pub fn write_failed(&self) -> bool {
-        self.running.as_ref().is_some_and(|r| r.write_failed.load(Ordering::Relaxed))
+        self.shared.failed.load(Ordering::Relaxed)
+    }
+
+    /// Segment files opened so far.
+    pub fn files(&self) -> u64 {
+        self.shared.files.load(Ordering::Relaxed)
     }
 }
 
@@ -368,15 +514,10 @@ impl Drop for Recorder {
     }
 }
 
-/// Opens the recording, writes the header, the `tandem` metadata, the schemas and channels, and
-/// starts the `tandem-recorder` thread.
+/// Opens the recording's first segment, writes the header, the `tandem` metadata, the schemas
+/// and channels, and starts the `tandem-recorder` thread.
 pub fn start(cfg: RecorderConfig, metadata: &[(&str, &str)]) -> Result<(RecordSink, Recorder), RecorderError> {
-    validate(&cfg)?;
-    if let Some(dir) = cfg.path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|source| RecorderError::CreateDir { path: cfg.path.clone(), source })?;
-    }
-    let file = File::create(&cfg.path).map_err(|source| RecorderError::Create { path: cfg.path.clone(), source })?;
-    start_with(BufWriter::with_capacity(FILE_BUFFER_BYTES, file), cfg, metadata)
+    start_with(FileOpener, cfg, metadata)
 }
 
 fn validate(cfg: &RecorderConfig) -> Result<(), RecorderError> {
@@ -390,6 +531,12 @@ fn validate(cfg: &RecorderConfig) -> Result<(), RecorderError> {
     }
     if cfg.chunk_size_bytes == 0 {
         return Err(RecorderError::InvalidConfig("chunk_size_bytes must be at least 1"));
+    }
+    if cfg.rotate_bytes == Some(0) || cfg.rotate_ns == Some(0) {
+        return Err(RecorderError::InvalidConfig("a rotation limit must be above 0"));
+    }
+    if cfg.keep_files == Some(0) || cfg.keep_bytes == Some(0) {
+        return Err(RecorderError::InvalidConfig("a retention limit must be above 0"));
     }
     Ok(())
 }
@@ -409,6 +556,71 @@ impl Output for BufWriter<File> {
     }
 }
 
+/// Opens segment files.
+trait Opener: Send + 'static {
+    type Out: Output;
+    fn open(&mut self, path: &Path) -> Result<Self::Out, RecorderError>;
+    /// Bytes free for an unprivileged writer on the file system of `path`, if known.
+    fn free_bytes(&self, _path: &Path) -> Option<u64> {
+        None
+    }
+    /// Deletes a finished segment (retention).
+    fn remove(&mut self, path: &Path) -> io::Result<()> {
+        std::fs::remove_file(path)
+    }
+}
+
+/// Real files, with missing folders created.
+struct FileOpener;
+
+impl Opener for FileOpener {
+    type Out = BufWriter<File>;
+
+    fn open(&mut self, path: &Path) -> Result<Self::Out, RecorderError> {
+        open_file(path)
+    }
+
+    fn free_bytes(&self, path: &Path) -> Option<u64> {
+        let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        let s = nix::sys::statvfs::statvfs(dir).ok()?;
+        Some(u64::from(s.blocks_available()).saturating_mul(s.fragment_size()))
+    }
+}
+
+fn open_file(path: &Path) -> Result<BufWriter<File>, RecorderError> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|source| RecorderError::CreateDir { path: path.to_owned(), source })?;
+    }
+    let file = File::create(path).map_err(|source| RecorderError::Create { path: path.to_owned(), source })?;
+    Ok(BufWriter::with_capacity(FILE_BUFFER_BYTES, file))
+}
+
+/// Counts the bytes that reached the stream under the MCAP writer.
+struct Counted<W> {
+    inner: W,
+    pos: u64,
+    len: Arc<AtomicU64>,
+}
+
+impl<W: Write> Write for Counted<W> {
+    fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
+        let n = self.inner.write(buf)?;
+        self.pos += n as u64;
+        self.len.fetch_max(self.pos, Ordering::Relaxed);
+        Ok(n)
+    }
+    fn flush(&mut self) -> io::Result<()> {
+        self.inner.flush()
+    }
+}
+
+impl<W: Seek> Seek for Counted<W> {
+    fn seek(&mut self, pos: io::SeekFrom) -> io::Result<u64> {
+        self.pos = self.inner.seek(pos)?;
+        Ok(self.pos)
+    }
+}
+
 fn write_options(cfg: &RecorderConfig) -> WriteOptions {
     WriteOptions::new()
         .library(format!("tandem {} (mcap-rs {})", env!("CARGO_PKG_VERSION"), mcap::VERSION))
@@ -420,79 +632,127 @@ fn write_options(cfg: &RecorderConfig) -> WriteOptions {
         .compression_threads(0)
 }
 
-fn start_with<W: Output>(
-    out: W,
-    cfg: RecorderConfig,
-    metadata: &[(&str, &str)],
-) -> Result<(RecordSink, Recorder), RecorderError> {
-    let start_err = |source| RecorderError::Start { path: cfg.path.clone(), source };
-    let mut writer = write_options(&cfg).create(out).map_err(start_err)?;
+/// One open segment.
+struct Segment<W: Output> {
+    writer: mcap::Writer<Counted<W>>,
+    bytes: Arc<AtomicU64>,
+    path: PathBuf,
+    index: u64,
+    channel_ids: [u16; N_CHANNELS],
+    /// Log time of the first record written to it.
+    first_t_ns: Option<u64>,
+    counts: Counts,
+}
 
-    let metadata = Metadata {
-        name: METADATA_NAME.to_owned(),
-        metadata: metadata.iter().map(|&(k, v)| (k.to_owned(), v.to_owned())).collect(),
-    };
-    writer.write_metadata(&metadata).map_err(start_err)?;
+/// Messages per channel.
+#[derive(Debug, Clone, Copy, Default)]
+struct Counts([u64; N_CHANNELS]);
 
-    let mut channel_ids = [0u16; 3];
+impl Counts {
+    fn total(&self) -> u64 {
+        self.0.iter().sum()
+    }
+}
+
+/// Creates segment `index`: header, `tandem` metadata (the caller's pairs and `segment`),
+/// schemas and channels.
+fn open_segment<O: Opener>(
+    opener: &mut O,
+    cfg: &RecorderConfig,
+    metadata: &BTreeMap<String, String>,
+    index: u64,
+) -> Result<Segment<O::Out>, RecorderError> {
+    let path = segment_path(&cfg.path, index, cfg.rotates());
+    let out = opener.open(&path)?;
+    let bytes = Arc::new(AtomicU64::new(0));
+    let counted = Counted { inner: out, pos: 0, len: Arc::clone(&bytes) };
+    let start_err = |source| RecorderError::Start { path: path.clone(), source };
+    let mut writer = write_options(cfg).create(counted).map_err(start_err)?;
+    let mut pairs = metadata.clone();
+    pairs.insert("segment".to_owned(), index.to_string());
+    writer.write_metadata(&Metadata { name: METADATA_NAME.to_owned(), metadata: pairs }).map_err(start_err)?;
+    let mut channel_ids = [0u16; N_CHANNELS];
     for (id, (topic, schema_name, schema)) in channel_ids.iter_mut().zip(CHANNELS) {
         let schema_id = writer.add_schema(schema_name, "jsonschema", schema.as_bytes()).map_err(start_err)?;
         *id = writer.add_channel(schema_id, topic, "json", &BTreeMap::new()).map_err(start_err)?;
     }
+    Ok(Segment { writer, bytes, path, index, channel_ids, first_t_ns: None, counts: Counts::default() })
+}
+
+fn start_with<O: Opener>(
+    mut opener: O,
+    cfg: RecorderConfig,
+    metadata: &[(&str, &str)],
+) -> Result<(RecordSink, Recorder), RecorderError> {
+    validate(&cfg)?;
+    let metadata: BTreeMap<String, String> = metadata.iter().map(|&(k, v)| (k.to_owned(), v.to_owned())).collect();
+    let segment = open_segment(&mut opener, &cfg, &metadata, 0)?;
 
     let (producer, consumer) = rtrb::RingBuffer::new(cfg.queue_capacity);
-    let dropped = Arc::new(AtomicU64::new(0));
+    let shared = Arc::new(Shared::default());
+    shared.files.store(1, Ordering::Relaxed);
     let stop = Arc::new(AtomicBool::new(false));
-    let write_failed = Arc::new(AtomicBool::new(false));
 
     let worker = Worker {
-        path: cfg.path,
-        writer,
-        channel_ids,
-        sequences: [0; 3],
+        cfg,
+        opener,
+        metadata,
+        segment: Some(segment),
+        next_index: 1,
+        finished: VecDeque::new(),
+        sequences: [0; N_CHANNELS],
         encoder: Encoder::default(),
         buf: Vec::with_capacity(4096),
-        stats: RecorderStats::default(),
-        error: None,
-        write_failed: Arc::clone(&write_failed),
+        stats: RecorderStats { files: 1, ..RecorderStats::default() },
+        failure: None,
+        shared: Arc::clone(&shared),
     };
     let thread = {
         let stop = Arc::clone(&stop);
-        let dropped = Arc::clone(&dropped);
         std::thread::Builder::new()
             .name(THREAD_NAME.to_owned())
-            .spawn(move || worker.run(consumer, &stop, &dropped))
+            .spawn(move || worker.run(consumer, &stop))
             .map_err(RecorderError::Spawn)?
     };
 
     Ok((
-        RecordSink { producer, dropped, lossless: false },
-        Recorder { running: Some(Running { stop, write_failed, thread }) },
+        RecordSink { producer, shared: Arc::clone(&shared), lossless: false },
+        Recorder { running: Some(Running { stop, thread }), shared },
     ))
 }
 
+/// Why the recorder is not writing, since when.
+struct Failure {
+    error: RecorderError,
+    errno: i32,
+    /// Log time of the record that could not be written.
+    at_ns: u64,
+    /// `stats.lost` when it failed.
+    lost_before: u64,
+    retry_at: Instant,
+}
+
 /// The recorder thread's state.
-struct Worker<W: Output> {
-    path: PathBuf,
-    writer: mcap::Writer<W>,
-    channel_ids: [u16; 3],
-    /// Last sequence number used on each channel.
-    sequences: [u32; 3],
+struct Worker<O: Opener> {
+    cfg: RecorderConfig,
+    opener: O,
+    metadata: BTreeMap<String, String>,
+    /// The segment being written; `None` while a failure keeps the recorder from writing.
+    segment: Option<Segment<O::Out>>,
+    next_index: u64,
+    /// Finished (or abandoned) segments of this recording, oldest first, with their sizes.
+    finished: VecDeque<(PathBuf, u64)>,
+    /// Last sequence number used on each channel; continues across segments.
+    sequences: [u32; N_CHANNELS],
     encoder: Encoder,
     buf: Vec<u8>,
     stats: RecorderStats,
-    /// The first failure; once set, records are discarded.
-    error: Option<RecorderError>,
-    write_failed: Arc<AtomicBool>,
+    failure: Option<Failure>,
+    shared: Arc<Shared>,
 }
 
-impl<W: Output> Worker<W> {
-    fn run(
-        mut self,
-        mut consumer: rtrb::Consumer<Record>,
-        stop: &AtomicBool,
-        dropped: &AtomicU64,
-    ) -> Result<RecorderStats, RecorderError> {
+impl<O: Opener> Worker<O> {
+    fn run(mut self, mut consumer: rtrb::Consumer<Record>, stop: &AtomicBool) -> Result<RecorderStats, RecorderError> {
         loop {
             // Read the flag before counting what is queued: whatever was pushed before finish()
             // set it is in the ring by now, so the last pass takes it. Each pass takes only what
@@ -512,70 +772,255 @@ impl<W: Output> Worker<W> {
                 std::thread::park_timeout(IDLE_SLEEP);
             }
         }
-        self.stats.dropped = dropped.load(Ordering::Relaxed);
+        self.stats.dropped = self.shared.dropped.load(Ordering::Relaxed);
         self.finish()
     }
 
     fn write(&mut self, record: &Record) {
-        if self.error.is_some() {
+        let t_ns = record_time(record);
+        if self.segment.is_none() {
+            self.try_resume(t_ns);
+        }
+        if self.segment.is_none() {
+            self.stats.lost += 1;
+            self.shared.lost.fetch_add(1, Ordering::Relaxed);
             return;
         }
-        let (channel, t_ns) = match self.encoder.encode(record, &mut self.buf) {
-            Ok(v) => v,
-            Err(source) => {
-                return self.fail(RecorderError::Encode { path: self.path.clone(), source });
+        // A segment ends after a cycle record, so each starts with a cycle's frames; if no cycle
+        // record comes (bring-up), twice the limit ends it anywhere.
+        if self.rotation_due(t_ns, 2) {
+            self.rotate(t_ns);
+            if self.segment.is_none() {
+                self.stats.lost += 1;
+                self.shared.lost.fetch_add(1, Ordering::Relaxed);
+                return;
             }
-        };
-        let i = channel as usize;
-        let sequence = self.sequences[i].wrapping_add(1);
-        let header = MessageHeader { channel_id: self.channel_ids[i], sequence, log_time: t_ns, publish_time: t_ns };
-        if let Err(source) = self.writer.write_to_known_channel(&header, &self.buf) {
-            return self.fail(RecorderError::Write { path: self.path.clone(), messages: self.stats.messages, source });
         }
-        self.sequences[i] = sequence;
-        self.stats.messages += 1;
-        match channel {
-            ChannelIndex::Frames => self.stats.frames += 1,
-            ChannelIndex::Cycle => self.stats.cycles += 1,
-            ChannelIndex::Events => self.stats.events += 1,
+        if let Err(err) = self.write_record(record) {
+            self.stats.lost += 1;
+            self.shared.lost.fetch_add(1, Ordering::Relaxed);
+            return self.fail(err, t_ns);
+        }
+        if matches!(record, Record::Cycle(_)) && self.rotation_due(t_ns, 1) {
+            self.rotate(t_ns);
         }
     }
 
-    fn fail(&mut self, err: RecorderError) {
-        self.write_failed.store(true, Ordering::Relaxed);
-        self.error = Some(err);
+    /// Encodes and writes one record to the open segment.
+    fn write_record(&mut self, record: &Record) -> Result<(), RecorderError> {
+        let Some(seg) = self.segment.as_mut() else { return Ok(()) };
+        let (channel, t_ns) = self
+            .encoder
+            .encode(record, &mut self.buf)
+            .map_err(|source| RecorderError::Encode { path: seg.path.clone(), source })?;
+        let i = channel as usize;
+        let sequence = self.sequences[i].wrapping_add(1);
+        let header = MessageHeader { channel_id: seg.channel_ids[i], sequence, log_time: t_ns, publish_time: t_ns };
+        seg.writer.write_to_known_channel(&header, &self.buf).map_err(|source| RecorderError::Write {
+            path: seg.path.clone(),
+            messages: self.stats.messages,
+            source,
+        })?;
+        self.sequences[i] = sequence;
+        seg.first_t_ns.get_or_insert(t_ns);
+        seg.counts.0[i] += 1;
+        self.stats.messages += 1;
+        let count = match channel {
+            ChannelIndex::Frames => &mut self.stats.frames,
+            ChannelIndex::Cycle => &mut self.stats.cycles,
+            ChannelIndex::Events => &mut self.stats.events,
+            ChannelIndex::Commands => &mut self.stats.commands,
+            ChannelIndex::SendErrors => &mut self.stats.send_errors,
+        };
+        *count += 1;
+        Ok(())
+    }
+
+    fn rotation_due(&self, t_ns: u64, factor: u64) -> bool {
+        let Some(seg) = self.segment.as_ref() else { return false };
+        let bytes = seg.bytes.load(Ordering::Relaxed);
+        self.cfg.rotate_bytes.is_some_and(|b| bytes >= b.saturating_mul(factor))
+            || self
+                .cfg
+                .rotate_ns
+                .is_some_and(|d| seg.first_t_ns.is_some_and(|f| t_ns.saturating_sub(f) >= d.saturating_mul(factor)))
+    }
+
+    /// Finishes the current segment and opens the next; then applies the retention limits.
+    fn rotate(&mut self, t_ns: u64) {
+        let Some(seg) = self.segment.take() else { return };
+        match self.close_segment(seg) {
+            Ok(()) => {}
+            Err(err) => return self.fail(err, t_ns),
+        }
+        self.open_next(t_ns);
+    }
+
+    fn open_next(&mut self, t_ns: u64) {
+        let index = self.next_index;
+        self.next_index += 1;
+        match open_segment(&mut self.opener, &self.cfg, &self.metadata, index) {
+            Ok(seg) => {
+                self.segment = Some(seg);
+                self.stats.files += 1;
+                self.shared.files.fetch_add(1, Ordering::Relaxed);
+                self.apply_retention();
+            }
+            Err(err) => {
+                // The file may exist, with part of a header.
+                let path = segment_path(&self.cfg.path, index, self.cfg.rotates());
+                if path.exists() {
+                    let size = std::fs::metadata(&path).map_or(0, |m| m.len());
+                    self.finished.push_back((path, size));
+                }
+                self.fail(err, t_ns);
+            }
+        }
+    }
+
+    /// Writes the segment's `tandem_stats`, its summary and footer, and closes the file.
+    fn close_segment(&mut self, mut seg: Segment<O::Out>) -> Result<(), RecorderError> {
+        let path = seg.path.clone();
+        let messages = self.stats.messages;
+        let write_err = |source| RecorderError::Write { path: path.clone(), messages, source };
+        let mut trailer = stats_metadata(&seg.counts, self.shared.dropped.load(Ordering::Relaxed));
+        trailer.metadata.insert("lost".to_owned(), self.stats.lost.to_string());
+        trailer.metadata.insert("segment".to_owned(), seg.index.to_string());
+        let result = seg.writer.write_metadata(&trailer).map_err(write_err).and_then(|()| {
+            seg.writer.finish().map_err(write_err)?;
+            Ok(())
+        });
+        let size = seg.bytes.load(Ordering::Relaxed);
+        self.finished.push_back((path.clone(), size));
+        self.stats.bytes += size;
+        result?;
+        let mut out = seg.writer.into_inner().inner;
+        out.close().map_err(|source| RecorderError::Close { path, source })
+    }
+
+    /// Deletes the oldest finished segments of this recording while it holds more files or
+    /// bytes than allowed. The current segment is never deleted; nothing else is touched.
+    fn apply_retention(&mut self) {
+        let current = self.segment.as_ref().map_or(0, |s| s.bytes.load(Ordering::Relaxed));
+        loop {
+            let files = self.finished.len() as u64 + u64::from(self.segment.is_some());
+            let bytes = current + self.finished.iter().map(|(_, b)| b).sum::<u64>();
+            let over = self.cfg.keep_files.is_some_and(|k| files > k) || self.cfg.keep_bytes.is_some_and(|k| bytes > k);
+            if !over {
+                break;
+            }
+            let Some((path, _)) = self.finished.pop_front() else { break };
+            if let Err(e) = self.opener.remove(&path) {
+                tracing::warn!("retention: cannot delete old segment {}: {e}", path.display());
+            }
+        }
+    }
+
+    /// A write failed: abandon the segment (what reached the disk stays readable up to its last
+    /// complete chunk), raise the flag and wait for the retry.
+    fn fail(&mut self, err: RecorderError, t_ns: u64) {
+        let errno = err.errno().unwrap_or(0);
+        if let Some(seg) = self.segment.take() {
+            let size = seg.bytes.load(Ordering::Relaxed);
+            self.stats.bytes += size;
+            self.finished.push_back((seg.path.clone(), size));
+            // Dropping the writer tries to finish the file and ignores what fails.
+            drop(seg);
+        }
+        tracing::warn!("recording stopped: {err}; retrying every {:?}", self.cfg.retry);
+        self.stats.failures += 1;
+        self.shared.failures.fetch_add(1, Ordering::Relaxed);
+        self.shared.last_errno.store(errno, Ordering::Relaxed);
+        self.shared.failed.store(true, Ordering::Relaxed);
+        self.failure = Some(Failure {
+            error: err,
+            errno,
+            at_ns: t_ns,
+            lost_before: self.stats.lost,
+            retry_at: Instant::now() + self.cfg.retry,
+        });
+    }
+
+    /// After a failure, once the retry time has come and the file system has room: a new
+    /// segment, starting with the events that tell what happened.
+    fn try_resume(&mut self, t_ns: u64) {
+        let Some(f) = self.failure.as_mut() else { return };
+        let now = Instant::now();
+        if now < f.retry_at {
+            return;
+        }
+        f.retry_at = now + self.cfg.retry;
+        let next = segment_path(&self.cfg.path, self.next_index, self.cfg.rotates());
+        if self.opener.free_bytes(&next).is_some_and(|free| free < self.cfg.resume_free_bytes) {
+            return;
+        }
+        self.open_next(t_ns);
+        if self.segment.is_none() {
+            return;
+        }
+        let Some(f) = self.failure.take() else { return };
+        let lost = self.stats.lost - f.lost_before;
+        let events = [
+            Record::Event(Event { t_ns: f.at_ns, kind: EventKind::RecordingFailed { errno: f.errno } }),
+            Record::Event(Event { t_ns, kind: EventKind::RecordingResumed { lost } }),
+        ];
+        let mut result = Ok(());
+        for e in &events {
+            result = result.and_then(|()| self.write_record(e));
+        }
+        // Make sure the space is really there: the header and these events reach the disk now.
+        if let Some(seg) = self.segment.as_mut()
+            && result.is_ok()
+        {
+            let messages = self.stats.messages;
+            result = seg.writer.flush().map_err(|source| RecorderError::Write { path: seg.path.clone(), messages, source });
+        }
+        match result {
+            Ok(()) => {
+                tracing::info!("recording resumed after {lost} records were lost");
+                self.shared.failed.store(false, Ordering::Relaxed);
+            }
+            Err(err) => self.fail(err, f.at_ns),
+        }
     }
 
     fn finish(mut self) -> Result<RecorderStats, RecorderError> {
-        if let Some(err) = self.error {
-            return Err(err);
+        match self.segment.take() {
+            Some(seg) => {
+                self.close_segment(seg)?;
+                Ok(self.stats)
+            }
+            None => match self.failure.take() {
+                Some(f) => Err(f.error),
+                None => Ok(self.stats),
+            },
         }
-        let path = self.path;
-        let messages = self.stats.messages;
-        let trailer = stats_metadata(&self.stats);
-        self.writer.write_metadata(&trailer).map_err(|source| RecorderError::Write {
-            path: path.clone(),
-            messages,
-            source,
-        })?;
-        self.writer.finish().map_err(|source| RecorderError::Write { path: path.clone(), messages, source })?;
-        let mut out = self.writer.into_inner();
-        let close = |source| RecorderError::Close { path: path.clone(), source };
-        self.stats.bytes = out.stream_position().map_err(close)?;
-        out.close().map_err(close)?;
-        Ok(self.stats)
     }
 }
 
-/// The `tandem_stats` Metadata record written last: what the recorder counted, so a reader can
-/// tell a complete recording from one that lost records to a full ring.
-fn stats_metadata(stats: &RecorderStats) -> Metadata {
+fn record_time(r: &Record) -> u64 {
+    match r {
+        Record::Frame(f) => f.t_ns,
+        Record::Cycle(c) => c.t_ns,
+        Record::Event(e) => e.t_ns,
+        Record::Command(c) => c.t_ns,
+        Record::SendFailed(s) => s.t_ns,
+    }
+}
+
+/// The `tandem_stats` Metadata record written last in each segment: what the recorder counted
+/// in it, so a reader can tell a complete segment from one cut short, and one that lost
+/// records to a full ring (`dropped` counts since the recording started).
+fn stats_metadata(counts: &Counts, dropped: u64) -> Metadata {
+    let c = &counts.0;
     let pairs = [
-        ("messages", stats.messages),
-        ("frames", stats.frames),
-        ("cycles", stats.cycles),
-        ("events", stats.events),
-        ("dropped", stats.dropped),
+        ("messages", counts.total()),
+        ("frames", c[0]),
+        ("cycles", c[1]),
+        ("events", c[2]),
+        ("commands", c[3]),
+        ("send_errors", c[4]),
+        ("dropped", dropped),
     ];
     Metadata {
         name: STATS_METADATA_NAME.to_owned(),
@@ -583,33 +1028,25 @@ fn stats_metadata(stats: &RecorderStats) -> Metadata {
     }
 }
 
-/// Writes `rec` as a new, finished MCAP file at `path`: the `tandem` metadata, the three channels
+/// Writes `rec` as a new, finished MCAP file at `cfg.path`: the `tandem` metadata, the channels
 /// and every message with its original log time and sequence number, chunked and compressed as
 /// `cfg` says. This is how a file cut short by a crash becomes one that strict readers accept.
 pub fn rewrite(rec: &Recording, cfg: &RecorderConfig) -> Result<RecorderStats, RecorderError> {
     validate(cfg)?;
     let path = &cfg.path;
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|source| RecorderError::CreateDir { path: path.clone(), source })?;
-    }
-    let file = File::create(path).map_err(|source| RecorderError::Create { path: path.clone(), source })?;
+    let out = open_file(path)?;
     let start_err = |source| RecorderError::Start { path: path.clone(), source };
-    let mut writer = write_options(cfg).create(BufWriter::with_capacity(FILE_BUFFER_BYTES, file)).map_err(start_err)?;
+    let mut writer = write_options(cfg).create(out).map_err(start_err)?;
     let metadata = Metadata { name: METADATA_NAME.to_owned(), metadata: rec.metadata.clone() };
     writer.write_metadata(&metadata).map_err(start_err)?;
-    let mut channel_ids = [0u16; 3];
+    let mut channel_ids = [0u16; N_CHANNELS];
     for (id, (topic, schema_name, schema)) in channel_ids.iter_mut().zip(CHANNELS) {
         let schema_id = writer.add_schema(schema_name, "jsonschema", schema.as_bytes()).map_err(start_err)?;
         *id = writer.add_channel(schema_id, topic, "json", &BTreeMap::new()).map_err(start_err)?;
     }
-    let mut stats = RecorderStats::default();
+    let mut counts = Counts::default();
     for m in &rec.messages {
-        let (i, count) = match m.topic.as_str() {
-            TOPIC_FRAMES => (0, &mut stats.frames),
-            TOPIC_CYCLE => (1, &mut stats.cycles),
-            TOPIC_EVENTS => (2, &mut stats.events),
-            _ => continue,
-        };
+        let Some(i) = CHANNELS.iter().position(|(t, _, _)| *t == m.topic) else { continue };
         let header = MessageHeader {
             channel_id: channel_ids[i],
             sequence: m.sequence,
@@ -618,22 +1055,34 @@ pub fn rewrite(rec: &Recording, cfg: &RecorderConfig) -> Result<RecorderStats, R
         };
         writer.write_to_known_channel(&header, &m.data).map_err(|source| RecorderError::Write {
             path: path.clone(),
-            messages: stats.messages,
+            messages: counts.total(),
             source,
         })?;
-        *count += 1;
-        stats.messages += 1;
+        counts.0[i] += 1;
     }
-    let write_err = |source| RecorderError::Write { path: path.clone(), messages: stats.messages, source };
-    let mut trailer = stats_metadata(&stats);
+    let write_err = |source| RecorderError::Write { path: path.clone(), messages: counts.total(), source };
+    let dropped = rec.stats.get("dropped").and_then(|d| d.parse().ok()).unwrap_or(0);
+    let mut trailer = stats_metadata(&counts, dropped);
     trailer.metadata.insert("recovered".to_owned(), "true".to_owned());
     writer.write_metadata(&trailer).map_err(write_err)?;
     writer.finish().map_err(write_err)?;
     let mut out = writer.into_inner();
     let close = |source| RecorderError::Close { path: path.clone(), source };
-    stats.bytes = out.stream_position().map_err(close)?;
+    let bytes = out.stream_position().map_err(close)?;
     out.close().map_err(close)?;
-    Ok(stats)
+    let c = counts.0;
+    Ok(RecorderStats {
+        messages: counts.total(),
+        frames: c[0],
+        cycles: c[1],
+        events: c[2],
+        commands: c[3],
+        send_errors: c[4],
+        dropped,
+        files: 1,
+        bytes,
+        ..RecorderStats::default()
+    })
 }
 
 /// Index of a channel in [`CHANNELS`].
@@ -642,6 +1091,8 @@ pub(crate) enum ChannelIndex {
     Frames = 0,
     Cycle = 1,
     Events = 2,
+    Commands = 3,
+    SendErrors = 4,
 }
 
 /// Turns records into message bytes, reusing its buffers.
@@ -712,6 +1163,165 @@ impl From<DriveCycle> for DriveMsg {
 }
 
 #[derive(Serialize)]
+struct SendErrorMsg<'a> {
+    t_ns: u64,
+    reason: &'static str,
+    id: u32,
+    extended: bool,
+    rtr: bool,
+    error: bool,
+    len: u8,
+    data: &'a str,
+}
+
+/// A `/commands` message; read back by replay, so it also deserializes.
+#[derive(Debug, Serialize, Deserialize, PartialEq)]
+pub(crate) struct CommandMsg {
+    pub t_ns: u64,
+    pub command: String,
+    pub target_rad: Option<f64>,
+    pub velocity_limit_rad_s: Option<f64>,
+    pub accel_limit_rad_s2: Option<f64>,
+    pub mode: Option<Mode>,
+    pub params: Option<ParamsMsg>,
+}
+
+/// [`LiveParams`], field for field.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+pub(crate) struct ParamsMsg {
+    mode: Mode,
+    n_drives: usize,
+    kp_nm_per_rad: f64,
+    kd_nms_per_rad: f64,
+    ki_single_nm_per_rad_s: f64,
+    velocity_filter_hz: f64,
+    eps_rad: [f64; MAX_DRIVES],
+    alpha_per_s: f64,
+    delta_limit_rad: f64,
+    delta_kp: f64,
+    delta_kd_s: f64,
+    torque_limit_nm: [f64; MAX_DRIVES],
+    velocity_limit_rad_s: f64,
+    accel_limit_rad_s2: f64,
+    position_min_rad: f64,
+    position_max_rad: f64,
+    in_position_rad: f64,
+    following_error_limit_rad: f64,
+    torque_difference_limit_nm: f64,
+}
+
+impl From<LiveParams> for ParamsMsg {
+    fn from(lp: LiveParams) -> Self {
+        let c = lp.control;
+        Self {
+            mode: c.mode,
+            n_drives: c.n_drives,
+            kp_nm_per_rad: c.kp_nm_per_rad,
+            kd_nms_per_rad: c.kd_nms_per_rad,
+            ki_single_nm_per_rad_s: c.ki_single_nm_per_rad_s,
+            velocity_filter_hz: c.velocity_filter_hz,
+            eps_rad: c.eps_rad,
+            alpha_per_s: c.alpha_per_s,
+            delta_limit_rad: c.delta_limit_rad,
+            delta_kp: c.delta_kp,
+            delta_kd_s: c.delta_kd_s,
+            torque_limit_nm: c.torque_limit_nm,
+            velocity_limit_rad_s: c.velocity_limit_rad_s,
+            accel_limit_rad_s2: c.accel_limit_rad_s2,
+            position_min_rad: c.position_min_rad,
+            position_max_rad: c.position_max_rad,
+            in_position_rad: lp.in_position_rad,
+            following_error_limit_rad: lp.following_error_limit_rad,
+            torque_difference_limit_nm: lp.torque_difference_limit_nm,
+        }
+    }
+}
+
+impl From<ParamsMsg> for LiveParams {
+    fn from(p: ParamsMsg) -> Self {
+        Self {
+            control: ControlParams {
+                mode: p.mode,
+                n_drives: p.n_drives,
+                kp_nm_per_rad: p.kp_nm_per_rad,
+                kd_nms_per_rad: p.kd_nms_per_rad,
+                ki_single_nm_per_rad_s: p.ki_single_nm_per_rad_s,
+                velocity_filter_hz: p.velocity_filter_hz,
+                eps_rad: p.eps_rad,
+                alpha_per_s: p.alpha_per_s,
+                delta_limit_rad: p.delta_limit_rad,
+                delta_kp: p.delta_kp,
+                delta_kd_s: p.delta_kd_s,
+                torque_limit_nm: p.torque_limit_nm,
+                velocity_limit_rad_s: p.velocity_limit_rad_s,
+                accel_limit_rad_s2: p.accel_limit_rad_s2,
+                position_min_rad: p.position_min_rad,
+                position_max_rad: p.position_max_rad,
+            },
+            in_position_rad: p.in_position_rad,
+            following_error_limit_rad: p.following_error_limit_rad,
+            torque_difference_limit_nm: p.torque_difference_limit_nm,
+        }
+    }
+}
+
+impl CommandMsg {
+    fn from_record(c: &CommandRecord) -> Self {
+        let mut m = Self {
+            t_ns: c.t_ns,
+            command: String::new(),
+            target_rad: None,
+            velocity_limit_rad_s: None,
+            accel_limit_rad_s2: None,
+            mode: None,
+            params: None,
+        };
+        let name = match c.command {
+            Command::Move { target_rad, velocity_limit_rad_s, accel_limit_rad_s2 } => {
+                m.target_rad = Some(target_rad);
+                m.velocity_limit_rad_s = Some(velocity_limit_rad_s);
+                m.accel_limit_rad_s2 = Some(accel_limit_rad_s2);
+                "move"
+            }
+            Command::Stop => "stop",
+            Command::QuickStop => "quick_stop",
+            Command::Enable => "enable",
+            Command::Disable => "disable",
+            Command::FaultReset => "fault_reset",
+            Command::SetMode(mode) => {
+                m.mode = Some(mode);
+                "set_mode"
+            }
+            Command::SetParams(lp) => {
+                m.params = Some(lp.into());
+                "set_params"
+            }
+        };
+        m.command.push_str(name);
+        m
+    }
+
+    /// The command this message records (`None`: a name or a field this build does not know).
+    pub(crate) fn command(&self) -> Option<Command> {
+        Some(match self.command.as_str() {
+            "move" => Command::Move {
+                target_rad: self.target_rad?,
+                velocity_limit_rad_s: self.velocity_limit_rad_s.unwrap_or(0.0),
+                accel_limit_rad_s2: self.accel_limit_rad_s2.unwrap_or(0.0),
+            },
+            "stop" => Command::Stop,
+            "quick_stop" => Command::QuickStop,
+            "enable" => Command::Enable,
+            "disable" => Command::Disable,
+            "fault_reset" => Command::FaultReset,
+            "set_mode" => Command::SetMode(self.mode?),
+            "set_params" => Command::SetParams(self.params?.into()),
+            _ => return None,
+        })
+    }
+}
+
+#[derive(Serialize)]
 struct EventMsg<'a> {
     t_ns: u64,
     kind: &'static str,
@@ -746,17 +1356,41 @@ impl Encoder {
                 self.encode_event(e, out)?;
                 Ok((ChannelIndex::Events, e.t_ns))
             }
+            Record::Command(c) => {
+                serde_json::to_writer(out, &CommandMsg::from_record(c))?;
+                Ok((ChannelIndex::Commands, c.t_ns))
+            }
+            Record::SendFailed(f) => {
+                self.hex_of(&f.frame);
+                let fr = &f.frame;
+                let msg = SendErrorMsg {
+                    t_ns: f.t_ns,
+                    reason: f.error.name(),
+                    id: fr.id & EFF_MASK,
+                    extended: fr.is_extended(),
+                    rtr: fr.id & RTR_FLAG != 0,
+                    error: fr.id & ERR_FLAG != 0,
+                    len: fr.len,
+                    data: &self.hex,
+                };
+                serde_json::to_writer(out, &msg)?;
+                Ok((ChannelIndex::SendErrors, f.t_ns))
+            }
         }
     }
 
-    fn encode_frame(&mut self, f: &FrameRecord, out: &mut Vec<u8>) -> serde_json::Result<()> {
+    fn hex_of(&mut self, frame: &Frame) {
         const HEX: &[u8; 16] = b"0123456789ABCDEF";
-        let frame: &Frame = &f.frame;
         self.hex.clear();
         for &b in frame.payload() {
             self.hex.push(char::from(HEX[usize::from(b >> 4)]));
             self.hex.push(char::from(HEX[usize::from(b & 0x0F)]));
         }
+    }
+
+    fn encode_frame(&mut self, f: &FrameRecord, out: &mut Vec<u8>) -> serde_json::Result<()> {
+        let frame: &Frame = &f.frame;
+        self.hex_of(frame);
         let msg = FrameMsg {
             t_ns: f.t_ns,
             direction: f.direction.name(),
@@ -835,6 +1469,24 @@ impl Encoder {
                 let _ = write!(self.text, "CAN error frame, class 0x{class:03X}");
                 value = Some(f64::from(class));
                 ("bus_error_frame", None, None, None)
+            }
+            EventKind::RecordingFailed { errno } => {
+                if errno == 0 {
+                    self.text.push_str("recording failed (not an OS error); records were lost from here");
+                } else {
+                    let _ = write!(
+                        self.text,
+                        "recording failed: {}; records were lost from here",
+                        io::Error::from_raw_os_error(errno)
+                    );
+                }
+                value = Some(f64::from(errno));
+                ("recording_failed", None, None, None)
+            }
+            EventKind::RecordingResumed { lost } => {
+                let _ = write!(self.text, "recording resumed; {lost} records were lost");
+                value = Some(lost as f64);
+                ("recording_resumed", None, None, None)
             }
         };
         let emcy_code = emcy.map(|(c, _)| c);

@@ -10,7 +10,7 @@
 //! killed, the disk filled up) and returns everything before the damage: MCAP chunks are only
 //! whole once closed, so that is every message in the chunks closed before the cut.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 use mcap::McapError;
@@ -38,8 +38,36 @@ pub struct Recording {
     /// Every message of every topic, in file order.
     pub messages: Vec<RawMessage>,
     /// The pairs of the `tandem_stats` Metadata record the recorder writes when it finishes
-    /// (`messages`, `frames`, `cycles`, `events`, `dropped`); empty for a file cut short.
+    /// (`messages`, `frames`, `cycles`, `events`, `commands`, `send_errors`, `dropped`, `lost`);
+    /// empty for a file cut short.
     pub stats: BTreeMap<String, String>,
+    /// Topics of the channels the file defines (older files have no `/commands` and no
+    /// `/can/send_errors`).
+    pub channels: BTreeSet<String>,
+}
+
+impl Recording {
+    /// Appends `next` (the following segment of the same recording): its messages after these,
+    /// its final counts summed into these (`dropped` and `lost`, which count from the start of
+    /// the recording, taken from `next`). The metadata stays the first segment's.
+    pub fn append(&mut self, next: Recording) {
+        self.frames.extend(next.frames);
+        self.cycles.extend(next.cycles);
+        self.events.extend(next.events);
+        self.messages.extend(next.messages);
+        self.channels.extend(next.channels);
+        if next.stats.is_empty() {
+            // The last segment decides whether the whole looks finished.
+            self.stats.clear();
+            return;
+        }
+        let mut merged = next.stats.clone();
+        for key in ["messages", "frames", "cycles", "events", "commands", "send_errors"] {
+            let n = |m: &BTreeMap<String, String>| m.get(key).and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
+            merged.insert(key.to_owned(), (n(&self.stats) + n(&next.stats)).to_string());
+        }
+        self.stats = merged;
+    }
 }
 
 /// One recorded CAN frame.
@@ -121,6 +149,23 @@ pub fn read_truncated(path: &Path) -> Result<(Recording, Option<RecordingError>)
     Ok((rec, stop))
 }
 
+/// Reads the segments of one recording, in the order given, as one [`Recording`]. Each
+/// segment may be cut short (the last complete chunk is where it ends); the error that cut a
+/// segment short is returned with its path. An empty list is an empty recording.
+pub fn read_segments(paths: &[PathBuf]) -> Result<(Recording, Vec<RecordingError>), RecordingError> {
+    let mut all: Option<Recording> = None;
+    let mut damage = Vec::new();
+    for p in paths {
+        let (rec, stop) = read_truncated(p)?;
+        damage.extend(stop);
+        match all.as_mut() {
+            None => all = Some(rec),
+            Some(a) => a.append(rec),
+        }
+    }
+    Ok((all.unwrap_or_default(), damage))
+}
+
 fn read_file(path: &Path) -> Result<Vec<u8>, RecordingError> {
     std::fs::read(path).map_err(|source| RecordingError::Io { path: path.to_owned(), source })
 }
@@ -138,6 +183,7 @@ fn parse(path: &Path, bytes: &[u8], truncated_ok: bool, rec: &mut Recording) -> 
     for record in records.map_err(mcap_err)? {
         match record.map_err(mcap_err)? {
             McapRecord::Channel(ch) => {
+                rec.channels.insert(ch.topic.clone());
                 topics.insert(ch.id, ch.topic);
             }
             McapRecord::Metadata(m) if m.name == METADATA_NAME => {

@@ -40,10 +40,10 @@ use thiserror::Error;
 
 use crate::clock::Clock;
 use crate::config::Config;
-use crate::recorder::{self, Encoder, TOPIC_CYCLE, TOPIC_EVENTS, TOPIC_FRAMES};
+use crate::recorder::{self, CommandMsg, Encoder, TOPIC_COMMANDS, TOPIC_CYCLE, TOPIC_EVENTS, TOPIC_FRAMES, TOPIC_SEND_ERRORS};
 use crate::recording::{self, RawMessage, RecordedFrame, Recording};
 use crate::runner::{NoSim, Runner};
-use crate::telemetry::{Command, Direction, Mode, Record};
+use crate::telemetry::{Command, Direction, EventKind, Mode, Record, SendError};
 
 /// Default bit rate for bus-load figures when the recording's config names none.
 pub const DEFAULT_BITRATE: u32 = 1_000_000;
@@ -537,6 +537,9 @@ impl Clock for ReplayClock {
 pub struct ReplayBus {
     rx: Vec<RecordedFrame>,
     next: usize,
+    /// Sends the recorded run's bus refused, in order: (time, frame, why).
+    refused: Vec<(u64, Frame, SendError)>,
+    next_refused: usize,
     now_ns: Arc<AtomicU64>,
     slack_ns: u64,
     stop: Arc<AtomicBool>,
@@ -544,7 +547,22 @@ pub struct ReplayBus {
 
 impl ReplayBus {
     pub fn new(rx: Vec<RecordedFrame>, clock: &ReplayClock, slack_ns: u64, stop: Arc<AtomicBool>) -> Self {
-        Self { rx, next: 0, now_ns: Arc::clone(&clock.now_ns), slack_ns, stop }
+        Self {
+            rx,
+            next: 0,
+            refused: Vec::new(),
+            next_refused: 0,
+            now_ns: Arc::clone(&clock.now_ns),
+            slack_ns,
+            stop,
+        }
+    }
+
+    /// Refuse these sends as the recorded run's bus did: the next refused frame, once the
+    /// clock has reached its time (less the slack), is answered with its error again.
+    pub fn with_refused_sends(mut self, refused: Vec<(u64, Frame, SendError)>) -> Self {
+        self.refused = refused;
+        self
     }
 
     /// Recorded frames not handed out yet.
@@ -554,8 +572,19 @@ impl ReplayBus {
 }
 
 impl CanBus for ReplayBus {
-    fn send(&mut self, _frame: &Frame) -> Result<(), BusError> {
-        Ok(())
+    fn send(&mut self, frame: &Frame) -> Result<(), BusError> {
+        let now = self.now_ns.load(Ordering::Relaxed);
+        match self.refused.get(self.next_refused) {
+            Some(&(t_ns, f, why)) if f == *frame && t_ns <= now.saturating_add(self.slack_ns) => {
+                self.next_refused += 1;
+                Err(match why {
+                    SendError::TxQueueFull => BusError::TxQueueFull(f),
+                    SendError::BusOff => BusError::BusOff,
+                    SendError::Other => BusError::Io { iface: "replay".into(), errno: 0, message: "recorded".into() },
+                })
+            }
+            _ => Ok(()),
+        }
     }
 
     fn recv(&mut self, _deadline_ns: u64) -> Result<Option<Received>, BusError> {
@@ -699,6 +728,8 @@ fn mode_from_message(msg: &str) -> Option<Mode> {
 
 fn plan(rec: &Recording, notes: &mut Vec<String>) -> Plan {
     let mut p = Plan::default();
+    // Newer recordings hold every command; older ones only the events some commands caused.
+    let recorded_commands = rec.channels.contains(TOPIC_COMMANDS);
     let mut last: Option<u64> = None;
     let mut ev = 0usize;
     let mut after_last_cycle = false;
@@ -711,6 +742,18 @@ fn plan(rec: &Recording, notes: &mut Vec<String>) -> Plan {
                 after_last_cycle = false;
             }
             TOPIC_FRAMES => after_last_cycle = true,
+            TOPIC_COMMANDS => {
+                let next = last.map_or(0, |c| c + 1);
+                match serde_json::from_slice::<CommandMsg>(&m.data).ok().and_then(|c| c.command()) {
+                    Some(cmd) => p.commands.entry(next).or_default().push(cmd),
+                    None => notes.push(format!(
+                        "command message {} is not one this build knows: {}",
+                        m.sequence,
+                        String::from_utf8_lossy(&m.data)
+                    )),
+                }
+            }
+            TOPIC_EVENTS if recorded_commands => {}
             TOPIC_EVENTS => {
                 let Some(e) = rec.events.get(ev) else { continue };
                 ev += 1;
@@ -812,6 +855,36 @@ struct Item<'a> {
     data: &'a [u8],
 }
 
+/// An event the recorder wrote about itself (a write failure, resuming): not the control law's.
+fn is_recorder_event(topic: &str, data: &[u8]) -> bool {
+    #[derive(serde::Deserialize)]
+    struct Kind<'a> {
+        kind: &'a str,
+    }
+    topic == TOPIC_EVENTS && serde_json::from_slice::<Kind<'_>>(data).is_ok_and(|k| EventKind::from_recorder(k.kind))
+}
+
+/// A `/can/send_errors` message back as (time, frame, why).
+fn decode_send_error(data: &[u8]) -> Option<(u64, Frame, SendError)> {
+    #[derive(serde::Deserialize)]
+    struct Msg<'a> {
+        reason: &'a str,
+    }
+    let why = match serde_json::from_slice::<Msg<'_>>(data).ok()?.reason {
+        "tx_queue_full" => SendError::TxQueueFull,
+        "bus_off" => SendError::BusOff,
+        _ => SendError::Other,
+    };
+    // The frame fields are the /can/frames ones, without direction and kernel time.
+    let mut v: Value = serde_json::from_slice(data).ok()?;
+    let o = v.as_object_mut()?;
+    o.remove("reason");
+    o.insert("direction".into(), Value::from("tx"));
+    o.insert("kernel_ts_ns".into(), Value::Null);
+    let f = recording::decode_frame(v.to_string().as_bytes()).ok()?;
+    Some((f.t_ns, f.frame, why))
+}
+
 fn is_master_heartbeat(topic: &str, data: &[u8], master_hb: u32) -> bool {
     topic == TOPIC_FRAMES
         && recording::decode_frame(data).is_ok_and(|f| f.direction == Direction::Tx && f.frame.id == master_hb)
@@ -822,6 +895,8 @@ fn topic_name(ch: recorder::ChannelIndex) -> &'static str {
         recorder::ChannelIndex::Frames => TOPIC_FRAMES,
         recorder::ChannelIndex::Cycle => TOPIC_CYCLE,
         recorder::ChannelIndex::Events => TOPIC_EVENTS,
+        recorder::ChannelIndex::Commands => TOPIC_COMMANDS,
+        recorder::ChannelIndex::SendErrors => TOPIC_SEND_ERRORS,
     }
 }
 
@@ -860,6 +935,7 @@ pub fn verify(
         .iter()
         .enumerate()
         .filter(|(_, m)| exactness == Exactness::Bytes || !is_master_heartbeat(&m.topic, &m.data, master_hb))
+        .filter(|(_, m)| !is_recorder_event(&m.topic, &m.data))
         .map(|(index, m): (usize, &RawMessage)| Item { index, topic: &m.topic, log_time: m.log_time, data: &m.data })
         .collect();
     // The cycle each recorded message belongs to.
@@ -901,7 +977,11 @@ pub fn verify(
     let clock = ReplayClock::new(start_time(rec, cfg.daemon.period_ns));
     let stop = Arc::new(AtomicBool::new(false));
     let slack = if stepped { 0 } else { cfg.daemon.period_ns.saturating_sub(1) };
-    let bus = ReplayBus::new(rx, &clock, slack, Arc::clone(&stop));
+    let refused: Vec<(u64, Frame, SendError)> =
+        rec.messages.iter().filter(|m| m.topic == TOPIC_SEND_ERRORS).filter_map(|m| decode_send_error(&m.data)).collect();
+    let bus = ReplayBus::new(rx, &clock, slack, Arc::clone(&stop)).with_refused_sends(refused);
+    let recorded_commands = rec.channels.contains(TOPIC_COMMANDS);
+    let recorded_send_errors = rec.channels.contains(TOPIC_SEND_ERRORS);
     let (mut sink, mut consumer) = recorder::memory_sink(4096);
     sink.set_lossless(true);
     let (mut cmd_tx, cmd_rx) = rtrb::RingBuffer::<Command>::new(256);
@@ -932,6 +1012,13 @@ pub fn verify(
                         }
                     }
                     r.run_cycle();
+                }
+                // Commands the run took after its last cycle (a disable that found the axis
+                // already off): the run's shutdown came right after them.
+                for (_, cmds) in plan.commands.range(r.cycle()..) {
+                    for &c in cmds {
+                        r.apply_command(c);
+                    }
                 }
                 if plan.shutdown && !stop.load(Ordering::Relaxed) {
                     r.shutdown();
@@ -989,6 +1076,12 @@ pub fn verify(
         if divergence.is_some() && (cycle_divergence.is_some() || !aligned) {
             stop.store(true, Ordering::Relaxed);
             continue; // drain so the runner can finish
+        }
+        // What an older recording did not record is not compared.
+        match record {
+            Record::Command(_) if !recorded_commands => continue,
+            Record::SendFailed(_) if !recorded_send_errors => continue,
+            _ => {}
         }
         let Ok((ch, t_ns)) = enc.encode(&record, &mut buf) else { continue };
         let topic = topic_name(ch);
@@ -1067,10 +1160,16 @@ pub fn verify(
             replayed: "(the replay ended)".into(),
         });
         notes.push(
-            "the replay made fewer messages than recorded: a command the recording does not show \
-             (stop, quick_stop, enable, disable, a move with its own limits), a failed send, or a run \
-             that was not brought up by this runner"
-                .into(),
+            if recorded_commands {
+                "the replay made fewer messages than recorded: a run that was not brought up by this runner \
+                 (a segment that starts in the middle of a run?)"
+                    .into()
+            } else {
+                "the replay made fewer messages than recorded: a command this older recording does not show \
+                 (stop, quick_stop, enable, disable, a move with its own limits), a failed send, or a run \
+                 that was not brought up by this runner"
+                    .into()
+            },
         );
     }
     progress(total, total);

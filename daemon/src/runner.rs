@@ -28,6 +28,7 @@ use crate::telemetry::{
     AxisState, Command, CycleRecord, Direction, DriveCycle, DriveStatus, Event, EventKind, FaultCode, FrameRecord,
     Health, LatenessHistogram, MAX_DRIVES, Mode, Policy, Record, StatusSnapshot, TimingSnapshot,
 };
+use crate::telemetry::{CommandRecord, RecordingStatus, SendError, SendFailure};
 
 /// Something that runs alongside the bus in the control thread: the embedded emulator.
 pub trait CoSim {
@@ -487,20 +488,26 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
 
     fn send(&mut self, frame: Frame) {
         let t_ns = self.now();
+        let failed = |error| Record::SendFailed(SendFailure { t_ns, frame, error });
         match self.bus.send(&frame) {
             Ok(()) => {
                 self.record(Record::Frame(FrameRecord { t_ns, direction: Direction::Tx, frame, kernel_ts_ns: None }))
             }
             Err(BusError::BusOff) => {
+                self.record(failed(SendError::BusOff));
                 self.tx_errors += 1;
                 self.fault(0, FaultCode::BusOff);
             }
             Err(BusError::TxQueueFull(_)) => {
+                self.record(failed(SendError::TxQueueFull));
                 self.tx_errors += 1;
                 self.tx_full_total += 1;
                 self.tx_failed_this_cycle = true;
             }
-            Err(_) => self.tx_errors += 1,
+            Err(_) => {
+                self.record(failed(SendError::Other));
+                self.tx_errors += 1;
+            }
         }
     }
 
@@ -918,7 +925,16 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         }
     }
 
+    /// Take a command now, outside a cycle (replay puts back the ones a run took after its
+    /// last cycle, just before its shutdown).
+    pub fn apply_command(&mut self, cmd: Command) {
+        self.handle_command(cmd);
+    }
+
     fn handle_command(&mut self, cmd: Command) {
+        // Every command is recorded as it is taken, applied or not: replay feeds them back.
+        let t_ns = self.now();
+        self.record(Record::Command(CommandRecord { t_ns, command: cmd }));
         match cmd {
             Command::Move { target_rad, velocity_limit_rad_s, accel_limit_rad_s2 } => {
                 self.move_to(target_rad, velocity_limit_rad_s, accel_limit_rad_s2);
@@ -1333,6 +1349,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             last_fault: self.last_fault,
             missed_frames_total: self.missed_total,
             recorder_dropped: self.sink.as_ref().map_or(0, RecordSink::dropped),
+            recording: self.sink.as_ref().map_or_else(RecordingStatus::default, RecordSink::status),
             policy: self.timing.policy,
             health: self.health,
             unexpected_frames: self.unexpected_frames,

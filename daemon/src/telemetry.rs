@@ -125,6 +125,75 @@ pub enum EventKind {
     ParamsChanged,
     /// The bus reported an error frame (class bits of the Linux error id).
     BusErrorFrame { class: u32 },
+    /// Written by the recorder itself, first in the segment it resumes in: writing failed at
+    /// `t_ns` (`errno` 0: not an OS error).
+    RecordingFailed { errno: i32 },
+    /// Written by the recorder right after [`EventKind::RecordingFailed`]: recording resumed,
+    /// `lost` records were discarded while it could not write.
+    RecordingResumed { lost: u64 },
+}
+
+impl EventKind {
+    /// Events the recorder writes about itself, not the control thread (replay skips them).
+    pub fn from_recorder(kind: &str) -> bool {
+        matches!(kind, "recording_failed" | "recording_resumed")
+    }
+}
+
+/// A command as the control thread took it from the API or a reload, or gave it itself on
+/// the way out (stop, disable), whether it changed anything or not.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CommandRecord {
+    pub t_ns: u64,
+    pub command: Command,
+}
+
+/// Why a frame could not be sent.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SendError {
+    /// The transmit queue was full (ENOBUFS).
+    TxQueueFull,
+    /// Bus-off or interface down.
+    BusOff,
+    /// Any other error of the bus.
+    Other,
+}
+
+impl SendError {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::TxQueueFull => "tx_queue_full",
+            Self::BusOff => "bus_off",
+            Self::Other => "other",
+        }
+    }
+}
+
+/// A frame the bus refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SendFailure {
+    pub t_ns: u64,
+    pub frame: Frame,
+    pub error: SendError,
+}
+
+/// The recorder's health, as the status shows it. Read from atomics the recorder thread sets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct RecordingStatus {
+    /// A recording was asked for.
+    pub enabled: bool,
+    /// Records are being written (false while an I/O error keeps the recorder from writing).
+    pub ok: bool,
+    /// errno of the last write failure (0: none, or not an OS error).
+    pub last_errno: i32,
+    /// Records dropped because the ring was full.
+    pub dropped: u64,
+    /// Records discarded while the recorder could not write.
+    pub lost: u64,
+    /// Segment files opened so far.
+    pub files: u64,
+    /// Times writing failed.
+    pub failures: u64,
 }
 
 /// What the axis does when one of its members fails (`[supervision] policy`).
@@ -219,6 +288,8 @@ pub enum Record {
     Frame(FrameRecord),
     Cycle(CycleRecord),
     Event(Event),
+    Command(CommandRecord),
+    SendFailed(SendFailure),
 }
 
 /// Per-drive part of the status.
@@ -291,6 +362,8 @@ pub struct StatusSnapshot {
     pub last_fault: Option<(u8, FaultCode)>,
     pub missed_frames_total: u64,
     pub recorder_dropped: u64,
+    /// The recorder's health (all zero when nothing is recorded).
+    pub recording: RecordingStatus,
     pub policy: Policy,
     pub health: Health,
     /// Frames that matched no device of the axis (garbage, other nodes).
