@@ -706,6 +706,7 @@ fn start_with<O: Opener>(
         stats: RecorderStats { files: 1, ..RecorderStats::default() },
         failure: None,
         shared: Arc::clone(&shared),
+        last_was_cycle: false,
     };
     let thread = {
         let stop = Arc::clone(&stop);
@@ -749,6 +750,8 @@ struct Worker<O: Opener> {
     stats: RecorderStats,
     failure: Option<Failure>,
     shared: Arc<Shared>,
+    /// The last record written was a cycle record: a segment may end here.
+    last_was_cycle: bool,
 }
 
 impl<O: Opener> Worker<O> {
@@ -786,9 +789,10 @@ impl<O: Opener> Worker<O> {
             self.shared.lost.fetch_add(1, Ordering::Relaxed);
             return;
         }
-        // A segment ends after a cycle record, so each starts with a cycle's frames; if no cycle
-        // record comes (bring-up), twice the limit ends it anywhere.
-        if self.rotation_due(t_ns, 2) {
+        // A segment ends after a cycle record, so each starts with a cycle's frames and spans
+        // [start, start + rotate_s); if no cycle record comes (bring-up), twice the limit ends
+        // it anywhere.
+        if (self.last_was_cycle && self.rotation_due(t_ns, 1)) || self.rotation_due(t_ns, 2) {
             self.rotate(t_ns);
             if self.segment.is_none() {
                 self.stats.lost += 1;
@@ -796,13 +800,11 @@ impl<O: Opener> Worker<O> {
                 return;
             }
         }
+        self.last_was_cycle = matches!(record, Record::Cycle(_));
         if let Err(err) = self.write_record(record) {
+            self.fail(err, t_ns);
             self.stats.lost += 1;
             self.shared.lost.fetch_add(1, Ordering::Relaxed);
-            return self.fail(err, t_ns);
-        }
-        if matches!(record, Record::Cycle(_)) && self.rotation_due(t_ns, 1) {
-            self.rotate(t_ns);
         }
     }
 
@@ -927,18 +929,18 @@ impl<O: Opener> Worker<O> {
             // Dropping the writer tries to finish the file and ignores what fails.
             drop(seg);
         }
+        self.shared.last_errno.store(errno, Ordering::Relaxed);
+        self.shared.failed.store(true, Ordering::Relaxed);
+        let retry_at = Instant::now() + self.cfg.retry;
+        if let Some(f) = self.failure.as_mut() {
+            // A retry that failed again: still the same outage.
+            f.retry_at = retry_at;
+            return;
+        }
         tracing::warn!("recording stopped: {err}; retrying every {:?}", self.cfg.retry);
         self.stats.failures += 1;
         self.shared.failures.fetch_add(1, Ordering::Relaxed);
-        self.shared.last_errno.store(errno, Ordering::Relaxed);
-        self.shared.failed.store(true, Ordering::Relaxed);
-        self.failure = Some(Failure {
-            error: err,
-            errno,
-            at_ns: t_ns,
-            lost_before: self.stats.lost,
-            retry_at: Instant::now() + self.cfg.retry,
-        });
+        self.failure = Some(Failure { error: err, errno, at_ns: t_ns, lost_before: self.stats.lost, retry_at });
     }
 
     /// After a failure, once the retry time has come and the file system has room: a new
@@ -958,10 +960,12 @@ impl<O: Opener> Worker<O> {
         if self.segment.is_none() {
             return;
         }
-        let Some(f) = self.failure.take() else { return };
-        let lost = self.stats.lost - f.lost_before;
+        let Some((at_ns, errno, lost_before)) = self.failure.as_ref().map(|f| (f.at_ns, f.errno, f.lost_before)) else {
+            return;
+        };
+        let lost = self.stats.lost - lost_before;
         let events = [
-            Record::Event(Event { t_ns: f.at_ns, kind: EventKind::RecordingFailed { errno: f.errno } }),
+            Record::Event(Event { t_ns: at_ns, kind: EventKind::RecordingFailed { errno } }),
             Record::Event(Event { t_ns, kind: EventKind::RecordingResumed { lost } }),
         ];
         let mut result = Ok(());
@@ -978,9 +982,10 @@ impl<O: Opener> Worker<O> {
         match result {
             Ok(()) => {
                 tracing::info!("recording resumed after {lost} records were lost");
+                self.failure = None;
                 self.shared.failed.store(false, Ordering::Relaxed);
             }
-            Err(err) => self.fail(err, f.at_ns),
+            Err(err) => self.fail(err, t_ns),
         }
     }
 
@@ -1780,11 +1785,7 @@ pub(crate) mod tests {
         // log time = t_ns; sequence counts from 1 on each channel.
         let mut seq: BTreeMap<&str, u32> = BTreeMap::new();
         for (m, r) in rec.messages.iter().zip(&records) {
-            let t_ns = match r {
-                Record::Frame(f) => f.t_ns,
-                Record::Cycle(c) => c.t_ns,
-                Record::Event(e) => e.t_ns,
-            };
+            let t_ns = record_time(r);
             assert_eq!(m.log_time, t_ns);
             let s = seq.entry(m.topic.as_str()).or_insert(0);
             *s += 1;
@@ -1924,17 +1925,71 @@ pub(crate) mod tests {
 
     impl Output for FailingOutput {}
 
+    /// Opens in-memory streams that all fail once `fail` is set.
+    struct FailingOpener {
+        fail: Arc<AtomicBool>,
+    }
+
+    impl Opener for FailingOpener {
+        type Out = FailingOutput;
+        fn open(&mut self, _path: &Path) -> Result<FailingOutput, RecorderError> {
+            Ok(FailingOutput { inner: io::Cursor::new(Vec::new()), fail: Arc::clone(&self.fail) })
+        }
+    }
+
+    /// Real files whose writes fail with ENOSPC while `fail` is set (the tmpfs test in
+    /// tests/tests/recording_errors.rs does it with a real full disk, as root).
+    struct FlakyFiles {
+        fail: Arc<AtomicBool>,
+    }
+
+    struct FlakyFile {
+        inner: BufWriter<File>,
+        fail: Arc<AtomicBool>,
+    }
+
+    impl Write for FlakyFile {
+        fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
+            if self.fail.load(Ordering::Relaxed) {
+                return Err(io::Error::from_raw_os_error(libc::ENOSPC));
+            }
+            self.inner.write(buf)
+        }
+        fn flush(&mut self) -> io::Result<()> {
+            if self.fail.load(Ordering::Relaxed) {
+                return Err(io::Error::from_raw_os_error(libc::ENOSPC));
+            }
+            self.inner.flush()
+        }
+    }
+
+    impl Seek for FlakyFile {
+        fn seek(&mut self, pos: io::SeekFrom) -> io::Result<u64> {
+            self.inner.seek(pos)
+        }
+    }
+
+    impl Output for FlakyFile {}
+
+    impl Opener for FlakyFiles {
+        type Out = FlakyFile;
+        fn open(&mut self, path: &Path) -> Result<FlakyFile, RecorderError> {
+            Ok(FlakyFile { inner: open_file(path)?, fail: Arc::clone(&self.fail) })
+        }
+    }
+
     #[test]
     fn a_write_error_is_returned_and_the_queue_keeps_draining() {
         let fail = Arc::new(AtomicBool::new(false));
-        let out = FailingOutput { inner: io::Cursor::new(Vec::new()), fail: Arc::clone(&fail) };
+        let opener = FailingOpener { fail: Arc::clone(&fail) };
         let cfg = RecorderConfig {
             queue_capacity: 256,
             chunk_size_bytes: 512,
             compression: false,
+            retry: Duration::from_millis(5),
             ..RecorderConfig::new("/nonexistent/failing.mcap")
         };
-        let (mut sink, recorder) = start_with(out, cfg, &[]).unwrap();
+        let (mut sink, recorder) = start_with(opener, cfg, &[]).unwrap();
         fail.store(true, Ordering::Relaxed);
 
         let records = sample_records(200);
@@ -2014,6 +2069,270 @@ pub(crate) mod tests {
         assert_eq!(
             std::str::from_utf8(&buf).unwrap(),
             r#"{"t_ns":42,"direction":"rx","id":385,"extended":false,"rtr":false,"error":false,"len":3,"data":"01AB00","kernel_ts_ns":null}"#
+        );
+    }
+
+    fn all_files(dir: &Path) -> Vec<PathBuf> {
+        let mut v: Vec<PathBuf> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).collect();
+        v.sort();
+        v
+    }
+
+    fn cycles_then_frames(n_cycles: u64) -> Vec<Record> {
+        let mut out = Vec::new();
+        for k in 0..n_cycles {
+            let t_ns = k * 1_000_000;
+            for id in [0x080u32, 0x181, 0x182, 0x28A, 0x201, 0x202] {
+                let frame = Frame::from_raw(id, &(k ^ u64::from(id)).to_le_bytes()[..4]).unwrap();
+                out.push(Record::Frame(FrameRecord { t_ns, direction: Direction::Rx, frame, kernel_ts_ns: None }));
+            }
+            out.push(Record::Cycle(CycleRecord { cycle: k, t_ns, n_drives: 2, ..CycleRecord::default() }));
+        }
+        out
+    }
+
+    #[test]
+    fn segments_are_whole_files_that_add_up_to_the_unrotated_recording() {
+        let dir = temp_path("rotate-size");
+        let records = cycles_then_frames(6000);
+        let one = dir.join("one.mcap");
+        let meta = [("config_toml", "a = 1\n"), ("clock", "stepped")];
+        let (mut sink, rec) = start(RecorderConfig { chunk_size_bytes: 16 * 1024, ..RecorderConfig::new(&one) }, &meta).unwrap();
+        for &r in &records {
+            sink.push(r);
+        }
+        rec.finish().unwrap();
+
+        let base = dir.join("set").join("run.mcap");
+        let cfg = RecorderConfig { chunk_size_bytes: 16 * 1024, rotate_bytes: Some(64 * 1024), ..RecorderConfig::new(&base) };
+        let (mut sink, rec) = start(cfg, &meta).unwrap();
+        for &r in &records {
+            sink.push(r);
+        }
+        let stats = rec.finish().unwrap();
+        let files = all_files(&dir.join("set"));
+        assert!(files.len() >= 4, "{files:?}");
+        assert_eq!(stats.files, files.len() as u64);
+        assert_eq!(files[0], segment_path(&base, 0, true));
+        assert!(files[0].ends_with("run_000000.mcap"));
+        let mut joined: Option<recording::Recording> = None;
+        for (k, f) in files.iter().enumerate() {
+            // Each segment alone: a strict reader accepts it, with the run's metadata and counts.
+            let seg = recording::read(f).unwrap();
+            assert_eq!(seg.metadata["config_toml"], "a = 1\n");
+            assert_eq!(seg.metadata["clock"], "stepped");
+            assert_eq!(seg.metadata["segment"], k.to_string());
+            assert_eq!(seg.stats["messages"], seg.messages.len().to_string());
+            assert_eq!(seg.channels.len(), N_CHANNELS);
+            // Segments end after a cycle record, so the next starts with a cycle's first frame.
+            if k + 1 < files.len() {
+                assert_eq!(seg.messages.last().unwrap().topic, TOPIC_CYCLE);
+                let size = std::fs::metadata(f).unwrap().len();
+                assert!(size >= 64 * 1024 && size < 64 * 1024 + 32 * 1024, "segment {k}: {size} bytes");
+            }
+            match joined.as_mut() {
+                None => joined = Some(seg),
+                Some(j) => j.append(seg),
+            }
+        }
+        let joined = joined.unwrap();
+        let whole = recording::read(&one).unwrap();
+        assert_eq!(joined.messages, whole.messages, "sequence numbers continue across segments");
+        assert_eq!(joined.stats["messages"], whole.stats["messages"]);
+        let (again, damage) = recording::read_segments(&files).unwrap();
+        assert!(damage.is_empty());
+        assert_eq!(again.messages, whole.messages);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn rotation_by_time_follows_the_record_clock() {
+        let dir = temp_path("rotate-time");
+        let base = dir.join("run.mcap");
+        // 2500 cycles of 1 ms in segments of 1 s: 0..999, 1000..1999, 2000..2499.
+        let cfg = RecorderConfig { rotate_ns: Some(1_000_000_000), ..RecorderConfig::new(&base) };
+        let (mut sink, rec) = start(cfg, &[]).unwrap();
+        for r in cycles_then_frames(2500) {
+            sink.push(r);
+        }
+        rec.finish().unwrap();
+        let files = all_files(&dir);
+        assert_eq!(files.len(), 3, "{files:?}");
+        for (k, f) in files.iter().enumerate() {
+            let seg = recording::read(f).unwrap();
+            let first = seg.cycles.first().unwrap()["cycle"].as_u64().unwrap();
+            let last = seg.cycles.last().unwrap()["cycle"].as_u64().unwrap();
+            assert_eq!((first, last), (k as u64 * 1000, (k as u64 * 1000 + 999).min(2499)), "segment {k}");
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn retention_deletes_only_the_oldest_segments_of_this_recording() {
+        let dir = temp_path("retention");
+        std::fs::create_dir_all(&dir).unwrap();
+        // Files that are not this recording's, some named like its segments.
+        let strangers = [dir.join("run_999999.mcap"), dir.join("other_000000.mcap"), dir.join("notes.txt")];
+        for f in &strangers {
+            std::fs::write(f, b"not ours").unwrap();
+        }
+        let base = dir.join("run.mcap");
+        let cfg = RecorderConfig { rotate_ns: Some(100_000_000), keep_files: Some(3), ..RecorderConfig::new(&base) };
+        let (mut sink, rec) = start(cfg, &[]).unwrap();
+        for r in cycles_then_frames(1050) {
+            sink.push(r);
+        }
+        let stats = rec.finish().unwrap();
+        assert_eq!(stats.files, 11);
+        let ours: Vec<PathBuf> = (8..11).map(|k| segment_path(&base, k, true)).collect();
+        let mut want: Vec<PathBuf> = ours.iter().chain(&strangers).cloned().collect();
+        want.sort();
+        assert_eq!(all_files(&dir), want);
+        for f in &ours {
+            recording::read(f).unwrap();
+        }
+
+        // By bytes: the segments kept add up to at most keep_bytes.
+        let base = dir.join("bytes.mcap");
+        let cfg = RecorderConfig { rotate_ns: Some(100_000_000), keep_bytes: Some(60_000), ..RecorderConfig::new(&base) };
+        let (mut sink, rec) = start(cfg, &[]).unwrap();
+        for r in cycles_then_frames(1050) {
+            sink.push(r);
+        }
+        rec.finish().unwrap();
+        let kept: Vec<PathBuf> =
+            all_files(&dir).into_iter().filter(|p| p.to_string_lossy().contains("bytes_")).collect();
+        let total: u64 = kept.iter().map(|p| std::fs::metadata(p).unwrap().len()).sum();
+        assert!(!kept.is_empty() && kept.len() < 11, "{kept:?}");
+        assert!(kept.last().unwrap().ends_with("bytes_000010.mcap"));
+        // Retention runs when a segment opens, so the newest may add to the sum after that.
+        let but_last: u64 = kept[..kept.len() - 1].iter().map(|p| std::fs::metadata(p).unwrap().len()).sum();
+        assert!(but_last <= 60_000, "{but_last} bytes kept before the last segment ({total} with it)");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn after_a_write_error_recording_resumes_in_a_new_segment_that_says_so() {
+        let dir = temp_path("resume");
+        let base = dir.join("run.mcap");
+        let fail = Arc::new(AtomicBool::new(false));
+        let cfg = RecorderConfig {
+            chunk_size_bytes: 4096,
+            retry: Duration::from_millis(20),
+            ..RecorderConfig::new(&base)
+        };
+        let (mut sink, rec) = start_with(FlakyFiles { fail: Arc::clone(&fail) }, cfg, &[("config_toml", "x")]).unwrap();
+        let records = cycles_then_frames(3000);
+        let (a, rest) = records.split_at(7000);
+        let (b, c) = rest.split_at(7000);
+        let drain = |sink: &RecordSink| {
+            let t0 = Instant::now();
+            while sink.producer.slots() < RecorderConfig::DEFAULT_QUEUE_CAPACITY {
+                assert!(t0.elapsed() < Duration::from_secs(10));
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        };
+        for &r in a {
+            sink.push(r);
+        }
+        drain(&sink);
+        assert!(sink.status().ok);
+        fail.store(true, Ordering::Relaxed);
+        for &r in b {
+            sink.push(r);
+        }
+        drain(&sink);
+        let st = sink.status();
+        assert!(!st.ok && st.failures == 1 && st.last_errno == libc::ENOSPC, "{st:?}");
+        assert!(st.lost > 0);
+        fail.store(false, Ordering::Relaxed);
+        std::thread::sleep(Duration::from_millis(30));
+        let t0 = Instant::now();
+        let mut pushed = 0;
+        while !sink.status().ok {
+            assert!(t0.elapsed() < Duration::from_secs(10), "never resumed");
+            sink.push(c[pushed]);
+            pushed += 1;
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        for &r in &c[pushed..] {
+            sink.push(r);
+        }
+        let stats = rec.finish().unwrap();
+        assert_eq!((stats.failures, stats.files, stats.dropped), (1, 2, 0));
+        assert_eq!(stats.messages + stats.lost, records.len() as u64 + 2, "2 events of the recorder's own");
+        // The first file is cut where the error hit: its complete chunks still read.
+        let (first, stop) = recording::read_truncated(&base).unwrap();
+        assert!(stop.is_some() && !first.messages.is_empty());
+        // The resumed segment is whole and starts with the two events.
+        let resumed = recording::read(&segment_path(&base, 1, false)).unwrap();
+        assert_eq!(resumed.metadata["config_toml"], "x");
+        assert_eq!(resumed.events[0]["kind"], "recording_failed");
+        assert_eq!(resumed.events[0]["value"], f64::from(libc::ENOSPC));
+        assert!(resumed.events[0]["message"].as_str().unwrap().contains("No space left on device"));
+        assert_eq!(resumed.events[1]["kind"], "recording_resumed");
+        assert_eq!(resumed.events[1]["value"], stats.lost as f64);
+        assert_eq!(resumed.stats["lost"], stats.lost.to_string());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn commands_and_refused_sends_have_their_channels() {
+        use crate::telemetry::{CommandRecord, SendError, SendFailure};
+        let params = LiveParams {
+            control: ControlParams {
+                mode: Mode::Preload,
+                n_drives: 2,
+                kp_nm_per_rad: 150.0,
+                kd_nms_per_rad: 1.0 / 3.0,
+                ki_single_nm_per_rad_s: 0.0,
+                velocity_filter_hz: 200.0,
+                eps_rad: [1e-3, -1e-3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                alpha_per_s: 2.5,
+                delta_limit_rad: 0.01,
+                delta_kp: 0.1,
+                delta_kd_s: 0.01,
+                torque_limit_nm: [5.0; MAX_DRIVES],
+                velocity_limit_rad_s: 3.0,
+                accel_limit_rad_s2: 30.0,
+                position_min_rad: -1.0,
+                position_max_rad: 1.0,
+            },
+            in_position_rad: 1e-4,
+            following_error_limit_rad: 0.2,
+            torque_difference_limit_nm: 4.0,
+        };
+        let commands = [
+            Command::Move { target_rad: 0.1 + 0.2, velocity_limit_rad_s: 1.5, accel_limit_rad_s2: 0.0 },
+            Command::Stop,
+            Command::QuickStop,
+            Command::Enable,
+            Command::Disable,
+            Command::FaultReset,
+            Command::SetMode(Mode::Single),
+            Command::SetParams(params),
+        ];
+        let mut enc = Encoder::default();
+        let mut buf = Vec::new();
+        let schema: serde_json::Value = serde_json::from_str(SCHEMA_COMMAND).unwrap();
+        for (k, &command) in commands.iter().enumerate() {
+            let (ch, t) = enc.encode(&Record::Command(CommandRecord { t_ns: k as u64, command }), &mut buf).unwrap();
+            assert_eq!((ch, t), (ChannelIndex::Commands, k as u64));
+            let msg: CommandMsg = serde_json::from_slice(&buf).unwrap();
+            assert_eq!(msg.command(), Some(command), "{}", String::from_utf8_lossy(&buf));
+            let v: serde_json::Value = serde_json::from_slice(&buf).unwrap();
+            let mut got: Vec<&String> = v.as_object().unwrap().keys().collect();
+            let mut want: Vec<&String> = schema["properties"].as_object().unwrap().keys().collect();
+            got.sort();
+            want.sort();
+            assert_eq!(got, want);
+        }
+        let frame = Frame::new(0x201, &[0x0F, 0x00, 0x10, 0x00]).unwrap();
+        let r = Record::SendFailed(SendFailure { t_ns: 9, frame, error: SendError::TxQueueFull });
+        assert_eq!(enc.encode(&r, &mut buf).unwrap(), (ChannelIndex::SendErrors, 9));
+        assert_eq!(
+            std::str::from_utf8(&buf).unwrap(),
+            r#"{"t_ns":9,"reason":"tx_queue_full","id":513,"extended":false,"rtr":false,"error":false,"len":4,"data":"0F001000"}"#
         );
     }
 }
