@@ -164,6 +164,8 @@ pub struct Summary {
     pub count_rad: Option<f64>,
     /// Records the recorder dropped (`None`: the file was not finished, so no count was written).
     pub dropped: Option<u64>,
+    /// Records lost while the recorder could not write (I/O error), where the file says.
+    pub lost: Option<u64>,
     pub truncated: bool,
 }
 
@@ -196,6 +198,7 @@ pub fn summarize(rec: &Recording, bitrate: Option<u32>, progress: &mut dyn FnMut
         period_ns: cfg.as_ref().map_or(1_000_000, |c| c.daemon.period_ns),
         count_rad: cfg.as_ref().map(|c| c.output_count_rad()),
         dropped: rec.stats.get("dropped").and_then(|d| d.parse().ok()),
+        lost: rec.stats.get("lost").and_then(|d| d.parse().ok()),
         truncated: cut_short(rec),
         messages: rec.messages.len() as u64,
         ..Summary::default()
@@ -416,13 +419,17 @@ impl fmt::Display for Summary {
         let dropped = self.dropped.map_or("unknown".to_string(), |d| d.to_string());
         writeln!(
             f,
-            "messages      {} ({} frames: {} tx, {} rx; {} cycles; {} events); recorder dropped {dropped}",
+            "messages      {} ({} frames: {} tx, {} rx; {} cycles; {} events); recorder dropped {dropped}{}",
             self.messages,
             self.frames_tx + self.frames_rx,
             self.frames_tx,
             self.frames_rx,
             self.cycles,
-            self.events_by_kind.values().sum::<u64>()
+            self.events_by_kind.values().sum::<u64>(),
+            match self.lost {
+                Some(n) if n > 0 => format!(", lost {n} to write errors"),
+                _ => String::new(),
+            }
         )?;
         writeln!(
             f,

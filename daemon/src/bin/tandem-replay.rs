@@ -3,6 +3,7 @@
 //!
 //! ```text
 //! tandem-replay run.mcap                          summary
+//! tandem-replay run_000000.mcap run_000001.mcap   the segments of one recording, as one
 //! tandem-replay run.mcap --verify                 re-run the control law, compare every message
 //! tandem-replay run.mcap --export candump run.log --export csv run.csv
 //! tandem-replay run.mcap --plot run.png --from 10 --to 12
@@ -61,9 +62,10 @@ enum Format {
 
 #[derive(Debug, Args)]
 struct RunArgs {
-    /// The recording (.mcap) to read.
-    #[arg(required = true)]
-    file: Option<PathBuf>,
+    /// The recording (.mcap) to read; several segments of one recording (run_000000.mcap
+    /// run_000001.mcap ...) are read in the order given, as one.
+    #[arg(required = true, value_name = "FILE")]
+    files: Vec<PathBuf>,
     /// Bit rate for the bus-load figures, bit/s [default: the config's, else 1000000].
     #[arg(long, value_name = "BIT/S")]
     bitrate: Option<u32>,
@@ -164,8 +166,30 @@ fn source_text(e: &dyn std::error::Error) -> String {
 
 fn run(args: &RunArgs) -> Result<ExitCode, String> {
     // `required = true` on FILE: clap refuses a run without it.
-    let Some(path) = args.file.as_deref() else { return Err("no FILE given".into()) };
-    let rec = load(path)?;
+    let Some((first, rest)) = args.files.split_first() else { return Err("no FILE given".into()) };
+    let mut rec = load(first)?;
+    for path in rest {
+        let next = load(path)?;
+        let seg = |r: &Recording| r.metadata.get("segment").and_then(|s| s.parse::<u64>().ok());
+        if let (Some(a), Some(b)) = (seg(&rec), seg(&next))
+            && b != a + 1
+        {
+            eprintln!(
+                "tandem-replay: {} is segment {b}, after segment {a}: segments are missing or out of order",
+                path.display()
+            );
+        }
+        rec.metadata.insert("segment".into(), seg(&next).map_or(String::new(), |s| s.to_string()));
+        rec.append(next);
+    }
+    if rest.is_empty() && rec.metadata.get("segment").is_some_and(|s| s != "0") {
+        eprintln!(
+            "tandem-replay: {} is segment {} of a recording: it starts in the middle of the run (give the \
+             segments from _000000 on, in order, to --verify)",
+            first.display(),
+            rec.metadata["segment"]
+        );
+    }
     let mut code = ExitCode::SUCCESS;
     let quiet = args.quiet && (args.verify || !args.export.is_empty() || args.plot.is_some());
     if !quiet {

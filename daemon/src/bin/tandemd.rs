@@ -122,6 +122,21 @@ fn recording_path(cfg: &Config, args: &Args) -> Option<PathBuf> {
     Some(dir.join(format!("tandemd-{secs}-{}.mcap", std::process::id())))
 }
 
+/// The recorder's settings from `[recording]`. A file named with `--record` is one file: it
+/// is not rotated (only a write error makes it continue in `FILE_000001.mcap`).
+fn recorder_config(cfg: &Config, path: &std::path::Path, named: bool) -> RecorderConfig {
+    let r = &cfg.recording;
+    let mut rc = RecorderConfig::new(path);
+    rc.retry = Duration::from_millis(r.retry_ms);
+    if !named {
+        rc.rotate_bytes = r.rotate_bytes;
+        rc.rotate_ns = r.rotate_s.map(|s| s * 1_000_000_000);
+        rc.keep_files = r.keep_files;
+        rc.keep_bytes = r.keep_bytes;
+    }
+    rc
+}
+
 fn run(args: &Args) -> Result<(), String> {
     let cfg = load(args)?;
     if args.check_config {
@@ -161,9 +176,13 @@ fn run(args: &Args) -> Result<(), String> {
     let (sink, recorder) = match &record_path {
         Some(p) => {
             let version = env!("CARGO_PKG_VERSION");
-            let meta =
-                [("config_toml", cfg.text.as_str()), ("config_source", cfg.source.as_str()), ("version", version)];
-            let (s, r) = recorder::start(RecorderConfig::new(p), &meta)
+            let meta = [
+                ("config_toml", cfg.text.as_str()),
+                ("config_source", cfg.source.as_str()),
+                ("version", version),
+                ("clock", "monotonic"),
+            ];
+            let (s, r) = recorder::start(recorder_config(&cfg, p, args.record.is_some()), &meta)
                 .map_err(|e| format!("recording {}: {e}", p.display()))?;
             (Some(s), Some(r))
         }
@@ -448,12 +467,16 @@ fn finish_recording(recorder: Option<Recorder>, path: Option<PathBuf>) {
     if let (Some(rec), Some(p)) = (recorder, path) {
         match rec.finish() {
             Ok(stats) => tracing::info!(
-                "recording {} finished: {} frames, {} cycles, {} events, {} dropped",
+                "recording {} finished: {} frames, {} cycles, {} events, {} commands, {} dropped; {} files, {} write failures, {} records lost to them",
                 p.display(),
                 stats.frames,
                 stats.cycles,
                 stats.events,
-                stats.dropped
+                stats.commands,
+                stats.dropped,
+                stats.files,
+                stats.failures,
+                stats.lost
             ),
             Err(e) => tracing::error!("recording {}: {e}", p.display()),
         }
