@@ -547,6 +547,12 @@ pub struct ReplayBus {
     /// Sends the recorded run's bus refused, in order: (time, frame, why).
     refused: Vec<(u64, Frame, SendError)>,
     next_refused: usize,
+    /// For real-time recordings: rx frame `i` is handed out once this many frames have been
+    /// sent (the ones the run had sent before it handled that frame), whatever the time.
+    gate: Option<Vec<u64>>,
+    /// Frames sent so far, without the daemon's heartbeat (`skip_id`).
+    sent: u64,
+    skip_id: Option<u32>,
     now_ns: Arc<AtomicU64>,
     slack_ns: u64,
     stop: Arc<AtomicBool>,
@@ -559,6 +565,9 @@ impl ReplayBus {
             next: 0,
             refused: Vec::new(),
             next_refused: 0,
+            gate: None,
+            sent: 0,
+            skip_id: None,
             now_ns: Arc::clone(&clock.now_ns),
             slack_ns,
             stop,
@@ -569,6 +578,17 @@ impl ReplayBus {
     /// clock has reached its time (less the slack), is answered with its error again.
     pub fn with_refused_sends(mut self, refused: Vec<(u64, Frame, SendError)>) -> Self {
         self.refused = refused;
+        self
+    }
+
+    /// Hand out received frames in the order the run handled them relative to what it sent,
+    /// instead of by time: `gate[i]` frames (not counting `skip_id`, the daemon's heartbeat,
+    /// whose phase follows when the thread woke) must have been sent before rx frame `i`. A
+    /// real-time run handles a frame after a late wake-up in the cycle it woke in, which the
+    /// cycle grid of the replay cannot tell.
+    pub fn with_send_order(mut self, gate: Vec<u64>, skip_id: Option<u32>) -> Self {
+        self.gate = Some(gate);
+        self.skip_id = skip_id;
         self
     }
 
@@ -590,7 +610,12 @@ impl CanBus for ReplayBus {
                     SendError::Other => BusError::Io { iface: "replay".into(), errno: 0, message: "recorded".into() },
                 })
             }
-            _ => Ok(()),
+            _ => {
+                if self.skip_id != Some(frame.id) {
+                    self.sent += 1;
+                }
+                Ok(())
+            }
         }
     }
 
@@ -599,8 +624,12 @@ impl CanBus for ReplayBus {
             return Ok(None);
         }
         let now = self.now_ns.load(Ordering::Relaxed);
+        let due = |i: usize, f: &RecordedFrame| match &self.gate {
+            Some(g) => g.get(i).is_some_and(|&n| n <= self.sent),
+            None => f.t_ns <= now.saturating_add(self.slack_ns),
+        };
         match self.rx.get(self.next) {
-            Some(f) if f.t_ns <= now.saturating_add(self.slack_ns) => {
+            Some(f) if due(self.next, f) => {
                 self.next += 1;
                 Ok(Some(Received { frame: f.frame, timestamp_ns: f.kernel_ts_ns }))
             }
@@ -986,7 +1015,19 @@ pub fn verify(
     let slack = if stepped { 0 } else { cfg.daemon.period_ns.saturating_sub(1) };
     let refused: Vec<(u64, Frame, SendError)> =
         rec.messages.iter().filter(|m| m.topic == TOPIC_SEND_ERRORS).filter_map(|m| decode_send_error(&m.data)).collect();
-    let bus = ReplayBus::new(rx, &clock, slack, Arc::clone(&stop)).with_refused_sends(refused);
+    let mut bus = ReplayBus::new(rx, &clock, slack, Arc::clone(&stop)).with_refused_sends(refused);
+    if exactness == Exactness::Fields {
+        let mut gate = Vec::new();
+        let mut sent = 0u64;
+        for f in &rec.frames {
+            match f.direction {
+                Direction::Rx => gate.push(sent),
+                Direction::Tx if f.frame.id != master_hb => sent += 1,
+                Direction::Tx => {}
+            }
+        }
+        bus = bus.with_send_order(gate, Some(master_hb));
+    }
     let recorded_commands = rec.channels.contains(TOPIC_COMMANDS);
     let recorded_send_errors = rec.channels.contains(TOPIC_SEND_ERRORS);
     let (mut sink, mut consumer) = recorder::memory_sink(4096);

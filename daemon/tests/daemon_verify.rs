@@ -1,0 +1,121 @@
+//! A recording made by the real `tandemd` (embedded emulator, real-time clock) replays with
+//! `tandem-replay --verify` to the end, shutdown included: moves, one with its own velocity
+//! limit, a mode change, a stop in motion, a disable and an enable, then SIGTERM. Every command
+//! is in `/commands`, so the replay takes the same decisions.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use nix::sys::signal::{Signal, kill};
+use nix::unistd::Pid;
+use tandem_daemon::config::EMBEDDED_SIM_TOML;
+use tandem_daemon::recording;
+
+fn ctl(socket: &Path, args: &[&str]) -> (i32, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_tandemctl")).arg("--socket").arg(socket).args(args).output().unwrap();
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    (out.status.code().unwrap_or(-1), text)
+}
+
+fn wait_state(socket: &Path, state: &str) {
+    let t0 = Instant::now();
+    loop {
+        let (_, s) = ctl(socket, &["--json", "status"]);
+        if s.contains(&format!("\"axis_state\": \"{state}\"")) {
+            return;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(10), "axis never {state}: {s}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn a_tandemd_recording_verifies_through_its_shutdown() {
+    let dir = std::env::temp_dir().join(format!("tandem-daemon-verify-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let socket = dir.join("tandemd.sock");
+    let text = EMBEDDED_SIM_TOML
+        .replace("socket = \"/tmp/tandem/tandemd.sock\"", &format!("socket = \"{}\"", socket.display()))
+        .replace("recording_dir = \"/tmp/tandem/recordings\"", &format!("recording_dir = \"{}\"", dir.display()));
+    let cfg = dir.join("sim.toml");
+    std::fs::write(&cfg, text).unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_tandemd"))
+        .arg("--config")
+        .arg(&cfg)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    while !socket.exists() {
+        assert!(t0.elapsed() < Duration::from_secs(10), "tandemd did not open its socket");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    wait_state(&socket, "enabled");
+
+    // The commands reach the control thread whatever it does with them (on a loaded machine a
+    // late wake-up can fault the axis; the recording shows it, and replay must agree), so the
+    // script does not wait for arrival, and what it checks is the recording.
+    let script: [(&[&str], u64); 10] = [
+        (&["move", "20deg", "--no-wait"], 1200),
+        (&["mode", "preload"], 400),
+        (&["move", "8deg", "--no-wait"], 1200),
+        (&["mode", "preload_bias"], 400),
+        (&["move", "25deg", "--velocity", "60deg", "--no-wait"], 800),
+        (&["move", "40deg", "--no-wait"], 300),
+        (&["stop"], 400),
+        (&["disable"], 800),
+        (&["enable"], 800),
+        (&["move", "5deg", "--no-wait"], 800),
+    ];
+    for (args, ms) in script {
+        let (code, out) = ctl(&socket, args);
+        eprintln!("tandemctl {args:?}: exit {code}: {}", out.trim());
+        std::thread::sleep(Duration::from_millis(ms));
+    }
+
+    kill(Pid::from_raw(child.id() as i32), Signal::SIGTERM).unwrap();
+    let t1 = Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(t1.elapsed() < Duration::from_secs(10), "tandemd did not stop");
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    assert!(status.success(), "tandemd exit status {status}");
+
+    let files: Vec<PathBuf> = {
+        let mut v: Vec<PathBuf> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+            .collect();
+        v.sort();
+        v
+    };
+    assert_eq!(files.len(), 1, "one segment: {files:?}");
+    let rec = recording::read(&files[0]).unwrap();
+    assert_eq!(rec.metadata["clock"], "monotonic");
+    let commands: Vec<String> = rec
+        .messages
+        .iter()
+        .filter(|m| m.topic == "/commands")
+        .map(|m| serde_json::from_slice::<serde_json::Value>(&m.data).unwrap()["command"].as_str().unwrap().to_owned())
+        .collect();
+    for want in ["move", "set_mode", "stop", "disable", "enable"] {
+        assert!(commands.iter().any(|c| c == want), "no {want} in {commands:?}");
+    }
+    // The shutdown's own stop and disable come last.
+    assert_eq!(commands[commands.len() - 2..], ["stop", "disable"], "{commands:?}");
+
+    let out = Command::new(env!("CARGO_BIN_EXE_tandem-replay")).arg(&files[0]).arg("--verify").arg("-q").output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    eprintln!("{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(out.status.code(), Some(0), "verify failed");
+    assert!(stdout.starts_with("verify: OK"), "{stdout}");
+    std::fs::remove_dir_all(&dir).ok();
+}
