@@ -432,7 +432,10 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
     }
 
     /// Set a new target directly (tests; the daemon uses the command ring).
+    /// Recorded as a `move` command, like one from the ring.
     pub fn set_target(&mut self, target_rad: f64) -> bool {
+        let t_ns = self.now();
+        self.record(Record::Command(CommandRecord { t_ns, command: Command::move_to(target_rad) }));
         self.move_to(target_rad, 0.0, 0.0)
     }
 
