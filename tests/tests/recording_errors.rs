@@ -1,0 +1,172 @@
+//! A full disk never stops control. The recording goes to a small tmpfs that a filler file has
+//! all but filled (root only: CI runs as root; elsewhere the test says it skipped). The control
+//! thread runs the embedded emulator on the real-time clock at 1 kHz while the disk fills: the
+//! recorder fails with ENOSPC, the status shows it, the control thread keeps cycling with every
+//! TPDO arriving; then the filler is deleted and the recorder resumes in a new segment that
+//! starts with the failure and resume events and is a valid MCAP file.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::{Path, PathBuf};
+use std::process::Command as Process;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use tandem_daemon::clock::RealClock;
+use tandem_daemon::embedded;
+use tandem_daemon::recorder::{self, RecorderConfig, segment_path};
+use tandem_daemon::recording;
+use tandem_daemon::telemetry::{AxisState, Command, StatusSnapshot};
+use tandem_tests::config_with_mode;
+
+const ENOSPC: i32 = nix::errno::Errno::ENOSPC as i32;
+
+struct Mount(PathBuf);
+
+impl Drop for Mount {
+    fn drop(&mut self) {
+        let _ = Process::new("umount").arg(&self.0).status();
+        let _ = std::fs::remove_dir(&self.0);
+    }
+}
+
+fn free_bytes(dir: &Path) -> u64 {
+    let s = nix::sys::statvfs::statvfs(dir).unwrap();
+    u64::from(s.blocks_available()) * s.fragment_size()
+}
+
+fn wait_for(what: &str, status: &mut triple_buffer::Output<StatusSnapshot>, f: impl Fn(&StatusSnapshot) -> bool) {
+    let t0 = Instant::now();
+    loop {
+        let s = *status.read();
+        if f(&s) {
+            return;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(30), "{what}: never; last status {s:?}");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+#[test]
+fn a_full_disk_is_a_status_flag_and_an_event_and_control_goes_on() {
+    if !nix::unistd::geteuid().is_root() {
+        eprintln!("SKIPPED a_full_disk_is_a_status_flag_and_an_event_and_control_goes_on: needs root to mount a tmpfs");
+        return;
+    }
+    let dir = std::env::temp_dir().join(format!("tandem-full-disk-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let ok = Process::new("mount").args(["-t", "tmpfs", "-o", "size=1m", "tmpfs"]).arg(&dir).status().unwrap();
+    assert!(ok.success(), "mount -t tmpfs failed as root");
+    let mount = Mount(dir.clone());
+
+    // Leave about 160 KiB: the recorder fills it in well under a second.
+    let filler = dir.join("filler");
+    let fill = free_bytes(&dir).saturating_sub(160 * 1024);
+    std::fs::write(&filler, vec![0x55u8; fill as usize]).unwrap();
+
+    let cfg = config_with_mode(tandem_daemon::telemetry::Mode::PreloadBias);
+    let base = dir.join("run.mcap");
+    let rc = RecorderConfig {
+        chunk_size_bytes: 32 * 1024,
+        retry: Duration::from_millis(50),
+        resume_free_bytes: 256 * 1024,
+        ..RecorderConfig::new(&base)
+    };
+    let (sink, rec) = recorder::start(rc, &[("config_toml", &cfg.text), ("clock", "monotonic")]).unwrap();
+    let (status_in, mut status) = triple_buffer::triple_buffer(&StatusSnapshot::default());
+    let (mut cmd_tx, cmd_rx) = rtrb::RingBuffer::<Command>::new(16);
+    let stop = Arc::new(AtomicBool::new(false));
+    let control = {
+        let stop = Arc::clone(&stop);
+        std::thread::Builder::new()
+            .name("tandem-control".into())
+            .spawn(move || {
+                // As tandemd does with realtime.priority: the other work on this machine (builds,
+                // other tests) must not be what makes a cycle late.
+                use thread_priority::{
+                    RealtimeThreadSchedulePolicy, ThreadPriority, ThreadPriorityValue, ThreadSchedulePolicy,
+                    set_thread_priority_and_policy, thread_native_id,
+                };
+                set_thread_priority_and_policy(
+                    thread_native_id(),
+                    ThreadPriority::Crossplatform(ThreadPriorityValue::try_from(50u8).unwrap()),
+                    ThreadSchedulePolicy::Realtime(RealtimeThreadSchedulePolicy::Fifo),
+                )
+                .expect("SCHED_FIFO as root");
+                let mut r = embedded::runner(&cfg, RealClock, Some(5))
+                    .unwrap()
+                    .with_recorder(sink)
+                    .with_status(status_in)
+                    .with_commands(cmd_rx);
+                r.bring_up().unwrap();
+                r.run(&stop);
+                r.timing()
+            })
+            .unwrap()
+    };
+    wait_for("enabled", &mut status, |s| s.axis_state == AxisState::Enabled);
+    cmd_tx.push(Command::move_to(20f64.to_radians())).unwrap();
+
+    // The disk fills up.
+    wait_for("recording failed", &mut status, |s| !s.recording.ok);
+    let at_fail = *status.read();
+    assert_eq!(at_fail.recording.last_errno, ENOSPC, "{:?}", at_fail.recording);
+    assert_eq!(at_fail.recording.failures, 1);
+    // Control goes on while the recorder cannot write: moves, every deadline, every TPDO.
+    cmd_tx.push(Command::move_to(5f64.to_radians())).unwrap();
+    std::thread::sleep(Duration::from_millis(800));
+    let during = *status.read();
+    assert!(!during.recording.ok, "still failed: nothing was freed");
+    assert!(during.recording.lost > 0);
+    let cycles = during.cycle - at_fail.cycle;
+    // Snapshot times are when each was published, a little after its deadline: round.
+    let deadlines = (during.t_ns - at_fail.t_ns + 500_000) / 1_000_000;
+    eprintln!(
+        "during the outage: {cycles} cycles over {deadlines} deadlines, overruns {} -> {}, wake-up late max {} us, {} records lost",
+        at_fail.timing.overruns,
+        during.timing.overruns,
+        during.timing.wake_late_max_ns / 1000,
+        during.recording.lost
+    );
+    assert!(cycles >= 700, "{cycles} cycles in 800 ms");
+    assert_eq!(cycles, deadlines, "a cycle for every deadline while the disk was full");
+    assert_eq!(during.timing.overruns, at_fail.timing.overruns, "no cycle started late");
+    assert_eq!(during.missed_frames_total, 0, "every TPDO came in its window");
+    assert_eq!(during.recorder_dropped, 0, "the ring never filled: the recorder kept draining");
+    assert!(matches!(during.axis_state, AxisState::Enabled), "{:?}", during.axis_state);
+
+    // Space again: recording resumes in a new segment.
+    std::fs::remove_file(&filler).unwrap();
+    wait_for("recording resumed", &mut status, |s| s.recording.ok);
+    let resumed_at = *status.read();
+    assert_eq!(resumed_at.recording.files, 2);
+    cmd_tx.push(Command::move_to(15f64.to_radians())).unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    stop.store(true, Ordering::Relaxed);
+    let timing = control.join().unwrap();
+    let stats = rec.finish().unwrap();
+    eprintln!("recorder: {stats:?}; control timing {timing:?}");
+    assert_eq!((stats.failures, stats.files, stats.dropped), (1, 2, 0));
+
+    // The first file holds what reached the disk, up to its last complete chunk.
+    let (first, cut) = recording::read_truncated(&base).unwrap();
+    assert!(cut.is_some(), "the first file was cut by the full disk");
+    assert!(!first.cycles.is_empty());
+    // The resumed one is whole, and says what happened first.
+    let second = segment_path(&base, 1, false);
+    let resumed = recording::read(&second).unwrap();
+    assert_eq!(resumed.metadata["segment"], "1");
+    assert!(resumed.metadata.contains_key("config_toml"));
+    assert_eq!(resumed.events[0]["kind"], "recording_failed");
+    assert_eq!(resumed.events[0]["value"], f64::from(ENOSPC));
+    assert_eq!(resumed.events[1]["kind"], "recording_resumed");
+    let lost = resumed.events[1]["value"].as_f64().unwrap() as u64;
+    assert_eq!(lost, stats.lost);
+    assert!(resumed.cycles.len() > 400, "{} cycles after resuming", resumed.cycles.len());
+    assert!(resumed.events.iter().any(|e| e["kind"] == "drives_disabled"), "the shutdown is in it");
+    // What the files hold: written and not lost; the first file's unfinished chunk is gone.
+    let n = |r: &recording::Recording| r.messages.len() as u64;
+    assert!(n(&first) + n(&resumed) <= stats.messages);
+    drop(mount);
+}
