@@ -777,7 +777,8 @@ fn plan(rec: &Recording, notes: &mut Vec<String>) -> Plan {
                 p.last_cycle = last;
                 after_last_cycle = false;
             }
-            TOPIC_FRAMES => after_last_cycle = true,
+            // Refused sends count too: on a bus-off the shutdown's frames are all refused.
+            TOPIC_FRAMES | TOPIC_SEND_ERRORS => after_last_cycle = true,
             TOPIC_COMMANDS => {
                 let next = last.map_or(0, |c| c + 1);
                 match serde_json::from_slice::<CommandMsg>(&m.data).ok().and_then(|c| c.command()) {

@@ -176,3 +176,49 @@ fn a_full_disk_is_a_status_flag_and_an_event_and_control_goes_on() {
     assert!(n(&first) + n(&resumed) <= stats.messages);
     drop(mount);
 }
+
+/// Sends the bus refuses are in `/can/send_errors` with the frame and the reason, and replay
+/// refuses the same sends, so a run with a full transmit queue and one with bus-off verify.
+#[test]
+fn refused_sends_are_recorded_and_replayed() {
+    use tandem_daemon::clock::StepClock;
+    use tandem_daemon::replay;
+    use tandem_sim::faults::{Fault, FaultKind};
+
+    for (kind, reason) in [(FaultKind::FillTxQueue, "tx_queue_full"), (FaultKind::BusOff, "bus_off")] {
+        let path = std::env::temp_dir().join(format!("tandem-refused-{}-{reason}.mcap", std::process::id()));
+        let cfg = config_with_mode(tandem_daemon::telemetry::Mode::PreloadBias);
+        let (mut sink, rec) = recorder::start(RecorderConfig::new(&path), &[("config_toml", &cfg.text)]).unwrap();
+        sink.set_lossless(true);
+        let mut r = embedded::runner(&cfg, StepClock::new(), Some(3)).unwrap().with_recorder(sink);
+        r.bring_up().unwrap();
+        assert!(r.set_target(12f64.to_radians()));
+        for _ in 0..300 {
+            r.run_cycle();
+        }
+        r.sim_mut().inject(Fault::bus(kind));
+        for _ in 0..200 {
+            r.run_cycle();
+        }
+        r.stop_and_disable();
+        r.shutdown();
+        drop(r);
+        let stats = rec.finish().unwrap();
+        assert!(stats.send_errors > 0, "{reason}: {stats:?}");
+
+        let file = recording::read(&path).unwrap();
+        let refused: Vec<serde_json::Value> = file
+            .messages
+            .iter()
+            .filter(|m| m.topic == "/can/send_errors")
+            .map(|m| serde_json::from_slice(&m.data).unwrap())
+            .collect();
+        assert_eq!(refused.len() as u64, stats.send_errors);
+        assert!(refused.iter().all(|m| m["reason"] == reason), "{reason}: {:?}", refused[0]);
+        assert!(refused.iter().any(|m| m["id"] == 0x80), "{reason}: the SYNC is among them");
+        let report = replay::verify(&file, None, &mut |_, _| {}).unwrap();
+        eprintln!("{reason}: {} refused sends; {report}", refused.len());
+        assert!(report.passed(), "{reason}: {report}");
+        std::fs::remove_file(&path).ok();
+    }
+}
