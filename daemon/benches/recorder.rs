@@ -188,4 +188,57 @@ fn main() {
     for p in [path, bare_path, path3] {
         std::fs::remove_file(p).ok();
     }
+
+    // 4. Rotation off and on, side by side: flat out (as 1.), then paced at 10x a saturated
+    //    1 Mbit/s bus through a ring that drops (as the real-time control thread pushes).
+    for (name, rotate) in [("off", false), ("on: 1 MiB or 1 s segments, keep 5", true)] {
+        let dir = std::env::temp_dir().join(format!("tandem-bench-{}-rotate-{rotate}", std::process::id()));
+        let make = |tag: &str| {
+            let mut c = RecorderConfig::new(dir.join(format!("{tag}.mcap")));
+            if rotate {
+                c.rotate_bytes = Some(1024 * 1024);
+                c.rotate_ns = Some(1_000_000_000);
+                c.keep_files = Some(5);
+            }
+            c
+        };
+        let t0 = Instant::now();
+        let (mut sink, rec) = recorder::start(make("flat"), &[]).unwrap_or_else(|e| panic!("{e}"));
+        sink.set_lossless(true);
+        for r in &records {
+            sink.push(*r);
+        }
+        let flat = rec.finish().unwrap_or_else(|e| panic!("{e}"));
+        let flat_s = t0.elapsed().as_secs_f64();
+
+        let frames_per_s = 10 * 9009;
+        let cycles_per_ms = frames_per_s / 6 / 1000; // 6 frames and 1 cycle record per group
+        let secs = 3u64;
+        let (mut sink, rec) = recorder::start(make("paced"), &[]).unwrap_or_else(|e| panic!("{e}"));
+        let t1 = Instant::now();
+        let mut buf = Vec::with_capacity(8 * cycles_per_ms as usize);
+        for ms in 0..secs * 1000 {
+            buf.clear();
+            for j in 0..cycles_per_ms {
+                cycle_records(ms * cycles_per_ms + j, &mut buf);
+            }
+            for r in &buf {
+                sink.push(*r);
+            }
+            if let Some(wait) = Duration::from_millis(ms + 1).checked_sub(t1.elapsed()) {
+                std::thread::sleep(wait);
+            }
+        }
+        let paced_wall = t1.elapsed().as_secs_f64();
+        let paced = rec.finish().unwrap_or_else(|e| panic!("{e}"));
+        println!(
+            "rotation {name}: flat out {:.0} frames/s ({} files); paced {:.0} frames/s for {paced_wall:.1} s: {} dropped, {} files",
+            flat.frames as f64 / flat_s,
+            flat.files,
+            paced.frames as f64 / paced_wall,
+            paced.dropped,
+            paced.files
+        );
+        std::fs::remove_dir_all(&dir).ok();
+    }
 }
