@@ -650,7 +650,8 @@ impl RawRecording {
             }
         }
         let d = RecordingConfig::default();
-        let rotate_bytes = limit("recording.rotate_bytes", &self.rotate_bytes, MIN_SEGMENT_BYTES..=1 << 40, d.rotate_bytes)?;
+        let rotate_bytes =
+            limit("recording.rotate_bytes", &self.rotate_bytes, MIN_SEGMENT_BYTES..=1 << 40, d.rotate_bytes)?;
         let rotate_s = limit("recording.rotate_s", &self.rotate_s, 1..=7 * 86_400, d.rotate_s)?;
         let keep_files = limit("recording.keep_files", &self.keep_files, 1..=1_000_000, d.keep_files)?;
         let keep_bytes = limit("recording.keep_bytes", &self.keep_bytes, MIN_SEGMENT_BYTES..=1 << 50, d.keep_bytes)?;
@@ -680,7 +681,9 @@ impl RawRecording {
             && keep < seg
         {
             return Err(err(
-                format!("recording.keep_bytes ({keep}) must be at least recording.rotate_bytes ({seg}), or 0 (no limit)"),
+                format!(
+                    "recording.keep_bytes ({keep}) must be at least recording.rotate_bytes ({seg}), or 0 (no limit)"
+                ),
                 self.keep_bytes.as_ref().or(self.rotate_bytes.as_ref()).map(toml::Spanned::span),
             ));
         }

@@ -977,7 +977,8 @@ impl<O: Opener> Worker<O> {
             && result.is_ok()
         {
             let messages = self.stats.messages;
-            result = seg.writer.flush().map_err(|source| RecorderError::Write { path: seg.path.clone(), messages, source });
+            result =
+                seg.writer.flush().map_err(|source| RecorderError::Write { path: seg.path.clone(), messages, source });
         }
         match result {
             Ok(()) => {
@@ -2097,14 +2098,16 @@ pub(crate) mod tests {
         let records = cycles_then_frames(6000);
         let one = dir.join("one.mcap");
         let meta = [("config_toml", "a = 1\n"), ("clock", "stepped")];
-        let (mut sink, rec) = start(RecorderConfig { chunk_size_bytes: 16 * 1024, ..RecorderConfig::new(&one) }, &meta).unwrap();
+        let (mut sink, rec) =
+            start(RecorderConfig { chunk_size_bytes: 16 * 1024, ..RecorderConfig::new(&one) }, &meta).unwrap();
         for &r in &records {
             sink.push(r);
         }
         rec.finish().unwrap();
 
         let base = dir.join("set").join("run.mcap");
-        let cfg = RecorderConfig { chunk_size_bytes: 16 * 1024, rotate_bytes: Some(64 * 1024), ..RecorderConfig::new(&base) };
+        let cfg =
+            RecorderConfig { chunk_size_bytes: 16 * 1024, rotate_bytes: Some(64 * 1024), ..RecorderConfig::new(&base) };
         let (mut sink, rec) = start(cfg, &meta).unwrap();
         for &r in &records {
             sink.push(r);
@@ -2194,7 +2197,8 @@ pub(crate) mod tests {
 
         // By bytes: the segments kept add up to at most keep_bytes.
         let base = dir.join("bytes.mcap");
-        let cfg = RecorderConfig { rotate_ns: Some(100_000_000), keep_bytes: Some(60_000), ..RecorderConfig::new(&base) };
+        let cfg =
+            RecorderConfig { rotate_ns: Some(100_000_000), keep_bytes: Some(60_000), ..RecorderConfig::new(&base) };
         let (mut sink, rec) = start(cfg, &[]).unwrap();
         for r in cycles_then_frames(1050) {
             sink.push(r);
@@ -2216,11 +2220,8 @@ pub(crate) mod tests {
         let dir = temp_path("resume");
         let base = dir.join("run.mcap");
         let fail = Arc::new(AtomicBool::new(false));
-        let cfg = RecorderConfig {
-            chunk_size_bytes: 4096,
-            retry: Duration::from_millis(20),
-            ..RecorderConfig::new(&base)
-        };
+        let cfg =
+            RecorderConfig { chunk_size_bytes: 4096, retry: Duration::from_millis(20), ..RecorderConfig::new(&base) };
         let (mut sink, rec) = start_with(FlakyFiles { fail: Arc::clone(&fail) }, cfg, &[("config_toml", "x")]).unwrap();
         let records = cycles_then_frames(3000);
         let (a, rest) = records.split_at(7000);

@@ -40,7 +40,9 @@ use thiserror::Error;
 
 use crate::clock::Clock;
 use crate::config::Config;
-use crate::recorder::{self, CommandMsg, Encoder, TOPIC_COMMANDS, TOPIC_CYCLE, TOPIC_EVENTS, TOPIC_FRAMES, TOPIC_SEND_ERRORS};
+use crate::recorder::{
+    self, CommandMsg, Encoder, TOPIC_COMMANDS, TOPIC_CYCLE, TOPIC_EVENTS, TOPIC_FRAMES, TOPIC_SEND_ERRORS,
+};
 use crate::recording::{self, RawMessage, RecordedFrame, Recording};
 use crate::runner::{NoSim, Runner};
 use crate::telemetry::{Command, Direction, EventKind, Mode, Record, SendError};
@@ -1014,8 +1016,12 @@ pub fn verify(
     let clock = ReplayClock::new(start_time(rec, cfg.daemon.period_ns));
     let stop = Arc::new(AtomicBool::new(false));
     let slack = if stepped { 0 } else { cfg.daemon.period_ns.saturating_sub(1) };
-    let refused: Vec<(u64, Frame, SendError)> =
-        rec.messages.iter().filter(|m| m.topic == TOPIC_SEND_ERRORS).filter_map(|m| decode_send_error(&m.data)).collect();
+    let refused: Vec<(u64, Frame, SendError)> = rec
+        .messages
+        .iter()
+        .filter(|m| m.topic == TOPIC_SEND_ERRORS)
+        .filter_map(|m| decode_send_error(&m.data))
+        .collect();
     let mut bus = ReplayBus::new(rx, &clock, slack, Arc::clone(&stop)).with_refused_sends(refused);
     if exactness == Exactness::Fields {
         let mut gate = Vec::new();
@@ -1208,18 +1214,16 @@ pub fn verify(
             recorded: String::from_utf8_lossy(it.data).into_owned(),
             replayed: "(the replay ended)".into(),
         });
-        notes.push(
-            if recorded_commands {
-                "the replay made fewer messages than recorded: a run that was not brought up by this runner \
+        notes.push(if recorded_commands {
+            "the replay made fewer messages than recorded: a run that was not brought up by this runner \
                  (a segment that starts in the middle of a run?)"
-                    .into()
-            } else {
-                "the replay made fewer messages than recorded: a command this older recording does not show \
+                .into()
+        } else {
+            "the replay made fewer messages than recorded: a command this older recording does not show \
                  (stop, quick_stop, enable, disable, a move with its own limits), a failed send, or a run \
                  that was not brought up by this runner"
-                    .into()
-            },
-        );
+                .into()
+        });
     }
     progress(total, total);
     let recorded_ns = rec.messages.last().map_or(0, |m| m.log_time) - rec.messages.first().map_or(0, |m| m.log_time);

@@ -112,7 +112,8 @@ fn a_tandemd_recording_verifies_through_its_shutdown() {
     // The shutdown's own stop and disable come last.
     assert_eq!(commands[commands.len() - 2..], ["stop", "disable"], "{commands:?}");
 
-    let out = Command::new(env!("CARGO_BIN_EXE_tandem-replay")).arg(&files[0]).arg("--verify").arg("-q").output().unwrap();
+    let out =
+        Command::new(env!("CARGO_BIN_EXE_tandem-replay")).arg(&files[0]).arg("--verify").arg("-q").output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     eprintln!("{stdout}{}", String::from_utf8_lossy(&out.stderr));
     assert_eq!(out.status.code(), Some(0), "verify failed");

@@ -6,7 +6,6 @@
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
-use std::sync::atomic::{AtomicU64, Ordering};
 
 use tandem_daemon::clock::StepClock;
 use tandem_daemon::config::Config;
@@ -18,10 +17,10 @@ use tandem_sim::faults::{Fault, FaultKind};
 
 struct Counting;
 
-static ALLOCS: AtomicU64 = AtomicU64::new(0);
-
 thread_local! {
     static ARMED: Cell<bool> = const { Cell::new(false) };
+    // Per thread, so tests running in parallel do not count each other's allocations.
+    static ALLOCS: Cell<u64> = const { Cell::new(0) };
 }
 
 // SAFETY: forwards every call to the system allocator unchanged; it only counts.
@@ -29,7 +28,7 @@ thread_local! {
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
         if ARMED.with(Cell::get) {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
+            ALLOCS.with(|n| n.set(n.get() + 1));
         }
         // SAFETY: same contract as the caller's.
         unsafe { System.alloc(layout) }
@@ -40,7 +39,7 @@ unsafe impl GlobalAlloc for Counting {
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
         if ARMED.with(Cell::get) {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
+            ALLOCS.with(|n| n.set(n.get() + 1));
         }
         // SAFETY: same contract as the caller's.
         unsafe { System.realloc(ptr, layout, new_size) }
@@ -51,11 +50,11 @@ unsafe impl GlobalAlloc for Counting {
 static GLOBAL: Counting = Counting;
 
 fn armed<T>(f: impl FnOnce() -> T) -> (T, u64) {
-    let before = ALLOCS.load(Ordering::Relaxed);
+    let before = ALLOCS.with(Cell::get);
     ARMED.with(|a| a.set(true));
     let out = f();
     ARMED.with(|a| a.set(false));
-    (out, ALLOCS.load(Ordering::Relaxed) - before)
+    (out, ALLOCS.with(Cell::get) - before)
 }
 
 #[test]
@@ -142,5 +141,77 @@ fn no_allocation_in_100k_cycles_with_moves_modes_a_fault_and_a_reset() {
     r.shutdown();
     drop(r);
     rec.finish().unwrap();
+    std::fs::remove_file(&path).ok();
+}
+
+/// The commands the recorder now records, every one of them, and sends the bus refuses (each a
+/// `/can/send_errors` record): no allocation on the control thread either.
+#[test]
+fn no_allocation_recording_every_command_and_refused_sends() {
+    use tandem_daemon::telemetry::LiveParams;
+    let cfg = Config::from_toml("config/sim.toml", tandem_daemon::config::EMBEDDED_SIM_TOML).unwrap();
+    let plant = embedded::plant_for(&cfg).unwrap();
+    let bus = MemBus::new();
+    let path = std::env::temp_dir().join(format!("tandem-alloc-cmds-{}.mcap", std::process::id()));
+    let (mut sink, rec) = recorder::start(RecorderConfig::new(&path), &[]).unwrap();
+    // Stepped: wait for the recorder rather than drop, so the count below is exact.
+    sink.set_lossless(true);
+    let (st_in, _st_out) = triple_buffer::triple_buffer(&StatusSnapshot::default());
+    let (mut tx, rx) = rtrb::RingBuffer::new(64);
+    let mut r = embedded::runner_on(&cfg, StepClock::new(), &plant, &bus)
+        .unwrap()
+        .with_recorder(sink)
+        .with_status(st_in)
+        .with_commands(rx);
+    r.bring_up().unwrap();
+    tx.push(Command::move_to(30f64.to_radians())).unwrap();
+    for _ in 0..2000 {
+        r.run_cycle();
+    }
+    let live = LiveParams {
+        control: cfg.control,
+        in_position_rad: cfg.axis.in_position_counts as f64 * cfg.output_count_rad(),
+        following_error_limit_rad: cfg.supervision.following_error_limit_rad,
+        torque_difference_limit_nm: cfg.supervision.torque_difference_limit_nm,
+    };
+    let script = [
+        Command::Move { target_rad: 50f64.to_radians(), velocity_limit_rad_s: 0.5, accel_limit_rad_s2: 0.0 },
+        Command::Stop,
+        Command::move_to(20f64.to_radians()),
+        Command::QuickStop,
+        Command::SetParams(live),
+        Command::Disable,
+        Command::Enable,
+        Command::SetMode(Mode::Single),
+        Command::FaultReset,
+        Command::SetMode(Mode::PreloadBias),
+        Command::move_to(25f64.to_radians()),
+    ];
+    let mut total = 0;
+    for c in script {
+        tx.push(c).unwrap();
+        let ((), a) = armed(|| {
+            for _ in 0..1500 {
+                r.run_cycle();
+            }
+        });
+        total += a;
+    }
+    assert_eq!(r.axis_state(), AxisState::Enabled);
+    // A full transmit queue: refused sends, then the fault they cause.
+    let ((), a) = armed(|| {
+        r.sim_mut().inject(Fault::bus(FaultKind::FillTxQueue));
+        for _ in 0..500 {
+            r.run_cycle();
+        }
+    });
+    total += a;
+    assert_eq!(total, 0, "{total} allocations");
+    r.sim_mut().clear_faults();
+    r.shutdown();
+    drop(r);
+    let stats = rec.finish().unwrap();
+    assert_eq!((stats.commands, stats.dropped), (12, 0), "every command recorded: {stats:?}");
+    assert!(stats.send_errors > 0, "{stats:?}");
     std::fs::remove_file(&path).ok();
 }

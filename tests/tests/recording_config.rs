@@ -41,13 +41,16 @@ fn defaults_rotate_and_keep_a_bounded_set() {
 fn keys_are_read_and_zero_turns_a_limit_off() {
     let text = with_recording("rotate_bytes = 1048576\nrotate_s = 0\nkeep_files = 10\nkeep_bytes = 0\nretry_ms = 250");
     let r = Config::from_toml(FILE, &text).unwrap().recording;
-    assert_eq!(r, RecordingConfig {
-        rotate_bytes: Some(1 << 20),
-        rotate_s: None,
-        keep_files: Some(10),
-        keep_bytes: None,
-        retry_ms: 250
-    });
+    assert_eq!(
+        r,
+        RecordingConfig {
+            rotate_bytes: Some(1 << 20),
+            rotate_s: None,
+            keep_files: Some(10),
+            keep_bytes: None,
+            retry_ms: 250
+        }
+    );
     // No rotation at all: the default retention limit goes with it.
     let r = Config::from_toml(FILE, &with_recording("rotate_bytes = 0\nrotate_s = 0")).unwrap().recording;
     assert_eq!((r.rotate_bytes, r.rotate_s, r.keep_bytes, r.keep_files), (None, None, None, None));
@@ -62,7 +65,12 @@ fn bad_values_are_refused_on_one_line_with_their_position() {
         ("keep_bytes = 10", "10", "recording.keep_bytes", "0 (off) or in 65536.."),
         ("retry_ms = 5", "5", "recording.retry_ms", "in 10..=600000"),
         ("retry_ms = 0", "0", "recording.retry_ms", "in 10..=600000"),
-        ("rotate_bytes = 1048576\nkeep_bytes = 65536", "65536", "recording.keep_bytes", "at least recording.rotate_bytes"),
+        (
+            "rotate_bytes = 1048576\nkeep_bytes = 65536",
+            "65536",
+            "recording.keep_bytes",
+            "at least recording.rotate_bytes",
+        ),
         ("rotate_bytes = 0\nrotate_s = 0\nkeep_files = 3", "3", "recording.keep_files", "needs rotation"),
     ] {
         let text = with_recording(section);

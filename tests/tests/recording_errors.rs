@@ -137,7 +137,10 @@ fn a_full_disk_is_a_status_flag_and_an_event_and_control_goes_on() {
     // Snapshots are published a little after their deadline, so the deadlines between two of
     // them are at least the floor of the time between them.
     let skipped = ((during.t_ns - at_fail.t_ns) / 1_000_000).saturating_sub(cycles);
-    assert!(skipped <= during.timing.overruns - at_fail.timing.overruns, "{skipped} deadlines skipped without an overrun");
+    assert!(
+        skipped <= during.timing.overruns - at_fail.timing.overruns,
+        "{skipped} deadlines skipped without an overrun"
+    );
     assert!(cycles * 100 >= deadlines * 99, "{cycles} cycles over {deadlines} deadlines: control stalled");
     assert_eq!(during.recorder_dropped, 0, "the ring never filled: the recorder kept draining");
     assert!(matches!(during.axis_state, AxisState::Enabled), "{:?}", during.axis_state);
