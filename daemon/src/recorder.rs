@@ -583,7 +583,7 @@ impl Opener for FileOpener {
     fn free_bytes(&self, path: &Path) -> Option<u64> {
         let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
         let s = nix::sys::statvfs::statvfs(dir).ok()?;
-        Some(u64::from(s.blocks_available()).saturating_mul(s.fragment_size()))
+        Some(s.blocks_available().saturating_mul(s.fragment_size()))
     }
 }
 
@@ -2131,7 +2131,7 @@ pub(crate) mod tests {
             if k + 1 < files.len() {
                 assert_eq!(seg.messages.last().unwrap().topic, TOPIC_CYCLE);
                 let size = std::fs::metadata(f).unwrap().len();
-                assert!(size >= 64 * 1024 && size < 64 * 1024 + 32 * 1024, "segment {k}: {size} bytes");
+                assert!((64 * 1024..64 * 1024 + 32 * 1024).contains(&size), "segment {k}: {size} bytes");
             }
             match joined.as_mut() {
                 None => joined = Some(seg),

@@ -33,7 +33,7 @@ impl Drop for Mount {
 
 fn free_bytes(dir: &Path) -> u64 {
     let s = nix::sys::statvfs::statvfs(dir).unwrap();
-    u64::from(s.blocks_available()) * s.fragment_size()
+    s.blocks_available() * s.fragment_size()
 }
 
 fn wait_for(what: &str, status: &mut triple_buffer::Output<StatusSnapshot>, f: impl Fn(&StatusSnapshot) -> bool) {
