@@ -559,7 +559,9 @@ impl Output for BufWriter<File> {
 /// Opens segment files.
 trait Opener: Send + 'static {
     type Out: Output;
-    fn open(&mut self, path: &Path) -> Result<Self::Out, RecorderError>;
+    /// Creates `path`; an existing file is replaced only if `replace` (the first segment, whose
+    /// name was asked for), otherwise it is an `AlreadyExists` error and is left alone.
+    fn open(&mut self, path: &Path, replace: bool) -> Result<Self::Out, RecorderError>;
     /// Bytes free for an unprivileged writer on the file system of `path`, if known.
     fn free_bytes(&self, _path: &Path) -> Option<u64> {
         None
@@ -576,8 +578,8 @@ struct FileOpener;
 impl Opener for FileOpener {
     type Out = BufWriter<File>;
 
-    fn open(&mut self, path: &Path) -> Result<Self::Out, RecorderError> {
-        open_file(path)
+    fn open(&mut self, path: &Path, replace: bool) -> Result<Self::Out, RecorderError> {
+        open_file(path, replace)
     }
 
     fn free_bytes(&self, path: &Path) -> Option<u64> {
@@ -587,11 +589,12 @@ impl Opener for FileOpener {
     }
 }
 
-fn open_file(path: &Path) -> Result<BufWriter<File>, RecorderError> {
+fn open_file(path: &Path, replace: bool) -> Result<BufWriter<File>, RecorderError> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|source| RecorderError::CreateDir { path: path.to_owned(), source })?;
     }
-    let file = File::create(path).map_err(|source| RecorderError::Create { path: path.to_owned(), source })?;
+    let file = if replace { File::create(path) } else { File::create_new(path) }
+        .map_err(|source| RecorderError::Create { path: path.to_owned(), source })?;
     Ok(BufWriter::with_capacity(FILE_BUFFER_BYTES, file))
 }
 
@@ -663,7 +666,7 @@ fn open_segment<O: Opener>(
     index: u64,
 ) -> Result<Segment<O::Out>, RecorderError> {
     let path = segment_path(&cfg.path, index, cfg.rotates());
-    let out = opener.open(&path)?;
+    let out = opener.open(&path, index == 0)?;
     let bytes = Arc::new(AtomicU64::new(0));
     let counted = Counted { inner: out, pos: 0, len: Arc::clone(&bytes) };
     let start_err = |source| RecorderError::Start { path: path.clone(), source };
@@ -859,9 +862,18 @@ impl<O: Opener> Worker<O> {
     }
 
     fn open_next(&mut self, t_ns: u64) {
-        let index = self.next_index;
-        self.next_index += 1;
-        match open_segment(&mut self.opener, &self.cfg, &self.metadata, index) {
+        // A file that already has the next name is not ours: leave it, take the next number.
+        let mut result = Err(RecorderError::InvalidConfig("no segment name left"));
+        for _ in 0..1000 {
+            let index = self.next_index;
+            self.next_index += 1;
+            result = open_segment(&mut self.opener, &self.cfg, &self.metadata, index);
+            match &result {
+                Err(RecorderError::Create { source, .. }) if source.kind() == io::ErrorKind::AlreadyExists => {}
+                _ => break,
+            }
+        }
+        match result {
             Ok(seg) => {
                 self.segment = Some(seg);
                 self.stats.files += 1;
@@ -869,11 +881,10 @@ impl<O: Opener> Worker<O> {
                 self.apply_retention();
             }
             Err(err) => {
-                // The file may exist, with part of a header.
-                let path = segment_path(&self.cfg.path, index, self.cfg.rotates());
-                if path.exists() {
-                    let size = std::fs::metadata(&path).map_or(0, |m| m.len());
-                    self.finished.push_back((path, size));
+                // Created, but the header did not go in: ours, with part of a header.
+                if let RecorderError::Start { path, .. } = &err {
+                    let size = std::fs::metadata(path).map_or(0, |m| m.len());
+                    self.finished.push_back((path.clone(), size));
                 }
                 self.fail(err, t_ns);
             }
@@ -1040,7 +1051,7 @@ fn stats_metadata(counts: &Counts, dropped: u64) -> Metadata {
 pub fn rewrite(rec: &Recording, cfg: &RecorderConfig) -> Result<RecorderStats, RecorderError> {
     validate(cfg)?;
     let path = &cfg.path;
-    let out = open_file(path)?;
+    let out = open_file(path, true)?;
     let start_err = |source| RecorderError::Start { path: path.clone(), source };
     let mut writer = write_options(cfg).create(out).map_err(start_err)?;
     let metadata = Metadata { name: METADATA_NAME.to_owned(), metadata: rec.metadata.clone() };
@@ -1933,7 +1944,7 @@ pub(crate) mod tests {
 
     impl Opener for FailingOpener {
         type Out = FailingOutput;
-        fn open(&mut self, _path: &Path) -> Result<FailingOutput, RecorderError> {
+        fn open(&mut self, _path: &Path, _replace: bool) -> Result<FailingOutput, RecorderError> {
             Ok(FailingOutput { inner: io::Cursor::new(Vec::new()), fail: Arc::clone(&self.fail) })
         }
     }
@@ -1974,8 +1985,8 @@ pub(crate) mod tests {
 
     impl Opener for FlakyFiles {
         type Out = FlakyFile;
-        fn open(&mut self, path: &Path) -> Result<FlakyFile, RecorderError> {
-            Ok(FlakyFile { inner: open_file(path)?, fail: Arc::clone(&self.fail) })
+        fn open(&mut self, path: &Path, replace: bool) -> Result<FlakyFile, RecorderError> {
+            Ok(FlakyFile { inner: open_file(path, replace)?, fail: Arc::clone(&self.fail) })
         }
     }
 
@@ -2175,7 +2186,12 @@ pub(crate) mod tests {
         let dir = temp_path("retention");
         std::fs::create_dir_all(&dir).unwrap();
         // Files that are not this recording's, some named like its segments.
-        let strangers = [dir.join("run_999999.mcap"), dir.join("other_000000.mcap"), dir.join("notes.txt")];
+        let strangers = [
+            dir.join("run_999999.mcap"),
+            dir.join("run_000004.mcap"),
+            dir.join("other_000000.mcap"),
+            dir.join("notes.txt"),
+        ];
         for f in &strangers {
             std::fs::write(f, b"not ours").unwrap();
         }
@@ -2187,12 +2203,16 @@ pub(crate) mod tests {
         }
         let stats = rec.finish().unwrap();
         assert_eq!(stats.files, 11);
-        let ours: Vec<PathBuf> = (8..11).map(|k| segment_path(&base, k, true)).collect();
+        // run_000004.mcap was there already: segment 4 is run_000005.mcap, and so on.
+        let ours: Vec<PathBuf> = (9..12).map(|k| segment_path(&base, k, true)).collect();
         let mut want: Vec<PathBuf> = ours.iter().chain(&strangers).cloned().collect();
         want.sort();
         assert_eq!(all_files(&dir), want);
         for f in &ours {
             recording::read(f).unwrap();
+        }
+        for f in &strangers {
+            assert_eq!(std::fs::read(f).unwrap(), b"not ours", "{} was touched", f.display());
         }
 
         // By bytes: the segments kept add up to at most keep_bytes.
