@@ -272,3 +272,48 @@ fn write_the_fixture() {
     let len = std::fs::metadata(&fixture).unwrap().len();
     assert!(len < 200 * 1024, "fixture of {len} bytes");
 }
+
+/// A rotated recording: each segment reads and summarises alone, and the list of segments, in
+/// order, verifies like one file; a later segment alone says it starts in the middle of a run.
+#[test]
+fn the_segments_of_a_rotated_recording_replay_as_one() {
+    let dir = temp("segments");
+    let base = dir.join("run.mcap");
+    let cfg = Config::embedded().unwrap();
+    let rc = RecorderConfig { rotate_ns: Some(500_000_000), ..RecorderConfig::new(&base) };
+    let (mut sink, rec) = recorder::start(rc, &[("config_toml", &cfg.text), ("clock", "stepped")]).unwrap();
+    sink.set_lossless(true);
+    let mut r = embedded::runner(&cfg, StepClock::new(), Some(9)).unwrap().with_recorder(sink);
+    r.bring_up().unwrap();
+    for deg in [30.0f64, 12.0] {
+        assert!(r.set_target(deg.to_radians()));
+        for _ in 0..800 {
+            r.run_cycle();
+        }
+    }
+    r.stop_and_disable();
+    r.shutdown();
+    drop(r);
+    let stats = rec.finish().unwrap();
+    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).collect();
+    files.sort();
+    assert_eq!(files.len() as u64, stats.files);
+    assert!(files.len() >= 4, "{files:?}");
+    for f in &files {
+        let (ok, stdout, stderr) = run_bin(&[f.to_str().unwrap()]);
+        assert!(ok && stdout.contains("cycles"), "{}: {stderr}", f.display());
+    }
+    let (_, _, stderr) = run_bin(&[files[1].to_str().unwrap(), "--verify", "-q"]);
+    assert!(stderr.contains("starts in the middle of the run"), "{stderr}");
+
+    let mut args: Vec<&str> = files.iter().map(|f| f.to_str().unwrap()).collect();
+    args.extend(["--verify", "-q"]);
+    let (ok, stdout, stderr) = run_bin(&args);
+    eprintln!("{stdout}{stderr}");
+    assert!(ok && stdout.starts_with("verify: OK"), "{stdout}{stderr}");
+    let (all, damage) = recording::read_segments(&files).unwrap();
+    assert!(damage.is_empty());
+    assert_eq!(all.messages.len() as u64, stats.messages);
+    assert!(stdout.contains(&format!("{} of {} messages identical", stats.messages, stats.messages)), "{stdout}");
+    std::fs::remove_dir_all(&dir).ok();
+}
