@@ -1,52 +1,47 @@
-//! The recorder: every CAN frame, every control cycle and every event, written to one MCAP file.
+//! The recorder: every CAN frame sent or received, every frame the bus refused, every control
+//! cycle, every command and every event, written to MCAP segments.
 //!
 //! The control thread must never wait on a disk. It holds a [`RecordSink`], whose
 //! [`push`](RecordSink::push) copies a plain [`Record`] into a pre-allocated `rtrb` ring and
 //! returns; when the ring is full the record is dropped and counted. A thread named
 //! `tandem-recorder` drains the ring, turns each record into JSON and writes it. When the ring is
 //! empty the thread sleeps about 1 ms. [`Recorder::finish`] stops the thread, which drains what
-//! is still queued, writes the MCAP summary and footer, and hands back [`RecorderStats`].
+//! is still queued, finishes the current segment and hands back [`RecorderStats`].
 //!
-//! # File layout
+//! # Segments
 //!
-//! Header, then one Metadata record named `tandem` (the `metadata` pairs given to [`start`]:
-//! `config_toml`, `version`, `seed`, ...), then chunks (`chunk_size_bytes` uncompressed,
-//! zstd-compressed unless turned off) holding the schemas, the channels and the messages, then
-//! the summary section (schemas, channels, statistics, chunk and metadata indexes) and footer.
+//! Each segment is a whole MCAP file: header, one Metadata record named `tandem` (the `metadata`
+//! pairs given to [`start`]: `config_toml`, `version`, `clock`, ..., plus `segment`), chunks
+//! (`chunk_size_bytes` uncompressed, zstd unless turned off) holding the schemas, the five
+//! channels and the messages, a `tandem_stats` Metadata record, the summary section and footer.
+//! With `rotate_bytes` or `rotate_ns` set, a new segment starts after the cycle record that
+//! reaches the limit ([`segment_path`] names them); `keep_files` and `keep_bytes` delete this
+//! recording's oldest segments, never anything else. Sequence numbers continue across segments.
 //!
 //! # Channels
 //!
 //! Every channel has message encoding `json` and a `jsonschema` schema, so Foxglove can plot any
-//! field. A message's log time and publish time are the record's `t_ns` (daemon clock), and each
-//! channel numbers its messages from 1.
+//! field. A message's log time and publish time are the record's `t_ns` (daemon clock).
 //!
-//! | topic            | schema            | one message per                                   |
-//! |------------------|-------------------|---------------------------------------------------|
-//! | `/can/frames`    | `tandem.CanFrame` | frame sent or received                            |
-//! | `/control/cycle` | `tandem.Cycle`    | control cycle                                     |
-//! | `/events`        | `tandem.Event`    | event (drives enabled or disabled, move, fault)   |
+//! | topic              | schema             | one message per                                   |
+//! |--------------------|--------------------|---------------------------------------------------|
+//! | `/can/frames`      | `tandem.CanFrame`  | frame sent or received                            |
+//! | `/can/send_errors` | `tandem.SendError` | frame the bus refused (full tx queue, bus-off)    |
+//! | `/control/cycle`   | `tandem.Cycle`     | control cycle                                     |
+//! | `/commands`        | `tandem.Command`   | command the control thread took                   |
+//! | `/events`          | `tandem.Event`     | event (drives enabled or disabled, move, fault)   |
 //!
-//! ```text
-//! /can/frames     {"t_ns","direction":"tx"|"rx","id","extended","rtr","error","len",
-//!                  "data":"0123AB..","kernel_ts_ns":u64|null}
-//! /control/cycle  {"cycle","t_ns","wake_late_ns","compute_ns","mode","target_rad",
-//!                  "setpoint_rad","output_rad","delta_rad","missed_frames",
-//!                  "drives":[{"position_rad","reference_rad","eps_rad","torque_cmd_nm",
-//!                             "torque_actual_nm","state","fresh"}, ..one per drive]}
-//! /events         {"t_ns","kind","node_id"|null,"code"|null,"emcy_code"|null,
-//!                  "target_rad"|null,"message"}
-//! ```
-//!
-//! `id` is the identifier word with the EFF/RTR/ERR flags taken out (they are the three booleans),
-//! `data` is the payload in upper-case hex. Fields are written in a fixed order, so the message
-//! bytes are a pure function of the records: two runs that record the same records produce
-//! byte-identical messages. Non-finite floats are written as `null` (JSON has no NaN).
+//! Fields are written in a fixed order, so the message bytes are a pure function of the
+//! records: two runs that record the same records produce byte-identical messages. Non-finite
+//! floats are written as `null` (JSON has no NaN). docs/recording.md has every field.
 //!
 //! # Failure
 //!
-//! A write error does not panic and does not reach the control thread: the recorder thread keeps
-//! the first error, sets [`Recorder::write_failed`], discards everything it drains from then on,
-//! and [`Recorder::finish`] returns the error. Records pushed after `finish` are lost.
+//! A write error does not panic and does not reach the control thread: the recorder thread
+//! abandons the segment, raises the flag ([`RecordSink::status`]), keeps draining the ring and
+//! counts what it discards as lost. Every `retry` it opens a new segment (if the file system has
+//! `resume_free_bytes` free) that starts with a `recording_failed` and a `recording_resumed`
+//! event. [`Recorder::finish`] returns the error only if the recorder never recovered.
 //! [`crate::recording`] reads the files back, including files cut short by a crash.
 
 use std::collections::{BTreeMap, VecDeque};

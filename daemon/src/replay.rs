@@ -8,16 +8,17 @@
 //! `config_toml` on a [`ReplayBus`] and a [`ReplayClock`], with no co-simulation, and drives it
 //! through the same calls a run makes (bring-up, the control cycles, shutdown). The bus hands back
 //! the recorded received frames at the time they were taken off the bus; the clock starts where the
-//! recording started. The commands that reached the control thread are put back before the cycle
-//! they were taken in (from the `move_accepted`, `mode_changed` and `fault_reset` events). What the
+//! recording started. The commands that reached the control thread (`/commands`; in older files
+//! the `move_accepted`, `mode_changed` and `fault_reset` events) are put back before the cycle
+//! they were taken in, and the sends the bus refused (`/can/send_errors`) are refused again. What the
 //! runner records is encoded by the recorder's own encoder and compared, message by message, with
 //! the file: every transmitted frame, every cycle record and every event.
 //!
 //! * A stepped recording (virtual clock: every `compute_ns` is 0) must come out byte for byte
 //!   identical, times included.
 //! * A real-time recording cannot: its timestamps come from CLOCK_MONOTONIC. There the replay
-//!   runs on the recording's cycle grid, received frames are handed back in the cycle period they
-//!   were handled in, and messages are compared without their time fields (`t_ns`,
+//!   runs on the recording's cycle grid, each received frame is handed back once the runner has
+//!   sent what the run had sent before handling it, and messages are compared without their time fields (`t_ns`,
 //!   `wake_late_ns`, `compute_ns`, the log time) and without the daemon's own heartbeat frames,
 //!   whose phase depends on when the thread woke. Frames, cycle fields and events must agree.
 //!
