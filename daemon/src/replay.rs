@@ -8,16 +8,17 @@
 //! `config_toml` on a [`ReplayBus`] and a [`ReplayClock`], with no co-simulation, and drives it
 //! through the same calls a run makes (bring-up, the control cycles, shutdown). The bus hands back
 //! the recorded received frames at the time they were taken off the bus; the clock starts where the
-//! recording started. The commands that reached the control thread are put back before the cycle
-//! they were taken in (from the `move_accepted`, `mode_changed` and `fault_reset` events). What the
+//! recording started. The commands that reached the control thread (`/commands`; in older files
+//! the `move_accepted`, `mode_changed` and `fault_reset` events) are put back before the cycle
+//! they were taken in, and the sends the bus refused (`/can/send_errors`) are refused again. What the
 //! runner records is encoded by the recorder's own encoder and compared, message by message, with
 //! the file: every transmitted frame, every cycle record and every event.
 //!
 //! * A stepped recording (virtual clock: every `compute_ns` is 0) must come out byte for byte
 //!   identical, times included.
 //! * A real-time recording cannot: its timestamps come from CLOCK_MONOTONIC. There the replay
-//!   runs on the recording's cycle grid, received frames are handed back in the cycle period they
-//!   were handled in, and messages are compared without their time fields (`t_ns`,
+//!   runs on the recording's cycle grid, each received frame is handed back once the runner has
+//!   sent what the run had sent before handling it, and messages are compared without their time fields (`t_ns`,
 //!   `wake_late_ns`, `compute_ns`, the log time) and without the daemon's own heartbeat frames,
 //!   whose phase depends on when the thread woke. Frames, cycle fields and events must agree.
 //!
@@ -40,10 +41,12 @@ use thiserror::Error;
 
 use crate::clock::Clock;
 use crate::config::Config;
-use crate::recorder::{self, Encoder, TOPIC_CYCLE, TOPIC_EVENTS, TOPIC_FRAMES};
+use crate::recorder::{
+    self, CommandMsg, Encoder, TOPIC_COMMANDS, TOPIC_CYCLE, TOPIC_EVENTS, TOPIC_FRAMES, TOPIC_SEND_ERRORS,
+};
 use crate::recording::{self, RawMessage, RecordedFrame, Recording};
 use crate::runner::{NoSim, Runner};
-use crate::telemetry::{Command, Direction, Mode, Record};
+use crate::telemetry::{Command, Direction, EventKind, Mode, Record, SendError};
 
 /// Default bit rate for bus-load figures when the recording's config names none.
 pub const DEFAULT_BITRATE: u32 = 1_000_000;
@@ -164,6 +167,8 @@ pub struct Summary {
     pub count_rad: Option<f64>,
     /// Records the recorder dropped (`None`: the file was not finished, so no count was written).
     pub dropped: Option<u64>,
+    /// Records lost while the recorder could not write (I/O error), where the file says.
+    pub lost: Option<u64>,
     pub truncated: bool,
 }
 
@@ -196,6 +201,7 @@ pub fn summarize(rec: &Recording, bitrate: Option<u32>, progress: &mut dyn FnMut
         period_ns: cfg.as_ref().map_or(1_000_000, |c| c.daemon.period_ns),
         count_rad: cfg.as_ref().map(|c| c.output_count_rad()),
         dropped: rec.stats.get("dropped").and_then(|d| d.parse().ok()),
+        lost: rec.stats.get("lost").and_then(|d| d.parse().ok()),
         truncated: cut_short(rec),
         messages: rec.messages.len() as u64,
         ..Summary::default()
@@ -416,13 +422,17 @@ impl fmt::Display for Summary {
         let dropped = self.dropped.map_or("unknown".to_string(), |d| d.to_string());
         writeln!(
             f,
-            "messages      {} ({} frames: {} tx, {} rx; {} cycles; {} events); recorder dropped {dropped}",
+            "messages      {} ({} frames: {} tx, {} rx; {} cycles; {} events); recorder dropped {dropped}{}",
             self.messages,
             self.frames_tx + self.frames_rx,
             self.frames_tx,
             self.frames_rx,
             self.cycles,
-            self.events_by_kind.values().sum::<u64>()
+            self.events_by_kind.values().sum::<u64>(),
+            match self.lost {
+                Some(n) if n > 0 => format!(", lost {n} to write errors"),
+                _ => String::new(),
+            }
         )?;
         writeln!(
             f,
@@ -537,6 +547,15 @@ impl Clock for ReplayClock {
 pub struct ReplayBus {
     rx: Vec<RecordedFrame>,
     next: usize,
+    /// Sends the recorded run's bus refused, in order: (time, frame, why).
+    refused: Vec<(u64, Frame, SendError)>,
+    next_refused: usize,
+    /// For real-time recordings: rx frame `i` is handed out once this many frames have been
+    /// sent (the ones the run had sent before it handled that frame), whatever the time.
+    gate: Option<Vec<u64>>,
+    /// Frames sent so far, without the daemon's heartbeat (`skip_id`).
+    sent: u64,
+    skip_id: Option<u32>,
     now_ns: Arc<AtomicU64>,
     slack_ns: u64,
     stop: Arc<AtomicBool>,
@@ -544,7 +563,36 @@ pub struct ReplayBus {
 
 impl ReplayBus {
     pub fn new(rx: Vec<RecordedFrame>, clock: &ReplayClock, slack_ns: u64, stop: Arc<AtomicBool>) -> Self {
-        Self { rx, next: 0, now_ns: Arc::clone(&clock.now_ns), slack_ns, stop }
+        Self {
+            rx,
+            next: 0,
+            refused: Vec::new(),
+            next_refused: 0,
+            gate: None,
+            sent: 0,
+            skip_id: None,
+            now_ns: Arc::clone(&clock.now_ns),
+            slack_ns,
+            stop,
+        }
+    }
+
+    /// Refuse these sends as the recorded run's bus did: the next refused frame, once the
+    /// clock has reached its time (less the slack), is answered with its error again.
+    pub fn with_refused_sends(mut self, refused: Vec<(u64, Frame, SendError)>) -> Self {
+        self.refused = refused;
+        self
+    }
+
+    /// Hand out received frames in the order the run handled them relative to what it sent,
+    /// instead of by time: `gate[i]` frames (not counting `skip_id`, the daemon's heartbeat,
+    /// whose phase follows when the thread woke) must have been sent before rx frame `i`. A
+    /// real-time run handles a frame after a late wake-up in the cycle it woke in, which the
+    /// cycle grid of the replay cannot tell.
+    pub fn with_send_order(mut self, gate: Vec<u64>, skip_id: Option<u32>) -> Self {
+        self.gate = Some(gate);
+        self.skip_id = skip_id;
+        self
     }
 
     /// Recorded frames not handed out yet.
@@ -554,8 +602,24 @@ impl ReplayBus {
 }
 
 impl CanBus for ReplayBus {
-    fn send(&mut self, _frame: &Frame) -> Result<(), BusError> {
-        Ok(())
+    fn send(&mut self, frame: &Frame) -> Result<(), BusError> {
+        let now = self.now_ns.load(Ordering::Relaxed);
+        match self.refused.get(self.next_refused) {
+            Some(&(t_ns, f, why)) if f == *frame && t_ns <= now.saturating_add(self.slack_ns) => {
+                self.next_refused += 1;
+                Err(match why {
+                    SendError::TxQueueFull => BusError::TxQueueFull(f),
+                    SendError::BusOff => BusError::BusOff,
+                    SendError::Other => BusError::Io { iface: "replay".into(), errno: 0, message: "recorded".into() },
+                })
+            }
+            _ => {
+                if self.skip_id != Some(frame.id) {
+                    self.sent += 1;
+                }
+                Ok(())
+            }
+        }
     }
 
     fn recv(&mut self, _deadline_ns: u64) -> Result<Option<Received>, BusError> {
@@ -563,8 +627,12 @@ impl CanBus for ReplayBus {
             return Ok(None);
         }
         let now = self.now_ns.load(Ordering::Relaxed);
+        let due = |i: usize, f: &RecordedFrame| match &self.gate {
+            Some(g) => g.get(i).is_some_and(|&n| n <= self.sent),
+            None => f.t_ns <= now.saturating_add(self.slack_ns),
+        };
         match self.rx.get(self.next) {
-            Some(f) if f.t_ns <= now.saturating_add(self.slack_ns) => {
+            Some(f) if due(self.next, f) => {
                 self.next += 1;
                 Ok(Some(Received { frame: f.frame, timestamp_ns: f.kernel_ts_ns }))
             }
@@ -699,6 +767,8 @@ fn mode_from_message(msg: &str) -> Option<Mode> {
 
 fn plan(rec: &Recording, notes: &mut Vec<String>) -> Plan {
     let mut p = Plan::default();
+    // Newer recordings hold every command; older ones only the events some commands caused.
+    let recorded_commands = rec.channels.contains(TOPIC_COMMANDS);
     let mut last: Option<u64> = None;
     let mut ev = 0usize;
     let mut after_last_cycle = false;
@@ -710,7 +780,20 @@ fn plan(rec: &Recording, notes: &mut Vec<String>) -> Plan {
                 p.last_cycle = last;
                 after_last_cycle = false;
             }
-            TOPIC_FRAMES => after_last_cycle = true,
+            // Refused sends count too: on a bus-off the shutdown's frames are all refused.
+            TOPIC_FRAMES | TOPIC_SEND_ERRORS => after_last_cycle = true,
+            TOPIC_COMMANDS => {
+                let next = last.map_or(0, |c| c + 1);
+                match serde_json::from_slice::<CommandMsg>(&m.data).ok().and_then(|c| c.command()) {
+                    Some(cmd) => p.commands.entry(next).or_default().push(cmd),
+                    None => notes.push(format!(
+                        "command message {} is not one this build knows: {}",
+                        m.sequence,
+                        String::from_utf8_lossy(&m.data)
+                    )),
+                }
+            }
+            TOPIC_EVENTS if recorded_commands => {}
             TOPIC_EVENTS => {
                 let Some(e) = rec.events.get(ev) else { continue };
                 ev += 1;
@@ -812,6 +895,36 @@ struct Item<'a> {
     data: &'a [u8],
 }
 
+/// An event the recorder wrote about itself (a write failure, resuming): not the control law's.
+fn is_recorder_event(topic: &str, data: &[u8]) -> bool {
+    #[derive(serde::Deserialize)]
+    struct Kind<'a> {
+        kind: &'a str,
+    }
+    topic == TOPIC_EVENTS && serde_json::from_slice::<Kind<'_>>(data).is_ok_and(|k| EventKind::from_recorder(k.kind))
+}
+
+/// A `/can/send_errors` message back as (time, frame, why).
+fn decode_send_error(data: &[u8]) -> Option<(u64, Frame, SendError)> {
+    #[derive(serde::Deserialize)]
+    struct Msg<'a> {
+        reason: &'a str,
+    }
+    let why = match serde_json::from_slice::<Msg<'_>>(data).ok()?.reason {
+        "tx_queue_full" => SendError::TxQueueFull,
+        "bus_off" => SendError::BusOff,
+        _ => SendError::Other,
+    };
+    // The frame fields are the /can/frames ones, without direction and kernel time.
+    let mut v: Value = serde_json::from_slice(data).ok()?;
+    let o = v.as_object_mut()?;
+    o.remove("reason");
+    o.insert("direction".into(), Value::from("tx"));
+    o.insert("kernel_ts_ns".into(), Value::Null);
+    let f = recording::decode_frame(v.to_string().as_bytes()).ok()?;
+    Some((f.t_ns, f.frame, why))
+}
+
 fn is_master_heartbeat(topic: &str, data: &[u8], master_hb: u32) -> bool {
     topic == TOPIC_FRAMES
         && recording::decode_frame(data).is_ok_and(|f| f.direction == Direction::Tx && f.frame.id == master_hb)
@@ -822,6 +935,8 @@ fn topic_name(ch: recorder::ChannelIndex) -> &'static str {
         recorder::ChannelIndex::Frames => TOPIC_FRAMES,
         recorder::ChannelIndex::Cycle => TOPIC_CYCLE,
         recorder::ChannelIndex::Events => TOPIC_EVENTS,
+        recorder::ChannelIndex::Commands => TOPIC_COMMANDS,
+        recorder::ChannelIndex::SendErrors => TOPIC_SEND_ERRORS,
     }
 }
 
@@ -860,6 +975,7 @@ pub fn verify(
         .iter()
         .enumerate()
         .filter(|(_, m)| exactness == Exactness::Bytes || !is_master_heartbeat(&m.topic, &m.data, master_hb))
+        .filter(|(_, m)| !is_recorder_event(&m.topic, &m.data))
         .map(|(index, m): (usize, &RawMessage)| Item { index, topic: &m.topic, log_time: m.log_time, data: &m.data })
         .collect();
     // The cycle each recorded message belongs to.
@@ -901,7 +1017,27 @@ pub fn verify(
     let clock = ReplayClock::new(start_time(rec, cfg.daemon.period_ns));
     let stop = Arc::new(AtomicBool::new(false));
     let slack = if stepped { 0 } else { cfg.daemon.period_ns.saturating_sub(1) };
-    let bus = ReplayBus::new(rx, &clock, slack, Arc::clone(&stop));
+    let refused: Vec<(u64, Frame, SendError)> = rec
+        .messages
+        .iter()
+        .filter(|m| m.topic == TOPIC_SEND_ERRORS)
+        .filter_map(|m| decode_send_error(&m.data))
+        .collect();
+    let mut bus = ReplayBus::new(rx, &clock, slack, Arc::clone(&stop)).with_refused_sends(refused);
+    if exactness == Exactness::Fields {
+        let mut gate = Vec::new();
+        let mut sent = 0u64;
+        for f in &rec.frames {
+            match f.direction {
+                Direction::Rx => gate.push(sent),
+                Direction::Tx if f.frame.id != master_hb => sent += 1,
+                Direction::Tx => {}
+            }
+        }
+        bus = bus.with_send_order(gate, Some(master_hb));
+    }
+    let recorded_commands = rec.channels.contains(TOPIC_COMMANDS);
+    let recorded_send_errors = rec.channels.contains(TOPIC_SEND_ERRORS);
     let (mut sink, mut consumer) = recorder::memory_sink(4096);
     sink.set_lossless(true);
     let (mut cmd_tx, cmd_rx) = rtrb::RingBuffer::<Command>::new(256);
@@ -932,6 +1068,13 @@ pub fn verify(
                         }
                     }
                     r.run_cycle();
+                }
+                // Commands the run took after its last cycle (a disable that found the axis
+                // already off): the run's shutdown came right after them.
+                for (_, cmds) in plan.commands.range(r.cycle()..) {
+                    for &c in cmds {
+                        r.apply_command(c);
+                    }
                 }
                 if plan.shutdown && !stop.load(Ordering::Relaxed) {
                     r.shutdown();
@@ -989,6 +1132,12 @@ pub fn verify(
         if divergence.is_some() && (cycle_divergence.is_some() || !aligned) {
             stop.store(true, Ordering::Relaxed);
             continue; // drain so the runner can finish
+        }
+        // What an older recording did not record is not compared.
+        match record {
+            Record::Command(_) if !recorded_commands => continue,
+            Record::SendFailed(_) if !recorded_send_errors => continue,
+            _ => {}
         }
         let Ok((ch, t_ns)) = enc.encode(&record, &mut buf) else { continue };
         let topic = topic_name(ch);
@@ -1066,12 +1215,16 @@ pub fn verify(
             recorded: String::from_utf8_lossy(it.data).into_owned(),
             replayed: "(the replay ended)".into(),
         });
-        notes.push(
-            "the replay made fewer messages than recorded: a command the recording does not show \
-             (stop, quick_stop, enable, disable, a move with its own limits), a failed send, or a run \
-             that was not brought up by this runner"
-                .into(),
-        );
+        notes.push(if recorded_commands {
+            "the replay made fewer messages than recorded: a run that was not brought up by this runner \
+                 (a segment that starts in the middle of a run?)"
+                .into()
+        } else {
+            "the replay made fewer messages than recorded: a command this older recording does not show \
+                 (stop, quick_stop, enable, disable, a move with its own limits), a failed send, or a run \
+                 that was not brought up by this runner"
+                .into()
+        });
     }
     progress(total, total);
     let recorded_ns = rec.messages.last().map_or(0, |m| m.log_time) - rec.messages.first().map_or(0, |m| m.log_time);

@@ -262,3 +262,75 @@ fn direction_aware_table_offsets_do_not_allocate() {
     assert!(sum.is_finite() && sum != 0.0);
     assert_eq!(allocs, 0, "Table::offsets allocated {allocs} times");
 }
+
+/// The commands the recorder now records, every one of them, and sends the bus refuses (each a
+/// `/can/send_errors` record): no allocation on the control thread either.
+#[test]
+fn no_allocation_recording_every_command_and_refused_sends() {
+    use tandem_daemon::telemetry::LiveParams;
+    let cfg = Config::from_toml("config/sim.toml", tandem_daemon::config::EMBEDDED_SIM_TOML).unwrap();
+    let plant = embedded::plant_for(&cfg).unwrap();
+    let bus = MemBus::new();
+    let path = std::env::temp_dir().join(format!("tandem-alloc-cmds-{}.mcap", std::process::id()));
+    let (mut sink, rec) = recorder::start(RecorderConfig::new(&path), &[]).unwrap();
+    // Stepped: wait for the recorder rather than drop, so the count below is exact.
+    sink.set_lossless(true);
+    let (st_in, _st_out) = triple_buffer::triple_buffer(&StatusSnapshot::default());
+    let (mut tx, rx) = rtrb::RingBuffer::new(64);
+    let mut r = embedded::runner_on(&cfg, StepClock::new(), &plant, &bus)
+        .unwrap()
+        .with_recorder(sink)
+        .with_status(st_in)
+        .with_commands(rx);
+    r.bring_up().unwrap();
+    tx.push(Command::move_to(30f64.to_radians())).unwrap();
+    for _ in 0..2000 {
+        r.run_cycle();
+    }
+    let live = LiveParams {
+        control: cfg.control,
+        in_position_rad: cfg.axis.in_position_counts as f64 * cfg.output_count_rad(),
+        following_error_limit_rad: cfg.supervision.following_error_limit_rad,
+        torque_difference_limit_nm: cfg.supervision.torque_difference_limit_nm,
+    };
+    let script = [
+        Command::Move { target_rad: 50f64.to_radians(), velocity_limit_rad_s: 0.5, accel_limit_rad_s2: 0.0 },
+        Command::Stop,
+        Command::move_to(20f64.to_radians()),
+        Command::QuickStop,
+        Command::SetParams(live),
+        Command::Disable,
+        Command::Enable,
+        Command::SetMode(Mode::Single),
+        Command::FaultReset,
+        Command::SetMode(Mode::PreloadBias),
+        Command::move_to(25f64.to_radians()),
+    ];
+    let mut total = 0;
+    for c in script {
+        tx.push(c).unwrap();
+        let ((), a) = armed(|| {
+            for _ in 0..1500 {
+                r.run_cycle();
+            }
+        });
+        total += a;
+    }
+    assert_eq!(r.axis_state(), AxisState::Enabled);
+    // A full transmit queue: refused sends, then the fault they cause.
+    let ((), a) = armed(|| {
+        r.sim_mut().inject(Fault::bus(FaultKind::FillTxQueue));
+        for _ in 0..500 {
+            r.run_cycle();
+        }
+    });
+    total += a;
+    assert_eq!(total, 0, "{total} allocations");
+    r.sim_mut().clear_faults();
+    r.shutdown();
+    drop(r);
+    let stats = rec.finish().unwrap();
+    assert_eq!((stats.commands, stats.dropped), (12, 0), "every command recorded: {stats:?}");
+    assert!(stats.send_errors > 0, "{stats:?}");
+    std::fs::remove_file(&path).ok();
+}
