@@ -53,6 +53,7 @@ impl EmbeddedSim {
 impl CoSim for EmbeddedSim {
     fn poll(&mut self, now_ns: u64) {
         let epoch = *self.epoch_ns.get_or_insert(now_ns);
+        let sent_by = now_ns;
         let now_ns = now_ns.saturating_sub(epoch);
         // Bus faults model the daemon's controller: the emulated devices still send.
         self.bus.set_tx_queue_full(false);
@@ -62,11 +63,25 @@ impl CoSim for EmbeddedSim {
             let _ = bus.send(&f);
         };
         emu.advance_to(now_ns, &mut out);
-        while let Some(frame) = bus.try_recv() {
-            emu.on_frame(&frame, &mut |f| {
-                // Replies go out at once; the daemon reads them in this same cycle.
-                let _ = bus.send(&f);
-            });
+        if bus.is_timed() {
+            // A bus with a bit rate: the devices listen while the wire carries what was sent by
+            // now, each frame arriving at its end-of-frame time and each reply queued then. The
+            // SYNC ends the catch-up: the TPDOs it triggers reach the daemon while it waits.
+            while let Some(rx) = bus.recv_sent_by(sent_by) {
+                emu.on_frame(&rx.frame, &mut |f| {
+                    let _ = bus.send(&f);
+                });
+                if rx.frame.standard_id() == Some(tandem_drivers::cia301::cob::SYNC) {
+                    break;
+                }
+            }
+        } else {
+            while let Some(frame) = bus.try_recv() {
+                emu.on_frame(&frame, &mut |f| {
+                    // Replies go out at once; the daemon reads them in this same cycle.
+                    let _ = bus.send(&f);
+                });
+            }
         }
         self.apply_bus_faults();
     }

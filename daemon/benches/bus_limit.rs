@@ -1,0 +1,312 @@
+//! The bus's limit: the highest cycle rate that runs without a missed or late frame, for 2 and
+//! 4 drives at 1 Mbit/s and 500 kbit/s, beside the theoretical limit of the frame budget.
+//!
+//!     cargo bench -p tandem-daemon --bench bus_limit                 # 10 s of plant time a run
+//!     cargo bench -p tandem-daemon --bench bus_limit -- --seconds 30 --window-fraction 0.6
+//!
+//! Each run is the daemon's real `Runner` on the embedded emulator over a [`MemBus`] with its
+//! bit-rate model on, in stepped time shared by the runner, the bus and the emulator
+//! ([`BusClock`]): every frame takes its worst-case stuffed length on the wire, waits while the
+//! wire is busy, and arbitrates by identifier. The axis is brought up, enabled and moved back
+//! and forth between 30° and 40° every 0.5 s for the whole window. A period passes when, over
+//! the window, the runner missed no TPDO (each came inside its receive window), no RPDO was
+//! overtaken by the next SYNC (a drive would apply it a cycle late), no cycle overran, and the
+//! axis never faulted. Bisection on whole microseconds finds the shortest passing period; the
+//! ten periods above it are run too, to show the pass/fail boundary is a clean one.
+//!
+//! The theoretical limit is the daemon's own frame budget (`config::bits_per_cycle`, the one it
+//! refuses configurations with): SYNC, a TPDO and an RPDO per drive, the encoder TPDO and the
+//! daemon's heartbeat, all worst-case stuffed, back to back.
+
+use std::process::ExitCode;
+
+use tandem_daemon::clock::BusClock;
+use tandem_daemon::config::{Config, EMBEDDED_SIM_TOML, bits_per_cycle};
+use tandem_daemon::embedded;
+use tandem_daemon::telemetry::{AxisState, FaultCode, StatusSnapshot};
+use tandem_drivers::bus::{Transmission, frame_duration_ns};
+use tandem_drivers::cia301::{self, CobKind};
+use tandem_drivers::{Frame, MemBus};
+
+/// A config for `n` drives at `period_us`, with the TPDO receive window closing `window_us`
+/// after the SYNC.
+fn config_text(n: usize, period_us: u64, window_us: u64) -> String {
+    let base = EMBEDDED_SIM_TOML
+        .replace("period_us = 1000", &format!("period_us = {period_us}"))
+        .replace("receive_window_us = 600", &format!("receive_window_us = {window_us}"));
+    let mut axis = String::new();
+    let mut plant = String::new();
+    for k in 0..n {
+        let eps = if k % 2 == 0 { 1.0 } else { -1.0 };
+        axis.push_str(&format!(
+            "[[axis.drives]]\nnode_id = {}\ngear_ratio = 20.0\neps_deg = {eps}\ntorque_limit_nm = 10.0\n\n",
+            k + 1
+        ));
+        plant.push_str(&format!(
+            "[[plant.drives]]\nnode_id = {}\ngear_ratio = 20.0\nencoder_counts_per_rev = 360\nrated_torque_nm = 0.25\nmax_torque_permille = 2000\n\n",
+            k + 1
+        ));
+    }
+    let splice = |text: &str, from: &str, to: &str, with: &str| -> String {
+        match (text.find(from), text.find(to)) {
+            (Some(a), Some(b)) if a < b => format!("{}{}{}", &text[..a], with, &text[b..]),
+            _ => panic!("config/sim.toml has no {from} .. {to}"),
+        }
+    };
+    let text = splice(&base, "[[axis.drives]]", "[control]", &axis);
+    splice(&text, "[[plant.drives]]", "[plant.encoder]", &plant)
+}
+
+/// What one run at one period saw.
+#[derive(Debug, Default, Clone, Copy)]
+struct Outcome {
+    cycles: u64,
+    /// TPDOs the runner counted as missing.
+    missed_tpdos: u64,
+    /// TPDOs that ended after their cycle's receive window, from the wire's log.
+    late_tpdos: u64,
+    late_rpdos: u64,
+    overruns: u64,
+    faulted: bool,
+    fault: Option<(u8, FaultCode)>,
+    /// Latest end of a cycle's last TPDO after its SYNC was queued, ns.
+    tpdos_done_max_ns: u64,
+    /// Latest end of a cycle's last RPDO after its SYNC was queued, ns.
+    rpdos_done_max_ns: u64,
+    /// Longest a SYNC waited for the wire, ns.
+    sync_wait_max_ns: u64,
+    bus_load: f64,
+    moves_in_position: u32,
+    moves: u32,
+}
+
+impl Outcome {
+    fn passed(&self) -> bool {
+        self.missed_tpdos == 0
+            && self.late_tpdos == 0
+            && self.late_rpdos == 0
+            && self.overruns == 0
+            && !self.faulted
+            && self.cycles > 0
+    }
+}
+
+/// Timing of the cycles from the wire's log. Each PDO belongs to the cycle of the last SYNC
+/// queued before it was: a TPDO is late when it ends after its cycle's receive window closed (the
+/// runner either missed it or, worse, takes it as the next cycle's), an RPDO when the next SYNC
+/// reached the drives before it did.
+fn analyse(log: &[Transmission], window_ns: u64, out: &mut Outcome) {
+    let syncs: Vec<&Transmission> =
+        log.iter().filter(|t| t.frame.standard_id().map(cia301::classify) == Some(CobKind::Sync)).collect();
+    // SYNCs share one identifier, so they go out in the order they were queued.
+    let cycle_of = |queued_ns: u64| syncs.partition_point(|s| s.queued_ns <= queued_ns).checked_sub(1);
+    for s in &syncs {
+        out.sync_wait_max_ns = out.sync_wait_max_ns.max(s.start_ns - s.queued_ns);
+    }
+    for t in log {
+        let Some(id) = t.frame.standard_id() else { continue };
+        let kind = cia301::classify(id);
+        let Some(k) = cycle_of(t.queued_ns) else { continue };
+        let sync_ns = syncs[k].queued_ns;
+        match kind {
+            CobKind::Tpdo { .. } => {
+                out.tpdos_done_max_ns = out.tpdos_done_max_ns.max(t.end_ns - sync_ns);
+                if t.end_ns > sync_ns + window_ns {
+                    out.late_tpdos += 1;
+                }
+            }
+            CobKind::Rpdo { .. } => {
+                out.rpdos_done_max_ns = out.rpdos_done_max_ns.max(t.end_ns - sync_ns);
+                if syncs.get(k + 1).is_some_and(|next| t.end_ns > next.end_ns) {
+                    out.late_rpdos += 1;
+                }
+            }
+            _ => {}
+        }
+    }
+}
+
+fn run(n: usize, bit_rate: u32, period_us: u64, window_us: u64, seconds: f64) -> Result<Outcome, String> {
+    let cfg = Config::from_toml("bus_limit.toml", &config_text(n, period_us, window_us)).map_err(|e| e.to_string())?;
+    let plant = embedded::plant_for(&cfg).map_err(|e| e.to_string())?;
+    let bus = MemBus::new().with_bit_rate(bit_rate).with_log();
+    let (st_in, mut st_out) = triple_buffer::triple_buffer(&StatusSnapshot::default());
+    let mut r =
+        embedded::runner_on(&cfg, BusClock::new(&bus), &plant, &bus).map_err(|e| e.to_string())?.with_status(st_in);
+    r.bring_up().map_err(|e| format!("bring-up at {period_us} us: {e}"))?;
+    let _ = bus.take_transmissions();
+    let busy0 = bus.busy_ns();
+    let t0 = bus.now_ns();
+    let cycles = (seconds * 1e6 / period_us as f64).ceil() as u64;
+    let move_every = (1.5e6 / period_us as f64).ceil() as u64;
+    let mut out = Outcome::default();
+    let (missed0, overruns0) = {
+        r.run_cycle();
+        let s = st_out.read();
+        (s.missed_frames_total, r.timing().overruns)
+    };
+    for k in 0..cycles {
+        if k % move_every == 0 {
+            if k > 0 && r.in_position() {
+                out.moves_in_position += 1;
+            }
+            let target_deg = if (k / move_every) % 2 == 0 { 30.0f64 } else { 40.0 };
+            r.set_target(target_deg.to_radians());
+            out.moves += 1;
+        }
+        r.run_cycle();
+        if r.axis_state() != AxisState::Enabled {
+            out.faulted = true;
+            break;
+        }
+        out.cycles += 1;
+    }
+    let s = st_out.read();
+    out.missed_tpdos = s.missed_frames_total - missed0;
+    out.overruns = r.timing().overruns - overruns0;
+    out.faulted |= s.last_fault.is_some();
+    out.fault = s.last_fault;
+    let elapsed = bus.now_ns() - t0;
+    out.bus_load = (bus.busy_ns() - busy0) as f64 / elapsed.max(1) as f64;
+    analyse(&bus.take_transmissions(), window_us * 1000, &mut out);
+    Ok(out)
+}
+
+struct Args {
+    seconds: f64,
+    /// Receive window as a fraction of the period; by default the window closes just in time
+    /// for the RPDOs to fit before the next SYNC.
+    window_fraction: Option<f64>,
+}
+
+fn args() -> Result<Args, String> {
+    let mut a = Args { seconds: 10.0, window_fraction: None };
+    let mut it = std::env::args().skip(1);
+    while let Some(arg) = it.next() {
+        let mut value = |name: &str| -> Result<f64, String> {
+            let v = it.next().ok_or(format!("{name} needs a value"))?;
+            v.parse::<f64>().map_err(|_| format!("{name}: not a number: {v}"))
+        };
+        match arg.as_str() {
+            "--seconds" => a.seconds = value("--seconds")?,
+            "--window-fraction" => {
+                let f = value("--window-fraction")?;
+                if !(f > 0.0 && f < 1.0) {
+                    return Err(format!("--window-fraction must be between 0 and 1, got {f}"));
+                }
+                a.window_fraction = Some(f);
+            }
+            // cargo bench passes --bench to every bench binary.
+            "--bench" => {}
+            "--help" | "-h" => {
+                return Err(
+                    "usage: bus_limit [--seconds S (plant time per run, default 10)] [--window-fraction F]".into()
+                );
+            }
+            other => return Err(format!("unknown argument {other} (try --help)")),
+        }
+    }
+    if !(a.seconds > 0.0) {
+        return Err(format!("--seconds must be positive, got {}", a.seconds));
+    }
+    Ok(a)
+}
+
+fn window_us(n: usize, bit_rate: u32, period_us: u64, fraction: Option<f64>) -> u64 {
+    match fraction {
+        Some(f) => ((period_us as f64 * f) as u64).max(1),
+        None => {
+            let rpdo = Frame::new(0x201, &[0; 4]).map_or(0, |f| frame_duration_ns(&f, bit_rate));
+            let rpdos_us = (n as u64 * rpdo).div_ceil(1000);
+            period_us.saturating_sub(rpdos_us).max(1)
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    let a = match args() {
+        Ok(a) => a,
+        Err(e) => {
+            eprintln!("bus_limit: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    let window = match a.window_fraction {
+        Some(f) => format!("{:.0} % of the period", f * 100.0),
+        None => "period minus the RPDOs' worst-case time".to_string(),
+    };
+    println!("bus limit: {} s of plant time per run, receive window = {window}", a.seconds);
+    println!(
+        "| bit rate | drives | budget bits/cycle | theoretical max | measured max (period) | ratio | last TPDO by | last RPDO by | longest SYNC wait | bus load | moves in position |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    let mut failed = false;
+    for bit_rate in [1_000_000u32, 500_000] {
+        for n in [2usize, 4] {
+            let bits = bits_per_cycle(n);
+            let theory_hz = f64::from(bit_rate) / f64::from(bits);
+            let theory_us = 1e6 / theory_hz;
+            let at = |p: u64| run(n, bit_rate, p, window_us(n, bit_rate, p, a.window_fraction), a.seconds);
+            // A period the daemon cannot even bring up at counts as failing.
+            let passes = |p: u64| at(p).is_ok_and(|o| o.passed());
+            // Bracket: half the budget's period must fail, a quarter more than it must pass.
+            let (mut lo, mut hi) = ((theory_us * 0.5) as u64, (theory_us * 1.25).ceil() as u64);
+            if passes(lo) || !passes(hi) {
+                eprintln!(
+                    "bus_limit: {n} drives at {bit_rate} bit/s: no bracket: {:?} at {lo} us, {:?} at {hi} us",
+                    at(lo),
+                    at(hi)
+                );
+                failed = true;
+                continue;
+            }
+            while hi - lo > 1 {
+                let mid = (lo + hi) / 2;
+                if passes(mid) {
+                    hi = mid;
+                } else {
+                    lo = mid;
+                }
+            }
+            let above: Vec<u64> = (hi + 1..=hi + 10).filter(|&p| !passes(p)).collect();
+            if !above.is_empty() {
+                println!("note: {n} drives at {bit_rate} bit/s: periods above {hi} us that fail: {above:?}");
+            }
+            let best = match at(hi) {
+                Ok(o) => o,
+                Err(e) => {
+                    eprintln!("bus_limit: {e}");
+                    failed = true;
+                    continue;
+                }
+            };
+            let measured_hz = 1e6 / hi as f64;
+            println!(
+                "| {} kbit/s | {n} | {bits} | {theory_hz:.0} Hz ({theory_us:.0} us) | {measured_hz:.0} Hz ({hi} us) | {:.1} % | {:.0} us | {:.0} us | {:.0} us | {:.1} % | {}/{} |",
+                bit_rate / 1000,
+                100.0 * measured_hz / theory_hz,
+                best.tpdos_done_max_ns as f64 / 1e3,
+                best.rpdos_done_max_ns as f64 / 1e3,
+                best.sync_wait_max_ns as f64 / 1e3,
+                100.0 * best.bus_load,
+                best.moves_in_position,
+                best.moves - 1,
+            );
+            match at(lo) {
+                Ok(o) => println!(
+                    "|   at {lo} us it fails: | | | | | | missed TPDOs {}, late TPDOs {}, late RPDOs {}, overruns {}, fault {:?} | {:.0} us | {:.0} us | {:.0} us | | |",
+                    o.missed_tpdos,
+                    o.late_tpdos,
+                    o.late_rpdos,
+                    o.overruns,
+                    o.fault,
+                    o.tpdos_done_max_ns as f64 / 1e3,
+                    o.rpdos_done_max_ns as f64 / 1e3,
+                    o.sync_wait_max_ns as f64 / 1e3,
+                ),
+                Err(e) => println!("|   at {lo} us it fails: {e} | | | | | | | | | | |"),
+            }
+        }
+    }
+    if failed { ExitCode::FAILURE } else { ExitCode::SUCCESS }
+}
