@@ -30,8 +30,18 @@ use tandem_drivers::{Frame, MemBus};
 
 /// A config for `n` drives at `period_us`, with the TPDO receive window closing `window_us`
 /// after the SYNC.
-fn config_text(n: usize, period_us: u64, window_us: u64) -> String {
-    let base = EMBEDDED_SIM_TOML
+fn config_text(n: usize, period_us: u64, window_us: u64, heartbeats: bool) -> String {
+    let mut base = EMBEDDED_SIM_TOML.to_string();
+    if !heartbeats {
+        for key in ["heartbeat_ms", "drive_heartbeat_timeout_ms", "device_heartbeat_timeout_ms"] {
+            base = base
+                .lines()
+                .map(|l| if l.starts_with(&format!("{key} =")) { format!("{key} = 0") } else { l.to_string() })
+                .collect::<Vec<_>>()
+                .join("\n");
+        }
+    }
+    let base = base
         .replace("period_us = 1000", &format!("period_us = {period_us}"))
         .replace("receive_window_us = 600", &format!("receive_window_us = {window_us}"));
     let mut axis = String::new();
@@ -126,8 +136,10 @@ fn analyse(log: &[Transmission], window_ns: u64, out: &mut Outcome) {
     }
 }
 
-fn run(n: usize, bit_rate: u32, period_us: u64, window_us: u64, seconds: f64) -> Result<Outcome, String> {
-    let cfg = Config::from_toml("bus_limit.toml", &config_text(n, period_us, window_us)).map_err(|e| e.to_string())?;
+fn run(n: usize, bit_rate: u32, period_us: u64, window_us: u64, a: &Args) -> Result<Outcome, String> {
+    let seconds = a.seconds;
+    let cfg = Config::from_toml("bus_limit.toml", &config_text(n, period_us, window_us, a.heartbeats))
+        .map_err(|e| e.to_string())?;
     let plant = embedded::plant_for(&cfg).map_err(|e| e.to_string())?;
     let bus = MemBus::new().with_bit_rate(bit_rate).with_log();
     let (st_in, mut st_out) = triple_buffer::triple_buffer(&StatusSnapshot::default());
@@ -177,10 +189,12 @@ struct Args {
     /// Receive window as a fraction of the period; by default the window closes just in time
     /// for the RPDOs to fit before the next SYNC.
     window_fraction: Option<f64>,
+    /// The daemon's and the devices' heartbeats (and their consumers); off shows what they cost.
+    heartbeats: bool,
 }
 
 fn args() -> Result<Args, String> {
-    let mut a = Args { seconds: 10.0, window_fraction: None };
+    let mut a = Args { seconds: 10.0, window_fraction: None, heartbeats: true };
     let mut it = std::env::args().skip(1);
     while let Some(arg) = it.next() {
         let mut value = |name: &str| -> Result<f64, String> {
@@ -196,11 +210,12 @@ fn args() -> Result<Args, String> {
                 }
                 a.window_fraction = Some(f);
             }
+            "--no-heartbeats" => a.heartbeats = false,
             // cargo bench passes --bench to every bench binary.
             "--bench" => {}
             "--help" | "-h" => {
                 return Err(
-                    "usage: bus_limit [--seconds S (plant time per run, default 10)] [--window-fraction F]".into()
+                    "usage: bus_limit [--seconds S (plant time per run, default 10)] [--window-fraction F] [--no-heartbeats]".into()
                 );
             }
             other => return Err(format!("unknown argument {other} (try --help)")),
@@ -235,18 +250,23 @@ fn main() -> ExitCode {
         Some(f) => format!("{:.0} % of the period", f * 100.0),
         None => "period minus the RPDOs' worst-case time".to_string(),
     };
-    println!("bus limit: {} s of plant time per run, receive window = {window}", a.seconds);
+    let hb = if a.heartbeats { "on" } else { "off" };
+    println!("bus limit: {} s of plant time per run, receive window = {window}, heartbeats {hb}", a.seconds);
     println!(
-        "| bit rate | drives | budget bits/cycle | theoretical max | measured max (period) | ratio | last TPDO by | last RPDO by | longest SYNC wait | bus load | moves in position |"
+        "| bit rate | drives | budget bits/cycle | theoretical max | measured max (period) | ratio | SYNC + PDOs alone | last TPDO by | last RPDO by | longest SYNC wait | bus load | moves settled |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     let mut failed = false;
     for bit_rate in [1_000_000u32, 500_000] {
         for n in [2usize, 4] {
             let bits = bits_per_cycle(n);
+            // The budget counts the daemon's heartbeat in every cycle; without it, the frames
+            // every cycle carries.
+            let heartbeat_bits = Frame::new(0x77F, &[0x05]).map_or(0, |f| f.bit_length(true));
+            let pdo_us = f64::from(bits - heartbeat_bits) * 1e6 / f64::from(bit_rate);
             let theory_hz = f64::from(bit_rate) / f64::from(bits);
             let theory_us = 1e6 / theory_hz;
-            let at = |p: u64| run(n, bit_rate, p, window_us(n, bit_rate, p, a.window_fraction), a.seconds);
+            let at = |p: u64| run(n, bit_rate, p, window_us(n, bit_rate, p, a.window_fraction), &a);
             // A period the daemon cannot even bring up at counts as failing.
             let passes = |p: u64| at(p).is_ok_and(|o| o.passed());
             // Bracket: half the budget's period must fail, a quarter more than it must pass.
@@ -282,9 +302,10 @@ fn main() -> ExitCode {
             };
             let measured_hz = 1e6 / hi as f64;
             println!(
-                "| {} kbit/s | {n} | {bits} | {theory_hz:.0} Hz ({theory_us:.0} us) | {measured_hz:.0} Hz ({hi} us) | {:.1} % | {:.0} us | {:.0} us | {:.0} us | {:.1} % | {}/{} |",
+                "| {} kbit/s | {n} | {bits} | {theory_hz:.0} Hz ({theory_us:.0} us) | {measured_hz:.0} Hz ({hi} us) | {:.1} % | {:.0} Hz ({pdo_us:.0} us) | {:.0} us | {:.0} us | {:.0} us | {:.1} % | {}/{} |",
                 bit_rate / 1000,
                 100.0 * measured_hz / theory_hz,
+                1e6 / pdo_us,
                 best.tpdos_done_max_ns as f64 / 1e3,
                 best.rpdos_done_max_ns as f64 / 1e3,
                 best.sync_wait_max_ns as f64 / 1e3,
@@ -304,7 +325,7 @@ fn main() -> ExitCode {
                     o.rpdos_done_max_ns as f64 / 1e3,
                     o.sync_wait_max_ns as f64 / 1e3,
                 ),
-                Err(e) => println!("|   at {lo} us it fails: {e} | | | | | | | | | | |"),
+                Err(e) => println!("|   at {lo} us it fails: {e} | | | | | | | | | | | |"),
             }
         }
     }

@@ -6,7 +6,6 @@
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
-use std::sync::atomic::{AtomicU64, Ordering};
 
 use tandem_daemon::clock::StepClock;
 use tandem_daemon::config::Config;
@@ -18,19 +17,23 @@ use tandem_sim::faults::{Fault, FaultKind};
 
 struct Counting;
 
-static ALLOCS: AtomicU64 = AtomicU64::new(0);
-
 thread_local! {
     static ARMED: Cell<bool> = const { Cell::new(false) };
+    // Per thread, so tests running in parallel do not count each other's allocations.
+    static ALLOCS: Cell<u64> = const { Cell::new(0) };
+}
+
+fn count() {
+    if ARMED.with(Cell::get) {
+        ALLOCS.with(|n| n.set(n.get() + 1));
+    }
 }
 
 // SAFETY: forwards every call to the system allocator unchanged; it only counts.
 #[allow(unsafe_code)]
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if ARMED.with(Cell::get) {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-        }
+        count();
         // SAFETY: same contract as the caller's.
         unsafe { System.alloc(layout) }
     }
@@ -39,9 +42,7 @@ unsafe impl GlobalAlloc for Counting {
         unsafe { System.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if ARMED.with(Cell::get) {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-        }
+        count();
         // SAFETY: same contract as the caller's.
         unsafe { System.realloc(ptr, layout, new_size) }
     }
@@ -51,11 +52,11 @@ unsafe impl GlobalAlloc for Counting {
 static GLOBAL: Counting = Counting;
 
 fn armed<T>(f: impl FnOnce() -> T) -> (T, u64) {
-    let before = ALLOCS.load(Ordering::Relaxed);
+    let before = ALLOCS.with(Cell::get);
     ARMED.with(|a| a.set(true));
     let out = f();
     ARMED.with(|a| a.set(false));
-    (out, ALLOCS.load(Ordering::Relaxed) - before)
+    (out, ALLOCS.with(Cell::get) - before)
 }
 
 #[test]
@@ -143,4 +144,37 @@ fn no_allocation_in_100k_cycles_with_moves_modes_a_fault_and_a_reset() {
     drop(r);
     rec.finish().unwrap();
     std::fs::remove_file(&path).ok();
+}
+
+#[test]
+fn no_allocation_on_the_timed_bus_with_moves_and_frames_waiting_for_the_wire() {
+    // 2 drives at 700 us on a 1 Mbit/s bus: 94 % of the frame budget, so frames queue behind
+    // each other and the heartbeats every cycle; the bit-rate model's queues must not grow.
+    let text = tandem_daemon::config::EMBEDDED_SIM_TOML
+        .replace("period_us = 1000", "period_us = 700")
+        .replace("receive_window_us = 600", "receive_window_us = 510");
+    let cfg = Config::from_toml("config/sim.toml", &text).unwrap();
+    let plant = embedded::plant_for(&cfg).unwrap();
+    let bus = MemBus::new().with_bit_rate(1_000_000);
+    let (st_in, mut st_out) = triple_buffer::triple_buffer(&StatusSnapshot::default());
+    let mut r =
+        embedded::runner_on(&cfg, tandem_daemon::clock::BusClock::new(&bus), &plant, &bus).unwrap().with_status(st_in);
+    r.bring_up().unwrap();
+    r.set_target(30f64.to_radians());
+    for _ in 0..2000 {
+        r.run_cycle();
+    }
+    let mut total = 0;
+    for t in [40.0f64, 20.0, 35.0, 25.0, 30.0] {
+        r.set_target(t.to_radians());
+        let ((), a) = armed(|| {
+            for _ in 0..4_000 {
+                r.run_cycle();
+            }
+        });
+        total += a;
+    }
+    assert_eq!(r.axis_state(), AxisState::Enabled);
+    assert_eq!(st_out.read().missed_frames_total, 0);
+    assert_eq!(total, 0, "{total} allocations in 20,000 cycles on the timed bus");
 }
