@@ -3,16 +3,19 @@
 //!
 //!     cargo bench -p tandem-daemon --bench bus_limit                 # 10 s of plant time a run
 //!     cargo bench -p tandem-daemon --bench bus_limit -- --seconds 30 --window-fraction 0.6
+//!     cargo bench -p tandem-daemon --bench bus_limit -- --no-heartbeats
 //!
 //! Each run is the daemon's real `Runner` on the embedded emulator over a [`MemBus`] with its
 //! bit-rate model on, in stepped time shared by the runner, the bus and the emulator
 //! ([`BusClock`]): every frame takes its worst-case stuffed length on the wire, waits while the
 //! wire is busy, and arbitrates by identifier. The axis is brought up, enabled and moved back
-//! and forth between 30° and 40° every 0.5 s for the whole window. A period passes when, over
-//! the window, the runner missed no TPDO (each came inside its receive window), no RPDO was
-//! overtaken by the next SYNC (a drive would apply it a cycle late), no cycle overran, and the
-//! axis never faulted. Bisection on whole microseconds finds the shortest passing period; the
-//! ten periods above it are run too, to show the pass/fail boundary is a clean one.
+//! and forth between 30° and 40° every 1.5 s for the whole window. A period passes when, over
+//! the window, no TPDO ended after its cycle's receive window closed (judged from the wire's
+//! log: the runner does not notice a TPDO left over from the previous cycle), no RPDO reached
+//! the drives after the next SYNC (a drive would apply it a cycle late), the runner counted no
+//! missed TPDO, no cycle overran, and the axis never faulted. Bisection on whole microseconds
+//! finds the shortest passing period; the ten periods above it are run too, to show the
+//! pass/fail boundary is a clean one.
 //!
 //! The theoretical limit is the daemon's own frame budget (`config::bits_per_cycle`, the one it
 //! refuses configurations with): SYNC, a TPDO and an RPDO per drive, the encoder TPDO and the
@@ -158,11 +161,11 @@ fn run(n: usize, bit_rate: u32, period_us: u64, window_us: u64, a: &Args) -> Res
         (s.missed_frames_total, r.timing().overruns)
     };
     for k in 0..cycles {
-        if k % move_every == 0 {
+        if k.is_multiple_of(move_every) {
             if k > 0 && r.in_position() {
                 out.moves_in_position += 1;
             }
-            let target_deg = if (k / move_every) % 2 == 0 { 30.0f64 } else { 40.0 };
+            let target_deg = if (k / move_every).is_multiple_of(2) { 30.0f64 } else { 40.0 };
             r.set_target(target_deg.to_radians());
             out.moves += 1;
         }
@@ -205,7 +208,7 @@ fn args() -> Result<Args, String> {
             "--seconds" => a.seconds = value("--seconds")?,
             "--window-fraction" => {
                 let f = value("--window-fraction")?;
-                if !(f > 0.0 && f < 1.0) {
+                if !f.is_finite() || f <= 0.0 || f >= 1.0 {
                     return Err(format!("--window-fraction must be between 0 and 1, got {f}"));
                 }
                 a.window_fraction = Some(f);
@@ -221,7 +224,7 @@ fn args() -> Result<Args, String> {
             other => return Err(format!("unknown argument {other} (try --help)")),
         }
     }
-    if !(a.seconds > 0.0) {
+    if !a.seconds.is_finite() || a.seconds <= 0.0 {
         return Err(format!("--seconds must be positive, got {}", a.seconds));
     }
     Ok(a)
