@@ -2,7 +2,9 @@
 //!
 //! Everything above this module talks to a bus only through [`CanBus`]: send one frame, or wait
 //! for one until a deadline. The SocketCAN backend (`socketcan_bus`) and the in-memory hub here
-//! are the two adapters; the plant emulator, the daemon and the tests use either unchanged.
+//! are the two adapters; the plant emulator, the daemon and the tests use either unchanged. The
+//! in-memory hub can also model the wire's time (bit rate, worst-case bit stuffing, arbitration
+//! by identifier), to find how fast a cycle a real bus allows.
 
 use std::collections::VecDeque;
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -44,8 +46,9 @@ pub enum BusError {
 /// Send frames and receive them with a deadline.
 ///
 /// `recv` returns `Ok(None)` when the deadline passes without a frame. Deadlines are absolute
-/// CLOCK_MONOTONIC nanoseconds for real backends; the in-memory bus never waits (its peers are
-/// stepped by the same thread), so for it any deadline means "what is queued now".
+/// CLOCK_MONOTONIC nanoseconds for real backends. The in-memory bus never blocks (its peers are
+/// stepped by the same thread): without its bit-rate model any deadline means "what is queued
+/// now"; with it, the deadline is in the bus's own time, which the wait moves on.
 pub trait CanBus {
     fn send(&mut self, frame: &Frame) -> Result<(), BusError>;
     fn recv(&mut self, deadline_ns: u64) -> Result<Option<Received>, BusError>;
