@@ -4,11 +4,14 @@
 //!     cargo bench -p tandem-daemon --bench bus_limit                 # 10 s of plant time a run
 //!     cargo bench -p tandem-daemon --bench bus_limit -- --seconds 30 --window-fraction 0.6
 //!     cargo bench -p tandem-daemon --bench bus_limit -- --no-heartbeats
+//!     cargo bench -p tandem-daemon --bench bus_limit -- --master-tx-order by-id
 //!
 //! Each run is the daemon's real `Runner` on the embedded emulator over a [`MemBus`] with its
 //! bit-rate model on, in stepped time shared by the runner, the bus and the emulator
 //! ([`BusClock`]): every frame takes its worst-case stuffed length on the wire, waits while the
-//! wire is busy, and arbitrates by identifier. The axis is brought up, enabled and moved back
+//! wire is busy, and arbitrates by identifier. The daemon's endpoint sends its own frames in
+//! order (one FIFO, as a SocketCAN interface does; `--master-tx-order by-id` lets them arbitrate
+//! among themselves instead), the emulated devices each by identifier. The axis is brought up, enabled and moved back
 //! and forth between 30° and 40° every 1.5 s for the whole window. A period passes when, over
 //! the window, no TPDO ended after its cycle's receive window closed (judged from the wire's
 //! log: the runner does not notice a TPDO left over from the previous cycle), no RPDO reached
@@ -29,7 +32,7 @@ use tandem_daemon::embedded;
 use tandem_daemon::telemetry::{AxisState, FaultCode, StatusSnapshot};
 use tandem_drivers::bus::{Transmission, frame_duration_ns};
 use tandem_drivers::cia301::{self, CobKind};
-use tandem_drivers::{Frame, MemBus};
+use tandem_drivers::{Frame, MemBus, TxOrder};
 
 /// A config for `n` drives at `period_us`, with the TPDO receive window closing `window_us`
 /// after the SYNC.
@@ -144,7 +147,7 @@ fn run(n: usize, bit_rate: u32, period_us: u64, window_us: u64, a: &Args) -> Res
     let cfg = Config::from_toml("bus_limit.toml", &config_text(n, period_us, window_us, a.heartbeats))
         .map_err(|e| e.to_string())?;
     let plant = embedded::plant_for(&cfg).map_err(|e| e.to_string())?;
-    let bus = MemBus::new().with_bit_rate(bit_rate).with_log();
+    let bus = MemBus::new().with_bit_rate(bit_rate).with_tx_order(a.master_tx_order).with_log();
     let (st_in, mut st_out) = triple_buffer::triple_buffer(&StatusSnapshot::default());
     let mut r =
         embedded::runner_on(&cfg, BusClock::new(&bus), &plant, &bus).map_err(|e| e.to_string())?.with_status(st_in);
@@ -194,10 +197,12 @@ struct Args {
     window_fraction: Option<f64>,
     /// The daemon's and the devices' heartbeats (and their consumers); off shows what they cost.
     heartbeats: bool,
+    /// How the daemon's own frames leave it: FIFO as on SocketCAN, or by identifier.
+    master_tx_order: TxOrder,
 }
 
 fn args() -> Result<Args, String> {
-    let mut a = Args { seconds: 10.0, window_fraction: None, heartbeats: true };
+    let mut a = Args { seconds: 10.0, window_fraction: None, heartbeats: true, master_tx_order: TxOrder::Fifo };
     let mut it = std::env::args().skip(1);
     while let Some(arg) = it.next() {
         let mut value = |name: &str| -> Result<f64, String> {
@@ -214,11 +219,18 @@ fn args() -> Result<Args, String> {
                 a.window_fraction = Some(f);
             }
             "--no-heartbeats" => a.heartbeats = false,
+            "--master-tx-order" => {
+                a.master_tx_order = match it.next().as_deref() {
+                    Some("fifo") => TxOrder::Fifo,
+                    Some("by-id") => TxOrder::ById,
+                    other => return Err(format!("--master-tx-order is fifo or by-id, got {other:?}")),
+                }
+            }
             // cargo bench passes --bench to every bench binary.
             "--bench" => {}
             "--help" | "-h" => {
                 return Err(
-                    "usage: bus_limit [--seconds S (plant time per run, default 10)] [--window-fraction F] [--no-heartbeats]".into()
+                    "usage: bus_limit [--seconds S (plant time per run, default 10)] [--window-fraction F] [--no-heartbeats] [--master-tx-order fifo|by-id]".into()
                 );
             }
             other => return Err(format!("unknown argument {other} (try --help)")),
@@ -254,7 +266,10 @@ fn main() -> ExitCode {
         None => "period minus the RPDOs' worst-case time".to_string(),
     };
     let hb = if a.heartbeats { "on" } else { "off" };
-    println!("bus limit: {} s of plant time per run, receive window = {window}, heartbeats {hb}", a.seconds);
+    println!(
+        "bus limit: {} s of plant time per run, receive window = {window}, heartbeats {hb}, the daemon sends {:?}",
+        a.seconds, a.master_tx_order
+    );
     println!(
         "| bit rate | drives | budget bits/cycle | theoretical max | measured max (period) | ratio | SYNC + PDOs alone | last TPDO by | last RPDO by | longest SYNC wait | bus load | moves settled |"
     );

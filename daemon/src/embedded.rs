@@ -138,6 +138,9 @@ pub fn runner_on<C: Clock>(
     bus: &MemBus,
 ) -> Result<Runner<MemEndpoint, C, EmbeddedSim>, RunError> {
     let emu = Emulator::new(plant).map_err(|message| RunError::BringUp { node: 0, message })?;
-    let sim = EmbeddedSim { emu, bus: bus.endpoint(), epoch_ns: None };
+    // Each emulated device has its own controller: their frames arbitrate by identifier.
+    let mut ep = bus.endpoint();
+    ep.set_tx_order(tandem_drivers::TxOrder::ById);
+    let sim = EmbeddedSim { emu, bus: ep, epoch_ns: None };
     Runner::new(cfg, bus.endpoint(), clock, sim)
 }

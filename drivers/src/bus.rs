@@ -95,6 +95,19 @@ struct Delivered {
     at_ns: Option<u64>,
 }
 
+/// The order an endpoint's own frames go out in, on a timed bus.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum TxOrder {
+    /// One CAN controller behind one queue, as a SocketCAN interface is (its qdisc is a FIFO
+    /// and most drivers keep one frame in the controller): the endpoint's oldest frame is the
+    /// only one it offers to arbitration. The default.
+    #[default]
+    Fifo,
+    /// Every waiting frame takes part in arbitration: several nodes behind one endpoint (the
+    /// embedded emulator's devices), or a controller with priority-ordered mailboxes.
+    ById,
+}
+
 #[derive(Debug)]
 struct Port {
     rx: VecDeque<Delivered>,
@@ -102,6 +115,7 @@ struct Port {
     filters: Vec<IdFilter>,
     dropped: u64,
     open: bool,
+    tx_order: TxOrder,
 }
 
 impl Port {
@@ -137,6 +151,7 @@ struct Pending {
     queued_ns: u64,
     /// Send order, to break ties between equal identifiers.
     seq: u64,
+    tx_order: TxOrder,
 }
 
 /// The bit-rate model: one wire, one frame at a time, arbitration by identifier.
@@ -196,10 +211,15 @@ impl Wire {
             .pending
             .iter()
             .enumerate()
-            .filter(|(_, p)| p.queued_ns <= start)
+            .filter(|(_, p)| p.queued_ns <= start && self.offered(p))
             .min_by_key(|(_, p)| (arbitration_key(&p.frame), p.seq))
             .map(|(i, _)| i)?;
         Some((winner, start))
+    }
+
+    /// Whether the sender offers `p` to arbitration now (a FIFO sender only its oldest frame).
+    fn offered(&self, p: &Pending) -> bool {
+        p.tx_order == TxOrder::ById || !self.pending.iter().any(|q| q.from == p.from && q.seq < p.seq)
     }
 
     /// End time of the next frame to complete, without committing to anything.
@@ -231,6 +251,8 @@ struct Hub {
     frames: u64,
     /// The bit-rate model, when on.
     wire: Option<Wire>,
+    /// The transmit order new endpoints start with.
+    tx_order: TxOrder,
 }
 
 impl Hub {
@@ -337,6 +359,12 @@ impl MemBus {
         self
     }
 
+    /// The transmit order of the endpoints made from now on (default [`TxOrder::Fifo`]).
+    pub fn with_tx_order(self, order: TxOrder) -> Self {
+        lock(&self.hub).tx_order = order;
+        self
+    }
+
     /// The model's bit rate, bit/s, if it is on.
     pub fn bit_rate(&self) -> Option<u32> {
         lock(&self.hub).wire.as_ref().map(|w| w.bit_rate)
@@ -365,12 +393,14 @@ impl MemBus {
 
     pub fn endpoint_with_capacity(&self, capacity: usize) -> MemEndpoint {
         let mut hub = lock(&self.hub);
+        let tx_order = hub.tx_order;
         hub.ports.push(Port {
             rx: VecDeque::with_capacity(capacity),
             capacity,
             filters: Vec::new(),
             dropped: 0,
             open: true,
+            tx_order,
         });
         MemEndpoint { hub: self.hub.clone(), port: hub.ports.len() - 1 }
     }
@@ -418,6 +448,12 @@ impl MemEndpoint {
     /// [`BusError::BusOff`]); `false` recovers it.
     pub fn set_bus_off(&mut self, off: bool) {
         lock(&self.hub).bus_off = off;
+    }
+
+    /// The order this endpoint's own frames go out in on a timed bus (default: the bus's,
+    /// [`MemBus::with_tx_order`]).
+    pub fn set_tx_order(&mut self, order: TxOrder) {
+        lock(&self.hub).ports[self.port].tx_order = order;
     }
 
     /// Whether the bus runs the bit-rate model.
@@ -475,12 +511,13 @@ impl CanBus for MemEndpoint {
             return Err(BusError::TxQueueFull(*frame));
         }
         let from = self.port;
+        let tx_order = hub.ports[from].tx_order;
         if let Some(wire) = hub.wire.as_mut() {
             if wire.pending.len() >= TX_QUEUE_FRAMES {
                 return Err(BusError::TxQueueFull(*frame));
             }
             wire.seq += 1;
-            let p = Pending { frame: *frame, from, queued_ns: wire.now_ns, seq: wire.seq };
+            let p = Pending { frame: *frame, from, queued_ns: wire.now_ns, seq: wire.seq, tx_order };
             wire.pending.push(p);
         }
         hub.frames += 1;
@@ -587,11 +624,12 @@ mod tests {
         let bus = MemBus::new().with_bit_rate(1_000_000).with_log();
         let mut a = bus.endpoint();
         let mut c = bus.endpoint();
+        let mut d = bus.endpoint();
         let mut rx = bus.endpoint();
-        // Sent at the same instant from two nodes: arbitration orders them by identifier.
+        // Sent at the same instant from three nodes: arbitration orders them by identifier.
         a.send(&f(0x300, 8)).unwrap();
         c.send(&f(0x100, 8)).unwrap();
-        a.send(&f(0x200, 4)).unwrap();
+        d.send(&f(0x200, 4)).unwrap();
         // 1 us later the 0x100 frame is on the wire; a higher-priority frame now waits for it.
         bus.advance_to(1_000);
         c.send(&f(0x080, 0)).unwrap();
@@ -608,6 +646,22 @@ mod tests {
         assert_eq!(log.len(), 4);
         assert_eq!((log[1].queued_ns, log[1].start_ns), (1_000, 135_000), "the SYNC waited for the wire");
         assert_eq!(bus.busy_ns(), 420_000);
+    }
+
+    #[test]
+    fn a_fifo_node_offers_only_its_oldest_frame_and_a_by_id_one_all_of_them() {
+        for (order, want) in [(TxOrder::Fifo, [0x180, 0x300, 0x200]), (TxOrder::ById, [0x180, 0x200, 0x300])] {
+            let bus = MemBus::new().with_bit_rate(1_000_000);
+            let mut a = bus.endpoint();
+            a.set_tx_order(order);
+            let mut b = bus.endpoint();
+            let mut rx = bus.endpoint();
+            a.send(&f(0x300, 8)).unwrap();
+            a.send(&f(0x200, 8)).unwrap();
+            b.send(&f(0x180, 8)).unwrap();
+            let got: Vec<u32> = (0..3).map(|_| rx.recv(u64::MAX).unwrap().unwrap().frame.raw_id()).collect();
+            assert_eq!(got, want, "{order:?}");
+        }
     }
 
     #[test]

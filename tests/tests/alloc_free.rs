@@ -148,11 +148,11 @@ fn no_allocation_in_100k_cycles_with_moves_modes_a_fault_and_a_reset() {
 
 #[test]
 fn no_allocation_on_the_timed_bus_with_moves_and_frames_waiting_for_the_wire() {
-    // 2 drives at 700 us on a 1 Mbit/s bus: 94 % of the frame budget, so frames queue behind
-    // each other and the heartbeats every cycle; the bit-rate model's queues must not grow.
+    // 2 drives at 800 us on a 1 Mbit/s bus: 84 % of the frame budget, so frames queue behind
+    // each other and behind the heartbeats; the bit-rate model's queues must not grow.
     let text = tandem_daemon::config::EMBEDDED_SIM_TOML
-        .replace("period_us = 1000", "period_us = 700")
-        .replace("receive_window_us = 600", "receive_window_us = 510");
+        .replace("period_us = 1000", "period_us = 800")
+        .replace("receive_window_us = 600", "receive_window_us = 610");
     let cfg = Config::from_toml("config/sim.toml", &text).unwrap();
     let plant = embedded::plant_for(&cfg).unwrap();
     let bus = MemBus::new().with_bit_rate(1_000_000);
