@@ -334,3 +334,36 @@ fn no_allocation_recording_every_command_and_refused_sends() {
     assert!(stats.send_errors > 0, "{stats:?}");
     std::fs::remove_file(&path).ok();
 }
+
+#[test]
+fn no_allocation_on_the_timed_bus_with_moves_and_frames_waiting_for_the_wire() {
+    // 2 drives at 800 us on a 1 Mbit/s bus: 84 % of the frame budget, so frames queue behind
+    // each other and behind the heartbeats; the bit-rate model's queues must not grow.
+    let text = tandem_daemon::config::EMBEDDED_SIM_TOML
+        .replace("period_us = 1000", "period_us = 800")
+        .replace("receive_window_us = 600", "receive_window_us = 610");
+    let cfg = Config::from_toml("config/sim.toml", &text).unwrap();
+    let plant = embedded::plant_for(&cfg).unwrap();
+    let bus = MemBus::new().with_bit_rate(1_000_000);
+    let (st_in, mut st_out) = triple_buffer::triple_buffer(&StatusSnapshot::default());
+    let mut r =
+        embedded::runner_on(&cfg, tandem_daemon::clock::BusClock::new(&bus), &plant, &bus).unwrap().with_status(st_in);
+    r.bring_up().unwrap();
+    r.set_target(30f64.to_radians());
+    for _ in 0..2000 {
+        r.run_cycle();
+    }
+    let mut total = 0;
+    for t in [40.0f64, 20.0, 35.0, 25.0, 30.0] {
+        r.set_target(t.to_radians());
+        let ((), a) = armed(|| {
+            for _ in 0..4_000 {
+                r.run_cycle();
+            }
+        });
+        total += a;
+    }
+    assert_eq!(r.axis_state(), AxisState::Enabled);
+    assert_eq!(st_out.read().missed_frames_total, 0);
+    assert_eq!(total, 0, "{total} allocations in 20,000 cycles on the timed bus");
+}
