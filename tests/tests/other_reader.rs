@@ -1,6 +1,6 @@
 //! Another reader agrees: the `mcap` package from PyPI (a reader tandem does not contain) reads
-//! every kind of file the project writes — a live recording, a file rewritten by `recover`, the
-//! committed fixture — and its message counts agree with tandem's own summary, per topic, per
+//! every kind of file the project writes — a live recording, each segment of a rotated one, a
+//! file rewritten by `recover`, the committed fixture — and its message counts agree with tandem's own summary, per topic, per
 //! direction, per CAN id and per event kind. A file cut short is refused by that strict reader;
 //! `recover` makes it acceptable again.
 //!
@@ -63,13 +63,14 @@ fn python_counts(files: &[&Path]) -> Vec<Value> {
     out.lines().map(|l| serde_json::from_str(l).unwrap()).collect()
 }
 
-/// A stepped session: moves in two modes, a mode change, an EMCY fault and its reset.
-fn session(path: &Path) {
+/// A stepped session: moves in two modes, a mode change, an EMCY fault and its reset. With
+/// `rotate_bytes` the recording is split into segments; returns how many files it wrote.
+fn session(path: &Path, rotate_bytes: Option<u64>) -> u64 {
     let cfg = config_with_mode(Mode::PreloadBias);
     let plant = embedded::plant_for(&cfg).unwrap();
     let bus = MemBus::new();
-    let (mut sink, rec) =
-        recorder::start(RecorderConfig::new(path), &[("config_toml", &cfg.text), ("version", "test")]).unwrap();
+    let rc = RecorderConfig { rotate_bytes, ..RecorderConfig::new(path) };
+    let (mut sink, rec) = recorder::start(rc, &[("config_toml", &cfg.text), ("version", "test")]).unwrap();
     sink.set_lossless(true);
     let (mut commands, cmd_rx) = rtrb::RingBuffer::new(16);
     let mut r =
@@ -90,7 +91,9 @@ fn session(path: &Path) {
     cycles(&mut r, 1500);
     r.shutdown();
     drop(r);
-    assert_eq!(rec.finish().unwrap().dropped, 0);
+    let stats = rec.finish().unwrap();
+    assert_eq!(stats.dropped, 0);
+    stats.files
 }
 
 /// tandem's summary and Python's counts must agree on everything both can count.
@@ -142,7 +145,12 @@ fn agree(name: &str, summary: &Summary, rec: &Recording, py: &Value) {
 #[test]
 fn the_pypi_mcap_reader_agrees_with_tandems_summary_on_every_file_kind() {
     let live = temp("live");
-    session(&live);
+    assert_eq!(session(&live, None), 1);
+    // The same session in segments of about 256 KiB: each must stand alone for the other reader.
+    let rotated = temp("rotated");
+    let n_segments = session(&rotated, Some(256 * 1024));
+    assert!(n_segments >= 3, "{n_segments} segments");
+    let segments: Vec<PathBuf> = (0..n_segments).map(|i| recorder::segment_path(&rotated, i, true)).collect();
     let bytes = std::fs::read(&live).unwrap();
     // Cut inside the data, past the first chunks: a SIGKILL mid-recording.
     let cut = temp("cut");
@@ -156,13 +164,23 @@ fn the_pypi_mcap_reader_agrees_with_tandems_summary_on_every_file_kind() {
     let files: [(&str, &Path); 3] = [("live", &live), ("recovered", &recovered), ("fixture", &fixture)];
     let mut paths: Vec<&Path> = files.iter().map(|(_, p)| *p).collect();
     paths.push(&cut);
+    paths.extend(segments.iter().map(PathBuf::as_path));
     let py = python_counts(&paths);
-    assert_eq!(py.len(), 4);
+    assert_eq!(py.len(), 4 + segments.len());
     for ((name, path), counts) in files.iter().zip(&py) {
         let rec = recording::read(path).unwrap();
         let summary = replay::summarize(&rec, None, &mut |_, _| {});
         agree(name, &summary, &rec, counts);
     }
+    // Each segment alone, and all of them together, agree too.
+    let mut total = 0;
+    for (i, (seg, counts)) in segments.iter().zip(&py[4..]).enumerate() {
+        let rec = recording::read(seg).unwrap();
+        let summary = replay::summarize(&rec, None, &mut |_, _| {});
+        agree(&format!("segment {i}"), &summary, &rec, counts);
+        total += counts["statistics_messages"].as_u64().unwrap();
+    }
+    assert_eq!(total, py[0]["statistics_messages"].as_u64().unwrap(), "the segments add up to the unsplit file");
     // The live session had its fault: events of several kinds were compared.
     let kinds = py[0]["events_by_kind"].as_object().unwrap();
     assert!(kinds.contains_key("fault") && kinds.contains_key("fault_reset"), "{kinds:?}");
@@ -174,7 +192,7 @@ fn the_pypi_mcap_reader_agrees_with_tandems_summary_on_every_file_kind() {
         bytes.len(),
         partial.messages.len()
     );
-    for p in [&live, &cut, &recovered] {
+    for p in [&live, &cut, &recovered].into_iter().chain(&segments) {
         let _ = std::fs::remove_file(p);
     }
 }
