@@ -8,6 +8,7 @@
 pub mod api;
 pub mod calibration;
 pub mod clock;
+pub mod cob;
 pub mod config;
 pub mod control;
 #[cfg(feature = "sim")]

@@ -22,8 +22,8 @@ use tandem_daemon::recorder::{self, RecordSink, Recorder, RecorderConfig};
 use tandem_daemon::runner::{CoSim, NoSim, Runner};
 use tandem_daemon::service_config::{self, CONTROL_STACK_KIB, RealtimeConfig};
 use tandem_daemon::telemetry::{Command, LiveParams, StatusSnapshot};
+use tandem_drivers::CanBus;
 use tandem_drivers::socketcan_bus::SocketCanBus;
-use tandem_drivers::{CanBus, IdFilter};
 
 /// Position one geared output with two or more torque-mode CANopen drives.
 ///
@@ -98,22 +98,6 @@ fn summary(cfg: &Config) -> String {
     )
 }
 
-/// The kernel filters for the frames this axis needs: TPDOs, EMCY, SDO replies, heartbeats.
-fn filters(cfg: &Config) -> Vec<IdFilter> {
-    let mut f = Vec::new();
-    for d in &cfg.axis.drives {
-        let id = u16::from(d.node_id);
-        for base in [0x080, 0x180, 0x580, 0x700] {
-            f.push(IdFilter::exact(base + id));
-        }
-    }
-    let e = u16::from(cfg.axis.output_encoder.node_id);
-    for base in [0x080, 0x280, 0x580, 0x700] {
-        f.push(IdFilter::exact(base + e));
-    }
-    f
-}
-
 fn recording_path(cfg: &Config, args: &Args) -> Option<PathBuf> {
     if let Some(p) = &args.record {
         return Some(p.clone());
@@ -165,7 +149,8 @@ fn run(args: &Args) -> Result<(), String> {
     }
     let plant = match &cfg.bus {
         Some(b) => Plant::Hardware(
-            SocketCanBus::open(&b.interface, &filters(&cfg), true).map_err(|e| format!("{}: bus: {e}", cfg.source))?,
+            SocketCanBus::open(&b.interface, &tandem_daemon::cob::receive_filters(&cfg), true)
+                .map_err(|e| format!("{}: bus: {e}", cfg.source))?,
         ),
         #[cfg(feature = "sim")]
         None => Plant::Embedded,

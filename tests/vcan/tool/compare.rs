@@ -3,8 +3,8 @@
 //! The wire is split by direction as the daemon sees it:
 //! - tx: the identifiers only the daemon sends (NMT 0x000, SYNC 0x080, RPDO1 0x200+n, SDO
 //!   requests 0x600+n, its heartbeat 0x700+own id);
-//! - rx: what the daemon's kernel filters accept (the same list as `filters()` in
-//!   `daemon/src/bin/tandemd.rs`: 0x080/0x180/0x580/0x700 + drive, 0x080/0x280/0x580/0x700 +
+//! - rx: what the daemon's kernel filters accept (`tandem_daemon::cob::receive_filters`, the
+//!   list tandemd gives its socket: 0x080/0x180/0x580/0x700 + drive, 0x080/0x280/0x580/0x700 +
 //!   encoder) plus error frames (its socket asks for every error class);
 //! - everything else is for other nodes: the kernel drops it before the daemon, so it must not
 //!   be in the recording.
@@ -35,22 +35,7 @@ pub struct AxisIds {
 
 impl AxisIds {
     pub fn from_config(cfg: &Config) -> Self {
-        let master = u32::from(cfg.daemon.node_id);
-        let enc = u16::from(cfg.axis.output_encoder.node_id);
-        let mut tx = vec![0x000, 0x080, 0x700 + master, 0x600 + u32::from(enc)];
-        let mut rx = Vec::new();
-        for d in &cfg.axis.drives {
-            let n = u16::from(d.node_id);
-            tx.push(0x200 + u32::from(n));
-            tx.push(0x600 + u32::from(n));
-            for base in [0x080, 0x180, 0x580, 0x700] {
-                rx.push(IdFilter::exact(base + n));
-            }
-        }
-        for base in [0x080, 0x280, 0x580, 0x700] {
-            rx.push(IdFilter::exact(base + enc));
-        }
-        Self { tx, rx }
+        Self { tx: tandem_daemon::cob::transmit_ids(cfg), rx: tandem_daemon::cob::receive_filters(cfg) }
     }
 
     /// Direction of a wire frame for the daemon; `None` = for other nodes (kernel-filtered).
