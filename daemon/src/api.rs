@@ -823,6 +823,9 @@ pub struct ServerSettings {
     pub watchdog_interval: Option<Duration>,
     /// The daemon's calibration job (None: the `calibrat*` commands answer `bad_state`).
     pub calibration: Option<std::sync::Arc<CalibrationService>>,
+    /// The recording's request log (`/api/requests`): every request that commands the axis or
+    /// is refused, with the client's credentials (None: not recording).
+    pub api_log: Option<crate::recorder::ApiLog>,
 }
 
 impl ServerSettings {
@@ -836,6 +839,7 @@ impl ServerSettings {
             config: ConfigView::default(),
             watchdog_interval: None,
             calibration: None,
+            api_log: None,
         }
     }
 
@@ -1073,6 +1077,7 @@ async fn serve(listener: UnixListener, shared: Shared, mut stop: tokio::sync::on
                         tokio::task::spawn_local(refuse(stream, code::BUSY, msg));
                         continue;
                     }
+                    let peer = stream.peer_cred().ok().map(|c| Peer { uid: c.uid(), gid: c.gid(), pid: c.pid() });
                     let access = match stream.peer_cred() {
                         Ok(cred) => {
                             let gids = if api.uses_groups() { peer_groups(cred.gid(), cred.pid()) } else { vec![cred.gid()] };
@@ -1103,7 +1108,7 @@ async fn serve(listener: UnixListener, shared: Shared, mut stop: tokio::sync::on
                         s.next_conn
                     };
                     let slot = ClientSlot { shared: Rc::clone(&shared), conn };
-                    tokio::task::spawn_local(connection(stream, Rc::clone(&shared), slot, access, Rc::clone(&wake_sampler)));
+                    tokio::task::spawn_local(connection(stream, Rc::clone(&shared), slot, access, peer, Rc::clone(&wake_sampler)));
                 }
                 Err(e) => {
                     tracing::warn!("accept failed: {e}");
@@ -1144,6 +1149,7 @@ async fn connection(
     shared: Rc<RefCell<Shared>>,
     slot: ClientSlot,
     access: Access,
+    peer: Option<Peer>,
     wake_sampler: Rc<tokio::sync::Notify>,
 ) {
     let (read_half, write_half) = stream.into_split();
@@ -1175,7 +1181,11 @@ async fn connection(
                 Err(_) => error_reply(&Value::Null, code::BAD_JSON, "request is not valid UTF-8"),
                 // A blank line is not a request: no reply, so `socat` users can press Enter.
                 Ok(s) if s.trim().is_empty() => continue,
-                Ok(s) => answer(s, &shared, slot.conn, access, &out, &wake_sampler),
+                Ok(s) => {
+                    let reply = answer(s, &shared, slot.conn, access, &out, &wake_sampler);
+                    log_request(&shared.borrow(), slot.conn, peer, s, &reply);
+                    reply
+                }
             },
         };
         // Replies are never dropped: this waits for room in this client's own queue.
@@ -1191,6 +1201,50 @@ async fn connection(
         let _ = writer_task.await;
     }
     drop(slot);
+}
+
+/// The client at the other end of a connection (SO_PEERCRED).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Peer {
+    uid: u32,
+    gid: u32,
+    pid: Option<i32>,
+}
+
+/// Logs a request to the recording when it commands the axis or was refused; status queries
+/// (the bulk of the traffic) are not logged.
+fn log_request(shared: &Shared, conn: u64, peer: Option<Peer>, line: &str, reply: &Value) {
+    let Some(log) = shared.settings.api_log.as_ref() else { return };
+    let ok = reply.get("ok") == Some(&Value::Bool(true));
+    if ok {
+        let cmd = serde_json::from_str::<Value>(line)
+            .ok()
+            .and_then(|v| v.get("cmd").and_then(Value::as_str).map(str::to_owned));
+        let commands = cmd.is_some_and(|c| COMMANDS.iter().any(|(name, needs)| *needs && *name == c));
+        if !commands {
+            return;
+        }
+    }
+    let mut request = line.trim_end().to_owned();
+    if request.len() > crate::recorder::ApiRecord::MAX_REQUEST_BYTES {
+        let mut cut = crate::recorder::ApiRecord::MAX_REQUEST_BYTES;
+        while !request.is_char_boundary(cut) {
+            cut -= 1;
+        }
+        request.truncate(cut);
+    }
+    let error = reply.get("error");
+    let text = |k: &str| error.and_then(|e| e.get(k)).and_then(Value::as_str).map(str::to_owned);
+    log.push(crate::recorder::ApiRecord {
+        t_ns: tandem_drivers::clock::monotonic_now_ns(),
+        conn,
+        uid: peer.map_or(u32::MAX, |p| p.uid),
+        gid: peer.map_or(u32::MAX, |p| p.gid),
+        pid: peer.and_then(|p| p.pid),
+        request,
+        reply: if ok { "ok".to_owned() } else { text("code").unwrap_or_else(|| "error".to_owned()) },
+        message: text("message"),
+    });
 }
 
 /// Answers one request: reads the latest snapshot, parses, and carries out the action.

@@ -78,6 +78,8 @@ pub const TOPIC_EVENTS: &str = "/events";
 pub const TOPIC_COMMANDS: &str = "/commands";
 /// Topic of the channel of frames the bus refused.
 pub const TOPIC_SEND_ERRORS: &str = "/can/send_errors";
+/// Topic of the API request log: who asked for what, and the answer.
+pub const TOPIC_API: &str = "/api/requests";
 /// Name of the MCAP Metadata record holding the run's metadata pairs.
 pub const METADATA_NAME: &str = "tandem";
 
@@ -190,6 +192,23 @@ const SCHEMA_COMMAND: &str = r#"{
   "required": ["t_ns", "command", "target_rad", "velocity_limit_rad_s", "accel_limit_rad_s2", "mode", "params"]
 }"#;
 
+const SCHEMA_API: &str = r#"{
+  "title": "tandem.ApiRequest",
+  "description": "A request a client sent over tandemd's socket that commands the axis or was refused, with the client's credentials and the reply. Status queries are not logged.",
+  "type": "object",
+  "properties": {
+    "t_ns": {"type": "integer", "minimum": 0, "description": "CLOCK_MONOTONIC when the request was answered (the daemon clock)"},
+    "conn": {"type": "integer", "minimum": 1, "description": "Connection number, counted from 1 since the daemon started"},
+    "uid": {"type": "integer", "minimum": 0, "description": "Peer uid (SO_PEERCRED)"},
+    "gid": {"type": "integer", "minimum": 0, "description": "Peer primary gid"},
+    "pid": {"type": ["integer", "null"], "description": "Peer process id, where the kernel gave one"},
+    "request": {"type": "string", "description": "The request line as received (cut at 1024 bytes)"},
+    "reply": {"type": "string", "description": "ok, or the error code of the reply"},
+    "message": {"type": ["string", "null"], "description": "The error message of a refused request"}
+  },
+  "required": ["t_ns", "conn", "uid", "gid", "pid", "request", "reply", "message"]
+}"#;
+
 const SCHEMA_SEND_ERROR: &str = r#"{
   "title": "tandem.SendError",
   "description": "A frame tandemd tried to send and the bus refused; it is not in /can/frames.",
@@ -214,9 +233,10 @@ const CHANNELS: [(&str, &str, &str); N_CHANNELS] = [
     (TOPIC_EVENTS, "tandem.Event", SCHEMA_EVENT),
     (TOPIC_COMMANDS, "tandem.Command", SCHEMA_COMMAND),
     (TOPIC_SEND_ERRORS, "tandem.SendError", SCHEMA_SEND_ERROR),
+    (TOPIC_API, "tandem.ApiRequest", SCHEMA_API),
 ];
 
-const N_CHANNELS: usize = 5;
+const N_CHANNELS: usize = 6;
 
 /// Where and how to record.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -297,13 +317,15 @@ pub fn segment_path(base: &Path, index: u64, rotates: bool) -> PathBuf {
 /// Counts from a finished recording (all its segments).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct RecorderStats {
-    /// Messages written: `frames + cycles + events + commands + send_errors`.
+    /// Messages written: `frames + cycles + events + commands + send_errors + api_requests`.
     pub messages: u64,
     pub frames: u64,
     pub cycles: u64,
     pub events: u64,
     pub commands: u64,
     pub send_errors: u64,
+    /// API requests logged (from the API thread's own queue).
+    pub api_requests: u64,
     /// Records dropped because the ring was full.
     pub dropped: u64,
     /// Records discarded while the recorder could not write (after an I/O error).
@@ -391,6 +413,83 @@ struct Shared {
     failures: AtomicU64,
 }
 
+/// One API request, as the API thread logs it (see [`ApiLog`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ApiRecord {
+    /// CLOCK_MONOTONIC when the request was answered.
+    pub t_ns: u64,
+    pub conn: u64,
+    pub uid: u32,
+    pub gid: u32,
+    pub pid: Option<i32>,
+    /// The request line (the API cuts it at [`ApiRecord::MAX_REQUEST_BYTES`]).
+    pub request: String,
+    /// `ok`, or the reply's error code.
+    pub reply: String,
+    pub message: Option<String>,
+}
+
+impl ApiRecord {
+    /// Longest request text kept.
+    pub const MAX_REQUEST_BYTES: usize = 1024;
+}
+
+#[derive(Serialize)]
+struct ApiMsg<'a> {
+    t_ns: u64,
+    conn: u64,
+    uid: u32,
+    gid: u32,
+    pid: Option<i32>,
+    request: &'a str,
+    reply: &'a str,
+    message: Option<&'a str>,
+}
+
+impl<'a> From<&'a ApiRecord> for ApiMsg<'a> {
+    fn from(a: &'a ApiRecord) -> Self {
+        Self {
+            t_ns: a.t_ns,
+            conn: a.conn,
+            uid: a.uid,
+            gid: a.gid,
+            pid: a.pid,
+            request: &a.request,
+            reply: &a.reply,
+            message: a.message.as_deref(),
+        }
+    }
+}
+
+/// Queue capacity of the API request log, in requests.
+const API_QUEUE_CAPACITY: usize = 4096;
+
+/// The API thread's end of the recorder: the request log of `/api/requests`. Cloned into every
+/// connection; pushing never waits for the recorder (a full queue drops and counts). It is
+/// never used on the control thread.
+#[derive(Debug, Clone)]
+pub struct ApiLog {
+    producer: Arc<std::sync::Mutex<rtrb::Producer<ApiRecord>>>,
+    dropped: Arc<AtomicU64>,
+}
+
+impl ApiLog {
+    pub fn push(&self, record: ApiRecord) {
+        let full = match self.producer.lock() {
+            Ok(mut p) => p.push(record).is_err(),
+            Err(_) => true,
+        };
+        if full {
+            self.dropped.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    /// Requests not logged because the queue was full.
+    pub fn dropped(&self) -> u64 {
+        self.dropped.load(Ordering::Relaxed)
+    }
+}
+
 /// The control thread's end of the recorder: push records, never wait.
 #[derive(Debug)]
 pub struct RecordSink {
@@ -460,6 +559,7 @@ pub(crate) fn memory_sink(capacity: usize) -> (RecordSink, rtrb::Consumer<Record
 pub struct Recorder {
     running: Option<Running>,
     shared: Arc<Shared>,
+    api_log: ApiLog,
 }
 
 #[derive(Debug)]
@@ -469,6 +569,11 @@ struct Running {
 }
 
 impl Recorder {
+    /// The request log for the API thread (`/api/requests`).
+    pub fn api_log(&self) -> ApiLog {
+        self.api_log.clone()
+    }
+
     /// Stops the thread after it has written everything still queued, finishes the current
     /// segment and returns the counts, or the error that keeps the recorder from writing now
     /// (a failure it recovered from is only counted in [`RecorderStats::failures`]).
@@ -687,6 +792,8 @@ fn start_with<O: Opener>(
     let segment = open_segment(&mut opener, &cfg, &metadata, 0)?;
 
     let (producer, consumer) = rtrb::RingBuffer::new(cfg.queue_capacity);
+    let (api_producer, api_consumer) = rtrb::RingBuffer::new(API_QUEUE_CAPACITY);
+    let api_log = ApiLog { producer: Arc::new(std::sync::Mutex::new(api_producer)), dropped: Arc::default() };
     let shared = Arc::new(Shared::default());
     shared.files.store(1, Ordering::Relaxed);
     let stop = Arc::new(AtomicBool::new(false));
@@ -710,13 +817,13 @@ fn start_with<O: Opener>(
         let stop = Arc::clone(&stop);
         std::thread::Builder::new()
             .name(THREAD_NAME.to_owned())
-            .spawn(move || worker.run(consumer, &stop))
+            .spawn(move || worker.run(consumer, api_consumer, &stop))
             .map_err(RecorderError::Spawn)?
     };
 
     Ok((
         RecordSink { producer, shared: Arc::clone(&shared), lossless: false },
-        Recorder { running: Some(Running { stop, thread }), shared },
+        Recorder { running: Some(Running { stop, thread }), shared, api_log },
     ))
 }
 
@@ -753,7 +860,12 @@ struct Worker<O: Opener> {
 }
 
 impl<O: Opener> Worker<O> {
-    fn run(mut self, mut consumer: rtrb::Consumer<Record>, stop: &AtomicBool) -> Result<RecorderStats, RecorderError> {
+    fn run(
+        mut self,
+        mut consumer: rtrb::Consumer<Record>,
+        mut api: rtrb::Consumer<ApiRecord>,
+        stop: &AtomicBool,
+    ) -> Result<RecorderStats, RecorderError> {
         loop {
             // Read the flag before counting what is queued: whatever was pushed before finish()
             // set it is in the ring by now, so the last pass takes it. Each pass takes only what
@@ -766,6 +878,14 @@ impl<O: Opener> Worker<O> {
                     Err(_) => break,
                 }
             }
+            let api_queued = api.slots();
+            for _ in 0..api_queued {
+                match api.pop() {
+                    Ok(a) => self.write_api(&a),
+                    Err(_) => break,
+                }
+            }
+            let queued = queued + api_queued;
             if stopping {
                 break;
             }
@@ -779,24 +899,8 @@ impl<O: Opener> Worker<O> {
 
     fn write(&mut self, record: &Record) {
         let t_ns = record_time(record);
-        if self.segment.is_none() {
-            self.try_resume(t_ns);
-        }
-        if self.segment.is_none() {
-            self.stats.lost += 1;
-            self.shared.lost.fetch_add(1, Ordering::Relaxed);
+        if !self.admit(t_ns) {
             return;
-        }
-        // A segment ends after a cycle record, so each starts with a cycle's frames and spans
-        // [start, start + rotate_s); if no cycle record comes (bring-up), twice the limit ends
-        // it anywhere.
-        if (self.last_was_cycle && self.rotation_due(t_ns, 1)) || self.rotation_due(t_ns, 2) {
-            self.rotate(t_ns);
-            if self.segment.is_none() {
-                self.stats.lost += 1;
-                self.shared.lost.fetch_add(1, Ordering::Relaxed);
-                return;
-            }
         }
         self.last_was_cycle = matches!(record, Record::Cycle(_));
         if let Err(err) = self.write_record(record) {
@@ -806,6 +910,53 @@ impl<O: Opener> Worker<O> {
         }
     }
 
+    /// One API request from the API thread's queue, through the same segments.
+    fn write_api(&mut self, a: &ApiRecord) {
+        if !self.admit(a.t_ns) {
+            return;
+        }
+        let result = match self.segment.as_ref() {
+            None => Ok(()),
+            Some(seg) => {
+                self.buf.clear();
+                let path = seg.path.clone();
+                serde_json::to_writer(&mut self.buf, &ApiMsg::from(a))
+                    .map_err(|source| RecorderError::Encode { path, source })
+                    .and_then(|()| self.put(ChannelIndex::Api, a.t_ns))
+            }
+        };
+        if let Err(err) = result {
+            self.fail(err, a.t_ns);
+            self.stats.lost += 1;
+            self.shared.lost.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    /// Resumes or rotates as due before a message at `t_ns`; false if there is no segment to
+    /// write it to (it is counted as lost).
+    fn admit(&mut self, t_ns: u64) -> bool {
+        if self.segment.is_none() {
+            self.try_resume(t_ns);
+        }
+        if self.segment.is_none() {
+            self.stats.lost += 1;
+            self.shared.lost.fetch_add(1, Ordering::Relaxed);
+            return false;
+        }
+        // A segment ends after a cycle record, so each starts with a cycle's frames and spans
+        // [start, start + rotate_s); if no cycle record comes (bring-up), twice the limit ends
+        // it anywhere.
+        if (self.last_was_cycle && self.rotation_due(t_ns, 1)) || self.rotation_due(t_ns, 2) {
+            self.rotate(t_ns);
+            if self.segment.is_none() {
+                self.stats.lost += 1;
+                self.shared.lost.fetch_add(1, Ordering::Relaxed);
+                return false;
+            }
+        }
+        true
+    }
+
     /// Encodes and writes one record to the open segment.
     fn write_record(&mut self, record: &Record) -> Result<(), RecorderError> {
         let Some(seg) = self.segment.as_mut() else { return Ok(()) };
@@ -813,6 +964,12 @@ impl<O: Opener> Worker<O> {
             .encoder
             .encode(record, &mut self.buf)
             .map_err(|source| RecorderError::Encode { path: seg.path.clone(), source })?;
+        self.put(channel, t_ns)
+    }
+
+    /// Writes the message in `self.buf` on `channel` to the open segment.
+    fn put(&mut self, channel: ChannelIndex, t_ns: u64) -> Result<(), RecorderError> {
+        let Some(seg) = self.segment.as_mut() else { return Ok(()) };
         let i = channel as usize;
         let sequence = self.sequences[i].wrapping_add(1);
         let header = MessageHeader { channel_id: seg.channel_ids[i], sequence, log_time: t_ns, publish_time: t_ns };
@@ -831,6 +988,7 @@ impl<O: Opener> Worker<O> {
             ChannelIndex::Events => &mut self.stats.events,
             ChannelIndex::Commands => &mut self.stats.commands,
             ChannelIndex::SendErrors => &mut self.stats.send_errors,
+            ChannelIndex::Api => &mut self.stats.api_requests,
         };
         *count += 1;
         Ok(())
@@ -1032,6 +1190,7 @@ fn stats_metadata(counts: &Counts, dropped: u64) -> Metadata {
         ("events", c[2]),
         ("commands", c[3]),
         ("send_errors", c[4]),
+        ("api_requests", c[5]),
         ("dropped", dropped),
     ];
     Metadata {
@@ -1105,6 +1264,7 @@ pub(crate) enum ChannelIndex {
     Events = 2,
     Commands = 3,
     SendErrors = 4,
+    Api = 5,
 }
 
 /// Turns records into message bytes, reusing its buffers.

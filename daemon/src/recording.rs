@@ -62,7 +62,7 @@ impl Recording {
             return;
         }
         let mut merged = next.stats.clone();
-        for key in ["messages", "frames", "cycles", "events", "commands", "send_errors"] {
+        for key in ["messages", "frames", "cycles", "events", "commands", "send_errors", "api_requests"] {
             let n = |m: &BTreeMap<String, String>| m.get(key).and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
             merged.insert(key.to_owned(), (n(&self.stats) + n(&next.stats)).to_string());
         }

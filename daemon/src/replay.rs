@@ -937,6 +937,7 @@ fn topic_name(ch: recorder::ChannelIndex) -> &'static str {
         recorder::ChannelIndex::Events => TOPIC_EVENTS,
         recorder::ChannelIndex::Commands => TOPIC_COMMANDS,
         recorder::ChannelIndex::SendErrors => TOPIC_SEND_ERRORS,
+        recorder::ChannelIndex::Api => recorder::TOPIC_API,
     }
 }
 
@@ -976,6 +977,8 @@ pub fn verify(
         .enumerate()
         .filter(|(_, m)| exactness == Exactness::Bytes || !is_master_heartbeat(&m.topic, &m.data, master_hb))
         .filter(|(_, m)| !is_recorder_event(&m.topic, &m.data))
+        // Who asked for what is the API thread's log; the control law does not make it.
+        .filter(|(_, m)| m.topic != recorder::TOPIC_API)
         .map(|(index, m): (usize, &RawMessage)| Item { index, topic: &m.topic, log_time: m.log_time, data: &m.data })
         .collect();
     // The cycle each recorded message belongs to.

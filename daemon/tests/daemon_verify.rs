@@ -94,6 +94,16 @@ fn a_tandemd_recording_verifies_through_its_shutdown() {
         std::thread::sleep(Duration::from_millis(ms));
     }
 
+    // Straight from this process: a refused move, an unknown command and a status query. The
+    // first two must be in the request log with this process's credentials, the third not.
+    let mut client = tandem_daemon::api::Client::connect(&socket).unwrap();
+    let far = client.request(&serde_json::json!({"cmd": "move", "position": 400, "unit": "deg"})).unwrap();
+    assert_eq!(far["ok"], false, "{far}");
+    let bogus = client.request(&serde_json::json!({"cmd": "bogus"})).unwrap();
+    assert_eq!(bogus["ok"], false, "{bogus}");
+    assert_eq!(client.request(&serde_json::json!({"cmd": "status"})).unwrap()["ok"], true);
+    drop(client);
+
     kill(Pid::from_raw(child.id() as i32), Signal::SIGTERM).unwrap();
     let t1 = Instant::now();
     let status = loop {
@@ -128,6 +138,37 @@ fn a_tandemd_recording_verifies_through_its_shutdown() {
     }
     // The shutdown's own disable comes last (after its stop, if the axis was running).
     assert_eq!(commands.last().map(String::as_str), Some("disable"), "{commands:?}");
+
+    // The request log: who asked for what (`/api/requests`).
+    let requests: Vec<serde_json::Value> = rec
+        .messages
+        .iter()
+        .filter(|m| m.topic == "/api/requests")
+        .map(|m| serde_json::from_slice(&m.data).unwrap())
+        .collect();
+    let uid = nix::unistd::geteuid().as_raw();
+    let ok_cmds: Vec<String> = requests
+        .iter()
+        .filter(|r| r["reply"] == "ok")
+        .map(|r| serde_json::from_str::<serde_json::Value>(r["request"].as_str().unwrap()).unwrap()["cmd"].to_string())
+        .collect();
+    for want in ["\"move\"", "\"set_mode\"", "\"stop\"", "\"disable\"", "\"enable\""] {
+        assert!(ok_cmds.iter().any(|c| c == want), "no {want} in the request log: {ok_cmds:?}");
+    }
+    assert!(requests.iter().all(|r| r["uid"] == uid && r["pid"].is_i64()), "{requests:?}");
+    assert!(!requests.iter().any(|r| r["request"].as_str().unwrap().contains("\"status\"")), "status is not logged");
+    let mine: Vec<&serde_json::Value> = requests.iter().filter(|r| r["pid"] == i64::from(std::process::id())).collect();
+    assert_eq!(mine.len(), 2, "the refused move and the unknown cmd: {mine:?}");
+    assert_eq!(mine[0]["reply"], far["error"]["code"], "{mine:?}");
+    assert_eq!(mine[1]["reply"], "unknown_cmd", "{mine:?}");
+    assert!(mine[1]["message"].as_str().unwrap().contains("bogus"), "{mine:?}");
+    eprintln!(
+        "request log: {} requests, {} accepted; refused: {} / {}",
+        requests.len(),
+        ok_cmds.len(),
+        mine[0]["reply"],
+        mine[1]["reply"]
+    );
 
     let out =
         Command::new(env!("CARGO_BIN_EXE_tandem-replay")).arg(&files[0]).arg("--verify").arg("-q").output().unwrap();

@@ -197,6 +197,7 @@ fn run(args: &Args) -> Result<(), String> {
         period_ns: cfg.daemon.period_ns,
         config: ConfigView::from_config(&cfg),
         watchdog_interval,
+        api_log: recorder.as_ref().map(Recorder::api_log),
     };
     let server = api::spawn(listen, status_out, cmd_tx, settings).map_err(|e| e.to_string())?;
     tracing::info!("{}", summary(&cfg));
