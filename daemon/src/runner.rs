@@ -200,8 +200,6 @@ pub struct Runner<B: CanBus, C: Clock, S: CoSim> {
     slew_grace: u32,
     /// Offset left when a slew limit ends, fading to zero (bumpless release).
     transfer_nm: [f64; MAX_DRIVES],
-    /// The law's torques of the last cycle.
-    last_law_nm: [f64; MAX_DRIVES],
     /// eps(y*) and delta(y*) tables, if the axis is calibrated.
     calibration: Option<crate::calibration::Table>,
     timing_now: TimingSnapshot,
@@ -335,7 +333,6 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             enabling_drives: false,
             slew_grace: 0,
             transfer_nm: [0.0; MAX_DRIVES],
-            last_law_nm: [0.0; MAX_DRIVES],
             calibration: cfg.calibration.clone(),
             timing_now: TimingSnapshot::default(),
             lateness: LatenessHistogram::default(),
@@ -474,11 +471,6 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
                 Some(o) => self.ctl.set_offsets(o.eps_rad, o.delta_rad),
                 None => self.ctl.clear_offsets(),
             }
-        }
-        if ok && self.ramp == Ramp::None && self.slew {
-            // A slew limit would only lag the move; what it still holds back fades instead.
-            let law = self.last_law_nm;
-            self.release_slew(&law);
         }
         if ok {
             self.event(EventKind::MoveAccepted { target_rad });
@@ -994,18 +986,29 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
 
     /// Change the mode with the preload ramped, never stepped.
     fn set_mode(&mut self, mode: Mode) {
-        if !matches!(self.axis_state, AxisState::Enabled | AxisState::Degraded) || mode == self.ctl.mode() {
+        // The law is still in its preload mode while the preload ramps out towards `single`:
+        // asking for that mode again turns the ramp back.
+        let turn_back = self.ramp == Ramp::ToSingle && mode == self.ctl.mode();
+        if !matches!(self.axis_state, AxisState::Enabled | AxisState::Degraded)
+            || (mode == self.ctl.mode() && !turn_back)
+        {
             return;
         }
         let healthy = self.active.iter().take(self.n).filter(|a| **a).count();
         if mode != Mode::Single && (healthy < 2 || (mode == Mode::PreloadBias && self.encoder_lost)) {
             return;
         }
-        if mode == Mode::Single {
+        if turn_back {
+            self.ramp = Ramp::PreloadIn;
+        } else if mode == Mode::Single {
             self.ramp = Ramp::ToSingle;
         } else {
+            // Between `preload` and `preload_bias` the eps stay: the preload carries on from
+            // where it is (only delta restarts, under the slew limit). From `single` it ramps
+            // in from zero.
+            let scale = if self.ctl.mode() == Mode::Single { 0.0 } else { self.ctl.preload_scale() };
             self.ctl.set_mode(mode);
-            self.ctl.set_preload_scale(0.0);
+            self.ctl.set_preload_scale(scale);
             self.ramp = Ramp::PreloadIn;
         }
         self.slew = true;
@@ -1123,6 +1126,9 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
                 if scale <= 0.0 {
                     self.ctl.set_mode_bumpless(Mode::Single, &self.last_cmd_nm);
                     self.ramp = Ramp::None;
+                    // The other drives' torque falls to zero here: limited, even if a move
+                    // released the limit earlier in the ramp.
+                    self.slew = true;
                 }
             }
             Ramp::Out | Ramp::None => {}
@@ -1159,7 +1165,6 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         }
         let dt = self.timing.period_ns as f64 * 1e-9;
         let out = self.ctl.step(&inputs, dt);
-        self.last_law_nm = out.torque_nm;
         let mut missed = 0u32;
         let mut settled = true;
         for i in 0..self.n {
@@ -1200,13 +1205,20 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             self.last_cw[i] = cw.0;
             self.send(DriveRpdo { controlword: cw.0, target_torque: pm }.encode(d.node));
         }
-        // After a ramp the limit stays until the law's torque is reached, for at most
-        // SLEW_GRACE_CYCLES (a move ends it at once: see `move_to`). Rate-limiting a feedback
-        // loop for long makes it lag and oscillate, so the limit is only for transitions.
+        // The slew limit holds only while the profile is at rest. A transition that starts or
+        // comes to a switch in motion, or a move that starts in one, is limited for that one
+        // cycle; then what the limit holds back becomes an offset fading at the ramp's rate,
+        // while the ramp goes on in the preload and torque scales (which step by its limit at
+        // most). Rate-limiting a moving position loop makes it lag, then overshoot into a
+        // following-error fault (a move sent during a mode change's ramp did). At rest, after a
+        // ramp, the limit stays until the law's torque is reached, for at most
+        // SLEW_GRACE_CYCLES; the disable ramp at rest keeps it to the end.
         let ramping = self.slew;
-        if self.slew && self.ramp == Ramp::None && self.axis_state != AxisState::Disabling {
+        let moving = !self.ctl.profile().done();
+        let at_rest_release = self.ramp == Ramp::None && self.axis_state != AxisState::Disabling;
+        if self.slew && (moving || at_rest_release) {
             self.slew_grace = self.slew_grace.saturating_sub(1);
-            if settled || self.slew_grace == 0 {
+            if moving || settled || self.slew_grace == 0 {
                 self.release_slew(&out.torque_nm);
             }
         } else {

@@ -9,7 +9,7 @@ use tandem_daemon::config::Config;
 use tandem_daemon::embedded;
 use tandem_daemon::recorder::{self, RecorderConfig};
 use tandem_daemon::recording;
-use tandem_daemon::telemetry::{AxisState, Command, Mode, Policy};
+use tandem_daemon::telemetry::{AxisState, Command, FaultCode, Mode, Policy};
 use tandem_drivers::MemBus;
 use tandem_drivers::cia402::State402;
 use tandem_sim::faults::{Fault, FaultKind};
@@ -222,4 +222,164 @@ fn live_parameters_apply_in_motion_and_keep_the_rest() {
     assert!(vmax <= 30f64.to_radians() + 1e-9, "profile velocity {} deg/s", vmax.to_degrees());
     assert!(vmax > 29f64.to_radians());
     assert_eq!(r.last_fault(), None);
+}
+
+/// What a move sent around a transition did.
+struct MoveTrace {
+    fault: Option<(u8, FaultCode)>,
+    /// Largest change of the preload scale (the fraction of every eps in force) in one cycle.
+    worst_scale_step: f64,
+    /// Largest torque step of drive 1 in one cycle once the law worked in `single` (drive 1 then
+    /// carries only what the slew limit left behind, fading).
+    worst_idle_drive_step_nm: f64,
+    worst_step_nm: f64,
+    in_position_after_ms: Option<u64>,
+    error_deg: f64,
+    state: AxisState,
+}
+
+/// From rest at 40 deg: `before` commands (each followed by its number of cycles), a move to
+/// 25 deg, and `during` commands at given cycles of the move; 4 s in all.
+fn move_around_a_ramp(
+    policy: Policy,
+    before: &[(Command, u64)],
+    during: &[(u64, Command)],
+    lose_drive_at: Option<u64>,
+) -> MoveTrace {
+    let cfg = policy_config(policy);
+    let (mut tx, rx) = rtrb::RingBuffer::new(8);
+    let mut r = embedded::runner(&cfg, StepClock::new(), Some(3)).unwrap().with_commands(rx);
+    r.bring_up().unwrap();
+    assert!(r.set_target(40f64.to_radians()));
+    run(&mut r, 2500);
+    for (c, gap) in before {
+        tx.push(*c).unwrap();
+        run(&mut r, *gap);
+    }
+    let target = 25f64.to_radians();
+    tx.push(Command::move_to(target)).unwrap();
+    let torque = |r: &tandem_tests::SimRunner| [0, 1].map(|i| r.sim().emulator().applied_torque_nm(i));
+    let mut last = torque(&r);
+    let mut last_scale = r.controller().preload_scale();
+    let mut t = MoveTrace {
+        fault: None,
+        worst_scale_step: 0.0,
+        worst_idle_drive_step_nm: 0.0,
+        worst_step_nm: 0.0,
+        in_position_after_ms: None,
+        error_deg: 0.0,
+        state: AxisState::Starting,
+    };
+    for k in 0..4000u64 {
+        if lose_drive_at == Some(k) {
+            r.sim_mut().inject(Fault::node(2, FaultKind::Drop { fraction: 1.0 }));
+        }
+        for (at, c) in during {
+            if *at == k {
+                tx.push(*c).unwrap();
+            }
+        }
+        r.run_cycle();
+        let now = torque(&r);
+        for i in 0..2 {
+            if now[i] != 0.0 || last[i] == 0.0 {
+                t.worst_step_nm = t.worst_step_nm.max((now[i] - last[i]).abs());
+            }
+        }
+        if r.controller().mode() == Mode::Single && lose_drive_at.is_none() {
+            t.worst_idle_drive_step_nm = t.worst_idle_drive_step_nm.max((now[1] - last[1]).abs());
+        }
+        last = now;
+        let scale = r.controller().preload_scale();
+        t.worst_scale_step = t.worst_scale_step.max((scale - last_scale).abs());
+        last_scale = scale;
+        if t.fault.is_none() {
+            t.fault = r.last_fault();
+        }
+        if t.in_position_after_ms.is_none() && r.in_position() {
+            t.in_position_after_ms = Some(k);
+        }
+    }
+    t.error_deg = (r.output_position_rad() - target).to_degrees();
+    t.state = r.axis_state();
+    t
+}
+
+/// (name, policy, before, during, drive lost at, mode it ends in)
+type Case<'a> = (&'a str, Policy, &'a [(Command, u64)], &'a [(u64, Command)], Option<u64>, Mode);
+
+#[test]
+fn a_move_during_any_ramp_lands_without_a_fault_and_the_preload_never_steps() {
+    use Command::SetMode;
+    let cfg = policy_config(Policy::StopAll);
+    let ramp_cycles = cfg.supervision.preload_ramp_ns / cfg.daemon.period_ns;
+    let ramp_step = 1.0 / ramp_cycles as f64;
+    let allowed = cfg.axis.drives[0].torque_limit_nm * ramp_step + 0.25 * 20.0 / 1000.0 + 1e-9;
+    let backlash_deg = 1.0;
+    let stop = Policy::StopAll;
+    // (name, policy, before, during, drive lost at, mode it ends in)
+    let cases: [Case; 8] = [
+        ("a plain move (no ramp)", stop, &[], &[], None, Mode::PreloadBias),
+        // The reported bug: a following-error fault 118 ms into the move.
+        (
+            "preload, preload_bias, move",
+            stop,
+            &[(SetMode(Mode::Preload), 1), (SetMode(Mode::PreloadBias), 1)],
+            &[],
+            None,
+            Mode::PreloadBias,
+        ),
+        ("single (preload ramps out), move", stop, &[(SetMode(Mode::Single), 1)], &[], None, Mode::Single),
+        (
+            "single, preload_bias (ramps in from zero), move",
+            stop,
+            &[(SetMode(Mode::Single), 400), (SetMode(Mode::PreloadBias), 1)],
+            &[],
+            None,
+            Mode::PreloadBias,
+        ),
+        ("move, single during it", stop, &[], &[(40, SetMode(Mode::Single))], None, Mode::Single),
+        ("move, preload during it", stop, &[], &[(40, SetMode(Mode::Preload))], None, Mode::Preload),
+        ("move, a drive lost during it (degrade)", Policy::Degrade, &[], &[], Some(40), Mode::Single),
+        ("a drive lost (degrade ramp), move", Policy::Degrade, &[], &[], Some(0), Mode::Single),
+    ];
+    for (name, policy, before, during, lost, mode) in cases {
+        let t = move_around_a_ramp(policy, before, during, lost);
+        eprintln!(
+            "{name:48} in position after {:?} ms, error {:+.4} deg, worst torque step {:.3} N m, preload scale step {:.4}, idle drive step {:.4} N m",
+            t.in_position_after_ms, t.error_deg, t.worst_step_nm, t.worst_scale_step, t.worst_idle_drive_step_nm
+        );
+        match lost {
+            None => assert_eq!(t.fault, None, "{name}"),
+            Some(_) => assert_eq!(t.fault.map(|f| f.1), Some(FaultCode::TpdoTimeout), "{name}: only the lost drive"),
+        }
+        assert!(t.state.accepts_moves(), "{name}: ended {:?}", t.state);
+        assert!(
+            t.worst_scale_step <= ramp_step + 1e-12,
+            "{name}: the preload stepped by {} of eps",
+            t.worst_scale_step
+        );
+        assert!(
+            t.worst_idle_drive_step_nm <= allowed,
+            "{name}: the idle drive stepped {} N m",
+            t.worst_idle_drive_step_nm
+        );
+        if mode == Mode::PreloadBias {
+            assert!(t.in_position_after_ms.is_some_and(|ms| ms < 2000), "{name}: not in position in 2 s");
+        } else {
+            // Without the bias the output rests within the backlash of the target (paper Fig. 3/4).
+            assert!(t.error_deg.abs() < backlash_deg, "{name}: error {} deg", t.error_deg);
+        }
+    }
+}
+
+#[test]
+fn a_disable_in_motion_brakes_and_ramps_out_without_a_fault() {
+    let t = move_around_a_ramp(Policy::StopAll, &[], &[(40, Command::Disable)], None);
+    eprintln!("disable 40 ms into a move: ended {:?}, {:+.3} deg from the move's target", t.state, t.error_deg);
+    // Before the fix the slew limit stayed on while the profile braked: the output swung back
+    // 5 deg past the stop point and the following error stopped all, torque cut at once.
+    assert_eq!(t.fault, None);
+    assert_eq!(t.state, AxisState::Disabled);
+    assert!(t.worst_scale_step <= 0.005 + 1e-12);
 }
