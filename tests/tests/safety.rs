@@ -318,7 +318,7 @@ fn a_move_during_any_ramp_lands_without_a_fault_and_the_preload_never_steps() {
     let backlash_deg = 1.0;
     let stop = Policy::StopAll;
     // (name, policy, before, during, drive lost at, mode it ends in)
-    let cases: [Case; 8] = [
+    let cases: [Case<'_>; 8] = [
         ("a plain move (no ramp)", stop, &[], &[], None, Mode::PreloadBias),
         // The reported bug: a following-error fault 118 ms into the move.
         (
