@@ -93,8 +93,7 @@ enum Stage {
     /// Switching the axis to `preload` and waiting for its preload ramp.
     Prepare,
     Run,
-    /// The job ended: back to the mode it had, waiting for that ramp before the target is
-    /// re-issued (a move during a preload ramp runs with the slew limit on).
+    /// The job ended: back to the mode it had, its target re-issued.
     Restore,
 }
 
@@ -204,25 +203,24 @@ impl ControlSide {
         }
         if a.stage == Stage::Restore {
             let moves = r.axis_state().accepts_moves();
-            // The mode changes only at rest: its preload ramp holds a slew limit on the torque.
-            if moves && !a.mode_asked && r.controller().profile().done() {
+            // The mode changes at once, in motion or not: the runner's slew limit holds only at
+            // rest, so a stop or a move during the mode's ramp lands without a fault.
+            if moves && !a.mode_asked {
                 a.mode_asked = true;
                 if r.controller().mode() != a.prev_mode {
                     r.command(Command::SetMode(a.prev_mode));
                 }
+                // Re-issued, so the table in force applies at the target again.
+                let target = r.controller().profile().target_rad;
+                r.set_target(target);
             }
-            let back = (a.mode_asked && settled_in(r, a.prev_mode)) || !moves || a.cycles > timeout_cycles;
             // The hand-back waits while the ring is full (the job stays ended meanwhile).
-            if back && self.outbox.is_none() && self.tx.slots() >= 1 {
-                if moves {
-                    // Re-issued, so the table in force applies at the target again.
-                    let target = r.controller().profile().target_rad;
-                    r.set_target(target);
-                }
-                if let Some(a) = self.active.take() {
-                    self.shared.stage.store(STAGE_IDLE, Ordering::Relaxed);
-                    self.send(FromControl::Finished(a.job));
-                }
+            if self.outbox.is_none()
+                && self.tx.slots() >= 1
+                && let Some(a) = self.active.take()
+            {
+                self.shared.stage.store(STAGE_IDLE, Ordering::Relaxed);
+                self.send(FromControl::Finished(a.job));
             }
         }
     }
