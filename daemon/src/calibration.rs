@@ -19,6 +19,7 @@ pub mod bench;
 pub mod file;
 pub mod job;
 pub mod mlp;
+pub mod plot;
 pub mod service;
 pub mod spline;
 

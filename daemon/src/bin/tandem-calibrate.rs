@@ -531,30 +531,14 @@ mod plot {
     use tandem_daemon::calibration::bench::Outcome;
     use tandem_daemon::calibration::file::CalibrationFile;
 
-    /// Whether text can be drawn: a TTF loaded at run time from /usr/share/fonts.
-    pub struct Fonts {
-        pub ok: bool,
-    }
+    pub use tandem_daemon::calibration::plot::Fonts;
 
     pub fn fonts() -> Fonts {
-        const CANDIDATES: [&str; 3] = [
-            "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
-            "/usr/share/fonts/TTF/DejaVuSans.ttf",
-            "/usr/share/fonts/dejavu/DejaVuSans.ttf",
-        ];
-        for p in CANDIDATES {
-            if let Ok(bytes) = std::fs::read(p) {
-                // Registered once per process; plotters wants 'static bytes.
-                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-                if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok() {
-                    return Fonts { ok: true };
-                }
-            }
+        let f = tandem_daemon::calibration::plot::fonts();
+        if !f.ok {
+            eprintln!("warning: {}", tandem_daemon::calibration::plot::NO_FONT_HINT);
         }
-        eprintln!(
-            "warning: no DejaVuSans.ttf under /usr/share/fonts (apt-get install fonts-dejavu-core): plots without labels"
-        );
-        Fonts { ok: false }
+        f
     }
 
     fn e<E: std::fmt::Debug>(x: E) -> anyhow::Error {
@@ -587,43 +571,9 @@ mod plot {
         Ok(())
     }
 
-    /// Histograms side by side (fig. 7).
+    /// Histograms side by side (fig. 7), drawn by the library (tandemctl evaluate uses it too).
     pub fn histograms(path: &Path, sets: &[(&str, &[Outcome])], range_deg: f64, f: &Fonts) -> Result<()> {
-        let root = BitMapBackend::new(path, (600 * sets.len().max(1) as u32, 500)).into_drawing_area();
-        root.fill(&WHITE).map_err(e)?;
-        let panels = root.split_evenly((1, sets.len().max(1)));
-        let bins = 41usize;
-        let w = 2.0 * range_deg / bins as f64;
-        for (area, (name, o)) in panels.iter().zip(sets) {
-            let mut count = vec![0u32; bins];
-            for x in o.iter() {
-                let k = ((x.error_rad.to_degrees() + range_deg) / w).floor();
-                if k >= 0.0 && (k as usize) < bins {
-                    count[k as usize] += 1;
-                }
-            }
-            let top = count.iter().copied().max().unwrap_or(1).max(1);
-            let mut b = ChartBuilder::on(area);
-            b.margin(15);
-            if f.ok {
-                b.caption(*name, ("sans-serif", 20)).x_label_area_size(45).y_label_area_size(60);
-            }
-            let mut c = b.build_cartesian_2d(-range_deg..range_deg, 0u32..(top + top / 10 + 1)).map_err(e)?;
-            let mut mesh = c.configure_mesh();
-            if f.ok {
-                mesh.x_desc("error (deg)").y_desc("count").x_labels(5).label_style(("sans-serif", 14));
-            } else {
-                mesh.x_labels(0).y_labels(0);
-            }
-            mesh.draw().map_err(e)?;
-            c.draw_series(count.iter().enumerate().map(|(k, n)| {
-                let x0 = -range_deg + w * k as f64;
-                Rectangle::new([(x0, 0), (x0 + w * 0.9, *n)], BLUE.mix(0.6).filled())
-            }))
-            .map_err(e)?;
-        }
-        root.present().map_err(e)?;
-        Ok(())
+        tandem_daemon::calibration::plot::histograms(path, sets, range_deg, f).map_err(|m| anyhow!(m))
     }
 
     /// The learned eps and delta with the spline and MLP fits (fig. 6).
