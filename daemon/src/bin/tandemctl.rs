@@ -1,7 +1,8 @@
 //! `tandemctl`: command-line client for `tandemd`'s socket API (see `docs/api.md`).
 //!
 //! Exit codes: 0 ok, 1 refused by the daemon, 2 usage error, 3 cannot connect or talk to the
-//! daemon, 4 timeout, 5 not permitted (socket permissions or a read-only connection).
+//! daemon, 4 timeout, 5 not permitted (socket permissions or a read-only connection), 130
+//! interrupted (`evaluate`, after printing the results so far).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -28,11 +29,13 @@ const TARGET_MATCH_RAD: f64 = 1e-9;
         tandemctl talks to tandemd over its Unix socket using newline-delimited JSON \
         (see docs/api.md).\n\n\
         Exit codes: 0 ok, 1 refused by the daemon, 2 usage error, 3 cannot connect to the \
-        daemon, 4 timeout, 5 not permitted (socket permissions, or a read-only connection).",
+        daemon, 4 timeout, 5 not permitted (socket permissions, or a read-only connection), \
+        130 interrupted (evaluate, after printing the results so far).",
     after_help = "Examples:\n  tandemctl status\n  tandemctl move 30deg\n  \
         tandemctl move 45deg --velocity 90deg --accel 900deg\n  \
         tandemctl move -0.5rad --no-wait\n  tandemctl watch\n  tandemctl --json status\n  \
         tandemctl calibrate --out /var/lib/tandem/joint1.toml\n  tandemctl calibration status\n  \
+        tandemctl evaluate --targets 100 --seed 7 --plot hist.png\n  \
         tandemctl completions bash > /etc/bash_completion.d/tandemctl"
 )]
 struct Cli {
@@ -164,6 +167,28 @@ enum Cmd {
     )]
     Calibrate(CalibrateArgs),
 
+    /// Position the axis at N random targets and report the error statistics and a histogram
+    #[command(
+        long_about = "Position the axis at N random targets and report the error: mean, \
+        variance, standard deviation, maximum and the time to settle, with a histogram (the \
+        paper's Fig. 7). The targets are drawn uniformly from --range with --seed; each is \
+        approached alternately from --approach-deg below and above: a move to the start angle, \
+        a hold, then the move to the target and --settle-s of waiting before the error is read. \
+        It runs over the socket API (moves and status) in real time, on whatever the daemon \
+        drives, in the mode and with the calibration the daemon has.\n\n\
+        The error is measured on the output encoder, the only output position tandemd has: it \
+        cannot know the true output, so the figures include the encoder's quantisation (up to \
+        half a count) and cannot show an error the encoder does not see. (tandem-calibrate \
+        evaluate compares the emulator's true output instead.)\n\n\
+        Progress and the time left go to stderr. Ctrl-C (or SIGTERM) stops the axis and prints \
+        the results so far (exit code 130). A range whose start angles fall outside the axis \
+        limits is refused.",
+        after_help = "Examples:\n  tandemctl evaluate --targets 100 --seed 7\n  \
+        tandemctl evaluate --targets 20 --range 10:40 --approach-deg 2 --settle-s 2 --plot hist.png\n  \
+        tandemctl --json evaluate --targets 6"
+    )]
+    Evaluate(EvaluateArgs),
+
     /// Calibration: the job's state and the calibration in force, cancel the job, load a file
     Calibration {
         #[command(subcommand)]
@@ -231,6 +256,46 @@ struct CalibrateArgs {
     /// Give up waiting after this many seconds (exit code 4; the job carries on)
     #[arg(long, value_name = "SECS", value_parser = parse_timeout)]
     timeout: Option<Duration>,
+}
+
+#[derive(Debug, clap::Args)]
+struct EvaluateArgs {
+    /// How many random targets
+    #[arg(long, value_name = "N", default_value_t = 100, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
+    targets: u32,
+    /// Seed of the random targets (the same seed gives the same targets)
+    #[arg(long, value_name = "S", default_value_t = 7)]
+    seed: u64,
+    /// Targets are drawn from LO:HI degrees
+    #[arg(long, value_name = "LO:HI", default_value = "5:90", allow_hyphen_values = true, value_parser = parse_range_deg)]
+    range: (f64, f64),
+    /// Each target is approached from this many degrees below, then above, alternately
+    #[arg(long, value_name = "DEG", default_value_t = 3.0, value_parser = parse_approach_deg)]
+    approach_deg: f64,
+    /// Seconds from the move to the target until the error is read
+    #[arg(long, value_name = "SECS", default_value = "3", value_parser = parse_timeout)]
+    settle_s: Duration,
+    /// Seconds held at the start angle before the move to the target
+    #[arg(long, value_name = "SECS", default_value = "0.3", value_parser = parse_timeout)]
+    hold_s: Duration,
+    /// Also write the error histogram (the paper's Fig. 7) to this PNG file
+    #[arg(long, value_name = "FILE")]
+    plot: Option<PathBuf>,
+}
+
+fn parse_range_deg(s: &str) -> Result<(f64, f64), String> {
+    let bad = || format!("{s:?} is not LO:HI in degrees with LO < HI, e.g. 5:90");
+    let (lo, hi) = s.split_once(':').ok_or_else(bad)?;
+    let lo: f64 = lo.trim().parse().map_err(|_| bad())?;
+    let hi: f64 = hi.trim().parse().map_err(|_| bad())?;
+    if lo.is_finite() && hi.is_finite() && lo < hi { Ok((lo, hi)) } else { Err(bad()) }
+}
+
+fn parse_approach_deg(s: &str) -> Result<f64, String> {
+    match s.trim().parse::<f64>() {
+        Ok(v) if v.is_finite() && (0.0..=180.0).contains(&v) => Ok(v),
+        _ => Err(format!("{s:?} is not an approach distance in degrees from 0 to 180")),
+    }
 }
 
 #[derive(Debug, clap::Args)]
@@ -333,6 +398,7 @@ fn run(cli: &Cli) -> Result<(), Failure> {
         Cmd::Config { toml } => cmd_config(&mut client, cli.json, *toml),
         Cmd::Version => cmd_version(&mut client, cli.json),
         Cmd::Calibrate(a) => cmd_calibrate(&mut client, cli.json, a),
+        Cmd::Evaluate(a) => evaluate::run(&mut client, cli.json, a),
         Cmd::Calibration { action } => match action {
             CalAction::Status => cmd_calibration_status(&mut client, cli.json),
             CalAction::Cancel => {
@@ -1013,4 +1079,317 @@ fn fault_text(status: &Value) -> String {
 
 fn rad_to_counts(rad: f64) -> f64 {
     rad / std::f64::consts::TAU * api::OUTPUT_COUNTS_PER_REV
+}
+
+/// `tandemctl evaluate`: random positionings over the API, the error on the output encoder.
+mod evaluate {
+    use super::*;
+    use tandem_daemon::calibration::bench::{self, Outcome, Trial};
+    use tandem_daemon::calibration::plot;
+
+    /// The error band, in output-encoder counts, within which the output counts as settled
+    /// (as `tandem-calibrate evaluate`).
+    const SETTLE_BAND_COUNTS: f64 = 3.0;
+    /// Longest wait for a move to the start angle to finish its profile.
+    const PROFILE_TIMEOUT: Duration = Duration::from_secs(30);
+
+    /// Why a positioning did not finish.
+    enum Stop {
+        Interrupted,
+        Failed(Failure),
+    }
+
+    impl From<ApiError> for Stop {
+        fn from(e: ApiError) -> Self {
+            Self::Failed(e.into())
+        }
+    }
+
+    struct Axis {
+        min_rad: f64,
+        max_rad: f64,
+        count_rad: f64,
+        mode: String,
+    }
+
+    pub fn run(client: &mut Client, json_out: bool, a: &EvaluateArgs) -> Result<(), Failure> {
+        let quit = Arc::new(AtomicBool::new(false));
+        for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+            signal_hook::flag::register(sig, Arc::clone(&quit))
+                .map_err(|e| Failure::io(format!("signal {sig}: {e}")))?;
+        }
+        let config = client.call("config", json!({"format": "json"}))?;
+        let ax = &config["config"]["axis"];
+        let cpr = ax["output_encoder"]["counts_per_rev"].as_f64().unwrap_or(api::OUTPUT_COUNTS_PER_REV);
+        let status = client.status()?;
+        let axis = Axis {
+            min_rad: num(ax, "position_min_rad"),
+            max_rad: num(ax, "position_max_rad"),
+            count_rad: std::f64::consts::TAU / cpr,
+            mode: text(&status, "mode").to_owned(),
+        };
+        let (lo, hi) = a.range;
+        let (need_lo, need_hi) = (lo - a.approach_deg, hi + a.approach_deg);
+        let (min_deg, max_deg) = (axis.min_rad.to_degrees(), axis.max_rad.to_degrees());
+        if !(need_lo >= min_deg && need_hi <= max_deg) {
+            return Err(Failure {
+                exit: 2,
+                message: format!(
+                    "--range {lo}:{hi} with --approach-deg {} needs the axis from {need_lo} to {need_hi} deg; \
+                     its limits are {min_deg} to {max_deg} deg",
+                    a.approach_deg
+                ),
+            });
+        }
+        if status.get("accepts_moves") != Some(&Value::Bool(true)) {
+            return Err(Failure::refused(format!(
+                "the axis is {} and takes no moves (tandemctl enable, or tandemctl reset after a fault)",
+                text(&status, "axis_state")
+            )));
+        }
+        let trials = bench::random_trials(a.targets as usize, a.seed, lo, hi, a.approach_deg);
+        let tty = std::io::stderr().is_terminal();
+        let t0 = Instant::now();
+        let mut done: Vec<Outcome> = Vec::with_capacity(trials.len());
+        let mut stop = None;
+        for (k, t) in trials.iter().enumerate() {
+            match position(client, t, a, &axis, &quit) {
+                Ok(o) => {
+                    done.push(o);
+                    let per = t0.elapsed().as_secs_f64() / done.len() as f64;
+                    let left = per * (trials.len() - done.len()) as f64;
+                    let from = if t.start_rad < t.target_rad { "below" } else { "above" };
+                    let line = format!(
+                        "[{}/{}] {:.3} deg from {from}: error {:+.4} deg ({:+.1} counts), settled in {:.2} s; {} left",
+                        k + 1,
+                        trials.len(),
+                        t.target_rad.to_degrees(),
+                        o.error_rad.to_degrees(),
+                        o.error_rad / axis.count_rad,
+                        o.settle_s,
+                        duration_text(left)
+                    );
+                    if tty {
+                        eprint!("\r{line}    ");
+                    } else {
+                        eprintln!("{line}");
+                    }
+                }
+                Err(s) => {
+                    stop = Some(s);
+                    break;
+                }
+            }
+        }
+        if tty {
+            eprintln!();
+        }
+        let interrupted = matches!(stop, Some(Stop::Interrupted));
+        if interrupted {
+            // Stop the axis where it is; the result is reported either way.
+            let stopped = client.call("stop", json!({}));
+            eprintln!(
+                "interrupted after {} of {} positionings{}",
+                done.len(),
+                trials.len(),
+                if stopped.is_ok() { "; the axis was stopped" } else { "; the stop was refused" }
+            );
+        }
+        report(json_out, a, &axis, &done, trials.len(), t0.elapsed().as_secs_f64())?;
+        match stop {
+            None => Ok(()),
+            Some(Stop::Interrupted) => Err(Failure {
+                exit: 130,
+                message: format!("evaluation interrupted ({} of {} positionings)", done.len(), trials.len()),
+            }),
+            Some(Stop::Failed(f)) => Err(f),
+        }
+    }
+
+    fn duration_text(s: f64) -> String {
+        if s >= 3600.0 {
+            format!("{:.0} h {:.0} min", (s / 3600.0).floor(), (s % 3600.0) / 60.0)
+        } else if s >= 60.0 {
+            format!("{:.0} min {:.0} s", (s / 60.0).floor(), s % 60.0)
+        } else {
+            format!("{s:.0} s")
+        }
+    }
+
+    /// Sleep one poll interval; Interrupted on Ctrl-C.
+    fn tick(quit: &AtomicBool) -> Result<(), Stop> {
+        if quit.load(Ordering::Relaxed) {
+            return Err(Stop::Interrupted);
+        }
+        std::thread::sleep(POLL_INTERVAL);
+        if quit.load(Ordering::Relaxed) { Err(Stop::Interrupted) } else { Ok(()) }
+    }
+
+    /// The axis still takes moves; otherwise why not, as a failure.
+    fn check_axis(status: &Value, what: &str) -> Result<(), Stop> {
+        if status.get("accepts_moves") == Some(&Value::Bool(true)) {
+            return Ok(());
+        }
+        Err(Stop::Failed(Failure::refused(format!(
+            "axis is {} (last fault: {}) during {what}; output at {:.4} deg",
+            text(status, "axis_state"),
+            fault_text(status),
+            deg(status, "output_position_rad")
+        ))))
+    }
+
+    /// One positioning: to the start angle, hold, to the target, wait, read the output encoder.
+    fn position(
+        client: &mut Client,
+        t: &Trial,
+        a: &EvaluateArgs,
+        axis: &Axis,
+        quit: &AtomicBool,
+    ) -> Result<Outcome, Stop> {
+        let what = format!("the move to {:.3} deg", t.start_rad.to_degrees());
+        let start = client.move_to(t.start_rad)?;
+        let deadline = Instant::now() + PROFILE_TIMEOUT;
+        loop {
+            let st = client.status()?;
+            check_axis(&st, &what)?;
+            // The profile is done when the setpoint sits on the target the daemon accepted.
+            if (num(&st, "target_position_rad") - start).abs() <= TARGET_MATCH_RAD
+                && (num(&st, "setpoint_rad") - start).abs() <= TARGET_MATCH_RAD
+            {
+                break;
+            }
+            if Instant::now() >= deadline {
+                return Err(Stop::Failed(Failure::timeout(format!(
+                    "{what} did not finish in {} s",
+                    PROFILE_TIMEOUT.as_secs()
+                ))));
+            }
+            tick(quit)?;
+        }
+        let hold_until = Instant::now() + a.hold_s;
+        while Instant::now() < hold_until {
+            tick(quit)?;
+        }
+        let what = format!("the move to {:.3} deg", t.target_rad.to_degrees());
+        let target = client.move_to(t.target_rad)?;
+        let t_cmd = Instant::now();
+        let mut trace: Vec<(f64, f64)> = Vec::new();
+        loop {
+            let st = client.status()?;
+            check_axis(&st, &what)?;
+            let elapsed = t_cmd.elapsed();
+            trace.push((elapsed.as_secs_f64(), num(&st, "output_position_rad")));
+            if elapsed >= a.settle_s {
+                break;
+            }
+            tick(quit)?;
+        }
+        let last = trace.last().map_or(f64::NAN, |p| p.1);
+        let band = SETTLE_BAND_COUNTS * axis.count_rad;
+        // Settled from the first sample after the last one outside the band around the final reading.
+        let settle_s = match trace.iter().rposition(|p| (p.1 - last).abs() > band) {
+            Some(i) => trace.get(i + 1).map_or(trace[i].0, |p| p.0),
+            None => 0.0,
+        };
+        Ok(Outcome { trial: Trial { start_rad: start, target_rad: target }, error_rad: last - target, settle_s })
+    }
+
+    fn report(
+        json_out: bool,
+        a: &EvaluateArgs,
+        axis: &Axis,
+        done: &[Outcome],
+        total: usize,
+        wall_s: f64,
+    ) -> Result<(), Failure> {
+        let s = bench::stats(done);
+        let count_deg = axis.count_rad.to_degrees();
+        let range = (s.max_abs_deg * 1.05).max(count_deg * 5.0);
+        let mut plot_error = None;
+        if let Some(p) = &a.plot
+            && !done.is_empty()
+        {
+            let fonts = plot::fonts();
+            if !fonts.ok {
+                eprintln!("warning: {}", plot::NO_FONT_HINT);
+            }
+            let title = format!("error on the output encoder, {} targets, mode {}", done.len(), axis.mode);
+            match plot::histograms(p, &[(&title, done)], range, &fonts) {
+                Ok(()) => eprintln!("wrote {}", p.display()),
+                Err(e) => plot_error = Some(Failure::io(format!("{}: {e}", p.display()))),
+            }
+        }
+        if json_out {
+            let positionings: Vec<Value> = done
+                .iter()
+                .map(|o| {
+                    json!({
+                        "start_deg": o.trial.start_rad.to_degrees(),
+                        "target_deg": o.trial.target_rad.to_degrees(),
+                        "error_deg": o.error_rad.to_degrees(),
+                        "error_counts": o.error_rad / axis.count_rad,
+                        "settle_s": o.settle_s,
+                    })
+                })
+                .collect();
+            print_pretty(&json!({
+                "measured_on": "output_encoder",
+                "mode": axis.mode,
+                "targets": total,
+                "complete": done.len() == total,
+                "seed": a.seed,
+                "range_deg": [a.range.0, a.range.1],
+                "approach_deg": a.approach_deg,
+                "settle_window_s": a.settle_s.as_secs_f64(),
+                "count_deg": count_deg,
+                "wall_s": wall_s,
+                "stats": {
+                    "n": s.n,
+                    "mean_deg": s.mean_deg,
+                    "var_deg2": s.var_deg2,
+                    "sd_deg": s.sd_deg,
+                    "sd_counts": s.sd_deg / count_deg,
+                    "max_abs_deg": s.max_abs_deg,
+                    "settle_mean_s": s.settle_mean_s,
+                    "settle_max_s": s.settle_max_s,
+                },
+                "positionings": positionings,
+            }));
+        } else {
+            println!(
+                "{} of {total} positionings in mode {}, targets {}..{} deg (seed {}), approached from {} deg below/above, \
+                 error read {:.1} s after each move ({:.0} s in all)",
+                s.n,
+                axis.mode,
+                a.range.0,
+                a.range.1,
+                a.seed,
+                a.approach_deg,
+                a.settle_s.as_secs_f64(),
+                wall_s
+            );
+            println!(
+                "error on the output encoder (tandemd cannot know the true output; one count is {count_deg:.5} deg, \
+                 and each reading carries up to half a count of quantisation)"
+            );
+            if s.n > 0 {
+                println!(
+                    "mean {:+.5} deg  variance {:.3e} deg^2  sd {:.5} deg ({:.2} counts)  max {:.5} deg  \
+                     settle {:.2} s (max {:.2})",
+                    s.mean_deg,
+                    s.var_deg2,
+                    s.sd_deg,
+                    s.sd_deg / count_deg,
+                    s.max_abs_deg,
+                    s.settle_mean_s,
+                    s.settle_max_s
+                );
+                print!("{}", bench::histogram_text(done, 21, range));
+            }
+        }
+        match plot_error {
+            Some(f) => Err(f),
+            None => Ok(()),
+        }
+    }
 }
