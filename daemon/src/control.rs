@@ -141,6 +141,20 @@ pub struct Controller {
     eps_override: Option<[f64; MAX_DRIVES]>,
     /// Delta feed-forward from a calibration table, for the current target.
     delta_ff_rad: f64,
+    /// 2 / (active drives): multiplies the delta gains (alpha, delta_kp, delta_kd_s) so that
+    /// they mean the torque of the whole axis as tuned on two drives (see `delta_gain_scale`).
+    delta_gain_scale: f64,
+}
+
+/// What the delta gains are multiplied by with `active` drives carrying the axis: 2 / active.
+///
+/// Delta shifts the reference of every active drive, so the torque one unit of delta gives the
+/// output is `active * kp`. The gains are specified for the two drives of the paper's (and the
+/// default) plant, so this scale keeps the torque per unit of output error the same whatever the
+/// drive count: exactly 1.0 with two drives (their results are bit-identical to the unscaled
+/// law), 2/3 with three, 2 with one (which only happens on the way to `single`).
+pub fn delta_gain_scale(active: usize) -> f64 {
+    if active == 0 { 1.0 } else { 2.0 / active as f64 }
 }
 
 impl Controller {
@@ -168,6 +182,7 @@ impl Controller {
             frozen_delta_rad: 0.0,
             eps_override: None,
             delta_ff_rad: 0.0,
+            delta_gain_scale: delta_gain_scale(params.n_drives.min(MAX_DRIVES)),
             sample_age: [0; MAX_DRIVES],
             output_age: 0,
             output_age_at_sample: 1,
@@ -248,6 +263,13 @@ impl Controller {
     pub fn set_active(&mut self, active: [bool; MAX_DRIVES]) {
         self.active = active;
         self.single_drive = active.iter().position(|a| *a).unwrap_or(0);
+        let n = self.params.n_drives.min(MAX_DRIVES);
+        self.delta_gain_scale = delta_gain_scale(active.iter().take(n).filter(|a| **a).count());
+    }
+
+    /// The factor the delta gains are multiplied by now (2 / active drives).
+    pub fn delta_gain_scale(&self) -> f64 {
+        self.delta_gain_scale
     }
 
     pub fn active(&self) -> [bool; MAX_DRIVES] {
@@ -379,13 +401,14 @@ impl Controller {
             }
             Mode::Preload | Mode::PreloadBias => {
                 let bias = self.mode == Mode::PreloadBias;
+                let g = self.delta_gain_scale;
                 // Integrate only on a fresh output sample, over the time since the last one: a
                 // late encoder TPDO must not be counted twice.
                 if bias && done && inputs.output_fresh {
                     let e = s - inputs.output_rad;
                     let span = dt * f64::from(self.output_age_at_sample.max(1));
                     self.delta_rad =
-                        (self.delta_rad + p.alpha_per_s * e * span).clamp(-p.delta_limit_rad, p.delta_limit_rad);
+                        (self.delta_rad + g * p.alpha_per_s * e * span).clamp(-p.delta_limit_rad, p.delta_limit_rad);
                 }
                 let delta = if bias {
                     let e = s - inputs.output_rad;
@@ -393,7 +416,7 @@ impl Controller {
                     // The whole bias is bounded, not only its integral: an unstable loop must
                     // not be able to push the references anywhere.
                     let lim = p.delta_limit_rad;
-                    self.delta_ff_rad + (self.delta_rad + p.delta_kp * e + p.delta_kd_s * ev).clamp(-lim, lim)
+                    self.delta_ff_rad + (self.delta_rad + g * p.delta_kp * e + g * p.delta_kd_s * ev).clamp(-lim, lim)
                 } else {
                     self.frozen_delta_rad
                 };
