@@ -6,6 +6,10 @@
 //! `single` only the first actuator works (a PID on its own encoder, the paper's baseline) and
 //! the others are commanded zero torque. `step` is called once per cycle with the latest
 //! measurements and returns one torque per drive.
+//!
+//! The delta gains (alpha, delta_kp, delta_kd_s) are tuned for two drives and scaled by
+//! 2 / active drives (`delta_gain_scale`), so they give the axis the same torque per unit of
+//! output error on an axis with three or more drives.
 
 use crate::telemetry::{MAX_DRIVES, Mode};
 
@@ -141,20 +145,26 @@ pub struct Controller {
     eps_override: Option<[f64; MAX_DRIVES]>,
     /// Delta feed-forward from a calibration table, for the current target.
     delta_ff_rad: f64,
-    /// 2 / (active drives): multiplies the delta gains (alpha, delta_kp, delta_kd_s) so that
-    /// they mean the torque of the whole axis as tuned on two drives (see `delta_gain_scale`).
+    /// 2 / (active drives), at most 1: multiplies the delta gains (alpha, delta_kp, delta_kd_s)
+    /// so that they mean the torque of the whole axis as tuned on two drives
+    /// (see `delta_gain_scale`).
     delta_gain_scale: f64,
 }
 
-/// What the delta gains are multiplied by with `active` drives carrying the axis: 2 / active.
+/// What the delta gains are multiplied by with `active` drives carrying the axis: 2 / active,
+/// never above 1.
 ///
-/// Delta shifts the reference of every active drive, so the torque one unit of delta gives the
-/// output is `active * kp`. The gains are specified for the two drives of the paper's (and the
-/// default) plant, so this scale keeps the torque per unit of output error the same whatever the
-/// drive count: exactly 1.0 with two drives (their results are bit-identical to the unscaled
-/// law), 2/3 with three, 2 with one (which only happens on the way to `single`).
+/// Delta shifts the reference of every active drive, so the torque one unit of delta (or of the
+/// output error, through delta_kp and delta_kd_s) gives the output is `active * kp`. The gains
+/// are specified for the two drives of the paper's (and the default) plant, so this scale keeps
+/// the axis torque per unit of output error what it was tuned to whatever the drive count:
+/// exactly 1.0 with two drives (their results are bit-identical to the unscaled law), 2/3 with
+/// three. It follows the *active* drives: a 3-drive axis that degrades to two keeps the torque
+/// gain it was tuned with, since the lost drive's inertia and friction are still on the gear. One
+/// active drive is no preloaded pair (it is on its way to `single`), so the gains are not raised
+/// for it: 1.0, as before this scale existed.
 pub fn delta_gain_scale(active: usize) -> f64 {
-    if active == 0 { 1.0 } else { 2.0 / active as f64 }
+    2.0 / active.max(2) as f64
 }
 
 impl Controller {
@@ -456,5 +466,76 @@ mod tests {
         }
         assert!(pr.done());
         assert!(max <= 1.0);
+    }
+
+    fn params(n_drives: usize) -> ControlParams {
+        let mut eps_rad = [0.0; MAX_DRIVES];
+        eps_rad[0] = 0.01;
+        for e in eps_rad.iter_mut().take(n_drives).skip(1) {
+            *e = -0.01;
+        }
+        ControlParams {
+            mode: Mode::PreloadBias,
+            n_drives,
+            kp_nm_per_rad: 150.0,
+            kd_nms_per_rad: 1.5,
+            ki_single_nm_per_rad_s: 500.0,
+            velocity_filter_hz: 200.0,
+            eps_rad,
+            alpha_per_s: 10.0,
+            delta_limit_rad: 0.02,
+            delta_kp: 4.0,
+            delta_kd_s: 0.02,
+            torque_limit_nm: [10.0; MAX_DRIVES],
+            velocity_limit_rad_s: 3.0,
+            accel_limit_rad_s2: 30.0,
+            position_min_rad: -0.1,
+            position_max_rad: 1.6,
+        }
+    }
+
+    /// Axis torque from the delta terms: the torque summed over the drives minus what it is with
+    /// the output exactly on the setpoint (the preload pairs cancel, the rest is delta's).
+    fn delta_torque(n_drives: usize, active: Option<[bool; MAX_DRIVES]>, output_error_rad: f64) -> (f64, f64) {
+        let run = |err: f64| {
+            let mut c = Controller::new(params(n_drives), 0.5);
+            if let Some(a) = active {
+                c.set_active(a);
+            }
+            let mut inputs = Inputs { output_rad: 0.5, output_fresh: true, ..Inputs::default() };
+            inputs.actuator_rad[..n_drives].fill(0.5);
+            inputs.actuator_fresh[..n_drives].fill(true);
+            // Two cycles at rest so the velocity estimates are primed and zero.
+            c.step(&inputs, 1e-3);
+            inputs.output_rad = 0.5 - err;
+            let out = c.step(&inputs, 1e-3);
+            (out.torque_nm.iter().sum::<f64>(), c.delta_gain_scale())
+        };
+        let (with_error, g) = run(output_error_rad);
+        let (without, _) = run(0.0);
+        (with_error - without, g)
+    }
+
+    #[test]
+    fn delta_gain_scale_is_one_for_two_drives_and_keeps_the_axis_torque() {
+        assert_eq!(delta_gain_scale(2).to_bits(), 1.0f64.to_bits());
+        assert_eq!(delta_gain_scale(1), 1.0);
+        assert!((delta_gain_scale(3) - 2.0 / 3.0).abs() < 1e-15);
+        let e = 1e-3;
+        let (two, g2) = delta_torque(2, None, e);
+        let (three, g3) = delta_torque(3, None, e);
+        assert_eq!(g2, 1.0);
+        assert!((g3 - 2.0 / 3.0).abs() < 1e-15);
+        // The output moved by -e in one cycle: P on e plus D on the filtered velocity, from
+        // every drive's kp. The same sum with two drives and with three.
+        assert!(two > 0.0);
+        assert!((three - two).abs() < 1e-9 * two.abs(), "two drives {two} Nm, three {three} Nm");
+        // A 3-drive axis that lost drive 2 keeps the axis torque it was tuned to.
+        let mut a = [false; MAX_DRIVES];
+        a[0] = true;
+        a[2] = true;
+        let (degraded, gd) = delta_torque(3, Some(a), e);
+        assert_eq!(gd, 1.0);
+        assert!((degraded - two).abs() < 1e-9 * two.abs(), "degraded {degraded} Nm, two drives {two} Nm");
     }
 }
