@@ -309,12 +309,12 @@ fn calibration_on_other_plants_is_within_2x_of_the_default_paper_law() {
     }
 }
 
-/// The same requirement under tandem's own law. It does not hold: the delta P/D and integral
-/// gains of config/sim.toml are tuned on the default plant, and with more friction (plant B) or a
-/// third drive (1.5x the delta loop's gain through three kp) the output hunts longer through
-/// stiction. Figures in docs/calibration.md; run it with `--ignored` to see them.
+/// The same requirement under tandem's own law (table + eq. 15 + P/D on the output error). It
+/// holds since the delta gains mean the axis torque tuned on two drives (scaled by 2 / active
+/// drives in control.rs; unscaled, the third drive made delta hunt: 5x here) and plant B has its
+/// own servo tuning in its config (kd 2.0, delta_kp 5; with the default's gains it was 2.7x).
+/// Figures in docs/calibration.md.
 #[test]
-#[ignore = "fails: plant B 2.7x and 3 drives 5x the default's sd under tandem's law (docs/calibration.md)"]
 fn calibration_on_other_plants_is_within_2x_of_the_default_tandem_law() {
     let rows = other_plants();
     let base = rows[0];
