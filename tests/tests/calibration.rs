@@ -313,7 +313,8 @@ fn calibration_on_other_plants_is_within_2x_of_the_default_paper_law() {
 /// holds since the delta gains mean the axis torque tuned on two drives (scaled by 2 / active
 /// drives in control.rs; unscaled, the third drive made delta hunt: 5x here) and plant B has its
 /// own servo tuning in its config (kd 2.0, delta_kp 5; with the default's gains it was 2.7x).
-/// Figures in docs/calibration.md.
+/// Here 1.57x and 1.67x. At the paper's grid and 1000 targets (results.md) the 3-drive plant is
+/// just over, 2.09x: its job picks eps at the half gap, no preload. See docs/calibration.md.
 #[test]
 fn calibration_on_other_plants_is_within_2x_of_the_default_tandem_law() {
     let rows = other_plants();
