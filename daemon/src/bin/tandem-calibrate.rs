@@ -148,7 +148,7 @@ enum Cmd {
         /// Also write the full calibration (paper's pick) to this file.
         #[arg(long)]
         save_calibration: Option<PathBuf>,
-        /// Other plants (configs with a [plant]) to calibrate with the same job and compare with
+        /// Other plants (configs with a `[plant]` section) to calibrate with the same job and compare with
         /// the default, in output-encoder counts (issue #6, "other plants"); comma separated.
         #[arg(long, value_delimiter = ',', value_name = "CONFIG,...")]
         plants: Vec<PathBuf>,
