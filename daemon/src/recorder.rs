@@ -647,12 +647,31 @@ trait Output: Write + Seek + Send + 'static {
     fn close(&mut self) -> io::Result<()> {
         self.flush()
     }
+    /// Like [`Output::close`], but the wait for the disk may happen on another thread: used at
+    /// rotation, where an fsync of a full segment can take longer than the ring holds records.
+    fn close_soon(&mut self) -> io::Result<()> {
+        self.close()
+    }
 }
 
 impl Output for BufWriter<File> {
     fn close(&mut self) -> io::Result<()> {
         self.flush()?;
         self.get_ref().sync_all()
+    }
+    fn close_soon(&mut self) -> io::Result<()> {
+        self.flush()?;
+        let file = self.get_ref().try_clone()?;
+        let spawned = std::thread::Builder::new().name("tandem-rec-sync".into()).spawn(move || {
+            if let Err(e) = file.sync_all() {
+                tracing::warn!("recorder: fsync of a finished segment failed: {e}");
+            }
+        });
+        match spawned {
+            Ok(_) => Ok(()),
+            // No thread to spare: wait here instead.
+            Err(_) => self.get_ref().sync_all(),
+        }
     }
 }
 
@@ -1007,7 +1026,7 @@ impl<O: Opener> Worker<O> {
     /// Finishes the current segment and opens the next; then applies the retention limits.
     fn rotate(&mut self, t_ns: u64) {
         let Some(seg) = self.segment.take() else { return };
-        match self.close_segment(seg) {
+        match self.close_segment(seg, true) {
             Ok(()) => {}
             Err(err) => return self.fail(err, t_ns),
         }
@@ -1045,7 +1064,9 @@ impl<O: Opener> Worker<O> {
     }
 
     /// Writes the segment's `tandem_stats`, its summary and footer, and closes the file.
-    fn close_segment(&mut self, mut seg: Segment<O::Out>) -> Result<(), RecorderError> {
+    /// Writes the segment's trailer and summary and closes it; `soon`: the fsync may finish on
+    /// another thread (rotation), else it is waited for (the end of the recording).
+    fn close_segment(&mut self, mut seg: Segment<O::Out>, soon: bool) -> Result<(), RecorderError> {
         let path = seg.path.clone();
         let messages = self.stats.messages;
         let write_err = |source| RecorderError::Write { path: path.clone(), messages, source };
@@ -1061,7 +1082,8 @@ impl<O: Opener> Worker<O> {
         self.stats.bytes += size;
         result?;
         let mut out = seg.writer.into_inner().inner;
-        out.close().map_err(|source| RecorderError::Close { path, source })
+        let closed = if soon { out.close_soon() } else { out.close() };
+        closed.map_err(|source| RecorderError::Close { path, source })
     }
 
     /// Deletes the oldest finished segments of this recording while it holds more files or
@@ -1157,7 +1179,7 @@ impl<O: Opener> Worker<O> {
     fn finish(mut self) -> Result<RecorderStats, RecorderError> {
         match self.segment.take() {
             Some(seg) => {
-                self.close_segment(seg)?;
+                self.close_segment(seg, false)?;
                 Ok(self.stats)
             }
             None => match self.failure.take() {
