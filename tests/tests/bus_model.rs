@@ -7,10 +7,11 @@
 use tandem_daemon::clock::{BusClock, StepClock};
 use tandem_daemon::config::{Config, EMBEDDED_SIM_TOML};
 use tandem_daemon::embedded;
-use tandem_daemon::telemetry::AxisState;
+use tandem_daemon::telemetry::{AxisState, StatusSnapshot};
 use tandem_drivers::MemBus;
 use tandem_drivers::bus::Transmission;
 use tandem_drivers::cia301::{self, CobKind};
+use tandem_drivers::cia406::{self, EncoderTpdo};
 
 fn config(period_us: u64, window_us: u64) -> Config {
     let text = EMBEDDED_SIM_TOML
@@ -97,4 +98,103 @@ fn near_the_budget_the_frames_fit_and_below_one_cycles_frames_they_do_not() {
     // Below 610 us the axis either cannot even be brought up or its TPDOs come late.
     let (ok, late) = run(600);
     assert!(!ok || late > 1000, "600 us is less than one cycle's 610 bit-times: {late} late TPDO cycles of 3000");
+}
+
+/// What the wire's log says about one cycle: its TPDOs that ended after the receive window, and
+/// the output position its encoder TPDO carried (the runner's reading of it).
+#[derive(Debug, Clone, Copy, Default)]
+struct WireCycle {
+    late_tpdos: u32,
+    /// Heartbeats (the devices' and the daemon's) queued in the cycle.
+    heartbeats: u32,
+    encoder_late: bool,
+    encoder_rad: Option<f64>,
+}
+
+fn wire_cycles(log: &[Transmission], window_ns: u64, encoder_node: u8, counts_per_rev: u32) -> Vec<WireCycle> {
+    let kind = |t: &Transmission| t.frame.standard_id().map(cia301::classify);
+    let syncs: Vec<u64> = log.iter().filter(|t| kind(t) == Some(CobKind::Sync)).map(|t| t.queued_ns).collect();
+    let mut cycles = vec![WireCycle::default(); syncs.len()];
+    for t in log {
+        let Some(k) = syncs.partition_point(|&s| s <= t.queued_ns).checked_sub(1) else { continue };
+        if let Some(CobKind::Heartbeat(_)) = kind(t) {
+            cycles[k].heartbeats += 1;
+        }
+        let Some(CobKind::Tpdo { n, node }) = kind(t) else { continue };
+        let late = t.end_ns > syncs[k] + window_ns;
+        cycles[k].late_tpdos += u32::from(late);
+        if n == 2 && node == encoder_node {
+            let e = EncoderTpdo::decode(t.frame.payload()).unwrap();
+            // As the runner reads it: the centre of the count.
+            let half_count = 0.5 * std::f64::consts::TAU / f64::from(counts_per_rev);
+            cycles[k].encoder_rad = Some(cia406::counts_to_rad(e.position, counts_per_rev) + half_count);
+            cycles[k].encoder_late = late;
+        }
+    }
+    cycles
+}
+
+/// Just below the bus's limit (739 us for 2 drives at 1 Mbit/s, docs/benchmarks.md) the
+/// encoder's TPDO (0x28A) is pushed past its window by the RPDOs in the heartbeat cycles. A
+/// frame that comes after its window is the previous cycle's: the runner must count it as late
+/// (and as missed in its own cycle), and must not give the law a sample one cycle old as this
+/// cycle's. Before the fix the runner took the queued late frame as the next cycle's fresh one,
+/// sent its RPDOs early, those overtook the encoder TPDO again, and from then on every cycle ran
+/// on the previous cycle's output position with 0 missed frames counted.
+#[test]
+fn a_tpdo_after_its_window_is_counted_late_and_never_taken_as_the_next_cycles_sample() {
+    let (period_us, window_us) = (739u64, 549u64);
+    let cfg = config(period_us, window_us);
+    let plant = embedded::plant_for(&cfg).unwrap();
+    let bus = MemBus::new().with_bit_rate(1_000_000).with_log();
+    let (st_in, mut st_out) = triple_buffer::triple_buffer(&StatusSnapshot::default());
+    let mut r = embedded::runner_on(&cfg, BusClock::new(&bus), &plant, &bus).unwrap().with_status(st_in);
+    r.bring_up().unwrap();
+    let _ = bus.take_transmissions();
+    let cycles = 6000usize;
+    let mut output_rad = Vec::with_capacity(cycles);
+    let mut missed = Vec::with_capacity(cycles);
+    let mut total = st_out.read().missed_frames_total;
+    for k in 0..cycles {
+        if k % 2000 == 0 {
+            r.set_target(if (k / 2000) % 2 == 0 { 30f64 } else { 40.0 }.to_radians());
+        }
+        r.run_cycle();
+        output_rad.push(r.output_position_rad());
+        let s = st_out.read();
+        missed.push(s.missed_frames_total - total);
+        total = s.missed_frames_total;
+    }
+    assert_eq!(r.axis_state(), AxisState::Enabled, "late frames are not a lost device: {:?}", r.last_fault());
+    let enc = &cfg.axis.output_encoder;
+    let wire = wire_cycles(&bus.take_transmissions(), window_us * 1000, enc.node_id, enc.counts_per_rev);
+    assert_eq!(wire.len(), cycles);
+    let late_cycles = wire.iter().filter(|w| w.late_tpdos > 0).count();
+    assert!(late_cycles > 0, "at {period_us} us some TPDOs come after the window");
+    // Per cycle: the frames the runner counted missed against the wire's late TPDOs, and the
+    // output position the law ran on against the encoder TPDO of this cycle (on time) or of the
+    // previous one (late: there is nothing newer).
+    let (mut miscounted, mut stale, mut one_cycle_old) = (0usize, 0usize, 0usize);
+    for k in 1..cycles {
+        let w = wire[k];
+        one_cycle_old += usize::from(w.encoder_late && output_rad[k] != w.encoder_rad.unwrap_or(f64::NAN));
+        miscounted += usize::from(missed[k] != u64::from(w.late_tpdos));
+        let want = if w.encoder_late { wire[k - 1].encoder_rad } else { w.encoder_rad };
+        stale += usize::from(Some(output_rad[k]) != want);
+    }
+    let late: u64 = wire.iter().map(|w| u64::from(w.late_tpdos)).sum();
+    let counted: u64 = missed.iter().sum();
+    assert_eq!(
+        (miscounted, stale),
+        (0, 0),
+        "of {cycles} cycles, {late_cycles} had a late TPDO ({late} TPDOs, the runner counted {counted} missed): \
+         {miscounted} cycles miscounted, {stale} ran on an output position older than the wire's"
+    );
+    // And it does not lock in: a TPDO is late only in a cycle whose heartbeats crowd the wire.
+    let late_without_heartbeat = wire.iter().filter(|w| w.late_tpdos > 0 && w.heartbeats == 0).count();
+    assert_eq!(
+        late_without_heartbeat, 0,
+        "{one_cycle_old} of {cycles} cycles ran on the previous cycle's output position, \
+         {late_without_heartbeat} of them with no heartbeat on the wire"
+    );
 }
