@@ -49,6 +49,12 @@ pub struct Inputs {
     /// one holds its velocity estimate; the next fresh one spans the whole gap.
     pub actuator_fresh: [bool; MAX_DRIVES],
     pub output_fresh: bool,
+    /// Which positions answer the previous SYNC instead (their TPDO came after that cycle's
+    /// window): a sample one cycle old, new to the law, used when no fresh one came. Its
+    /// velocity and integral spans are counted from when it was sampled, so a run of late
+    /// samples and the switches between late and fresh ones are all spaced exactly.
+    pub actuator_late: [bool; MAX_DRIVES],
+    pub output_late: bool,
 }
 
 /// What the law decided this cycle.
@@ -132,7 +138,7 @@ pub struct Controller {
     primed: bool,
     /// Offset kept in `preload` after the output encoder was lost (see `freeze_bias`).
     frozen_delta_rad: f64,
-    /// Cycles since each actuator's last fresh sample (velocity estimates span the gap).
+    /// Cycles since each actuator's last sample was taken (velocity estimates span the gap).
     sample_age: [u32; MAX_DRIVES],
     output_age: u32,
     /// Cycles the current output sample spans (1 when every sample is fresh).
@@ -336,26 +342,32 @@ impl Controller {
         };
         for i in 0..n {
             self.sample_age[i] = self.sample_age[i].saturating_add(1);
-            if !inputs.actuator_fresh[i] {
+            let lag = u32::from(!inputs.actuator_fresh[i]);
+            if !inputs.actuator_fresh[i] && !inputs.actuator_late[i] {
                 continue;
             }
             let x = inputs.actuator_rad[i];
             if self.primed {
-                let raw = (x - self.last_actuator_rad[i]) / (dt * f64::from(self.sample_age[i]));
+                let span = self.sample_age[i].saturating_sub(lag).max(1);
+                let raw = (x - self.last_actuator_rad[i]) / (dt * f64::from(span));
                 self.velocity_rad_s[i] += a * (raw - self.velocity_rad_s[i]);
             }
             self.last_actuator_rad[i] = x;
-            self.sample_age[i] = 0;
+            self.sample_age[i] = lag;
         }
         self.output_age = self.output_age.saturating_add(1);
         self.output_age_at_sample = self.output_age;
-        if inputs.output_fresh {
+        let output_sample = inputs.output_fresh || inputs.output_late;
+        if output_sample {
+            let lag = u32::from(!inputs.output_fresh);
+            let span = self.output_age.saturating_sub(lag).max(1);
+            self.output_age_at_sample = span;
             if self.primed {
-                let raw = (inputs.output_rad - self.last_output_rad) / (dt * f64::from(self.output_age));
+                let raw = (inputs.output_rad - self.last_output_rad) / (dt * f64::from(span));
                 self.output_velocity_rad_s += a * (raw - self.output_velocity_rad_s);
             }
             self.last_output_rad = inputs.output_rad;
-            self.output_age = 0;
+            self.output_age = lag;
         }
         self.primed = true;
 
@@ -379,9 +391,9 @@ impl Controller {
             }
             Mode::Preload | Mode::PreloadBias => {
                 let bias = self.mode == Mode::PreloadBias;
-                // Integrate only on a fresh output sample, over the time since the last one: a
-                // late encoder TPDO must not be counted twice.
-                if bias && done && inputs.output_fresh {
+                // Integrate only on a new output sample, over the time since the last one was
+                // taken: a missing encoder TPDO must not be counted twice.
+                if bias && done && output_sample {
                     let e = s - inputs.output_rad;
                     let span = dt * f64::from(self.output_age_at_sample.max(1));
                     self.delta_rad =

@@ -126,6 +126,7 @@ const SCHEMA_CYCLE: &str = r#"{
     "output_rad": {"type": ["number", "null"], "description": "Output encoder position, rad"},
     "delta_rad": {"type": ["number", "null"], "description": "Preload offset delta, rad"},
     "missed_frames": {"type": "integer", "minimum": 0, "description": "TPDOs that did not arrive in this cycle's window"},
+    "late_frames": {"type": "integer", "minimum": 0, "description": "TPDOs of the previous cycle that came after its window, taken before this cycle's SYNC (each was counted in that cycle's missed_frames); absent when 0"},
     "axis_state": {"type": "string", "enum": ["starting", "enabling", "enabled", "degraded", "holding", "faulted", "disabling", "shutting_down", "disabled"]},
     "torque_difference_nm": {"type": ["number", "null"], "description": "Largest minus smallest actual torque of the active members, N m"},
     "backlash_crossings": {"type": "integer", "minimum": 0, "description": "Torque sign changes of members since start"},
@@ -161,7 +162,7 @@ const SCHEMA_EVENT: &str = r#"{
   "type": "object",
   "properties": {
     "t_ns": {"type": "integer", "minimum": 0, "description": "Daemon clock, ns"},
-    "kind": {"type": "string", "enum": ["drives_enabled", "drives_disabled", "move_accepted", "fault", "emcy", "torque_difference", "fault_reset", "mode_changed", "params_changed", "bus_error_frame", "recording_failed", "recording_resumed"]},
+    "kind": {"type": "string", "enum": ["drives_enabled", "drives_disabled", "move_accepted", "fault", "emcy", "torque_difference", "fault_reset", "mode_changed", "params_changed", "bus_error_frame", "late_frames", "recording_failed", "recording_resumed"]},
     "node_id": {"type": ["integer", "null"], "minimum": 0, "maximum": 255, "description": "Node concerned"},
     "code": {"type": ["string", "null"], "enum": ["tpdo_timeout", "encoder_timeout", "drive_fault", "unexpected_state", "bus_off", "tx_queue_full", "following_error", "heartbeat_timeout", "encoder_mismatch", null]},
     "emcy_code": {"type": ["integer", "null"], "minimum": 0, "maximum": 65535, "description": "EMCY error code"},
@@ -1139,6 +1140,10 @@ struct CycleMsg<'a> {
     output_rad: f64,
     delta_rad: f64,
     missed_frames: u32,
+    /// Left out when 0, so that runs without late frames (every stepped run) are written as
+    /// before and older recordings still verify byte for byte.
+    #[serde(skip_serializing_if = "is_zero")]
+    late_frames: u32,
     axis_state: &'static str,
     torque_difference_nm: f64,
     backlash_crossings: u64,
@@ -1482,6 +1487,15 @@ impl Encoder {
                 value = Some(f64::from(class));
                 ("bus_error_frame", None, None, None)
             }
+            EventKind::LateFrames { node_id, cycles } => {
+                let _ = write!(
+                    self.text,
+                    "TPDO from node {node_id} came after the receive window {cycles} cycles in a row; \
+                     the control law runs on samples a cycle old (widen receive_window_us or lower the rate)"
+                );
+                value = Some(f64::from(cycles));
+                ("late_frames", Some(node_id), None, None)
+            }
             EventKind::RecordingFailed { errno } => {
                 if errno == 0 {
                     self.text.push_str("recording failed (not an OS error); records were lost from here");
@@ -1519,6 +1533,10 @@ impl Encoder {
     }
 }
 
+fn is_zero(n: &u32) -> bool {
+    *n == 0
+}
+
 fn encode_cycle(c: &CycleRecord, out: &mut Vec<u8>) -> serde_json::Result<()> {
     let drives = c.drives.map(DriveMsg::from);
     let n = usize::from(c.n_drives).min(drives.len());
@@ -1533,6 +1551,7 @@ fn encode_cycle(c: &CycleRecord, out: &mut Vec<u8>) -> serde_json::Result<()> {
         output_rad: c.output_rad,
         delta_rad: c.delta_rad,
         missed_frames: c.missed_frames,
+        late_frames: c.late_frames,
         axis_state: c.axis_state.name(),
         torque_difference_nm: c.health.torque_difference_nm,
         backlash_crossings: c.health.backlash_crossings,
@@ -1653,6 +1672,7 @@ pub(crate) mod tests {
                             n_drives,
                             drives,
                             missed_frames: (r % 3) as u32,
+                            late_frames: (r % 2) as u32,
                             axis_state: AxisState::Enabled,
                             health: Health { backlash_crossings: r % 7, preload_torque_nm: 1.5, ..Health::default() },
                             ramping: r % 2 == 0,
@@ -1745,6 +1765,12 @@ pub(crate) mod tests {
             assert_eq!(got["t_ns"], want.t_ns);
             assert_eq!(got["mode"], want.mode.name());
             assert_eq!(got["missed_frames"], want.missed_frames);
+            // Written only when not 0.
+            assert_eq!(
+                got.get("late_frames").and_then(serde_json::Value::as_u64).unwrap_or(0),
+                u64::from(want.late_frames)
+            );
+            assert_eq!(got.get("late_frames").is_some(), want.late_frames > 0);
             assert_close(&got["setpoint_rad"], want.setpoint_rad);
             if want.output_rad.is_nan() {
                 assert!(got["output_rad"].is_null());

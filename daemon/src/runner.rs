@@ -96,8 +96,12 @@ struct DriveSlot {
     position_rad: f64,
     torque_actual_nm: f64,
     torque_cmd_nm: f64,
+    /// The TPDO answering this cycle's SYNC came in its window.
     fresh: bool,
+    /// The TPDO answering the previous SYNC came after its window (queued when this cycle began).
+    late: bool,
     missed_in_row: u32,
+    late_in_row: u32,
     last_emcy: Option<u16>,
     step: usize,
 }
@@ -108,8 +112,10 @@ struct EncoderSlot {
     counts_per_rev: u32,
     position_rad: f64,
     fresh: bool,
+    late: bool,
     seen: bool,
     missed_in_row: u32,
+    late_in_row: u32,
 }
 
 /// Settings the runner takes from the config.
@@ -138,6 +144,11 @@ const IN_POSITION_SETTLE_NS: u64 = 50_000_000;
 
 /// Most cycles the torque slew limit stays on after a ramp, waiting for the law's torque.
 const SLEW_GRACE_CYCLES: u32 = 20;
+
+/// A device whose TPDO comes after the window this many cycles in a row gets a `late_frames`
+/// event (once a streak): the law is running on samples a cycle old, the window is too short.
+/// Lateness alone never faults the axis; a TPDO that does not come at all does (`missed_limit`).
+pub const LATE_ALARM_CYCLES: u32 = 50;
 
 /// A transition in progress.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -176,6 +187,11 @@ pub struct Runner<B: CanBus, C: Clock, S: CoSim> {
     axis_state: AxisState,
     last_fault: Option<(u8, FaultCode)>,
     missed_total: u64,
+    /// TPDOs that came after their cycle's window (taken at the start of the next cycle).
+    late_total: u64,
+    late_this_cycle: u32,
+    /// `handle` is taking the frames queued before this cycle's SYNC: TPDOs among them are late.
+    taking_late: bool,
     unexpected_frames: u64,
     tx_errors: u64,
     last_wake_late_ns: u64,
@@ -246,7 +262,9 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
                 torque_actual_nm: 0.0,
                 torque_cmd_nm: 0.0,
                 fresh: false,
+                late: false,
                 missed_in_row: 0,
+                late_in_row: 0,
                 last_emcy: None,
                 step: 0,
             });
@@ -304,8 +322,10 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
                 counts_per_rev: cfg.axis.output_encoder.counts_per_rev,
                 position_rad: 0.0,
                 fresh: false,
+                late: false,
                 seen: false,
                 missed_in_row: 0,
+                late_in_row: 0,
             },
             sdo,
             sdo_results: std::array::from_fn(|_| None),
@@ -319,6 +339,9 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             axis_state: AxisState::Starting,
             last_fault: None,
             missed_total: 0,
+            late_total: 0,
+            late_this_cycle: 0,
+            taking_late: false,
             unexpected_frames: 0,
             tx_errors: 0,
             last_wake_late_ns: 0,
@@ -592,6 +615,28 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         }
     }
 
+    /// Frames already queued before this cycle's SYNC cannot answer it: TPDOs among them are the
+    /// previous cycle's, late. Taking them first updates the measurements (a sample one cycle old
+    /// beats one two cycles old) without making them this cycle's fresh samples, and keeps them
+    /// from satisfying this cycle's wait: otherwise the RPDOs go out before this cycle's TPDOs are
+    /// in, overtake the lower-priority ones on the wire and make them late again, every cycle.
+    fn take_late(&mut self) {
+        self.late_this_cycle = 0;
+        self.taking_late = true;
+        loop {
+            match self.bus.recv(0) {
+                Ok(Some(rx)) => self.handle(rx),
+                Err(BusError::BusOff) => {
+                    self.fault(0, FaultCode::BusOff);
+                    break;
+                }
+                _ => break,
+            }
+        }
+        self.taking_late = false;
+        self.late_total += u64::from(self.late_this_cycle);
+    }
+
     fn all_fresh(&self) -> bool {
         self.encoder.fresh && self.drives.iter().take(self.n).flatten().all(|d| d.fresh)
     }
@@ -614,6 +659,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             return;
         };
         let payload = frame.payload();
+        let late = self.taking_late;
         match cia301::classify(id) {
             CobKind::Tpdo { n: 1, node } => {
                 if let Some(d) = self.drives.iter_mut().take(self.n).flatten().find(|d| d.node.get() == node) {
@@ -621,7 +667,12 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
                         d.state = Statusword(t.statusword).state().unwrap_or(d.state);
                         d.position_rad = f64::from(t.position.0) * d.rad_per_count;
                         d.torque_actual_nm = t.torque.to_nm(d.rated_torque_mnm) * d.gear_ratio;
-                        d.fresh = true;
+                        if late {
+                            d.late = true;
+                            self.late_this_cycle += 1;
+                        } else {
+                            d.fresh = true;
+                        }
                     } else {
                         self.unexpected_frames += 1;
                     }
@@ -635,7 +686,12 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
                     // Centre of the count: unbiased against the true angle.
                     let count = std::f64::consts::TAU / f64::from(cpr);
                     self.encoder.position_rad = cia406::counts_to_rad(e.position, cpr) + 0.5 * count;
-                    self.encoder.fresh = true;
+                    if late {
+                        self.encoder.late = true;
+                        self.late_this_cycle += 1;
+                    } else {
+                        self.encoder.fresh = true;
+                    }
                     self.encoder.seen = true;
                 }
                 Err(_) => self.unexpected_frames += 1,
@@ -889,14 +945,18 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         s
     }
 
-    /// The first half of every cycle: wait for the deadline, send SYNC (and the heartbeat when
-    /// due), let an embedded emulator run, collect the TPDOs. Returns the deadline.
+    /// The first half of every cycle: wait for the deadline, take what came after the last
+    /// window, send SYNC (and the heartbeat when due), let an embedded emulator run, collect the
+    /// TPDOs. Returns the deadline.
     fn sync_and_collect(&mut self) -> u64 {
         let t = self.wait_next();
         for d in self.drives.iter_mut().flatten() {
             d.fresh = false;
+            d.late = false;
         }
         self.encoder.fresh = false;
+        self.encoder.late = false;
+        self.take_late();
         self.send(cia301::encode_sync(None));
         self.send_heartbeat_if_due();
         self.sim.poll(t);
@@ -1090,7 +1150,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         match self.axis_state {
             AxisState::Enabling if self.enabling_drives => {
                 let all = self.drives.iter().take(self.n).flatten().all(|d| d.state == State402::OperationEnabled);
-                if all && self.encoder.fresh {
+                if all && (self.encoder.fresh || self.encoder.late) {
                     self.became_enabled();
                 } else if self.now().saturating_sub(self.enable_started_ns) > self.timing.bringup_timeout_ns {
                     let node = self
@@ -1166,14 +1226,22 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             self.fault(0, FaultCode::TxQueueFull);
         }
         self.supervise();
+        self.watch_late();
         self.advance_state();
 
-        let mut inputs =
-            Inputs { output_rad: self.encoder.position_rad, output_fresh: self.encoder.fresh, ..Inputs::default() };
+        // A late sample (the previous SYNC's) is new to the law but one cycle old; a fresh one
+        // supersedes it.
+        let mut inputs = Inputs {
+            output_rad: self.encoder.position_rad,
+            output_fresh: self.encoder.fresh,
+            output_late: self.encoder.late && !self.encoder.fresh,
+            ..Inputs::default()
+        };
         for i in 0..self.n {
             if let Some(d) = self.drives[i] {
                 inputs.actuator_rad[i] = d.position_rad;
                 inputs.actuator_fresh[i] = d.fresh;
+                inputs.actuator_late[i] = d.late && !d.fresh;
             }
         }
         let dt = self.timing.period_ns as f64 * 1e-9;
@@ -1268,6 +1336,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             n_drives: self.n as u8,
             drives: [DriveCycle::default(); MAX_DRIVES],
             missed_frames: missed,
+            late_frames: self.late_this_cycle,
             axis_state: self.axis_state,
             health: self.health,
             ramping,
@@ -1380,6 +1449,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             drives: [DriveStatus::default(); MAX_DRIVES],
             last_fault: self.last_fault,
             missed_frames_total: self.missed_total,
+            late_frames_total: self.late_total,
             recorder_dropped: self.sink.as_ref().map_or(0, RecordSink::dropped),
             recording: self.sink.as_ref().map_or_else(RecordingStatus::default, RecordSink::status),
             policy: self.timing.policy,
@@ -1406,6 +1476,27 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         }
     }
 
+    /// Count each device's late streak; one `late_frames` event when it reaches
+    /// [`LATE_ALARM_CYCLES`]. A cycle with the TPDO in its window ends the streak.
+    fn watch_late(&mut self) {
+        let mut alarms = [None::<(u8, u32)>; MAX_DRIVES + 1];
+        for (i, d) in self.drives.iter_mut().take(self.n).enumerate() {
+            let Some(d) = d.as_mut() else { continue };
+            d.late_in_row = if d.late && !d.fresh { d.late_in_row.saturating_add(1) } else { 0 };
+            if d.late_in_row == LATE_ALARM_CYCLES {
+                alarms[i] = Some((d.node.get(), d.late_in_row));
+            }
+        }
+        let e = &mut self.encoder;
+        e.late_in_row = if e.late && !e.fresh { e.late_in_row.saturating_add(1) } else { 0 };
+        if e.late_in_row == LATE_ALARM_CYCLES {
+            alarms[MAX_DRIVES] = Some((e.node.get(), e.late_in_row));
+        }
+        for (node_id, cycles) in alarms.into_iter().flatten() {
+            self.event(EventKind::LateFrames { node_id, cycles });
+        }
+    }
+
     /// Check every device after the cycle's frames came in.
     fn supervise(&mut self) {
         if !self.running() {
@@ -1416,7 +1507,9 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         let hb_timeout = self.timing.device_hb_timeout_ns;
         for i in 0..self.n {
             let Some(d) = self.drives[i].as_mut() else { continue };
-            if d.fresh {
+            // A TPDO that came late still came: only one that did not come at all counts
+            // towards the timeout.
+            if d.fresh || d.late {
                 d.missed_in_row = 0;
             } else {
                 d.missed_in_row += 1;
@@ -1428,7 +1521,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             let node = d.node.get();
             if d.missed_in_row >= limit {
                 self.drive_fault(i, node, FaultCode::TpdoTimeout);
-            } else if d.fresh && d.state != State402::OperationEnabled {
+            } else if (d.fresh || d.late) && d.state != State402::OperationEnabled {
                 let code = if d.state.is_fault() {
                     FaultCode::DriveFault { emcy_code: d.last_emcy.unwrap_or(0) }
                 } else {
@@ -1442,7 +1535,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
                 return;
             }
         }
-        if self.encoder.fresh {
+        if self.encoder.fresh || self.encoder.late {
             self.encoder.missed_in_row = 0;
         } else {
             self.encoder.missed_in_row += 1;

@@ -96,6 +96,8 @@ pub struct CycleRecord {
     pub drives: [DriveCycle; MAX_DRIVES],
     /// TPDOs that did not arrive in this cycle's window.
     pub missed_frames: u32,
+    /// TPDOs of the previous cycle that came after its window (each was counted missed there).
+    pub late_frames: u32,
     pub axis_state: AxisState,
     pub health: Health,
     /// The torque slew limit of a ramp (enable, disable, degrade, mode change) was on.
@@ -125,6 +127,9 @@ pub enum EventKind {
     ParamsChanged,
     /// The bus reported an error frame (class bits of the Linux error id).
     BusErrorFrame { class: u32 },
+    /// A device's TPDO came after the receive window `cycles` cycles in a row: the law runs on
+    /// samples a cycle old (not a fault: the device is there).
+    LateFrames { node_id: u8, cycles: u32 },
     /// Written by the recorder itself, first in the segment it resumes in: writing failed at
     /// `t_ns` (`errno` 0: not an OS error).
     RecordingFailed { errno: i32 },
@@ -361,6 +366,8 @@ pub struct StatusSnapshot {
     pub drives: [DriveStatus; MAX_DRIVES],
     pub last_fault: Option<(u8, FaultCode)>,
     pub missed_frames_total: u64,
+    /// TPDOs that came after their cycle's window (a subset of the missed ones).
+    pub late_frames_total: u64,
     pub recorder_dropped: u64,
     /// The recorder's health (all zero when nothing is recorded).
     pub recording: RecordingStatus,

@@ -153,8 +153,9 @@ fn a_tpdo_after_its_window_is_counted_late_and_never_taken_as_the_next_cycles_sa
     let _ = bus.take_transmissions();
     let cycles = 6000usize;
     let mut output_rad = Vec::with_capacity(cycles);
-    let mut missed = Vec::with_capacity(cycles);
-    let mut total = st_out.read().missed_frames_total;
+    let (mut missed, mut late_taken) = (Vec::with_capacity(cycles), Vec::with_capacity(cycles));
+    let s = st_out.read();
+    let (mut total, mut late_total) = (s.missed_frames_total, s.late_frames_total);
     for k in 0..cycles {
         if k % 2000 == 0 {
             r.set_target(if (k / 2000) % 2 == 0 { 30f64 } else { 40.0 }.to_radians());
@@ -163,7 +164,9 @@ fn a_tpdo_after_its_window_is_counted_late_and_never_taken_as_the_next_cycles_sa
         output_rad.push(r.output_position_rad());
         let s = st_out.read();
         missed.push(s.missed_frames_total - total);
+        late_taken.push(s.late_frames_total - late_total);
         total = s.missed_frames_total;
+        late_total = s.late_frames_total;
     }
     assert_eq!(r.axis_state(), AxisState::Enabled, "late frames are not a lost device: {:?}", r.last_fault());
     let enc = &cfg.axis.output_encoder;
@@ -174,11 +177,12 @@ fn a_tpdo_after_its_window_is_counted_late_and_never_taken_as_the_next_cycles_sa
     // Per cycle: the frames the runner counted missed against the wire's late TPDOs, and the
     // output position the law ran on against the encoder TPDO of this cycle (on time) or of the
     // previous one (late: there is nothing newer).
-    let (mut miscounted, mut stale, mut one_cycle_old) = (0usize, 0usize, 0usize);
+    let (mut miscounted, mut stale) = (0usize, 0usize);
     for k in 1..cycles {
         let w = wire[k];
-        one_cycle_old += usize::from(w.encoder_late && output_rad[k] != w.encoder_rad.unwrap_or(f64::NAN));
+        // Missed in its own cycle, taken as late before the next cycle's SYNC.
         miscounted += usize::from(missed[k] != u64::from(w.late_tpdos));
+        miscounted += usize::from(late_taken[k] != u64::from(wire[k - 1].late_tpdos));
         let want = if w.encoder_late { wire[k - 1].encoder_rad } else { w.encoder_rad };
         stale += usize::from(Some(output_rad[k]) != want);
     }
@@ -190,11 +194,69 @@ fn a_tpdo_after_its_window_is_counted_late_and_never_taken_as_the_next_cycles_sa
         "of {cycles} cycles, {late_cycles} had a late TPDO ({late} TPDOs, the runner counted {counted} missed): \
          {miscounted} cycles miscounted, {stale} ran on an output position older than the wire's"
     );
-    // And it does not lock in: a TPDO is late only in a cycle whose heartbeats crowd the wire.
-    let late_without_heartbeat = wire.iter().filter(|w| w.late_tpdos > 0 && w.heartbeats == 0).count();
-    assert_eq!(
-        late_without_heartbeat, 0,
-        "{one_cycle_old} of {cycles} cycles ran on the previous cycle's output position, \
-         {late_without_heartbeat} of them with no heartbeat on the wire"
+    // And it does not lock in: a TPDO is late only in the cycle after the one the devices'
+    // heartbeats crowded (their 100 ms fall due together), never two cycles in a row.
+    let after_heartbeats = |k: usize| k > 0 && wire[k - 1].heartbeats > 0;
+    let stray: Vec<usize> = (0..cycles).filter(|&k| wire[k].late_tpdos > 0 && !after_heartbeats(k)).collect();
+    assert!(
+        stray.is_empty(),
+        "late TPDOs in cycles not after a heartbeat cycle: {stray:?} ({late_cycles} late cycles)"
     );
+    let in_a_row = (1..cycles).filter(|&k| wire[k].late_tpdos > 0 && wire[k - 1].late_tpdos > 0).count();
+    assert_eq!(in_a_row, 0, "late TPDOs in consecutive cycles");
+    let encoder_late = wire.iter().filter(|w| w.encoder_late).count();
+    assert!(
+        late_cycles * 50 < cycles,
+        "{late_cycles} of {cycles} cycles late ({encoder_late} with the encoder's TPDO late): locked into stale feedback"
+    );
+}
+
+/// A window that closes before the encoder's TPDO can end (SYNC 55 us + two drive TPDOs 270 us,
+/// the encoder's ends at 420 us; the window closes at 380) makes that TPDO late in every cycle.
+/// Late is not lost: the axis comes up and stays enabled (no encoder_timeout), every cycle
+/// records the frame as missed in its own cycle and late in the next, one `late_frames` event
+/// says the law runs on samples a cycle old, and the law still brings the axis into position.
+#[test]
+fn a_tpdo_late_in_every_cycle_raises_one_event_and_no_timeout() {
+    use tandem_daemon::recorder::{self, RecorderConfig};
+    use tandem_daemon::recording;
+    use tandem_daemon::runner::LATE_ALARM_CYCLES;
+    let cfg = config(1000, 380);
+    let plant = embedded::plant_for(&cfg).unwrap();
+    let path = std::env::temp_dir().join(format!("tandem-late-{}.mcap", std::process::id()));
+    let (mut sink, rec) = recorder::start(RecorderConfig::new(&path), &[]).unwrap();
+    sink.set_lossless(true);
+    let bus = MemBus::new().with_bit_rate(1_000_000);
+    let mut r = embedded::runner_on(&cfg, BusClock::new(&bus), &plant, &bus).unwrap().with_recorder(sink);
+    r.bring_up().unwrap();
+    r.set_target(30f64.to_radians());
+    for _ in 0..3000 {
+        r.run_cycle();
+    }
+    assert_eq!(r.axis_state(), AxisState::Enabled, "{:?}", r.last_fault());
+    assert_eq!(r.last_fault(), None);
+    // The late samples still reach the law (one cycle old, spaced by when they were taken), so
+    // the bias integral still removes the offset: held as stale instead, the axis stopped
+    // 0.46 deg short; 3000 cycles in it is in position as with a window that fits.
+    assert!(
+        r.in_position(),
+        "in position on late encoder samples: {:.4} deg off",
+        (r.output_position_rad() - 30f64.to_radians()).to_degrees()
+    );
+    r.shutdown();
+    drop(r);
+    rec.finish().unwrap();
+    let file = recording::read(&path).unwrap();
+    std::fs::remove_file(&path).ok();
+    let enabled: Vec<_> = file.cycles.iter().filter(|c| c["axis_state"] == "enabled").collect();
+    assert!(enabled.len() >= 2900, "{} enabled cycles", enabled.len());
+    for c in &enabled {
+        assert_eq!(c["missed_frames"], 1, "the encoder's TPDO is missed in its own cycle: {c}");
+        assert_eq!(c["late_frames"], 1, "and taken as late in the next: {c}");
+    }
+    let late: Vec<_> = file.events.iter().filter(|e| e["kind"] == "late_frames").collect();
+    assert_eq!(late.len(), 1, "one event for the streak: {late:?}");
+    assert_eq!(late[0]["node_id"], u64::from(cfg.axis.output_encoder.node_id));
+    assert_eq!(late[0]["value"], f64::from(LATE_ALARM_CYCLES));
+    assert!(!file.events.iter().any(|e| e["kind"] == "fault"), "lateness is not a fault");
 }
