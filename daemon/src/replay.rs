@@ -553,7 +553,9 @@ pub struct ReplayBus {
     /// For real-time recordings: rx frame `i` is handed out once this many frames have been
     /// sent (the ones the run had sent before it handled that frame), whatever the time.
     gate: Option<Vec<u64>>,
-    /// Frames sent so far, without the daemon's heartbeat (`skip_id`).
+    /// With `gate`: a frame must also be due by time (stepped recordings).
+    gate_and_time: bool,
+    /// Frames sent so far (refused ones included), without the daemon's heartbeat (`skip_id`).
     sent: u64,
     skip_id: Option<u32>,
     now_ns: Arc<AtomicU64>,
@@ -569,6 +571,7 @@ impl ReplayBus {
             refused: Vec::new(),
             next_refused: 0,
             gate: None,
+            gate_and_time: false,
             sent: 0,
             skip_id: None,
             now_ns: Arc::clone(&clock.now_ns),
@@ -595,6 +598,15 @@ impl ReplayBus {
         self
     }
 
+    /// With [`ReplayBus::with_send_order`]: hand a frame out only once it is due by time too.
+    /// A stepped run takes the frames that came after the last window before it sends the
+    /// SYNC, and this cycle's TPDOs after, at the same time stamp: only the order of sends and
+    /// receives tells them apart.
+    pub fn in_time_too(mut self) -> Self {
+        self.gate_and_time = true;
+        self
+    }
+
     /// Recorded frames not handed out yet.
     pub fn remaining(&self) -> usize {
         self.rx.len() - self.next
@@ -607,6 +619,9 @@ impl CanBus for ReplayBus {
         match self.refused.get(self.next_refused) {
             Some(&(t_ns, f, why)) if f == *frame && t_ns <= now.saturating_add(self.slack_ns) => {
                 self.next_refused += 1;
+                if self.skip_id != Some(frame.id) {
+                    self.sent += 1;
+                }
                 Err(match why {
                     SendError::TxQueueFull => BusError::TxQueueFull(f),
                     SendError::BusOff => BusError::BusOff,
@@ -627,9 +642,10 @@ impl CanBus for ReplayBus {
             return Ok(None);
         }
         let now = self.now_ns.load(Ordering::Relaxed);
+        let in_time = |f: &RecordedFrame| f.t_ns <= now.saturating_add(self.slack_ns);
         let due = |i: usize, f: &RecordedFrame| match &self.gate {
-            Some(g) => g.get(i).is_some_and(|&n| n <= self.sent),
-            None => f.t_ns <= now.saturating_add(self.slack_ns),
+            Some(g) => g.get(i).is_some_and(|&n| n <= self.sent) && (!self.gate_and_time || in_time(f)),
+            None => in_time(f),
         };
         match self.rx.get(self.next) {
             Some(f) if due(self.next, f) => {
@@ -1024,17 +1040,30 @@ pub fn verify(
         .filter_map(|m| decode_send_error(&m.data))
         .collect();
     let mut bus = ReplayBus::new(rx, &clock, slack, Arc::clone(&stop)).with_refused_sends(refused);
-    if exactness == Exactness::Fields {
-        let mut gate = Vec::new();
-        let mut sent = 0u64;
-        for f in &rec.frames {
+    // Received frames go back in the order the run handled them relative to its sends (and, for
+    // a stepped recording, not before their time).
+    // A refused send counts as a send on both sides: the run tried it at that point.
+    let mut gate = Vec::new();
+    let mut sent = 0u64;
+    for m in &rec.messages {
+        if m.topic == TOPIC_FRAMES
+            && let Ok(f) = recording::decode_frame(&m.data)
+        {
             match f.direction {
                 Direction::Rx => gate.push(sent),
                 Direction::Tx if f.frame.id != master_hb => sent += 1,
                 Direction::Tx => {}
             }
+        } else if m.topic == TOPIC_SEND_ERRORS
+            && let Some((_, f, _)) = decode_send_error(&m.data)
+            && f.id != master_hb
+        {
+            sent += 1;
         }
-        bus = bus.with_send_order(gate, Some(master_hb));
+    }
+    bus = bus.with_send_order(gate, Some(master_hb));
+    if exactness == Exactness::Bytes {
+        bus = bus.in_time_too();
     }
     let recorded_commands = rec.channels.contains(TOPIC_COMMANDS);
     let recorded_send_errors = rec.channels.contains(TOPIC_SEND_ERRORS);

@@ -623,15 +623,9 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
     fn take_late(&mut self) {
         self.late_this_cycle = 0;
         self.taking_late = true;
-        loop {
-            match self.bus.recv(0) {
-                Ok(Some(rx)) => self.handle(rx),
-                Err(BusError::BusOff) => {
-                    self.fault(0, FaultCode::BusOff);
-                    break;
-                }
-                _ => break,
-            }
+        // An error (bus-off) is left to the SYNC's send and `collect`, which report it as before.
+        while let Ok(Some(rx)) = self.bus.recv(0) {
+            self.handle(rx);
         }
         self.taking_late = false;
         self.late_total += u64::from(self.late_this_cycle);
