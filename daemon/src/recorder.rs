@@ -2069,14 +2069,17 @@ pub(crate) mod tests {
             assert_eq!(schema["title"], CHANNELS[i].1);
             let props = schema["properties"].as_object().unwrap();
             let keys: Vec<&String> = msg.as_object().unwrap().keys().collect();
-            let mut want: Vec<&String> = props.keys().collect();
+            let required: Vec<&str> =
+                schema["required"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
+            // Every property is required but the cycle's `late_frames`, written only when not 0.
+            let optional: &[&str] = if ch == ChannelIndex::Cycle { &["late_frames"] } else { &[] };
+            assert_eq!(required.len() + optional.len(), props.len());
+            let mut want: Vec<&String> =
+                props.keys().filter(|k| !optional.contains(&k.as_str()) || msg.get(k.as_str()).is_some()).collect();
             let mut got = keys.clone();
             want.sort();
             got.sort();
             assert_eq!(got, want, "{}", CHANNELS[i].0);
-            let required: Vec<&str> =
-                schema["required"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
-            assert_eq!(required.len(), props.len());
             if ch == ChannelIndex::Cycle
                 && let Some(d) = msg["drives"].as_array().unwrap().first()
             {
