@@ -367,3 +367,39 @@ fn no_allocation_on_the_timed_bus_with_moves_and_frames_waiting_for_the_wire() {
     assert_eq!(st_out.read().missed_frames_total, 0);
     assert_eq!(total, 0, "{total} allocations in 20,000 cycles on the timed bus");
 }
+
+#[test]
+fn no_allocation_taking_late_tpdos_and_raising_the_late_event() {
+    // The receive window closes at 380 us, before the encoder's TPDO ends (420 us): it is late
+    // in every cycle, taken before the next SYNC, and after 50 cycles the `late_frames` event is
+    // recorded, all inside the armed section.
+    let text = tandem_daemon::config::EMBEDDED_SIM_TOML.replace("receive_window_us = 600", "receive_window_us = 380");
+    let cfg = Config::from_toml("config/sim.toml", &text).unwrap();
+    let plant = embedded::plant_for(&cfg).unwrap();
+    let bus = MemBus::new().with_bit_rate(1_000_000);
+    let path = std::env::temp_dir().join(format!("tandem-alloc-late-{}.mcap", std::process::id()));
+    let (mut sink, rec) = recorder::start(RecorderConfig::new(&path), &[]).unwrap();
+    sink.set_lossless(true);
+    let (st_in, mut st_out) = triple_buffer::triple_buffer(&StatusSnapshot::default());
+    let mut r = embedded::runner_on(&cfg, tandem_daemon::clock::BusClock::new(&bus), &plant, &bus)
+        .unwrap()
+        .with_recorder(sink)
+        .with_status(st_in);
+    r.bring_up().unwrap();
+    r.set_target(30f64.to_radians());
+    let ((), a) = armed(|| {
+        for _ in 0..3_000 {
+            r.run_cycle();
+        }
+    });
+    assert_eq!(r.axis_state(), AxisState::Enabled);
+    let s = st_out.read();
+    assert!(s.late_frames_total >= 3_000, "{} late frames", s.late_frames_total);
+    r.shutdown();
+    drop(r);
+    rec.finish().unwrap();
+    let file = tandem_daemon::recording::read(&path).unwrap();
+    std::fs::remove_file(&path).ok();
+    assert_eq!(file.events.iter().filter(|e| e["kind"] == "late_frames").count(), 1);
+    assert_eq!(a, 0, "{a} allocations in 3,000 cycles with late TPDOs");
+}
