@@ -14,7 +14,7 @@
 //! among themselves instead), the emulated devices each by identifier. The axis is brought up, enabled and moved back
 //! and forth between 30° and 40° every 1.5 s for the whole window. A period passes when, over
 //! the window, no TPDO ended after its cycle's receive window closed (judged from the wire's
-//! log: the runner does not notice a TPDO left over from the previous cycle), no RPDO reached
+//! log; the runner counts them too: missed in their cycle, taken late in the next), no RPDO reached
 //! the drives after the next SYNC (a drive would apply it a cycle late), the runner counted no
 //! missed TPDO, no cycle overran, and the axis never faulted. Bisection on whole microseconds
 //! finds the shortest passing period; the ten periods above it are run too, to show the
@@ -79,6 +79,8 @@ struct Outcome {
     cycles: u64,
     /// TPDOs the runner counted as missing.
     missed_tpdos: u64,
+    /// Of those, TPDOs the runner took late (after their window, before the next SYNC).
+    late_taken: u64,
     /// TPDOs that ended after their cycle's receive window, from the wire's log.
     late_tpdos: u64,
     late_rpdos: u64,
@@ -158,10 +160,10 @@ fn run(n: usize, bit_rate: u32, period_us: u64, window_us: u64, a: &Args) -> Res
     let cycles = (seconds * 1e6 / period_us as f64).ceil() as u64;
     let move_every = (1.5e6 / period_us as f64).ceil() as u64;
     let mut out = Outcome::default();
-    let (missed0, overruns0) = {
+    let (missed0, late0, overruns0) = {
         r.run_cycle();
         let s = st_out.read();
-        (s.missed_frames_total, r.timing().overruns)
+        (s.missed_frames_total, s.late_frames_total, r.timing().overruns)
     };
     for k in 0..cycles {
         if k.is_multiple_of(move_every) {
@@ -181,6 +183,7 @@ fn run(n: usize, bit_rate: u32, period_us: u64, window_us: u64, a: &Args) -> Res
     }
     let s = st_out.read();
     out.missed_tpdos = s.missed_frames_total - missed0;
+    out.late_taken = s.late_frames_total - late0;
     out.overruns = r.timing().overruns - overruns0;
     out.faulted |= s.last_fault.is_some();
     out.fault = s.last_fault;
@@ -333,8 +336,9 @@ fn main() -> ExitCode {
             );
             match at(lo) {
                 Ok(o) => println!(
-                    "|   at {lo} us it fails: | | | | | | missed TPDOs {}, late TPDOs {}, late RPDOs {}, overruns {}, fault {:?} | {:.0} us | {:.0} us | {:.0} us | | |",
+                    "|   at {lo} us it fails: | | | | | | runner: missed TPDOs {}, taken late {}; wire: late TPDOs {}, late RPDOs {}, overruns {}, fault {:?} | {:.0} us | {:.0} us | {:.0} us | | |",
                     o.missed_tpdos,
+                    o.late_taken,
                     o.late_tpdos,
                     o.late_rpdos,
                     o.overruns,
