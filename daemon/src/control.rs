@@ -446,4 +446,45 @@ mod tests {
         assert!(pr.done());
         assert!(max <= 1.0);
     }
+
+    /// On a steady ramp every new sample, fresh or late (taken one cycle after its SYNC), is
+    /// spaced by when it was sampled, so the velocity estimates settle on the ramp's slope
+    /// exactly whatever the mix of fresh, late and missing samples.
+    #[test]
+    fn late_samples_are_spaced_from_when_they_were_taken() {
+        let cfg = crate::config::Config::from_toml("sim.toml", crate::config::EMBEDDED_SIM_TOML).unwrap();
+        let dt = 1e-3;
+        let v = 0.25; // rad/s
+        let mut c = Controller::new(cfg.control, 0.0);
+        // Per cycle: 0 fresh, 1 late (the previous SYNC's sample), 2 nothing.
+        let pattern = [0, 1, 1, 0, 2, 0, 1, 0, 2, 2, 1, 1, 1, 0];
+        let mut delivered = [false; 2000];
+        for k in 1..2000usize {
+            let kind = pattern[k % pattern.len()];
+            // A late sample is the previous SYNC's; it cannot have been delivered already.
+            let kind = if kind == 1 && delivered[k - 1] { 2 } else { kind };
+            let taken = if kind == 1 { k - 1 } else { k };
+            let x = v * dt * taken as f64;
+            let mut inputs = Inputs { output_rad: x, ..Inputs::default() };
+            inputs.actuator_rad[0] = x;
+            inputs.actuator_rad[1] = x;
+            match kind {
+                0 => {
+                    inputs.output_fresh = true;
+                    inputs.actuator_fresh = [true; MAX_DRIVES];
+                    delivered[k] = true;
+                }
+                1 => {
+                    inputs.output_late = true;
+                    inputs.actuator_late = [true; MAX_DRIVES];
+                    delivered[k - 1] = true;
+                }
+                _ => {}
+            }
+            c.step(&inputs, dt);
+        }
+        for got in [c.output_velocity_rad_s, c.velocity_rad_s[0], c.velocity_rad_s[1]] {
+            assert!((got - v).abs() < 1e-9, "velocity estimate {got} rad/s, ramp {v} rad/s");
+        }
+    }
 }
