@@ -53,6 +53,12 @@ pub struct Inputs {
     /// one holds its velocity estimate; the next fresh one spans the whole gap.
     pub actuator_fresh: [bool; MAX_DRIVES],
     pub output_fresh: bool,
+    /// Which positions answer the previous SYNC instead (their TPDO came after that cycle's
+    /// window): a sample one cycle old, new to the law, used when no fresh one came. Its
+    /// velocity and integral spans are counted from when it was sampled, so a run of late
+    /// samples and the switches between late and fresh ones are all spaced exactly.
+    pub actuator_late: [bool; MAX_DRIVES],
+    pub output_late: bool,
 }
 
 /// What the law decided this cycle.
@@ -136,7 +142,7 @@ pub struct Controller {
     primed: bool,
     /// Offset kept in `preload` after the output encoder was lost (see `freeze_bias`).
     frozen_delta_rad: f64,
-    /// Cycles since each actuator's last fresh sample (velocity estimates span the gap).
+    /// Cycles since each actuator's last sample was taken (velocity estimates span the gap).
     sample_age: [u32; MAX_DRIVES],
     output_age: u32,
     /// Cycles the current output sample spans (1 when every sample is fresh).
@@ -368,26 +374,32 @@ impl Controller {
         };
         for i in 0..n {
             self.sample_age[i] = self.sample_age[i].saturating_add(1);
-            if !inputs.actuator_fresh[i] {
+            let lag = u32::from(!inputs.actuator_fresh[i]);
+            if !inputs.actuator_fresh[i] && !inputs.actuator_late[i] {
                 continue;
             }
             let x = inputs.actuator_rad[i];
             if self.primed {
-                let raw = (x - self.last_actuator_rad[i]) / (dt * f64::from(self.sample_age[i]));
+                let span = self.sample_age[i].saturating_sub(lag).max(1);
+                let raw = (x - self.last_actuator_rad[i]) / (dt * f64::from(span));
                 self.velocity_rad_s[i] += a * (raw - self.velocity_rad_s[i]);
             }
             self.last_actuator_rad[i] = x;
-            self.sample_age[i] = 0;
+            self.sample_age[i] = lag;
         }
         self.output_age = self.output_age.saturating_add(1);
         self.output_age_at_sample = self.output_age;
-        if inputs.output_fresh {
+        let output_sample = inputs.output_fresh || inputs.output_late;
+        if output_sample {
+            let lag = u32::from(!inputs.output_fresh);
+            let span = self.output_age.saturating_sub(lag).max(1);
+            self.output_age_at_sample = span;
             if self.primed {
-                let raw = (inputs.output_rad - self.last_output_rad) / (dt * f64::from(self.output_age));
+                let raw = (inputs.output_rad - self.last_output_rad) / (dt * f64::from(span));
                 self.output_velocity_rad_s += a * (raw - self.output_velocity_rad_s);
             }
             self.last_output_rad = inputs.output_rad;
-            self.output_age = 0;
+            self.output_age = lag;
         }
         self.primed = true;
 
@@ -412,9 +424,9 @@ impl Controller {
             Mode::Preload | Mode::PreloadBias => {
                 let bias = self.mode == Mode::PreloadBias;
                 let g = self.delta_gain_scale;
-                // Integrate only on a fresh output sample, over the time since the last one: a
-                // late encoder TPDO must not be counted twice.
-                if bias && done && inputs.output_fresh {
+                // Integrate only on a new output sample, over the time since the last one was
+                // taken: a missing encoder TPDO must not be counted twice.
+                if bias && done && output_sample {
                     let e = s - inputs.output_rad;
                     let span = dt * f64::from(self.output_age_at_sample.max(1));
                     self.delta_rad =
@@ -537,5 +549,46 @@ mod tests {
         let (degraded, gd) = delta_torque(3, Some(a), e);
         assert_eq!(gd, 1.0);
         assert!((degraded - two).abs() < 1e-9 * two.abs(), "degraded {degraded} Nm, two drives {two} Nm");
+    }
+
+    /// On a steady ramp every new sample, fresh or late (taken one cycle after its SYNC), is
+    /// spaced by when it was sampled, so the velocity estimates settle on the ramp's slope
+    /// exactly whatever the mix of fresh, late and missing samples.
+    #[test]
+    fn late_samples_are_spaced_from_when_they_were_taken() {
+        let cfg = crate::config::Config::from_toml("sim.toml", crate::config::EMBEDDED_SIM_TOML).unwrap();
+        let dt = 1e-3;
+        let v = 0.25; // rad/s
+        let mut c = Controller::new(cfg.control, 0.0);
+        // Per cycle: 0 fresh, 1 late (the previous SYNC's sample), 2 nothing.
+        let pattern = [0, 1, 1, 0, 2, 0, 1, 0, 2, 2, 1, 1, 1, 0];
+        let mut delivered = [false; 2000];
+        for k in 1..2000usize {
+            let kind = pattern[k % pattern.len()];
+            // A late sample is the previous SYNC's; it cannot have been delivered already.
+            let kind = if kind == 1 && delivered[k - 1] { 2 } else { kind };
+            let taken = if kind == 1 { k - 1 } else { k };
+            let x = v * dt * taken as f64;
+            let mut inputs = Inputs { output_rad: x, ..Inputs::default() };
+            inputs.actuator_rad[0] = x;
+            inputs.actuator_rad[1] = x;
+            match kind {
+                0 => {
+                    inputs.output_fresh = true;
+                    inputs.actuator_fresh = [true; MAX_DRIVES];
+                    delivered[k] = true;
+                }
+                1 => {
+                    inputs.output_late = true;
+                    inputs.actuator_late = [true; MAX_DRIVES];
+                    delivered[k - 1] = true;
+                }
+                _ => {}
+            }
+            c.step(&inputs, dt);
+        }
+        for got in [c.output_velocity_rad_s, c.velocity_rad_s[0], c.velocity_rad_s[1]] {
+            assert!((got - v).abs() < 1e-9, "velocity estimate {got} rad/s, ramp {v} rad/s");
+        }
     }
 }

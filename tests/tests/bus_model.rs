@@ -7,10 +7,11 @@
 use tandem_daemon::clock::{BusClock, StepClock};
 use tandem_daemon::config::{Config, EMBEDDED_SIM_TOML};
 use tandem_daemon::embedded;
-use tandem_daemon::telemetry::AxisState;
+use tandem_daemon::telemetry::{AxisState, StatusSnapshot};
 use tandem_drivers::MemBus;
 use tandem_drivers::bus::Transmission;
 use tandem_drivers::cia301::{self, CobKind};
+use tandem_drivers::cia406::{self, EncoderTpdo};
 
 fn config(period_us: u64, window_us: u64) -> Config {
     let text = EMBEDDED_SIM_TOML
@@ -97,4 +98,165 @@ fn near_the_budget_the_frames_fit_and_below_one_cycles_frames_they_do_not() {
     // Below 610 us the axis either cannot even be brought up or its TPDOs come late.
     let (ok, late) = run(600);
     assert!(!ok || late > 1000, "600 us is less than one cycle's 610 bit-times: {late} late TPDO cycles of 3000");
+}
+
+/// What the wire's log says about one cycle: its TPDOs that ended after the receive window, and
+/// the output position its encoder TPDO carried (the runner's reading of it).
+#[derive(Debug, Clone, Copy, Default)]
+struct WireCycle {
+    late_tpdos: u32,
+    /// Heartbeats (the devices' and the daemon's) queued in the cycle.
+    heartbeats: u32,
+    encoder_late: bool,
+    encoder_rad: Option<f64>,
+}
+
+fn wire_cycles(log: &[Transmission], window_ns: u64, encoder_node: u8, counts_per_rev: u32) -> Vec<WireCycle> {
+    let kind = |t: &Transmission| t.frame.standard_id().map(cia301::classify);
+    let syncs: Vec<u64> = log.iter().filter(|t| kind(t) == Some(CobKind::Sync)).map(|t| t.queued_ns).collect();
+    let mut cycles = vec![WireCycle::default(); syncs.len()];
+    for t in log {
+        let Some(k) = syncs.partition_point(|&s| s <= t.queued_ns).checked_sub(1) else { continue };
+        if let Some(CobKind::Heartbeat(_)) = kind(t) {
+            cycles[k].heartbeats += 1;
+        }
+        let Some(CobKind::Tpdo { n, node }) = kind(t) else { continue };
+        let late = t.end_ns > syncs[k] + window_ns;
+        cycles[k].late_tpdos += u32::from(late);
+        if n == 2 && node == encoder_node {
+            let e = EncoderTpdo::decode(t.frame.payload()).unwrap();
+            // As the runner reads it: the centre of the count.
+            let half_count = 0.5 * std::f64::consts::TAU / f64::from(counts_per_rev);
+            cycles[k].encoder_rad = Some(cia406::counts_to_rad(e.position, counts_per_rev) + half_count);
+            cycles[k].encoder_late = late;
+        }
+    }
+    cycles
+}
+
+/// Just below the bus's limit (739 us for 2 drives at 1 Mbit/s, docs/benchmarks.md) the
+/// encoder's TPDO (0x28A) is pushed past its window by the RPDOs in the heartbeat cycles. A
+/// frame that comes after its window is the previous cycle's: the runner must count it as late
+/// (and as missed in its own cycle), and must not give the law a sample one cycle old as this
+/// cycle's. Before the fix the runner took the queued late frame as the next cycle's fresh one,
+/// sent its RPDOs early, those overtook the encoder TPDO again, and from then on every cycle ran
+/// on the previous cycle's output position with 0 missed frames counted.
+#[test]
+fn a_tpdo_after_its_window_is_counted_late_and_never_taken_as_the_next_cycles_sample() {
+    let (period_us, window_us) = (739u64, 549u64);
+    let cfg = config(period_us, window_us);
+    let plant = embedded::plant_for(&cfg).unwrap();
+    let bus = MemBus::new().with_bit_rate(1_000_000).with_log();
+    let (st_in, mut st_out) = triple_buffer::triple_buffer(&StatusSnapshot::default());
+    let mut r = embedded::runner_on(&cfg, BusClock::new(&bus), &plant, &bus).unwrap().with_status(st_in);
+    r.bring_up().unwrap();
+    let _ = bus.take_transmissions();
+    let cycles = 6000usize;
+    let mut output_rad = Vec::with_capacity(cycles);
+    let (mut missed, mut late_taken) = (Vec::with_capacity(cycles), Vec::with_capacity(cycles));
+    let s = st_out.read();
+    let (mut total, mut late_total) = (s.missed_frames_total, s.late_frames_total);
+    for k in 0..cycles {
+        if k % 2000 == 0 {
+            r.set_target(if (k / 2000) % 2 == 0 { 30f64 } else { 40.0 }.to_radians());
+        }
+        r.run_cycle();
+        output_rad.push(r.output_position_rad());
+        let s = st_out.read();
+        missed.push(s.missed_frames_total - total);
+        late_taken.push(s.late_frames_total - late_total);
+        total = s.missed_frames_total;
+        late_total = s.late_frames_total;
+    }
+    assert_eq!(r.axis_state(), AxisState::Enabled, "late frames are not a lost device: {:?}", r.last_fault());
+    let enc = &cfg.axis.output_encoder;
+    let wire = wire_cycles(&bus.take_transmissions(), window_us * 1000, enc.node_id, enc.counts_per_rev);
+    assert_eq!(wire.len(), cycles);
+    let late_cycles = wire.iter().filter(|w| w.late_tpdos > 0).count();
+    assert!(late_cycles > 0, "at {period_us} us some TPDOs come after the window");
+    // Per cycle: the frames the runner counted missed against the wire's late TPDOs, and the
+    // output position the law ran on against the encoder TPDO of this cycle (on time) or of the
+    // previous one (late: there is nothing newer).
+    let (mut miscounted, mut stale) = (0usize, 0usize);
+    for k in 1..cycles {
+        let w = wire[k];
+        // Missed in its own cycle, taken as late before the next cycle's SYNC.
+        miscounted += usize::from(missed[k] != u64::from(w.late_tpdos));
+        miscounted += usize::from(late_taken[k] != u64::from(wire[k - 1].late_tpdos));
+        let want = if w.encoder_late { wire[k - 1].encoder_rad } else { w.encoder_rad };
+        stale += usize::from(Some(output_rad[k]) != want);
+    }
+    let late: u64 = wire.iter().map(|w| u64::from(w.late_tpdos)).sum();
+    let counted: u64 = missed.iter().sum();
+    assert_eq!(
+        (miscounted, stale),
+        (0, 0),
+        "of {cycles} cycles, {late_cycles} had a late TPDO ({late} TPDOs, the runner counted {counted} missed): \
+         {miscounted} cycles miscounted, {stale} ran on an output position older than the wire's"
+    );
+    // And it does not lock in: a TPDO is late only in the cycle after the one the devices'
+    // heartbeats crowded (their 100 ms fall due together), never two cycles in a row.
+    let after_heartbeats = |k: usize| k > 0 && wire[k - 1].heartbeats > 0;
+    let stray: Vec<usize> = (0..cycles).filter(|&k| wire[k].late_tpdos > 0 && !after_heartbeats(k)).collect();
+    assert!(
+        stray.is_empty(),
+        "late TPDOs in cycles not after a heartbeat cycle: {stray:?} ({late_cycles} late cycles)"
+    );
+    let in_a_row = (1..cycles).filter(|&k| wire[k].late_tpdos > 0 && wire[k - 1].late_tpdos > 0).count();
+    assert_eq!(in_a_row, 0, "late TPDOs in consecutive cycles");
+    let encoder_late = wire.iter().filter(|w| w.encoder_late).count();
+    assert!(
+        late_cycles * 50 < cycles,
+        "{late_cycles} of {cycles} cycles late ({encoder_late} with the encoder's TPDO late): locked into stale feedback"
+    );
+}
+
+/// A window that closes before the encoder's TPDO can end (SYNC 55 us + two drive TPDOs 270 us,
+/// the encoder's ends at 420 us; the window closes at 380) makes that TPDO late in every cycle.
+/// Late is not lost: the axis comes up and stays enabled (no encoder_timeout), every cycle
+/// records the frame as missed in its own cycle and late in the next, one `late_frames` event
+/// says the law runs on samples a cycle old, and the law still brings the axis into position.
+#[test]
+fn a_tpdo_late_in_every_cycle_raises_one_event_and_no_timeout() {
+    use tandem_daemon::recorder::{self, RecorderConfig};
+    use tandem_daemon::recording;
+    use tandem_daemon::runner::LATE_ALARM_CYCLES;
+    let cfg = config(1000, 380);
+    let plant = embedded::plant_for(&cfg).unwrap();
+    let path = std::env::temp_dir().join(format!("tandem-late-{}.mcap", std::process::id()));
+    let (mut sink, rec) = recorder::start(RecorderConfig::new(&path), &[]).unwrap();
+    sink.set_lossless(true);
+    let bus = MemBus::new().with_bit_rate(1_000_000);
+    let mut r = embedded::runner_on(&cfg, BusClock::new(&bus), &plant, &bus).unwrap().with_recorder(sink);
+    r.bring_up().unwrap();
+    r.set_target(30f64.to_radians());
+    for _ in 0..3000 {
+        r.run_cycle();
+    }
+    assert_eq!(r.axis_state(), AxisState::Enabled, "{:?}", r.last_fault());
+    assert_eq!(r.last_fault(), None);
+    // The late samples still reach the law (one cycle old, spaced by when they were taken), so
+    // the bias integral still removes the offset: held as stale instead, the axis stopped
+    // 0.46 deg short; 3000 cycles in it is in position as with a window that fits.
+    assert!(
+        r.in_position(),
+        "in position on late encoder samples: {:.4} deg off",
+        (r.output_position_rad() - 30f64.to_radians()).to_degrees()
+    );
+    r.shutdown();
+    drop(r);
+    rec.finish().unwrap();
+    let file = recording::read(&path).unwrap();
+    std::fs::remove_file(&path).ok();
+    let enabled: Vec<_> = file.cycles.iter().filter(|c| c["axis_state"] == "enabled").collect();
+    assert!(enabled.len() >= 2900, "{} enabled cycles", enabled.len());
+    for c in &enabled {
+        assert_eq!(c["missed_frames"], 1, "the encoder's TPDO is missed in its own cycle: {c}");
+        assert_eq!(c["late_frames"], 1, "and taken as late in the next: {c}");
+    }
+    let late: Vec<_> = file.events.iter().filter(|e| e["kind"] == "late_frames").collect();
+    assert_eq!(late.len(), 1, "one event for the streak: {late:?}");
+    assert_eq!(late[0]["node_id"], u64::from(cfg.axis.output_encoder.node_id));
+    assert_eq!(late[0]["value"], f64::from(LATE_ALARM_CYCLES));
+    assert!(!file.events.iter().any(|e| e["kind"] == "fault"), "lateness is not a fault");
 }
