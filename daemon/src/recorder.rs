@@ -1297,7 +1297,23 @@ pub(crate) struct Encoder {
     text: String,
 }
 
+/// Appends `v` in decimal.
+fn push_u64(out: &mut Vec<u8>, mut v: u64) {
+    let mut buf = [0u8; 20];
+    let mut i = buf.len();
+    loop {
+        i -= 1;
+        buf[i] = b'0' + (v % 10) as u8;
+        v /= 10;
+        if v == 0 {
+            break;
+        }
+    }
+    out.extend_from_slice(&buf[i..]);
+}
+
 #[derive(Serialize)]
+#[cfg(test)]
 struct FrameMsg<'a> {
     t_ns: u64,
     direction: &'static str,
@@ -1587,7 +1603,41 @@ impl Encoder {
         }
     }
 
+    /// The frame message, written by hand: it is most of the messages, and this is about
+    /// twice as fast as serde for its nine fixed fields. The bytes are exactly serde's for
+    /// [`FrameMsg`] (unit-tested), so files and replay comparisons do not change.
     fn encode_frame(&mut self, f: &FrameRecord, out: &mut Vec<u8>) -> serde_json::Result<()> {
+        let frame: &Frame = &f.frame;
+        self.hex_of(frame);
+        let flag = |b: bool| if b { &b"true"[..] } else { &b"false"[..] };
+        out.extend_from_slice(b"{\"t_ns\":");
+        push_u64(out, f.t_ns);
+        out.extend_from_slice(b",\"direction\":\"");
+        out.extend_from_slice(f.direction.name().as_bytes());
+        out.extend_from_slice(b"\",\"id\":");
+        push_u64(out, u64::from(frame.id & EFF_MASK));
+        out.extend_from_slice(b",\"extended\":");
+        out.extend_from_slice(flag(frame.is_extended()));
+        out.extend_from_slice(b",\"rtr\":");
+        out.extend_from_slice(flag(frame.id & RTR_FLAG != 0));
+        out.extend_from_slice(b",\"error\":");
+        out.extend_from_slice(flag(frame.id & ERR_FLAG != 0));
+        out.extend_from_slice(b",\"len\":");
+        push_u64(out, u64::from(frame.len));
+        out.extend_from_slice(b",\"data\":\"");
+        out.extend_from_slice(self.hex.as_bytes());
+        out.extend_from_slice(b"\",\"kernel_ts_ns\":");
+        match f.kernel_ts_ns {
+            Some(t) => push_u64(out, t),
+            None => out.extend_from_slice(b"null"),
+        }
+        out.push(b'}');
+        Ok(())
+    }
+
+    /// The frame message through serde: what [`Encoder::encode_frame`] must equal.
+    #[cfg(test)]
+    fn encode_frame_serde(&mut self, f: &FrameRecord, out: &mut Vec<u8>) -> serde_json::Result<()> {
         let frame: &Frame = &f.frame;
         self.hex_of(frame);
         let msg = FrameMsg {
@@ -1783,6 +1833,36 @@ pub(crate) mod tests {
     use crate::telemetry::{AxisState, Direction, Health, MAX_DRIVES, Mode, Policy};
     use tandem_drivers::cia402::State402;
     use tandem_drivers::frame::EFF_FLAG;
+
+    #[test]
+    fn the_hand_written_frame_message_is_byte_for_byte_serdes() {
+        let mut rng = tandem_drivers::rng::SplitMix64::new(99);
+        let mut enc = Encoder::default();
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        for k in 0..20_000u64 {
+            let r = rng.next_u64();
+            let flags = [0, EFF_FLAG, RTR_FLAG, ERR_FLAG, EFF_FLAG | RTR_FLAG][(r % 5) as usize];
+            let id = if flags & EFF_FLAG != 0 { (r >> 8) as u32 & EFF_MASK } else { (r >> 8) as u32 & 0x7FF };
+            let len = ((r >> 40) % 9) as u8;
+            let frame = Frame { id: id | flags, len, data: ((r >> 3) ^ k).to_le_bytes() };
+            let t_ns = match k % 4 {
+                0 => 0,
+                1 => u64::MAX,
+                _ => rng.next_u64() >> (k % 60),
+            };
+            let f = FrameRecord {
+                t_ns,
+                direction: if k % 2 == 0 { Direction::Tx } else { Direction::Rx },
+                frame,
+                kernel_ts_ns: (k % 3 != 0).then(|| rng.next_u64() >> 1),
+            };
+            a.clear();
+            b.clear();
+            enc.encode_frame(&f, &mut a).unwrap();
+            enc.encode_frame_serde(&f, &mut b).unwrap();
+            assert_eq!(String::from_utf8_lossy(&a), String::from_utf8_lossy(&b));
+        }
+    }
 
     /// A deterministic mix of frames (most), cycles and events of every kind.
     pub(crate) fn sample_records(n: usize) -> Vec<Record> {
