@@ -5,54 +5,22 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+mod api_common;
+
+use std::path::Path;
+use std::process::Command;
 use std::time::{Duration, Instant};
 
+use api_common::Daemon;
 use serde_json::Value;
 use tandem_daemon::calibration::file::CalibrationFile;
-use tandem_daemon::config::EMBEDDED_SIM_TOML;
 
-struct Daemon {
-    child: Child,
-    dir: PathBuf,
-    socket: PathBuf,
-}
-
-impl Drop for Daemon {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-        std::fs::remove_dir_all(&self.dir).ok();
-    }
-}
-
+/// tandemd on the embedded emulator with its own socket and no recording. The machine that
+/// runs the tests is shared: without SCHED_FIFO the control thread was seen starved for 66-445 ms
+/// (load 8 on 2 cores), and the drives rightly stopped on the daemon's late heartbeat. Where
+/// SCHED_FIFO is not permitted the daemon runs without it.
 fn start() -> Daemon {
-    let dir = std::env::temp_dir().join(format!("tandem-calibration-api-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let socket = dir.join("tandemd.sock");
-    let text = EMBEDDED_SIM_TOML
-        .replace("socket = \"/tmp/tandem/tandemd.sock\"", &format!("socket = \"{}\"", socket.display()))
-        .replace("recording_dir = \"/tmp/tandem/recordings\"\n", "")
-        // The machine that runs the tests is shared: without SCHED_FIFO the control thread was
-        // seen starved for 66-445 ms (load 8 on 2 cores), and the drives rightly stopped on the
-        // daemon's late heartbeat. Where SCHED_FIFO is not permitted the daemon runs without it.
-        + "\n[realtime]\npriority = 50\n";
-    let cfg = dir.join("sim.toml");
-    std::fs::write(&cfg, text).unwrap();
-    let child = Command::new(env!("CARGO_BIN_EXE_tandemd"))
-        .arg("--config")
-        .arg(&cfg)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let t0 = Instant::now();
-    while !socket.exists() {
-        assert!(t0.elapsed() < Duration::from_secs(10), "tandemd did not open its socket");
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    Daemon { child, dir, socket }
+    Daemon::start("calibration-api", "[realtime]\npriority = 50")
 }
 
 /// Exit code, stdout, stderr.
@@ -217,15 +185,5 @@ fn calibrate_cancel_and_refuse_bad_files_over_the_socket() {
     assert_eq!((st["in_force"]["origin"].as_str(), st["in_force"]["model"].as_str()), (Some("load"), Some("mlp")));
 
     // SIGTERM: a clean exit (torque off, drives disabled).
-    let mut d = d;
-    nix::sys::signal::kill(nix::unistd::Pid::from_raw(d.child.id() as i32), nix::sys::signal::Signal::SIGTERM).unwrap();
-    let t1 = Instant::now();
-    let status = loop {
-        if let Some(st) = d.child.try_wait().unwrap() {
-            break st;
-        }
-        assert!(t1.elapsed() < Duration::from_secs(10), "tandemd did not stop on SIGTERM");
-        std::thread::sleep(Duration::from_millis(10));
-    };
-    assert!(status.success(), "tandemd exit status {status}");
+    d.stop();
 }
