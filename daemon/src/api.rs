@@ -276,6 +276,8 @@ pub fn status_json(s: &StatusSnapshot) -> Value {
             "compute_ns": s.timing.compute_ns,
             "compute_max_ns": s.timing.compute_max_ns,
             "overruns": s.timing.overruns,
+            "skipped_deadlines": s.timing.skipped_deadlines,
+            "next_deadline_ns": s.timing.next_deadline_ns,
         },
         "drives": drives,
     })

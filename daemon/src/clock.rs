@@ -53,6 +53,59 @@ impl Clock for StepClock {
     }
 }
 
+/// Simulated time, for the embedded emulator (`daemon.clock = "simulated"`): virtual time
+/// that advances to each deadline, as [`StepClock`] does, but paced so that it never runs ahead
+/// of the wall clock. When the host stalls (a loaded or virtual machine), the emulated plant
+/// waits with the control thread instead of coasting on the last torque, so no deadline is
+/// ever skipped and nothing the axis does depends on the machine's load; the simulation only
+/// runs slower than real time for a while. A lag of up to [`SimClock::CATCH_UP_NS`] is made
+/// up by running without sleeping; beyond that the pace restarts from now (no long burst).
+#[derive(Debug, Default, Clone, Copy)]
+pub struct SimClock {
+    now_ns: u64,
+    /// Wall time (CLOCK_MONOTONIC) at virtual time 0; set at the first wait.
+    origin_ns: Option<u64>,
+    /// Wall-clock time the simulation has fallen behind in all, ns.
+    behind_ns: u64,
+}
+
+impl SimClock {
+    /// The most the simulation catches up on by running flat out after a stall.
+    pub const CATCH_UP_NS: u64 = 20_000_000;
+
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Wall-clock time the simulation has fallen behind real time since it started, ns.
+    pub fn behind_ns(&self) -> u64 {
+        self.behind_ns
+    }
+}
+
+impl Clock for SimClock {
+    fn now_ns(&self) -> u64 {
+        self.now_ns
+    }
+    fn wait_until(&mut self, t_ns: u64) {
+        if t_ns <= self.now_ns {
+            return;
+        }
+        let origin = *self.origin_ns.get_or_insert_with(|| monotonic_now_ns().saturating_sub(self.now_ns));
+        let wall_target = origin.saturating_add(t_ns);
+        sleep_until_ns(wall_target);
+        let late = monotonic_now_ns().saturating_sub(wall_target);
+        if late > Self::CATCH_UP_NS {
+            self.origin_ns = Some(origin + late);
+            self.behind_ns += late;
+        }
+        self.now_ns = t_ns;
+    }
+    fn is_stepped(&self) -> bool {
+        true
+    }
+}
+
 /// Stepped time kept by a [`MemBus`] with the bit-rate model on: the runner, the bus and the
 /// embedded emulator share one clock, so a wait in `recv` (a frame still on the wire) moves the
 /// runner's time as well, as it would on hardware.

@@ -54,8 +54,38 @@ struct RawDaemon {
     node_id: toml::Spanned<i64>,
     #[serde(default = "d_heartbeat")]
     heartbeat_ms: u16,
+    /// `realtime` (CLOCK_MONOTONIC) or `simulated` (the embedded emulator's own time).
+    #[serde(default = "d_clock")]
+    clock: toml::Spanned<ClockKind>,
 }
 
+/// What the control thread's deadlines are measured on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ClockKind {
+    /// CLOCK_MONOTONIC: absolute sleeps, a late wake-up skips deadlines (counted, and a long
+    /// enough run of them faults the axis). What hardware needs.
+    #[default]
+    Realtime,
+    /// Only with the embedded emulator: the plant's time advances exactly one period per cycle
+    /// and is paced to the wall clock, never ahead of it. A host that stalls slows the
+    /// simulation down instead of letting the emulated axis coast unwatched, so nothing the
+    /// axis does depends on the machine's load (docs/faults.md, "Time and stalls").
+    Simulated,
+}
+
+impl ClockKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Realtime => "realtime",
+            Self::Simulated => "simulated",
+        }
+    }
+}
+
+fn d_clock() -> toml::Spanned<ClockKind> {
+    toml::Spanned::new(0..0, ClockKind::Realtime)
+}
 fn d_period() -> toml::Spanned<u32> {
     toml::Spanned::new(0..0, 1000)
 }
@@ -151,6 +181,11 @@ struct RawControl {
 struct RawSupervision {
     #[serde(default = "d_missed")]
     missed_cycles_limit: u32,
+    /// The control thread skipping deadlines for this long in a row (consecutive late wake-ups)
+    /// is a fault (`control_stalled`); absent: `missed_cycles_limit` periods, the silence that
+    /// would make the daemon give up on a drive.
+    #[serde(default)]
+    stall_limit_ms: Option<f64>,
     #[serde(default = "d_window")]
     receive_window_us: u32,
     #[serde(default = "d_consumer")]
@@ -199,6 +234,7 @@ impl Default for RawSupervision {
     fn default() -> Self {
         Self {
             missed_cycles_limit: d_missed(),
+            stall_limit_ms: None,
             receive_window_us: d_window(),
             drive_heartbeat_timeout_ms: d_consumer(),
             abort_connection_option: d_abort(),
@@ -237,6 +273,7 @@ pub struct DaemonConfig {
     pub recording_dir: Option<PathBuf>,
     pub node_id: u8,
     pub heartbeat_ms: u16,
+    pub clock: ClockKind,
 }
 
 /// `[bus]`, validated. Absent = the embedded emulator.
@@ -279,6 +316,9 @@ pub struct AxisConfig {
 #[derive(Debug, Clone, PartialEq)]
 pub struct SupervisionConfig {
     pub missed_cycles_limit: u32,
+    /// Deadlines skipped in a row (the control thread woke that many periods late) that fault
+    /// the axis with `control_stalled`.
+    pub stall_limit_cycles: u32,
     pub receive_window_ns: u64,
     pub drive_heartbeat_timeout_ms: u16,
     pub abort_connection_option: i16,
@@ -380,8 +420,15 @@ impl Config {
             recording_dir: d.recording_dir.clone(),
             node_id: master,
             heartbeat_ms: d.heartbeat_ms,
+            clock: *d.clock.get_ref(),
         };
         let bus = raw.bus.as_ref().map(|b| BusConfig { interface: b.interface.clone(), bitrate: b.bitrate });
+        if bus.is_some() && daemon.clock == ClockKind::Simulated {
+            return Err(err(
+                "daemon.clock = \"simulated\" is for the embedded emulator only: a CAN bus runs in real time (remove it, or remove [bus])",
+                Some(d.clock.span()),
+            ));
+        }
         if let Some(b) = &bus
             && b.interface.is_empty()
         {
@@ -494,8 +541,23 @@ impl Config {
             position_max_rad: axis.position_max_rad,
         };
         let s = &raw.supervision;
+        let stall_limit_cycles = match s.stall_limit_ms {
+            None => s.missed_cycles_limit.max(1),
+            Some(ms) => {
+                let ms = positive("supervision.stall_limit_ms", ms)?;
+                let cycles = (ms * 1e6 / daemon.period_ns as f64).ceil();
+                if !(1.0..=1e6).contains(&cycles) {
+                    return Err(err(
+                        format!("supervision.stall_limit_ms must be at least one period and at most 10^6 periods, got {ms}"),
+                        None,
+                    ));
+                }
+                cycles as u32
+            }
+        };
         let supervision = SupervisionConfig {
             missed_cycles_limit: s.missed_cycles_limit.max(1),
+            stall_limit_cycles,
             receive_window_ns: u64::from(s.receive_window_us) * 1000,
             drive_heartbeat_timeout_ms: s.drive_heartbeat_timeout_ms,
             abort_connection_option: s.abort_connection_option,

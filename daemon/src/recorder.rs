@@ -129,6 +129,7 @@ const SCHEMA_CYCLE: &str = r#"{
     "delta_rad": {"type": ["number", "null"], "description": "Preload offset delta, rad"},
     "missed_frames": {"type": "integer", "minimum": 0, "description": "TPDOs that did not arrive in this cycle's window"},
     "late_frames": {"type": "integer", "minimum": 0, "description": "TPDOs of the previous cycle that came after its window, taken before this cycle's SYNC (each was counted in that cycle's missed_frames); absent when 0"},
+    "skipped_deadlines": {"type": "integer", "minimum": 0, "description": "Deadlines after this one that had passed too when the control thread woke for it: never run, the drives saw no SYNC or RPDO for them (the next cycle's t_ns is that many periods further on); absent when 0"},
     "axis_state": {"type": "string", "enum": ["starting", "enabling", "enabled", "degraded", "holding", "faulted", "disabling", "shutting_down", "disabled"]},
     "torque_difference_nm": {"type": ["number", "null"], "description": "Largest minus smallest actual torque of the active members, N m"},
     "backlash_crossings": {"type": "integer", "minimum": 0, "description": "Torque sign changes of members since start"},
@@ -166,7 +167,7 @@ const SCHEMA_EVENT: &str = r#"{
     "t_ns": {"type": "integer", "minimum": 0, "description": "Daemon clock, ns"},
     "kind": {"type": "string", "enum": ["drives_enabled", "drives_disabled", "move_accepted", "fault", "emcy", "torque_difference", "fault_reset", "mode_changed", "params_changed", "bus_error_frame", "late_frames", "recording_failed", "recording_resumed"]},
     "node_id": {"type": ["integer", "null"], "minimum": 0, "maximum": 255, "description": "Node concerned"},
-    "code": {"type": ["string", "null"], "enum": ["tpdo_timeout", "encoder_timeout", "drive_fault", "unexpected_state", "bus_off", "tx_queue_full", "following_error", "heartbeat_timeout", "encoder_mismatch", null]},
+    "code": {"type": ["string", "null"], "enum": ["tpdo_timeout", "encoder_timeout", "drive_fault", "unexpected_state", "bus_off", "tx_queue_full", "following_error", "heartbeat_timeout", "encoder_mismatch", "control_stalled", null]},
     "emcy_code": {"type": ["integer", "null"], "minimum": 0, "maximum": 65535, "description": "EMCY error code"},
     "emcy_register": {"type": ["integer", "null"], "minimum": 0, "maximum": 255, "description": "EMCY error register (0x1001)"},
     "policy": {"type": ["string", "null"], "enum": ["stop_all", "degrade", "hold", null], "description": "What the axis did about a fault"},
@@ -549,8 +550,9 @@ impl RecordSink {
 }
 
 /// A sink whose records go to `consumer` instead of a file: for replay, which compares what a
-/// re-run control law records with what the file holds, in the same process.
-pub(crate) fn memory_sink(capacity: usize) -> (RecordSink, rtrb::Consumer<Record>) {
+/// re-run control law records with what the file holds, in the same process, and for tests
+/// that read a run's records directly.
+pub fn memory_sink(capacity: usize) -> (RecordSink, rtrb::Consumer<Record>) {
     let (producer, consumer) = rtrb::RingBuffer::new(capacity.max(1));
     (RecordSink { producer, shared: Arc::new(Shared::default()), lossless: false }, consumer)
 }
@@ -1342,6 +1344,9 @@ struct CycleMsg<'a> {
     /// before and older recordings still verify byte for byte.
     #[serde(skip_serializing_if = "is_zero")]
     late_frames: u32,
+    /// Left out when 0, for the same reason.
+    #[serde(skip_serializing_if = "is_zero")]
+    skipped_deadlines: u32,
     axis_state: &'static str,
     torque_difference_nm: f64,
     backlash_crossings: u64,
@@ -1784,6 +1789,7 @@ fn encode_cycle(c: &CycleRecord, out: &mut Vec<u8>) -> serde_json::Result<()> {
         delta_rad: c.delta_rad,
         missed_frames: c.missed_frames,
         late_frames: c.late_frames,
+        skipped_deadlines: c.skipped_deadlines,
         axis_state: c.axis_state.name(),
         torque_difference_nm: c.health.torque_difference_nm,
         backlash_crossings: c.health.backlash_crossings,
@@ -1807,6 +1813,7 @@ fn fault_text(code: FaultCode) -> &'static str {
         FaultCode::FollowingError => "following error above its limit",
         FaultCode::HeartbeatTimeout => "heartbeat not received within its timeout",
         FaultCode::EncoderMismatch => "output encoder disagrees with every actuator",
+        FaultCode::ControlStalled => "control thread skipped too many deadlines in a row",
     }
 }
 
@@ -1882,6 +1889,7 @@ pub(crate) mod tests {
             FaultCode::BusOff,
             FaultCode::TxQueueFull,
             FaultCode::FollowingError,
+            FaultCode::ControlStalled,
         ];
         (0..n)
             .map(|i| {
@@ -1935,6 +1943,7 @@ pub(crate) mod tests {
                             drives,
                             missed_frames: (r % 3) as u32,
                             late_frames: (r % 2) as u32,
+                            skipped_deadlines: ((r >> 3) % 3) as u32,
                             axis_state: AxisState::Enabled,
                             health: Health { backlash_crossings: r % 7, preload_torque_nm: 1.5, ..Health::default() },
                             ramping: r % 2 == 0,
@@ -2032,6 +2041,11 @@ pub(crate) mod tests {
                 got.get("late_frames").and_then(serde_json::Value::as_u64).unwrap_or(0),
                 u64::from(want.late_frames)
             );
+            assert_eq!(
+                got.get("skipped_deadlines").and_then(serde_json::Value::as_u64).unwrap_or(0),
+                u64::from(want.skipped_deadlines)
+            );
+            assert_eq!(got.get("skipped_deadlines").is_some(), want.skipped_deadlines > 0);
             assert_eq!(got.get("late_frames").is_some(), want.late_frames > 0);
             assert_close(&got["setpoint_rad"], want.setpoint_rad);
             if want.output_rad.is_nan() {
@@ -2334,7 +2348,7 @@ pub(crate) mod tests {
             let required: Vec<&str> =
                 schema["required"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
             // Every property is required but the cycle's `late_frames`, written only when not 0.
-            let optional: &[&str] = if ch == ChannelIndex::Cycle { &["late_frames"] } else { &[] };
+            let optional: &[&str] = if ch == ChannelIndex::Cycle { &["late_frames", "skipped_deadlines"] } else { &[] };
             assert_eq!(required.len() + optional.len(), props.len());
             let mut want: Vec<&String> =
                 props.keys().filter(|k| !optional.contains(&k.as_str()) || msg.get(k.as_str()).is_some()).collect();

@@ -864,7 +864,9 @@ fn normalized(topic: &str, data: &[u8], exactness: Exactness) -> Result<Value, S
     if exactness == Exactness::Fields
         && let Some(o) = v.as_object_mut()
     {
-        for k in ["t_ns", "wake_late_ns", "compute_ns", "kernel_ts_ns"] {
+        // Timing: the host's, not the law's. A replay runs on its own clock and cannot stall
+        // where the run did (docs/recording.md, "What verify cannot reproduce").
+        for k in ["t_ns", "wake_late_ns", "compute_ns", "kernel_ts_ns", "skipped_deadlines"] {
             o.remove(k);
         }
         if topic == TOPIC_EVENTS {

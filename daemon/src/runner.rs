@@ -125,6 +125,8 @@ struct Timing {
     window_ns: u64,
     heartbeat_ns: u64,
     missed_limit: u32,
+    /// Deadlines skipped in a row that fault the axis (`ControlStalled`).
+    stall_limit: u32,
     consumer_timeout_ms: u16,
     abort_option: i16,
     bringup_timeout_ns: u64,
@@ -195,6 +197,11 @@ pub struct Runner<B: CanBus, C: Clock, S: CoSim> {
     unexpected_frames: u64,
     tx_errors: u64,
     last_wake_late_ns: u64,
+    /// Deadlines this cycle's late wake-up skipped (it serves one, the ones after it that had
+    /// also passed are not run).
+    skipped_this_cycle: u32,
+    /// Deadlines skipped by consecutive late cycles: the drives got no new RPDO for as long.
+    skipped_in_row: u32,
     /// Configured mode (what enable and reset return to).
     mode: Mode,
     /// Drives carrying the axis; a lost drive is inactive and has its torque off.
@@ -282,6 +289,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             window_ns: s.receive_window_ns,
             heartbeat_ns: u64::from(cfg.daemon.heartbeat_ms) * 1_000_000,
             missed_limit: s.missed_cycles_limit,
+            stall_limit: s.stall_limit_cycles,
             consumer_timeout_ms: s.drive_heartbeat_timeout_ms,
             abort_option: s.abort_connection_option,
             bringup_timeout_ns: s.bringup_timeout_ns,
@@ -343,6 +351,8 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             unexpected_frames: 0,
             tx_errors: 0,
             last_wake_late_ns: 0,
+            skipped_this_cycle: 0,
+            skipped_in_row: 0,
             mode: cfg.axis.mode,
             active,
             lost: [false; MAX_DRIVES],
@@ -575,12 +585,17 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         let now = self.now();
         self.last_wake_late_ns = now.saturating_sub(t);
         self.t_next_ns = t + self.timing.period_ns;
-        if now >= self.t_next_ns {
+        // Woke a whole period or more late: this cycle serves deadline `t`, and the `behind`
+        // deadlines after it that have passed too are skipped (never run in a burst), each one
+        // counted: the drives saw no SYNC and no RPDO for them.
+        let behind = (now - t.min(now)) / self.timing.period_ns;
+        if behind > 0 {
             self.timing_now.overruns += 1;
-            // Overran a whole period: skip the missed deadlines rather than burst.
-            let behind = (now - t) / self.timing.period_ns;
+            self.timing_now.skipped_deadlines += behind;
             self.t_next_ns = t + (behind + 1) * self.timing.period_ns;
         }
+        self.skipped_this_cycle = u32::try_from(behind).unwrap_or(u32::MAX);
+        self.skipped_in_row = if behind > 0 { self.skipped_in_row.saturating_add(self.skipped_this_cycle) } else { 0 };
         t
     }
 
@@ -1225,6 +1240,11 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         if self.tx_full_in_row >= self.timing.missed_limit && self.running() {
             self.fault(0, FaultCode::TxQueueFull);
         }
+        // A starved control thread must not drive: the drives held the last torque through the
+        // skipped deadlines, with no one watching.
+        if self.skipped_in_row >= self.timing.stall_limit && self.running() {
+            self.fault(0, FaultCode::ControlStalled);
+        }
         self.supervise();
         self.watch_late();
         self.advance_state();
@@ -1343,6 +1363,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             drives: [DriveCycle::default(); MAX_DRIVES],
             missed_frames: missed,
             late_frames: self.late_this_cycle,
+            skipped_deadlines: self.skipped_this_cycle,
             axis_state: self.axis_state,
             health: self.health,
             ramping,
@@ -1464,7 +1485,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             tx_queue_full: self.tx_full_total,
             active_drives,
             encoder_ok: !self.encoder_lost,
-            timing: self.timing_now,
+            timing: TimingSnapshot { next_deadline_ns: self.t_next_ns, ..self.timing_now },
         };
         for i in 0..self.n {
             if let Some(d) = self.drives[i] {
@@ -1598,7 +1619,8 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         if self.axis_state == AxisState::Faulted {
             return;
         }
-        let critical = matches!(code, FaultCode::BusOff | FaultCode::TxQueueFull);
+        // Faults that leave nothing to hold with: no bus, or a thread that cannot keep time.
+        let critical = matches!(code, FaultCode::BusOff | FaultCode::TxQueueFull | FaultCode::ControlStalled);
         if self.timing.policy == Policy::StopAll || critical || !self.running() {
             self.stop_all(node, code);
             return;

@@ -98,6 +98,9 @@ pub struct CycleRecord {
     pub missed_frames: u32,
     /// TPDOs of the previous cycle that came after its window (each was counted missed there).
     pub late_frames: u32,
+    /// Deadlines after this one that had passed too when the thread woke for it: skipped, not
+    /// run (the next cycle's `t_ns` is that many periods further on).
+    pub skipped_deadlines: u32,
     pub axis_state: AxisState,
     pub health: Health,
     /// The torque slew limit of a ramp (enable, disable, degrade, mode change) was on.
@@ -261,6 +264,10 @@ pub enum FaultCode {
     /// The output encoder disagrees with every actuator by more than the limit (frozen or
     /// slipped encoder).
     EncoderMismatch,
+    /// The control thread skipped `supervision.stall_limit_ms` of deadlines in a row (it woke
+    /// that late): the drives held their last torque unwatched, so the axis stops, whatever the
+    /// policy.
+    ControlStalled,
 }
 
 impl FaultCode {
@@ -275,6 +282,7 @@ impl FaultCode {
             Self::FollowingError => "following_error",
             Self::HeartbeatTimeout => "heartbeat_timeout",
             Self::EncoderMismatch => "encoder_mismatch",
+            Self::ControlStalled => "control_stalled",
         }
     }
 }
@@ -394,6 +402,12 @@ pub struct TimingSnapshot {
     pub compute_max_ns: u64,
     /// Cycles whose deadline had already passed when the previous one ended (overruns).
     pub overruns: u64,
+    /// Deadlines that were never run because the thread woke a period or more late: the
+    /// drives saw no SYNC and no RPDO for them. Counted under every clock.
+    pub skipped_deadlines: u64,
+    /// The deadline the next cycle serves (the clock's time, ns). Between two snapshots it
+    /// moves on by one period per cycle run plus one per deadline skipped, exactly.
+    pub next_deadline_ns: u64,
 }
 
 /// Wake-up lateness histogram of the control thread, 1 µs bins up to 10 ms. Fixed size, so the

@@ -158,6 +158,17 @@ fn fuzzed_requests_do_not_disturb_the_axis() {
             }
         })
     };
+    // Clients that connect and vanish, some mid-line: before the workers, and answered past
+    // (a new connection's status is served after the server took every earlier one), so how
+    // many workers find the server full does not depend on how fast it closes them.
+    for i in 0..VANISHING {
+        if let Ok(mut s) = UnixStream::connect(&d.socket)
+            && i % 2 == 0
+        {
+            let _ = s.write_all(br#"{"cmd":"move","posit"#);
+        }
+    }
+    assert!(tandem_daemon::api::Client::connect(&d.socket).unwrap().status().is_ok());
     let workers: Vec<_> = (0..THREADS)
         .map(|k| {
             let (socket, sent, answered) = (d.socket.clone(), Arc::clone(&sent), Arc::clone(&answered));
@@ -194,14 +205,6 @@ fn fuzzed_requests_do_not_disturb_the_axis() {
             })
         })
         .collect();
-    // Clients that connect and vanish, some mid-line.
-    for i in 0..VANISHING {
-        if let Ok(mut s) = UnixStream::connect(&d.socket)
-            && i % 2 == 0
-        {
-            let _ = s.write_all(br#"{"cmd":"move","posit"#);
-        }
-    }
     for w in workers {
         w.join().unwrap();
     }
@@ -229,7 +232,8 @@ fn fuzzed_requests_do_not_disturb_the_axis() {
     // Most lines get a reply; the rest were blank, cut off by a vanishing sender, or sent on a
     // connection refused as busy.
     assert!(answered.load(Ordering::Relaxed) > REQUESTS / 2, "too few replies");
-    assert!(fuzz_missed <= quiet_missed, "fuzzing cost cycles: {fuzz_missed} missed vs {quiet_missed} quiet");
+    // The embedded emulator answers on the control thread: nothing is missed, loaded or not.
+    assert_eq!((fuzz_missed, quiet_missed), (0, 0), "missed frames: {fuzz_missed} fuzzed vs {quiet_missed} quiet");
     assert!(err_counts.abs() <= 3.0, "off target by {err_counts} counts");
     assert!(worst_counts.load(Ordering::Relaxed) <= 3, "left the target during the fuzz");
     assert!(c.version().is_ok());

@@ -44,7 +44,8 @@ fn json(socket: &Path, args: &[&str]) -> Value {
 fn wait_for(what: &str, timeout_s: u64, mut f: impl FnMut() -> bool) {
     let t0 = Instant::now();
     while !f() {
-        assert!(t0.elapsed() < Duration::from_secs(timeout_s), "timed out waiting for {what}");
+        // A guard against hanging, not a figure: the simulated clock slows down under load.
+        assert!(t0.elapsed() < Duration::from_secs(timeout_s * 6), "timed out waiting for {what}");
         std::thread::sleep(Duration::from_millis(50));
     }
 }

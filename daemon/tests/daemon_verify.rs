@@ -1,5 +1,6 @@
-//! A recording made by the real `tandemd` (embedded emulator, real-time clock) replays with
-//! `tandem-replay --verify` to the end, shutdown included: moves, one with its own velocity
+//! A recording made by the real `tandemd` (embedded emulator, on the simulated clock of
+//! config/sim.toml and on the real-time clock) replays with `tandem-replay --verify` to the end,
+//! shutdown included: moves, one with its own velocity
 //! limit, a mode change, a stop in motion, a disable and an enable, then SIGTERM. Every command
 //! is in `/commands`, so the replay takes the same decisions.
 
@@ -29,7 +30,7 @@ fn wait_state(socket: &Path, state: &str) {
             return;
         }
         assert!(
-            t0.elapsed() < Duration::from_secs(10),
+            t0.elapsed() < Duration::from_secs(60),
             "axis never {state}: {s}; tandemd said: {}",
             std::fs::read_to_string(&log).unwrap_or_default()
         );
@@ -37,14 +38,29 @@ fn wait_state(socket: &Path, state: &str) {
     }
 }
 
+/// config/sim.toml's clock: the recording is on simulated time and verifies byte for byte.
 #[test]
 fn a_tandemd_recording_verifies_through_its_shutdown() {
-    let dir = std::env::temp_dir().join(format!("tandem-daemon-verify-{}", std::process::id()));
+    verify_run("simulated", "", "byte for byte");
+}
+
+/// On CLOCK_MONOTONIC the recording verifies field by field (times cannot agree). A host stall
+/// long enough to fault the axis (`control_stalled`) cannot happen again in the replay, which
+/// runs on its own clock, so the stall limit is out of the way here; tests/tests/stall.rs has it.
+#[test]
+fn a_realtime_tandemd_recording_verifies_through_its_shutdown() {
+    verify_run("realtime", "stall_limit_ms = 5000\n", "field by field");
+}
+
+fn verify_run(clock: &str, supervision: &str, exactness: &str) {
+    let dir = std::env::temp_dir().join(format!("tandem-daemon-verify-{clock}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let socket = dir.join("tandemd.sock");
     let text = EMBEDDED_SIM_TOML
         .replace("socket = \"/tmp/tandem/tandemd.sock\"", &format!("socket = \"{}\"", socket.display()))
-        .replace("recording_dir = \"/tmp/tandem/recordings\"", &format!("recording_dir = \"{}\"", dir.display()));
+        .replace("recording_dir = \"/tmp/tandem/recordings\"", &format!("recording_dir = \"{}\"", dir.display()))
+        .replace("clock = \"simulated\"", &format!("clock = \"{clock}\""))
+        .replace("[supervision]\n", &format!("[supervision]\n{supervision}"));
     // SCHED_FIFO as tandemd runs on a robot (refused without root: tandemd warns and goes on),
     // so the rest of a busy test machine does not make the axis fault.
     let text = format!("{text}\n[realtime]\npriority = 50\n");
@@ -59,7 +75,7 @@ fn a_tandemd_recording_verifies_through_its_shutdown() {
         .unwrap();
     let t0 = Instant::now();
     while !socket.exists() {
-        assert!(t0.elapsed() < Duration::from_secs(10), "tandemd did not open its socket");
+        assert!(t0.elapsed() < Duration::from_secs(60), "tandemd did not open its socket");
         std::thread::sleep(Duration::from_millis(10));
     }
     wait_state(&socket, "enabled");
@@ -110,7 +126,7 @@ fn a_tandemd_recording_verifies_through_its_shutdown() {
         if let Some(s) = child.try_wait().unwrap() {
             break s;
         }
-        assert!(t1.elapsed() < Duration::from_secs(10), "tandemd did not stop");
+        assert!(t1.elapsed() < Duration::from_secs(60), "tandemd did not stop");
         std::thread::sleep(Duration::from_millis(10));
     };
     assert!(status.success(), "tandemd exit status {status}");
@@ -126,7 +142,7 @@ fn a_tandemd_recording_verifies_through_its_shutdown() {
     };
     assert_eq!(files.len(), 1, "one segment: {files:?}");
     let rec = recording::read(&files[0]).unwrap();
-    assert_eq!(rec.metadata["clock"], "monotonic");
+    assert_eq!(rec.metadata["clock"], if clock == "simulated" { "simulated" } else { "monotonic" });
     let commands: Vec<String> = rec
         .messages
         .iter()
@@ -176,5 +192,6 @@ fn a_tandemd_recording_verifies_through_its_shutdown() {
     eprintln!("{stdout}{}", String::from_utf8_lossy(&out.stderr));
     assert_eq!(out.status.code(), Some(0), "verify failed");
     assert!(stdout.starts_with("verify: OK"), "{stdout}");
+    assert!(stdout.contains(exactness), "{clock}: verified {exactness}: {stdout}");
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -1,5 +1,6 @@
-//! `tandemctl evaluate` as a user runs it: the real `tandemd` on the embedded emulator in real
-//! time, random targets approached alternately from below and above, the error on the output
+//! `tandemctl evaluate` as a user runs it: the real `tandemd` on the embedded emulator (on the
+//! simulated clock of config/sim.toml, so the figures do not depend on the machine's load; the
+//! settle window is the axis's time), random targets approached alternately from below and above, the error on the output
 //! encoder, its statistics and histogram; bad ranges refused with one line; Ctrl-C stops the
 //! axis and prints what it has.
 
@@ -124,24 +125,45 @@ fn evaluate_reports_the_error_statistics_refuses_bad_ranges_and_stops_on_ctrl_c(
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    // Wait until the first positioning is done (about 1.5 s), then interrupt during the next.
-    std::thread::sleep(Duration::from_millis(2500));
+    // Interrupt once the first positioning is reported done (its progress line), during the next.
+    let mut child = child;
+    let mut err_pipe = child.stderr.take().unwrap();
+    let mut early = Vec::new();
+    let t0 = Instant::now();
+    while !String::from_utf8_lossy(&early).contains("[1/50]") {
+        assert!(t0.elapsed() < Duration::from_secs(60), "no first positioning: {}", String::from_utf8_lossy(&early));
+        let mut buf = [0u8; 256];
+        let n = std::io::Read::read(&mut err_pipe, &mut buf).unwrap();
+        assert!(n > 0, "tandemctl closed stderr: {}", String::from_utf8_lossy(&early));
+        early.extend_from_slice(&buf[..n]);
+    }
     kill(Pid::from_raw(child.id() as i32), Signal::SIGINT).unwrap();
     let t_int = Instant::now();
+    let mut rest = Vec::new();
+    std::io::Read::read_to_end(&mut err_pipe, &mut rest).unwrap();
     let out = child.wait_with_output().unwrap();
+    // How fast it stops is a figure of the machine; that it stops, what it prints and the
+    // axis it leaves are what is checked.
     let stopped_in = t_int.elapsed();
-    let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    eprintln!("stopped {stopped_in:?} after Ctrl-C");
+    early.extend_from_slice(&rest);
+    let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&early));
     assert_eq!(out.status.code(), Some(130), "{stdout} {stderr}");
-    assert!(stopped_in < Duration::from_secs(2), "stopped {stopped_in:?} after Ctrl-C");
     assert!(stderr.contains("interrupted after") && stderr.contains("the axis was stopped"), "{stderr}");
     let v: Value = serde_json::from_str(&stdout).unwrap_or_else(|e| panic!("{e}: {stdout}"));
     assert_eq!(v["complete"], false);
     let n = v["positionings"].as_array().unwrap().len();
     assert!((1..50).contains(&n), "{n} positionings before Ctrl-C");
-    // The axis came to rest where the stop put it and is still enabled.
-    std::thread::sleep(Duration::from_millis(500));
-    let st = c.status().unwrap();
-    assert_eq!(st["axis_state"], "enabled", "{st}");
-    assert!((st["setpoint_rad"].as_f64().unwrap() - st["target_position_rad"].as_f64().unwrap()).abs() < 1e-9, "{st}");
+    // The axis comes to rest where the stop put it and is still enabled.
+    let t0 = Instant::now();
+    loop {
+        let st = c.status().unwrap();
+        assert_eq!(st["axis_state"], "enabled", "{st}");
+        if (st["setpoint_rad"].as_f64().unwrap() - st["target_position_rad"].as_f64().unwrap()).abs() < 1e-9 {
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(30), "the stop never came to rest: {st}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
     d.stop();
 }

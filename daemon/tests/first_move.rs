@@ -37,7 +37,7 @@ fn start(name: &str) -> Daemon {
         .unwrap();
     let t0 = Instant::now();
     while !socket.exists() {
-        assert!(t0.elapsed() < Duration::from_secs(10), "tandemd did not open its socket");
+        assert!(t0.elapsed() < Duration::from_secs(60), "tandemd did not open its socket");
         std::thread::sleep(Duration::from_millis(10));
     }
     Daemon { child, dir, socket }
@@ -55,7 +55,7 @@ fn wait_enabled(socket: &Path) {
         if s.contains("\"axis_state\": \"enabled\"") {
             return;
         }
-        assert!(t0.elapsed() < Duration::from_secs(10), "axis never enabled: {s}");
+        assert!(t0.elapsed() < Duration::from_secs(60), "axis never enabled: {s}");
         std::thread::sleep(Duration::from_millis(20));
     }
 }
@@ -63,14 +63,20 @@ fn wait_enabled(socket: &Path) {
 fn first_move_then(signal: Signal) {
     let mut d = start(signal.as_str());
     wait_enabled(&d.socket);
+    let axis_ns = |v: &serde_json::Value| v["t_ns"].as_u64().unwrap();
+    let before: serde_json::Value = serde_json::from_str(&ctl(&d.socket, &["--json", "status"]).1).unwrap();
     let t0 = Instant::now();
     let (code, out) = ctl(&d.socket, &["move", "30deg", "--tolerance-counts", "3"]);
     let wall = t0.elapsed();
     assert_eq!(code, 0, "move failed: {out}");
-    assert!(wall < Duration::from_secs(3), "the first move took {wall:?}");
     let (code, status) = ctl(&d.socket, &["--json", "status"]);
     assert_eq!(code, 0);
     let v: serde_json::Value = serde_json::from_str(&status).unwrap();
+    // The README's "about 1.5 s" is the axis's time: config/sim.toml runs the emulator on the
+    // simulated clock, which a loaded machine slows down; the wall time is only printed.
+    let axis_s = (axis_ns(&v) - axis_ns(&before)) as f64 * 1e-9;
+    eprintln!("the first move: {axis_s:.3} s of axis time, {wall:?} wall");
+    assert!(axis_s < 3.0, "the first move took {axis_s:.3} s of axis time");
     let out_rad = v["output_position_rad"].as_f64().unwrap();
     let count = std::f64::consts::TAU / 131072.0;
     assert!((out_rad - 30f64.to_radians()).abs() <= 3.0 * count, "status shows {out_rad} rad");
@@ -87,7 +93,7 @@ fn first_move_then(signal: Signal) {
         if let Some(s) = d.child.try_wait().unwrap() {
             break s;
         }
-        assert!(t1.elapsed() < Duration::from_secs(10), "tandemd did not stop on {signal}");
+        assert!(t1.elapsed() < Duration::from_secs(60), "tandemd did not stop on {signal}");
         std::thread::sleep(Duration::from_millis(10));
     };
     assert!(status.success(), "tandemd exit status {status}");

@@ -1266,20 +1266,25 @@ mod evaluate {
             }
             tick(quit)?;
         }
-        let hold_until = Instant::now() + a.hold_s;
-        while Instant::now() < hold_until {
+        // Hold and settle times are the axis's own (the status' `t_ns`, on the daemon's clock):
+        // on the embedded emulator's simulated clock a loaded machine slows the axis down, and
+        // a window in wall time would then measure less motion.
+        let axis_s = |st: &serde_json::Value| num(st, "t_ns") * 1e-9;
+        let hold_from = axis_s(&client.status()?);
+        while axis_s(&client.status()?) - hold_from < a.hold_s.as_secs_f64() {
             tick(quit)?;
         }
         let what = format!("the move to {:.3} deg", t.target_rad.to_degrees());
         let target = client.move_to(t.target_rad)?;
-        let t_cmd = Instant::now();
+        let mut t_cmd: Option<f64> = None;
         let mut trace: Vec<(f64, f64)> = Vec::new();
         loop {
             let st = client.status()?;
             check_axis(&st, &what)?;
-            let elapsed = t_cmd.elapsed();
-            trace.push((elapsed.as_secs_f64(), num(&st, "output_position_rad")));
-            if elapsed >= a.settle_s {
+            let now = axis_s(&st);
+            let elapsed = now - *t_cmd.get_or_insert(now);
+            trace.push((elapsed, num(&st, "output_position_rad")));
+            if elapsed >= a.settle_s.as_secs_f64() {
                 break;
             }
             tick(quit)?;

@@ -16,7 +16,7 @@ use std::time::Duration;
 use clap::Parser;
 use tandem_daemon::api::{self, ApiLimits, ConfigView, Listen, ServerSettings};
 use tandem_daemon::calibration::service::{self as calibration, ControlSide};
-use tandem_daemon::clock::RealClock;
+use tandem_daemon::clock::{Clock, RealClock};
 use tandem_daemon::config::Config;
 use tandem_daemon::recorder::{self, RecordSink, Recorder, RecorderConfig};
 use tandem_daemon::runner::{CoSim, NoSim, Runner};
@@ -85,7 +85,7 @@ fn summary(cfg: &Config) -> String {
     let drives: Vec<String> =
         cfg.axis.drives.iter().map(|d| format!("node {} eps {:+.3} deg", d.node_id, d.eps_rad.to_degrees())).collect();
     format!(
-        "{}: axis {} mode {} on {}; drives [{}]; output encoder node {} ({} counts/rev); period {} us; socket {}",
+        "{}: axis {} mode {} on {}; drives [{}]; output encoder node {} ({} counts/rev); period {} us on the {} clock; socket {}",
         cfg.source,
         cfg.axis.name,
         cfg.axis.mode.name(),
@@ -94,6 +94,7 @@ fn summary(cfg: &Config) -> String {
         cfg.axis.output_encoder.node_id,
         cfg.axis.output_encoder.counts_per_rev,
         cfg.daemon.period_ns / 1000,
+        cfg.daemon.clock.name(),
         cfg.daemon.socket_path.display()
     )
 }
@@ -158,6 +159,11 @@ fn run(args: &Args) -> Result<(), String> {
         None => return Err(format!("{}: no [bus] configured, and this build has no embedded emulator", cfg.source)),
     };
 
+    // The recording names the clock its times are on.
+    let clock_name = match cfg.daemon.clock {
+        tandem_daemon::config::ClockKind::Realtime => "monotonic",
+        tandem_daemon::config::ClockKind::Simulated => "simulated",
+    };
     let record_path = recording_path(&cfg, args);
     let (sink, recorder) = match &record_path {
         Some(p) => {
@@ -166,7 +172,7 @@ fn run(args: &Args) -> Result<(), String> {
                 ("config_toml", cfg.text.as_str()),
                 ("config_source", cfg.source.as_str()),
                 ("version", version),
-                ("clock", "monotonic"),
+                ("clock", clock_name),
             ];
             let (s, r) = recorder::start(recorder_config(&cfg, p, args.record.is_some()), &meta)
                 .map_err(|e| format!("recording {}: {e}", p.display()))?;
@@ -222,10 +228,18 @@ fn run(args: &Args) -> Result<(), String> {
                     control_loop(r.with_reloads(reload_rx), sink, status_in, cmd_rx, cal_control, &stop_c, opts)
                 }
                 #[cfg(feature = "sim")]
-                Plant::Embedded => {
-                    let r = tandem_daemon::embedded::runner(&cfg_c, RealClock, None).map_err(|e| e.to_string())?;
-                    control_loop(r.with_reloads(reload_rx), sink, status_in, cmd_rx, cal_control, &stop_c, opts)
-                }
+                Plant::Embedded => match cfg_c.daemon.clock {
+                    tandem_daemon::config::ClockKind::Realtime => {
+                        let r =
+                            tandem_daemon::embedded::runner(&cfg_c, RealClock, None).map_err(|e| e.to_string())?;
+                        control_loop(r.with_reloads(reload_rx), sink, status_in, cmd_rx, cal_control, &stop_c, opts)
+                    }
+                    tandem_daemon::config::ClockKind::Simulated => {
+                        let clock = tandem_daemon::clock::SimClock::new();
+                        let r = tandem_daemon::embedded::runner(&cfg_c, clock, None).map_err(|e| e.to_string())?;
+                        control_loop(r.with_reloads(reload_rx), sink, status_in, cmd_rx, cal_control, &stop_c, opts)
+                    }
+                },
             }
         })
         .map_err(|e| format!("cannot start the control thread: {e}"))?;
@@ -398,8 +412,8 @@ fn prefault_stack(kib: u32) {
     std::hint::black_box(touch(kib / 16));
 }
 
-fn control_loop<B: CanBus, S: CoSim>(
-    runner: Runner<B, RealClock, S>,
+fn control_loop<B: CanBus, C: Clock, S: CoSim>(
+    runner: Runner<B, C, S>,
     sink: Option<RecordSink>,
     status: triple_buffer::Input<StatusSnapshot>,
     commands: rtrb::Consumer<Command>,
@@ -436,13 +450,14 @@ fn control_loop<B: CanBus, S: CoSim>(
         let h = r.lateness();
         let t = r.timing();
         println!(
-            "timing: {} cycles, wake-up lateness p50 {} us, p99 {} us, max {} us; compute max {} us; overruns {}",
+            "timing: {} cycles, wake-up lateness p50 {} us, p99 {} us, max {} us; compute max {} us; overruns {}, deadlines skipped {}",
             h.count(),
             h.quantile_ns(0.5) / 1000,
             h.quantile_ns(0.99) / 1000,
             h.max_ns() / 1000,
             t.compute_max_ns / 1000,
-            t.overruns
+            t.overruns,
+            t.skipped_deadlines
         );
     }
     let states: Vec<&str> = r.drive_states().map(|s| s.name()).collect();

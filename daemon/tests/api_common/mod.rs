@@ -13,6 +13,11 @@ use serde_json::Value;
 use tandem_daemon::api::Client;
 use tandem_daemon::config::EMBEDDED_SIM_TOML;
 
+/// How long a wait for the daemon (socket, state, position, exit) may take before the test
+/// gives up: a guard against hanging, not a figure. A loaded machine slows the embedded
+/// emulator's simulated clock down; nothing asserted depends on how much.
+pub const LIVENESS_S: u64 = 60;
+
 pub struct Daemon {
     pub child: Child,
     pub dir: PathBuf,
@@ -52,7 +57,7 @@ impl Daemon {
         let d = Daemon { child, dir, socket, config, log };
         let t0 = Instant::now();
         while !d.socket.exists() {
-            assert!(t0.elapsed() < Duration::from_secs(10), "tandemd did not open its socket: {}", d.log_text());
+            assert!(t0.elapsed() < Duration::from_secs(LIVENESS_S), "tandemd did not open its socket: {}", d.log_text());
             std::thread::sleep(Duration::from_millis(10));
         }
         d
@@ -79,7 +84,7 @@ impl Daemon {
                 assert!(s.success(), "tandemd exit status {s}: {}", self.log_text());
                 break;
             }
-            assert!(t0.elapsed() < Duration::from_secs(10), "tandemd did not stop");
+            assert!(t0.elapsed() < Duration::from_secs(LIVENESS_S), "tandemd did not stop");
             std::thread::sleep(Duration::from_millis(10));
         }
         let _ = std::fs::remove_dir_all(&self.dir);
@@ -102,7 +107,7 @@ pub fn wait_state(client: &mut Client, state: &str) -> Value {
         if s["axis_state"] == state {
             return s;
         }
-        assert!(t0.elapsed() < Duration::from_secs(10), "axis never {state}: {s}");
+        assert!(t0.elapsed() < Duration::from_secs(LIVENESS_S), "axis never {state}: {s}");
         std::thread::sleep(Duration::from_millis(10));
     }
 }
@@ -115,7 +120,7 @@ pub fn wait_in_position(client: &mut Client, target_rad: f64) -> Value {
         if s["in_position"] == true && (s["target_position_rad"].as_f64().unwrap() - target_rad).abs() < 1e-9 {
             return s;
         }
-        assert!(t0.elapsed() < Duration::from_secs(10), "never in position at {target_rad}: {s}");
+        assert!(t0.elapsed() < Duration::from_secs(LIVENESS_S), "never in position at {target_rad}: {s}");
         std::thread::sleep(Duration::from_millis(10));
     }
 }
