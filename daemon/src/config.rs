@@ -548,7 +548,9 @@ impl Config {
                 let cycles = (ms * 1e6 / daemon.period_ns as f64).ceil();
                 if !(1.0..=1e6).contains(&cycles) {
                     return Err(err(
-                        format!("supervision.stall_limit_ms must be at least one period and at most 10^6 periods, got {ms}"),
+                        format!(
+                            "supervision.stall_limit_ms must be at least one period and at most 10^6 periods, got {ms}"
+                        ),
                         None,
                     ));
                 }

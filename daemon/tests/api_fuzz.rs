@@ -158,17 +158,6 @@ fn fuzzed_requests_do_not_disturb_the_axis() {
             }
         })
     };
-    // Clients that connect and vanish, some mid-line: before the workers, and answered past
-    // (a new connection's status is served after the server took every earlier one), so how
-    // many workers find the server full does not depend on how fast it closes them.
-    for i in 0..VANISHING {
-        if let Ok(mut s) = UnixStream::connect(&d.socket)
-            && i % 2 == 0
-        {
-            let _ = s.write_all(br#"{"cmd":"move","posit"#);
-        }
-    }
-    assert!(tandem_daemon::api::Client::connect(&d.socket).unwrap().status().is_ok());
     let workers: Vec<_> = (0..THREADS)
         .map(|k| {
             let (socket, sent, answered) = (d.socket.clone(), Arc::clone(&sent), Arc::clone(&answered));
@@ -177,34 +166,56 @@ fn fuzzed_requests_do_not_disturb_the_axis() {
                 let per_thread = REQUESTS / THREADS;
                 let mut n = 0;
                 while n < per_thread {
-                    // One connection gets a batch, half-closes and reads everything back.
-                    let mut s = UnixStream::connect(&socket).unwrap();
-                    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
                     let batch = (50 + rng.below(450)).min(per_thread - n);
                     let mut buf = Vec::new();
                     for _ in 0..batch {
                         buf.extend(fuzz_line(&mut rng, target));
                     }
-                    let mut reader = s.try_clone().unwrap();
-                    let drain = std::thread::spawn(move || {
-                        let mut sink = Vec::new();
-                        let _ = reader.read_to_end(&mut sink);
-                        sink.iter().filter(|b| **b == b'\n').count() as u64
-                    });
                     // Some connections vanish before sending all of it.
                     let cut = if rng.below(10) == 0 { rng.below(buf.len() as u64) as usize } else { buf.len() };
-                    let _ = s.write_all(&buf[..cut]);
-                    let _ = s.shutdown(std::net::Shutdown::Write);
-                    if cut < buf.len() {
-                        let _ = s.shutdown(std::net::Shutdown::Both);
-                    }
-                    answered.fetch_add(drain.join().unwrap(), Ordering::Relaxed);
+                    // One connection gets the batch, half-closes and reads everything back. A
+                    // connection refused as one client too many (the vanishing ones hold slots
+                    // until the server has seen them go, as long as a loaded machine makes it)
+                    // sends the same batch again.
+                    let t_batch = Instant::now();
+                    let replies = loop {
+                        let mut s = UnixStream::connect(&socket).unwrap();
+                        s.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
+                        let mut reader = s.try_clone().unwrap();
+                        let drain = std::thread::spawn(move || {
+                            let mut sink = Vec::new();
+                            let _ = reader.read_to_end(&mut sink);
+                            sink
+                        });
+                        let _ = s.write_all(&buf[..cut]);
+                        let _ = s.shutdown(std::net::Shutdown::Write);
+                        if cut < buf.len() {
+                            let _ = s.shutdown(std::net::Shutdown::Both);
+                        }
+                        let got = drain.join().unwrap();
+                        let lines = got.iter().filter(|b| **b == b'\n').count() as u64;
+                        if lines == 1 && String::from_utf8_lossy(&got).contains("\"busy\"") {
+                            assert!(t_batch.elapsed() < Duration::from_secs(60), "refused as busy for 60 s");
+                            std::thread::sleep(Duration::from_millis(10));
+                            continue;
+                        }
+                        break lines;
+                    };
+                    answered.fetch_add(replies, Ordering::Relaxed);
                     n += batch;
                     sent.fetch_add(batch, Ordering::Relaxed);
                 }
             })
         })
         .collect();
+    // Clients that connect and vanish, some mid-line.
+    for i in 0..VANISHING {
+        if let Ok(mut s) = UnixStream::connect(&d.socket)
+            && i % 2 == 0
+        {
+            let _ = s.write_all(br#"{"cmd":"move","posit"#);
+        }
+    }
     for w in workers {
         w.join().unwrap();
     }
@@ -229,8 +240,8 @@ fn fuzzed_requests_do_not_disturb_the_axis() {
         worst_counts.load(Ordering::Relaxed)
     );
     assert_eq!(total, REQUESTS);
-    // Most lines get a reply; the rest were blank, cut off by a vanishing sender, or sent on a
-    // connection refused as busy.
+    // Most lines get a reply; the rest were blank or cut off by a vanishing sender (a batch
+    // refused as busy is sent again).
     assert!(answered.load(Ordering::Relaxed) > REQUESTS / 2, "too few replies");
     // The embedded emulator answers on the control thread: nothing is missed, loaded or not.
     assert_eq!((fuzz_missed, quiet_missed), (0, 0), "missed frames: {fuzz_missed} fuzzed vs {quiet_missed} quiet");

@@ -152,7 +152,9 @@ fn every_command_and_error_code_over_the_socket() {
         }
     }
     let wall = t0.elapsed();
-    eprintln!("subscribe at 1000 Hz: {telemetry} telemetry messages in {wall:?}, {dropped} dropped (a figure, not asserted)");
+    eprintln!(
+        "subscribe at 1000 Hz: {telemetry} telemetry messages in {wall:?}, {dropped} dropped (a figure, not asserted)"
+    );
     // At most one early message after a stall; otherwise no faster than 1 kHz.
     assert!(u128::from(telemetry) <= wall.as_millis() + 2, "{telemetry} messages in {wall:?}: faster than asked");
     let mut events = d.client();

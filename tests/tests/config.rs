@@ -380,17 +380,36 @@ fn no_bus_and_no_plant_is_refused() {
     assert_refusal_unpositioned(&msg, "[bus]");
     assert!(msg.contains("[plant]"), "{msg}");
 
-    // With a bus instead, the same text is a hardware config.
-    let text = format!("{text}\n[bus]\ninterface = \"can0\"\n");
+    // With a bus instead (and the real-time clock a bus needs), the same text is a hardware config.
+    let text = format!("{}\n[bus]\ninterface = \"can0\"\n", text.replace(SIM_CLOCK, ""));
     let cfg = Config::from_toml(FILE, &text).unwrap_or_else(|e| panic!("{e}"));
     assert!(!cfg.has_plant);
 }
 
 #[test]
 fn an_empty_bus_interface_is_refused() {
-    let text = format!("{EMBEDDED_SIM_TOML}\n[bus]\ninterface = \"\"\n");
+    let text = format!("{}\n[bus]\ninterface = \"\"\n", EMBEDDED_SIM_TOML.replace(SIM_CLOCK, ""));
     let msg = refusal(&text);
     assert_refusal_unpositioned(&msg, "bus.interface");
+}
+
+/// config/sim.toml's clock line: the embedded emulator's simulated time.
+const SIM_CLOCK: &str = "clock = \"simulated\"\n";
+
+#[test]
+fn the_simulated_clock_is_refused_with_a_bus() {
+    assert!(EMBEDDED_SIM_TOML.contains(SIM_CLOCK), "config/sim.toml runs the emulator on simulated time");
+    let cfg = Config::from_toml(FILE, EMBEDDED_SIM_TOML).unwrap();
+    assert_eq!(cfg.daemon.clock, tandem_daemon::config::ClockKind::Simulated);
+    let text = format!("{EMBEDDED_SIM_TOML}\n[bus]\ninterface = \"can0\"\n");
+    let msg = refusal(&text);
+    let line = assert_refusal_positioned(&msg, "daemon.clock");
+    assert_eq!(line, EMBEDDED_SIM_TOML.lines().position(|l| l.starts_with("clock = ")).unwrap() + 1, "{msg}");
+    // Absent, the clock is the real one, with a bus or without.
+    let cfg = Config::from_toml(FILE, &text.replace(SIM_CLOCK, "")).unwrap();
+    assert_eq!(cfg.daemon.clock, tandem_daemon::config::ClockKind::Realtime);
+    let msg = refusal(&EMBEDDED_SIM_TOML.replace(SIM_CLOCK, "clock = \"wall\"\n"));
+    assert_refusal_positioned(&msg, "clock");
 }
 
 // ---- a CAN interface that is not there -----------------------------------------------------
@@ -494,6 +513,7 @@ fn a_configuration_the_bus_cannot_carry_is_refused() {
     assert_eq!(bits_per_cycle(2), 610 + 65);
     assert!((bus_load(1_000_000, 1_000_000, 2) - 0.675).abs() < 1e-9);
     let hw = tandem_daemon::config::EMBEDDED_SIM_TOML
+        .replace(SIM_CLOCK, "")
         .replace("[plant]\n", "[bus]\ninterface = \"can0\"\nbitrate = 500000\n\n[plant]\n");
     let e = Config::from_toml("bad.toml", &hw).unwrap_err().to_string();
     assert!(!e.contains('\n'), "{e}");

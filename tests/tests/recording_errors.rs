@@ -69,7 +69,8 @@ fn a_full_disk_is_a_status_flag_and_an_event_and_control_goes_on() {
     // A test of the recorder on real time: the host's stalls are counted (asserted below), but
     // must not end the run; that a long stall stops the axis is tests/tests/stall.rs's case.
     let cfg = {
-        let text = tandem_daemon::config::EMBEDDED_SIM_TOML.replace("[supervision]\n", "[supervision]\nstall_limit_ms = 5000\n");
+        let text = tandem_daemon::config::EMBEDDED_SIM_TOML
+            .replace("[supervision]\n", "[supervision]\nstall_limit_ms = 5000\n");
         tandem_daemon::config::Config::from_toml("config/sim.toml", &text).unwrap()
     };
     let base = dir.join("run.mcap");

@@ -149,7 +149,8 @@ fn a_stall_as_long_as_the_limit_stops_the_axis() {
         let mut rpdos = 0;
         while let Some(rx) = g.tap.recv(0).unwrap() {
             if let Some(node) = [1u8, 2].into_iter().find(|n| rx.frame.id == 0x200 + u32::from(*n)) {
-                let p = DriveRpdo::decode(rx.frame.payload()).unwrap_or_else(|e| panic!("node {node}: not an RPDO: {e:?}"));
+                let p =
+                    DriveRpdo::decode(rx.frame.payload()).unwrap_or_else(|e| panic!("node {node}: not an RPDO: {e:?}"));
                 assert_eq!(p.controlword, Controlword::DISABLE_VOLTAGE.0, "{policy:?}");
                 assert_eq!(p.target_torque.0, 0, "{policy:?}");
                 rpdos += 1;
@@ -189,7 +190,8 @@ fn the_stall_limit_is_configured_in_milliseconds() {
     g.stalled_cycle(10);
     assert_eq!(g.r.last_fault(), Some((0, FaultCode::ControlStalled)));
     for bad in ["stall_limit_ms = 0", "stall_limit_ms = -1", "stall_limit_ms = nan"] {
-        let text = tandem_daemon::config::EMBEDDED_SIM_TOML.replace("[supervision]\n", &format!("[supervision]\n{bad}\n"));
+        let text =
+            tandem_daemon::config::EMBEDDED_SIM_TOML.replace("[supervision]\n", &format!("[supervision]\n{bad}\n"));
         let e = Config::from_toml("config/sim.toml", &text).unwrap_err().to_string();
         assert!(e.contains("supervision.stall_limit_ms") && e.lines().count() == 1, "{bad}: {e}");
     }

@@ -230,8 +230,7 @@ fn run(args: &Args) -> Result<(), String> {
                 #[cfg(feature = "sim")]
                 Plant::Embedded => match cfg_c.daemon.clock {
                     tandem_daemon::config::ClockKind::Realtime => {
-                        let r =
-                            tandem_daemon::embedded::runner(&cfg_c, RealClock, None).map_err(|e| e.to_string())?;
+                        let r = tandem_daemon::embedded::runner(&cfg_c, RealClock, None).map_err(|e| e.to_string())?;
                         control_loop(r.with_reloads(reload_rx), sink, status_in, cmd_rx, cal_control, &stop_c, opts)
                     }
                     tandem_daemon::config::ClockKind::Simulated => {

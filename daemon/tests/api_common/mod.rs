@@ -57,7 +57,11 @@ impl Daemon {
         let d = Daemon { child, dir, socket, config, log };
         let t0 = Instant::now();
         while !d.socket.exists() {
-            assert!(t0.elapsed() < Duration::from_secs(LIVENESS_S), "tandemd did not open its socket: {}", d.log_text());
+            assert!(
+                t0.elapsed() < Duration::from_secs(LIVENESS_S),
+                "tandemd did not open its socket: {}",
+                d.log_text()
+            );
             std::thread::sleep(Duration::from_millis(10));
         }
         d
