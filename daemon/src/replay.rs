@@ -730,7 +730,7 @@ impl VerifyReport {
 impl fmt::Display for VerifyReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         let how = match self.exactness {
-            Exactness::Bytes => "byte for byte (stepped recording)",
+            Exactness::Bytes => "byte for byte (stepped or simulated-clock recording)",
             Exactness::Fields => "field by field without times (real-time recording)",
         };
         match &self.divergence {

@@ -1338,7 +1338,10 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         self.update_health(dt);
         self.in_tolerance_cycles = if self.within_tolerance() { self.in_tolerance_cycles.saturating_add(1) } else { 0 };
         let stepped = self.clock.is_stepped();
-        let compute_ns = if stepped { 0 } else { self.now().saturating_sub(t) };
+        // From the wake-up, as documented: the deadline plus the lateness is when it woke (the
+        // lateness is reported on its own; before, it was counted in both).
+        let woke_ns = t + self.last_wake_late_ns;
+        let compute_ns = if stepped { 0 } else { self.now().saturating_sub(woke_ns) };
         let wake_late_ns = if stepped { 0 } else { self.last_wake_late_ns };
         if !stepped {
             let tn = &mut self.timing_now;
