@@ -23,7 +23,9 @@ config() { # period_us window_us
   sed -e "s/^period_us = 1000/period_us = $1/" \
       -e "s/^receive_window_us = 600/receive_window_us = $2/" \
       -e "s|^socket = .*|socket = \"$work/tandemd.sock\"|" \
-      -e "/^recording_dir/d" config/sim.toml > "$work/sim-$1.toml"
+      -e "/^recording_dir/d" \
+      -e 's/^clock = "simulated"/clock = "realtime"   # wake-up lateness is measured on CLOCK_MONOTONIC only/' \
+      config/sim.toml > "$work/sim-$1.toml"
   printf '\n[realtime]\npriority = 80\nlock_memory = true\nprefault_stack_kib = 256\n' >> "$work/sim-$1.toml"
 }
 
