@@ -170,28 +170,74 @@ mod tests {
     use super::*;
     use crate::frame::{EFF_FLAG, ERR_FLAG, RTR_FLAG};
 
+    /// What this kernel's SocketCAN offers, asked the way `CanSocket::open` asks it:
+    /// socket(PF_CAN, SOCK_RAW, CAN_RAW), which also loads the modules where it may. The answer
+    /// decides the one error each `open` below must give.
+    #[derive(Debug, Clone, Copy, PartialEq)]
+    enum CanRaw {
+        /// EAFNOSUPPORT: no AF_CAN here (a kernel without CONFIG_CAN, as on the machine this
+        /// was written on, or before Linux 4.10 in a network namespace other than the first).
+        NoAfCan,
+        /// EPROTONOSUPPORT: AF_CAN but no CAN_RAW protocol (`can` without `can-raw`).
+        NoRawProtocol,
+        /// The socket opens: AF_CAN with CAN_RAW.
+        Present,
+    }
+
+    fn kernel_can_raw() -> CanRaw {
+        use nix::sys::socket::{AddressFamily, SockFlag, SockProtocol, SockType, socket};
+        match socket(AddressFamily::Can, SockType::Raw, SockFlag::SOCK_CLOEXEC, SockProtocol::CanRaw) {
+            Ok(_) => CanRaw::Present,
+            Err(Errno::EAFNOSUPPORT) => CanRaw::NoAfCan,
+            Err(Errno::EPROTONOSUPPORT) => CanRaw::NoRawProtocol,
+            Err(e) => panic!("socket(PF_CAN, SOCK_RAW, CAN_RAW): {e}, which no kernel case here expects"),
+        }
+    }
+
+    /// `open` first looks the name up (if_nametoindex: ENODEV for a name that does not exist),
+    /// then makes the socket (the kernel probe above: net/can/af_can.c, can_create, answers
+    /// EPROTONOSUPPORT when no CAN_RAW module loads), then binds it, which the kernel refuses
+    /// with ENODEV for a device that is not ARPHRD_CAN (net/can/raw.c, raw_bind). So each kernel
+    /// gives exactly one error per interface:
+    ///
+    /// | kernel                 | `vcan0` absent                 | `vcan0` present    | `lo`                  |
+    /// |------------------------|--------------------------------|--------------------|-----------------------|
+    /// | no AF_CAN              | NoKernelSupport (kernel_first) | (cannot exist)     | NoKernelSupport       |
+    /// | AF_CAN without CAN_RAW | NoSuchInterface                | Io EPROTONOSUPPORT | Io EPROTONOSUPPORT    |
+    /// | AF_CAN with CAN_RAW    | NoSuchInterface                | opens              | NoSuchInterface("lo") |
     #[test]
-    fn opening_without_socketcan_gives_a_typed_one_line_error() {
-        match SocketCanBus::open("vcan0", &[IdFilter::exact(0x181)], true) {
-            Ok(_) => eprintln!("vcan0 exists here; the missing-support path is not exercised"),
-            Err(e) => {
-                let expected = match &e {
-                    BusError::NoKernelSupport => true,
-                    BusError::NoSuchInterface(n) => n == "vcan0",
-                    _ => false,
-                };
-                assert!(expected, "{e:?}");
-                let msg = e.to_string();
-                assert!(!msg.is_empty() && !msg.contains('\n'), "{msg}");
-            }
+    fn open_gives_the_one_error_the_kernels_af_can_and_can_raw_support_implies() {
+        let kernel = kernel_can_raw();
+        let vcan0_exists = std::path::Path::new("/sys/class/net/vcan0").exists();
+        let no_raw = |iface: &str| BusError::Io {
+            iface: iface.to_string(),
+            errno: libc::EPROTONOSUPPORT,
+            message: io::Error::from_raw_os_error(libc::EPROTONOSUPPORT).to_string(),
+        };
+        eprintln!("kernel: {kernel:?}, vcan0 exists: {vcan0_exists}");
+
+        let vcan0 = SocketCanBus::open("vcan0", &[IdFilter::exact(0x181)], true).map(|b| b.iface().to_string());
+        let expected = match (kernel, vcan0_exists) {
+            // A kernel without SocketCAN is named as such, not as a missing interface.
+            (CanRaw::NoAfCan, _) => Err(BusError::NoKernelSupport),
+            (CanRaw::NoRawProtocol, true) => Err(no_raw("vcan0")),
+            (CanRaw::NoRawProtocol | CanRaw::Present, false) => Err(BusError::NoSuchInterface("vcan0".into())),
+            (CanRaw::Present, true) => Ok("vcan0".to_string()),
+        };
+        assert_eq!(vcan0, expected);
+        if let Err(e) = &vcan0 {
+            let msg = e.to_string();
+            assert!(!msg.is_empty() && !msg.contains('\n'), "{msg}");
         }
-        match SocketCanBus::open("lo", &[], false) {
-            Ok(_) => eprintln!("AF_CAN exists here"),
-            Err(e) => assert!(
-                matches!(e, BusError::NoKernelSupport | BusError::Io { .. } | BusError::NoSuchInterface(_)),
-                "{e:?}"
-            ),
-        }
+
+        // `lo` always exists and is never a CAN device, so it never opens.
+        let lo = SocketCanBus::open("lo", &[], false).map(|b| b.iface().to_string());
+        let expected = match kernel {
+            CanRaw::NoAfCan => BusError::NoKernelSupport,
+            CanRaw::NoRawProtocol => no_raw("lo"),
+            CanRaw::Present => BusError::NoSuchInterface("lo".into()),
+        };
+        assert_eq!(lo, Err(expected));
     }
 
     #[test]
