@@ -1,10 +1,12 @@
 //! Access over the socket: a uid that `[api]` does not list is refused, and a read-only uid can
 //! read but cannot move the axis. Runs `tandemctl` as other users through `setpriv`, creating
-//! them with `useradd` when the test runs as root; elsewhere it says why it skips.
+//! them with `useradd` when the test runs as root; elsewhere it says why it skips, and under
+//! `CI=true` it fails (CI runs as root, and `.ci/run` installs `passwd` and `util-linux`).
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod api_common;
+mod skip;
 
 use std::os::unix::fs::PermissionsExt;
 use std::path::Path;
@@ -44,16 +46,15 @@ fn exists(kind: &str, name: &str) -> bool {
     Command::new("getent").args([kind, name]).output().is_ok_and(|o| o.status.success())
 }
 
-/// Creates the group and users; `None` (with the reason printed) if that is impossible.
-fn users() -> Option<Users> {
+/// Creates the group and users; why not, if that is impossible.
+fn users() -> Result<Users, String> {
     if !nix::unistd::geteuid().is_root() {
-        eprintln!("skipping: creating test users needs root");
-        return None;
+        return Err("creating test users needs root".into());
     }
-    for tool in ["useradd", "groupadd", "userdel", "groupdel", "setpriv"] {
+    // useradd, groupadd, userdel, groupdel: Debian's `passwd`; setpriv: `util-linux`.
+    for tool in ["useradd", "groupadd", "userdel", "groupdel", "setpriv", "getent"] {
         if !have(tool) {
-            eprintln!("skipping: {tool} is not installed");
-            return None;
+            return Err(format!("{tool} is not installed"));
         }
     }
     let mut made = Users { created_users: Vec::new(), created_group: false };
@@ -73,11 +74,9 @@ fn users() -> Option<Users> {
             }
         }
     }
-    if [READ_ONLY, STRANGER, OUTSIDER].iter().all(|u| exists("passwd", u)) {
-        Some(made)
-    } else {
-        eprintln!("skipping: could not create the test users");
-        None
+    match [READ_ONLY, STRANGER, OUTSIDER].iter().find(|u| !exists("passwd", u)) {
+        None => Ok(made),
+        Some(u) => Err(format!("could not create the test user {u}")),
     }
 }
 
@@ -97,7 +96,10 @@ fn ctl_as(user: &str, bin: &Path, socket: &Path, args: &[&str]) -> (i32, String)
 
 #[test]
 fn strangers_are_refused_and_read_only_clients_cannot_move() {
-    let Some(_users) = users() else { return };
+    let _users = match users() {
+        Ok(u) => u,
+        Err(why) => return skip::skip_or_fail("strangers_are_refused_and_read_only_clients_cannot_move", &why),
+    };
     let extra = format!("[api]\nsocket_group = \"{GROUP}\"\nread_only_users = [\"{READ_ONLY}\"]\n");
     let d = Daemon::start("api-permissions", &extra);
     // The other users need a path they can reach, and a tandemctl they can run.

@@ -1,8 +1,11 @@
 //! Files the recorder writes, as files: cut at any byte they still give every complete chunk,
 //! `tandem-replay recover` makes them whole again, the committed fixture still reads, and the
-//! exports read back.
+//! exports read back. The plot needs a TrueType font (`fonts-dejavu-core`, which `.ci/run`
+//! installs); without one that test skips, and fails under `CI=true`.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod skip;
 
 use std::path::{Path, PathBuf};
 use std::process::Command as Process;
@@ -231,8 +234,7 @@ fn the_plot_is_a_png() {
     let (ok, _, stderr) =
         run_bin(&[path.to_str().unwrap(), "--quiet", "--plot", png.to_str().unwrap(), "--from", "0.5"]);
     if !ok && stderr.contains("needs a TrueType font") {
-        println!("skipped: {stderr}");
-        return;
+        return skip::skip_or_fail("the_plot_is_a_png", stderr.trim());
     }
     assert!(ok, "{stderr}");
     let bytes = std::fs::read(&png).unwrap();

@@ -5,6 +5,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod api_common;
+mod skip;
 
 use std::os::fd::OwnedFd;
 use std::os::unix::net::{UnixDatagram, UnixListener};
@@ -147,9 +148,15 @@ fn sighup_reports_changes_refuses_unsafe_ones_and_keeps_running() {
 #[test]
 fn unit_files_pass_systemd_analyze_verify() {
     let units = Path::new(env!("CARGO_MANIFEST_DIR")).join("../systemd");
-    if Command::new("systemd-analyze").arg("--version").output().is_err() {
-        eprintln!("skipping: systemd-analyze is not installed");
-        return;
+    match Command::new("systemd-analyze").arg("--version").output() {
+        Ok(_) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            return skip::skip_or_fail(
+                "unit_files_pass_systemd_analyze_verify",
+                "systemd-analyze is not installed (Debian: systemd; scripts/check installs it as root)",
+            );
+        }
+        Err(e) => panic!("cannot run systemd-analyze: {e}"),
     }
     // verify checks that ExecStart exists: point it at the binary just built.
     let dir = std::env::temp_dir().join(format!("tandem-units-{}", std::process::id()));

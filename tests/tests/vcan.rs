@@ -15,11 +15,8 @@ use std::time::Instant;
 
 #[test]
 fn vcan_tier() {
-    let in_ci = std::env::var("CI").is_ok_and(|v| v == "true" || v == "1");
     if std::env::var("TANDEM_VCAN").is_ok_and(|v| v == "skip") {
-        assert!(!in_ci, "TANDEM_VCAN=skip is refused in CI: the vcan tier must run there");
-        eprintln!("vcan: SKIPPED (TANDEM_VCAN=skip); this tier did not run");
-        return;
+        return tandem_tests::skip_or_fail("vcan_tier", "TANDEM_VCAN=skip: this tier did not run");
     }
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("vcan/run.sh");
     let t0 = Instant::now();
