@@ -51,8 +51,10 @@ fn wait_for(what: &str, status: &mut triple_buffer::Output<StatusSnapshot>, f: i
 #[test]
 fn a_full_disk_is_a_status_flag_and_an_event_and_control_goes_on() {
     if !nix::unistd::geteuid().is_root() {
-        assert!(std::env::var("CI").map_or(true, |v| v != "true"), "CI=true: this test needs root (a tmpfs mount)");
-        eprintln!("SKIPPED a_full_disk_is_a_status_flag_and_an_event_and_control_goes_on: needs root to mount a tmpfs");
+        tandem_tests::skip_or_fail(
+            "a_full_disk_is_a_status_flag_and_an_event_and_control_goes_on",
+            "needs root to mount a tmpfs",
+        );
         return;
     }
     let dir = std::env::temp_dir().join(format!("tandem-full-disk-{}", std::process::id()));
