@@ -13,6 +13,13 @@
 
 use crate::telemetry::{MAX_DRIVES, Mode};
 
+/// `x` limited to `lo..=hi`, or NaN when the bounds are not an interval (a NaN bound, or
+/// `lo > hi`), where `f64::clamp` would panic. A NaN `x` stays NaN. The control thread must not
+/// panic on a bad number: the runner turns a non-finite torque into the `law_not_finite` fault.
+pub fn clamp_or_nan(x: f64, lo: f64, hi: f64) -> f64 {
+    if lo <= hi { x.clamp(lo, hi) } else { f64::NAN }
+}
+
 /// Gains and limits of the control law. All SI, output-referred.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ControlParams {
@@ -103,7 +110,7 @@ impl Profile {
         // of travel before braking starts.
         let reach = (2.0 * a_max * (d.abs() - self.velocity_rad_s.abs() * dt).max(0.0)).sqrt();
         let v_des = d.signum() * reach.min(v_max);
-        let v = self.velocity_rad_s + (v_des - self.velocity_rad_s).clamp(-dv, dv);
+        let v = self.velocity_rad_s + clamp_or_nan(v_des - self.velocity_rad_s, -dv, dv);
         let next = self.position_rad + v * dt;
         // Never step past the target.
         if (self.target_rad - next).signum() != d.signum() && d != 0.0 {
@@ -294,7 +301,7 @@ impl Controller {
 
     /// Scale every eps_i by `scale` (0..=1), for the preload ramps.
     pub fn set_preload_scale(&mut self, scale: f64) {
-        self.preload_scale = scale.clamp(0.0, 1.0);
+        self.preload_scale = if scale.is_nan() { 0.0 } else { scale.clamp(0.0, 1.0) };
     }
 
     pub fn preload_scale(&self) -> f64 {
@@ -319,7 +326,7 @@ impl Controller {
         let a = self.params.accel_limit_rad_s2 * accel_scale.max(1.0);
         let v = self.profile.velocity_rad_s;
         let stop_at = self.profile.position_rad + v * v.abs() / (2.0 * a);
-        let stop_at = stop_at.clamp(self.params.position_min_rad, self.params.position_max_rad);
+        let stop_at = clamp_or_nan(stop_at, self.params.position_min_rad, self.params.position_max_rad);
         self.profile.target_rad = stop_at;
         self.accel_limit_rad_s2 = a;
         self.delta_rad = 0.0;
@@ -357,6 +364,12 @@ impl Controller {
         self.frozen_delta_rad = 0.0;
         self.single_integral = 0.0;
         self.primed = false;
+        // A non-finite input or gain may have left NaN in the filters; a restart clears it.
+        for v in self.velocity_rad_s.iter_mut().chain([&mut self.output_velocity_rad_s]) {
+            if !v.is_finite() {
+                *v = 0.0;
+            }
+        }
     }
 
     pub fn step(&mut self, inputs: &Inputs, dt: f64) -> Outputs {
@@ -419,7 +432,7 @@ impl Controller {
                     self.single_integral = candidate;
                 }
                 out.reference_rad[k] = s;
-                out.torque_nm[k] = (unsat + self.single_integral).clamp(-lim, lim);
+                out.torque_nm[k] = clamp_or_nan(unsat + self.single_integral, -lim, lim);
             }
             Mode::Preload | Mode::PreloadBias => {
                 let bias = self.mode == Mode::PreloadBias;
@@ -429,8 +442,8 @@ impl Controller {
                 if bias && done && output_sample {
                     let e = s - inputs.output_rad;
                     let span = dt * f64::from(self.output_age_at_sample.max(1));
-                    self.delta_rad =
-                        (self.delta_rad + g * p.alpha_per_s * e * span).clamp(-p.delta_limit_rad, p.delta_limit_rad);
+                    let lim = p.delta_limit_rad;
+                    self.delta_rad = clamp_or_nan(self.delta_rad + g * p.alpha_per_s * e * span, -lim, lim);
                 }
                 let delta = if bias {
                     let e = s - inputs.output_rad;
@@ -438,7 +451,8 @@ impl Controller {
                     // The whole bias is bounded, not only its integral: an unstable loop must
                     // not be able to push the references anywhere.
                     let lim = p.delta_limit_rad;
-                    self.delta_ff_rad + (self.delta_rad + g * p.delta_kp * e + g * p.delta_kd_s * ev).clamp(-lim, lim)
+                    self.delta_ff_rad
+                        + clamp_or_nan(self.delta_rad + g * p.delta_kp * e + g * p.delta_kd_s * ev, -lim, lim)
                 } else {
                     self.frozen_delta_rad
                 };
@@ -453,7 +467,7 @@ impl Controller {
                         + p.kd_nms_per_rad * (v_ref - self.velocity_rad_s[i]);
                     out.reference_rad[i] = r;
                     out.eps_rad[i] = eps;
-                    out.torque_nm[i] = u.clamp(-lim, lim);
+                    out.torque_nm[i] = clamp_or_nan(u, -lim, lim);
                 }
                 out.delta_rad = delta;
             }

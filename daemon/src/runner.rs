@@ -1265,7 +1265,17 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             }
         }
         let dt = self.timing.period_ns as f64 * 1e-9;
-        let out = self.ctl.step(&inputs, dt);
+        let mut out = self.ctl.step(&inputs, dt);
+        // A torque that is not a number (a NaN or infinite gain, limit or input) must not reach
+        // a drive, nor become the slew limit's bounds: the axis stops, whatever the policy.
+        if (0..self.n).any(|i| !out.torque_nm[i].is_finite()) {
+            if self.running() {
+                self.fault(0, FaultCode::LawNotFinite);
+            }
+            for t in out.torque_nm.iter_mut().filter(|t| !t.is_finite()) {
+                *t = 0.0;
+            }
+        }
         let mut missed = 0u32;
         let mut settled = true;
         for i in 0..self.n {
@@ -1623,7 +1633,10 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             return;
         }
         // Faults that leave nothing to hold with: no bus, or a thread that cannot keep time.
-        let critical = matches!(code, FaultCode::BusOff | FaultCode::TxQueueFull | FaultCode::ControlStalled);
+        let critical = matches!(
+            code,
+            FaultCode::BusOff | FaultCode::TxQueueFull | FaultCode::ControlStalled | FaultCode::LawNotFinite
+        );
         if self.timing.policy == Policy::StopAll || critical || !self.running() {
             self.stop_all(node, code);
             return;

@@ -268,6 +268,9 @@ pub enum FaultCode {
     /// that late): the drives held their last torque unwatched, so the axis stops, whatever the
     /// policy.
     ControlStalled,
+    /// The control law gave a torque that is not a finite number (a NaN or infinite gain,
+    /// limit or input): the axis stops, whatever the policy.
+    LawNotFinite,
 }
 
 impl FaultCode {
@@ -283,6 +286,7 @@ impl FaultCode {
             Self::HeartbeatTimeout => "heartbeat_timeout",
             Self::EncoderMismatch => "encoder_mismatch",
             Self::ControlStalled => "control_stalled",
+            Self::LawNotFinite => "law_not_finite",
         }
     }
 }
