@@ -338,6 +338,46 @@ pub fn reload_plan(old_text: &str, new_text: &str) -> Result<ReloadPlan, String>
     Ok(plan)
 }
 
+/// The config in force after a reload of `new_text` over `old_text` (the config in force
+/// before it): `old_text` with the keys the plan applies (reloadable, present in both) taken
+/// from `new_text`, and every refused key as it was. The next reload is compared against this,
+/// not against the startup file, so a change and then its revert both take effect, and a
+/// refused change stays refused until a restart.
+pub fn applied_text(old_text: &str, new_text: &str) -> Result<String, String> {
+    let parse = |t: &str| t.parse::<toml::Table>().map_err(|e| e.to_string());
+    let (old, new) = (parse(old_text)?, parse(new_text)?);
+    let mut merged = toml::Value::Table(old);
+    take_reloadable("", &mut merged, &toml::Value::Table(new));
+    toml::to_string(&merged).map_err(|e| e.to_string())
+}
+
+/// Copies into `old` the values of `new` that `reload_plan` puts in `apply`, walking the keys
+/// the way `flatten` names them.
+fn take_reloadable(prefix: &str, old: &mut toml::Value, new: &toml::Value) {
+    let tables = |a: &[toml::Value]| a.iter().all(toml::Value::is_table) && !a.is_empty();
+    match (old, new) {
+        (toml::Value::Table(o), toml::Value::Table(n)) => {
+            for (k, v) in o.iter_mut() {
+                if let Some(nv) = n.get(k) {
+                    let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                    take_reloadable(&key, v, nv);
+                }
+            }
+        }
+        (toml::Value::Array(o), toml::Value::Array(n)) if tables(o) && tables(n) => {
+            for (i, (v, nv)) in o.iter_mut().zip(n).enumerate() {
+                take_reloadable(&format!("{prefix}[{i}]"), v, nv);
+            }
+        }
+        (o, n) => {
+            let leaf = |v: &toml::Value| !v.is_table() && !v.as_array().is_some_and(|a| tables(a));
+            if leaf(o) && leaf(n) && reloadable(prefix) {
+                *o = n.clone();
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
@@ -424,5 +464,29 @@ mod tests {
         assert_eq!(plan.refused, vec!["axis.drives[1].eps_deg: -1.0 -> -0.5", "daemon.period_us: 1000 -> 500"]);
         assert!(reload_plan(old, old).unwrap().is_empty());
         assert!(reload_plan(old, "[x").is_err());
+    }
+
+    /// Issue 16, item 7: the plan used to be made against the startup text, so reverting a
+    /// change that had been applied found "no changes" and left the changed gain in force.
+    #[test]
+    fn a_change_and_its_revert_both_apply_and_a_refused_key_stays_refused() {
+        let start = "[daemon]\nperiod_us = 1000\n[control]\nkp = 1.0\n\
+                     [[axis.drives]]\neps_deg = 1.0\n[[axis.drives]]\neps_deg = -1.0\n";
+        let changed = "[daemon]\nperiod_us = 500\n[control]\nkp = 2.0\n\
+                       [[axis.drives]]\neps_deg = 1.0\n[[axis.drives]]\neps_deg = -0.5\n";
+        let plan = reload_plan(start, changed).unwrap();
+        assert_eq!(plan.apply, vec!["control.kp: 1.0 -> 2.0"]);
+        let in_force = applied_text(start, changed).unwrap();
+        // kp is in force; the period and eps stay as they were (they need a restart).
+        let again = reload_plan(&in_force, changed).unwrap();
+        assert!(again.apply.is_empty(), "{again:?}");
+        assert_eq!(again.refused, vec!["axis.drives[1].eps_deg: -1.0 -> -0.5", "daemon.period_us: 1000 -> 500"]);
+        // The revert is a change against what is in force.
+        let revert = reload_plan(&in_force, start).unwrap();
+        assert_eq!(revert.apply, vec!["control.kp: 2.0 -> 1.0"]);
+        assert!(revert.refused.is_empty(), "{revert:?}");
+        let back = applied_text(&in_force, start).unwrap();
+        assert!(reload_plan(&back, start).unwrap().is_empty());
+        assert_eq!(reload_plan(start, &back).unwrap(), ReloadPlan::default());
     }
 }

@@ -132,6 +132,18 @@ fn sighup_reports_changes_refuses_unsafe_ones_and_keeps_running() {
     let log = d.log_text();
     assert!(log.contains("applied control.kp_nm_per_rad: 150.0 -> 160.0"), "{log}");
     assert!(log.contains("refused daemon.heartbeat_ms: 50 -> 60"), "{log}");
+    // The revert is a change against the config in force, not against the startup file (which
+    // found "no changes" and left kp at 160). The refused key was never applied, so it is no
+    // change now.
+    std::fs::write(&d.config, &text).unwrap();
+    kill(Pid::from_raw(d.child.id() as i32), Signal::SIGHUP).unwrap();
+    let t0 = Instant::now();
+    while !d.log_text().contains("applied control.kp_nm_per_rad: 160.0 -> 150.0") {
+        assert!(t0.elapsed() < Duration::from_secs(60), "the revert was not applied: {}", d.log_text());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let log = d.log_text();
+    assert_eq!(log.matches("refused daemon.heartbeat_ms").count(), 1, "{log}");
     // A broken file is refused whole.
     std::fs::write(&d.config, "[daemon\n").unwrap();
     kill(Pid::from_raw(d.child.id() as i32), Signal::SIGHUP).unwrap();

@@ -243,6 +243,9 @@ fn run(args: &Args) -> Result<(), String> {
         })
         .map_err(|e| format!("cannot start the control thread: {e}"))?;
 
+    // What the running daemon has in force: the startup config, then each reload's applied keys
+    // over it. A reload is compared against this, so reverting a change takes effect too.
+    let mut in_force = cfg.clone();
     let mut stopping_told = false;
     while !control.is_finished() {
         std::thread::sleep(Duration::from_millis(20));
@@ -251,7 +254,7 @@ fn run(args: &Args) -> Result<(), String> {
             notify(&[sd_notify::NotifyState::Stopping]);
         }
         if reload.swap(false, Ordering::Relaxed) {
-            reload_config(args, &cfg, &mut reload_tx);
+            reload_config(args, &mut in_force, &mut reload_tx);
         }
     }
     let result = control.join().unwrap_or_else(|_| Err("the control thread panicked".into()));
@@ -267,13 +270,12 @@ fn notify(state: &[sd_notify::NotifyState<'_>]) {
     }
 }
 
-/// SIGHUP: re-read the file, report each changed key, refuse those that need a restart.
-///
-/// Applying gains and limits in motion needs a command to the control thread that does not
-/// exist yet (`Command::SetParams`); until then the safe changes are reported as "would apply"
-/// and the running config stays as it was, so the next SIGHUP compares against it again.
-fn reload_config(args: &Args, running: &Config, reloads: &mut rtrb::Producer<Command>) {
-    let running_text = running.text.as_str();
+/// SIGHUP: re-read the file, report each key changed against the config in force, refuse those
+/// that need a restart, and send the others to the control thread (`Command::SetParams`). What
+/// was applied becomes the config in force (`in_force`): the next SIGHUP compares against it, so
+/// a change and then its revert both take effect, and a refused key is refused again.
+fn reload_config(args: &Args, in_force: &mut Config, reloads: &mut rtrb::Producer<Command>) {
+    let running_text = in_force.text.as_str();
     let Some(path) = &args.config else {
         tracing::info!("SIGHUP: running the embedded config; there is no file to reload");
         return;
@@ -289,6 +291,18 @@ fn reload_config(args: &Args, running: &Config, reloads: &mut rtrb::Producer<Com
                     tracing::warn!("SIGHUP: refused {line}: needs a restart (systemctl restart tandemd)");
                 }
                 if !plan.apply.is_empty() {
+                    // The keys refused stay as they run: the parameters come from the running
+                    // config with the applied keys taken from the file.
+                    let applied = service_config::applied_text(running_text, &new.text)
+                        .and_then(|t| Config::from_toml(&new.source, &t).map_err(|e| e.to_string()));
+                    let new = match applied {
+                        Ok(c) => c,
+                        Err(e) => {
+                            tracing::error!("SIGHUP: keeping the running config: {}: {e}", path.display());
+                            notify(&[sd_notify::NotifyState::Ready]);
+                            return;
+                        }
+                    };
                     let live = LiveParams {
                         control: new.control,
                         in_position_rad: new.axis.in_position_counts as f64 * new.output_count_rad(),
@@ -300,6 +314,7 @@ fn reload_config(args: &Args, running: &Config, reloads: &mut rtrb::Producer<Com
                             for line in &plan.apply {
                                 tracing::info!("SIGHUP: applied {line}");
                             }
+                            *in_force = new;
                         }
                         Err(_) => {
                             tracing::error!("SIGHUP: the control thread has not taken the last reload yet; try again")
