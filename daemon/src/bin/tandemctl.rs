@@ -74,7 +74,8 @@ enum Cmd {
         #[arg(long, value_name = "SECS", default_value = "10", value_parser = parse_timeout)]
         timeout: Duration,
 
-        /// Largest output-encoder error, in counts (2^17 per rev), accepted as arrived
+        /// Largest output-encoder error, in counts of the daemon's output encoder
+        /// (axis.output_encoder.counts_per_rev), accepted as arrived
         #[arg(long, value_name = "N", default_value_t = 3)]
         tolerance_counts: u32,
 
@@ -488,6 +489,12 @@ fn cmd_move(
     tolerance_counts: u32,
 ) -> Result<(), Failure> {
     let target_rad = mv.target_rad;
+    // The tolerance is in the daemon's encoder counts, whatever its resolution.
+    let cpr = if no_wait {
+        api::OUTPUT_COUNTS_PER_REV
+    } else {
+        counts_per_rev(&client.call("config", json!({"format": "json"}))?)
+    };
     let mut req = json!({"id": 1, "cmd": "move", "position": target_rad, "unit": "rad"});
     if let Some(v) = mv.velocity_rad_s {
         req["velocity"] = json!(v);
@@ -512,7 +519,7 @@ fn cmd_move(
         let output_rad = num(&status, "output_position_rad");
         let reported_target_rad = num(&status, "target_position_rad");
         let error_rad = output_rad - accepted_rad;
-        let error_counts = rad_to_counts(error_rad);
+        let error_counts = rad_to_counts(error_rad, cpr);
         let arrived = status.get("in_position") == Some(&Value::Bool(true))
             && (reported_target_rad - accepted_rad).abs() <= TARGET_MATCH_RAD
             && error_counts.abs() <= f64::from(tolerance_counts);
@@ -644,6 +651,7 @@ fn cmd_watch(client: &mut Client, json_out: bool, rate_hz: f64) -> Result<(), Fa
         signal_hook::flag::register(sig, Arc::clone(&quit)).map_err(|e| Failure::io(format!("signal {sig}: {e}")))?;
     }
     let config = client.call("config", json!({"format": "json"}))?;
+    let cpr = counts_per_rev(&config);
     let eps: Vec<f64> = config["config"]["axis"]["drives"]
         .as_array()
         .map(|d| d.iter().map(|x| x["eps_rad"].as_f64().unwrap_or(0.0)).collect())
@@ -704,7 +712,7 @@ fn cmd_watch(client: &mut Client, json_out: bool, rate_hz: f64) -> Result<(), Fa
             }
             last = Some((cycle, t_ns));
             let dropped = msg["dropped"].as_u64().unwrap_or(0);
-            print!("\x1b[H{}", watch_screen(s, &eps, cycle_hz, rate, dropped, &events));
+            print!("\x1b[H{}", watch_screen(s, &eps, cpr, cycle_hz, rate, dropped, &events));
             let _ = std::io::stdout().flush();
         }
     }
@@ -715,6 +723,7 @@ fn cmd_watch(client: &mut Client, json_out: bool, rate_hz: f64) -> Result<(), Fa
 fn watch_screen(
     s: &Value,
     eps: &[f64],
+    cpr: f64,
     cycle_hz: f64,
     rate: f64,
     dropped: u64,
@@ -740,7 +749,7 @@ fn watch_screen(
         "output   {:>11.4} deg     target {:>11.4} deg   error {:>+9.1} counts",
         output.to_degrees(),
         target.to_degrees(),
-        rad_to_counts(output - target)
+        rad_to_counts(output - target, cpr)
     ));
     line(format!(
         "setpoint {:>11.4} deg     delta  {:>+11.4} deg   in position {}",
@@ -1077,8 +1086,14 @@ fn fault_text(status: &Value) -> String {
     }
 }
 
-fn rad_to_counts(rad: f64) -> f64 {
-    rad / std::f64::consts::TAU * api::OUTPUT_COUNTS_PER_REV
+fn rad_to_counts(rad: f64, counts_per_rev: f64) -> f64 {
+    rad / std::f64::consts::TAU * counts_per_rev
+}
+
+/// The output encoder's counts per revolution from a `config` reply (2^17 from a daemon too old
+/// to say).
+fn counts_per_rev(config: &Value) -> f64 {
+    config["config"]["axis"]["output_encoder"]["counts_per_rev"].as_f64().unwrap_or(api::OUTPUT_COUNTS_PER_REV)
 }
 
 /// `tandemctl evaluate`: random positionings over the API, the error on the output encoder.
@@ -1120,7 +1135,7 @@ mod evaluate {
         }
         let config = client.call("config", json!({"format": "json"}))?;
         let ax = &config["config"]["axis"];
-        let cpr = ax["output_encoder"]["counts_per_rev"].as_f64().unwrap_or(api::OUTPUT_COUNTS_PER_REV);
+        let cpr = counts_per_rev(&config);
         let status = client.status()?;
         let axis = Axis {
             min_rad: num(ax, "position_min_rad"),
