@@ -8,8 +8,14 @@
 //! short pause; bus-off ends the playback with an error.
 //!
 //! Replaying the daemon's transmitted frames commands any drive that listens: this is for a bus
-//! analyser, a bench or a vcan, never for a bus with powered drives.
+//! analyser, a bench or a vcan, never for a bus with powered drives. So a recording with a frame
+//! that can move something (an NMT start, an RPDO that enables a drive or commands torque, an
+//! SDO write of the controlword or target torque; see [`motion`]) is refused whole, before
+//! anything is sent, unless [`Options::allow_motion`] is set (`tandem-replay --allow-motion`).
+//! SYNC, heartbeats, SDO reads and the devices' TPDOs need no flag.
 
+use tandem_drivers::cia301::cob;
+use tandem_drivers::frame::Frame;
 use tandem_drivers::{BusError, CanBus};
 
 use crate::recording::RecordedFrame;
@@ -44,11 +50,46 @@ pub struct Options {
     pub retry_pause_ns: u64,
     /// Give up on a frame after this many refusals.
     pub max_retries: u32,
+    /// Send frames that can move a drive too (see [`motion`]); without it such a recording is
+    /// refused before anything is sent.
+    pub allow_motion: bool,
 }
 
 impl Default for Options {
     fn default() -> Self {
-        Self { speed: 1.0, which: Which::Both, retry_pause_ns: 200_000, max_retries: 5_000 }
+        Self { speed: 1.0, which: Which::Both, retry_pause_ns: 200_000, max_retries: 5_000, allow_motion: false }
+    }
+}
+
+/// What `frame` could make a device on the bus do, if that is motion: an NMT start (a node
+/// starts acting on its RPDOs), an RPDO1 whose controlword has the enable-operation bits
+/// (0x000F) or whose target torque is not 0 (the drives' RPDO1 is controlword + torque), any
+/// other RPDO (its mapping is unknown, so it could be either), or an SDO download to the
+/// controlword (0x6040) or target torque (0x6071). None for everything else: SYNC, heartbeats,
+/// EMCY, TPDOs, SDO reads and other SDO writes, NMT stop, pre-operational and reset.
+pub fn motion(frame: &Frame) -> Option<&'static str> {
+    let id = frame.standard_id()?;
+    let d = frame.payload();
+    let node = id & 0x7F;
+    match id & !0x7F {
+        _ if id == cob::NMT => (d.first() == Some(&0x01)).then_some("NMT start"),
+        cob::RPDO1 if node != 0 => match tandem_drivers::cia402::DriveRpdo::decode(d) {
+            Ok(r) if r.controlword & 0x000F == 0x000F => Some("RPDO with the enable-operation controlword"),
+            Ok(r) if r.target_torque.0 != 0 => Some("RPDO commanding torque"),
+            Ok(_) => None,
+            Err(_) => Some("RPDO1 of unknown layout"),
+        },
+        cob::RPDO2 | cob::RPDO3 | cob::RPDO4 if node != 0 => Some("RPDO of unknown mapping"),
+        cob::SDO_RX if node != 0 => {
+            let download = d.first().is_some_and(|c| c >> 5 == 1);
+            let index = (d.len() >= 3).then(|| u16::from_le_bytes([d[1], d[2]]));
+            match index {
+                Some(0x6040) if download => Some("SDO write of the controlword"),
+                Some(0x6071) if download => Some("SDO write of the target torque"),
+                _ => None,
+            }
+        }
+        _ => None,
     }
 }
 
@@ -116,6 +157,21 @@ pub fn play<B: CanBus + ?Sized, T: Timer + ?Sized>(
             }
         })
         .collect();
+    if !opts.allow_motion
+        && let Some((i, f, what)) =
+            chosen.iter().enumerate().find_map(|(i, f)| motion(&f.frame).map(|what| (i, f, what)))
+    {
+        let t0 = chosen.first().map_or(0, |c| c.t_ns);
+        return Err(format!(
+            "refusing to play: frame {} of {} ({:03X} [{}], {:.6} s into the recording) is an {what}, which \
+             would command any drive listening; pass --allow-motion on a bus with no powered drives",
+            i + 1,
+            chosen.len(),
+            f.frame.raw_id() & tandem_drivers::frame::EFF_MASK,
+            f.frame.payload().iter().map(|b| format!("{b:02X}")).collect::<Vec<_>>().join(" "),
+            f.t_ns.saturating_sub(t0) as f64 * 1e-9
+        ));
+    }
     let Some(first) = chosen.first() else {
         return Ok(report);
     };
@@ -235,7 +291,7 @@ mod tests {
         let frames = [
             rec(5_000_000, Direction::Tx, 0x080, &[]),
             rec(5_100_000, Direction::Rx, 0x181, &[1, 2, 3]),
-            rec(6_000_000, Direction::Tx, 0x201, &[0; 8]),
+            rec(6_000_000, Direction::Tx, 0x201, &[0; 4]),
         ];
         let opts = Options { speed: 2.0, ..Options::default() };
         let r = play(&frames, &mut out, &mut Shared(&clock), &opts, &mut |_, _| {}).unwrap();
@@ -294,8 +350,54 @@ mod tests {
             }
         }
         let frames = [rec(2_000_000_000, Direction::Tx, 0x201, &[0; 8])];
-        let e = play(&frames, &mut Off, &mut Virtual { now: 0 }, &Options::default(), &mut |_, _| {}).unwrap_err();
+        let opts = Options { allow_motion: true, ..Options::default() };
+        let e = play(&frames, &mut Off, &mut Virtual { now: 0 }, &opts, &mut |_, _| {}).unwrap_err();
         assert!(e.starts_with("frame 1 of 1 (201, 0.000000 s"), "{e}");
         assert!(e.contains("bus-off"), "{e}");
+    }
+
+    /// Issue 16, item 7: `--to-bus` played enable controlwords and torque onto whatever bus it
+    /// was given. A recording with one such frame is refused before anything goes out, with a
+    /// line naming the first; harmless traffic plays without the flag.
+    #[test]
+    fn frames_that_can_move_a_drive_need_allow_motion() {
+        let harmless = [
+            rec(0, Direction::Tx, 0x080, &[]),                                   // SYNC
+            rec(1, Direction::Tx, 0x77F, &[0x05]),                               // heartbeat
+            rec(2, Direction::Tx, 0x601, &[0x40, 0x41, 0x60, 0, 0, 0, 0, 0]),    // SDO read 0x6041
+            rec(3, Direction::Tx, 0x601, &[0x2B, 0x17, 0x10, 0, 0x64, 0, 0, 0]), // SDO write 0x1017
+            rec(4, Direction::Tx, 0x000, &[0x80, 0x00]),                         // NMT pre-operational
+            rec(5, Direction::Tx, 0x201, &[0x06, 0x00, 0x00, 0x00]),             // shutdown, no torque
+            rec(6, Direction::Rx, 0x181, &[0x37, 0x02, 1, 2, 3, 4, 5, 6]),       // a drive's TPDO
+        ];
+        let moving = [
+            (rec(0, Direction::Tx, 0x000, &[0x01, 0x00]), "NMT start"),
+            (rec(0, Direction::Tx, 0x202, &[0x0F, 0x00, 0x00, 0x00]), "enable-operation controlword"),
+            (rec(0, Direction::Tx, 0x201, &[0x07, 0x00, 0x10, 0x00]), "commanding torque"),
+            (rec(0, Direction::Tx, 0x302, &[0; 8]), "unknown mapping"),
+            (rec(0, Direction::Tx, 0x601, &[0x2B, 0x40, 0x60, 0, 0x0F, 0, 0, 0]), "controlword"),
+            (rec(0, Direction::Tx, 0x601, &[0x2B, 0x71, 0x60, 0, 0x10, 0, 0, 0]), "target torque"),
+        ];
+        let bus = MemBus::new();
+        let mut listener = bus.endpoint();
+        let mut ep = bus.endpoint();
+        let r = play(&harmless, &mut ep, &mut Virtual { now: 0 }, &Options::default(), &mut |_, _| {}).unwrap();
+        assert_eq!(r.sent, harmless.len() as u64);
+        while listener.recv(0).unwrap().is_some() {}
+        for (bad, what) in moving {
+            let mut frames = harmless.to_vec();
+            frames.insert(3, RecordedFrame { t_ns: 2_500_000_000, ..bad });
+            frames.push(RecordedFrame { t_ns: 9, ..bad });
+            let e = play(&frames, &mut ep, &mut Virtual { now: 0 }, &Options::default(), &mut |_, _| {}).unwrap_err();
+            let id = bad.frame.raw_id();
+            assert!(e.starts_with(&format!("refusing to play: frame 4 of 9 ({id:03X} [")), "{e}");
+            assert!(e.contains(what) && e.contains("2.500000 s") && e.contains("--allow-motion"), "{e}");
+            assert!(!e.contains('\n'), "one line: {e}");
+            assert_eq!(listener.recv(0).unwrap(), None, "nothing was sent before the refusal");
+            let opts = Options { allow_motion: true, ..Options::default() };
+            let r = play(&frames, &mut ep, &mut Virtual { now: 0 }, &opts, &mut |_, _| {}).unwrap();
+            assert_eq!(r.sent, 9);
+            while listener.recv(0).unwrap().is_some() {}
+        }
     }
 }

@@ -93,9 +93,15 @@ struct RunArgs {
     #[arg(long, value_name = "S", requires = "plot")]
     to: Option<f64>,
     /// Put the recorded frames back on a SocketCAN interface (e.g. vcan0) with their original
-    /// timing. Never on a bus with powered drives: the recorded RPDOs would command them.
+    /// timing. Never on a bus with powered drives: the recorded RPDOs would command them. A
+    /// recording with a frame that can move a drive (NMT start, an enabling or torque RPDO) is
+    /// refused unless --allow-motion is given.
     #[arg(long, value_name = "IFACE")]
     to_bus: Option<String>,
+    /// For --to-bus: play frames that can move a drive too (NMT start, RPDOs that enable a drive
+    /// or command torque, SDO writes of 0x6040/0x6071). Only on a bus with no powered drives.
+    #[arg(long, requires = "to_bus")]
+    allow_motion: bool,
     /// For --to-bus: a multiple of the recorded speed (2 = twice as fast).
     #[arg(long, value_name = "X", default_value_t = 1.0, requires = "to_bus")]
     speed: f64,
@@ -263,7 +269,7 @@ fn to_bus(rec: &Recording, iface: &str, args: &RunArgs) -> Result<(), String> {
         Which::Tx => playback::Which::Tx,
         Which::Rx => playback::Which::Rx,
     };
-    let opts = Options { speed: args.speed, which, ..Options::default() };
+    let opts = Options { speed: args.speed, which, allow_motion: args.allow_motion, ..Options::default() };
     let mut bus = tandem_drivers::socketcan_bus::SocketCanBus::open(iface, &[], false)
         .map_err(|e| format!("--to-bus {iface}: {e}"))?;
     let mut p = Progress::new("to-bus", rec.frames.len());
