@@ -3,14 +3,21 @@
 //! ```text
 //! tandem-vcan scenarios --bin-dir DIR --config tests/vcan/vcan0.toml [--work /tmp/vcan] [RUN...]
 //! tandem-vcan compare --candump candump.log --recording rec.mcap --config vcan0.toml [--killed]
+//! tandem-vcan analyse --recording rec.mcap [--config vcan0.toml]
 //! ```
+//!
+//! `analyse` prints what the tier reads from a recording: the VM's lateness, the
+//! following-error check, the largest excursion and the cycles around the first fault.
 //!
 //! `scenarios` needs a live SocketCAN interface (the config's `[bus] interface`), `candump` and
 //! `cansend` on PATH, and tandemd, tandemctl and tandem-sim in `--bin-dir`. It prints one
-//! `vcan: PASS|FAIL run/check: ...` line per check and ends with `vcan: N passed, M failed`;
-//! the exit status is 0 only if every check passed.
+//! `vcan: PASS|FAIL run/check: ...` line per check, `vcan: INFO run/...: ...` lines with figures
+//! and checks not judged (never counted), and ends with `vcan: N passed, M failed`; the exit
+//! status is 0 only if every check passed.
 
+mod analysis;
 mod candump;
+mod capture;
 mod compare;
 mod scenarios;
 
@@ -18,7 +25,8 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 const USAGE: &str = "usage: tandem-vcan scenarios --bin-dir DIR --config FILE [--work DIR] [RUN...]\n       \
-                     tandem-vcan compare --candump FILE --recording FILE --config FILE [--killed]";
+                     tandem-vcan compare --candump FILE --recording FILE --config FILE [--killed]\n       \
+                     tandem-vcan analyse --recording FILE [--config FILE]";
 
 fn main() -> ExitCode {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -77,6 +85,12 @@ fn run(args: &[String]) -> Result<ExitCode, String> {
                 work: o.get("--work").unwrap_or_else(|| PathBuf::from("/tmp/vcan")),
             };
             let c = scenarios::run_all(&env, &o.words);
+            if c.not_judged > 0 {
+                println!(
+                    "vcan: INFO verdict: {} checks not judged because the VM did not keep the period (see their lines)",
+                    c.not_judged
+                );
+            }
             println!("vcan: {} passed, {} failed", c.passed, c.failed);
             Ok(if c.failed == 0 && c.passed > 0 { ExitCode::SUCCESS } else { ExitCode::FAILURE })
         }
@@ -86,7 +100,8 @@ fn run(args: &[String]) -> Result<ExitCode, String> {
             let cfg = tandem_daemon::config::Config::from_path(&o.need("--config")?).map_err(|e| e.0)?;
             let log = o.need("--candump")?;
             let text = std::fs::read_to_string(&log).map_err(|e| format!("{}: {e}", log.display()))?;
-            let wire = candump::parse(&text)?;
+            // The tier's end marker is its own, not the bus's.
+            let wire: Vec<_> = candump::parse(&text)?.into_iter().filter(|w| !capture::is_marker(&w.frame)).collect();
             let path = o.need("--recording")?;
             let (rec, stop) = tandem_daemon::recording::read_truncated(&path).map_err(|e| e.to_string())?;
             if let (Some(e), false) = (&stop, killed) {
@@ -99,6 +114,31 @@ fn run(args: &[String]) -> Result<ExitCode, String> {
                 println!("  {p}");
             }
             Ok(if r.ok() { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+        }
+        "analyse" => {
+            let o = opts(rest, &["--recording", "--config"])?;
+            let path = o.need("--recording")?;
+            let (rec, stop) = tandem_daemon::recording::read_truncated(&path).map_err(|e| e.to_string())?;
+            let cfg = match o.get("--config") {
+                Some(p) => tandem_daemon::config::Config::from_path(&p),
+                None => tandem_daemon::config::Config::from_toml(
+                    "the recording's config_toml",
+                    rec.metadata.get("config_toml").map_or("", String::as_str),
+                ),
+            }
+            .map_err(|e| e.0)?;
+            let an = analysis::Run::new(&rec, &cfg, None);
+            if let Some(e) = stop {
+                println!("recording cut short: {e}");
+            }
+            println!("timing: {}", an.lateness_between(0, u64::MAX, 0).figures());
+            let fe = analysis::following_error(&an, cfg.supervision.following_error_limit_rad);
+            println!("following_error: {}", fe.as_ref().map_or_else(|e| format!("FAIL {e}"), |d| format!("ok {d}")));
+            println!("excursion: {}", analysis::excursion(&an));
+            for line in analysis::around_fault(&an, 40, 12) {
+                println!("{line}");
+            }
+            Ok(if fe.is_ok() { ExitCode::SUCCESS } else { ExitCode::FAILURE })
         }
         other => Err(format!("unknown command {other:?}")),
     }

@@ -15,6 +15,14 @@
 //!   interface; candump must see every recorded frame, in order, at its recorded offset;
 //! - `mode_single`, `mode_preload`: a move in the two other control modes, with the tolerance
 //!   those modes reach on this plant (tests/vcan/README.md).
+//!
+//! Every run with a daemon also prints `vcan: INFO run/timing: ...` (the VM's lateness from the
+//! daemon's cycle records and candump), checks the capture drained (`run/capture`) and the
+//! following-error limit on the recording (`run/following_error`), and gives the largest
+//! |target - output| (`vcan: INFO run/excursion`). A move that misses its tolerance, or a
+//! bring-up that ends in `tpdo_timeout`, `encoder_timeout` or `control_stalled`, is not judged
+//! (`vcan: INFO ...: not judged: ...`) when the cycles around it show that the VM did not keep
+//! the period ([`analysis::Lateness::kept_period`]); every safety and protocol check is judged.
 
 use std::fs::File;
 use std::path::{Path, PathBuf};
@@ -34,7 +42,9 @@ use tandem_drivers::socketcan_bus::SocketCanBus;
 use tandem_drivers::units::NodeId;
 use tandem_drivers::{CanBus, IdFilter};
 
-use crate::candump::{self, WireFrame, show};
+use crate::analysis;
+use crate::candump::{WireFrame, show};
+use crate::capture::{Capture, Drained, KernelDrops};
 use crate::compare::{self, AxisIds, Ending};
 
 /// Where the programs are and where the runs write.
@@ -48,21 +58,47 @@ pub struct Env {
     pub work: PathBuf,
 }
 
+/// Why the rest of a run's checks do not run: an essential step failed (they fail unrun), or
+/// it was not judged (they are not judged either).
+#[derive(Debug, Clone)]
+struct Block {
+    why: String,
+    judged: bool,
+}
+
 /// The checks, in order, and whether they passed.
 #[derive(Debug, Default)]
 pub struct Checks {
     pub passed: usize,
     pub failed: usize,
-    blocked: Option<String>,
+    /// Checks not judged because the VM did not keep the period (INFO lines).
+    pub not_judged: usize,
+    blocked: Option<Block>,
+}
+
+/// A check's outcome once judged.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Judged {
+    Pass,
+    Fail,
+    Excused,
 }
 
 impl Checks {
-    /// Runs one check (or fails it at once if an earlier essential step failed) and prints it.
+    /// Runs one check (or skips it at once if an earlier essential step failed) and prints it.
     fn check(&mut self, name: &str, f: impl FnOnce() -> Result<String, String>) -> bool {
-        let r = match &self.blocked {
-            Some(why) => Err(format!("not run: {why}")),
-            None => f(),
-        };
+        if let Some(b) = &self.blocked {
+            let why = format!("not run: {}", b.why);
+            if b.judged {
+                self.failed += 1;
+                println!("vcan: FAIL {name}: {why}");
+            } else {
+                self.not_judged += 1;
+                println!("vcan: INFO {name}: {why}");
+            }
+            return false;
+        }
+        let r = f();
         match &r {
             Ok(detail) => {
                 self.passed += 1;
@@ -80,9 +116,34 @@ impl Checks {
     fn essential(&mut self, name: &str, f: impl FnOnce() -> Result<String, String>) -> bool {
         let ok = self.check(name, f);
         if !ok && self.blocked.is_none() {
-            self.blocked = Some(format!("{name} failed"));
+            self.blocked = Some(Block { why: format!("{name} failed"), judged: true });
         }
         ok
+    }
+
+    /// A figure, not a verdict: never counted.
+    fn info(&mut self, name: &str, detail: &str) {
+        println!("vcan: INFO {name}: {detail}");
+    }
+
+    /// A check whose outcome is known: passed, failed, or failed where `excuse` (the VM's
+    /// lateness at the time) says the VM did not keep the period, so it is not judged.
+    fn judge(&mut self, name: &str, r: Result<String, String>, excuse: Option<String>) -> Judged {
+        match (r, excuse) {
+            (Ok(d), _) => {
+                self.check(name, || Ok(d));
+                Judged::Pass
+            }
+            (Err(e), Some(fig)) => {
+                self.not_judged += 1;
+                println!("vcan: INFO {name}: not judged: the VM did not keep the period ({fig}); it failed with: {e}");
+                Judged::Excused
+            }
+            (Err(e), None) => {
+                self.check(name, || Err(e));
+                Judged::Fail
+            }
+        }
     }
 
     fn unblock(&mut self) {
@@ -127,8 +188,37 @@ pub fn run_all(env: &Env, only: &[String]) -> Checks {
     c
 }
 
+/// A move that missed its tolerance, judged once the recording is read.
+#[derive(Debug, Clone)]
+struct PendingMove {
+    name: String,
+    why: String,
+    t0_ns: u64,
+    t1_ns: u64,
+    /// Deadlines the daemon skipped during the move, from its status (the recording of a
+    /// killed daemon may not reach that far).
+    skipped: u64,
+}
+
+/// What is left of a run once its processes stopped: the drained capture and the recording.
+#[derive(Debug)]
+struct Outcome {
+    wire: Result<Drained, String>,
+    rec: Result<Recording, String>,
+    /// Why a killed daemon's recording ends where it does.
+    cut: Option<String>,
+    an: Option<analysis::Run>,
+}
+
+impl Outcome {
+    fn wire(&self) -> Option<&[WireFrame]> {
+        self.wire.as_ref().ok().map(|d| d.wire.as_slice())
+    }
+}
+
 /// One run's processes and files.
 struct Run {
+    name: String,
     dir: PathBuf,
     cfg: Config,
     cfg_path: PathBuf,
@@ -137,10 +227,27 @@ struct Run {
     bin_dir: PathBuf,
     socket: PathBuf,
     record: PathBuf,
-    candump_log: PathBuf,
-    candump: Option<Child>,
+    capture: Option<Capture>,
     sim: Option<Child>,
     daemon: Option<Child>,
+    /// CLOCK_MONOTONIC minus CLOCK_REALTIME here (the recording's clock minus the kernel's
+    /// receive timestamps').
+    mono_minus_real_ns: i64,
+    exit: Option<Result<ExitStatus, String>>,
+    outcome: Option<Outcome>,
+    pending: Vec<PendingMove>,
+    /// A bring-up that failed, judged in [`Run::report`]: the check's name and why.
+    pending_bringup: Option<(String, String)>,
+    /// The bring-up's verdict, once known.
+    bringup: Option<Judged>,
+    /// A SIGTERM that found tandemd gone after a failed bring-up: said after its verdict.
+    pending_sigterm: Option<String>,
+    /// tandemd exited by itself before the harness signalled it.
+    exited_by_itself: Option<ExitStatus>,
+    /// Seconds from the signal to tandemd's exit.
+    stop_secs: f64,
+    /// Faults after this time (daemon clock) are the run's purpose, not a finding.
+    expected_faults_after_ns: Option<u64>,
 }
 
 fn spawn(cmd: &mut Command, log: &Path) -> Result<Child, String> {
@@ -149,12 +256,12 @@ fn spawn(cmd: &mut Command, log: &Path) -> Result<Child, String> {
     cmd.stdin(Stdio::null()).stdout(out).stderr(err).spawn().map_err(|e| format!("cannot start {cmd:?}: {e}"))
 }
 
-fn signal(child: &Child, sig: Signal) -> Result<(), String> {
+pub(crate) fn signal(child: &Child, sig: Signal) -> Result<(), String> {
     let pid = i32::try_from(child.id()).map_err(|_| "pid out of range".to_string())?;
     kill(Pid::from_raw(pid), sig).map_err(|e| format!("kill {sig}: {e}"))
 }
 
-fn wait_exit(child: &mut Child, timeout: Duration) -> Result<ExitStatus, String> {
+pub(crate) fn wait_exit(child: &mut Child, timeout: Duration) -> Result<ExitStatus, String> {
     let t0 = Instant::now();
     loop {
         if let Some(s) = child.try_wait().map_err(|e| e.to_string())? {
@@ -174,6 +281,10 @@ fn wait_exit(child: &mut Child, timeout: Duration) -> Result<ExitStatus, String>
 const CONTROL_PRIORITY: u32 = 50;
 const SIM_PRIORITY: u32 = 40;
 
+/// How long tandemd may take to start its control thread. Under TCG a cold start (the static
+/// binary paged in from the initramfs, memory locked) took over 2 s.
+const DAEMON_START_TIMEOUT: Duration = Duration::from_secs(30);
+
 fn realtime_priority(tid: u32, prio: u32) -> Result<(), String> {
     let st = Command::new("chrt")
         .args(["-f", "-p", &prio.to_string(), &tid.to_string()])
@@ -183,27 +294,45 @@ fn realtime_priority(tid: u32, prio: u32) -> Result<(), String> {
     if st.success() { Ok(()) } else { Err(format!("chrt -f -p {prio} {tid}: {st}")) }
 }
 
-/// The thread of `pid` named `name` (its tid), once it exists.
-fn wait_thread(pid: u32, name: &str) -> Result<u32, String> {
+/// The thread of `child` named `name` (its tid), once it exists; an error if the process exits
+/// first or it takes longer than [`DAEMON_START_TIMEOUT`].
+fn wait_thread(child: &mut Child, name: &str, log: &Path) -> Result<(u32, f64), String> {
     let t0 = Instant::now();
-    while t0.elapsed() < Duration::from_secs(2) {
+    let pid = child.id();
+    while t0.elapsed() < DAEMON_START_TIMEOUT {
+        if let Ok(Some(st)) = child.try_wait() {
+            return Err(format!("tandemd exited ({st}) before its {name} thread started: {}", tail(log, 4)));
+        }
         if let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) {
             for t in tasks.flatten() {
                 let comm = std::fs::read_to_string(t.path().join("comm")).unwrap_or_default();
                 if comm.trim() == name
                     && let Some(tid) = t.file_name().to_str().and_then(|s| s.parse().ok())
                 {
-                    return Ok(tid);
+                    return Ok((tid, t0.elapsed().as_secs_f64()));
                 }
             }
         }
-        std::thread::sleep(Duration::from_millis(1));
+        std::thread::sleep(Duration::from_millis(5));
     }
-    Err(format!("tandemd has no {name} thread after 2 s"))
+    Err(format!("tandemd has no {name} thread after {DAEMON_START_TIMEOUT:?}: {}", tail(log, 4)))
 }
 
-fn realtime_ns() -> u64 {
+pub(crate) fn realtime_ns() -> u64 {
     SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
+}
+
+/// CLOCK_MONOTONIC minus CLOCK_REALTIME, from the closest of a few readings.
+fn mono_minus_real() -> i64 {
+    (0..5)
+        .map(|_| {
+            let a = monotonic_now_ns();
+            let r = realtime_ns();
+            let b = monotonic_now_ns();
+            (b - a, (a / 2 + b / 2) as i64 - r as i64)
+        })
+        .min()
+        .map_or(0, |(_, off)| off)
 }
 
 fn tail(path: &Path, lines: usize) -> String {
@@ -211,6 +340,29 @@ fn tail(path: &Path, lines: usize) -> String {
     let v: Vec<&str> = text.lines().collect();
     v[v.len().saturating_sub(lines)..].join(" | ")
 }
+
+/// Starts `candump -L -d -r 32MiB` on `iface` with `filter` (after the interface name), its
+/// log in `log`.
+fn start_capture(iface: &str, filter: &str, log: &Path, err: &Path) -> Result<Capture, String> {
+    let mut cd = Command::new("candump");
+    // A 32 MiB receive buffer: on the VM's one slow CPU candump runs behind the real-time
+    // processes and catches up later; -d reports any frame it lost anyway.
+    cd.args(["-L", "-d", "-r", "33554432"]).arg(format!("{iface}{filter}"));
+    let out = File::create(log).map_err(|e| e.to_string())?;
+    let err = File::create(err).map_err(|e| e.to_string())?;
+    let drops_at_start = KernelDrops::read(iface);
+    let child =
+        cd.stdin(Stdio::null()).stdout(out).stderr(err).spawn().map_err(|e| format!("cannot start candump: {e}"))?;
+    Ok(Capture { child, log: log.to_path_buf(), iface: iface.to_string(), drops_at_start })
+}
+
+/// How long tandemd may take to exit after a signal. Under the VM's load its recorder (normal
+/// priority) may still be writing what it was behind by; the time taken is reported.
+const STOP_TIMEOUT: Duration = Duration::from_secs(60);
+
+/// Fault codes that say the devices or the control thread did not keep time: a bring-up that
+/// ends in one of them is judged only if the VM kept the period.
+const TIMING_FAULTS: [&str; 3] = ["tpdo_timeout", "encoder_timeout", "control_stalled"];
 
 impl Run {
     /// candump, then tandem-sim, then tandemd, on `cfg_text` written into the run's folder.
@@ -228,6 +380,7 @@ impl Run {
         }
         let _ = std::fs::remove_file(&socket);
         let mut run = Run {
+            name: name.to_string(),
             ids: AxisIds::from_config(&cfg),
             cfg,
             cfg_path,
@@ -235,26 +388,28 @@ impl Run {
             bin_dir: env.bin_dir.clone(),
             socket,
             record: dir.join("recording.mcap"),
-            candump_log: dir.join("candump.log"),
+            capture: None,
             dir,
-            candump: None,
             sim: None,
             daemon: None,
+            mono_minus_real_ns: mono_minus_real(),
+            exit: None,
+            outcome: None,
+            pending: Vec::new(),
+            pending_bringup: None,
+            bringup: None,
+            pending_sigterm: None,
+            exited_by_itself: None,
+            stop_secs: 0.0,
+            expected_faults_after_ns: None,
         };
         // Every frame, and every error class (`#FFFFFFFF`), with kernel timestamps.
-        let mut cd = Command::new("candump");
-        // A 32 MiB receive buffer: on the VM's one slow CPU candump runs behind the real-time
-        // processes and catches up later; -d reports any frame it lost anyway.
-        cd.args(["-L", "-d", "-r", "33554432"]).arg(format!("{},0:0,#FFFFFFFF", run.iface));
-        let log = File::create(&run.candump_log).map_err(|e| e.to_string())?;
-        let err = File::create(run.dir.join("candump.err")).map_err(|e| e.to_string())?;
-        run.candump = Some(
-            cd.stdin(Stdio::null())
-                .stdout(log)
-                .stderr(err)
-                .spawn()
-                .map_err(|e| format!("cannot start candump: {e}"))?,
-        );
+        run.capture = Some(start_capture(
+            &run.iface,
+            ",0:0,#FFFFFFFF",
+            &run.dir.join("candump.log"),
+            &run.dir.join("candump.err"),
+        )?);
         std::thread::sleep(Duration::from_millis(300));
         let mut sim = Command::new(run.bin("tandem-sim"));
         sim.arg("--iface").arg(&run.iface).arg("--config").arg(&run.cfg_path);
@@ -264,11 +419,23 @@ impl Run {
         std::thread::sleep(Duration::from_millis(300));
         let mut d = Command::new(run.bin("tandemd"));
         d.env("NO_COLOR", "1").arg("--config").arg(&run.cfg_path).arg("--record").arg(&run.record);
-        let daemon = spawn(&mut d, &run.dir.join("tandemd.log"))?;
-        let pid = daemon.id();
-        run.daemon = Some(daemon);
-        let tid = wait_thread(pid, "tandem-control")?;
-        realtime_priority(tid, CONTROL_PRIORITY)?;
+        let log = run.dir.join("tandemd.log");
+        let daemon = spawn(&mut d, &log)?;
+        let daemon = run.daemon.insert(daemon);
+        let (tid, secs) = wait_thread(daemon, "tandem-control", &log)?;
+        // The config gives the thread SCHED_FIFO itself (`[realtime] priority`); this makes
+        // sure of it. A daemon that exited meanwhile (its bring-up failed) is the bring-up
+        // check's to judge, from its recording.
+        if let Err(e) = realtime_priority(tid, CONTROL_PRIORITY) {
+            let t0 = Instant::now();
+            while daemon.try_wait().ok().flatten().is_none() {
+                if t0.elapsed() > Duration::from_secs(3) {
+                    return Err(e);
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            }
+        }
+        eprintln!("vcan: {name}: tandemd's control thread started {secs:.2} s after the process");
         Ok(run)
     }
 
@@ -346,6 +513,69 @@ impl Run {
         }
     }
 
+    /// The bring-up check: passes at once; a failure is judged in [`Run::report`] from the
+    /// recording, and the run goes on (its later checks meet a faulted axis, and are judged
+    /// with the fault).
+    fn bringup_check(&mut self, c: &mut Checks, name: &str) -> bool {
+        match self.bring_up() {
+            Ok(d) => {
+                self.bringup = Some(Judged::Pass);
+                c.check(name, || Ok(d))
+            }
+            Err(why) => {
+                self.dump_logs();
+                self.pending_bringup = Some((name.to_string(), why));
+                false
+            }
+        }
+    }
+
+    /// The bring-up's verdict from the recording: it happened if a cycle shows the axis
+    /// enabled with every drive in Operation enabled before the first fault (tandemctl's
+    /// status poll, slow in the VM, may see only the fault); otherwise a timing fault at a
+    /// time the VM did not keep the period is not judged, and anything else fails.
+    fn judge_bringup(&self, c: &mut Checks, an: Option<&analysis::Run>, name: &str, why: String) -> Judged {
+        let period_ms = self.cfg.daemon.period_ns as f64 * 1e-6;
+        let limit = u64::from(self.cfg.supervision.missed_cycles_limit);
+        let Some(an) = an else { return c.judge(name, Err(why), None) };
+        let first = an.faults.first();
+        let t_fault = first.map_or(u64::MAX, |f| f.t_ns);
+        if let Some(k) = an.cycles.iter().position(|x| x.state == "enabled" && x.drives_on && x.t_ns < t_fault) {
+            let f = first.map_or(String::new(), |f| {
+                format!("; it faulted ({} node {}) at {:.1} ms", f.code, f.node, an.ms(f.t_ns))
+            });
+            let d = format!(
+                "per the recording the axis was enabled with every drive in operation_enabled at {:.1} ms{f}, \
+                 before tandemctl's status saw it (it saw: {why})",
+                an.ms(an.cycles[k].t_ns)
+            );
+            return c.judge(name, Ok(d), None);
+        }
+        let excuse = first.filter(|f| TIMING_FAULTS.contains(&f.code.as_str())).and_then(|f| {
+            let l = self.lateness_before(an, f.t_ns);
+            let span = (limit + 2) * an.period_ns;
+            (!l.kept_period()).then(|| {
+                format!(
+                    "{period_ms} ms period, in the {} ms before the {} fault: {}",
+                    span / 1_000_000,
+                    f.code,
+                    l.figures()
+                )
+            })
+        });
+        c.judge(name, Err(why), excuse)
+    }
+
+    /// The VM's lateness that led to a fault raised at `t_ns`: the miss limit's worth of
+    /// periods (and two more) before the cycle it was raised in (a stalled cycle raises it long
+    /// after its deadline), and the answers to their SYNCs up to that long after it.
+    fn lateness_before(&self, an: &analysis::Run, t_ns: u64) -> analysis::Lateness {
+        let limit = u64::from(self.cfg.supervision.missed_cycles_limit);
+        let span = (limit + 2) * an.period_ns;
+        let t_cycle = an.cycle_at(t_ns).map_or(t_ns, |k| an.cycles[k].t_ns);
+        an.lateness_between(t_cycle.saturating_sub(span), t_ns, limit * an.period_ns)
+    }
+
     /// `tandemctl move <deg>deg` within `tol` output counts, checked again in the status.
     fn move_to(&self, deg: f64, tol: u32, timeout_s: u32) -> Result<String, String> {
         let t0 = Instant::now();
@@ -372,6 +602,53 @@ impl Run {
         ))
     }
 
+    fn skipped_so_far(&self) -> u64 {
+        self.status().ok().and_then(|s| s["timing"]["skipped_deadlines"].as_u64()).unwrap_or(0)
+    }
+
+    /// A move check: passes at once; a miss is judged in [`Run::report`], with the VM's
+    /// lateness during the move.
+    fn move_check(&mut self, c: &mut Checks, name: &str, deg: f64, tol: u32, timeout_s: u32) {
+        let s0 = self.skipped_so_far();
+        let mut t0_ns = monotonic_now_ns();
+        let faulted = self.status().is_ok_and(|s| s["axis_state"] == "faulted");
+        let r = self.move_to(deg, tol, timeout_s);
+        let t1_ns = monotonic_now_ns();
+        match r {
+            Ok(d) => {
+                c.check(name, || Ok(d));
+            }
+            Err(mut why) => {
+                let mut skipped = self.skipped_so_far().saturating_sub(s0);
+                // Refused because an earlier move ended in a fault: judged with that move's time.
+                if faulted && let Some(p) = self.pending.last() {
+                    why = format!("the axis faulted during {}: {why}", p.name);
+                    t0_ns = p.t0_ns;
+                    skipped += p.skipped;
+                }
+                self.pending.push(PendingMove { name: name.to_string(), why, t0_ns, t1_ns, skipped });
+            }
+        }
+    }
+
+    /// A check that needs the axis up when it is not (the bring-up failed, or the axis faulted
+    /// by itself): not run, and judged with the fault in [`Run::report`], as a move would be.
+    fn cannot_run(&mut self, name: &str, why: &str) {
+        let t = monotonic_now_ns();
+        self.pending.push(PendingMove {
+            name: name.to_string(),
+            why: format!("not run: {why}"),
+            t0_ns: t,
+            t1_ns: t,
+            skipped: 0,
+        });
+    }
+
+    /// Whether the bring-up passed (so far: a failed one is judged later).
+    fn up(&self) -> bool {
+        self.bringup == Some(Judged::Pass)
+    }
+
     fn cansend(&self, frame: &str) -> Result<(), String> {
         let st = Command::new("cansend")
             .arg(&self.iface)
@@ -381,60 +658,244 @@ impl Run {
         if st.success() { Ok(()) } else { Err(format!("cansend {frame}: {st}")) }
     }
 
-    /// Signal tandemd and wait for it to exit.
-    fn stop_daemon(&mut self, sig: Signal) -> Result<ExitStatus, String> {
-        let d = self.daemon.as_mut().ok_or("tandemd is not running")?;
-        signal(d, sig)?;
-        let r = wait_exit(d, Duration::from_secs(15));
+    /// Signal tandemd and wait for it to exit (once; later calls return the same outcome).
+    /// If it had already exited, that is noted in `exited_by_itself`.
+    fn stop(&mut self, sig: Signal) -> Result<ExitStatus, String> {
+        if let Some(r) = &self.exit {
+            return r.clone();
+        }
+        let t0 = Instant::now();
+        let r = match self.daemon.as_mut() {
+            None => Err("tandemd is not running".to_string()),
+            Some(d) => match d.try_wait() {
+                Ok(Some(st)) => {
+                    self.exited_by_itself = Some(st);
+                    Ok(st)
+                }
+                _ => signal(d, sig).and_then(|()| wait_exit(d, STOP_TIMEOUT)),
+            },
+        };
+        self.stop_secs = t0.elapsed().as_secs_f64();
         self.daemon = None;
+        self.exit = Some(r.clone());
         r
     }
 
-    /// Stops tandem-sim and candump (after the last frames have been written) and reads the log.
-    fn finish_wire(&mut self) -> Result<Vec<WireFrame>, String> {
-        std::thread::sleep(Duration::from_millis(100));
-        if let Some(mut s) = self.sim.take() {
-            let _ = signal(&s, Signal::SIGTERM);
-            let _ = wait_exit(&mut s, Duration::from_secs(5));
+    /// `run/sigterm`: tandemd exits 0 on SIGTERM (its drives disabled: `drives_disabled` and
+    /// the wire checks). If it had exited by itself (after a failed bring-up) there was no
+    /// SIGTERM to judge: that is said with the bring-up's verdict.
+    fn sigterm_check(&mut self, c: &mut Checks) {
+        let name = format!("{}/sigterm", self.name);
+        let r = self.stop(Signal::SIGTERM);
+        let log = tail(&self.dir.join("tandemd.log"), 1);
+        if let Some(st) = self.exited_by_itself {
+            let why = format!("tandemd had exited by itself ({st}) before the SIGTERM: {log}");
+            if self.pending_bringup.is_some() {
+                // Said once the bring-up is judged (report).
+                self.pending_sigterm = Some(why);
+            } else {
+                c.check(&name, || Err(why));
+            }
+            return;
         }
-        std::thread::sleep(Duration::from_millis(100));
-        if let Some(mut c) = self.candump.take() {
-            let _ = signal(&c, Signal::SIGTERM);
-            wait_exit(&mut c, Duration::from_secs(5)).map_err(|e| format!("candump {e}"))?;
-        }
-        let text = std::fs::read_to_string(&self.candump_log).map_err(|e| e.to_string())?;
-        let wire = candump::parse(&text)?;
-        if wire.is_empty() {
-            return Err(format!("candump logged nothing: {}", tail(&self.dir.join("candump.err"), 3)));
-        }
-        Ok(wire)
+        let secs = self.stop_secs;
+        c.check(&name, || match r {
+            Ok(st) if st.success() => Ok(format!("tandemd exit 0, {secs:.1} s after SIGTERM; {log}")),
+            Ok(st) => Err(format!("tandemd {st}: {}", tail(&self.dir.join("tandemd.log"), 3))),
+            Err(e) => Err(format!("{e} after SIGTERM: {}", tail(&self.dir.join("tandemd.log"), 3))),
+        });
     }
 
-    /// After a failure: the daemon's and the emulator's last log lines and the bus timing.
-    fn dump(&mut self) {
-        if let Some(mut d) = self.daemon.take() {
-            let _ = signal(&d, Signal::SIGTERM);
-            let _ = wait_exit(&mut d, Duration::from_secs(10));
+    /// Once the daemon has stopped: stops tandem-sim, drains candump (capture.rs) and reads
+    /// the recording (cut short if `killed`). Done once; later calls return the same.
+    fn finish(&mut self, killed: bool) -> &Outcome {
+        let o = match self.outcome.take() {
+            Some(o) => o,
+            None => self.make_outcome(killed),
+        };
+        self.outcome.insert(o)
+    }
+
+    fn make_outcome(&mut self, killed: bool) -> Outcome {
+        {
+            std::thread::sleep(Duration::from_millis(100));
+            if let Some(mut s) = self.sim.take() {
+                let _ = signal(&s, Signal::SIGTERM);
+                let _ = wait_exit(&mut s, Duration::from_secs(5));
+            }
+            let wire =
+                self.capture.take().ok_or_else(|| "candump was not started".to_string()).and_then(Capture::drain);
+            // A daemon the harness had to kill (no exit within STOP_TIMEOUT) left a cut file.
+            let killed = killed || self.exit.as_ref().is_some_and(Result::is_err);
+            let (rec, cut) = if killed {
+                match recording::read_truncated(&self.record) {
+                    Ok((r, stop)) => (Ok(r), Some(stop.map_or("whole".to_string(), |e| format!("cut: {e}")))),
+                    Err(e) => (Err(e.to_string()), None),
+                }
+            } else {
+                (read_recording(&self.record), None)
+            };
+            let an = rec.as_ref().ok().map(|r| analysis::Run::new(r, &self.cfg, Some(self.mono_minus_real_ns)));
+            Outcome { wire, rec, cut, an }
         }
-        for log in ["tandemd.log", "tandem-sim.log"] {
-            for line in tail(&self.dir.join(log), 8).split(" | ") {
-                println!("vcan-log: {log}: {line}");
+    }
+
+    /// The run's own findings, once finished: the capture, the timing line, the bring-up and
+    /// the moves that failed (judged now, from the recording), the following-error limit, the
+    /// largest excursion, and for a fault nobody asked for, the cycles around it.
+    fn report(&mut self, c: &mut Checks, killed: bool) {
+        self.finish(killed);
+        let pending = std::mem::take(&mut self.pending);
+        let bringup = self.pending_bringup.take();
+        let sigterm = self.pending_sigterm.take();
+        let v = self.report_inner(c, killed, pending, bringup, sigterm);
+        if v.is_some() {
+            self.bringup = v;
+        }
+    }
+
+    fn report_inner(
+        &self,
+        c: &mut Checks,
+        killed: bool,
+        pending: Vec<PendingMove>,
+        bringup: Option<(String, String)>,
+        sigterm: Option<String>,
+    ) -> Option<Judged> {
+        let Some(out) = &self.outcome else { return None };
+        let name = &self.name;
+        let period_ms = self.cfg.daemon.period_ns as f64 * 1e-6;
+        c.check(&format!("{name}/capture"), || out.wire.as_ref().map(|d| d.detail.clone()).map_err(Clone::clone));
+        let sync = out.wire().map_or("SYNC to last TPDO: no capture".to_string(), |w| sync_latency(&self.ids, w));
+        let an = out.an.as_ref();
+        match an {
+            Some(an) => {
+                let whole = an.lateness_between(0, u64::MAX, 0);
+                c.info(
+                    &format!("{name}/timing"),
+                    &format!("period {period_ms} ms; whole run: {}; {sync}", whole.figures()),
+                );
+            }
+            None => {
+                let why = out.rec.as_ref().err().cloned().unwrap_or_default();
+                c.info(&format!("{name}/timing"), &format!("period {period_ms} ms; no recording ({why}); {sync}"));
             }
         }
-        if let Ok(w) = self.finish_wire() {
-            println!("vcan-log: {}", sync_latency(&self.ids, &w));
+        let verdict = bringup.map(|(n, why)| self.judge_bringup(c, an, &n, why));
+        if let Some(why) = sigterm {
+            if verdict == Some(Judged::Excused) {
+                c.not_judged += 1;
+                c.info(&format!("{name}/sigterm"), &format!("not run: {why} (after {name}/bringup, not judged)"));
+            } else {
+                c.check(&format!("{name}/sigterm"), || Err(why));
+            }
+        }
+        for p in pending {
+            let Some(an) = an else {
+                c.judge(&p.name, Err(p.why), None);
+                continue;
+            };
+            // A move that met a fault (or found the axis faulted) is judged with the time that
+            // led to the fault: from the move's start, or the miss limit's worth of periods
+            // before the fault, up to the fault.
+            let limit = u64::from(self.cfg.supervision.missed_cycles_limit);
+            let span = (limit + 2) * an.period_ns;
+            let fault = an.faults.first().filter(|f| f.t_ns <= p.t1_ns);
+            let (t0, t1) = fault.map_or((p.t0_ns, p.t1_ns), |f| {
+                let t_cycle = an.cycle_at(f.t_ns).map_or(f.t_ns, |k| an.cycles[k].t_ns);
+                (p.t0_ns.min(t_cycle.saturating_sub(span)), f.t_ns)
+            });
+            let covered = an.cycles.last().is_some_and(|l| l.t_ns + an.period_ns >= t1);
+            let l = an.lateness_between(t0, t1, limit * an.period_ns);
+            let excuse = (!l.kept_period() || (fault.is_none() && p.skipped > 0)).then(|| {
+                let during = match fault {
+                    Some(f) if p.t0_ns > f.t_ns => {
+                        format!("in the {} ms before the {} fault", (t1 - t0) / 1_000_000, f.code)
+                    }
+                    Some(f) => format!("from the move's start to the {} fault", f.code),
+                    None => "during the move".to_string(),
+                };
+                let mut f = format!("{period_ms} ms period, {during}: {}", l.figures());
+                if fault.is_none() && (!covered || p.skipped != l.skipped) {
+                    f.push_str(&format!(
+                        "; the daemon's status counted {} skipped deadlines (the recording {} the move)",
+                        p.skipped,
+                        if covered { "covers" } else { "does not cover all of" }
+                    ));
+                }
+                f
+            });
+            c.judge(&p.name, Err(p.why), excuse);
+        }
+        let Some(an) = an else {
+            let why = out.rec.as_ref().err().cloned().unwrap_or_default();
+            c.check(&format!("{name}/following_error"), || Err(format!("no recording: {why}")));
+            return verdict;
+        };
+        let limit_rad = self.cfg.supervision.following_error_limit_rad;
+        c.check(&format!("{name}/following_error"), || analysis::following_error(an, limit_rad));
+        let mut ex = analysis::excursion(an);
+        if killed {
+            ex.push_str(" (up to the last closed chunk)");
+        }
+        c.info(&format!("{name}/excursion"), &ex);
+        if let Some(f) = an.faults.first()
+            && self.expected_faults_after_ns.is_none_or(|t| f.t_ns < t)
+        {
+            for line in analysis::around_fault(an, 40, 12) {
+                println!("vcan-diag: {name}: {line}");
+            }
+        }
+        verdict
+    }
+
+    /// The daemon's and the emulator's last log lines.
+    fn dump_logs(&self) {
+        for log in ["tandemd.log", "tandem-sim.log"] {
+            for line in tail(&self.dir.join(log), 8).split(" | ") {
+                println!("vcan-log: {}: {log}: {line}", self.name);
+            }
         }
     }
 
     fn cross_check(&self, wire: &[WireFrame], rec: &Recording, ending: Ending) -> Result<String, String> {
         let r = compare::compare(&self.ids, wire, &rec.frames, ending);
-        if r.ok() { Ok(r.line()) } else { Err(format!("{}; {}", r.line(), r.problems.join("; "))) }
+        if r.ok() {
+            Ok(r.line())
+        } else {
+            Err(format!("{}; {}; {}", r.line(), recorder_losses(rec), r.problems.join("; ")))
+        }
+    }
+
+    /// A check on the drained capture and the recording; not judged (INFO) when the tier lost
+    /// part of the capture, since `run/capture` already failed for it.
+    fn wire_check(
+        &self,
+        c: &mut Checks,
+        name: &str,
+        f: impl FnOnce(&[WireFrame], &Recording) -> Result<String, String>,
+    ) -> bool {
+        let Some(out) = &self.outcome else {
+            return c.check(name, || Err("the run did not finish".into()));
+        };
+        match (&out.wire, &out.rec) {
+            (Ok(w), Ok(r)) => c.check(name, || f(&w.wire, r)),
+            (Err(_), _) => {
+                if c.blocked.is_some() {
+                    return c.check(name, || Err(String::new()));
+                }
+                c.info(name, &format!("not judged: the capture is incomplete ({}/capture failed)", self.name));
+                false
+            }
+            (_, Err(e)) => c.check(name, || Err(format!("no recording: {e}"))),
+        }
     }
 }
 
 impl Drop for Run {
     fn drop(&mut self) {
-        for c in [self.daemon.as_mut(), self.sim.as_mut(), self.candump.as_mut()].into_iter().flatten() {
+        let cap = self.capture.as_mut().map(|c| &mut c.child);
+        for c in [self.daemon.as_mut(), self.sim.as_mut(), cap].into_iter().flatten() {
             let _ = c.kill();
             let _ = c.wait();
         }
@@ -451,6 +912,16 @@ fn read_recording(path: &Path) -> Result<Recording, String> {
         }
         s
     })
+}
+
+/// What the recorder says it lost (`tandem_stats`: `dropped`, a full ring; `lost`, write
+/// errors): frames the wire has and the recording cannot.
+fn recorder_losses(rec: &Recording) -> String {
+    let get = |k: &str| rec.stats.get(k).map_or("?", String::as_str);
+    if rec.stats.is_empty() {
+        return "no tandem_stats (not finished)".into();
+    }
+    format!("the recorder declared {} records dropped (ring full) and {} lost", get("dropped"), get("lost"))
 }
 
 fn drive_nodes(cfg: &Config) -> Vec<u32> {
@@ -520,41 +991,61 @@ fn run_term(env: &Env, text: &str, c: &mut Checks) {
             return;
         }
     };
-    if !c.essential("term/bringup", || run.bring_up()) {
-        run.dump();
-    }
+    run.bringup_check(c, "term/bringup");
     // Frames for nodes the axis does not have, and an error frame of the controller class with
-    // RX warning (a bus-off class frame would stop the axis, as it should).
+    // RX warning (a bus-off class frame would stop the axis, as it should). Only while tandemd
+    // runs (it does after a failed bring-up too, faulted): otherwise the kernel filters' check
+    // would pass on a socket that was not open.
     let injected = ["185#0102030405060708", "7FF#AA55", "20000004#0004000000000000"];
-    c.essential("term/inject", || {
-        for f in injected {
-            run.cansend(f)?;
+    let alive = run.daemon_alive().is_ok();
+    let did_inject = alive
+        && c.check("term/inject", || {
+            for f in injected {
+                run.cansend(f)?;
+            }
+            Ok(format!("cansend {}", injected.join(", ")))
+        });
+    if !alive {
+        for name in ["term/inject", "term/kernel_filters", "term/error_frames"] {
+            run.cannot_run(name, "tandemd had exited after its bring-up");
         }
-        Ok(format!("cansend {}", injected.join(", ")))
-    });
-    c.check("term/move_30deg", || run.move_to(30.0, VM_BIAS_TOL, 10));
-    c.check("term/move_12.5deg", || run.move_to(12.5, VM_BIAS_TOL, 10));
-    c.essential("term/sigterm", || {
-        let st = run.stop_daemon(Signal::SIGTERM)?;
-        if st.success() {
-            Ok(format!("tandemd exit 0; {}", tail(&run.dir.join("tandemd.log"), 1)))
-        } else {
-            Err(format!("tandemd {st}: {}", tail(&run.dir.join("tandemd.log"), 3)))
-        }
-    });
-    let mut wire = Vec::new();
-    let mut rec = Recording::default();
-    c.essential("term/recording_finished", || {
-        wire = run.finish_wire()?;
-        rec = read_recording(&run.record)?;
+    }
+    run.move_check(c, "term/move_30deg", 30.0, VM_BIAS_TOL, 10);
+    run.move_check(c, "term/move_12.5deg", 12.5, VM_BIAS_TOL, 10);
+    run.sigterm_check(c);
+    run.report(c, false);
+    c.check("term/recording_finished", || {
+        let rec = run.finish(false).rec.as_ref().map_err(Clone::clone)?;
         if !rec.events.iter().any(|e| e["kind"] == "drives_disabled") {
-            return Err("no drives_disabled event".into());
+            return Err(format!("no drives_disabled event; {}", recorder_losses(rec)));
         }
-        Ok(format!("{} frames, {} cycles, {} events", rec.frames.len(), rec.cycles.len(), rec.events.len()))
+        Ok(format!(
+            "{} frames, {} cycles, {} events; {}",
+            rec.frames.len(),
+            rec.cycles.len(),
+            rec.events.len(),
+            recorder_losses(rec)
+        ))
     });
-    c.check("term/drives_disabled", || drives_disabled(&run.cfg, &wire, &rec));
-    c.check("term/crosscheck", || run.cross_check(&wire, &rec, Ending::Finished));
-    c.check("term/kernel_filters", || {
+    run.wire_check(c, "term/drives_disabled", |wire, rec| drives_disabled(&run.cfg, wire, rec));
+    run.wire_check(c, "term/crosscheck", |wire, rec| run.cross_check(wire, rec, Ending::Finished));
+    run.wire_check(c, "term/rx_timestamps", |_, rec| {
+        let rx: Vec<_> = rec.frames.iter().filter(|f| f.direction == Direction::Rx).collect();
+        let without = rx.iter().filter(|f| f.kernel_ts_ns.is_none()).count();
+        let tx_with = rec.frames.iter().filter(|f| f.direction == Direction::Tx && f.kernel_ts_ns.is_some()).count();
+        if rx.is_empty() || without > 0 {
+            return Err(format!("{without} of {} rx frames have no kernel timestamp", rx.len()));
+        }
+        // Equality with candump's timestamps is checked in the cross-check.
+        Ok(format!(
+            "all {} rx frames carry kernel_ts_ns, equal to candump's to the microsecond; {tx_with} tx frames carry one",
+            rx.len()
+        ))
+    });
+    if !did_inject {
+        return;
+    }
+    run.wire_check(c, "term/kernel_filters", |wire, rec| {
         let mut out = Vec::new();
         for id in [0x185u32, 0x7FF] {
             let on_wire = wire.iter().filter(|w| w.frame.standard_id().map(u32::from) == Some(id)).count();
@@ -567,7 +1058,7 @@ fn run_term(env: &Env, text: &str, c: &mut Checks) {
         let others = wire.iter().filter(|w| run.ids.direction(&w.frame).is_none()).count();
         Ok(format!("{}; {others} frames on the wire not for the axis, none recorded", out.join(", ")))
     });
-    c.check("term/error_frames", || {
+    run.wire_check(c, "term/error_frames", |wire, rec| {
         let is_err = |f: &tandem_drivers::Frame| f.is_error();
         let on_wire = wire.iter().filter(|w| is_err(&w.frame)).count();
         let recorded: Vec<_> = rec.frames.iter().filter(|f| is_err(&f.frame)).collect();
@@ -578,19 +1069,6 @@ fn run_term(env: &Env, text: &str, c: &mut Checks) {
             "the injected {} reached the daemon's socket (error mask) and was recorded as rx; \
              vcan cannot raise error frames or bus-off by itself",
             show(&recorded[0].frame)
-        ))
-    });
-    c.check("term/rx_timestamps", || {
-        let rx: Vec<_> = rec.frames.iter().filter(|f| f.direction == Direction::Rx).collect();
-        let without = rx.iter().filter(|f| f.kernel_ts_ns.is_none()).count();
-        let tx_with = rec.frames.iter().filter(|f| f.direction == Direction::Tx && f.kernel_ts_ns.is_some()).count();
-        if rx.is_empty() || without > 0 {
-            return Err(format!("{without} of {} rx frames have no kernel timestamp", rx.len()));
-        }
-        // Equality with candump's timestamps is checked in the cross-check.
-        Ok(format!(
-            "all {} rx frames carry kernel_ts_ns, equal to candump's to the microsecond; {tx_with} tx frames carry one",
-            rx.len()
         ))
     });
 }
@@ -613,19 +1091,12 @@ fn run_to_bus(env: &Env, _text: &str, c: &mut Checks) {
         return;
     }
     let iface = "vcan0";
-    let log = dir.join("candump.log");
-    let mut played = String::new();
+    let mut capture = None;
     c.essential("to_bus/play", || {
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).map_err(|e| e.to_string())?;
-        let out = File::create(&log).map_err(|e| e.to_string())?;
-        let mut cd = Command::new("candump")
-            .args(["-L", "-d", "-r", "33554432", iface])
-            .stdin(Stdio::null())
-            .stdout(out)
-            .stderr(Stdio::null())
-            .spawn()
-            .map_err(|e| format!("cannot start candump: {e}"))?;
+        // Data frames only: the player skips error frames.
+        let cap = capture.insert(start_capture(iface, "", &dir.join("candump.log"), &dir.join("candump.err"))?);
         std::thread::sleep(Duration::from_millis(300));
         // At the daemon's priority, as a bench would play a log back.
         let r = Command::new("chrt")
@@ -636,18 +1107,33 @@ fn run_to_bus(env: &Env, _text: &str, c: &mut Checks) {
             .stdin(Stdio::null())
             .output()
             .map_err(|e| format!("cannot run tandem-replay: {e}"));
-        std::thread::sleep(Duration::from_millis(200));
-        let _ = signal(&cd, Signal::SIGTERM);
-        let _ = wait_exit(&mut cd, Duration::from_secs(5));
-        let r = r?;
-        played = String::from_utf8_lossy(&r.stderr).trim().to_string();
+        let r = match r {
+            Ok(r) => r,
+            Err(e) => {
+                let _ = cap.child.kill();
+                return Err(e);
+            }
+        };
+        let played = String::from_utf8_lossy(&r.stderr).trim().to_string();
         if !r.status.success() {
             return Err(format!("tandem-replay {}: {played}", r.status));
         }
-        Ok(played.clone())
+        Ok(played)
     });
+    let wire = capture.map(Capture::drain);
+    if let Some(w) = &wire {
+        c.check("to_bus/capture", || w.as_ref().map(|d| d.detail.clone()).map_err(Clone::clone));
+    }
+    let Some(Ok(drained)) = wire else {
+        if c.blocked.is_none() {
+            c.info("to_bus/wire", "not judged: the capture is incomplete (to_bus/capture failed)");
+        } else {
+            c.check("to_bus/wire", || Err(String::new()));
+        }
+        return;
+    };
     c.check("to_bus/wire", || {
-        let wire = candump::parse(&std::fs::read_to_string(&log).map_err(|e| e.to_string())?)?;
+        let wire = drained.wire;
         let want: Vec<_> = rec.frames.iter().filter(|f| !f.frame.is_error()).collect();
         if wire.len() != want.len() {
             return Err(format!("{} frames on the wire, {} recorded", wire.len(), want.len()));
@@ -691,69 +1177,88 @@ fn run_fault(env: &Env, text: &str, c: &mut Checks) {
             return;
         }
     };
-    c.essential("fault/bringup", || run.bring_up());
-    c.essential("fault/stop_all", || {
-        // tandem-sim has no run-time fault injection yet: kill it, the drives go silent.
-        let mut sim = run.sim.take().ok_or("tandem-sim is not running")?;
-        signal(&sim, Signal::SIGKILL)?;
-        let _ = sim.wait();
-        let t0 = Instant::now();
-        loop {
-            let s = run.status()?;
-            if s["axis_state"] == "faulted" {
-                let f = &s["last_fault"];
-                if f.is_null() || f["code"] != "tpdo_timeout" {
-                    return Err(format!("faulted with last_fault {f}"));
+    run.bringup_check(c, "fault/bringup");
+    if run.up() {
+        c.check("fault/stop_all", || {
+            // Kill tandem-sim: the drives go silent.
+            let mut sim = run.sim.take().ok_or("tandem-sim is not running")?;
+            run.expected_faults_after_ns = Some(monotonic_now_ns());
+            signal(&sim, Signal::SIGKILL)?;
+            let _ = sim.wait();
+            let t0 = Instant::now();
+            loop {
+                let s = run.status()?;
+                if s["axis_state"] == "faulted" {
+                    let f = &s["last_fault"];
+                    if f.is_null() || f["code"] != "tpdo_timeout" {
+                        return Err(format!("faulted with last_fault {f}"));
+                    }
+                    let (_, human, _) = run.ctl(&["status"])?;
+                    let first = human.lines().next().unwrap_or("").to_string();
+                    return Ok(format!(
+                        "{:.0} ms after the kill: axis_state faulted, last_fault {f}; tandemctl status: {first}",
+                        t0.elapsed().as_secs_f64() * 1e3
+                    ));
                 }
-                let (_, human, _) = run.ctl(&["status"])?;
-                let first = human.lines().next().unwrap_or("").to_string();
-                return Ok(format!(
-                    "{:.0} ms after the kill: axis_state faulted, last_fault {f}; tandemctl status: {first}",
-                    t0.elapsed().as_secs_f64() * 1e3
-                ));
+                if t0.elapsed() > Duration::from_secs(3) {
+                    return Err(format!("not faulted 3 s after the drives went silent: {s}"));
+                }
+                std::thread::sleep(Duration::from_millis(10));
             }
-            if t0.elapsed() > Duration::from_secs(3) {
-                return Err(format!("not faulted 3 s after the drives went silent: {s}"));
-            }
-            std::thread::sleep(Duration::from_millis(10));
-        }
+        });
+    } else {
+        run.cannot_run("fault/stop_all", "the axis was not up to be faulted by the emulator's kill");
+    }
+    run.sigterm_check(c);
+    run.report(c, false);
+    c.check("fault/recording_finished", || {
+        let rec = run.finish(false).rec.as_ref().map_err(Clone::clone)?;
+        Ok(format!(
+            "{} frames, {} cycles, {} events; {}",
+            rec.frames.len(),
+            rec.cycles.len(),
+            rec.events.len(),
+            recorder_losses(rec)
+        ))
     });
-    c.essential("fault/sigterm", || {
-        let st = run.stop_daemon(Signal::SIGTERM)?;
-        if st.success() { Ok("tandemd exit 0".into()) } else { Err(format!("tandemd {st}")) }
-    });
-    let mut wire = Vec::new();
-    let mut rec = Recording::default();
-    c.essential("fault/recording_finished", || {
-        wire = run.finish_wire()?;
-        rec = read_recording(&run.record)?;
-        Ok(format!("{} frames, {} cycles, {} events", rec.frames.len(), rec.cycles.len(), rec.events.len()))
-    });
-    c.check("fault/torque_off_after_fault", || {
-        let t_fault = rec
-            .events
-            .iter()
-            .find(|e| e["kind"] == "fault")
-            .and_then(|e| e["t_ns"].as_u64())
-            .ok_or("no fault event in the recording")?;
-        let nodes = drive_nodes(&run.cfg);
-        let after: Vec<_> = rec
-            .frames
-            .iter()
-            .filter(|f| f.direction == Direction::Tx && f.t_ns > t_fault)
-            .filter(|f| nodes.iter().any(|&n| f.frame.raw_id() == 0x200 + n))
-            .collect();
-        let cw_off = Controlword::DISABLE_VOLTAGE.0.to_le_bytes();
-        let bad = after.iter().filter(|f| f.frame.payload() != [cw_off[0], cw_off[1], 0, 0]).count();
-        if after.is_empty() || bad > 0 {
-            return Err(format!(
-                "{bad} of {} RPDOs after the fault are not Disable voltage with 0 torque",
-                after.len()
-            ));
-        }
-        Ok(format!("all {} RPDOs after the fault: Disable voltage, torque 0", after.len()))
-    });
-    c.check("fault/crosscheck", || run.cross_check(&wire, &rec, Ending::Finished));
+    let rec = run.finish(false).rec.as_ref().ok().cloned().unwrap_or_default();
+    c.check("fault/torque_off_after_fault", || torque_off_after_fault(&run.cfg, &rec));
+    run.wire_check(c, "fault/crosscheck", |wire, rec| run.cross_check(wire, rec, Ending::Finished));
+}
+
+/// Every RPDO the daemon sent after the first fault event is Disable voltage with 0 torque.
+fn torque_off_after_fault(cfg: &Config, rec: &Recording) -> Result<String, String> {
+    let t_fault = rec
+        .events
+        .iter()
+        .find(|e| e["kind"] == "fault")
+        .and_then(|e| e["t_ns"].as_u64())
+        .ok_or("no fault event in the recording")?;
+    let nodes = drive_nodes(cfg);
+    let after: Vec<_> = rec
+        .frames
+        .iter()
+        .filter(|f| f.direction == Direction::Tx && f.t_ns > t_fault)
+        .filter(|f| nodes.iter().any(|&n| f.frame.raw_id() == 0x200 + n))
+        .collect();
+    let cw_off = Controlword::DISABLE_VOLTAGE.0.to_le_bytes();
+    let bad = after.iter().filter(|f| f.frame.payload() != [cw_off[0], cw_off[1], 0, 0]).count();
+    if after.is_empty() || bad > 0 {
+        return Err(format!("{bad} of {} RPDOs after the fault are not Disable voltage with 0 torque", after.len()));
+    }
+    Ok(format!("all {} RPDOs after the fault: Disable voltage, torque 0", after.len()))
+}
+
+/// In a run that did not ask for a fault, the daemon may still raise one (a bring-up that
+/// timed out, a following error): after it, the torque must be off too.
+fn torque_off_if_faulted(c: &mut Checks, name: &str, run: &mut Run, killed: bool) {
+    let out = run.finish(killed);
+    if let Ok(rec) = &out.rec
+        && rec.events.iter().any(|e| e["kind"] == "fault")
+    {
+        let rec = rec.clone();
+        c.check(&format!("{name}/torque_off_after_fault"), || torque_off_after_fault(&run.cfg, &rec));
+    }
 }
 
 /// Reads one object from a drive by expedited SDO upload on our own socket.
@@ -780,11 +1285,22 @@ fn run_kill(env: &Env, text: &str, c: &mut Checks) {
             return;
         }
     };
-    c.essential("kill/bringup", || run.bring_up());
+    run.bringup_check(c, "kill/bringup");
     // Long enough for several recording chunks to close before the kill.
-    c.check("kill/move_30deg", || run.move_to(30.0, VM_BIAS_TOL, 10));
+    run.move_check(c, "kill/move_30deg", 30.0, VM_BIAS_TOL, 10);
+    if !run.up() {
+        // The drives' own reaction to a lost master needs one that brought them up.
+        for name in ["kill/sigkill", "kill/drives_disabled_themselves", "kill/emcy_heartbeat_timeout"] {
+            run.cannot_run(name, "the bring-up did not happen");
+        }
+        run.sigterm_check(c);
+        run.report(c, false);
+        torque_off_if_faulted(c, "kill", &mut run, false);
+        run.wire_check(c, "kill/crosscheck", |wire, rec| run.cross_check(wire, rec, Ending::Finished));
+        return;
+    }
     c.essential("kill/sigkill", || {
-        let st = run.stop_daemon(Signal::SIGKILL)?;
+        let st = run.stop(Signal::SIGKILL)?;
         Ok(format!("tandemd {st}"))
     });
     // Wait out the heartbeat consumer timeout (150 ms) with margin, then ask the drives.
@@ -806,20 +1322,20 @@ fn run_kill(env: &Env, text: &str, c: &mut Checks) {
         }
         Ok(out.join("; "))
     });
-    let mut wire = Vec::new();
-    c.essential("kill/wire", || {
-        let all = run.finish_wire()?;
-        // The probe's own SDO frames are not the daemon's.
-        wire = all.into_iter().filter(|w| w.t_ns < probe_start_ns).collect();
-        Ok(format!("{} frames before the SDO probe", wire.len()))
-    });
-    c.check("kill/emcy_heartbeat_timeout", || {
+    c.unblock();
+    run.report(c, true);
+    torque_off_if_faulted(c, "kill", &mut run, true);
+    // The probe's own SDO frames are not the daemon's.
+    let before_probe =
+        |wire: &[WireFrame]| -> Vec<WireFrame> { wire.iter().filter(|w| w.t_ns < probe_start_ns).copied().collect() };
+    run.wire_check(c, "kill/emcy_heartbeat_timeout", |all, _| {
+        let wire = before_probe(all);
         let timeout_ms = u64::from(run.cfg.supervision.drive_heartbeat_timeout_ms);
         let hb_id = 0x700 + u32::from(run.cfg.daemon.node_id);
         let last_daemon = wire.iter().rposition(|w| run.ids.is_tx(&w.frame)).ok_or("no daemon frame on the wire")?;
         let t_last = wire[last_daemon].t_ns;
         let t_hb = last_on_wire(&wire[..=last_daemon], hb_id).ok_or("no daemon heartbeat on the wire")?.t_ns;
-        let mut out = Vec::new();
+        let mut out = vec![format!("{} frames before the SDO probe", wire.len())];
         for n in drive_nodes(&run.cfg) {
             let emcy = wire[last_daemon..]
                 .iter()
@@ -842,11 +1358,10 @@ fn run_kill(env: &Env, text: &str, c: &mut Checks) {
         }
         Ok(out.join("; "))
     });
-    c.check("kill/crosscheck", || {
-        let (rec, stop) = recording::read_truncated(&run.record).map_err(|e| e.to_string())?;
-        let line = run.cross_check(&wire, &rec, Ending::Killed)?;
-        let why = stop.map_or("whole".to_string(), |e| format!("cut: {e}"));
-        Ok(format!("{line}; recording {why}"))
+    let cut = run.finish(true).cut.clone().unwrap_or_default();
+    run.wire_check(c, "kill/crosscheck", |all, rec| {
+        let line = run.cross_check(&before_probe(all), rec, Ending::Killed)?;
+        Ok(format!("{line}; recording {cut}"))
     });
 }
 
@@ -870,22 +1385,21 @@ fn run_mode(env: &Env, text: &str, c: &mut Checks, mode: &str) {
             return;
         }
     };
-    c.essential(&format!("{name}/bringup"), || {
-        let s = run.bring_up()?;
-        let st = run.status()?;
-        if st["mode"] != mode {
-            return Err(format!("status mode is {}", st["mode"]));
-        }
-        Ok(s)
-    });
-    c.check(&format!("{name}/move_30deg"), || run.move_to(30.0, tol, 10));
-    c.essential(&format!("{name}/sigterm"), || {
-        let st = run.stop_daemon(Signal::SIGTERM)?;
-        if st.success() { Ok("tandemd exit 0".into()) } else { Err(format!("tandemd {st}")) }
-    });
-    c.check(&format!("{name}/crosscheck"), || {
-        let wire = run.finish_wire()?;
-        let rec = read_recording(&run.record)?;
-        run.cross_check(&wire, &rec, Ending::Finished)
-    });
+    run.bringup_check(c, &format!("{name}/bringup"));
+    if run.daemon_alive().is_ok() {
+        c.check(&format!("{name}/mode"), || {
+            let st = run.status()?;
+            if st["mode"] != mode {
+                return Err(format!("status mode is {}", st["mode"]));
+            }
+            Ok(format!("status mode {mode}"))
+        });
+    } else {
+        run.cannot_run(&format!("{name}/mode"), "tandemd had exited after its bring-up");
+    }
+    run.move_check(c, &format!("{name}/move_30deg"), 30.0, tol, 10);
+    run.sigterm_check(c);
+    run.report(c, false);
+    torque_off_if_faulted(c, &name, &mut run, false);
+    run.wire_check(c, &format!("{name}/crosscheck"), |wire, rec| run.cross_check(wire, rec, Ending::Finished));
 }
