@@ -186,6 +186,10 @@ struct RawSupervision {
     /// would make the daemon give up on a drive.
     #[serde(default)]
     stall_limit_ms: Option<f64>,
+    /// The output faster than this between two encoder samples is a fault (`overspeed`);
+    /// absent: twice `axis.velocity_limit_deg_s`.
+    #[serde(default)]
+    overspeed_limit_deg_s: Option<f64>,
     #[serde(default = "d_window")]
     receive_window_us: u32,
     #[serde(default = "d_consumer")]
@@ -235,6 +239,7 @@ impl Default for RawSupervision {
         Self {
             missed_cycles_limit: d_missed(),
             stall_limit_ms: None,
+            overspeed_limit_deg_s: None,
             receive_window_us: d_window(),
             drive_heartbeat_timeout_ms: d_consumer(),
             abort_connection_option: d_abort(),
@@ -319,6 +324,8 @@ pub struct SupervisionConfig {
     /// Deadlines skipped in a row (the control thread woke that many periods late) that fault
     /// the axis with `control_stalled`.
     pub stall_limit_cycles: u32,
+    /// Output speed that faults the axis (`overspeed`), rad/s.
+    pub overspeed_limit_rad_s: f64,
     pub receive_window_ns: u64,
     pub drive_heartbeat_timeout_ms: u16,
     pub abort_connection_option: i16,
@@ -557,9 +564,26 @@ impl Config {
                 cycles as u32
             }
         };
+        let overspeed_limit_rad_s = match s.overspeed_limit_deg_s {
+            None => 2.0 * axis.velocity_limit_rad_s,
+            Some(v) => {
+                let rad_s = positive("supervision.overspeed_limit_deg_s", v)?.to_radians();
+                if rad_s <= axis.velocity_limit_rad_s {
+                    return Err(err(
+                        format!(
+                            "supervision.overspeed_limit_deg_s ({v}) must be above axis.velocity_limit_deg_s ({}): every move would fault",
+                            axis.velocity_limit_rad_s.to_degrees()
+                        ),
+                        None,
+                    ));
+                }
+                rad_s
+            }
+        };
         let supervision = SupervisionConfig {
             missed_cycles_limit: s.missed_cycles_limit.max(1),
             stall_limit_cycles,
+            overspeed_limit_rad_s,
             receive_window_ns: u64::from(s.receive_window_us) * 1000,
             drive_heartbeat_timeout_ms: s.drive_heartbeat_timeout_ms,
             abort_connection_option: s.abort_connection_option,

@@ -127,6 +127,8 @@ struct Timing {
     missed_limit: u32,
     /// Deadlines skipped in a row that fault the axis (`ControlStalled`).
     stall_limit: u32,
+    /// Output speed that faults the axis (`Overspeed`), rad/s.
+    overspeed_rad_s: f64,
     consumer_timeout_ms: u16,
     abort_option: i16,
     bringup_timeout_ns: u64,
@@ -202,6 +204,12 @@ pub struct Runner<B: CanBus, C: Clock, S: CoSim> {
     skipped_this_cycle: u32,
     /// Deadlines skipped by consecutive late cycles: the drives got no new RPDO for as long.
     skipped_in_row: u32,
+    /// The deadline this cycle serves and the one before it (a late TPDO was sampled at the
+    /// previous SYNC).
+    deadline_ns: u64,
+    prev_deadline_ns: u64,
+    /// The last output-encoder sample the speed supervision took: (position, sampled at).
+    speed_sample: Option<(f64, u64)>,
     /// Configured mode (what enable and reset return to).
     mode: Mode,
     /// Drives carrying the axis; a lost drive is inactive and has its torque off.
@@ -290,6 +298,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             heartbeat_ns: u64::from(cfg.daemon.heartbeat_ms) * 1_000_000,
             missed_limit: s.missed_cycles_limit,
             stall_limit: s.stall_limit_cycles,
+            overspeed_rad_s: s.overspeed_limit_rad_s,
             consumer_timeout_ms: s.drive_heartbeat_timeout_ms,
             abort_option: s.abort_connection_option,
             bringup_timeout_ns: s.bringup_timeout_ns,
@@ -353,6 +362,9 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             last_wake_late_ns: 0,
             skipped_this_cycle: 0,
             skipped_in_row: 0,
+            deadline_ns: start,
+            prev_deadline_ns: start,
+            speed_sample: None,
             mode: cfg.axis.mode,
             active,
             lost: [false; MAX_DRIVES],
@@ -951,6 +963,8 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
     /// TPDOs. Returns the deadline.
     fn sync_and_collect(&mut self) -> u64 {
         let t = self.wait_next();
+        self.prev_deadline_ns = self.deadline_ns;
+        self.deadline_ns = t;
         for d in self.drives.iter_mut().flatten() {
             d.fresh = false;
             d.late = false;
@@ -1540,6 +1554,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
     /// Check every device after the cycle's frames came in.
     fn supervise(&mut self) {
         if !self.running() {
+            self.speed_sample = None;
             return;
         }
         let limit = self.timing.missed_limit;
@@ -1580,6 +1595,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         } else {
             self.encoder.missed_in_row += 1;
         }
+        let speed_rad_s = self.output_speed();
         if !self.encoder_lost {
             let node = self.encoder.node.get();
             if self.encoder.missed_in_row >= limit {
@@ -1588,12 +1604,29 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
                 self.encoder_fault(node, FaultCode::HeartbeatTimeout);
             } else if self.encoder_mismatch() {
                 self.encoder_fault(node, FaultCode::EncoderMismatch);
+            } else if speed_rad_s.is_some_and(|v| v.abs() > self.timing.overspeed_rad_s) {
+                // A loop gone unstable (feedback too late, gains too high) runs away faster than
+                // any profile moves: stop it before the position error reaches its limit.
+                self.fault(node, FaultCode::Overspeed);
             } else if (self.ctl.profile().position_rad - self.encoder.position_rad).abs()
                 > self.timing.following_limit_rad
             {
                 self.fault(node, FaultCode::FollowingError);
             }
         }
+    }
+
+    /// The output's speed between the last two encoder samples, each dated by the SYNC it
+    /// answered (a late one by the previous SYNC), or None without a new sample.
+    fn output_speed(&mut self) -> Option<f64> {
+        if !(self.encoder.fresh || self.encoder.late) {
+            return None;
+        }
+        let sampled_at = if self.encoder.fresh { self.deadline_ns } else { self.prev_deadline_ns };
+        let now = (self.encoder.position_rad, sampled_at);
+        let before = self.speed_sample.replace(now)?;
+        let dt_ns = now.1.checked_sub(before.1).filter(|dt| *dt > 0)?;
+        Some((now.0 - before.0) / (dt_ns as f64 * 1e-9))
     }
 
     /// The output encoder disagrees with every active actuator by more than the limit.
@@ -1635,7 +1668,11 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         // Faults that leave nothing to hold with: no bus, or a thread that cannot keep time.
         let critical = matches!(
             code,
-            FaultCode::BusOff | FaultCode::TxQueueFull | FaultCode::ControlStalled | FaultCode::LawNotFinite
+            FaultCode::BusOff
+                | FaultCode::TxQueueFull
+                | FaultCode::ControlStalled
+                | FaultCode::LawNotFinite
+                | FaultCode::Overspeed
         );
         if self.timing.policy == Policy::StopAll || critical || !self.running() {
             self.stop_all(node, code);

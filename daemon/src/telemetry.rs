@@ -268,6 +268,9 @@ pub enum FaultCode {
     /// that late): the drives held their last torque unwatched, so the axis stops, whatever the
     /// policy.
     ControlStalled,
+    /// The output moved faster than `supervision.overspeed_limit_deg_s` between two encoder
+    /// samples: a runaway (a loop gone unstable); the axis stops, whatever the policy.
+    Overspeed,
     /// The control law gave a torque that is not a finite number (a NaN or infinite gain,
     /// limit or input): the axis stops, whatever the policy.
     LawNotFinite,
@@ -286,6 +289,7 @@ impl FaultCode {
             Self::HeartbeatTimeout => "heartbeat_timeout",
             Self::EncoderMismatch => "encoder_mismatch",
             Self::ControlStalled => "control_stalled",
+            Self::Overspeed => "overspeed",
             Self::LawNotFinite => "law_not_finite",
         }
     }
