@@ -523,8 +523,9 @@ impl RecordSink {
         }
     }
 
-    /// Make `push` wait for room instead of dropping. For stepped (simulated-time) runs only:
-    /// a real-time control thread must never wait on the recorder.
+    /// Make `push` wait for room instead of dropping. For stepped (simulated-time) runs, and
+    /// for the end of a shutdown once every drive has zero torque (`Runner::shutdown`): a
+    /// real-time control thread driving an axis must never wait on the recorder.
     pub fn set_lossless(&mut self, lossless: bool) {
         self.lossless = lossless;
     }

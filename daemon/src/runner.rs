@@ -1783,8 +1783,18 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             self.exchange(Some(&zero));
             self.axis_state = AxisState::ShuttingDown;
         }
-        for _ in 0..200 {
+        for k in 0..200 {
             self.exchange(Some(&zero));
+            if k == 0 {
+                // Every drive has applied zero torque now (at this SYNC): from here on the
+                // recording waits for the recorder rather than drop the end of the run (the
+                // disable, `drives_disabled`), which a starved recorder thread lost in the
+                // vcan tier's loaded VM. Blocking here costs no safety: a daemon that stops
+                // sending heartbeats has its drives disable themselves (0x1016, 0x6007).
+                if let Some(s) = self.sink.as_mut() {
+                    s.set_lossless(true);
+                }
+            }
             let off =
                 self.drives.iter().take(self.n).flatten().all(|d| {
                     matches!(d.state, State402::SwitchOnDisabled | State402::Fault | State402::ReadyToSwitchOn)
