@@ -11,13 +11,13 @@
 # is a failure, never a skip.
 #
 # Environment: TANDEM_VCAN_MODE=auto|host|vm (default auto), TANDEM_VCAN_TIMEOUT (VM seconds,
-# default 600), CARGO_TARGET_DIR for the static build (default target/vcan).
+# default 1800), CARGO_TARGET_DIR for the static build (default target/vcan).
 set -euo pipefail
 HERE="$(cd "$(dirname "$0")" && pwd)"
 ROOT="$(cd "$HERE/../.." && pwd)"
 OUT="${TANDEM_VCAN_OUT:-$ROOT/target/vcan}"
 MODE="${TANDEM_VCAN_MODE:-auto}"
-TIMEOUT="${TANDEM_VCAN_TIMEOUT:-600}"
+TIMEOUT="${TANDEM_VCAN_TIMEOUT:-1800}"
 TARGET=x86_64-unknown-linux-gnu
 BINS=(tandemd tandemctl tandem-sim tandem-replay tandem-vcan)
 
@@ -147,7 +147,8 @@ run_vm() {
   local console="$OUT/console.log" t0=$SECONDS status=0
   echo "vcan-harness: booting kernel $kver under qemu/TCG (timeout ${TIMEOUT} s)" >&2
   # -smp 1: with two vCPUs a 1 kHz sleep loop woke up to ~100 ms late (DESIGN.md).
-  timeout --kill-after=10 "$TIMEOUT" qemu-system-x86_64 -accel tcg -smp 1 -m 1024 -nographic -no-reboot \
+  # -m 2048: candump's 256 MiB receive buffer may fill while it lags behind the bus.
+  timeout --kill-after=10 "$TIMEOUT" qemu-system-x86_64 -accel tcg -smp 1 -m 2048 -nographic -no-reboot \
     -kernel "/boot/vmlinuz-$kver" -initrd "$OUT/initramfs.cpio" \
     -append "console=ttyS0 quiet loglevel=3 panic=-1 rdinit=/init" \
     </dev/null >"$console" 2>&1 || status=$?

@@ -375,7 +375,7 @@ pub fn following_error(run: &Run, limit_rad: f64) -> Result<String, String> {
         }
         // Supervision starts in the cycle after drives_enabled (raised in this cycle, or in
         // the bring-up before the first one), ends with a fault or disable.
-        if run.enabled_at.iter().any(|&t| run.cycle_at(t) == Some(k) || (k == 0 && t < c[0].t_ns)) {
+        if run.enabled_at.iter().any(|&t| run.cycle_at(t) == Some(k) || (k == 0 && run.cycle_at(t).is_none())) {
             live = true;
         }
         if matches!(c[k].state.as_str(), "faulted" | "disabled" | "shutting_down" | "starting") {
@@ -399,7 +399,14 @@ pub fn following_error(run: &Run, limit_rad: f64) -> Result<String, String> {
         ));
     }
     if checked == 0 {
-        return Err("no supervised cycle in the recording".into());
+        if run.enabled_at.is_empty() {
+            return Ok("the drives were never enabled: no cycle to supervise".into());
+        }
+        return Err(format!(
+            "drives_enabled at {:.1} ms but no supervised cycle after it in the recording ({} cycles)",
+            run.ms(run.enabled_at[0]),
+            c.len()
+        ));
     }
     let mut s = format!(
         "{checked} supervised cycles, largest |setpoint - output| {:.3} deg at {:.1} ms (limit {:.1} deg)",

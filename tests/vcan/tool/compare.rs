@@ -87,6 +87,8 @@ pub struct Report {
     pub recorded_other: usize,
     /// The first few problems, described.
     pub problems: Vec<String>,
+    /// Wire index of the first unmatched wire frame (missing), if any.
+    pub first_missing: Option<usize>,
 }
 
 impl Report {
@@ -219,6 +221,7 @@ pub fn compare(ids: &AxisIds, wire: &[WireFrame], recorded: &[RecordedFrame], en
                 r.outside += 1;
             } else {
                 r.missing += 1;
+                r.first_missing = Some(r.first_missing.map_or(pos, |m| m.min(pos)));
                 let p = format!(
                     "{} {} (wire line {}) is on the wire but not in the recording",
                     dir.name(),
@@ -230,6 +233,43 @@ pub fn compare(ids: &AxisIds, wire: &[WireFrame], recorded: &[RecordedFrame], en
         }
     }
     r
+}
+
+/// The wire around the first missing frame, one line per frame: its line number, time from
+/// the first frame, direction for the daemon and the frame; and the recording's frames of the
+/// same stretch of time (by kernel timestamp for rx, send time for tx is on another clock).
+pub fn context(
+    ids: &AxisIds,
+    wire: &[WireFrame],
+    recorded: &[RecordedFrame],
+    r: &Report,
+    before: usize,
+    after: usize,
+) -> Vec<String> {
+    let Some(m) = r.first_missing else { return Vec::new() };
+    let t0 = wire.first().map_or(0, |w| w.t_ns);
+    let from = m.saturating_sub(before);
+    let to = (m + after).min(wire.len());
+    let mut out = vec![format!(
+        "the wire around the first missing frame (line {}); the recording has {} rx frames with a kernel timestamp in that span",
+        m + 1,
+        recorded
+            .iter()
+            .filter(|f| f.kernel_ts_ns.is_some_and(|k| k >= wire[from].t_ns && k <= wire[to - 1].t_ns))
+            .count()
+    )];
+    for (i, w) in wire.iter().enumerate().take(to).skip(from) {
+        let dir = ids.direction(&w.frame).map_or("other", |d| d.name());
+        out.push(format!(
+            "{}{:>7} {:10.3} ms {:<5} {}",
+            if i == m { ">" } else { " " },
+            i + 1,
+            (w.t_ns - t0) as f64 * 1e-6,
+            dir,
+            show(&w.frame)
+        ));
+    }
+    out
 }
 
 #[cfg(test)]

@@ -345,9 +345,10 @@ fn tail(path: &Path, lines: usize) -> String {
 /// log in `log`.
 fn start_capture(iface: &str, filter: &str, log: &Path, err: &Path) -> Result<Capture, String> {
     let mut cd = Command::new("candump");
-    // A 32 MiB receive buffer: on the VM's one slow CPU candump runs behind the real-time
-    // processes and catches up later; -d reports any frame it lost anyway.
-    cd.args(["-L", "-d", "-r", "33554432"]).arg(format!("{iface}{filter}"));
+    // A 256 MiB receive buffer (about 250,000 frames): on the VM's one slow CPU candump gets
+    // what the real-time processes leave and lagged by more than 32 MiB's worth (97,084 frames
+    // dropped in one run); -d reports any frame it lost anyway.
+    cd.args(["-L", "-d", "-r", "268435456"]).arg(format!("{iface}{filter}"));
     let out = File::create(log).map_err(|e| e.to_string())?;
     let err = File::create(err).map_err(|e| e.to_string())?;
     let drops_at_start = KernelDrops::read(iface);
@@ -863,6 +864,10 @@ impl Run {
         if r.ok() {
             Ok(r.line())
         } else {
+            // Where it went wrong, for whoever reads the console (the VM's files are gone).
+            for line in compare::context(&self.ids, wire, &rec.frames, &r, 12, 24) {
+                println!("vcan-diag: {}: crosscheck: {line}", self.name);
+            }
             Err(format!("{}; {}; {}", r.line(), recorder_losses(rec), r.problems.join("; ")))
         }
     }
@@ -1103,7 +1108,9 @@ fn run_to_bus(env: &Env, _text: &str, c: &mut Checks) {
             .args(["-f", &CONTROL_PRIORITY.to_string()])
             .arg(env.bin_dir.join("tandem-replay"))
             .arg(&record)
-            .args(["--quiet", "--to-bus", iface])
+            // The recording's enable controlwords and torques go onto a vcan with no device
+            // left listening (the term run stopped tandem-sim), so motion frames are allowed.
+            .args(["--quiet", "--to-bus", iface, "--allow-motion"])
             .stdin(Stdio::null())
             .output()
             .map_err(|e| format!("cannot run tandem-replay: {e}"));
