@@ -87,6 +87,9 @@ pub struct Report {
     pub recorded_other: usize,
     /// The first few problems, described.
     pub problems: Vec<String>,
+    /// Extra frames with an equal frame on the wire beyond the lookahead (the match lost its
+    /// place after a gap in the recording, rather than a frame the wire never had).
+    pub extra_further_on: usize,
     /// Wire index of the first unmatched wire frame (missing), if any.
     pub first_missing: Option<usize>,
 }
@@ -117,6 +120,12 @@ impl Report {
         );
         if self.after_cut > 0 {
             s.push_str(&format!(", {} after the last closed chunk", self.after_cut));
+        }
+        if self.extra_further_on > 0 {
+            s.push_str(&format!(
+                "; {} of the extra have an equal frame further on the wire, past the {LOOKAHEAD}-frame lookahead",
+                self.extra_further_on
+            ));
         }
         s.push_str(&format!(
             "; recording: {} tx, {} rx, {} with a timestamp differing from candump's)",
@@ -199,8 +208,22 @@ pub fn compare(ids: &AxisIds, wire: &[WireFrame], recorded: &[RecordedFrame], en
                 None => {
                     r.extra += 1;
                     let near = positions.get(cursor).map_or("nothing".to_string(), |&p| show(&wire[p].frame));
+                    // Beyond the lookahead, the same frame may still be on the wire: the match
+                    // lost its place (the recording skipped more than LOOKAHEAD frames, e.g.
+                    // records its recorder dropped). Said, not counted differently.
+                    let further = (end..positions.len()).find(|&j| wire[positions[j]].frame == f.frame);
+                    if further.is_some() {
+                        r.extra_further_on += 1;
+                    }
+                    let where_else = further.map_or("; nowhere on the wire after the last match".to_string(), |j| {
+                        format!(
+                            "; an equal frame is on the wire {} frames of its direction further on, line {}",
+                            j - cursor,
+                            positions[j] + 1
+                        )
+                    });
                     let p = format!(
-                        "{} {} is in the recording but not on the wire (next on the wire: {near})",
+                        "{} {} is in the recording but not on the wire (next on the wire: {near}{where_else})",
                         dir.name(),
                         show(&f.frame)
                     );
@@ -349,6 +372,21 @@ mod tests {
         let mut gap = recorded.clone();
         gap.remove(1);
         assert!(!compare(&ids(), &wire, &gap, Ending::Killed).ok());
+    }
+
+    #[test]
+    fn an_extra_frame_past_the_lookahead_is_told_apart_from_one_the_wire_never_had() {
+        // 300 SYNCs, then an SDO request; the recording lost all but the first SYNC.
+        let mut wire: Vec<WireFrame> = (0..300).map(|k| w(k, 0x080, &[])).collect();
+        wire.push(w(400, 0x601, &[0x23, 0x16, 0x10, 1, 0, 0, 0, 0]));
+        let recorded = vec![rec(&wire[0], Direction::Tx), rec(&wire[300], Direction::Tx)];
+        let r = compare(&ids(), &wire, &recorded, Ending::Finished);
+        assert_eq!((r.extra, r.extra_further_on, r.missing), (1, 1, 300), "{r:?}");
+        assert!(!r.ok());
+        let mut never = recorded.clone();
+        never[1].frame.data[4] = 9;
+        let r = compare(&ids(), &wire, &never, Ending::Finished);
+        assert_eq!((r.extra, r.extra_further_on), (1, 0), "{r:?}");
     }
 
     #[test]

@@ -58,12 +58,10 @@ pub struct Env {
     pub work: PathBuf,
 }
 
-/// Why the rest of a run's checks do not run: an essential step failed (they fail unrun), or
-/// it was not judged (they are not judged either).
+/// Why the rest of a run's checks do not run: an essential step failed (they fail unrun).
 #[derive(Debug, Clone)]
 struct Block {
     why: String,
-    judged: bool,
 }
 
 /// The checks, in order, and whether they passed.
@@ -88,14 +86,8 @@ impl Checks {
     /// Runs one check (or skips it at once if an earlier essential step failed) and prints it.
     fn check(&mut self, name: &str, f: impl FnOnce() -> Result<String, String>) -> bool {
         if let Some(b) = &self.blocked {
-            let why = format!("not run: {}", b.why);
-            if b.judged {
-                self.failed += 1;
-                println!("vcan: FAIL {name}: {why}");
-            } else {
-                self.not_judged += 1;
-                println!("vcan: INFO {name}: {why}");
-            }
+            self.failed += 1;
+            println!("vcan: FAIL {name}: not run: {}", b.why);
             return false;
         }
         let r = f();
@@ -116,7 +108,7 @@ impl Checks {
     fn essential(&mut self, name: &str, f: impl FnOnce() -> Result<String, String>) -> bool {
         let ok = self.check(name, f);
         if !ok && self.blocked.is_none() {
-            self.blocked = Some(Block { why: format!("{name} failed"), judged: true });
+            self.blocked = Some(Block { why: format!("{name} failed") });
         }
         ok
     }
