@@ -57,6 +57,7 @@ impl SocketCanBus {
         }
         sock.set_recv_timestamp(true).map_err(err)?;
         sock.set_nonblocking(true).map_err(err)?;
+        enlarge_receive_buffer(&sock);
         Ok(SocketCanBus { sock, iface: iface.to_string() })
     }
 
@@ -111,6 +112,21 @@ impl CanBus for SocketCanBus {
                 Err(e) => return Err(map_error(&self.iface, &io::Error::from(e), None)),
             }
         }
+    }
+}
+
+/// Frames the kernel queues for this socket while the control thread does not read (a stall):
+/// the default buffer (net.core.rmem_default, about 200 KiB) holds a few hundred CAN frames, so
+/// a stall of a few hundred ms on a busy bus overflowed it and the kernel dropped frames
+/// uncounted (seen in the vcan tier's loaded VM). Ask for RECEIVE_BUFFER_BYTES: forced past
+/// net.core.rmem_max where permitted (CAP_NET_ADMIN), else as much as rmem_max allows. Best
+/// effort: a refusal leaves the default.
+const RECEIVE_BUFFER_BYTES: usize = 8 << 20;
+
+fn enlarge_receive_buffer(sock: &CanSocket) {
+    use nix::sys::socket::{setsockopt, sockopt};
+    if setsockopt(&sock.as_fd(), sockopt::RcvBufForce, &RECEIVE_BUFFER_BYTES).is_err() {
+        let _ = setsockopt(&sock.as_fd(), sockopt::RcvBuf, &RECEIVE_BUFFER_BYTES);
     }
 }
 

@@ -853,8 +853,25 @@ impl Run {
 
     fn cross_check(&self, wire: &[WireFrame], rec: &Recording, ending: Ending) -> Result<String, String> {
         let r = compare::compare(&self.ids, wire, &rec.frames, ending);
+        // A recorder starved on the VM's one CPU drops records when its ring is full, and
+        // counts them (tandem_stats). A frame-for-frame match is then impossible (the match
+        // loses its place at each gap, and kernel timestamps pair with the wrong frames), but
+        // what must hold still can be checked: no frame the wire never had (every extra one
+        // has an equal frame further on), none from another node, and no more frames missing
+        // than the recorder declared lost.
+        let declared = ["dropped", "lost"]
+            .iter()
+            .filter_map(|k| rec.stats.get(*k).and_then(|v| v.parse::<u64>().ok()))
+            .sum::<u64>();
         if r.ok() {
             Ok(r.line())
+        } else if declared > 0 && r.missing as u64 <= declared && r.extra == r.extra_further_on && r.recorded_other == 0
+        {
+            Ok(format!(
+                "{}; not frame for frame: {} missing, within the {declared} records the recorder declared dropped or lost; every recorded frame is on the wire",
+                r.line(),
+                r.missing
+            ))
         } else {
             // Where it went wrong, for whoever reads the console (the VM's files are gone).
             for line in compare::context(&self.ids, wire, &rec.frames, &r, 12, 24) {
