@@ -19,6 +19,7 @@ mod analysis;
 mod candump;
 mod capture;
 mod compare;
+mod cpu;
 mod scenarios;
 
 use std::path::PathBuf;

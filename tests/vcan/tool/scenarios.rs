@@ -46,6 +46,7 @@ use crate::analysis;
 use crate::candump::{WireFrame, show};
 use crate::capture::{Capture, Drained, KernelDrops};
 use crate::compare::{self, AxisIds, Ending};
+use crate::cpu;
 
 /// Where the programs are and where the runs write.
 #[derive(Debug, Clone)]
@@ -238,6 +239,9 @@ struct Run {
     exited_by_itself: Option<ExitStatus>,
     /// Seconds from the signal to tandemd's exit.
     stop_secs: f64,
+    /// CPU counters once tandemd's control thread runs, and before it is stopped.
+    cpu0: Option<cpu::Sample>,
+    cpu1: Option<cpu::Sample>,
     /// Faults after this time (daemon clock) are the run's purpose, not a finding.
     expected_faults_after_ns: Option<u64>,
 }
@@ -394,6 +398,8 @@ impl Run {
             pending_sigterm: None,
             exited_by_itself: None,
             stop_secs: 0.0,
+            cpu0: None,
+            cpu1: None,
             expected_faults_after_ns: None,
         };
         // Every frame, and every error class (`#FFFFFFFF`), with kernel timestamps.
@@ -429,7 +435,23 @@ impl Run {
             }
         }
         eprintln!("vcan: {name}: tandemd's control thread started {secs:.2} s after the process");
+        run.cpu0 = Some(cpu::sample(&run.pids()));
         Ok(run)
+    }
+
+    /// The run's processes, for the CPU shares.
+    fn pids(&self) -> Vec<(&'static str, u32)> {
+        let mut v = Vec::new();
+        if let Some(d) = &self.daemon {
+            v.push(("tandemd", d.id()));
+        }
+        if let Some(s) = &self.sim {
+            v.push(("tandem-sim", s.id()));
+        }
+        if let Some(c) = &self.capture {
+            v.push(("candump", c.child.id()));
+        }
+        v
     }
 
     fn bin(&self, name: &str) -> PathBuf {
@@ -657,6 +679,7 @@ impl Run {
         if let Some(r) = &self.exit {
             return r.clone();
         }
+        self.cpu1 = Some(cpu::sample(&self.pids()));
         let t0 = Instant::now();
         let r = match self.daemon.as_mut() {
             None => Err("tandemd is not running".to_string()),
@@ -761,17 +784,24 @@ impl Run {
         c.check(&format!("{name}/capture"), || out.wire.as_ref().map(|d| d.detail.clone()).map_err(Clone::clone));
         let sync = out.wire().map_or("SYNC to last TPDO: no capture".to_string(), |w| sync_latency(&self.ids, w));
         let an = out.an.as_ref();
+        let cpu = match (&self.cpu0, &self.cpu1) {
+            (Some(a), Some(b)) => cpu::usage(a, b),
+            _ => "CPU not sampled".to_string(),
+        };
         match an {
             Some(an) => {
                 let whole = an.lateness_between(0, u64::MAX, 0);
                 c.info(
                     &format!("{name}/timing"),
-                    &format!("period {period_ms} ms; whole run: {}; {sync}", whole.figures()),
+                    &format!("period {period_ms} ms; whole run: {}; {sync}; {cpu}", whole.figures()),
                 );
             }
             None => {
                 let why = out.rec.as_ref().err().cloned().unwrap_or_default();
-                c.info(&format!("{name}/timing"), &format!("period {period_ms} ms; no recording ({why}); {sync}"));
+                c.info(
+                    &format!("{name}/timing"),
+                    &format!("period {period_ms} ms; no recording ({why}); {sync}; {cpu}"),
+                );
             }
         }
         let verdict = bringup.map(|(n, why)| self.judge_bringup(c, an, &n, why));
@@ -853,32 +883,35 @@ impl Run {
 
     fn cross_check(&self, wire: &[WireFrame], rec: &Recording, ending: Ending) -> Result<String, String> {
         let r = compare::compare(&self.ids, wire, &rec.frames, ending);
+        if r.ok() {
+            return Ok(r.line());
+        }
         // A recorder starved on the VM's one CPU drops records when its ring is full, and
-        // counts them (tandem_stats). A frame-for-frame match is then impossible (the match
-        // loses its place at each gap, and kernel timestamps pair with the wrong frames), but
-        // what must hold still can be checked: no frame the wire never had (every extra one
-        // has an equal frame further on), none from another node, and no more frames missing
-        // than the recorder declared lost.
+        // counts them (tandem_stats). The check still fails then: a count of dropped records
+        // (of every kind) cannot say which frames they were, so a loss the daemon did not count
+        // (its socket overflowing, 60 rx frames in one run) would hide under it. What can be
+        // said is said: whether the missing frames fit within the declared drops and whether
+        // every recorded frame is on the wire (no frame invented).
         let declared = ["dropped", "lost"]
             .iter()
             .filter_map(|k| rec.stats.get(*k).and_then(|v| v.parse::<u64>().ok()))
             .sum::<u64>();
-        if r.ok() {
-            Ok(r.line())
-        } else if declared > 0 && r.missing as u64 <= declared && r.extra == r.extra_further_on && r.recorded_other == 0
-        {
-            Ok(format!(
-                "{}; not frame for frame: {} missing, within the {declared} records the recorder declared dropped or lost; every recorded frame is on the wire",
-                r.line(),
-                r.missing
-            ))
+        let invented = r.extra - r.extra_further_on;
+        let note = if declared > 0 {
+            format!(
+                "; {} missing {} the {declared} records the recorder declared dropped or lost, {invented} recorded \
+                 frames with no equal on the wire",
+                r.missing,
+                if r.missing as u64 <= declared { "within" } else { "MORE THAN" }
+            )
         } else {
-            // Where it went wrong, for whoever reads the console (the VM's files are gone).
-            for line in compare::context(&self.ids, wire, &rec.frames, &r, 12, 24) {
-                println!("vcan-diag: {}: crosscheck: {line}", self.name);
-            }
-            Err(format!("{}; {}; {}", r.line(), recorder_losses(rec), r.problems.join("; ")))
+            String::new()
+        };
+        // Where it went wrong, for whoever reads the console (the VM's files are gone).
+        for line in compare::context(&self.ids, wire, &rec.frames, &r, 12, 24) {
+            println!("vcan-diag: {}: crosscheck: {line}", self.name);
         }
+        Err(format!("{}{note}; {}; {}", r.line(), recorder_losses(rec), r.problems.join("; ")))
     }
 
     /// A check on the drained capture and the recording; not judged (INFO) when the tier lost
