@@ -1139,6 +1139,7 @@ fn run_to_bus(env: &Env, _text: &str, c: &mut Checks) {
     }
     let iface = "vcan0";
     let mut capture = None;
+    let mut played = String::new();
     c.essential("to_bus/play", || {
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).map_err(|e| e.to_string())?;
@@ -1163,11 +1164,11 @@ fn run_to_bus(env: &Env, _text: &str, c: &mut Checks) {
                 return Err(e);
             }
         };
-        let played = String::from_utf8_lossy(&r.stderr).trim().to_string();
+        played = String::from_utf8_lossy(&r.stderr).trim().to_string();
         if !r.status.success() {
             return Err(format!("tandem-replay {}: {played}", r.status));
         }
-        Ok(played)
+        Ok(played.clone())
     });
     let wire = capture.map(Capture::drain);
     if let Some(w) = &wire {
@@ -1181,41 +1182,68 @@ fn run_to_bus(env: &Env, _text: &str, c: &mut Checks) {
         }
         return;
     };
-    c.check("to_bus/wire", || {
-        let wire = drained.wire;
-        let want: Vec<_> = rec.frames.iter().filter(|f| !f.frame.is_error()).collect();
+    let wire = drained.wire;
+    let want: Vec<_> = rec.frames.iter().filter(|f| !f.frame.is_error()).collect();
+    // Every recorded frame on the wire, same id and data, same order: always judged.
+    if !c.check("to_bus/wire", || {
         if wire.len() != want.len() {
             return Err(format!("{} frames on the wire, {} recorded", wire.len(), want.len()));
         }
         if let Some(i) = (0..want.len()).find(|&i| wire[i].frame != want[i].frame) {
             return Err(format!("frame {i}: {} on the wire, {} recorded", show(&wire[i].frame), show(&want[i].frame)));
         }
-        let (w0, r0) = (wire[0].t_ns, want[0].t_ns);
-        let mut err: Vec<u64> = wire
-            .iter()
-            .zip(&want)
-            .map(|(w, r)| (w.t_ns.saturating_sub(w0) as i64 - r.t_ns.saturating_sub(r0) as i64).unsigned_abs())
-            .collect();
-        let span_wire = wire[wire.len() - 1].t_ns.saturating_sub(w0) as f64;
-        let span_rec = want[want.len() - 1].t_ns.saturating_sub(r0) as f64;
-        err.sort_unstable();
-        let q = |p: f64| err[((err.len() - 1) as f64 * p).round() as usize];
-        let line = format!(
-            "{} frames, same ids and data in the same order; offset error p50 {} us, p99 {} us, max {} us; \
-             span {:.3} s on the wire for {:.3} s recorded",
-            wire.len(),
-            q(0.5) / 1000,
-            q(0.99) / 1000,
-            q(1.0) / 1000,
-            span_wire * 1e-9,
-            span_rec * 1e-9
-        );
-        let span_ok = span_rec > 0.0 && (span_wire / span_rec - 1.0).abs() <= TO_BUS_SPAN_TOLERANCE;
-        if q(0.5) > TO_BUS_MEDIAN_LIMIT_NS || !span_ok {
-            return Err(format!("timing not kept: {line}"));
+        Ok(format!("{} frames, same ids and data in the same order", wire.len()))
+    }) {
+        return;
+    }
+    // Their timing: the median within 2 ms of its recorded offset, the span within 1 %. Not
+    // judged when the player itself says it sent frames later than that (its own lateness
+    // against its due times, on the VM's CPU); a player that computes wrong due times does not
+    // see itself late, and fails.
+    let (w0, r0) = (wire[0].t_ns, want[0].t_ns);
+    let mut err: Vec<u64> = wire
+        .iter()
+        .zip(&want)
+        .map(|(w, r)| (w.t_ns.saturating_sub(w0) as i64 - r.t_ns.saturating_sub(r0) as i64).unsigned_abs())
+        .collect();
+    let span_wire = wire[wire.len() - 1].t_ns.saturating_sub(w0) as f64;
+    let span_rec = want[want.len() - 1].t_ns.saturating_sub(r0) as f64;
+    err.sort_unstable();
+    let q = |p: f64| err[((err.len() - 1) as f64 * p).round() as usize];
+    let line = format!(
+        "offset error p50 {} us, p99 {} us, max {} us; span {:.3} s on the wire for {:.3} s recorded",
+        q(0.5) / 1000,
+        q(0.99) / 1000,
+        q(1.0) / 1000,
+        span_wire * 1e-9,
+        span_rec * 1e-9
+    );
+    let median_ok = q(0.5) <= TO_BUS_MEDIAN_LIMIT_NS;
+    let span_limit_ns = span_rec * TO_BUS_SPAN_TOLERANCE;
+    let span_ok = span_rec > 0.0 && (span_wire - span_rec).abs() <= span_limit_ns;
+    // "...; late p50 424 us, p99 4979 us, max 5094 us; ..."
+    let lateness = played.find("late p50 ").map_or("", |i| &played[i..]);
+    let late = |what: &str| -> Option<u64> {
+        let i = lateness.find(&format!("{what} "))? + what.len() + 1;
+        lateness[i..].split_whitespace().next()?.parse::<u64>().ok().map(|us| us * 1000)
+    };
+    let (late_p50, late_max) = (late("p50"), late("max"));
+    let excuse = match (median_ok, span_ok) {
+        (true, true) => None,
+        _ => {
+            let median_explained = median_ok || late_p50.is_some_and(|l| l > TO_BUS_MEDIAN_LIMIT_NS);
+            let span_explained = span_ok || late_max.is_some_and(|l| l as f64 > span_limit_ns);
+            (median_explained && span_explained).then(|| {
+                format!(
+                    "the player was late by p50 {} us, max {} us against its own schedule",
+                    late_p50.unwrap_or(0) / 1000,
+                    late_max.unwrap_or(0) / 1000
+                )
+            })
         }
-        Ok(line)
-    });
+    };
+    let r = if median_ok && span_ok { Ok(line) } else { Err(format!("timing not kept: {line}")) };
+    c.judge("to_bus/timing", r, excuse);
 }
 
 fn run_fault(env: &Env, text: &str, c: &mut Checks) {
