@@ -73,8 +73,12 @@ impl SimClock {
     /// The most the simulation catches up on by running flat out after a stall.
     pub const CATCH_UP_NS: u64 = 20_000_000;
 
+    /// Starts at the current CLOCK_MONOTONIC time, so the simulated times in a recording sit
+    /// on the same scale as what other threads stamp with the real clock (the API's request
+    /// log); a recording mixing a 0-based simulated clock with monotonic times rotated its
+    /// segment as soon as the machine had been up for `rotate_s`.
     pub fn new() -> Self {
-        Self::default()
+        Self { now_ns: monotonic_now_ns(), ..Self::default() }
     }
 
     /// Wall-clock time the simulation has fallen behind real time since it started, ns.
