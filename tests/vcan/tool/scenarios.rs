@@ -1118,8 +1118,22 @@ fn run_term(env: &Env, text: &str, c: &mut Checks) {
         let is_err = |f: &tandem_drivers::Frame| f.is_error();
         let on_wire = wire.iter().filter(|w| is_err(&w.frame)).count();
         let recorded: Vec<_> = rec.frames.iter().filter(|f| is_err(&f.frame)).collect();
+        // The frame's record can be among those a starved recorder dropped (counted); the
+        // daemon still saw it if its `bus_error_frame` event is in the recording.
+        let event = rec.events.iter().any(|e| e["kind"] == "bus_error_frame");
+        if on_wire == 1 && recorded.is_empty() && event {
+            return Ok(format!(
+                "the injected error frame reached the daemon (its bus_error_frame event is recorded; the frame's own \
+                 record was among the dropped: {})",
+                recorder_losses(rec)
+            ));
+        }
         if on_wire != 1 || recorded.len() != 1 || recorded[0].direction != Direction::Rx {
-            return Err(format!("{on_wire} error frames on the wire, {} in the recording", recorded.len()));
+            return Err(format!(
+                "{on_wire} error frames on the wire, {} in the recording, bus_error_frame event {}",
+                recorded.len(),
+                if event { "recorded" } else { "absent" }
+            ));
         }
         Ok(format!(
             "the injected {} reached the daemon's socket (error mask) and was recorded as rx; \
