@@ -11,6 +11,9 @@ pub trait Clock {
     fn wait_until(&mut self, t_ns: u64);
     /// True for the stepped clock: timing figures are then not measured.
     fn is_stepped(&self) -> bool;
+    /// The runner is about to wait for the deadline of run cycle `cycle` (the number its cycle
+    /// record will carry). Only replay's clock uses it, to wake where the recorded run woke.
+    fn entering_cycle(&mut self, _cycle: u64) {}
 }
 
 /// The real-time clock.

@@ -519,11 +519,29 @@ impl fmt::Display for Summary {
 #[derive(Debug, Clone)]
 pub struct ReplayClock {
     now_ns: Arc<AtomicU64>,
+    /// Run cycles that woke late in the recording: cycle number -> deadlines it skipped, and
+    /// the period, so the replay wakes as late (its deadlines, and what depends on them such
+    /// as the output's speed, then follow the run's).
+    skips: std::collections::HashMap<u64, u64>,
+    period_ns: u64,
+    pending_skip: u64,
 }
 
 impl ReplayClock {
     pub fn new(start_ns: u64) -> Self {
-        Self { now_ns: Arc::new(AtomicU64::new(start_ns)) }
+        Self { now_ns: Arc::new(AtomicU64::new(start_ns)), skips: Default::default(), period_ns: 0, pending_skip: 0 }
+    }
+
+    /// Wake `skipped_deadlines` periods late in the cycles whose record says so.
+    pub fn with_skips(mut self, rec: &Recording, period_ns: u64) -> Self {
+        self.period_ns = period_ns;
+        self.skips = rec
+            .cycles
+            .iter()
+            .filter_map(|c| Some((c["cycle"].as_u64()?, c.get("skipped_deadlines")?.as_u64()?)))
+            .filter(|(_, k)| *k > 0)
+            .collect();
+        self
     }
 }
 
@@ -532,7 +550,11 @@ impl Clock for ReplayClock {
         self.now_ns.load(Ordering::Relaxed)
     }
     fn wait_until(&mut self, t_ns: u64) {
-        self.now_ns.fetch_max(t_ns, Ordering::Relaxed);
+        let late = std::mem::take(&mut self.pending_skip) * self.period_ns;
+        self.now_ns.fetch_max(t_ns + late, Ordering::Relaxed);
+    }
+    fn entering_cycle(&mut self, cycle: u64) {
+        self.pending_skip = self.skips.get(&cycle).copied().unwrap_or(0);
     }
     fn is_stepped(&self) -> bool {
         true
@@ -1035,7 +1057,7 @@ pub fn verify(
     }
 
     let rx: Vec<RecordedFrame> = rec.frames.iter().filter(|f| f.direction == Direction::Rx).copied().collect();
-    let clock = ReplayClock::new(start_time(rec, cfg.daemon.period_ns));
+    let clock = ReplayClock::new(start_time(rec, cfg.daemon.period_ns)).with_skips(rec, cfg.daemon.period_ns);
     let stop = Arc::new(AtomicBool::new(false));
     let slack = if stepped { 0 } else { cfg.daemon.period_ns.saturating_sub(1) };
     let refused: Vec<(u64, Frame, SendError)> = rec

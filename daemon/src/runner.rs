@@ -1246,6 +1246,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         while let Some(cmd) = self.reloads.as_mut().and_then(|c| c.pop().ok()) {
             self.handle_command(cmd);
         }
+        self.clock.entering_cycle(self.cycle);
         let t = self.sync_and_collect();
         // Sends refused since the last check (last cycle's RPDOs, this SYNC): a full queue
         // explains missing TPDOs, so it is judged first.

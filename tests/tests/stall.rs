@@ -196,3 +196,42 @@ fn the_stall_limit_is_configured_in_milliseconds() {
         assert!(e.contains("supervision.stall_limit_ms") && e.lines().count() == 1, "{bad}: {e}");
     }
 }
+
+/// Replay wakes where the recorded run woke: a stepped recording with stalls (skipped
+/// deadlines in its cycle records) verifies byte for byte, times included, so the decisions
+/// that depend on the deadlines (the output's speed for `overspeed`) are taken again alike.
+#[test]
+fn a_recording_with_skipped_deadlines_replays_byte_for_byte() {
+    use tandem_daemon::recorder::RecorderConfig;
+    use tandem_daemon::{recording, replay};
+    let cfg = config(Policy::StopAll, "");
+    let path = std::env::temp_dir().join(format!("tandem-stall-replay-{}.mcap", std::process::id()));
+    let (mut sink, rec) = recorder::start(RecorderConfig::new(&path), &[("config_toml", &cfg.text)]).unwrap();
+    sink.set_lossless(true);
+    let stall_ns = Rc::new(Cell::new(0));
+    let clock = StallClock { inner: StepClock::new(), stall_ns: Rc::clone(&stall_ns) };
+    let mut r = embedded::runner(&cfg, clock, Some(3)).unwrap().with_recorder(sink);
+    r.bring_up().unwrap();
+    assert!(r.set_target(60f64.to_radians()));
+    for k in 0..600u64 {
+        if k % 37 == 5 {
+            // Whole periods: a stepped record carries no wake-up lateness (0 under stepped time),
+            // only the deadlines skipped.
+            stall_ns.set((1 + k % 2) * PERIOD_NS);
+        }
+        r.run_cycle();
+    }
+    assert!(r.timing().skipped_deadlines > 20, "{:?}", r.timing());
+    assert_eq!(r.last_fault(), None);
+    r.stop_and_disable();
+    r.shutdown();
+    drop(r);
+    rec.finish().unwrap();
+    let file = recording::read(&path).unwrap();
+    let skipped: u64 = file.cycles.iter().filter_map(|c| c.get("skipped_deadlines").and_then(|v| v.as_u64())).sum();
+    assert!(skipped > 20);
+    let report = replay::verify(&file, None, &mut |_, _| {}).unwrap();
+    eprintln!("{skipped} skipped deadlines in the recording; {report}");
+    assert!(report.passed(), "{report}");
+    std::fs::remove_file(&path).ok();
+}
