@@ -1777,6 +1777,13 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             self.axis_state = AxisState::ShuttingDown;
         }
         let zero = [0.0; MAX_DRIVES];
+        // Not enabled: every drive already has Disable voltage and zero torque, so the rest of
+        // the shutdown may wait for the recorder (see below).
+        if self.axis_state != AxisState::ShuttingDown
+            && let Some(s) = self.sink.as_mut()
+        {
+            s.set_lossless(true);
+        }
         // One cycle of zero torque while still enabled, so the torque falls before the bridge
         // opens.
         if self.axis_state == AxisState::ShuttingDown {
