@@ -69,6 +69,24 @@ fn every_bus_frame_is_recorded_exactly_once_in_order() {
     std::fs::remove_file(&path).ok();
 }
 
+/// FNV-1a 64 over every message's topic, log time, sequence and data, in file order.
+fn digest(messages: &[recording::RawMessage]) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut eat = |bytes: &[u8]| {
+        for &b in bytes {
+            h ^= u64::from(b);
+            h = h.wrapping_mul(0x0100_0000_01b3);
+        }
+    };
+    for m in messages {
+        eat(m.topic.as_bytes());
+        eat(&m.log_time.to_le_bytes());
+        eat(&m.sequence.to_le_bytes());
+        eat(&m.data);
+    }
+    format!("fnv1a64:{h:016x}")
+}
+
 #[test]
 fn two_stepped_runs_with_one_seed_record_identical_messages() {
     let (a, b, c) = (temp("det-a"), temp("det-b"), temp("det-c"));
@@ -84,6 +102,9 @@ fn two_stepped_runs_with_one_seed_record_identical_messages() {
         assert_eq!(x, y, "message {i} differs");
     }
     assert_ne!(ra.messages, rc.messages, "another seed gives another run");
+    // The digest of the whole message stream (topic, log time, sequence, bytes), printed so a
+    // restructuring can show its recordings are unchanged (`--nocapture`; issue 16).
+    println!("messages {}: {}", ra.messages.len(), digest(&ra.messages));
     for p in [a, b, c] {
         std::fs::remove_file(&p).ok();
     }
