@@ -647,7 +647,7 @@ impl CanBus for ReplayBus {
                 Err(match why {
                     SendError::TxQueueFull => BusError::TxQueueFull(f),
                     SendError::BusOff => BusError::BusOff,
-                    SendError::Other => BusError::Io { iface: "replay".into(), errno: 0, message: "recorded".into() },
+                    SendError::Other => BusError::Io { iface: "replay".into(), errno: 0 },
                 })
             }
             _ => {

@@ -17,7 +17,7 @@ pub mod rng;
 pub mod socketcan_bus;
 pub mod units;
 
-pub use bus::{BusError, CanBus, IdFilter, MemBus, MemEndpoint, Received, TxOrder};
+pub use bus::{BusError, CanBus, IdFilter, IfName, MemBus, MemEndpoint, Received, TxOrder};
 pub use cia301::DecodeError;
 pub use frame::Frame;
 pub use units::{EncoderCounts, NodeId, PerMille};

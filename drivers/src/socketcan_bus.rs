@@ -28,7 +28,7 @@ use nix::poll::{PollFd, PollFlags, ppoll};
 use nix::sys::time::TimeSpec;
 use socketcan::{CanFilter, CanFrame, CanSocket, EmbeddedFrame, Socket, SocketOptions};
 
-use crate::bus::{BusError, CanBus, IdFilter, Received};
+use crate::bus::{BusError, CanBus, IdFilter, IfName, Received};
 use crate::clock::monotonic_now_ns;
 use crate::frame::Frame;
 
@@ -39,14 +39,15 @@ const ERR_MASK_ALL: u32 = 0x1FFF_FFFF;
 #[derive(Debug)]
 pub struct SocketCanBus {
     sock: CanSocket,
-    iface: String,
+    iface: IfName,
 }
 
 impl SocketCanBus {
     /// Open `iface` with kernel acceptance `filters` (empty = everything) and, if
     /// `error_frames`, all error classes reported as error frames.
     pub fn open(iface: &str, filters: &[IdFilter], error_frames: bool) -> Result<SocketCanBus, BusError> {
-        let err = |e: io::Error| map_error(iface, &e, None);
+        let name = IfName::new(iface);
+        let err = |e: io::Error| error_from_io(name, &e, None);
         let sock = CanSocket::open(iface).map_err(err).map_err(kernel_first)?;
         if !filters.is_empty() {
             let kernel: Vec<CanFilter> = filters.iter().map(|f| CanFilter::new(f.id, f.mask)).collect();
@@ -58,11 +59,11 @@ impl SocketCanBus {
         sock.set_recv_timestamp(true).map_err(err)?;
         sock.set_nonblocking(true).map_err(err)?;
         enlarge_receive_buffer(&sock);
-        Ok(SocketCanBus { sock, iface: iface.to_string() })
+        Ok(SocketCanBus { sock, iface: name })
     }
 
     pub fn iface(&self) -> &str {
-        &self.iface
+        self.iface.as_str()
     }
 
     /// One non-blocking read: `Ok(None)` when the queue is empty.
@@ -78,7 +79,7 @@ impl SocketCanBus {
                 // A datagram that is not one classic frame (cannot happen on a non-FD socket):
                 // it is consumed, skip it.
                 Err(e) if e.kind() == io::ErrorKind::InvalidData => continue,
-                Err(e) => return Err(map_error(&self.iface, &e, None)),
+                Err(e) => return Err(error_from_io(self.iface, &e, None)),
             }
         }
     }
@@ -91,7 +92,7 @@ impl CanBus for SocketCanBus {
             match self.sock.write_frame(&cf) {
                 Ok(()) => return Ok(()),
                 Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
-                Err(e) => return Err(map_error(&self.iface, &e, Some(*frame))),
+                Err(e) => return Err(error_from_io(self.iface, &e, Some(*frame))),
             }
         }
     }
@@ -109,7 +110,7 @@ impl CanBus for SocketCanBus {
             let mut fds = [PollFd::new(self.sock.as_fd(), PollFlags::POLLIN)];
             match ppoll(&mut fds, Some(wait), None) {
                 Ok(_) | Err(Errno::EINTR) => continue,
-                Err(e) => return Err(map_error(&self.iface, &io::Error::from(e), None)),
+                Err(e) => return Err(error_from_errno(self.iface, e as i32, None)),
             }
         }
     }
@@ -155,14 +156,20 @@ fn from_socketcan(cf: &CanFrame) -> Frame {
     f
 }
 
-/// Map an OS error to the bus error the daemon reacts to.
-fn map_error(iface: &str, e: &io::Error, frame: Option<Frame>) -> BusError {
-    match (e.raw_os_error(), frame) {
-        (Some(libc::EAFNOSUPPORT), _) => BusError::NoKernelSupport,
-        (Some(libc::ENODEV), _) => BusError::NoSuchInterface(iface.to_string()),
-        (Some(libc::ENOBUFS | libc::EAGAIN), Some(f)) => BusError::TxQueueFull(f),
-        (Some(libc::ENETDOWN), _) => BusError::BusOff,
-        (errno, _) => BusError::Io { iface: iface.to_string(), errno: errno.unwrap_or(0), message: e.to_string() },
+fn error_from_io(iface: IfName, e: &io::Error, frame: Option<Frame>) -> BusError {
+    error_from_errno(iface, e.raw_os_error().unwrap_or(0), frame)
+}
+
+/// Map an OS error (errno; `frame` is the one a failed send tried) to the bus error the daemon
+/// reacts to. Allocation-free: this runs on the control thread. Public so that test doubles of a
+/// failing SocketCAN bus give exactly what this backend gives.
+pub fn error_from_errno(iface: IfName, errno: i32, frame: Option<Frame>) -> BusError {
+    match (errno, frame) {
+        (libc::EAFNOSUPPORT, _) => BusError::NoKernelSupport,
+        (libc::ENODEV, _) => BusError::NoSuchInterface(iface),
+        (libc::ENOBUFS | libc::EAGAIN, Some(f)) => BusError::TxQueueFull(f),
+        (libc::ENETDOWN, _) => BusError::BusOff,
+        (errno, _) => BusError::Io { iface, errno },
     }
 }
 
@@ -225,11 +232,7 @@ mod tests {
     fn open_gives_the_one_error_the_kernels_af_can_and_can_raw_support_implies() {
         let kernel = kernel_can_raw();
         let vcan0_exists = std::path::Path::new("/sys/class/net/vcan0").exists();
-        let no_raw = |iface: &str| BusError::Io {
-            iface: iface.to_string(),
-            errno: libc::EPROTONOSUPPORT,
-            message: io::Error::from_raw_os_error(libc::EPROTONOSUPPORT).to_string(),
-        };
+        let no_raw = |iface: &str| BusError::Io { iface: iface.into(), errno: libc::EPROTONOSUPPORT };
         eprintln!("kernel: {kernel:?}, vcan0 exists: {vcan0_exists}");
 
         let vcan0 = SocketCanBus::open("vcan0", &[IdFilter::exact(0x181)], true).map(|b| b.iface().to_string());
@@ -259,12 +262,24 @@ mod tests {
     #[test]
     fn errno_mapping() {
         let f = Frame::new(0x201, &[1]).unwrap();
-        let e = |n| io::Error::from_raw_os_error(n);
-        assert_eq!(map_error("can0", &e(97), None), BusError::NoKernelSupport);
-        assert_eq!(map_error("can0", &e(19), None), BusError::NoSuchInterface("can0".into()));
-        assert_eq!(map_error("can0", &e(105), Some(f)), BusError::TxQueueFull(f));
-        assert_eq!(map_error("can0", &e(100), Some(f)), BusError::BusOff);
-        assert!(matches!(map_error("can0", &e(1), None), BusError::Io { errno: 1, .. }));
+        let can0 = IfName::new("can0");
+        assert_eq!(error_from_errno(can0, 97, None), BusError::NoKernelSupport);
+        assert_eq!(error_from_errno(can0, 19, None), BusError::NoSuchInterface("can0".into()));
+        assert_eq!(error_from_errno(can0, 105, Some(f)), BusError::TxQueueFull(f));
+        assert_eq!(error_from_errno(can0, 100, Some(f)), BusError::BusOff);
+        assert_eq!(error_from_errno(can0, 1, None), BusError::Io { iface: can0, errno: 1 });
+        let e = io::Error::from_raw_os_error(libc::EIO);
+        assert_eq!(error_from_io(can0, &e, None), BusError::Io { iface: can0, errno: libc::EIO });
+    }
+
+    #[test]
+    fn an_io_error_reads_as_before_and_names_fit_inline() {
+        let e = BusError::Io { iface: "can0".into(), errno: libc::EIO };
+        let os = io::Error::from_raw_os_error(libc::EIO);
+        assert_eq!(e.to_string(), format!("CAN I/O error on 'can0': {os} (errno 5)"));
+        assert_eq!(BusError::NoSuchInterface("vcan0".into()).to_string(), "CAN interface 'vcan0' does not exist");
+        assert_eq!(IfName::new("a-very-long-interface-name").as_str(), "a-very-long-int");
+        assert_eq!(IfName::new("ééééééééé").as_str(), "ééééééé");
     }
 
     #[test]
