@@ -1,14 +1,17 @@
 //! The embedded emulator: with no `[bus]` in the config, the daemon runs the plant of the
 //! config's `[plant]` section in its own control thread, on an in-memory bus, advanced exactly
 //! to each cycle's SYNC. The daemon still speaks only CANopen frames to it.
+//!
+//! Not part of `crate::cycle`: it is one adapter plugged into the runner (its bus and its
+//! [`CoSim`]), built only with the `sim` feature; the cycle must not depend on it.
 
 use tandem_drivers::{CanBus, MemBus, MemEndpoint};
 use tandem_sim::config::{PlantConfig, plant_from_file_text, render};
 use tandem_sim::emulator::Emulator;
 
-use crate::clock::Clock;
 use crate::config::{Config, ConfigError};
-use crate::runner::{CoSim, RunError, Runner};
+use crate::cycle::clock::Clock;
+use crate::cycle::{CoSim, RunError, Runner};
 
 /// The emulator and its bus endpoint.
 #[derive(Debug)]
@@ -122,7 +125,7 @@ pub fn runner<C: Clock>(
     clock: C,
     seed: Option<u64>,
 ) -> Result<Runner<MemEndpoint, C, EmbeddedSim>, RunError> {
-    let mut plant = plant_for(cfg).map_err(|e| RunError::BringUp { node: 0, message: e.0 })?;
+    let mut plant = plant_for(cfg).map_err(|e| RunError::Plant(e.0))?;
     if let Some(s) = seed {
         plant.seed = s;
     }
@@ -137,7 +140,7 @@ pub fn runner_on<C: Clock>(
     plant: &PlantConfig,
     bus: &MemBus,
 ) -> Result<Runner<MemEndpoint, C, EmbeddedSim>, RunError> {
-    let emu = Emulator::new(plant).map_err(|message| RunError::BringUp { node: 0, message })?;
+    let emu = Emulator::new(plant).map_err(RunError::Plant)?;
     // Each emulated device has its own controller: their frames arbitrate by identifier.
     let mut ep = bus.endpoint();
     ep.set_tx_order(tandem_drivers::TxOrder::ById);

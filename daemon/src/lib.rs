@@ -1,22 +1,27 @@
 //! tandem-daemon: the control side of tandem.
 //!
 //! `tandemd` drives two or more torque-mode servo drives on one geared output. The control law
-//! ([`control`]) is pure; the cycle runner ([`runner`]) owns the bus and the clock; the API
+//! ([`control`]) is pure; the cycle runner ([`cycle`]) owns the bus and the clock; the API
 //! ([`api`]) and the recorder ([`recorder`]) run on their own threads and meet the control
 //! thread only through bounded lock-free queues carrying the plain records of [`telemetry`].
 
 pub mod api;
 pub mod calibration;
-pub mod clock;
-pub mod cob;
 pub mod config;
 pub mod control;
+pub mod cycle;
 #[cfg(feature = "sim")]
 pub mod embedded;
 pub mod playback;
 pub mod recorder;
 pub mod recording;
 pub mod replay;
-pub mod runner;
 pub mod service_config;
 pub mod telemetry;
+
+// transitional (issue 16 merge): the old paths of the modules now under `cycle`.
+pub use crate::cycle::clock;
+// transitional (issue 16 merge)
+pub use crate::cycle::cob;
+// transitional (issue 16 merge)
+pub use crate::cycle::runner;

@@ -277,6 +277,12 @@ pub enum FaultCode {
 }
 
 impl FaultCode {
+    /// Faults that leave nothing to hold with (no bus, a thread that cannot keep time, a law
+    /// or an output out of bounds): the axis stops, whatever the policy.
+    pub fn is_critical(self) -> bool {
+        matches!(self, Self::BusOff | Self::TxQueueFull | Self::ControlStalled | Self::LawNotFinite | Self::Overspeed)
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             Self::TpdoTimeout => "tpdo_timeout",

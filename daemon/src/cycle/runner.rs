@@ -1,0 +1,695 @@
+//! The cycle runner: one control thread owns the bus, the clock and the control law.
+//!
+//! One cycle (period T): wake at the absolute deadline, send SYNC, let an in-process emulator
+//! run (if any), collect the TPDOs until all have come or the receive window closes, take new
+//! commands, supervise, run the control law, send one RPDO per drive, then hand the cycle's
+//! frames and state to the recorder and the API through bounded lock-free queues. Nothing here
+//! allocates, blocks on another thread or formats text once the axis is running.
+//!
+//! The runner keeps the cycle and the frame I/O; it owns the parts that decide: the bring-up
+//! ([`BringUp`]: SDO checks and settings, NMT), the supervision and its fault policies
+//! ([`Supervisor`]), the transitions ([`Transitions`]: enable, ramps, slew) and the health
+//! counters and status ([`Counters`], [`HealthMonitor`], [`Publisher`]). Shutdown: torque to
+//! zero, Disable voltage until every drive reports Switch on disabled, consumer off, NMT
+//! pre-operational. On any fault: what the policy says, torque off at worst.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use tandem_drivers::cia301::{self, CobKind, NmtCommand, NmtState};
+use tandem_drivers::cia402::{self, Controlword, DriveRpdo, DriveTpdo, State402, Statusword};
+use tandem_drivers::cia406::{self, EncoderTpdo};
+use tandem_drivers::units::{NodeId, PerMille};
+use tandem_drivers::{BusError, CanBus, Frame, Received};
+
+use super::bringup::{self, BringUp, DeviceError, DriveParams, ENCODER, Outbox, Progress, SLOTS};
+use super::clock::{Clock, Schedule};
+use super::health::{Counters, HealthMonitor, Publisher};
+use super::supervision::{Limits, Member, Reaction, Sample, Supervisor};
+use super::transitions::Transitions;
+use crate::config::Config;
+use crate::control::{Controller, Inputs};
+use crate::recorder::RecordSink;
+use crate::telemetry::{
+    AxisState, Command, CommandRecord, CycleRecord, Direction, DriveCycle, DriveStatus, Event, EventKind, FaultCode,
+    FrameRecord, LatenessHistogram, MAX_DRIVES, Mode, Policy, Record, RecordingStatus, SendError, SendFailure,
+    StatusSnapshot, TimingSnapshot,
+};
+
+pub use super::supervision::LATE_ALARM_CYCLES;
+
+mod api;
+mod commands;
+mod faults;
+mod lifecycle;
+mod status;
+
+/// Something that runs alongside the bus in the control thread: the embedded emulator.
+pub trait CoSim {
+    /// Let the co-simulation catch up to `now_ns` and answer what is on the bus.
+    fn poll(&mut self, now_ns: u64);
+}
+
+/// No co-simulation (hardware).
+#[derive(Debug, Default)]
+pub struct NoSim;
+
+impl CoSim for NoSim {
+    fn poll(&mut self, _now_ns: u64) {}
+}
+
+/// Why the runner could not start or had to stop. Plain values: the text is made where the
+/// error is displayed, off the control thread.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RunError {
+    #[error("{0}")]
+    BringUp(#[from] DeviceError),
+    #[error("bring-up timed out: {0}")]
+    BringUpTimeout(Progress),
+    #[error("bring-up timed out: ramp-in ended in {}", .0.name())]
+    RampIn(AxisState),
+    /// The embedded emulator's plant could not be built (startup, not the control thread).
+    #[error("bring-up: node 0: {0}")]
+    Plant(String),
+    #[error("bus: {0}")]
+    Bus(#[from] BusError),
+    #[error("bad node id in config: {0}")]
+    Node(u8),
+}
+
+/// A drive of the axis, as the cycle last saw it.
+#[derive(Debug, Clone, Copy)]
+struct DriveSlot {
+    node: NodeId,
+    gear_ratio: f64,
+    /// What the drive said at bring-up.
+    params: DriveParams,
+    state: State402,
+    position_rad: f64,
+    torque_actual_nm: f64,
+    torque_cmd_nm: f64,
+    /// The TPDO answering this cycle's SYNC came in its window.
+    fresh: bool,
+    /// The TPDO answering the previous SYNC came after its window (queued when this cycle began).
+    late: bool,
+    last_emcy: Option<u16>,
+}
+
+impl DriveSlot {
+    fn sample(&self) -> Sample {
+        Sample { node: self.node.get(), fresh: self.fresh, late: self.late }
+    }
+}
+
+/// The output encoder, as the cycle last saw it.
+#[derive(Debug, Clone, Copy)]
+struct EncoderSlot {
+    node: NodeId,
+    counts_per_rev: u32,
+    position_rad: f64,
+    fresh: bool,
+    late: bool,
+    seen: bool,
+}
+
+impl EncoderSlot {
+    fn sample(&self) -> Sample {
+        Sample { node: self.node.get(), fresh: self.fresh, late: self.late }
+    }
+}
+
+/// Settings of the cycle itself, from the config.
+#[derive(Debug, Clone, Copy)]
+struct Timing {
+    window_ns: u64,
+    heartbeat_ns: u64,
+    bringup_timeout_ns: u64,
+    in_position_rad: f64,
+    master: NodeId,
+}
+
+/// How long the output must stay within tolerance before the axis reports in position.
+const IN_POSITION_SETTLE_NS: u64 = 50_000_000;
+
+/// The control thread's state.
+pub struct Runner<B: CanBus, C: Clock, S: CoSim> {
+    bus: B,
+    clock: C,
+    sim: S,
+    ctl: Controller,
+    timing: Timing,
+    schedule: Schedule,
+    drives: [Option<DriveSlot>; MAX_DRIVES],
+    n: usize,
+    encoder: EncoderSlot,
+    bringup: BringUp,
+    supervisor: Supervisor,
+    transitions: Transitions,
+    counters: Counters,
+    health: HealthMonitor,
+    publisher: Publisher,
+    sink: Option<RecordSink>,
+    commands: Option<rtrb::Consumer<Command>>,
+    /// A second command ring, for the daemon's own reloads (SIGHUP) beside the API's.
+    reloads: Option<rtrb::Consumer<Command>>,
+    cycle: u64,
+    next_heartbeat_ns: u64,
+    axis_state: AxisState,
+    last_fault: Option<(u8, FaultCode)>,
+    /// `handle` is taking the frames queued before this cycle's SYNC: TPDOs among them are late.
+    taking_late: bool,
+    /// Configured mode (what enable and reset return to).
+    mode: Mode,
+    /// eps(y*) and delta(y*) tables, if the axis is calibrated.
+    calibration: Option<crate::calibration::Table>,
+    /// Consecutive cycles with the output within the in-position tolerance.
+    in_tolerance_cycles: u32,
+    last_error_class: u32,
+}
+
+impl<B: CanBus, C: Clock, S: CoSim> std::fmt::Debug for Runner<B, C, S> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Runner").field("cycle", &self.cycle).field("axis_state", &self.axis_state).finish()
+    }
+}
+
+fn node(id: u8) -> Result<NodeId, RunError> {
+    NodeId::new(id).map_err(|_| RunError::Node(id))
+}
+
+impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
+    pub fn new(cfg: &Config, bus: B, clock: C, sim: S) -> Result<Self, RunError> {
+        let mut drives = [None; MAX_DRIVES];
+        let mut torque_limit_nm = [0.0; MAX_DRIVES];
+        let mut loss_coeff = [0.0; MAX_DRIVES];
+        for (i, d) in cfg.axis.drives.iter().enumerate().take(MAX_DRIVES) {
+            drives[i] = Some(DriveSlot {
+                node: node(d.node_id)?,
+                gear_ratio: d.gear_ratio,
+                params: DriveParams::default(),
+                state: State402::NotReadyToSwitchOn,
+                position_rad: 0.0,
+                torque_actual_nm: 0.0,
+                torque_cmd_nm: 0.0,
+                fresh: false,
+                late: false,
+                last_emcy: None,
+            });
+            torque_limit_nm[i] = d.torque_limit_nm;
+            loss_coeff[i] = d.motor_resistance_ohm / (d.gear_ratio * d.motor_torque_constant_nm_per_a).powi(2);
+        }
+        let n = cfg.axis.drives.len().min(MAX_DRIVES);
+        let enc_node = node(cfg.axis.output_encoder.node_id)?;
+        let s = &cfg.supervision;
+        let master = node(cfg.daemon.node_id)?;
+        let timing = Timing {
+            window_ns: s.receive_window_ns,
+            heartbeat_ns: u64::from(cfg.daemon.heartbeat_ms) * 1_000_000,
+            bringup_timeout_ns: s.bringup_timeout_ns,
+            in_position_rad: f64::from(cfg.axis.in_position_counts) * cfg.output_count_rad(),
+            master,
+        };
+        let settings = bringup::Settings {
+            master,
+            consumer_timeout_ms: s.drive_heartbeat_timeout_ms,
+            abort_option: s.abort_connection_option,
+        };
+        let bringup = BringUp::new(settings, drives.iter().flatten().map(|d| (d.node, d.gear_ratio)), enc_node);
+        let limits = Limits {
+            missed_limit: s.missed_cycles_limit,
+            stall_limit: s.stall_limit_cycles,
+            overspeed_rad_s: s.overspeed_limit_rad_s,
+            following_limit_rad: s.following_error_limit_rad,
+            encoder_mismatch_limit_rad: s.encoder_mismatch_limit_rad,
+            device_hb_timeout_ns: s.device_heartbeat_timeout_ns,
+        };
+        let ramp_step = if s.preload_ramp_ns == 0 {
+            1.0
+        } else {
+            (cfg.daemon.period_ns as f64 / s.preload_ramp_ns as f64).min(1.0)
+        };
+        let start = clock.now_ns();
+        Ok(Self {
+            bus,
+            clock,
+            sim,
+            ctl: Controller::new(cfg.control, 0.0),
+            timing,
+            schedule: Schedule::new(cfg.daemon.period_ns, start),
+            drives,
+            n,
+            encoder: EncoderSlot {
+                node: enc_node,
+                counts_per_rev: cfg.axis.output_encoder.counts_per_rev,
+                position_rad: 0.0,
+                fresh: false,
+                late: false,
+                seen: false,
+            },
+            bringup,
+            supervisor: Supervisor::new(limits, s.policy, n, start),
+            transitions: Transitions::new(n, ramp_step, torque_limit_nm),
+            counters: Counters::default(),
+            health: HealthMonitor::new(loss_coeff, torque_limit_nm, s.torque_difference_limit_nm),
+            publisher: Publisher::default(),
+            sink: None,
+            commands: None,
+            reloads: None,
+            cycle: 0,
+            next_heartbeat_ns: start,
+            axis_state: AxisState::Starting,
+            last_fault: None,
+            taking_late: false,
+            mode: cfg.axis.mode,
+            calibration: cfg.calibration.clone(),
+            in_tolerance_cycles: 0,
+            last_error_class: 0,
+        })
+    }
+
+    // ---- frame I/O ----
+
+    fn now(&self) -> u64 {
+        self.clock.now_ns()
+    }
+
+    fn record(&mut self, r: Record) {
+        if let Some(s) = self.sink.as_mut() {
+            s.push(r);
+        }
+    }
+
+    fn event(&mut self, kind: EventKind) {
+        let t_ns = self.now();
+        self.record(Record::Event(Event { t_ns, kind }));
+    }
+
+    /// Send `frame`; a refusal is recorded and counted (the error is a plain value: nothing
+    /// here formats or allocates), bus-off faults the axis.
+    fn send(&mut self, frame: Frame) {
+        let t_ns = self.now();
+        let failed = |error| Record::SendFailed(SendFailure { t_ns, frame, error });
+        match self.bus.send(&frame) {
+            Ok(()) => {
+                self.record(Record::Frame(FrameRecord { t_ns, direction: Direction::Tx, frame, kernel_ts_ns: None }))
+            }
+            Err(BusError::BusOff) => {
+                self.record(failed(SendError::BusOff));
+                self.counters.tx_errors += 1;
+                self.fault(0, FaultCode::BusOff);
+            }
+            Err(BusError::TxQueueFull(_)) => {
+                self.record(failed(SendError::TxQueueFull));
+                self.counters.tx_errors += 1;
+                self.counters.tx_full_total += 1;
+                self.supervisor.send_refused();
+            }
+            Err(_) => {
+                self.record(failed(SendError::Other));
+                self.counters.tx_errors += 1;
+            }
+        }
+    }
+
+    fn send_all(&mut self, out: Outbox) {
+        for f in out.frames() {
+            self.send(*f);
+        }
+    }
+
+    fn send_heartbeat_if_due(&mut self) {
+        let now = self.now();
+        if self.timing.heartbeat_ns > 0 && now >= self.next_heartbeat_ns {
+            self.next_heartbeat_ns = now + self.timing.heartbeat_ns;
+            let state =
+                if self.axis_state == AxisState::Starting { NmtState::PreOperational } else { NmtState::Operational };
+            self.send(cia301::encode_heartbeat(self.timing.master, state));
+        }
+    }
+
+    /// Wait for the next deadline; returns it. A thread that overran serves the deadline it
+    /// woke for and skips the ones that passed as well (see [`Schedule::woke`]).
+    fn wait_next(&mut self) -> u64 {
+        self.clock.wait_until(self.schedule.next_ns());
+        let now = self.now();
+        let wake = self.schedule.woke(now);
+        self.counters.woke(wake.skipped);
+        wake.deadline_ns
+    }
+
+    /// Take everything the bus has until all TPDOs of this cycle came or `deadline` passed.
+    fn collect(&mut self, deadline: u64, want_tpdos: bool) {
+        loop {
+            if want_tpdos && self.all_fresh() {
+                // Drain what is already queued (SDO replies, heartbeats) without waiting.
+                match self.bus.recv(0) {
+                    Ok(Some(rx)) => self.handle(rx),
+                    _ => return,
+                }
+                continue;
+            }
+            match self.bus.recv(deadline) {
+                Ok(Some(rx)) => self.handle(rx),
+                Ok(None) => return,
+                Err(BusError::BusOff) => {
+                    self.fault(0, FaultCode::BusOff);
+                    return;
+                }
+                Err(_) => return,
+            }
+        }
+    }
+
+    /// Frames already queued before this cycle's SYNC cannot answer it: TPDOs among them are the
+    /// previous cycle's, late. Taking them first updates the measurements (a sample one cycle old
+    /// beats one two cycles old) without making them this cycle's fresh samples, and keeps them
+    /// from satisfying this cycle's wait: otherwise the RPDOs go out before this cycle's TPDOs are
+    /// in, overtake the lower-priority ones on the wire and make them late again, every cycle.
+    fn take_late(&mut self) {
+        self.counters.late_this_cycle = 0;
+        self.taking_late = true;
+        // An error (bus-off) is left to the SYNC's send and `collect`, which report it as before.
+        while let Ok(Some(rx)) = self.bus.recv(0) {
+            self.handle(rx);
+        }
+        self.taking_late = false;
+        self.counters.late_total += u64::from(self.counters.late_this_cycle);
+    }
+
+    fn all_fresh(&self) -> bool {
+        self.encoder.fresh && self.drives.iter().take(self.n).flatten().all(|d| d.fresh)
+    }
+
+    fn handle(&mut self, rx: Received) {
+        let t_ns = self.now();
+        let frame = rx.frame;
+        self.record(Record::Frame(FrameRecord {
+            t_ns,
+            direction: Direction::Rx,
+            frame,
+            kernel_ts_ns: rx.timestamp_ns,
+        }));
+        if frame.is_error() {
+            self.on_error_frame(frame.raw_id());
+            return;
+        }
+        let Some(id) = frame.standard_id() else {
+            self.counters.unexpected_frames += 1;
+            return;
+        };
+        let payload = frame.payload();
+        let late = self.taking_late;
+        match cia301::classify(id) {
+            CobKind::Tpdo { n: 1, node } => {
+                let decoded = DriveTpdo::decode(payload);
+                match (self.drives.iter_mut().take(self.n).flatten().find(|d| d.node.get() == node), decoded) {
+                    (Some(d), Ok(t)) => {
+                        d.state = Statusword(t.statusword).state().unwrap_or(d.state);
+                        d.position_rad = f64::from(t.position.0) * d.params.rad_per_count;
+                        d.torque_actual_nm = t.torque.to_nm(d.params.rated_torque_mnm) * d.gear_ratio;
+                        if late {
+                            d.late = true;
+                            self.counters.late_this_cycle += 1;
+                        } else {
+                            d.fresh = true;
+                        }
+                    }
+                    _ => self.counters.unexpected_frames += 1,
+                }
+            }
+            CobKind::Tpdo { n: 2, node } if node == self.encoder.node.get() => match EncoderTpdo::decode(payload) {
+                Ok(e) => {
+                    let cpr = self.encoder.counts_per_rev;
+                    // Centre of the count: unbiased against the true angle.
+                    let count = std::f64::consts::TAU / f64::from(cpr);
+                    self.encoder.position_rad = cia406::counts_to_rad(e.position, cpr) + 0.5 * count;
+                    if late {
+                        self.encoder.late = true;
+                        self.counters.late_this_cycle += 1;
+                    } else {
+                        self.encoder.fresh = true;
+                    }
+                    self.encoder.seen = true;
+                }
+                Err(_) => self.counters.unexpected_frames += 1,
+            },
+            CobKind::Emcy(node) if self.is_our_node(node) => match cia301::decode_emcy(payload) {
+                Ok(e) => {
+                    if let Some(d) = self.drives.iter_mut().take(self.n).flatten().find(|d| d.node.get() == node)
+                        && !e.is_reset()
+                    {
+                        d.last_emcy = Some(e.code);
+                    }
+                    self.event(EventKind::Emcy { node_id: node, code: e.code, register: e.register });
+                }
+                Err(_) => self.counters.unexpected_frames += 1,
+            },
+            CobKind::SdoTx(node) if self.is_our_node(node) => self.bringup.on_sdo_frame(node, &frame),
+            CobKind::Heartbeat(node) if self.is_our_node(node) => {
+                if cia301::decode_heartbeat(payload).is_ok() {
+                    let now = self.now();
+                    if let Some(slot) = self.slot_of(node) {
+                        self.supervisor.heartbeat(slot, now);
+                    }
+                } else {
+                    self.counters.unexpected_frames += 1;
+                }
+            }
+            _ => self.counters.unexpected_frames += 1,
+        }
+    }
+
+    fn is_our_node(&self, node: u8) -> bool {
+        self.slot_of(node).is_some()
+    }
+
+    /// Device slot of a node: drives first, the encoder at ENCODER.
+    fn slot_of(&self, node: u8) -> Option<usize> {
+        if node == self.encoder.node.get() {
+            return Some(ENCODER);
+        }
+        self.drives.iter().take(self.n).position(|d| d.is_some_and(|d| d.node.get() == node))
+    }
+
+    fn on_error_frame(&mut self, class: u32) {
+        const BUSOFF: u32 = 0x040;
+        if class & BUSOFF != 0 {
+            self.fault(0, FaultCode::BusOff);
+        }
+        if class != self.last_error_class {
+            self.last_error_class = class;
+            self.event(EventKind::BusErrorFrame { class });
+        }
+    }
+
+    /// One bring-up tick: wait a period, heartbeat, let the emulator run, take the replies.
+    fn tick(&mut self) {
+        let t = self.wait_next();
+        self.send_heartbeat_if_due();
+        self.sim.poll(t);
+        self.collect(t, false);
+    }
+
+    /// The first half of every cycle: wait for the deadline, take what came after the last
+    /// window, send SYNC (and the heartbeat when due), let an embedded emulator run, collect the
+    /// TPDOs. Returns the deadline.
+    fn sync_and_collect(&mut self) -> u64 {
+        let t = self.wait_next();
+        self.schedule.synced(t);
+        for d in self.drives.iter_mut().flatten() {
+            d.fresh = false;
+            d.late = false;
+        }
+        self.encoder.fresh = false;
+        self.encoder.late = false;
+        self.take_late();
+        self.send(cia301::encode_sync(None));
+        self.send_heartbeat_if_due();
+        self.sim.poll(t);
+        self.collect(t + self.timing.window_ns, true);
+        t
+    }
+
+    /// One cycle of SYNC, TPDO collection and RPDO output. With `torques` the drives are kept
+    /// enabled and commanded; without, they are stepped towards Operation enabled with zero
+    /// torque (bring-up).
+    fn exchange(&mut self, torques: Option<&[f64; MAX_DRIVES]>) -> u64 {
+        let t = self.sync_and_collect();
+        for i in 0..self.n {
+            let Some(d) = self.drives[i].as_mut() else { continue };
+            let (cw, torque_nm) = match torques {
+                Some(tq) if self.axis_state == AxisState::Enabled => (Controlword::ENABLE_OPERATION, tq[i]),
+                Some(_) => (Controlword::DISABLE_VOLTAGE, 0.0),
+                None => (cia402::next_controlword(d.state, true), 0.0),
+            };
+            let pm = PerMille::from_nm(torque_nm / d.gear_ratio, d.params.rated_torque_mnm);
+            d.torque_cmd_nm = pm.to_nm(d.params.rated_torque_mnm) * d.gear_ratio;
+            let f = DriveRpdo { controlword: cw.0, target_torque: pm }.encode(d.node);
+            self.send(f);
+        }
+        t
+    }
+
+    /// The drives are enabled and the law's torque goes out.
+    fn running(&self) -> bool {
+        match self.axis_state {
+            AxisState::Enabled | AxisState::Degraded | AxisState::Holding | AxisState::Disabling => true,
+            AxisState::Enabling => !self.transitions.enabling_drives(),
+            _ => false,
+        }
+    }
+
+    // ---- the cycle ----
+
+    /// One cycle while running.
+    pub fn run_cycle(&mut self) {
+        // Commands first: a new target takes effect in this cycle's profile step.
+        while let Some(cmd) = self.commands.as_mut().and_then(|c| c.pop().ok()) {
+            self.handle_command(cmd);
+        }
+        while let Some(cmd) = self.reloads.as_mut().and_then(|c| c.pop().ok()) {
+            self.handle_command(cmd);
+        }
+        self.clock.entering_cycle(self.cycle);
+        let t = self.sync_and_collect();
+        // Sends refused since the last check (last cycle's RPDOs, this SYNC): a full queue
+        // explains missing TPDOs, so it is judged first.
+        if self.supervisor.sends_refused_too_long() && self.running() {
+            self.fault(0, FaultCode::TxQueueFull);
+        }
+        if self.supervisor.stalled(self.schedule.skipped_in_row()) && self.running() {
+            self.fault(0, FaultCode::ControlStalled);
+        }
+        self.supervise();
+        self.watch_late();
+        self.advance_state();
+
+        // A late sample (the previous SYNC's) is new to the law but one cycle old; a fresh one
+        // supersedes it.
+        let mut inputs = Inputs {
+            output_rad: self.encoder.position_rad,
+            output_fresh: self.encoder.fresh,
+            output_late: self.encoder.late && !self.encoder.fresh,
+            ..Inputs::default()
+        };
+        for (i, d) in self.drives.iter().enumerate().take(self.n) {
+            if let Some(d) = d {
+                inputs.actuator_rad[i] = d.position_rad;
+                inputs.actuator_fresh[i] = d.fresh;
+                inputs.actuator_late[i] = d.late && !d.fresh;
+            }
+        }
+        let dt = self.schedule.period_ns() as f64 * 1e-9;
+        let mut out = self.ctl.step(&inputs, dt);
+        // A torque that is not a number (a NaN or infinite gain, limit or input) must not reach
+        // a drive, nor become the slew limit's bounds: the axis stops, whatever the policy.
+        if (0..self.n).any(|i| !out.torque_nm[i].is_finite()) {
+            if self.running() {
+                self.fault(0, FaultCode::LawNotFinite);
+            }
+            for t in out.torque_nm.iter_mut().filter(|t| !t.is_finite()) {
+                *t = 0.0;
+            }
+        }
+        let mut missed = 0u32;
+        let settled = self.send_rpdos(&out.torque_nm, &mut missed);
+        let ramping = self.transitions.slewing();
+        let mut carrying = [false; MAX_DRIVES];
+        for (i, c) in carrying.iter_mut().enumerate() {
+            *c = self.supervisor.carrying(i);
+        }
+        let moving = !self.ctl.profile().done();
+        let disabling = self.axis_state == AxisState::Disabling;
+        self.transitions.end_cycle(moving, disabling, settled, &out.torque_nm, carrying);
+        if !self.encoder.fresh {
+            missed += 1;
+        }
+        self.counters.missed_total += u64::from(missed);
+        self.update_health(dt);
+        self.in_tolerance_cycles = if self.within_tolerance() { self.in_tolerance_cycles.saturating_add(1) } else { 0 };
+        let stepped = self.clock.is_stepped();
+        // From the wake-up, as documented: the deadline plus the lateness is when it woke (the
+        // lateness is reported on its own; before, it was counted in both).
+        let woke_ns = t + self.schedule.wake_late_ns();
+        let compute_ns = if stepped { 0 } else { self.now().saturating_sub(woke_ns) };
+        let wake_late_ns = if stepped { 0 } else { self.schedule.wake_late_ns() };
+        if !stepped {
+            self.counters.measured(wake_late_ns, compute_ns);
+        }
+
+        let mut rec = CycleRecord {
+            cycle: self.cycle,
+            t_ns: t,
+            wake_late_ns,
+            compute_ns,
+            mode: self.ctl.mode(),
+            target_rad: self.ctl.profile().target_rad,
+            setpoint_rad: out.setpoint_rad,
+            output_rad: self.encoder.position_rad,
+            delta_rad: out.delta_rad,
+            n_drives: self.n as u8,
+            drives: [DriveCycle::default(); MAX_DRIVES],
+            missed_frames: missed,
+            late_frames: self.counters.late_this_cycle,
+            skipped_deadlines: self.schedule.skipped_this_cycle(),
+            axis_state: self.axis_state,
+            health: self.health.health(),
+            ramping,
+        };
+        for (i, d) in self.drives.iter().enumerate().take(self.n) {
+            if let Some(d) = d {
+                rec.drives[i] = DriveCycle {
+                    position_rad: d.position_rad,
+                    reference_rad: out.reference_rad[i],
+                    eps_rad: out.eps_rad[i],
+                    torque_cmd_nm: d.torque_cmd_nm,
+                    torque_actual_nm: d.torque_actual_nm,
+                    state: d.state,
+                    fresh: d.fresh,
+                };
+            }
+        }
+        self.record(Record::Cycle(rec));
+        self.publish(&out);
+        self.cycle += 1;
+    }
+
+    /// One RPDO per drive: the law's torque `law_nm` (scaled, slew-limited) while running, the
+    /// enable sequence's controlword while enabling, Disable voltage otherwise. Counts the drives
+    /// whose TPDO did not come into `missed`; false when the slew limit held a torque back.
+    fn send_rpdos(&mut self, law_nm: &[f64; MAX_DRIVES], missed: &mut u32) -> bool {
+        let mut settled = true;
+        for i in 0..self.n {
+            let Some(d) = self.drives[i] else { continue };
+            if !d.fresh {
+                *missed += 1;
+            }
+            // Asked per drive: a send refused with bus-off stops the axis in the middle.
+            let (cw, wanted) = if self.running() {
+                if self.supervisor.lost(i) {
+                    (Controlword::DISABLE_VOLTAGE, 0.0)
+                } else if self.supervisor.active()[i] {
+                    (Controlword::ENABLE_OPERATION, law_nm[i] * self.transitions.torque_scale())
+                } else {
+                    (Controlword::ENABLE_OPERATION, 0.0)
+                }
+            } else if self.axis_state == AxisState::Enabling {
+                (self.transitions.enable_controlword(i, d.state), 0.0)
+            } else {
+                (Controlword::DISABLE_VOLTAGE, 0.0)
+            };
+            let (torque_nm, held) = self.transitions.limit(i, cw, wanted);
+            if held {
+                settled = false;
+            }
+            let rated = d.params.rated_torque_mnm;
+            let pm = PerMille::from_nm(torque_nm / d.gear_ratio, rated);
+            let sent_nm = if cw == Controlword::ENABLE_OPERATION { pm.to_nm(rated) * d.gear_ratio } else { 0.0 };
+            if let Some(slot) = self.drives[i].as_mut() {
+                slot.torque_cmd_nm = sent_nm;
+            }
+            self.transitions.sent(i, cw, torque_nm);
+            self.send(DriveRpdo { controlword: cw.0, target_torque: pm }.encode(d.node));
+        }
+        settled
+    }
+}

@@ -1,0 +1,119 @@
+//! Commands and transitions: what each [`Command`] does to the axis, and the enable, ramp and
+//! disable progress driven through [`Transitions`] once a cycle.
+
+use super::*;
+
+impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
+    // ---- commands and transitions ----
+
+    pub(super) fn handle_command(&mut self, cmd: Command) {
+        // Every command is recorded as it is taken, applied or not: replay feeds them back.
+        let t_ns = self.now();
+        self.record(Record::Command(CommandRecord { t_ns, command: cmd }));
+        match cmd {
+            Command::Move { target_rad, velocity_limit_rad_s, accel_limit_rad_s2 } => {
+                self.move_to(target_rad, velocity_limit_rad_s, accel_limit_rad_s2);
+            }
+            Command::Stop => {
+                if self.running() {
+                    self.ctl.stop(1.0);
+                }
+            }
+            Command::QuickStop => {
+                if self.running() {
+                    self.ctl.stop(4.0);
+                }
+            }
+            Command::Enable => {
+                if self.axis_state == AxisState::Disabled {
+                    self.start_enabling();
+                }
+            }
+            Command::Disable => {
+                if matches!(self.axis_state, AxisState::Enabled | AxisState::Degraded | AxisState::Holding) {
+                    self.ctl.stop(1.0);
+                    self.axis_state = AxisState::Disabling;
+                    self.transitions.start_disabling();
+                }
+            }
+            Command::FaultReset => {
+                if matches!(self.axis_state, AxisState::Faulted | AxisState::Degraded | AxisState::Holding) {
+                    self.event(EventKind::FaultReset);
+                    self.start_enabling();
+                }
+            }
+            Command::SetMode(mode) => {
+                let (healthy, encoder_lost) = (self.supervisor.healthy(), self.supervisor.encoder_lost());
+                if self.transitions.change_mode(&mut self.ctl, mode, self.axis_state, healthy, encoder_lost) {
+                    self.event(EventKind::ModeChanged { mode });
+                }
+            }
+            Command::SetParams(lp) => {
+                self.ctl.set_gains_and_limits(&lp.control);
+                self.timing.in_position_rad = lp.in_position_rad;
+                self.supervisor.limits_mut().following_limit_rad = lp.following_error_limit_rad;
+                self.health.torque_difference_limit_nm = lp.torque_difference_limit_nm;
+                self.event(EventKind::ParamsChanged);
+            }
+        }
+    }
+
+    /// Start the CiA 402 enable sequence (after `enable` or `fault_reset`).
+    pub(super) fn start_enabling(&mut self) {
+        self.axis_state = AxisState::Enabling;
+        let now = self.now();
+        self.transitions.start_enabling(now);
+    }
+
+    /// Every drive is in Operation enabled: restart the law where the output is, and ramp the
+    /// torque and the preload in.
+    pub(super) fn became_enabled(&mut self) {
+        self.axis_state = AxisState::Enabling;
+        self.ctl.reset_at(self.encoder.position_rad);
+        let now = self.now();
+        self.supervisor.rearm(now);
+        self.ctl.set_active(self.supervisor.active());
+        self.ctl.set_mode(self.mode);
+        self.ctl.set_preload_scale(0.0);
+        self.transitions.drives_enabled();
+        self.last_fault = None;
+        for d in self.drives.iter_mut().flatten() {
+            d.last_emcy = None;
+        }
+        self.event(EventKind::DrivesEnabled);
+    }
+
+    /// Progress of enabling, ramps and disabling, once per cycle.
+    pub(super) fn advance_state(&mut self) {
+        match self.axis_state {
+            AxisState::Enabling if self.transitions.enabling_drives() => {
+                let all = self.drives.iter().take(self.n).flatten().all(|d| d.state == State402::OperationEnabled);
+                if all && (self.encoder.fresh || self.encoder.late) {
+                    self.became_enabled();
+                } else if self.now().saturating_sub(self.transitions.enable_started_ns())
+                    > self.timing.bringup_timeout_ns
+                {
+                    let node = self
+                        .drives
+                        .iter()
+                        .take(self.n)
+                        .flatten()
+                        .find(|d| d.state != State402::OperationEnabled)
+                        .map_or(self.encoder.node.get(), |d| d.node.get());
+                    self.axis_state = AxisState::Enabled; // let `fault` record it
+                    self.stop_all(node, FaultCode::UnexpectedState);
+                }
+            }
+            AxisState::Disabling => {
+                if self.transitions.ramp_out(&mut self.ctl) {
+                    self.axis_state = AxisState::Disabled;
+                    self.event(EventKind::DrivesDisabled);
+                }
+            }
+            _ => {}
+        }
+        if self.transitions.advance_ramp(&mut self.ctl) && self.axis_state == AxisState::Enabling {
+            self.axis_state = AxisState::Enabled;
+        }
+    }
+}

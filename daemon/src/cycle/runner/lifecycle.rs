@@ -1,0 +1,169 @@
+//! The runner's start and end: the bring-up driven through [`BringUp`], the ramp-in, the
+//! profiled stop, the shutdown, and idling after it.
+
+use super::*;
+
+impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
+    // ---- bring-up ----
+
+    /// SDO configuration, NMT start and the CiA 402 enable sequence. On error, the caller
+    /// must run [`Runner::shutdown`] (torque off).
+    pub fn bring_up(&mut self) -> Result<(), RunError> {
+        let t0 = self.now();
+        let timeout = self.timing.bringup_timeout_ns;
+        self.schedule.restart(t0);
+        // Put everything in pre-operational first, so PDOs stop while we configure.
+        self.send_all(self.bringup.nmt(NmtCommand::EnterPreOperational));
+        loop {
+            self.tick();
+            let now = self.now();
+            if now.saturating_sub(t0) > timeout {
+                return Err(RunError::BringUpTimeout(self.bring_up_progress()));
+            }
+            let mut out = Outbox::default();
+            let done = self.bringup.poll(now, &mut out);
+            self.send_all(out);
+            for (i, d) in self.drives.iter_mut().enumerate() {
+                if let (Some(d), Some(p)) = (d.as_mut(), self.bringup.params(i)) {
+                    d.params = p;
+                }
+            }
+            if done? {
+                break;
+            }
+        }
+        // Operational: PDOs flow from the next SYNC.
+        self.send_all(self.bringup.nmt(NmtCommand::Start));
+        // Enable sequence through the RPDO controlword, one step per cycle.
+        loop {
+            self.exchange(None);
+            let now = self.now();
+            let all_enabled = self.drives.iter().take(self.n).flatten().all(|d| d.state == State402::OperationEnabled);
+            if all_enabled && self.encoder.seen {
+                break;
+            }
+            if let Some(d) = self.drives.iter().take(self.n).flatten().find(|d| d.state.is_fault()) {
+                let failure = bringup::Failure::InFault { emcy_code: d.last_emcy };
+                return Err(DeviceError { node: d.node.get(), failure }.into());
+            }
+            if now.saturating_sub(t0) > timeout {
+                return Err(RunError::BringUpTimeout(self.bring_up_progress()));
+            }
+        }
+        self.became_enabled();
+        // Ramp the torque and the preload in before accepting moves.
+        let per_s = (1e9 / self.schedule.period_ns() as f64) as u64;
+        for _ in 0..2 * per_s {
+            if self.axis_state != AxisState::Enabling {
+                break;
+            }
+            self.run_cycle();
+        }
+        if self.axis_state != AxisState::Enabled {
+            return Err(RunError::RampIn(self.axis_state));
+        }
+        Ok(())
+    }
+
+    pub(super) fn bring_up_progress(&self) -> Progress {
+        let mut states = [State402::NotReadyToSwitchOn; MAX_DRIVES];
+        for (s, d) in states.iter_mut().zip(&self.drives) {
+            if let Some(d) = d {
+                *s = d.state;
+            }
+        }
+        self.bringup.progress(states, self.encoder.seen)
+    }
+
+    /// Let the bus and the co-simulation run for `cycles` periods without a control cycle
+    /// (no SYNC, no heartbeat): what happens after the daemon stops.
+    pub fn idle(&mut self, cycles: u64) {
+        for _ in 0..cycles {
+            let t = self.wait_next();
+            self.sim.poll(t);
+            self.collect(t, false);
+        }
+    }
+
+    /// Run until `stop` is set, then shut down. Returns when the drives are disabled.
+    pub fn run(&mut self, stop: &AtomicBool) {
+        while !stop.load(Ordering::Relaxed) {
+            self.run_cycle();
+        }
+        self.stop_and_disable();
+        self.shutdown();
+    }
+
+    // ---- stopping ----
+
+    /// A profiled stop, then the torque and preload ramped out, then disabled. Bounded: at
+    /// most 3 s of stopping and 2 s of ramping.
+    pub fn stop_and_disable(&mut self) {
+        let per_s = (1e9 / self.schedule.period_ns() as f64) as u64;
+        if self.running() && self.axis_state != AxisState::Disabling {
+            self.handle_command(Command::Stop);
+            for _ in 0..3 * per_s {
+                if self.ctl.profile().done() || !self.running() {
+                    break;
+                }
+                self.run_cycle();
+            }
+        }
+        self.handle_command(Command::Disable);
+        for _ in 0..2 * per_s {
+            if !self.running() {
+                break;
+            }
+            self.run_cycle();
+        }
+    }
+
+    /// Torque to zero, then Disable voltage until every drive reports Switch on disabled (or
+    /// 200 cycles pass), heartbeat consumers off, NMT pre-operational.
+    pub fn shutdown(&mut self) {
+        // (A shutdown that was itself cut short is taken as enabled: its drives may be.)
+        let enabled = matches!(self.axis_state, AxisState::Enabled | AxisState::ShuttingDown);
+        let zero = [0.0; MAX_DRIVES];
+        if enabled {
+            // One cycle of zero torque while still enabled, so the torque falls before the
+            // bridge opens; then the first Disable voltage.
+            self.axis_state = AxisState::Enabled;
+            self.exchange(Some(&zero));
+            self.axis_state = AxisState::ShuttingDown;
+            self.exchange(Some(&zero));
+        }
+        // Every drive has zero torque now (applied at the last SYNC, or it was never enabled):
+        // from here on the recording waits for the recorder rather than drop the end of the run
+        // (the disable, `drives_disabled`), which a starved recorder thread lost in the vcan
+        // tier's loaded VM. Blocking here costs no safety: a daemon that stops sending
+        // heartbeats has its drives disable themselves (0x1016, 0x6007).
+        if let Some(s) = self.sink.as_mut() {
+            s.set_lossless(true);
+        }
+        for k in 0..200 {
+            // The first of them was exchanged above when enabled.
+            if !(enabled && k == 0) {
+                self.exchange(Some(&zero));
+            }
+            let off =
+                self.drives.iter().take(self.n).flatten().all(|d| {
+                    matches!(d.state, State402::SwitchOnDisabled | State402::Fault | State402::ReadyToSwitchOn)
+                });
+            if off {
+                break;
+            }
+        }
+        let now = self.now();
+        let off = self.bringup.heartbeat_consumers_off(now);
+        self.send_all(off);
+        self.tick();
+        let nmt = self.bringup.nmt(NmtCommand::EnterPreOperational);
+        self.send_all(nmt);
+        self.tick();
+        if self.axis_state != AxisState::Faulted {
+            self.axis_state = AxisState::Disabled;
+        }
+        self.event(EventKind::DrivesDisabled);
+        self.publish(&crate::control::Outputs::default());
+    }
+}
