@@ -140,10 +140,15 @@ pub fn runner_on<C: Clock>(
     plant: &PlantConfig,
     bus: &MemBus,
 ) -> Result<Runner<MemEndpoint, C, EmbeddedSim>, RunError> {
+    Runner::new(cfg, bus.endpoint(), clock, sim_on(plant, bus)?)
+}
+
+/// The emulator of `plant` on `bus`, for a runner on a bus of the caller's (a test double
+/// wrapping another endpoint of `bus`).
+pub fn sim_on(plant: &PlantConfig, bus: &MemBus) -> Result<EmbeddedSim, RunError> {
     let emu = Emulator::new(plant).map_err(RunError::Plant)?;
     // Each emulated device has its own controller: their frames arbitrate by identifier.
     let mut ep = bus.endpoint();
     ep.set_tx_order(tandem_drivers::TxOrder::ById);
-    let sim = EmbeddedSim { emu, bus: ep, epoch_ns: None };
-    Runner::new(cfg, bus.endpoint(), clock, sim)
+    Ok(EmbeddedSim { emu, bus: ep, epoch_ns: None })
 }

@@ -2,7 +2,7 @@
 //! 100,000 steady-state cycles on the embedded emulator, with moves, mode changes, a fault, a
 //! reset, recording and status publishing all active; and the daemon's calibration path (a job
 //! stepped between cycles, cancelled or run to the end, tables installed) neither allocates nor
-//! frees there.
+//! frees there; nor does a SocketCAN error (an errno) met on every send and receive.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -402,4 +402,77 @@ fn no_allocation_taking_late_tpdos_and_raising_the_late_event() {
     std::fs::remove_file(&path).ok();
     assert_eq!(file.events.iter().filter(|e| e["kind"] == "late_frames").count(), 1);
     assert_eq!(a, 0, "{a} allocations in 3,000 cycles with late TPDOs");
+}
+
+/// A bus whose sends and receives fail, while `failing` is set, exactly as a SocketCAN socket
+/// whose interface broke fails (EIO, through the backend's own errno mapping); otherwise the
+/// in-memory bus.
+struct BrokenSocket {
+    inner: tandem_drivers::MemEndpoint,
+    failing: std::rc::Rc<Cell<bool>>,
+}
+
+/// EIO, as the kernel gives it.
+const EIO: i32 = 5;
+
+fn eio(frame: Option<tandem_drivers::Frame>) -> tandem_drivers::BusError {
+    tandem_drivers::socketcan_bus::error_from_errno(tandem_drivers::IfName::new("can0"), EIO, frame)
+}
+
+impl tandem_drivers::CanBus for BrokenSocket {
+    fn send(&mut self, frame: &tandem_drivers::Frame) -> Result<(), tandem_drivers::BusError> {
+        if self.failing.get() {
+            return Err(eio(Some(*frame)));
+        }
+        self.inner.send(frame)
+    }
+    fn recv(&mut self, deadline_ns: u64) -> Result<Option<tandem_drivers::Received>, tandem_drivers::BusError> {
+        if self.failing.get() {
+            return Err(eio(None));
+        }
+        self.inner.recv(deadline_ns)
+    }
+}
+
+#[test]
+fn no_allocation_when_every_send_and_receive_fails_with_an_errno() {
+    let cfg = Config::from_toml("config/sim.toml", tandem_daemon::config::EMBEDDED_SIM_TOML).unwrap();
+    let plant = embedded::plant_for(&cfg).unwrap();
+    let bus = MemBus::new();
+    let path = std::env::temp_dir().join(format!("tandem-alloc-eio-{}.mcap", std::process::id()));
+    let (mut sink, rec) = recorder::start(RecorderConfig::new(&path), &[]).unwrap();
+    sink.set_lossless(true);
+    let (st_in, _st_out) = triple_buffer::triple_buffer(&StatusSnapshot::default());
+    let failing = std::rc::Rc::new(Cell::new(false));
+    let socket = BrokenSocket { inner: bus.endpoint(), failing: failing.clone() };
+    let sim = embedded::sim_on(&plant, &bus).unwrap();
+    let mut r = tandem_daemon::cycle::Runner::new(&cfg, socket, StepClock::new(), sim)
+        .unwrap()
+        .with_recorder(sink)
+        .with_status(st_in);
+    r.bring_up().unwrap();
+    r.set_target(20f64.to_radians());
+    for _ in 0..500 {
+        r.run_cycle();
+    }
+    assert_eq!(r.axis_state(), AxisState::Enabled);
+    // Every send refused (recorded as a send error), every receive an error: the TPDOs stay
+    // away until the axis faults on them, all inside the armed section.
+    let ((), a) = armed(|| {
+        failing.set(true);
+        for _ in 0..200 {
+            r.run_cycle();
+        }
+    });
+    assert_eq!(r.axis_state(), AxisState::Faulted, "{:?}", r.last_fault());
+    assert_eq!(a, 0, "{a} allocations with every send and receive failing");
+    // The words come only where the error is displayed, here off the control thread.
+    let text = eio(None).to_string();
+    assert!(text.starts_with("CAN I/O error on 'can0': ") && text.ends_with("(errno 5)"), "{text}");
+    failing.set(false);
+    r.shutdown();
+    drop(r);
+    let stats = rec.finish().unwrap();
+    assert!(stats.send_errors >= 200, "{stats:?}");
+    std::fs::remove_file(&path).ok();
 }
