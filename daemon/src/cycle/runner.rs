@@ -658,7 +658,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
     /// whose TPDO did not come into `missed`; false when the slew limit held a torque back.
     fn send_rpdos(&mut self, law_nm: &[f64; MAX_DRIVES], missed: &mut u32) -> bool {
         let mut settled = true;
-        for i in 0..self.n {
+        for (i, law) in law_nm.iter().enumerate().take(self.n) {
             let Some(d) = self.drives[i] else { continue };
             if !d.fresh {
                 *missed += 1;
@@ -668,7 +668,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
                 if self.supervisor.lost(i) {
                     (Controlword::DISABLE_VOLTAGE, 0.0)
                 } else if self.supervisor.active()[i] {
-                    (Controlword::ENABLE_OPERATION, law_nm[i] * self.transitions.torque_scale())
+                    (Controlword::ENABLE_OPERATION, law * self.transitions.torque_scale())
                 } else {
                     (Controlword::ENABLE_OPERATION, 0.0)
                 }

@@ -104,11 +104,10 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
                     self.stop_all(node, FaultCode::UnexpectedState);
                 }
             }
-            AxisState::Disabling => {
-                if self.transitions.ramp_out(&mut self.ctl) {
-                    self.axis_state = AxisState::Disabled;
-                    self.event(EventKind::DrivesDisabled);
-                }
+            // One cycle of the disable ramp; done once the torque is out.
+            AxisState::Disabling if self.transitions.ramp_out(&mut self.ctl) => {
+                self.axis_state = AxisState::Disabled;
+                self.event(EventKind::DrivesDisabled);
             }
             _ => {}
         }
