@@ -1,6 +1,7 @@
 //! The CAN identifiers (COB-IDs) of one axis, seen from the daemon: what it sends, and the
 //! kernel receive filters for what it listens to. One list, used by `tandemd` for its socket and
-//! by the vcan tier's wire cross-check, so the two cannot drift apart.
+//! by the vcan tier's wire cross-check, so the two cannot drift apart. Beside the runner because
+//! it changes with the frames the runner sends and handles; depends only on the config.
 
 use tandem_drivers::IdFilter;
 

@@ -2,7 +2,7 @@
 //! timing), the axis's mechanical health figures (torque difference, preload torque and its
 //! copper loss, backlash crossings) and the status snapshot the runner publishes through a
 //! triple buffer. Plain numbers in fixed-size fields; nothing here allocates, blocks or
-//! touches the bus.
+//! touches the bus, and it depends on nothing but the telemetry types.
 
 use crate::telemetry::{EventKind, Health, LatenessHistogram, MAX_DRIVES, StatusSnapshot, TimingSnapshot};
 
