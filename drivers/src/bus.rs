@@ -12,6 +12,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use thiserror::Error;
 
 use crate::frame::Frame;
+use crate::ifname::IfName;
 
 /// A frame taken off the bus.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -45,53 +46,6 @@ pub enum BusError {
     /// Any other OS error, by errno; its text is the OS's, looked up when displayed.
     #[error("CAN I/O error on '{iface}': {} (errno {errno})", std::io::Error::from_raw_os_error(*.errno))]
     Io { iface: IfName, errno: i32 },
-}
-
-/// A network interface name held inline (Linux caps them at IFNAMSIZ = 16 bytes with the NUL),
-/// so a [`BusError`] naming one stays `Copy`. A longer name is cut at a character boundary.
-#[derive(Clone, Copy, PartialEq, Eq, Hash)]
-pub struct IfName {
-    bytes: [u8; IfName::MAX],
-    len: u8,
-}
-
-impl IfName {
-    /// The most bytes kept (IFNAMSIZ without the NUL).
-    pub const MAX: usize = 15;
-
-    pub fn new(name: &str) -> Self {
-        let mut len = name.len().min(Self::MAX);
-        while !name.is_char_boundary(len) {
-            len -= 1;
-        }
-        let mut bytes = [0; Self::MAX];
-        bytes[..len].copy_from_slice(&name.as_bytes()[..len]);
-        // `len` <= MAX = 15: it fits a u8.
-        Self { bytes, len: len as u8 }
-    }
-
-    pub fn as_str(&self) -> &str {
-        // Cut at a character boundary of a `&str` in `new`: always UTF-8.
-        std::str::from_utf8(&self.bytes[..usize::from(self.len)]).unwrap_or("")
-    }
-}
-
-impl From<&str> for IfName {
-    fn from(name: &str) -> Self {
-        Self::new(name)
-    }
-}
-
-impl std::fmt::Display for IfName {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
-impl std::fmt::Debug for IfName {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        std::fmt::Debug::fmt(self.as_str(), f)
-    }
 }
 
 /// Send frames and receive them with a deadline.

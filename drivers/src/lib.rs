@@ -13,11 +13,13 @@ pub mod cia406;
 pub mod clock;
 pub mod config_text;
 pub mod frame;
+pub mod ifname;
 pub mod rng;
 pub mod socketcan_bus;
 pub mod units;
 
-pub use bus::{BusError, CanBus, IdFilter, IfName, MemBus, MemEndpoint, Received, TxOrder};
+pub use bus::{BusError, CanBus, IdFilter, MemBus, MemEndpoint, Received, TxOrder};
 pub use cia301::DecodeError;
 pub use frame::Frame;
+pub use ifname::IfName;
 pub use units::{EncoderCounts, NodeId, PerMille};

@@ -28,9 +28,10 @@ use nix::poll::{PollFd, PollFlags, ppoll};
 use nix::sys::time::TimeSpec;
 use socketcan::{CanFilter, CanFrame, CanSocket, EmbeddedFrame, Socket, SocketOptions};
 
-use crate::bus::{BusError, CanBus, IdFilter, IfName, Received};
+use crate::bus::{BusError, CanBus, IdFilter, Received};
 use crate::clock::monotonic_now_ns;
 use crate::frame::Frame;
+use crate::ifname::IfName;
 
 /// All error classes (Linux `CAN_ERR_MASK`).
 const ERR_MASK_ALL: u32 = 0x1FFF_FFFF;
@@ -273,13 +274,11 @@ mod tests {
     }
 
     #[test]
-    fn an_io_error_reads_as_before_and_names_fit_inline() {
+    fn an_io_error_reads_as_before() {
         let e = BusError::Io { iface: "can0".into(), errno: libc::EIO };
         let os = io::Error::from_raw_os_error(libc::EIO);
         assert_eq!(e.to_string(), format!("CAN I/O error on 'can0': {os} (errno 5)"));
         assert_eq!(BusError::NoSuchInterface("vcan0".into()).to_string(), "CAN interface 'vcan0' does not exist");
-        assert_eq!(IfName::new("a-very-long-interface-name").as_str(), "a-very-long-int");
-        assert_eq!(IfName::new("ééééééééé").as_str(), "ééééééé");
     }
 
     #[test]
