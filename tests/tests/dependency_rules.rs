@@ -78,3 +78,336 @@ fn the_check_sees_real_edges() {
         assert!(names.contains(expected), "tandem-daemon should list {expected}: {names:?}");
     }
 }
+
+// ---------------------------------------------------------------------------------------------
+// No cycles among tandem-daemon's top-level modules
+// ---------------------------------------------------------------------------------------------
+//
+// A module's edges are the first path segment after `crate::` (or after a `super::` chain that
+// climbs to the crate root) anywhere in daemon/src/<module>.rs and daemon/src/<module>/**.
+// Comments (so doc links too), string and char literals, and items under `#[cfg(test)]` do not
+// count. lib.rs is not a node: its `pub use crate::a::b [as c];` re-exports make `crate::b`
+// (or `crate::c`) an edge to `a`, so a transitional path counts where the code now lives.
+
+type Graph = std::collections::BTreeMap<String, BTreeSet<String>>;
+
+/// `text` with comments and string/char literals blanked (newlines kept).
+fn strip_comments_and_literals(text: &str) -> String {
+    let b = text.as_bytes();
+    let mut out = Vec::with_capacity(b.len());
+    let mut i = 0;
+    let blank = |out: &mut Vec<u8>, s: &[u8]| out.extend(s.iter().map(|&c| if c == b'\n' { b'\n' } else { b' ' }));
+    while i < b.len() {
+        let rest = &b[i..];
+        if rest.starts_with(b"//") {
+            let end = rest.iter().position(|&c| c == b'\n').unwrap_or(rest.len());
+            blank(&mut out, &rest[..end]);
+            i += end;
+        } else if rest.starts_with(b"/*") {
+            let (mut depth, mut j) = (0usize, 0);
+            while j < rest.len() {
+                if rest[j..].starts_with(b"/*") {
+                    depth += 1;
+                    j += 2;
+                } else if rest[j..].starts_with(b"*/") {
+                    depth -= 1;
+                    j += 2;
+                    if depth == 0 {
+                        break;
+                    }
+                } else {
+                    j += 1;
+                }
+            }
+            blank(&mut out, &rest[..j]);
+            i += j;
+        } else if rest[0] == b'r'
+            && (rest.get(1) == Some(&b'"') || rest.get(1) == Some(&b'#'))
+            && (i == 0 || !(b[i - 1].is_ascii_alphanumeric() || b[i - 1] == b'_'))
+        {
+            let hashes = rest[1..].iter().take_while(|&&c| c == b'#').count();
+            if rest.get(1 + hashes) != Some(&b'"') {
+                out.push(rest[0]);
+                i += 1;
+                continue;
+            }
+            let close: Vec<u8> = std::iter::once(b'"').chain(std::iter::repeat_n(b'#', hashes)).collect();
+            let body = 2 + hashes;
+            let end = rest[body..].windows(close.len()).position(|w| w == close).map_or(rest.len(), |p| body + p + close.len());
+            blank(&mut out, &rest[..end]);
+            i += end;
+        } else if rest[0] == b'"' {
+            let mut j = 1;
+            while j < rest.len() && rest[j] != b'"' {
+                j += if rest[j] == b'\\' { 2 } else { 1 };
+            }
+            let end = (j + 1).min(rest.len());
+            blank(&mut out, &rest[..end]);
+            i += end;
+        } else if rest[0] == b'\'' {
+            // A char literal ('x', '\n', '\u{..}') or a lifetime ('a, no closing quote).
+            let end = if rest.get(1) == Some(&b'\\') {
+                rest[2..].iter().position(|&c| c == b'\'').map(|p| p + 3)
+            } else {
+                let ch = std::str::from_utf8(&rest[1..]).ok().and_then(|s| s.chars().next()).map_or(1, char::len_utf8);
+                (rest.get(1 + ch) == Some(&b'\'')).then_some(2 + ch)
+            };
+            match end {
+                Some(e) => {
+                    blank(&mut out, &rest[..e]);
+                    i += e;
+                }
+                None => {
+                    out.push(b'\'');
+                    i += 1;
+                }
+            }
+        } else {
+            out.push(rest[0]);
+            i += 1;
+        }
+    }
+    String::from_utf8_lossy(&out).into_owned()
+}
+
+/// `code` (already stripped) without the items that follow a `#[cfg(test)]` attribute.
+fn drop_test_items(code: &str) -> String {
+    let mut out = code.to_string();
+    while let Some(at) = out.find("#[cfg(test)]") {
+        let b = out.as_bytes();
+        let mut j = at + "#[cfg(test)]".len();
+        let (mut paren, mut end) = (0i32, b.len());
+        while j < b.len() {
+            match b[j] {
+                b'(' | b'[' => paren += 1,
+                b')' | b']' => paren -= 1,
+                b';' if paren == 0 => {
+                    end = j + 1;
+                    break;
+                }
+                b'{' if paren == 0 => {
+                    let mut depth = 0;
+                    while j < b.len() {
+                        match b[j] {
+                            b'{' => depth += 1,
+                            b'}' => {
+                                depth -= 1;
+                                if depth == 0 {
+                                    break;
+                                }
+                            }
+                            _ => {}
+                        }
+                        j += 1;
+                    }
+                    end = (j + 1).min(b.len());
+                    break;
+                }
+                _ => {}
+            }
+            j += 1;
+        }
+        out.replace_range(at..end, &" ".repeat(end - at));
+    }
+    out
+}
+
+fn ident_at(s: &str) -> &str {
+    let end = s.find(|c: char| !(c.is_alphanumeric() || c == '_')).unwrap_or(s.len());
+    &s[..end]
+}
+
+/// The first segment after each `crate::` (each item of a `crate::{..}` group) and after each
+/// `super::` chain that climbs from `depth` (the file's module depth below the crate root)
+/// to the root.
+fn crate_paths(code: &str, depth: usize) -> BTreeSet<String> {
+    let mut found = BTreeSet::new();
+    let b = code.as_bytes();
+    let word_start = |i: usize| i == 0 || !(b[i - 1].is_ascii_alphanumeric() || b[i - 1] == b'_' || b[i - 1] == b'$');
+    let mut i = 0;
+    while i < code.len() {
+        let rest = &code[i..];
+        let after = if rest.starts_with("crate::") && word_start(i) {
+            Some(&rest["crate::".len()..])
+        } else if rest.starts_with("super::") && word_start(i) && !(i >= 2 && &code[i - 2..i] == "::") {
+            let mut r = rest;
+            let mut ups = 0;
+            while let Some(x) = r.strip_prefix("super::") {
+                ups += 1;
+                r = x.trim_start();
+            }
+            (ups >= depth).then_some(r)
+        } else {
+            None
+        };
+        if let Some(after) = after {
+            let after = after.trim_start();
+            if let Some(group) = after.strip_prefix('{') {
+                let (mut d, mut item_start) = (0i32, true);
+                for (k, c) in group.char_indices() {
+                    match c {
+                        '{' => d += 1,
+                        '}' if d == 0 => break,
+                        '}' => d -= 1,
+                        ',' if d == 0 => item_start = true,
+                        c if item_start && !c.is_whitespace() => {
+                            item_start = false;
+                            found.insert(ident_at(&group[k..]).to_string());
+                        }
+                        _ => {}
+                    }
+                }
+            } else {
+                found.insert(ident_at(after).to_string());
+            }
+        }
+        i += rest.chars().next().map_or(1, char::len_utf8);
+    }
+    found.remove("");
+    found
+}
+
+/// Top-level modules named in lib.rs, and the names its `pub use` lines re-export as modules
+/// (`pub use crate::a::b;` and `pub use crate::a::b as c;` map b, or c, to a).
+fn lib_modules(lib: &str) -> (BTreeSet<String>, std::collections::BTreeMap<String, String>) {
+    let code = strip_comments_and_literals(lib);
+    let mut modules = BTreeSet::new();
+    let mut aliases = std::collections::BTreeMap::new();
+    for stmt in code.split(';') {
+        // Attributes (`#[cfg(feature = "sim")]`) are not part of the item.
+        let mut item = String::new();
+        let mut depth = 0;
+        for (k, c) in stmt.char_indices() {
+            match c {
+                '#' if depth == 0 && stmt[k + 1..].trim_start().starts_with('[') => depth = -1,
+                '[' if depth == -1 => depth = 1,
+                '[' if depth > 0 => depth += 1,
+                ']' if depth > 0 => depth -= 1,
+                _ if depth == 0 => item.push(c),
+                _ => {}
+            }
+        }
+        let words: Vec<&str> = item.split_whitespace().skip_while(|w| *w == "pub" || w.starts_with("pub(")).collect();
+        match words.as_slice() {
+            ["mod", name] => {
+                modules.insert((*name).to_string());
+            }
+            ["use", path, rest @ ..] => {
+                let path = path.trim_start_matches("crate::").trim_start_matches("self::");
+                let segs: Vec<&str> = path.split("::").collect();
+                let name = match rest {
+                    ["as", alias] => *alias,
+                    _ => segs.last().copied().unwrap_or_default(),
+                };
+                if segs.len() >= 2 {
+                    aliases.insert(name.to_string(), segs[0].to_string());
+                }
+            }
+            _ => {}
+        }
+    }
+    (modules, aliases)
+}
+
+fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
+    let Ok(entries) = std::fs::read_dir(dir) else { return };
+    for e in entries.flatten() {
+        let p = e.path();
+        if p.is_dir() {
+            rust_files(&p, out);
+        } else if p.extension().is_some_and(|x| x == "rs") {
+            out.push(p);
+        }
+    }
+}
+
+/// The module graph of daemon/src: each top-level module and the top-level modules it names.
+fn module_graph(src: &Path) -> Graph {
+    let lib = std::fs::read_to_string(src.join("lib.rs")).unwrap();
+    let (modules, aliases) = lib_modules(&lib);
+    let mut graph = Graph::new();
+    for m in &modules {
+        let mut files = vec![src.join(format!("{m}.rs"))];
+        rust_files(&src.join(m), &mut files);
+        let mut edges = BTreeSet::new();
+        for f in files.iter().filter(|f| f.exists()) {
+            let rel = f.strip_prefix(src).unwrap();
+            let mut depth = rel.components().count();
+            if rel.ends_with("mod.rs") {
+                depth -= 1;
+            }
+            let code = drop_test_items(&strip_comments_and_literals(&std::fs::read_to_string(f).unwrap()));
+            for seg in crate_paths(&code, depth) {
+                let target = aliases.get(&seg).cloned().unwrap_or(seg);
+                if modules.contains(&target) && &target != m {
+                    edges.insert(target);
+                }
+            }
+        }
+        graph.insert(m.clone(), edges);
+    }
+    graph
+}
+
+/// Every elementary cycle, each once, starting from its smallest module: `a -> b -> a`.
+fn cycles(graph: &Graph) -> Vec<String> {
+    fn walk(graph: &Graph, start: &str, path: &mut Vec<String>, found: &mut Vec<String>) {
+        let last = path.last().cloned().unwrap_or_default();
+        for next in graph.get(&last).into_iter().flatten() {
+            if next == start {
+                found.push(format!("{} -> {start}", path.join(" -> ")));
+            } else if next.as_str() > start && !path.contains(next) && found.len() < 1000 {
+                path.push(next.clone());
+                walk(graph, start, path, found);
+                path.pop();
+            }
+        }
+    }
+    let mut found = Vec::new();
+    for start in graph.keys() {
+        walk(graph, start, &mut vec![start.clone()], &mut found);
+    }
+    found
+}
+
+#[test]
+fn daemon_modules_have_no_cycles() {
+    let graph = module_graph(&workspace_root().join("daemon/src"));
+    // Guards the scanner: edges that certainly exist are seen.
+    assert!(graph.get("runner").is_some_and(|e| e.contains("control")), "runner -> control not seen: {graph:?}");
+    let found = cycles(&graph);
+    assert!(found.is_empty(), "module cycles in daemon/src ({}):\n{}", found.len(), found.join("\n"));
+}
+
+#[test]
+fn the_module_scanner_reads_paths_as_the_compiler_does() {
+    let src = r##"
+//! See [`crate::doc_only`] and crate::comment.
+use crate::{alpha, beta::{X, Y}, gamma::Z as W};
+use super::super::delta::D;
+fn f<'a>(x: &'a str) -> char { let _ = "crate::in_string"; let _ = r#"crate::raw"#; '"' }
+/* crate::block /* nested */ crate::still */
+#[cfg(test)]
+mod tests { use crate::test_only; }
+#[cfg(test)]
+fn helper() { crate::test_fn(); }
+pub fn g() { crate::epsilon::run(); super::zeta::go(); }
+"##;
+    let code = drop_test_items(&strip_comments_and_literals(src));
+    let at_depth_2: Vec<String> = crate_paths(&code, 2).into_iter().collect();
+    assert_eq!(at_depth_2, ["alpha", "beta", "delta", "epsilon", "gamma"]);
+    let at_depth_1: Vec<String> = crate_paths(&code, 1).into_iter().collect();
+    assert_eq!(at_depth_1, ["alpha", "beta", "delta", "epsilon", "gamma", "zeta"]);
+    let (modules, aliases) = lib_modules(
+        "pub mod cycle;\n#[cfg(feature = \"sim\")]\npub mod embedded;\n\
+         pub use crate::cycle::runner; // transitional\npub use crate::config::service as service_config;\n",
+    );
+    assert_eq!(modules.into_iter().collect::<Vec<_>>(), ["cycle", "embedded"]);
+    assert_eq!(aliases.get("runner").map(String::as_str), Some("cycle"));
+    assert_eq!(aliases.get("service_config").map(String::as_str), Some("config"));
+    let g: Graph = [("a", vec!["b"]), ("b", vec!["c", "a"]), ("c", vec!["a"])]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v.into_iter().map(str::to_string).collect()))
+        .collect();
+    assert_eq!(cycles(&g), ["a -> b -> a", "a -> b -> c -> a"]);
+}
