@@ -28,7 +28,7 @@ pub mod plot;
 pub mod service;
 pub mod spline;
 
-pub use file::{CalibrationFile, load_for_axis};
+pub use file::{CalibrationFile, load_configured, load_for_axis};
 
 /// Offsets for one target.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]

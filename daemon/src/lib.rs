@@ -18,5 +18,7 @@ pub mod recorder;
 pub mod recording;
 pub mod replay;
 pub mod runner;
-pub mod service_config;
 pub mod telemetry;
+
+// transitional (issue 16 merge): `[api]` and `[realtime]` moved into `config`.
+pub use crate::config::service as service_config;

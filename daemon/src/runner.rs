@@ -379,7 +379,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             enabling_drives: false,
             slew_grace: 0,
             transfer_nm: [0.0; MAX_DRIVES],
-            calibration: cfg.calibration.clone(),
+            calibration: None,
             timing_now: TimingSnapshot::default(),
             lateness: LatenessHistogram::default(),
             in_tolerance_cycles: 0,

@@ -188,3 +188,26 @@ fn calibrate_cancel_and_refuse_bad_files_over_the_socket() {
     // SIGTERM: a clean exit (torque off, drives disabled).
     d.stop();
 }
+
+/// A calibration file the config names is read at startup, not by the config parser: a bad one
+/// is still refused before anything runs, in one line naming the config and the file, exit 1.
+#[test]
+fn a_bad_calibration_file_is_refused_at_startup() {
+    let dir = std::env::temp_dir().join(format!("tandem-cal-startup-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("garbage.toml"), "format = ").unwrap();
+    for (name, want) in [("garbage", "garbage.toml: "), ("missing", "missing.toml: ")] {
+        let text = tandem_daemon::config::EMBEDDED_SIM_TOML
+            .replace("in_position_counts = 3", &format!("in_position_counts = 3\ncalibration_file = \"{name}.toml\""));
+        let config = dir.join(format!("{name}-axis.toml"));
+        std::fs::write(&config, &text).unwrap();
+        let out = Command::new(env!("CARGO_BIN_EXE_tandemd")).arg("--check-config").arg("-c").arg(&config).output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{name}: {stderr}");
+        let prefix = format!("tandemd: {}: axis.calibration_file: ", config.display());
+        assert!(stderr.starts_with(&prefix) && stderr.contains(want), "{name}: {stderr}");
+        assert_eq!(stderr.trim_end().lines().count(), 1, "{name}: one line: {stderr}");
+        assert!(out.stdout.is_empty(), "{name}: no summary: {}", String::from_utf8_lossy(&out.stdout));
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}

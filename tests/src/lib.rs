@@ -19,12 +19,17 @@ pub fn config_with_mode(mode: Mode) -> Config {
     }
 }
 
-/// A brought-up stepped runner on the default plant.
+/// A brought-up stepped runner on the default plant, with the table the config's
+/// `axis.calibration_file` names (if any) in force, as `tandemd` starts.
 pub fn stepped_runner(cfg: &Config, seed: u64) -> SimRunner {
     let mut r = match embedded::runner(cfg, StepClock::new(), Some(seed)) {
         Ok(r) => r,
         Err(e) => panic!("runner: {e}"),
     };
+    match tandem_daemon::calibration::file::load_configured(cfg) {
+        Ok(table) => r.set_calibration(table),
+        Err(e) => panic!("{e}"),
+    }
     if let Err(e) = r.bring_up() {
         panic!("bring-up: {e}");
     }

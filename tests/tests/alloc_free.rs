@@ -174,7 +174,7 @@ fn the_calibration_path_neither_allocates_nor_frees_on_the_control_thread() {
     let (mut tx, rx) = rtrb::RingBuffer::new(64);
     let mut r = embedded::runner_on(&cfg, StepClock::new(), &plant, &bus).unwrap().with_status(st_in).with_commands(rx);
     r.bring_up().unwrap();
-    let (cal, mut control, worker) = service::start(&cfg).unwrap();
+    let (cal, mut control, worker) = service::start(&cfg, None).unwrap();
     tx.push(Command::move_to(20f64.to_radians())).unwrap();
     for _ in 0..1500 {
         control.before_cycle(&mut r);

@@ -104,7 +104,13 @@ fn config_loads_a_calibration_file_relative_to_itself() {
         .replace("in_position_counts = 3", "in_position_counts = 3\ncalibration_file = \"cal.toml\"");
     std::fs::write(dir.join("axis.toml"), &text).unwrap();
     let cfg = Config::from_path(&dir.join("axis.toml")).unwrap();
-    assert_eq!(cfg.calibration, Some(f.table(None).unwrap()));
+    // The config carries where the file is; startup loads the table.
+    assert_eq!(cfg.calibration_file.as_ref().map(|c| c.path.clone()), Some(dir.join("cal.toml")));
+    let table = tandem_daemon::calibration::file::load_configured(&cfg).unwrap();
+    assert_eq!(table, Some(f.table(None).unwrap()));
+    // A stepped runner from the test helpers has it in force, as tandemd's has.
+    let r = tandem_tests::stepped_runner(&cfg, 1);
+    assert_eq!(r.calibration(), table.as_ref());
 }
 
 #[test]
@@ -132,12 +138,16 @@ fn bad_calibration_files_are_refused_with_a_clear_message() {
         let e = tandem_daemon::calibration::file::load_for_config(&p, &cfg, None).unwrap_err();
         assert!(e.contains(want) && e.contains(&p.display().to_string()), "{name}: {e}");
         assert!(!e.contains('\n'), "one line: {e}");
-        // Through the config, too: the file is named and the config is refused.
+        // Through the config, too: the config only names the file; loading it at startup
+        // refuses it in one line that names the config and the file.
         let text = tandem_daemon::config::EMBEDDED_SIM_TOML
             .replace("in_position_counts = 3", &format!("in_position_counts = 3\ncalibration_file = \"{name}.toml\""));
         std::fs::write(dir.join("axis.toml"), &text).unwrap();
-        let e = Config::from_path(&dir.join("axis.toml")).unwrap_err();
-        assert!(e.0.contains(&format!("{name}.toml")), "{name}: {}", e.0);
+        let with_file = Config::from_path(&dir.join("axis.toml")).unwrap();
+        let e = tandem_daemon::calibration::file::load_configured(&with_file).unwrap_err();
+        let config = dir.join("axis.toml").display().to_string();
+        assert!(e.starts_with(&format!("{config}: axis.calibration_file: ")), "{name}: {e}");
+        assert!(e.contains(&format!("{name}.toml")) && e.contains(want) && !e.contains('\n'), "{name}: {e}");
     }
     std::fs::write(dir.join("garbage.toml"), "format = ").unwrap();
     assert!(tandem_daemon::calibration::file::load_for_config(&dir.join("garbage.toml"), &cfg, None).is_err());

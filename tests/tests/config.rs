@@ -119,6 +119,8 @@ fn every_file_under_config_parses() {
             continue;
         }
         let cfg = Config::from_path(path).unwrap_or_else(|e| panic!("{e}"));
+        // A calibration file it names loads, as tandemd loads it at startup.
+        tandem_daemon::calibration::file::load_configured(&cfg).unwrap_or_else(|e| panic!("{e}"));
         if cfg.has_plant {
             plant_for(&cfg).unwrap_or_else(|e| panic!("{e}"));
         } else {

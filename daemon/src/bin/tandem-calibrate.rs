@@ -9,7 +9,7 @@ use anyhow::{Context, Result, anyhow, bail};
 use clap::{Parser, Subcommand};
 use tandem_daemon::calibration::Table;
 use tandem_daemon::calibration::bench::{self, Law, Outcome, Stats, Window};
-use tandem_daemon::calibration::file::{CalibrationFile, FitParams, load_for_config};
+use tandem_daemon::calibration::file::{CalibrationFile, FitParams, load_configured, load_for_config};
 use tandem_daemon::calibration::job::{Approach, EpsSearch, JobParams, Progress};
 use tandem_daemon::calibration::mlp::MlpParams;
 use tandem_daemon::config::Config;
@@ -155,11 +155,20 @@ enum Cmd {
     },
 }
 
+/// The config; a calibration file it names is loaded and checked too (refused like a bad
+/// config), see [`load_with_table`].
 fn load_config(path: &Option<PathBuf>) -> Result<Config> {
-    match path {
+    load_with_table(path).map(|(cfg, _)| cfg)
+}
+
+/// The config and the table its `axis.calibration_file` names, if any.
+fn load_with_table(path: &Option<PathBuf>) -> Result<(Config, Option<Table>)> {
+    let cfg = match path {
         Some(p) => Config::from_path(p).map_err(|e| anyhow!("{}", e.0)),
         None => Config::embedded().map_err(|e| anyhow!("{}", e.0)),
-    }
+    }?;
+    let table = load_configured(&cfg).map_err(|e| anyhow!(e))?;
+    Ok((cfg, table))
 }
 
 fn triple(s: &str, what: &str) -> Result<(f64, f64, f64)> {
@@ -342,7 +351,7 @@ fn main() -> Result<()> {
             plot,
             jobs,
         } => {
-            let base = load_config(&config)?;
+            let (base, configured) = load_with_table(&config)?;
             let mode = match mode.as_deref() {
                 None => base.axis.mode,
                 Some("single") => Mode::Single,
@@ -356,7 +365,7 @@ fn main() -> Result<()> {
             let cfg = bench::variant(&base, &l).map_err(|e| anyhow!(e))?;
             let table = match &calibration {
                 Some(p) => Some(load_for_config(p, &cfg, model.as_deref()).map_err(|e| anyhow!(e))?),
-                None => cfg.calibration.clone(),
+                None => configured,
             };
             let table = if no_direction { table.map(|t| t.with_directional(None)) } else { table };
             let directional = table.as_ref().is_some_and(|t| t.directional().is_some());

@@ -15,12 +15,14 @@ use std::time::Duration;
 
 use clap::Parser;
 use tandem_daemon::api::{self, ApiLimits, ConfigView, Listen, ServerSettings};
+use tandem_daemon::calibration::Table;
+use tandem_daemon::calibration::file::load_configured;
 use tandem_daemon::calibration::service::{self as calibration, ControlSide};
 use tandem_daemon::clock::{Clock, RealClock};
-use tandem_daemon::config::Config;
+use tandem_daemon::config::service::{CONTROL_STACK_KIB, RealtimeConfig};
+use tandem_daemon::config::{Config, reload};
 use tandem_daemon::recorder::{self, RecordSink, Recorder, RecorderConfig};
 use tandem_daemon::runner::{CoSim, NoSim, Runner};
-use tandem_daemon::service_config::{self, CONTROL_STACK_KIB, RealtimeConfig};
 use tandem_daemon::telemetry::{Command, LiveParams, StatusSnapshot};
 use tandem_drivers::CanBus;
 use tandem_drivers::socketcan_bus::SocketCanBus;
@@ -71,12 +73,16 @@ fn main() -> ExitCode {
     }
 }
 
-fn load(args: &Args) -> Result<Config, String> {
-    match &args.config {
+/// The config, and the calibration table it names (read and checked here, at startup: a bad
+/// file is refused like a bad config).
+fn load(args: &Args) -> Result<(Config, Option<Table>), String> {
+    let cfg = match &args.config {
         Some(p) => Config::from_path(p),
         None => Config::embedded(),
     }
-    .map_err(|e| e.0)
+    .map_err(|e| e.0)?;
+    let table = load_configured(&cfg)?;
+    Ok((cfg, table))
 }
 
 fn summary(cfg: &Config) -> String {
@@ -124,7 +130,7 @@ fn recorder_config(cfg: &Config, path: &std::path::Path, named: bool) -> Recorde
 }
 
 fn run(args: &Args) -> Result<(), String> {
-    let cfg = load(args)?;
+    let (cfg, table) = load(args)?;
     if args.check_config {
         println!("{}", summary(&cfg));
         return Ok(());
@@ -194,7 +200,7 @@ fn run(args: &Args) -> Result<(), String> {
     let watchdog_interval = sd_notify::watchdog_enabled().map(|t| t / 3);
     // The calibration job: the API builds it, the control thread steps it between cycles,
     // a worker thread fits and writes the result (see calibration::service).
-    let (cal_service, cal_control, cal_worker) = calibration::start(&cfg)?;
+    let (cal_service, cal_control, cal_worker) = calibration::start(&cfg, table.as_ref())?;
     let settings = ServerSettings {
         calibration: Some(cal_service),
         limits: ApiLimits::from_config(&cfg),
@@ -224,18 +230,23 @@ fn run(args: &Args) -> Result<(), String> {
             prefault_stack(cfg_c.realtime.prefault_stack_kib);
             match plant {
                 Plant::Hardware(bus) => {
-                    let r = Runner::new(&cfg_c, bus, RealClock, NoSim).map_err(|e| e.to_string())?;
+                    let mut r = Runner::new(&cfg_c, bus, RealClock, NoSim).map_err(|e| e.to_string())?;
+                    r.set_calibration(table);
                     control_loop(r.with_reloads(reload_rx), sink, status_in, cmd_rx, cal_control, &stop_c, opts)
                 }
                 #[cfg(feature = "sim")]
                 Plant::Embedded => match cfg_c.daemon.clock {
                     tandem_daemon::config::ClockKind::Realtime => {
-                        let r = tandem_daemon::embedded::runner(&cfg_c, RealClock, None).map_err(|e| e.to_string())?;
+                        let mut r =
+                            tandem_daemon::embedded::runner(&cfg_c, RealClock, None).map_err(|e| e.to_string())?;
+                        r.set_calibration(table);
                         control_loop(r.with_reloads(reload_rx), sink, status_in, cmd_rx, cal_control, &stop_c, opts)
                     }
                     tandem_daemon::config::ClockKind::Simulated => {
                         let clock = tandem_daemon::clock::SimClock::new();
-                        let r = tandem_daemon::embedded::runner(&cfg_c, clock, None).map_err(|e| e.to_string())?;
+                        let mut r =
+                            tandem_daemon::embedded::runner(&cfg_c, clock, None).map_err(|e| e.to_string())?;
+                        r.set_calibration(table);
                         control_loop(r.with_reloads(reload_rx), sink, status_in, cmd_rx, cal_control, &stop_c, opts)
                     }
                 },
@@ -281,9 +292,12 @@ fn reload_config(args: &Args, in_force: &mut Config, reloads: &mut rtrb::Produce
         return;
     };
     notify(&[sd_notify::NotifyState::Reloading]);
-    match Config::from_path(path) {
+    // The file's calibration table is checked as at startup (its path needs a restart to change,
+    // but a file that no longer loads is reported and the reload refused).
+    let read = Config::from_path(path).map_err(|e| e.0).and_then(|c| load_configured(&c).map(|_| c));
+    match read {
         Err(e) => tracing::error!("SIGHUP: keeping the running config: {e}"),
-        Ok(new) => match service_config::reload_plan(running_text, &new.text) {
+        Ok(new) => match reload::reload_plan(running_text, &new.text) {
             Err(e) => tracing::error!("SIGHUP: keeping the running config: {}: {e}", path.display()),
             Ok(plan) if plan.is_empty() => tracing::info!("SIGHUP: {} has no changes", path.display()),
             Ok(plan) => {
@@ -293,7 +307,7 @@ fn reload_config(args: &Args, in_force: &mut Config, reloads: &mut rtrb::Produce
                 if !plan.apply.is_empty() {
                     // The keys refused stay as they run: the parameters come from the running
                     // config with the applied keys taken from the file.
-                    let applied = service_config::applied_text(running_text, &new.text)
+                    let applied = reload::applied_text(running_text, &new.text)
                         .and_then(|t| Config::from_toml(&new.source, &t).map_err(|e| e.to_string()));
                     let new = match applied {
                         Ok(c) => c,

@@ -65,9 +65,11 @@ pub fn variant(base: &Config, law: &Law) -> Result<Config, String> {
     Config::from_toml(&base.source, &text).map_err(|e| e.0)
 }
 
-/// A brought-up stepped runner on the config's plant.
+/// A brought-up stepped runner on the config's plant, with the table its
+/// `axis.calibration_file` names (if any) in force.
 pub fn runner(cfg: &Config, seed: u64) -> Result<SimRunner, String> {
     let mut r = embedded::runner(cfg, StepClock::new(), Some(seed)).map_err(|e| e.to_string())?;
+    r.set_calibration(super::file::load_configured(cfg)?);
     r.bring_up().map_err(|e| e.to_string())?;
     Ok(r)
 }

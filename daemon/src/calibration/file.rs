@@ -9,7 +9,7 @@
 //! at each point and their spline coefficients), measured by running the job once from below
 //! and once from above ([`CalibrationFile::build_directional`]). Format 1 files still load.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
@@ -560,21 +560,23 @@ fn allowed(eps_deg: f64, delta_deg: f64) -> bool {
     eps_deg > 0.0 && eps_deg <= MAX_EPS_DEG && delta_deg.abs() <= MAX_DELTA_DEG
 }
 
-/// Resolve `file` (relative to the directory of the config `config_source`), read, validate
-/// against the axis and build the table. The error is one line and names the file.
-pub fn load_for_axis(
-    config_source: &str,
-    file: &Path,
-    axis: &str,
-    n_drives: usize,
-    min_deg: f64,
-    max_deg: f64,
-) -> Result<Table, String> {
-    let path = resolve(config_source, file);
-    let f = CalibrationFile::read(&path).map_err(|e| format!("axis.calibration_file: {e}"))?;
+/// Read `path`, validate it against the axis (name, number of drives, range within the limits
+/// in degrees) and build the table. The error is one line and names the file.
+pub fn load_for_axis(path: &Path, axis: &str, n_drives: usize, min_deg: f64, max_deg: f64) -> Result<Table, String> {
+    let f = CalibrationFile::read(path).map_err(|e| format!("axis.calibration_file: {e}"))?;
     f.check_axis(axis, n_drives, min_deg, max_deg)
         .and_then(|()| f.table(None))
         .map_err(|e| format!("axis.calibration_file: {}: {e}", path.display()))
+}
+
+/// The table `axis.calibration_file` names, loaded at startup (the config only carries the
+/// path): `None` when the config names none. The error is one line, `<config>: axis.calibration_file: ...`,
+/// as a refused config is.
+pub fn load_configured(cfg: &Config) -> Result<Option<Table>, String> {
+    let Some(c) = &cfg.calibration_file else { return Ok(None) };
+    load_for_axis(&c.path, &cfg.axis.name, cfg.axis.drives.len(), c.position_min_deg, c.position_max_deg)
+        .map(Some)
+        .map_err(|e| format!("{}: {e}", cfg.source))
 }
 
 /// Load a calibration file for a config already built (the API's "load a new table"). On an
@@ -585,14 +587,4 @@ pub fn load_for_config(path: &Path, cfg: &Config, model: Option<&str>) -> Result
     f.check_axis(&a.name, a.drives.len(), a.position_min_rad.to_degrees(), a.position_max_rad.to_degrees())
         .and_then(|()| f.table(model))
         .map_err(|e| format!("{}: {e}", path.display()))
-}
-
-fn resolve(config_source: &str, file: &Path) -> PathBuf {
-    if file.is_absolute() {
-        return file.to_path_buf();
-    }
-    match Path::new(config_source).parent() {
-        Some(dir) if Path::new(config_source).exists() => dir.join(file),
-        _ => file.to_path_buf(),
-    }
 }

@@ -485,14 +485,15 @@ impl Drop for Worker {
     }
 }
 
-/// Build the service for `cfg`: the API's end, the control thread's end, and the worker
-/// thread. The default output file is `calibration-<axis>.toml` beside the socket.
-pub fn start(cfg: &Config) -> Result<(Arc<Service>, ControlSide, Worker), String> {
+/// Build the service for `cfg`, with `table` (loaded at startup from `axis.calibration_file`,
+/// see [`super::file::load_configured`]) in force: the API's end, the control thread's end, and
+/// the worker thread. The default output file is `calibration-<axis>.toml` beside the socket.
+pub fn start(cfg: &Config, table: Option<&Table>) -> Result<(Arc<Service>, ControlSide, Worker), String> {
     let (to_tx, to_rx) = rtrb::RingBuffer::new(TO_CONTROL_SLOTS);
     let (from_tx, from_rx) = rtrb::RingBuffer::new(FROM_CONTROL_SLOTS);
     let shared = Arc::new(Shared::default());
     let dir = cfg.daemon.socket_path.parent().map_or_else(|| PathBuf::from("/tmp"), Path::to_path_buf);
-    let in_force = match &cfg.calibration {
+    let in_force = match table {
         Some(t) => InForce {
             origin: "config",
             file: configured_file(cfg),
@@ -522,16 +523,9 @@ pub fn start(cfg: &Config) -> Result<(Arc<Service>, ControlSide, Worker), String
     Ok((service, control, Worker { stop, thread: Some(thread) }))
 }
 
-/// `axis.calibration_file` of the config, resolved as the config loader does (relative to the
-/// config file's directory).
+/// `axis.calibration_file` of the config, resolved (relative to the config file's directory).
 fn configured_file(cfg: &Config) -> Option<PathBuf> {
-    let doc: toml::Table = toml::from_str(&cfg.text).ok()?;
-    let file = PathBuf::from(doc.get("axis")?.get("calibration_file")?.as_str()?);
-    let source = Path::new(&cfg.source);
-    match source.parent() {
-        Some(dir) if file.is_relative() && source.exists() => Some(dir.join(file)),
-        _ => Some(file),
-    }
+    cfg.calibration_file.as_ref().map(|c| c.path.clone())
 }
 
 fn model_name(t: &Table) -> &'static str {

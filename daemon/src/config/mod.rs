@@ -5,59 +5,30 @@
 //! the file, line, column and key, e.g.
 //! `config/sim.toml:31:11: axis.drives.node_id: node id 200 is out of range 1..=127`.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 use tandem_drivers::config_text::{SpannedError, from_toml_error, node_id, render};
 
 use crate::control::ControlParams;
-use crate::service_config::{ApiConfig, RawApi, RawRealtime, RealtimeConfig};
 use crate::telemetry::{MAX_DRIVES, Mode, Policy};
 
+mod raw;
+pub mod recording;
+pub mod reload;
+pub mod service;
+
+use raw::RawConfig;
+pub use recording::RecordingConfig;
+pub use service::{ApiConfig, RealtimeConfig};
+
 /// The embedded default config (the emulator in process).
-pub const EMBEDDED_SIM_TOML: &str = include_str!("../../config/sim.toml");
+pub const EMBEDDED_SIM_TOML: &str = include_str!("../../../config/sim.toml");
 
 /// A refused config: one line, ready to print.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("{0}")]
 pub struct ConfigError(pub String);
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct RawConfig {
-    daemon: RawDaemon,
-    bus: Option<RawBus>,
-    axis: RawAxis,
-    control: RawControl,
-    #[serde(default)]
-    supervision: RawSupervision,
-    #[serde(default)]
-    api: RawApi,
-    #[serde(default)]
-    realtime: RawRealtime,
-    #[serde(default)]
-    recording: RawRecording,
-    /// Validated by the emulator's own parser (see `tandem_sim::config`).
-    plant: Option<toml::Table>,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct RawDaemon {
-    socket: PathBuf,
-    #[serde(default = "d_period")]
-    period_us: toml::Spanned<u32>,
-    /// Directory for MCAP recordings; absent = no recording.
-    recording_dir: Option<PathBuf>,
-    /// The daemon's own node id, for its heartbeat.
-    #[serde(default = "d_master_node")]
-    node_id: toml::Spanned<i64>,
-    #[serde(default = "d_heartbeat")]
-    heartbeat_ms: u16,
-    /// `realtime` (CLOCK_MONOTONIC) or `simulated` (the embedded emulator's own time).
-    #[serde(default = "d_clock")]
-    clock: toml::Spanned<ClockKind>,
-}
 
 /// What the control thread's deadlines are measured on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
@@ -81,193 +52,6 @@ impl ClockKind {
             Self::Simulated => "simulated",
         }
     }
-}
-
-fn d_clock() -> toml::Spanned<ClockKind> {
-    toml::Spanned::new(0..0, ClockKind::Realtime)
-}
-fn d_period() -> toml::Spanned<u32> {
-    toml::Spanned::new(0..0, 1000)
-}
-fn d_master_node() -> toml::Spanned<i64> {
-    toml::Spanned::new(0..0, 127)
-}
-fn d_heartbeat() -> u16 {
-    50
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct RawBus {
-    interface: String,
-    #[serde(default = "d_bitrate")]
-    bitrate: u32,
-}
-
-fn d_bitrate() -> u32 {
-    1_000_000
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct RawAxis {
-    #[serde(default = "d_axis_name")]
-    name: String,
-    mode: toml::Spanned<Mode>,
-    position_min_deg: f64,
-    position_max_deg: f64,
-    velocity_limit_deg_s: f64,
-    accel_limit_deg_s2: f64,
-    #[serde(default = "d_in_position")]
-    in_position_counts: u32,
-    output_encoder: RawEncoder,
-    drives: toml::Spanned<Vec<RawDrive>>,
-    /// eps(y*) / delta(y*) tables (`tandem-calibrate`), relative to this file's directory.
-    #[serde(default)]
-    calibration_file: Option<std::path::PathBuf>,
-}
-
-fn d_axis_name() -> String {
-    "axis".into()
-}
-fn d_in_position() -> u32 {
-    3
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct RawEncoder {
-    node_id: toml::Spanned<i64>,
-    counts_per_rev: u32,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct RawDrive {
-    node_id: toml::Spanned<i64>,
-    gear_ratio: f64,
-    eps_deg: f64,
-    torque_limit_nm: f64,
-    /// Motor torque constant, N m/A at the motor (for the preload's electrical cost).
-    #[serde(default = "d_kt")]
-    motor_torque_constant_nm_per_a: f64,
-    /// Motor winding resistance, ohm (for the preload's electrical cost).
-    #[serde(default = "d_r")]
-    motor_resistance_ohm: f64,
-}
-
-fn d_kt() -> f64 {
-    0.05
-}
-fn d_r() -> f64 {
-    1.0
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct RawControl {
-    kp_nm_per_rad: f64,
-    kd_nms_per_rad: f64,
-    ki_single_nm_per_rad_s: f64,
-    velocity_filter_hz: f64,
-    alpha_per_s: f64,
-    delta_limit_deg: f64,
-    delta_kp: f64,
-    delta_kd_s: f64,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct RawSupervision {
-    #[serde(default = "d_missed")]
-    missed_cycles_limit: u32,
-    /// The control thread skipping deadlines for this long in a row (consecutive late wake-ups)
-    /// is a fault (`control_stalled`); absent: `missed_cycles_limit` periods, the silence that
-    /// would make the daemon give up on a drive.
-    #[serde(default)]
-    stall_limit_ms: Option<f64>,
-    /// The output faster than this between two encoder samples is a fault (`overspeed`);
-    /// absent: twice `axis.velocity_limit_deg_s`.
-    #[serde(default)]
-    overspeed_limit_deg_s: Option<f64>,
-    #[serde(default = "d_window")]
-    receive_window_us: u32,
-    #[serde(default = "d_consumer")]
-    drive_heartbeat_timeout_ms: u16,
-    #[serde(default = "d_abort")]
-    abort_connection_option: i16,
-    #[serde(default = "d_bringup")]
-    bringup_timeout_ms: u32,
-    /// What the axis does when a member fails: stop_all, degrade or hold.
-    #[serde(default)]
-    policy: Policy,
-    /// Time for the preload (and the torque at enable and disable) to ramp in or out.
-    #[serde(default = "d_ramp")]
-    preload_ramp_ms: u32,
-    /// Setpoint minus output above this is a fault.
-    #[serde(default = "d_following")]
-    following_error_limit_deg: f64,
-    /// The output encoder disagreeing with every actuator by more than this is a fault.
-    #[serde(default = "d_mismatch")]
-    encoder_mismatch_limit_deg: f64,
-    /// Torque difference between members above this raises an event (an alarm, not a fault).
-    #[serde(default = "d_torque_diff")]
-    torque_difference_limit_nm: f64,
-    /// The daemon's heartbeat consumer: a device silent this long is lost (0 = off).
-    #[serde(default = "d_device_hb")]
-    device_heartbeat_timeout_ms: u32,
-}
-
-fn d_ramp() -> u32 {
-    200
-}
-fn d_following() -> f64 {
-    5.0
-}
-fn d_mismatch() -> f64 {
-    3.0
-}
-fn d_torque_diff() -> f64 {
-    15.0
-}
-fn d_device_hb() -> u32 {
-    350
-}
-
-impl Default for RawSupervision {
-    fn default() -> Self {
-        Self {
-            missed_cycles_limit: d_missed(),
-            stall_limit_ms: None,
-            overspeed_limit_deg_s: None,
-            receive_window_us: d_window(),
-            drive_heartbeat_timeout_ms: d_consumer(),
-            abort_connection_option: d_abort(),
-            bringup_timeout_ms: d_bringup(),
-            policy: Policy::default(),
-            preload_ramp_ms: d_ramp(),
-            following_error_limit_deg: d_following(),
-            encoder_mismatch_limit_deg: d_mismatch(),
-            torque_difference_limit_nm: d_torque_diff(),
-            device_heartbeat_timeout_ms: d_device_hb(),
-        }
-    }
-}
-
-fn d_missed() -> u32 {
-    3
-}
-fn d_window() -> u32 {
-    600
-}
-fn d_consumer() -> u16 {
-    150
-}
-fn d_abort() -> i16 {
-    2
-}
-fn d_bringup() -> u32 {
-    2000
 }
 
 /// `[daemon]`, validated.
@@ -338,6 +122,28 @@ pub struct SupervisionConfig {
     pub device_heartbeat_timeout_ns: u64,
 }
 
+/// `axis.calibration_file`: where the eps(y*) / delta(y*) table is, and the axis limits as the
+/// file gives them (degrees, unconverted), which the table's range must stay within.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CalibrationRef {
+    /// Resolved: a relative name is taken from the config file's directory.
+    pub path: PathBuf,
+    pub position_min_deg: f64,
+    pub position_max_deg: f64,
+}
+
+/// `file` relative to the directory of the config `source` (when `source` is a file that
+/// exists; else as given, i.e. relative to the working directory).
+pub fn resolve_beside(source: &str, file: &Path) -> PathBuf {
+    if file.is_absolute() {
+        return file.to_path_buf();
+    }
+    match Path::new(source).parent() {
+        Some(dir) if Path::new(source).exists() => dir.join(file),
+        _ => file.to_path_buf(),
+    }
+}
+
 /// A validated config.
 #[derive(Debug, Clone)]
 pub struct Config {
@@ -353,8 +159,9 @@ pub struct Config {
     pub api: ApiConfig,
     pub realtime: RealtimeConfig,
     pub recording: RecordingConfig,
-    /// eps(y*) / delta(y*) tables from `axis.calibration_file`, if given.
-    pub calibration: Option<crate::calibration::Table>,
+    /// `axis.calibration_file`, if given: only where it is. Startup loads and checks the table
+    /// (`calibration::file::load_configured`); the config never reads the file.
+    pub calibration_file: Option<CalibrationRef>,
     /// Whether the file has a `[plant]` section (needed when no bus is configured).
     pub has_plant: bool,
 }
@@ -642,20 +449,11 @@ impl Config {
             axis,
             control,
             supervision,
-            calibration: match raw.axis.calibration_file.as_deref() {
-                None => None,
-                Some(f) => Some(
-                    crate::calibration::load_for_axis(
-                        source,
-                        f,
-                        &raw.axis.name,
-                        raw.axis.drives.get_ref().len(),
-                        raw.axis.position_min_deg,
-                        raw.axis.position_max_deg,
-                    )
-                    .map_err(|e| err(e, None))?,
-                ),
-            },
+            calibration_file: raw.axis.calibration_file.as_deref().map(|f| CalibrationRef {
+                path: resolve_beside(source, f),
+                position_min_deg: raw.axis.position_min_deg,
+                position_max_deg: raw.axis.position_max_deg,
+            }),
             api: raw.api.validate()?,
             realtime: raw.realtime.validate()?,
             recording: raw.recording.validate()?,
@@ -666,115 +464,5 @@ impl Config {
     /// One output-encoder count, in radians.
     pub fn output_count_rad(&self) -> f64 {
         2.0 * std::f64::consts::PI / f64::from(self.axis.output_encoder.counts_per_rev)
-    }
-}
-
-/// `[recording]`: how the recording in `daemon.recording_dir` is split into segments and how
-/// many of them are kept (docs/recording.md). Integers; 0 turns a limit off.
-#[derive(Debug, Default, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct RawRecording {
-    rotate_bytes: Option<toml::Spanned<i64>>,
-    rotate_s: Option<toml::Spanned<i64>>,
-    keep_files: Option<toml::Spanned<i64>>,
-    keep_bytes: Option<toml::Spanned<i64>>,
-    retry_ms: Option<toml::Spanned<i64>>,
-}
-
-/// `[recording]`, validated. `None` = no limit.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct RecordingConfig {
-    /// A new segment once the current one holds this many bytes.
-    pub rotate_bytes: Option<u64>,
-    /// A new segment once the current one spans this long.
-    pub rotate_s: Option<u64>,
-    /// Segments of this run's recording kept, the current one included.
-    pub keep_files: Option<u64>,
-    /// Bytes of this run's recording kept.
-    pub keep_bytes: Option<u64>,
-    /// How often to try again after a write error.
-    pub retry_ms: u64,
-}
-
-impl RecordingConfig {
-    pub const DEFAULT_ROTATE_BYTES: u64 = 256 * 1024 * 1024;
-    pub const DEFAULT_ROTATE_S: u64 = 3600;
-    pub const DEFAULT_KEEP_BYTES: u64 = 4 * 1024 * 1024 * 1024;
-    pub const DEFAULT_RETRY_MS: u64 = 1000;
-}
-
-impl Default for RecordingConfig {
-    /// 256 MiB or one hour per segment, at most 4 GiB of this run's segments, a retry every
-    /// second after a write error.
-    fn default() -> Self {
-        Self {
-            rotate_bytes: Some(Self::DEFAULT_ROTATE_BYTES),
-            rotate_s: Some(Self::DEFAULT_ROTATE_S),
-            keep_files: None,
-            keep_bytes: Some(Self::DEFAULT_KEEP_BYTES),
-            retry_ms: Self::DEFAULT_RETRY_MS,
-        }
-    }
-}
-
-impl RawRecording {
-    fn validate(&self) -> Result<RecordingConfig, SpannedError> {
-        const MIN_SEGMENT_BYTES: i64 = 64 * 1024;
-        /// 0 (off) or a value in `range`; absent = `default`.
-        fn limit(
-            key: &str,
-            v: &Option<toml::Spanned<i64>>,
-            range: std::ops::RangeInclusive<i64>,
-            default: Option<u64>,
-        ) -> Result<Option<u64>, SpannedError> {
-            let Some(v) = v else { return Ok(default) };
-            match *v.get_ref() {
-                0 => Ok(None),
-                x if range.contains(&x) => Ok(Some(x as u64)),
-                x => Err(err(
-                    format!("{key} must be 0 (off) or in {}..={}, got {x}", range.start(), range.end()),
-                    Some(v.span()),
-                )),
-            }
-        }
-        let d = RecordingConfig::default();
-        let rotate_bytes =
-            limit("recording.rotate_bytes", &self.rotate_bytes, MIN_SEGMENT_BYTES..=1 << 40, d.rotate_bytes)?;
-        let rotate_s = limit("recording.rotate_s", &self.rotate_s, 1..=7 * 86_400, d.rotate_s)?;
-        let keep_files = limit("recording.keep_files", &self.keep_files, 1..=1_000_000, d.keep_files)?;
-        let keep_bytes = limit("recording.keep_bytes", &self.keep_bytes, MIN_SEGMENT_BYTES..=1 << 50, d.keep_bytes)?;
-        let retry_ms = match &self.retry_ms {
-            None => d.retry_ms,
-            Some(v) => match *v.get_ref() {
-                x @ 10..=600_000 => x as u64,
-                x => return Err(err(format!("recording.retry_ms must be in 10..=600000, got {x}"), Some(v.span()))),
-            },
-        };
-        let rotates = rotate_bytes.is_some() || rotate_s.is_some();
-        // A default retention limit goes with the default rotation; one written down needs one.
-        let keep_files = keep_files.filter(|_| rotates || self.keep_files.is_some());
-        let keep_bytes = keep_bytes.filter(|_| rotates || self.keep_bytes.is_some());
-        for (key, set, raw) in [
-            ("recording.keep_files", keep_files.is_some(), &self.keep_files),
-            ("recording.keep_bytes", keep_bytes.is_some(), &self.keep_bytes),
-        ] {
-            if set && !rotates {
-                return Err(err(
-                    format!("{key} needs rotation: set recording.rotate_bytes or recording.rotate_s, or {key} = 0"),
-                    raw.as_ref().map(toml::Spanned::span),
-                ));
-            }
-        }
-        if let (Some(keep), Some(seg)) = (keep_bytes, rotate_bytes)
-            && keep < seg
-        {
-            return Err(err(
-                format!(
-                    "recording.keep_bytes ({keep}) must be at least recording.rotate_bytes ({seg}), or 0 (no limit)"
-                ),
-                self.keep_bytes.as_ref().or(self.rotate_bytes.as_ref()).map(toml::Spanned::span),
-            ));
-        }
-        Ok(RecordingConfig { rotate_bytes, rotate_s, keep_files, keep_bytes, retry_ms })
     }
 }
