@@ -10,8 +10,35 @@
 //! The delta gains (alpha, delta_kp, delta_kd_s) are tuned for two drives and scaled by
 //! 2 / active drives (`delta_gain_scale`), so they give the axis the same torque per unit of
 //! output error on an axis with three or more drives.
+//!
+//! The axis' basic types ([`MAX_DRIVES`], [`Mode`]) live here, at the bottom: this module depends
+//! on nothing else in the daemon (the telemetry records carry its types, not the other way).
 
-use crate::telemetry::{MAX_DRIVES, Mode};
+/// Most drives one axis can have; fixed so records stay `Copy`.
+pub const MAX_DRIVES: usize = 8;
+
+/// Control modes: `single` (one drive alone, a PID on its own encoder: the paper's baseline),
+/// `preload` (every drive toward its opposed eps, no delta) and `preload_bias` (preload plus
+/// delta from the output encoder); see ARCHITECTURE.md, "The control law", and docs/api.md
+/// (`set_mode`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Mode {
+    Single,
+    Preload,
+    #[default]
+    PreloadBias,
+}
+
+impl Mode {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Single => "single",
+            Self::Preload => "preload",
+            Self::PreloadBias => "preload_bias",
+        }
+    }
+}
 
 /// `x` limited to `lo..=hi`, or NaN when the bounds are not an interval (a NaN bound, or
 /// `lo > hi`), where `f64::clamp` would panic. A NaN `x` stays NaN. The control thread must not

@@ -3,32 +3,16 @@
 //! Everything here is `Copy` and fixed-size, so the control thread can push it into a
 //! pre-allocated ring (`rtrb`) or a triple buffer without allocating or formatting. The
 //! recorder and the API threads turn these into JSON.
+//!
+//! Depends on the control law's types ([`crate::control`]) and nothing else in the daemon; the
+//! law must not depend on this module.
 
 use tandem_drivers::Frame;
 use tandem_drivers::cia402::State402;
 
-/// Most drives one axis can have; fixed so records stay `Copy`.
-pub const MAX_DRIVES: usize = 8;
-
-/// Control modes (see DESIGN.md "Control modes").
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Mode {
-    Single,
-    Preload,
-    #[default]
-    PreloadBias,
-}
-
-impl Mode {
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Single => "single",
-            Self::Preload => "preload",
-            Self::PreloadBias => "preload_bias",
-        }
-    }
-}
+// Defined with the control law (the lowest module: it depends on nothing in the daemon), kept
+// here for the records' users.
+pub use crate::control::{MAX_DRIVES, Mode};
 
 /// Direction of a frame as seen by the daemon.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
