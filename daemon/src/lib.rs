@@ -7,6 +7,7 @@
 
 pub mod api;
 pub mod calibration;
+pub mod calibration_table;
 pub mod clock;
 pub mod cob;
 pub mod config;

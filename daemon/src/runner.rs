@@ -233,7 +233,7 @@ pub struct Runner<B: CanBus, C: Clock, S: CoSim> {
     /// Offset left when a slew limit ends, fading to zero (bumpless release).
     transfer_nm: [f64; MAX_DRIVES],
     /// eps(y*) and delta(y*) tables, if the axis is calibrated.
-    calibration: Option<crate::calibration::Table>,
+    calibration: Option<crate::calibration_table::Table>,
     timing_now: TimingSnapshot,
     lateness: LatenessHistogram,
     /// Consecutive cycles with the output within the in-position tolerance.
@@ -397,12 +397,12 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
 
     /// Use `table` for eps(y*) and the delta feed-forward of every move from now on (None:
     /// the configured constant eps, no feed-forward).
-    pub fn set_calibration(&mut self, table: Option<crate::calibration::Table>) {
+    pub fn set_calibration(&mut self, table: Option<crate::calibration_table::Table>) {
         self.calibration = table;
     }
 
     /// The table in force, if any.
-    pub fn calibration(&self) -> Option<&crate::calibration::Table> {
+    pub fn calibration(&self) -> Option<&crate::calibration_table::Table> {
         self.calibration.as_ref()
     }
 
@@ -410,8 +410,8 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
     /// the control thread (a move: nothing is allocated or freed here).
     pub fn replace_calibration(
         &mut self,
-        table: Option<crate::calibration::Table>,
-    ) -> Option<crate::calibration::Table> {
+        table: Option<crate::calibration_table::Table>,
+    ) -> Option<crate::calibration_table::Table> {
         std::mem::replace(&mut self.calibration, table)
     }
 

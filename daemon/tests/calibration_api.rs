@@ -201,7 +201,8 @@ fn a_bad_calibration_file_is_refused_at_startup() {
             .replace("in_position_counts = 3", &format!("in_position_counts = 3\ncalibration_file = \"{name}.toml\""));
         let config = dir.join(format!("{name}-axis.toml"));
         std::fs::write(&config, &text).unwrap();
-        let out = Command::new(env!("CARGO_BIN_EXE_tandemd")).arg("--check-config").arg("-c").arg(&config).output().unwrap();
+        let out =
+            Command::new(env!("CARGO_BIN_EXE_tandemd")).arg("--check-config").arg("-c").arg(&config).output().unwrap();
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(1), "{name}: {stderr}");
         let prefix = format!("tandemd: {}: axis.calibration_file: ", config.display());

@@ -133,7 +133,10 @@ fn strip_comments_and_literals(text: &str) -> String {
             }
             let close: Vec<u8> = std::iter::once(b'"').chain(std::iter::repeat_n(b'#', hashes)).collect();
             let body = 2 + hashes;
-            let end = rest[body..].windows(close.len()).position(|w| w == close).map_or(rest.len(), |p| body + p + close.len());
+            let end = rest[body..]
+                .windows(close.len())
+                .position(|w| w == close)
+                .map_or(rest.len(), |p| body + p + close.len());
             blank(&mut out, &rest[..end]);
             i += end;
         } else if rest[0] == b'"' {

@@ -244,8 +244,7 @@ fn run(args: &Args) -> Result<(), String> {
                     }
                     tandem_daemon::config::ClockKind::Simulated => {
                         let clock = tandem_daemon::clock::SimClock::new();
-                        let mut r =
-                            tandem_daemon::embedded::runner(&cfg_c, clock, None).map_err(|e| e.to_string())?;
+                        let mut r = tandem_daemon::embedded::runner(&cfg_c, clock, None).map_err(|e| e.to_string())?;
                         r.set_calibration(table);
                         control_loop(r.with_reloads(reload_rx), sink, status_in, cmd_rx, cal_control, &stop_c, opts)
                     }

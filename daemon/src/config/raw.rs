@@ -48,7 +48,6 @@ pub(super) struct RawDaemon {
     pub(super) clock: toml::Spanned<ClockKind>,
 }
 
-
 pub(super) fn d_clock() -> toml::Spanned<ClockKind> {
     toml::Spanned::new(0..0, ClockKind::Realtime)
 }
