@@ -153,21 +153,15 @@ pub fn fnv1a_hex(text: &str) -> String {
     format!("fnv1a64:{h:016x}")
 }
 
-/// Now as RFC 3339 UTC (no external date crate: days to civil date, H. Hinnant's algorithm).
+/// `t` as RFC 3339 UTC to the second, e.g. `2026-12-14T20:42:15Z` (what `created` and the
+/// service's `since` hold). A clock set before 1970 gives the epoch.
+pub fn rfc3339(t: std::time::SystemTime) -> String {
+    humantime::format_rfc3339_seconds(t.max(std::time::UNIX_EPOCH)).to_string()
+}
+
+/// Now as RFC 3339 UTC, see [`rfc3339`].
 pub fn now_rfc3339() -> String {
-    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs()) as i64;
-    let days = secs.div_euclid(86_400);
-    let rem = secs.rem_euclid(86_400);
-    let z = days + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z - era * 146_097;
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = doy - (153 * mp + 2) / 5 + 1;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 };
-    let y = yoe + era * 400 + i64::from(m <= 2);
-    format!("{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}Z", rem / 3600, rem % 3600 / 60, rem % 60)
+    rfc3339(std::time::SystemTime::now())
 }
 
 /// Fit settings.
@@ -587,4 +581,22 @@ pub fn load_for_config(path: &Path, cfg: &Config, model: Option<&str>) -> Result
     f.check_axis(&a.name, a.drives.len(), a.position_min_rad.to_degrees(), a.position_max_rad.to_degrees())
         .and_then(|()| f.table(model))
         .map_err(|e| format!("{}: {e}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use std::time::{Duration, UNIX_EPOCH};
+
+    use super::rfc3339;
+
+    #[test]
+    fn rfc3339_is_utc_to_the_second() {
+        // The format the hand-written converter gave, kept by humantime.
+        assert_eq!(rfc3339(UNIX_EPOCH), "1970-01-01T00:00:00Z");
+        assert_eq!(rfc3339(UNIX_EPOCH + Duration::from_millis(1_797_280_935_900)), "2026-12-14T20:42:15Z");
+        assert_eq!(rfc3339(UNIX_EPOCH + Duration::from_secs(951_782_400)), "2000-02-29T00:00:00Z");
+        assert_eq!(rfc3339(UNIX_EPOCH - Duration::from_secs(5)), "1970-01-01T00:00:00Z");
+        let now = super::now_rfc3339();
+        assert_eq!((now.len(), &now[4..5], &now[10..11], &now[19..]), (20, "-", "T", "Z"), "{now}");
+    }
 }
