@@ -8,7 +8,9 @@
 //! mode (TPDO2 transmission type 1) and started by NMT, it samples its position on every SYNC
 //! and answers with one TPDO2 frame, so its time base lines up with the drives' TPDOs. NMT stop
 //! silences it. Errors (e.g. a failed sensor) arrive as EMCY, commonly 0x7320 position sensor;
-//! the encoder keeps sending whatever position it holds, so the master must act on the EMCY.
+//! the encoder keeps sending whatever position it holds. tandemd only records an encoder's EMCY
+//! (an `emcy` event) and does not act on it: a frozen or wrong position is caught by comparing
+//! the encoder with the actuators (`supervision.encoder_mismatch_limit_deg`, docs/faults.md).
 //!
 //! Angles: a single-turn position in 0..counts_per_rev is read as a signed angle around zero,
 //! so that a small motion across the zero mark gives a small angle rather than a jump of one
