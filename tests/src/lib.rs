@@ -7,6 +7,8 @@ use tandem_daemon::runner::Runner;
 use tandem_daemon::telemetry::Mode;
 use tandem_drivers::MemEndpoint;
 
+mod skip;
+
 pub type SimRunner = Runner<MemEndpoint, StepClock, EmbeddedSim>;
 
 /// The embedded default config, with the mode replaced.
@@ -51,18 +53,4 @@ pub fn true_output_rad(r: &SimRunner) -> f64 {
 /// One output-encoder count of the default plant, rad.
 pub const COUNT_RAD: f64 = std::f64::consts::TAU / 131072.0;
 
-/// Skip the calling test (which then returns): one line, `SKIPPED: <test>: <why>`, written
-/// straight to stderr, past libtest's capture, so that it shows in a passing run too and
-/// `scripts/check` counts it. With `CI` set to `true` (or `1`) it panics with the same line: CI
-/// installs what the tests need (`.ci/run`), so a skip there means a broken machine, not a
-/// pass. tests/README.md lists the tests that can skip. (The daemon's tests have the same
-/// helper in daemon/tests/skip.)
-#[track_caller]
-pub fn skip_or_fail(test: &str, why: &str) {
-    use std::io::Write;
-    let line = format!("SKIPPED: {test}: {why}");
-    if std::env::var("CI").is_ok_and(|v| v == "true" || v == "1") {
-        panic!("{line} -- CI=true: a skip is a failure");
-    }
-    let _ = std::io::stderr().write_all(format!("{line}\n").as_bytes());
-}
+pub use skip::skip_or_fail;
