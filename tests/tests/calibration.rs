@@ -142,10 +142,12 @@ fn bad_calibration_files_are_refused_with_a_clear_message() {
         // refuses it in one line that names the config and the file.
         let text = tandem_daemon::config::EMBEDDED_SIM_TOML
             .replace("in_position_counts = 3", &format!("in_position_counts = 3\ncalibration_file = \"{name}.toml\""));
-        std::fs::write(dir.join("axis.toml"), &text).unwrap();
-        let with_file = Config::from_path(&dir.join("axis.toml")).unwrap();
+        // (Not axis.toml: that is the wrong-axis calibration file, which the config used to
+        // overwrite, so that case read the config itself as the calibration file.)
+        std::fs::write(dir.join("config.toml"), &text).unwrap();
+        let with_file = Config::from_path(&dir.join("config.toml")).unwrap();
         let e = tandem_daemon::calibration::file::load_configured(&with_file).unwrap_err();
-        let config = dir.join("axis.toml").display().to_string();
+        let config = dir.join("config.toml").display().to_string();
         assert!(e.starts_with(&format!("{config}: axis.calibration_file: ")), "{name}: {e}");
         assert!(e.contains(&format!("{name}.toml")) && e.contains(want) && !e.contains('\n'), "{name}: {e}");
     }
