@@ -295,15 +295,25 @@ fn lib_modules(lib: &str) -> (BTreeSet<String>, std::collections::BTreeMap<Strin
             ["mod", name] => {
                 modules.insert((*name).to_string());
             }
-            ["use", path, rest @ ..] => {
+            ["use", ..] => {
+                // `crate::a::b [as c]`, or `crate::a::{b, c as d}`: each name maps to `a`.
+                let path: String = words[1..].join(" ");
                 let path = path.trim_start_matches("crate::").trim_start_matches("self::");
-                let segs: Vec<&str> = path.split("::").collect();
-                let name = match rest {
-                    ["as", alias] => *alias,
-                    _ => segs.last().copied().unwrap_or_default(),
+                let (head, items) = match path.split_once('{') {
+                    Some((head, group)) => (head, group.trim_end_matches('}').split(',').collect::<Vec<_>>()),
+                    None => ("", vec![path]),
                 };
-                if segs.len() >= 2 {
-                    aliases.insert(name.to_string(), segs[0].to_string());
+                for item in items {
+                    let full = format!("{head}{}", item.trim());
+                    let (p, alias) = match full.split_once(" as ") {
+                        Some((p, a)) => (p.trim().to_string(), Some(a.trim().to_string())),
+                        None => (full.clone(), None),
+                    };
+                    let segs: Vec<&str> = p.split("::").map(str::trim).collect();
+                    let name = alias.unwrap_or_else(|| segs.last().copied().unwrap_or_default().to_string());
+                    if segs.len() >= 2 && !name.is_empty() {
+                        aliases.insert(name, segs[0].to_string());
+                    }
                 }
             }
             _ => {}
@@ -403,11 +413,14 @@ pub fn g() { crate::epsilon::run(); super::zeta::go(); }
     assert_eq!(at_depth_1, ["alpha", "beta", "delta", "epsilon", "gamma", "zeta"]);
     let (modules, aliases) = lib_modules(
         "pub mod cycle;\n#[cfg(feature = \"sim\")]\npub mod embedded;\n\
-         pub use crate::cycle::runner; // transitional\npub use crate::config::service as service_config;\n",
+         pub use crate::cycle::runner; // transitional\npub use crate::config::service as service_config;\n\
+         pub use crate::rec::{recorder, replay as play};\n",
     );
     assert_eq!(modules.into_iter().collect::<Vec<_>>(), ["cycle", "embedded"]);
     assert_eq!(aliases.get("runner").map(String::as_str), Some("cycle"));
     assert_eq!(aliases.get("service_config").map(String::as_str), Some("config"));
+    assert_eq!(aliases.get("recorder").map(String::as_str), Some("rec"));
+    assert_eq!(aliases.get("play").map(String::as_str), Some("rec"));
     let g: Graph = [("a", vec!["b"]), ("b", vec!["c", "a"]), ("c", vec!["a"])]
         .into_iter()
         .map(|(k, v)| (k.to_string(), v.into_iter().map(str::to_string).collect()))
