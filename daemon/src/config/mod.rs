@@ -4,6 +4,12 @@
 //! (degrees to radians, ranges and cross-field rules checked). Every refusal is one line naming
 //! the file, line, column and key, e.g.
 //! `config/sim.toml:31:11: axis.drives.node_id: node id 200 is out of range 1..=127`.
+//!
+//! Parts: `raw` (the file as written, and every default), [`service`] (`[api]`, `[realtime]`),
+//! [`recording`] (`[recording]`) and [`reload`] (what SIGHUP may change). The config reads no
+//! other file: `axis.calibration_file` is carried as a path ([`CalibrationRef`]) and startup loads
+//! the table. Depends on the control law's and telemetry's plain types only, never on the
+//! runner, calibration, the API or the recorder.
 
 use std::path::{Path, PathBuf};
 
@@ -464,5 +470,36 @@ impl Config {
     /// One output-encoder count, in radians.
     pub fn output_count_rad(&self) -> f64 {
         2.0 * std::f64::consts::PI / f64::from(self.axis.output_encoder.counts_per_rev)
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_calibration_file_is_carried_not_read() {
+        let text = EMBEDDED_SIM_TOML
+            .replace("in_position_counts = 3", "in_position_counts = 3\ncalibration_file = \"/nonexistent/cal.toml\"");
+        let cfg = Config::from_toml("embedded", &text).unwrap();
+        let c = cfg.calibration_file.unwrap();
+        assert_eq!(c.path, Path::new("/nonexistent/cal.toml"));
+        // The limits as config/sim.toml writes them, in degrees, for the table's range check.
+        assert_eq!((c.position_min_deg, c.position_max_deg), (-5.0, 95.0));
+        assert_eq!(Config::embedded().unwrap().calibration_file, None);
+    }
+
+    #[test]
+    fn a_relative_calibration_file_is_beside_its_config() {
+        let dir = std::env::temp_dir();
+        let here = dir.join(format!("tandem-resolve-{}.toml", std::process::id()));
+        std::fs::write(&here, "").unwrap();
+        let source = here.display().to_string();
+        assert_eq!(resolve_beside(&source, Path::new("cal.toml")), dir.join("cal.toml"));
+        assert_eq!(resolve_beside(&source, Path::new("/abs/cal.toml")), Path::new("/abs/cal.toml"));
+        // A source that is not a file (the embedded config, a recording's): as given.
+        assert_eq!(resolve_beside("embedded config/sim.toml", Path::new("cal.toml")), Path::new("cal.toml"));
+        std::fs::remove_file(&here).ok();
     }
 }

@@ -116,3 +116,32 @@ impl RawRecording {
         Ok(RecordingConfig { rotate_bytes, rotate_s, keep_files, keep_bytes, retry_ms })
     }
 }
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    fn rec(text: &str) -> Result<RecordingConfig, SpannedError> {
+        toml::from_str::<RawRecording>(text).map_err(|e| SpannedError::new(e.to_string(), None))?.validate()
+    }
+
+    #[test]
+    fn defaults_and_limits() {
+        assert_eq!(rec("").unwrap(), RecordingConfig::default());
+        let off = rec("rotate_bytes = 0\nrotate_s = 0").unwrap();
+        // No rotation: the default retention goes with it.
+        assert_eq!((off.rotate_bytes, off.rotate_s, off.keep_files, off.keep_bytes), (None, None, None, None));
+        assert!(rec("rotate_bytes = 0\nrotate_s = 0\nkeep_files = 3").unwrap_err().message.contains("needs rotation"));
+        assert!(
+            rec("rotate_bytes = 1000").unwrap_err().message.contains("recording.rotate_bytes must be 0 (off) or in")
+        );
+        assert!(
+            rec("rotate_bytes = 1048576\nkeep_bytes = 65536")
+                .unwrap_err()
+                .message
+                .contains("at least recording.rotate_bytes")
+        );
+        assert!(rec("retry_ms = 5").unwrap_err().message.contains("recording.retry_ms must be in 10..=600000"));
+    }
+}
