@@ -4,7 +4,9 @@
 //!   and neither the emulator nor the daemon;
 //! - `sim-bus` (the emulator) pulls in no async runtime, no recording format and not the daemon;
 //! - the daemon built without its default `sim` feature (the hardware path) does not contain the
-//!   emulator.
+//!   emulator;
+//! - and, reading the source rather than `cargo tree`: no cycles among tandem-daemon's top-level
+//!   modules (see "No cycles among tandem-daemon's top-level modules" below).
 //!
 //! Only normal dependencies count (`-e normal`): tests may use anything. The tree is the host
 //! platform's: `--target all` would need crates for other platforms (Windows console support and
