@@ -7,6 +7,7 @@
 
 pub mod api;
 pub mod calibration;
+pub mod calibration_table;
 pub mod config;
 pub mod control;
 pub mod cycle;
@@ -16,7 +17,6 @@ pub mod playback;
 pub mod recorder;
 pub mod recording;
 pub mod replay;
-pub mod service_config;
 pub mod telemetry;
 
 // transitional (issue 16 merge): the old paths of the modules now under `cycle`.
@@ -25,3 +25,5 @@ pub use crate::cycle::clock;
 pub use crate::cycle::cob;
 // transitional (issue 16 merge)
 pub use crate::cycle::runner;
+// transitional (issue 16 merge): `[api]` and `[realtime]` moved into `config`.
+pub use crate::config::service as service_config;

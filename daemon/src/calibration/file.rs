@@ -9,7 +9,7 @@
 //! at each point and their spline coefficients), measured by running the job once from below
 //! and once from above ([`CalibrationFile::build_directional`]). Format 1 files still load.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
@@ -153,21 +153,15 @@ pub fn fnv1a_hex(text: &str) -> String {
     format!("fnv1a64:{h:016x}")
 }
 
-/// Now as RFC 3339 UTC (no external date crate: days to civil date, H. Hinnant's algorithm).
+/// `t` as RFC 3339 UTC to the second, e.g. `2026-12-14T20:42:15Z` (what `created` and the
+/// service's `since` hold). A clock set before 1970 gives the epoch.
+pub fn rfc3339(t: std::time::SystemTime) -> String {
+    humantime::format_rfc3339_seconds(t.max(std::time::UNIX_EPOCH)).to_string()
+}
+
+/// Now as RFC 3339 UTC, see [`rfc3339`].
 pub fn now_rfc3339() -> String {
-    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs()) as i64;
-    let days = secs.div_euclid(86_400);
-    let rem = secs.rem_euclid(86_400);
-    let z = days + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z - era * 146_097;
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = doy - (153 * mp + 2) / 5 + 1;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 };
-    let y = yoe + era * 400 + i64::from(m <= 2);
-    format!("{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}Z", rem / 3600, rem % 3600 / 60, rem % 60)
+    rfc3339(std::time::SystemTime::now())
 }
 
 /// Fit settings.
@@ -560,21 +554,23 @@ fn allowed(eps_deg: f64, delta_deg: f64) -> bool {
     eps_deg > 0.0 && eps_deg <= MAX_EPS_DEG && delta_deg.abs() <= MAX_DELTA_DEG
 }
 
-/// Resolve `file` (relative to the directory of the config `config_source`), read, validate
-/// against the axis and build the table. The error is one line and names the file.
-pub fn load_for_axis(
-    config_source: &str,
-    file: &Path,
-    axis: &str,
-    n_drives: usize,
-    min_deg: f64,
-    max_deg: f64,
-) -> Result<Table, String> {
-    let path = resolve(config_source, file);
-    let f = CalibrationFile::read(&path).map_err(|e| format!("axis.calibration_file: {e}"))?;
+/// Read `path`, validate it against the axis (name, number of drives, range within the limits
+/// in degrees) and build the table. The error is one line and names the file.
+pub fn load_for_axis(path: &Path, axis: &str, n_drives: usize, min_deg: f64, max_deg: f64) -> Result<Table, String> {
+    let f = CalibrationFile::read(path).map_err(|e| format!("axis.calibration_file: {e}"))?;
     f.check_axis(axis, n_drives, min_deg, max_deg)
         .and_then(|()| f.table(None))
         .map_err(|e| format!("axis.calibration_file: {}: {e}", path.display()))
+}
+
+/// The table `axis.calibration_file` names, loaded at startup (the config only carries the
+/// path): `None` when the config names none. The error is one line, `<config>: axis.calibration_file: ...`,
+/// as a refused config is.
+pub fn load_configured(cfg: &Config) -> Result<Option<Table>, String> {
+    let Some(c) = &cfg.calibration_file else { return Ok(None) };
+    load_for_axis(&c.path, &cfg.axis.name, cfg.axis.drives.len(), c.position_min_deg, c.position_max_deg)
+        .map(Some)
+        .map_err(|e| format!("{}: {e}", cfg.source))
 }
 
 /// Load a calibration file for a config already built (the API's "load a new table"). On an
@@ -587,12 +583,20 @@ pub fn load_for_config(path: &Path, cfg: &Config, model: Option<&str>) -> Result
         .map_err(|e| format!("{}: {e}", path.display()))
 }
 
-fn resolve(config_source: &str, file: &Path) -> PathBuf {
-    if file.is_absolute() {
-        return file.to_path_buf();
-    }
-    match Path::new(config_source).parent() {
-        Some(dir) if Path::new(config_source).exists() => dir.join(file),
-        _ => file.to_path_buf(),
+#[cfg(test)]
+mod tests {
+    use std::time::{Duration, UNIX_EPOCH};
+
+    use super::rfc3339;
+
+    #[test]
+    fn rfc3339_is_utc_to_the_second() {
+        // The format the hand-written converter gave, kept by humantime.
+        assert_eq!(rfc3339(UNIX_EPOCH), "1970-01-01T00:00:00Z");
+        assert_eq!(rfc3339(UNIX_EPOCH + Duration::from_millis(1_797_280_935_900)), "2026-12-14T20:42:15Z");
+        assert_eq!(rfc3339(UNIX_EPOCH + Duration::from_secs(951_782_400)), "2000-02-29T00:00:00Z");
+        assert_eq!(rfc3339(UNIX_EPOCH - Duration::from_secs(5)), "1970-01-01T00:00:00Z");
+        let now = super::now_rfc3339();
+        assert_eq!((now.len(), &now[4..5], &now[10..11], &now[19..]), (20, "-", "T", "Z"), "{now}");
     }
 }

@@ -160,7 +160,7 @@ pub struct Runner<B: CanBus, C: Clock, S: CoSim> {
     /// Configured mode (what enable and reset return to).
     mode: Mode,
     /// eps(y*) and delta(y*) tables, if the axis is calibrated.
-    calibration: Option<crate::calibration::Table>,
+    calibration: Option<crate::calibration_table::Table>,
     /// Consecutive cycles with the output within the in-position tolerance.
     in_tolerance_cycles: u32,
     last_error_class: u32,
@@ -260,7 +260,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             last_fault: None,
             taking_late: false,
             mode: cfg.axis.mode,
-            calibration: cfg.calibration.clone(),
+            calibration: None,
             in_tolerance_cycles: 0,
             last_error_class: 0,
         })
