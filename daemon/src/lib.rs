@@ -2,7 +2,7 @@
 //!
 //! `tandemd` drives two or more torque-mode servo drives on one geared output. The control law
 //! ([`control`]) is pure; the cycle runner ([`runner`]) owns the bus and the clock; the API
-//! ([`api`]) and the recorder ([`recorder`]) run on their own threads and meet the control
+//! ([`api`]) and the recorder ([`recording`]) run on their own threads and meet the control
 //! thread only through bounded lock-free queues carrying the plain records of [`telemetry`].
 
 pub mod api;
@@ -13,10 +13,13 @@ pub mod config;
 pub mod control;
 #[cfg(feature = "sim")]
 pub mod embedded;
-pub mod playback;
-pub mod recorder;
 pub mod recording;
 pub mod replay;
 pub mod runner;
 pub mod service_config;
 pub mod telemetry;
+
+// transitional (issue 16 merge): the recorder and the reader are one folder module now.
+pub use crate::recording as recorder;
+// transitional (issue 16 merge): playback is a part of replay now.
+pub use crate::replay::playback;

@@ -7,6 +7,7 @@
 //! tokio or mcap.
 
 pub mod bus;
+pub mod candump;
 pub mod cia301;
 pub mod cia402;
 pub mod cia406;

@@ -136,7 +136,7 @@ fn system_time_ns(t: SystemTime) -> Option<u64> {
 }
 
 /// Our frame as a kernel frame.
-fn to_socketcan(f: &Frame) -> CanFrame {
+pub(crate) fn to_socketcan(f: &Frame) -> CanFrame {
     let mut raw = socketcan::frame::can_frame_default();
     raw.can_id = f.id;
     raw.can_dlc = f.len.min(8);
@@ -145,7 +145,7 @@ fn to_socketcan(f: &Frame) -> CanFrame {
 }
 
 /// A kernel frame as ours; error frames keep ERR_FLAG and their 8 data bytes.
-fn from_socketcan(cf: &CanFrame) -> Frame {
+pub(crate) fn from_socketcan(cf: &CanFrame) -> Frame {
     let id = socketcan::Frame::id_word(cf);
     let mut f = Frame::from_raw(id, cf.data()).unwrap_or(Frame { id, len: 0, data: [0; 8] });
     if cf.is_remote_frame() {

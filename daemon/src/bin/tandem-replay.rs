@@ -16,8 +16,7 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use tandem_daemon::recorder::{self, RecorderConfig};
-use tandem_daemon::recording::{self, Recording};
+use tandem_daemon::recording::{self, RecorderConfig, Recording};
 use tandem_daemon::replay;
 
 #[derive(Debug, Parser)]
@@ -263,7 +262,7 @@ fn run(args: &RunArgs) -> Result<ExitCode, String> {
 }
 
 fn to_bus(rec: &Recording, iface: &str, args: &RunArgs) -> Result<(), String> {
-    use tandem_daemon::playback::{self, Monotonic, Options};
+    use tandem_daemon::replay::playback::{self, Monotonic, Options};
     let which = match args.frames {
         Which::Both => playback::Which::Both,
         Which::Tx => playback::Which::Tx,
@@ -303,7 +302,7 @@ fn recover(input: &Path, output: &Path) -> Result<ExitCode, String> {
     }
     let (rec, stop) = recording::read_truncated(input).map_err(|e| format!("{e}: {}", source_text(&e)))?;
     let cfg = RecorderConfig::new(output);
-    let stats = recorder::rewrite(&rec, &cfg).map_err(|e| format!("{e}: {}", source_text(&e)))?;
+    let stats = recording::rewrite(&rec, &cfg).map_err(|e| format!("{e}: {}", source_text(&e)))?;
     let how = match stop {
         None => "the input was already complete".to_string(),
         Some(e) => format!("the input stops at: {}", source_text(&e)),

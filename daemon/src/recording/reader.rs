@@ -1,7 +1,8 @@
-//! Reads back the MCAP files that [`crate::recorder`] writes.
+//! Reads back the MCAP files that the writer ([`super::writer`]) writes. The reading side: it
+//! depends only on [`super::schema`], never on the writing side.
 //!
 //! Used by replay, by the determinism tests (which compare [`Recording::messages`] of two runs
-//! byte for byte) and by tools. The channel layout is described in [`crate::recorder`]:
+//! byte for byte) and by tools. The channel layout is described in [`crate::recording`]:
 //! `/can/frames` messages are rebuilt into [`Frame`] values equal to the ones recorded,
 //! `/control/cycle` and `/events` messages are kept as JSON values, the `tandem` Metadata record
 //! becomes [`Recording::metadata`], and every message of every topic is kept raw, in file order.
@@ -21,7 +22,7 @@ use tandem_drivers::Frame;
 use tandem_drivers::frame::{EFF_FLAG, EFF_MASK, ERR_FLAG, RTR_FLAG};
 use thiserror::Error;
 
-use crate::recorder::{METADATA_NAME, STATS_METADATA_NAME, TOPIC_CYCLE, TOPIC_EVENTS, TOPIC_FRAMES};
+use super::schema::{METADATA_NAME, STATS_METADATA_NAME, TOPIC_CYCLE, TOPIC_EVENTS, TOPIC_FRAMES};
 use crate::telemetry::Direction;
 
 /// Everything in one recording.
@@ -302,49 +303,8 @@ fn nibble(c: u8) -> Option<u8> {
 #[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
-    use crate::recorder::tests::sample_records;
-    use crate::recorder::{self, Encoder, RecorderConfig, remove_quietly, temp_path};
-    use crate::telemetry::{FrameRecord, Record};
+    use crate::recording::samples::{remove_quietly, temp_path};
     use proptest::prelude::*;
-
-    fn write(path: &Path, records: &[Record], chunk_size_bytes: u64) {
-        let cfg = RecorderConfig { chunk_size_bytes, ..RecorderConfig::new(path) };
-        let (mut sink, recorder) = recorder::start(cfg, &[("config_toml", "a = 1\n")]).unwrap();
-        for &r in records {
-            sink.push(r);
-        }
-        recorder.finish().unwrap();
-    }
-
-    #[test]
-    fn a_file_cut_short_gives_a_prefix() {
-        let path = temp_path("full");
-        let records = sample_records(6000);
-        write(&path, &records, 4096);
-        let full = read(&path).unwrap();
-        let (again, stop) = read_truncated(&path).unwrap();
-        assert!(stop.is_none(), "{stop:?}");
-        assert_eq!(again, full);
-
-        let bytes = std::fs::read(&path).unwrap();
-        let cut_path = temp_path("cut");
-        let mut last = 0;
-        for frac in [0.1, 0.5, 0.9, 0.99] {
-            let cut = (bytes.len() as f64 * frac) as usize;
-            std::fs::write(&cut_path, &bytes[..cut]).unwrap();
-            assert!(read(&cut_path).is_err());
-            let (part, stop) = read_truncated(&cut_path).unwrap();
-            assert!(stop.is_some());
-            assert_eq!(part.metadata, full.metadata);
-            assert_eq!(part.messages[..], full.messages[..part.messages.len()]);
-            assert_eq!(part.frames[..], full.frames[..part.frames.len()]);
-            assert!(part.messages.len() >= last);
-            last = part.messages.len();
-        }
-        assert!(last > records.len() / 2, "a 99% file kept only {last} messages");
-        remove_quietly(&path);
-        remove_quietly(&cut_path);
-    }
 
     #[test]
     fn not_an_mcap_file_is_an_error() {
@@ -377,31 +337,7 @@ mod tests {
         assert!(matches!(decode_frame(b"{}"), Err(DecodeError::Json(_))));
     }
 
-    fn any_frame() -> impl Strategy<Value = Frame> {
-        (any::<u32>(), 0u8..=15, any::<[u8; 8]>()).prop_map(|(id, len, mut data)| {
-            for b in data.iter_mut().skip(usize::from(len.min(8))) {
-                *b = 0;
-            }
-            Frame { id, len, data }
-        })
-    }
-
     proptest! {
-        #[test]
-        fn any_frame_round_trips(
-            frame in any_frame(),
-            t_ns in any::<u64>(),
-            tx in any::<bool>(),
-            kernel_ts_ns in any::<Option<u64>>(),
-        ) {
-            let direction = if tx { Direction::Tx } else { Direction::Rx };
-            let record = Record::Frame(FrameRecord { t_ns, direction, frame, kernel_ts_ns });
-            let mut buf = Vec::new();
-            Encoder::default().encode(&record, &mut buf).unwrap();
-            let got = decode_frame(&buf).unwrap();
-            prop_assert_eq!(got, RecordedFrame { t_ns, direction, frame, kernel_ts_ns });
-        }
-
         #[test]
         fn decoding_any_bytes_never_panics(data in proptest::collection::vec(any::<u8>(), 0..200)) {
             let _ = decode_frame(&data);

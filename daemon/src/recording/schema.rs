@@ -1,0 +1,202 @@
+//! What a recording is made of: the topics, the JSON schemas of their messages, the order of
+//! the channels in every file and the names of the Metadata records. Both the writing side and
+//! the reading side ([`super::reader`]) use these; this part depends on nothing else.
+
+/// Topic of the CAN frame channel.
+pub const TOPIC_FRAMES: &str = "/can/frames";
+/// Topic of the control cycle channel.
+pub const TOPIC_CYCLE: &str = "/control/cycle";
+/// Topic of the event channel.
+pub const TOPIC_EVENTS: &str = "/events";
+/// Topic of the command channel.
+pub const TOPIC_COMMANDS: &str = "/commands";
+/// Topic of the channel of frames the bus refused.
+pub const TOPIC_SEND_ERRORS: &str = "/can/send_errors";
+/// Topic of the API request log: who asked for what, and the answer.
+pub const TOPIC_API: &str = "/api/requests";
+/// Name of the MCAP Metadata record holding the run's metadata pairs.
+pub const METADATA_NAME: &str = "tandem";
+
+/// Name of the MCAP Metadata record the recorder writes last, with its counts.
+pub const STATS_METADATA_NAME: &str = "tandem_stats";
+
+const SCHEMA_FRAME: &str = r#"{
+  "title": "tandem.CanFrame",
+  "description": "One classic CAN frame sent (tx) or received (rx) by tandemd.",
+  "type": "object",
+  "properties": {
+    "t_ns": {"type": "integer", "minimum": 0, "description": "Daemon clock when the frame was sent or taken off the bus, ns"},
+    "direction": {"type": "string", "enum": ["tx", "rx"]},
+    "id": {"type": "integer", "minimum": 0, "maximum": 536870911, "description": "Identifier without the EFF/RTR/ERR flag bits"},
+    "extended": {"type": "boolean", "description": "29-bit identifier"},
+    "rtr": {"type": "boolean", "description": "Remote frame"},
+    "error": {"type": "boolean", "description": "Error frame"},
+    "len": {"type": "integer", "minimum": 0, "maximum": 255, "description": "Data length code (0..=8 on a valid frame)"},
+    "data": {"type": "string", "pattern": "^([0-9A-F]{2}){0,8}$", "description": "Payload bytes, upper-case hex"},
+    "kernel_ts_ns": {"type": ["integer", "null"], "minimum": 0, "description": "Kernel receive timestamp (CLOCK_REALTIME), ns, where SocketCAN gave one"}
+  },
+  "required": ["t_ns", "direction", "id", "extended", "rtr", "error", "len", "data", "kernel_ts_ns"]
+}"#;
+
+const SCHEMA_CYCLE: &str = r#"{
+  "title": "tandem.Cycle",
+  "description": "One control cycle of tandemd. Non-finite numbers are written as null.",
+  "type": "object",
+  "properties": {
+    "cycle": {"type": "integer", "minimum": 0, "description": "Cycle counter"},
+    "t_ns": {"type": "integer", "minimum": 0, "description": "Daemon clock at the cycle's deadline, ns"},
+    "wake_late_ns": {"type": "integer", "minimum": 0, "description": "How late the thread woke after the deadline, ns"},
+    "compute_ns": {"type": "integer", "minimum": 0, "description": "Wake-up to last RPDO sent, ns"},
+    "mode": {"type": "string", "enum": ["single", "preload", "preload_bias"]},
+    "target_rad": {"type": ["number", "null"], "description": "Commanded final target y*, rad"},
+    "setpoint_rad": {"type": ["number", "null"], "description": "Profiled setpoint this cycle, rad"},
+    "output_rad": {"type": ["number", "null"], "description": "Output encoder position, rad"},
+    "delta_rad": {"type": ["number", "null"], "description": "Preload offset delta, rad"},
+    "missed_frames": {"type": "integer", "minimum": 0, "description": "TPDOs that did not arrive in this cycle's window"},
+    "late_frames": {"type": "integer", "minimum": 0, "description": "TPDOs of the previous cycle that came after its window, taken before this cycle's SYNC (each was counted in that cycle's missed_frames); absent when 0"},
+    "skipped_deadlines": {"type": "integer", "minimum": 0, "description": "Deadlines after this one that had passed too when the control thread woke for it: never run, the drives saw no SYNC or RPDO for them (the next cycle's t_ns is that many periods further on); absent when 0"},
+    "axis_state": {"type": "string", "enum": ["starting", "enabling", "enabled", "degraded", "holding", "faulted", "disabling", "shutting_down", "disabled"]},
+    "torque_difference_nm": {"type": ["number", "null"], "description": "Largest minus smallest actual torque of the active members, N m"},
+    "backlash_crossings": {"type": "integer", "minimum": 0, "description": "Torque sign changes of members since start"},
+    "preload_torque_nm": {"type": ["number", "null"], "description": "Torque the members spend against each other, N m"},
+    "preload_loss_w": {"type": ["number", "null"], "description": "Copper loss of the preload torque, W"},
+    "preload_energy_j": {"type": ["number", "null"], "description": "Integral of the preload loss since start, J"},
+    "ramping": {"type": "boolean", "description": "A ramp's torque slew limit was on this cycle"},
+    "drives": {
+      "type": "array",
+      "maxItems": 8,
+      "description": "One entry per drive, in configuration order",
+      "items": {
+        "type": "object",
+        "properties": {
+          "position_rad": {"type": ["number", "null"], "description": "Output-referred actuator position, rad"},
+          "reference_rad": {"type": ["number", "null"], "description": "Reference given to this actuator's loop, rad"},
+          "eps_rad": {"type": ["number", "null"], "description": "Calibration offset eps_i, rad"},
+          "torque_cmd_nm": {"type": ["number", "null"], "description": "Torque commanded this cycle, output-referred, N m"},
+          "torque_actual_nm": {"type": ["number", "null"], "description": "Torque the drive reported, output-referred, N m"},
+          "state": {"type": "string", "enum": ["not_ready_to_switch_on", "switch_on_disabled", "ready_to_switch_on", "switched_on", "operation_enabled", "quick_stop_active", "fault_reaction_active", "fault"]},
+          "fresh": {"type": "boolean", "description": "The drive's TPDO arrived in this cycle's window"}
+        },
+        "required": ["position_rad", "reference_rad", "eps_rad", "torque_cmd_nm", "torque_actual_nm", "state", "fresh"]
+      }
+    }
+  },
+  "required": ["cycle", "t_ns", "wake_late_ns", "compute_ns", "mode", "target_rad", "setpoint_rad", "output_rad", "delta_rad", "missed_frames", "axis_state", "torque_difference_nm", "backlash_crossings", "preload_torque_nm", "preload_loss_w", "preload_energy_j", "ramping", "drives"]
+}"#;
+
+const SCHEMA_EVENT: &str = r#"{
+  "title": "tandem.Event",
+  "description": "Something notable that happened to the axis.",
+  "type": "object",
+  "properties": {
+    "t_ns": {"type": "integer", "minimum": 0, "description": "Daemon clock, ns"},
+    "kind": {"type": "string", "enum": ["drives_enabled", "drives_disabled", "move_accepted", "fault", "emcy", "torque_difference", "fault_reset", "mode_changed", "params_changed", "bus_error_frame", "late_frames", "recording_failed", "recording_resumed"]},
+    "node_id": {"type": ["integer", "null"], "minimum": 0, "maximum": 255, "description": "Node concerned"},
+    "code": {"type": ["string", "null"], "enum": ["tpdo_timeout", "encoder_timeout", "drive_fault", "unexpected_state", "bus_off", "tx_queue_full", "following_error", "heartbeat_timeout", "encoder_mismatch", "control_stalled", "overspeed", "law_not_finite", null]},
+    "emcy_code": {"type": ["integer", "null"], "minimum": 0, "maximum": 65535, "description": "EMCY error code"},
+    "emcy_register": {"type": ["integer", "null"], "minimum": 0, "maximum": 255, "description": "EMCY error register (0x1001)"},
+    "policy": {"type": ["string", "null"], "enum": ["stop_all", "degrade", "hold", null], "description": "What the axis did about a fault"},
+    "value": {"type": ["number", "null"], "description": "Torque difference (N m), error-frame class, errno (recording_failed) or records lost (recording_resumed), where the kind has one"},
+    "target_rad": {"type": ["number", "null"], "description": "Accepted move target, rad"},
+    "message": {"type": "string", "description": "One line for people"}
+  },
+  "required": ["t_ns", "kind", "node_id", "code", "emcy_code", "emcy_register", "policy", "value", "target_rad", "message"]
+}"#;
+
+pub(super) const SCHEMA_COMMAND: &str = r#"{
+  "title": "tandem.Command",
+  "description": "A command the control thread took (from the API, a reload, or its own shutdown), whether it changed anything or not.",
+  "type": "object",
+  "properties": {
+    "t_ns": {"type": "integer", "minimum": 0, "description": "Daemon clock when the control thread took the command, ns"},
+    "command": {"type": "string", "enum": ["move", "stop", "quick_stop", "enable", "disable", "fault_reset", "set_mode", "set_params"]},
+    "target_rad": {"type": ["number", "null"], "description": "move: target, rad"},
+    "velocity_limit_rad_s": {"type": ["number", "null"], "description": "move: velocity limit, rad/s (0 or less = the axis default)"},
+    "accel_limit_rad_s2": {"type": ["number", "null"], "description": "move: acceleration limit, rad/s^2 (0 or less = the axis default)"},
+    "mode": {"type": ["string", "null"], "enum": ["single", "preload", "preload_bias", null], "description": "set_mode: the mode asked for"},
+    "params": {"type": ["object", "null"], "description": "set_params: the control law's gains and limits (every field of ControlParams), in_position_rad, following_error_limit_rad, torque_difference_limit_nm"}
+  },
+  "required": ["t_ns", "command", "target_rad", "velocity_limit_rad_s", "accel_limit_rad_s2", "mode", "params"]
+}"#;
+
+const SCHEMA_API: &str = r#"{
+  "title": "tandem.ApiRequest",
+  "description": "A request a client sent over tandemd's socket that commands the axis or was refused, with the client's credentials and the reply. Status queries are not logged.",
+  "type": "object",
+  "properties": {
+    "t_ns": {"type": "integer", "minimum": 0, "description": "CLOCK_MONOTONIC when the request was answered (the daemon clock)"},
+    "conn": {"type": "integer", "minimum": 1, "description": "Connection number, counted from 1 since the daemon started"},
+    "uid": {"type": "integer", "minimum": 0, "description": "Peer uid (SO_PEERCRED)"},
+    "gid": {"type": "integer", "minimum": 0, "description": "Peer primary gid"},
+    "pid": {"type": ["integer", "null"], "description": "Peer process id, where the kernel gave one"},
+    "request": {"type": "string", "description": "The request line as received (cut at 1024 bytes)"},
+    "reply": {"type": "string", "description": "ok, or the error code of the reply"},
+    "message": {"type": ["string", "null"], "description": "The error message of a refused request"}
+  },
+  "required": ["t_ns", "conn", "uid", "gid", "pid", "request", "reply", "message"]
+}"#;
+
+const SCHEMA_SEND_ERROR: &str = r#"{
+  "title": "tandem.SendError",
+  "description": "A frame tandemd tried to send and the bus refused; it is not in /can/frames.",
+  "type": "object",
+  "properties": {
+    "t_ns": {"type": "integer", "minimum": 0, "description": "Daemon clock when the send was tried, ns"},
+    "reason": {"type": "string", "enum": ["tx_queue_full", "bus_off", "other"], "description": "tx_queue_full: ENOBUFS; bus_off: bus-off or interface down"},
+    "id": {"type": "integer", "minimum": 0, "maximum": 536870911, "description": "Identifier without the EFF/RTR/ERR flag bits"},
+    "extended": {"type": "boolean"},
+    "rtr": {"type": "boolean"},
+    "error": {"type": "boolean"},
+    "len": {"type": "integer", "minimum": 0, "maximum": 255},
+    "data": {"type": "string", "pattern": "^([0-9A-F]{2}){0,8}$", "description": "Payload bytes, upper-case hex"}
+  },
+  "required": ["t_ns", "reason", "id", "extended", "rtr", "error", "len", "data"]
+}"#;
+
+/// The channels, in the order they are added to each file.
+pub(crate) const CHANNELS: [(&str, &str, &str); N_CHANNELS] = [
+    (TOPIC_FRAMES, "tandem.CanFrame", SCHEMA_FRAME),
+    (TOPIC_CYCLE, "tandem.Cycle", SCHEMA_CYCLE),
+    (TOPIC_EVENTS, "tandem.Event", SCHEMA_EVENT),
+    (TOPIC_COMMANDS, "tandem.Command", SCHEMA_COMMAND),
+    (TOPIC_SEND_ERRORS, "tandem.SendError", SCHEMA_SEND_ERROR),
+    (TOPIC_API, "tandem.ApiRequest", SCHEMA_API),
+];
+
+pub(crate) const N_CHANNELS: usize = 6;
+
+/// Index of a channel in [`CHANNELS`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum ChannelIndex {
+    Frames = 0,
+    Cycle = 1,
+    Events = 2,
+    Commands = 3,
+    SendErrors = 4,
+    Api = 5,
+}
+
+#[cfg(test)]
+// The workspace warns on unwrap/expect; a failing unwrap is how a test fails.
+#[allow(clippy::unwrap_used, clippy::expect_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn channel_indexes_name_their_channels() {
+        let all = [
+            (ChannelIndex::Frames, TOPIC_FRAMES),
+            (ChannelIndex::Cycle, TOPIC_CYCLE),
+            (ChannelIndex::Events, TOPIC_EVENTS),
+            (ChannelIndex::Commands, TOPIC_COMMANDS),
+            (ChannelIndex::SendErrors, TOPIC_SEND_ERRORS),
+            (ChannelIndex::Api, TOPIC_API),
+        ];
+        assert_eq!(all.len(), N_CHANNELS);
+        for (ch, topic) in all {
+            assert_eq!(CHANNELS[ch as usize].0, topic);
+            let schema: serde_json::Value = serde_json::from_str(CHANNELS[ch as usize].2).unwrap();
+            assert_eq!(schema["title"], CHANNELS[ch as usize].1);
+        }
+    }
+}

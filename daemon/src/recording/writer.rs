@@ -1,0 +1,517 @@
+//! The writer thread (`tandem-recorder`): [`start`] opens the first segment and spawns it; the
+//! thread drains the control thread's ring and the API log, encodes each record and writes it,
+//! rotating ([`super::rotation`]) and recovering from write errors as it goes. [`Recorder`] is
+//! the handle that finishes it. Part of the writing side: it never reads a recording back.
+
+use std::collections::{BTreeMap, VecDeque};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use mcap::records::MessageHeader;
+
+use super::config::{RecorderConfig, RecorderError, RecorderStats, THREAD_NAME, validate};
+use super::encode::{Encoder, encode_api};
+use super::output::{FileOpener, Opener};
+use super::rotation::{Segment, open_segment, segment_path};
+use super::schema::{ChannelIndex, N_CHANNELS};
+use super::sink::{ApiLog, ApiRecord, RecordSink, Shared, api_queue};
+use crate::telemetry::{Event, EventKind, Record};
+
+/// How long the recorder thread sleeps when the ring is empty.
+const IDLE_SLEEP: Duration = Duration::from_millis(1);
+
+/// The handle that owns the recorder thread. Dropping it finishes the file, best effort.
+#[derive(Debug)]
+pub struct Recorder {
+    running: Option<Running>,
+    shared: Arc<Shared>,
+    api_log: ApiLog,
+}
+
+#[derive(Debug)]
+struct Running {
+    stop: Arc<AtomicBool>,
+    thread: JoinHandle<Result<RecorderStats, RecorderError>>,
+}
+
+impl Recorder {
+    /// The request log for the API thread (`/api/requests`).
+    pub fn api_log(&self) -> ApiLog {
+        self.api_log.clone()
+    }
+
+    /// Stops the thread after it has written everything still queued, finishes the current
+    /// segment and returns the counts, or the error that keeps the recorder from writing now
+    /// (a failure it recovered from is only counted in [`RecorderStats::failures`]).
+    pub fn finish(mut self) -> Result<RecorderStats, RecorderError> {
+        match self.running.take() {
+            Some(running) => running.finish(),
+            // `running` is only taken here and in Drop, and both consume the Recorder.
+            None => Err(RecorderError::ThreadPanicked),
+        }
+    }
+
+    /// Whether the recorder cannot write now (an I/O error it has not recovered from yet).
+    pub fn write_failed(&self) -> bool {
+        self.shared.failed.load(Ordering::Relaxed)
+    }
+
+    /// Segment files opened so far.
+    pub fn files(&self) -> u64 {
+        self.shared.files.load(Ordering::Relaxed)
+    }
+}
+
+impl Running {
+    fn finish(self) -> Result<RecorderStats, RecorderError> {
+        self.stop.store(true, Ordering::Release);
+        self.thread.thread().unpark();
+        self.thread.join().map_err(|_| RecorderError::ThreadPanicked)?
+    }
+}
+
+impl Drop for Recorder {
+    fn drop(&mut self) {
+        if let Some(running) = self.running.take()
+            && let Err(err) = running.finish()
+        {
+            tracing::warn!(error = %err, "recording was not finished cleanly");
+        }
+    }
+}
+
+/// Opens the recording's first segment, writes the header, the `tandem` metadata, the schemas
+/// and channels, and starts the `tandem-recorder` thread.
+pub fn start(cfg: RecorderConfig, metadata: &[(&str, &str)]) -> Result<(RecordSink, Recorder), RecorderError> {
+    start_with(FileOpener, cfg, metadata)
+}
+
+pub(super) fn start_with<O: Opener>(
+    mut opener: O,
+    cfg: RecorderConfig,
+    metadata: &[(&str, &str)],
+) -> Result<(RecordSink, Recorder), RecorderError> {
+    validate(&cfg)?;
+    let metadata: BTreeMap<String, String> = metadata.iter().map(|&(k, v)| (k.to_owned(), v.to_owned())).collect();
+    let segment = open_segment(&mut opener, &cfg, &metadata, 0)?;
+
+    let (producer, consumer) = rtrb::RingBuffer::new(cfg.queue_capacity);
+    let (api_log, api_consumer) = api_queue();
+    let shared = Arc::new(Shared::default());
+    shared.files.store(1, Ordering::Relaxed);
+    let stop = Arc::new(AtomicBool::new(false));
+
+    let worker = Worker {
+        cfg,
+        opener,
+        metadata,
+        segment: Some(segment),
+        next_index: 1,
+        finished: VecDeque::new(),
+        sequences: [0; N_CHANNELS],
+        encoder: Encoder::default(),
+        buf: Vec::with_capacity(4096),
+        stats: RecorderStats { files: 1, ..RecorderStats::default() },
+        failure: None,
+        shared: Arc::clone(&shared),
+        last_was_cycle: false,
+    };
+    let thread = {
+        let stop = Arc::clone(&stop);
+        std::thread::Builder::new()
+            .name(THREAD_NAME.to_owned())
+            .spawn(move || worker.run(consumer, api_consumer, &stop))
+            .map_err(RecorderError::Spawn)?
+    };
+
+    Ok((
+        RecordSink::new(producer, Arc::clone(&shared)),
+        Recorder { running: Some(Running { stop, thread }), shared, api_log },
+    ))
+}
+
+/// Why the recorder is not writing, since when.
+pub(super) struct Failure {
+    pub(super) error: RecorderError,
+    pub(super) errno: i32,
+    /// Log time of the record that could not be written.
+    pub(super) at_ns: u64,
+    /// `stats.lost` when it failed.
+    pub(super) lost_before: u64,
+    pub(super) retry_at: Instant,
+}
+
+/// The recorder thread's state.
+pub(super) struct Worker<O: Opener> {
+    pub(super) cfg: RecorderConfig,
+    pub(super) opener: O,
+    pub(super) metadata: BTreeMap<String, String>,
+    /// The segment being written; `None` while a failure keeps the recorder from writing.
+    pub(super) segment: Option<Segment<O::Out>>,
+    pub(super) next_index: u64,
+    /// Finished (or abandoned) segments of this recording, oldest first, with their sizes.
+    pub(super) finished: VecDeque<(PathBuf, u64)>,
+    /// Last sequence number used on each channel; continues across segments.
+    pub(super) sequences: [u32; N_CHANNELS],
+    pub(super) encoder: Encoder,
+    pub(super) buf: Vec<u8>,
+    pub(super) stats: RecorderStats,
+    pub(super) failure: Option<Failure>,
+    pub(super) shared: Arc<Shared>,
+    /// The last record written was a cycle record: a segment may end here.
+    pub(super) last_was_cycle: bool,
+}
+
+impl<O: Opener> Worker<O> {
+    fn run(
+        mut self,
+        mut consumer: rtrb::Consumer<Record>,
+        mut api: rtrb::Consumer<ApiRecord>,
+        stop: &AtomicBool,
+    ) -> Result<RecorderStats, RecorderError> {
+        loop {
+            // Read the flag before counting what is queued: whatever was pushed before finish()
+            // set it is in the ring by now, so the last pass takes it. Each pass takes only what
+            // was queued when it began, so a producer that keeps pushing cannot hold off finish().
+            let stopping = stop.load(Ordering::Acquire);
+            let queued = consumer.slots();
+            for _ in 0..queued {
+                match consumer.pop() {
+                    Ok(record) => self.write(&record),
+                    Err(_) => break,
+                }
+            }
+            let api_queued = api.slots();
+            for _ in 0..api_queued {
+                match api.pop() {
+                    Ok(a) => self.write_api(&a),
+                    Err(_) => break,
+                }
+            }
+            let queued = queued + api_queued;
+            if stopping {
+                break;
+            }
+            if queued == 0 {
+                std::thread::park_timeout(IDLE_SLEEP);
+            }
+        }
+        self.stats.dropped = self.shared.dropped.load(Ordering::Relaxed);
+        self.finish()
+    }
+
+    fn write(&mut self, record: &Record) {
+        let t_ns = record_time(record);
+        if !self.admit(t_ns) {
+            return;
+        }
+        self.last_was_cycle = matches!(record, Record::Cycle(_));
+        if let Err(err) = self.write_record(record) {
+            self.fail(err, t_ns);
+            self.stats.lost += 1;
+            self.shared.lost.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    /// One API request from the API thread's queue, through the same segments.
+    fn write_api(&mut self, a: &ApiRecord) {
+        if !self.admit(a.t_ns) {
+            return;
+        }
+        let result = match self.segment.as_ref() {
+            None => Ok(()),
+            Some(seg) => {
+                self.buf.clear();
+                let path = seg.path.clone();
+                encode_api(a, &mut self.buf)
+                    .map_err(|source| RecorderError::Encode { path, source })
+                    .and_then(|()| self.put(ChannelIndex::Api, a.t_ns))
+            }
+        };
+        if let Err(err) = result {
+            self.fail(err, a.t_ns);
+            self.stats.lost += 1;
+            self.shared.lost.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    /// Resumes or rotates as due before a message at `t_ns`; false if there is no segment to
+    /// write it to (it is counted as lost).
+    fn admit(&mut self, t_ns: u64) -> bool {
+        if self.segment.is_none() {
+            self.try_resume(t_ns);
+        }
+        if self.segment.is_none() {
+            self.stats.lost += 1;
+            self.shared.lost.fetch_add(1, Ordering::Relaxed);
+            return false;
+        }
+        // A segment ends after a cycle record, so each starts with a cycle's frames and spans
+        // [start, start + rotate_s); if no cycle record comes (bring-up), twice the limit ends
+        // it anywhere.
+        if (self.last_was_cycle && self.rotation_due(t_ns, 1)) || self.rotation_due(t_ns, 2) {
+            self.rotate(t_ns);
+            if self.segment.is_none() {
+                self.stats.lost += 1;
+                self.shared.lost.fetch_add(1, Ordering::Relaxed);
+                return false;
+            }
+        }
+        true
+    }
+
+    /// Encodes and writes one record to the open segment.
+    fn write_record(&mut self, record: &Record) -> Result<(), RecorderError> {
+        let Some(seg) = self.segment.as_mut() else { return Ok(()) };
+        let (channel, t_ns) = self
+            .encoder
+            .encode(record, &mut self.buf)
+            .map_err(|source| RecorderError::Encode { path: seg.path.clone(), source })?;
+        self.put(channel, t_ns)
+    }
+
+    /// Writes the message in `self.buf` on `channel` to the open segment.
+    fn put(&mut self, channel: ChannelIndex, t_ns: u64) -> Result<(), RecorderError> {
+        let Some(seg) = self.segment.as_mut() else { return Ok(()) };
+        let i = channel as usize;
+        let sequence = self.sequences[i].wrapping_add(1);
+        let header = MessageHeader { channel_id: seg.channel_ids[i], sequence, log_time: t_ns, publish_time: t_ns };
+        seg.writer.write_to_known_channel(&header, &self.buf).map_err(|source| RecorderError::Write {
+            path: seg.path.clone(),
+            messages: self.stats.messages,
+            source,
+        })?;
+        self.sequences[i] = sequence;
+        seg.first_t_ns.get_or_insert(t_ns);
+        seg.counts.0[i] += 1;
+        self.stats.messages += 1;
+        let count = match channel {
+            ChannelIndex::Frames => &mut self.stats.frames,
+            ChannelIndex::Cycle => &mut self.stats.cycles,
+            ChannelIndex::Events => &mut self.stats.events,
+            ChannelIndex::Commands => &mut self.stats.commands,
+            ChannelIndex::SendErrors => &mut self.stats.send_errors,
+            ChannelIndex::Api => &mut self.stats.api_requests,
+        };
+        *count += 1;
+        Ok(())
+    }
+
+    /// A write failed: abandon the segment (what reached the disk stays readable up to its last
+    /// complete chunk), raise the flag and wait for the retry.
+    pub(super) fn fail(&mut self, err: RecorderError, t_ns: u64) {
+        let errno = err.errno().unwrap_or(0);
+        if let Some(seg) = self.segment.take() {
+            let size = seg.bytes.load(Ordering::Relaxed);
+            self.stats.bytes += size;
+            self.finished.push_back((seg.path.clone(), size));
+            // Dropping the writer tries to finish the file and ignores what fails.
+            drop(seg);
+        }
+        self.shared.last_errno.store(errno, Ordering::Relaxed);
+        self.shared.failed.store(true, Ordering::Relaxed);
+        let retry_at = Instant::now() + self.cfg.retry;
+        if let Some(f) = self.failure.as_mut() {
+            // A retry that failed again: still the same outage.
+            f.retry_at = retry_at;
+            return;
+        }
+        tracing::warn!("recording stopped: {err}; retrying every {:?}", self.cfg.retry);
+        self.stats.failures += 1;
+        self.shared.failures.fetch_add(1, Ordering::Relaxed);
+        self.failure = Some(Failure { error: err, errno, at_ns: t_ns, lost_before: self.stats.lost, retry_at });
+    }
+
+    /// After a failure, once the retry time has come and the file system has room: a new
+    /// segment, starting with the events that tell what happened.
+    fn try_resume(&mut self, t_ns: u64) {
+        let Some(f) = self.failure.as_mut() else { return };
+        let now = Instant::now();
+        if now < f.retry_at {
+            return;
+        }
+        f.retry_at = now + self.cfg.retry;
+        let next = segment_path(&self.cfg.path, self.next_index, self.cfg.rotates());
+        if self.opener.free_bytes(&next).is_some_and(|free| free < self.cfg.resume_free_bytes) {
+            return;
+        }
+        self.open_next(t_ns);
+        if self.segment.is_none() {
+            return;
+        }
+        let Some((at_ns, errno, lost_before)) = self.failure.as_ref().map(|f| (f.at_ns, f.errno, f.lost_before)) else {
+            return;
+        };
+        let lost = self.stats.lost - lost_before;
+        let events = [
+            Record::Event(Event { t_ns: at_ns, kind: EventKind::RecordingFailed { errno } }),
+            Record::Event(Event { t_ns, kind: EventKind::RecordingResumed { lost } }),
+        ];
+        let mut result = Ok(());
+        for e in &events {
+            result = result.and_then(|()| self.write_record(e));
+        }
+        // Make sure the space is really there: the header and these events reach the disk now.
+        if let Some(seg) = self.segment.as_mut()
+            && result.is_ok()
+        {
+            let messages = self.stats.messages;
+            result =
+                seg.writer.flush().map_err(|source| RecorderError::Write { path: seg.path.clone(), messages, source });
+        }
+        match result {
+            Ok(()) => {
+                tracing::info!("recording resumed after {lost} records were lost");
+                self.failure = None;
+                self.shared.failed.store(false, Ordering::Relaxed);
+            }
+            Err(err) => self.fail(err, t_ns),
+        }
+    }
+
+    fn finish(mut self) -> Result<RecorderStats, RecorderError> {
+        match self.segment.take() {
+            Some(seg) => {
+                self.close_segment(seg, false)?;
+                Ok(self.stats)
+            }
+            None => match self.failure.take() {
+                Some(f) => Err(f.error),
+                None => Ok(self.stats),
+            },
+        }
+    }
+}
+
+pub(super) fn record_time(r: &Record) -> u64 {
+    match r {
+        Record::Frame(f) => f.t_ns,
+        Record::Cycle(c) => c.t_ns,
+        Record::Event(e) => e.t_ns,
+        Record::Command(c) => c.t_ns,
+        Record::SendFailed(s) => s.t_ns,
+    }
+}
+
+#[cfg(test)]
+// The workspace warns on unwrap/expect; a failing unwrap is how a test fails.
+#[allow(clippy::unwrap_used, clippy::expect_used)]
+mod tests {
+    use std::io::{self, Seek, Write};
+    use std::path::Path;
+
+    use mcap::McapError;
+
+    use super::*;
+    use crate::recording::output::Output;
+    use crate::recording::samples::{remove_quietly, sample_records, temp_path};
+
+    #[test]
+    fn the_thread_is_named() {
+        let path = temp_path("name");
+        let (_sink, recorder) = start(RecorderConfig::new(&path), &[]).unwrap();
+        let running = recorder.running.as_ref().unwrap();
+        assert_eq!(running.thread.thread().name(), Some(THREAD_NAME));
+        recorder.finish().unwrap();
+        remove_quietly(&path);
+    }
+
+    #[test]
+    fn rejects_a_zero_sized_config() {
+        let path = temp_path("bad-config");
+        for cfg in [
+            RecorderConfig { queue_capacity: 0, ..RecorderConfig::new(&path) },
+            RecorderConfig { queue_capacity: usize::MAX, ..RecorderConfig::new(&path) },
+            RecorderConfig { chunk_size_bytes: 0, ..RecorderConfig::new(&path) },
+        ] {
+            assert!(matches!(start(cfg, &[]), Err(RecorderError::InvalidConfig(_))));
+        }
+        assert!(!path.exists());
+    }
+
+    /// An in-memory stream whose writes fail once `fail` is set.
+    struct FailingOutput {
+        inner: io::Cursor<Vec<u8>>,
+        fail: Arc<AtomicBool>,
+    }
+
+    impl Write for FailingOutput {
+        fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
+            if self.fail.load(Ordering::Relaxed) {
+                return Err(io::Error::new(io::ErrorKind::StorageFull, "disk full"));
+            }
+            self.inner.write(buf)
+        }
+        fn flush(&mut self) -> io::Result<()> {
+            Ok(())
+        }
+    }
+
+    impl Seek for FailingOutput {
+        fn seek(&mut self, pos: io::SeekFrom) -> io::Result<u64> {
+            self.inner.seek(pos)
+        }
+    }
+
+    impl Output for FailingOutput {}
+
+    /// Opens in-memory streams that all fail once `fail` is set.
+    struct FailingOpener {
+        fail: Arc<AtomicBool>,
+    }
+
+    impl Opener for FailingOpener {
+        type Out = FailingOutput;
+        fn open(&mut self, _path: &Path, _replace: bool) -> Result<FailingOutput, RecorderError> {
+            Ok(FailingOutput { inner: io::Cursor::new(Vec::new()), fail: Arc::clone(&self.fail) })
+        }
+    }
+
+    #[test]
+    fn a_write_error_is_returned_and_the_queue_keeps_draining() {
+        let fail = Arc::new(AtomicBool::new(false));
+        let opener = FailingOpener { fail: Arc::clone(&fail) };
+        let cfg = RecorderConfig {
+            queue_capacity: 256,
+            chunk_size_bytes: 512,
+            compression: false,
+            retry: Duration::from_millis(5),
+            ..RecorderConfig::new("/nonexistent/failing.mcap")
+        };
+        let (mut sink, recorder) = start_with(opener, cfg, &[]).unwrap();
+        fail.store(true, Ordering::Relaxed);
+
+        let records = sample_records(200);
+        let deadline = std::time::Instant::now() + Duration::from_secs(10);
+        // Keep feeding until the thread notices the failure.
+        while !recorder.write_failed() {
+            assert!(std::time::Instant::now() < deadline, "no write error seen");
+            for &r in &records {
+                sink.push(r);
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        // After the failure the thread still empties the ring: waiting for it to drain between
+        // bursts means nothing is dropped.
+        let dropped_before = sink.dropped();
+        for _ in 0..20 {
+            for &r in &records {
+                sink.push(r);
+            }
+            while sink.producer.slots() < 256 {
+                assert!(std::time::Instant::now() < deadline, "ring not drained");
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        }
+        assert_eq!(sink.dropped(), dropped_before);
+        match recorder.finish() {
+            Err(RecorderError::Write { source, .. }) => {
+                assert!(matches!(source, McapError::Io(_)), "{source:?}")
+            }
+            other => panic!("expected a write error, got {other:?}"),
+        }
+    }
+}
