@@ -11,8 +11,7 @@ use std::collections::BTreeMap;
 use std::io::BufWriter;
 use std::time::{Duration, Instant};
 
-use tandem_daemon::recorder::{self, RecorderConfig};
-use tandem_daemon::recording;
+use tandem_daemon::recording::{self, RecorderConfig};
 use tandem_daemon::telemetry::{CycleRecord, Direction, FrameRecord, Record};
 use tandem_drivers::Frame;
 
@@ -75,7 +74,7 @@ fn main() {
     // 1. tandem's recorder, flat out.
     let path = temp("flat");
     let t0 = Instant::now();
-    let (mut sink, rec) = match recorder::start(RecorderConfig::new(&path), &[]) {
+    let (mut sink, rec) = match recording::start(RecorderConfig::new(&path), &[]) {
         Ok(x) => x,
         Err(e) => panic!("{e}"),
     };
@@ -154,7 +153,7 @@ fn main() {
 
     // 3. CPU share at the default cycle rate, 5 s of 1 kHz cycles.
     let path3 = temp("rate");
-    let (mut sink, rec) = match recorder::start(RecorderConfig::new(&path3), &[]) {
+    let (mut sink, rec) = match recording::start(RecorderConfig::new(&path3), &[]) {
         Ok(x) => x,
         Err(e) => panic!("{e}"),
     };
@@ -203,7 +202,7 @@ fn main() {
             c
         };
         let t0 = Instant::now();
-        let (mut sink, rec) = recorder::start(make("flat"), &[]).unwrap_or_else(|e| panic!("{e}"));
+        let (mut sink, rec) = recording::start(make("flat"), &[]).unwrap_or_else(|e| panic!("{e}"));
         sink.set_lossless(true);
         for r in &records {
             sink.push(*r);
@@ -214,7 +213,7 @@ fn main() {
         let frames_per_s = 10 * 9009;
         let cycles_per_ms = frames_per_s / 6 / 1000; // 6 frames and 1 cycle record per group
         let secs = 3u64;
-        let (mut sink, rec) = recorder::start(make("paced"), &[]).unwrap_or_else(|e| panic!("{e}"));
+        let (mut sink, rec) = recording::start(make("paced"), &[]).unwrap_or_else(|e| panic!("{e}"));
         let t1 = Instant::now();
         let mut buf = Vec::with_capacity(8 * cycles_per_ms as usize);
         for ms in 0..secs * 1000 {

@@ -13,8 +13,7 @@ use std::process::Command as Process;
 use tandem_daemon::clock::StepClock;
 use tandem_daemon::config::Config;
 use tandem_daemon::embedded;
-use tandem_daemon::recorder::{self, RecorderConfig};
-use tandem_daemon::recording::{self, Recording};
+use tandem_daemon::recording::{self, RecorderConfig, Recording};
 use tandem_daemon::replay;
 use tandem_drivers::Frame;
 
@@ -28,7 +27,7 @@ fn temp(name: &str) -> PathBuf {
 fn record(path: &Path, per_move: u64, chunk_size_bytes: u64) {
     let cfg = Config::embedded().unwrap();
     let recorder_cfg = RecorderConfig { chunk_size_bytes, ..RecorderConfig::new(path) };
-    let (mut sink, rec) = recorder::start(recorder_cfg, &[("config_toml", &cfg.text), ("version", "test")]).unwrap();
+    let (mut sink, rec) = recording::start(recorder_cfg, &[("config_toml", &cfg.text), ("version", "test")]).unwrap();
     sink.set_lossless(true);
     let mut r = embedded::runner(&cfg, StepClock::new(), Some(5)).unwrap().with_recorder(sink);
     r.bring_up().unwrap();
@@ -91,7 +90,7 @@ fn a_file_cut_at_20_random_offsets_gives_every_complete_chunk_and_recovers() {
         println!("cut at {cut:>8}: {want:>6} of {total} messages back");
 
         // recover: a finished file a strict reader takes, with the same messages.
-        recorder::rewrite(&part, &RecorderConfig::new(&fixed_path)).unwrap();
+        recording::rewrite(&part, &RecorderConfig::new(&fixed_path)).unwrap();
         let fixed = recording::read(&fixed_path).unwrap();
         assert_eq!(fixed.messages, part.messages);
         assert_eq!(fixed.metadata, part.metadata);
@@ -118,33 +117,11 @@ fn a_file_cut_at_20_random_offsets_gives_every_complete_chunk_and_recovers() {
     }
 }
 
-/// A candump log line parsed back: `(secs.micros) iface ID#DATA` (the subset candump -L writes
-/// for classic frames), as can-utils' `parse_canframe` reads it.
+/// A candump log line parsed back by socketcan's candump reader (`tandem_drivers::candump`),
+/// which takes only what candump -L writes: six fractional digits, 3- or 8-digit ids.
 fn parse_candump(line: &str) -> (u64, String, Frame) {
-    let (ts, rest) = line.split_once(' ').unwrap();
-    let ts = ts.strip_prefix('(').unwrap().strip_suffix(')').unwrap();
-    let (secs, micros) = ts.split_once('.').unwrap();
-    assert_eq!(micros.len(), 6, "exactly 6 fractional digits: {line}");
-    let t_us = secs.parse::<u64>().unwrap() * 1_000_000 + micros.parse::<u64>().unwrap();
-    let (iface, frame) = rest.split_once(' ').unwrap();
-    let (id, data) = frame.split_once('#').unwrap();
-    let raw = u32::from_str_radix(id, 16).unwrap();
-    let id = match id.len() {
-        3 => raw,
-        8 if raw & tandem_drivers::frame::ERR_FLAG != 0 => raw,
-        8 => raw | tandem_drivers::frame::EFF_FLAG,
-        n => panic!("id of {n} digits: {line}"),
-    };
-    let frame = if let Some(len) = data.strip_prefix('R') {
-        let len: u8 = if len.is_empty() { 0 } else { len.parse().unwrap() };
-        Frame { id: id | tandem_drivers::frame::RTR_FLAG, len, data: [0; 8] }
-    } else {
-        assert!(data.len() % 2 == 0 && data.len() <= 16, "{line}");
-        let bytes: Vec<u8> =
-            (0..data.len() / 2).map(|i| u8::from_str_radix(&data[2 * i..2 * i + 2], 16).unwrap()).collect();
-        Frame::from_raw(id, &bytes).unwrap()
-    };
-    (t_us, iface.to_owned(), frame)
+    let l = tandem_drivers::candump::parse_line(line).unwrap_or_else(|e| panic!("{e}: {line}"));
+    (l.t_us, l.iface, l.frame)
 }
 
 fn run_bin(args: &[&str]) -> (bool, String, String) {
@@ -159,7 +136,7 @@ fn run_bin(args: &[&str]) -> (bool, String, String) {
 #[test]
 fn the_binary_summarises_verifies_and_exports_what_reads_back() {
     let path = temp("cli.mcap");
-    record(&path, 1000, recorder::RecorderConfig::DEFAULT_CHUNK_SIZE_BYTES);
+    record(&path, 1000, recording::RecorderConfig::DEFAULT_CHUNK_SIZE_BYTES);
     let rec: Recording = recording::read(&path).unwrap();
     let p = path.to_str().unwrap();
 
@@ -229,7 +206,7 @@ fn the_binary_summarises_verifies_and_exports_what_reads_back() {
 #[test]
 fn the_plot_is_a_png() {
     let path = temp("plot.mcap");
-    record(&path, 500, recorder::RecorderConfig::DEFAULT_CHUNK_SIZE_BYTES);
+    record(&path, 500, recording::RecorderConfig::DEFAULT_CHUNK_SIZE_BYTES);
     let png = temp("plot.png");
     let (ok, _, stderr) =
         run_bin(&[path.to_str().unwrap(), "--quiet", "--plot", png.to_str().unwrap(), "--from", "0.5"]);
@@ -283,7 +260,7 @@ fn the_segments_of_a_rotated_recording_replay_as_one() {
     let base = dir.join("run.mcap");
     let cfg = Config::embedded().unwrap();
     let rc = RecorderConfig { rotate_ns: Some(500_000_000), ..RecorderConfig::new(&base) };
-    let (mut sink, rec) = recorder::start(rc, &[("config_toml", &cfg.text), ("clock", "stepped")]).unwrap();
+    let (mut sink, rec) = recording::start(rc, &[("config_toml", &cfg.text), ("clock", "stepped")]).unwrap();
     sink.set_lossless(true);
     let mut r = embedded::runner(&cfg, StepClock::new(), Some(9)).unwrap().with_recorder(sink);
     r.bring_up().unwrap();

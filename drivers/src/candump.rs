@@ -41,8 +41,12 @@ pub fn frame_text(frame: &Frame) -> String {
 
 /// The line of `frame` at `t_us` on `iface`, without the newline.
 pub fn line(t_us: u64, iface: &str, frame: &Frame) -> String {
-    let record =
-        CanDumpRecord { t_us, device: iface.to_owned(), frame: CanAnyFrame::from(to_socketcan(frame)), direction: None };
+    let record = CanDumpRecord {
+        t_us,
+        device: iface.to_owned(),
+        frame: CanAnyFrame::from(to_socketcan(frame)),
+        direction: None,
+    };
     record.to_string()
 }
 
@@ -75,7 +79,10 @@ mod tests {
             (Frame { id: RTR_FLAG | 0x701, len: 0, data: [0; 8] }, "701#R"),
             (Frame { id: RTR_FLAG | 0x701, len: 4, data: [0; 8] }, "701#R4"),
             (Frame { id: RTR_FLAG | EFF_FLAG | 0x1_0000, len: 8, data: [0; 8] }, "00010000#R8"),
-            (Frame::from_raw(ERR_FLAG | 0x040, &[0, 0x20, 0, 0, 0, 0, 0x80, 0x10]).unwrap(), "20000040#0020000000008010"),
+            (
+                Frame::from_raw(ERR_FLAG | 0x040, &[0, 0x20, 0, 0, 0, 0, 0x80, 0x10]).unwrap(),
+                "20000040#0020000000008010",
+            ),
         ];
         for (frame, text) in cases {
             assert_eq!(frame_text(&frame), text);

@@ -17,8 +17,7 @@ use std::process::Command;
 use serde_json::Value;
 use tandem_daemon::clock::StepClock;
 use tandem_daemon::embedded;
-use tandem_daemon::recorder::{self, RecorderConfig};
-use tandem_daemon::recording::{self, Recording};
+use tandem_daemon::recording::{self, RecorderConfig, Recording};
 use tandem_daemon::replay::{self, Summary};
 use tandem_daemon::telemetry::{Command as AxisCommand, Mode};
 use tandem_drivers::MemBus;
@@ -70,7 +69,7 @@ fn session(path: &Path, rotate_bytes: Option<u64>) -> u64 {
     let plant = embedded::plant_for(&cfg).unwrap();
     let bus = MemBus::new();
     let rc = RecorderConfig { rotate_bytes, ..RecorderConfig::new(path) };
-    let (mut sink, rec) = recorder::start(rc, &[("config_toml", &cfg.text), ("version", "test")]).unwrap();
+    let (mut sink, rec) = recording::start(rc, &[("config_toml", &cfg.text), ("version", "test")]).unwrap();
     sink.set_lossless(true);
     let (mut commands, cmd_rx) = rtrb::RingBuffer::new(16);
     let mut r =
@@ -150,7 +149,7 @@ fn the_pypi_mcap_reader_agrees_with_tandems_summary_on_every_file_kind() {
     let rotated = temp("rotated");
     let n_segments = session(&rotated, Some(256 * 1024));
     assert!(n_segments >= 3, "{n_segments} segments");
-    let segments: Vec<PathBuf> = (0..n_segments).map(|i| recorder::segment_path(&rotated, i, true)).collect();
+    let segments: Vec<PathBuf> = (0..n_segments).map(|i| recording::segment_path(&rotated, i, true)).collect();
     let bytes = std::fs::read(&live).unwrap();
     // Cut inside the data, past the first chunks: a SIGKILL mid-recording.
     let cut = temp("cut");
@@ -158,7 +157,7 @@ fn the_pypi_mcap_reader_agrees_with_tandems_summary_on_every_file_kind() {
     let recovered = temp("recovered");
     let (partial, stop) = recording::read_truncated(&cut).unwrap();
     assert!(stop.is_some(), "the cut file must read as cut");
-    recorder::rewrite(&partial, &RecorderConfig::new(&recovered)).unwrap();
+    recording::rewrite(&partial, &RecorderConfig::new(&recovered)).unwrap();
     let fixture = root().join("tests/fixtures/tandem-v1.mcap");
 
     let files: [(&str, &Path); 3] = [("live", &live), ("recovered", &recovered), ("fixture", &fixture)];

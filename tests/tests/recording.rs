@@ -7,8 +7,7 @@ use std::path::PathBuf;
 
 use tandem_daemon::clock::StepClock;
 use tandem_daemon::embedded;
-use tandem_daemon::recorder::{self, RecorderConfig};
-use tandem_daemon::recording;
+use tandem_daemon::recording::{self, RecorderConfig};
 use tandem_daemon::telemetry::{Direction, Mode};
 use tandem_drivers::MemBus;
 use tandem_tests::config_with_mode;
@@ -23,7 +22,7 @@ fn scripted_run(path: &PathBuf, seed: u64) -> Vec<tandem_drivers::Frame> {
     let mut plant = embedded::plant_for(&cfg).unwrap();
     plant.seed = seed;
     let bus = MemBus::new().with_log();
-    let (mut sink, rec) = recorder::start(RecorderConfig::new(path), &[("config_toml", &cfg.text)]).unwrap();
+    let (mut sink, rec) = recording::start(RecorderConfig::new(path), &[("config_toml", &cfg.text)]).unwrap();
     sink.set_lossless(true);
     let mut r = embedded::runner_on(&cfg, StepClock::new(), &plant, &bus).unwrap().with_recorder(sink);
     r.bring_up().unwrap();

@@ -15,8 +15,7 @@ use std::time::{Duration, Instant};
 
 use tandem_daemon::clock::RealClock;
 use tandem_daemon::embedded;
-use tandem_daemon::recorder::{self, RecorderConfig, segment_path};
-use tandem_daemon::recording;
+use tandem_daemon::recording::{self, RecorderConfig, segment_path};
 use tandem_daemon::telemetry::{AxisState, Command, StatusSnapshot};
 use tandem_tests::config_with_mode;
 
@@ -82,7 +81,7 @@ fn a_full_disk_is_a_status_flag_and_an_event_and_control_goes_on() {
         resume_free_bytes: 256 * 1024,
         ..RecorderConfig::new(&base)
     };
-    let (sink, rec) = recorder::start(rc, &[("config_toml", &cfg.text), ("clock", "monotonic")]).unwrap();
+    let (sink, rec) = recording::start(rc, &[("config_toml", &cfg.text), ("clock", "monotonic")]).unwrap();
     let (status_in, mut status) = triple_buffer::triple_buffer(&StatusSnapshot::default());
     let (mut cmd_tx, cmd_rx) = rtrb::RingBuffer::<Command>::new(16);
     let stop = Arc::new(AtomicBool::new(false));
@@ -201,7 +200,7 @@ fn refused_sends_are_recorded_and_replayed() {
     for (kind, reason) in [(FaultKind::FillTxQueue, "tx_queue_full"), (FaultKind::BusOff, "bus_off")] {
         let path = std::env::temp_dir().join(format!("tandem-refused-{}-{reason}.mcap", std::process::id()));
         let cfg = config_with_mode(tandem_daemon::telemetry::Mode::PreloadBias);
-        let (mut sink, rec) = recorder::start(RecorderConfig::new(&path), &[("config_toml", &cfg.text)]).unwrap();
+        let (mut sink, rec) = recording::start(RecorderConfig::new(&path), &[("config_toml", &cfg.text)]).unwrap();
         sink.set_lossless(true);
         let mut r = embedded::runner(&cfg, StepClock::new(), Some(3)).unwrap().with_recorder(sink);
         r.bring_up().unwrap();

@@ -9,8 +9,7 @@ use std::path::{Path, PathBuf};
 use tandem_daemon::clock::StepClock;
 use tandem_daemon::config::Config;
 use tandem_daemon::embedded;
-use tandem_daemon::recorder::{self, RecorderConfig};
-use tandem_daemon::recording::{self, Recording};
+use tandem_daemon::recording::{self, RecorderConfig, Recording};
 use tandem_daemon::replay::{self, Exactness};
 use tandem_daemon::telemetry::{AxisState, Command, Mode, Policy};
 use tandem_drivers::MemBus;
@@ -34,7 +33,7 @@ fn session(path: &Path) -> u64 {
     let cfg = degrade_config();
     let plant = embedded::plant_for(&cfg).unwrap();
     let bus = MemBus::new();
-    let (mut sink, rec) = recorder::start(
+    let (mut sink, rec) = recording::start(
         RecorderConfig::new(path),
         &[("config_toml", &cfg.text), ("config_source", &cfg.source), ("version", "test")],
     )

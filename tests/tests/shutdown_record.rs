@@ -10,7 +10,7 @@ use std::time::Duration;
 
 use tandem_daemon::clock::StepClock;
 use tandem_daemon::embedded;
-use tandem_daemon::recorder;
+use tandem_daemon::recording;
 use tandem_daemon::telemetry::{EventKind, Mode, Record};
 use tandem_tests::config_with_mode;
 
@@ -19,7 +19,7 @@ fn the_end_of_a_shutdown_is_recorded_even_when_the_ring_is_full() {
     let cfg = config_with_mode(Mode::PreloadBias);
     // A ring of 64 drained by a reader far slower than the control thread: most records of
     // the run are dropped.
-    let (sink, mut records) = recorder::memory_sink(64);
+    let (sink, mut records) = recording::memory_sink(64);
     let done = Arc::new(AtomicBool::new(false));
     let reader = {
         let done = Arc::clone(&done);

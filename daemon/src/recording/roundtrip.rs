@@ -399,15 +399,13 @@ fn retention_deletes_only_the_oldest_segments_of_this_recording() {
 
     // By bytes: the segments kept add up to at most keep_bytes.
     let base = dir.join("bytes.mcap");
-    let cfg =
-        RecorderConfig { rotate_ns: Some(100_000_000), keep_bytes: Some(60_000), ..RecorderConfig::new(&base) };
+    let cfg = RecorderConfig { rotate_ns: Some(100_000_000), keep_bytes: Some(60_000), ..RecorderConfig::new(&base) };
     let (mut sink, rec) = start(cfg, &[]).unwrap();
     for r in cycles_then_frames(1050) {
         sink.push(r);
     }
     rec.finish().unwrap();
-    let kept: Vec<PathBuf> =
-        all_files(&dir).into_iter().filter(|p| p.to_string_lossy().contains("bytes_")).collect();
+    let kept: Vec<PathBuf> = all_files(&dir).into_iter().filter(|p| p.to_string_lossy().contains("bytes_")).collect();
     let total: u64 = kept.iter().map(|p| std::fs::metadata(p).unwrap().len()).sum();
     assert!(!kept.is_empty() && kept.len() < 11, "{kept:?}");
     assert!(kept.last().unwrap().ends_with("bytes_000010.mcap"));
@@ -422,8 +420,7 @@ fn after_a_write_error_recording_resumes_in_a_new_segment_that_says_so() {
     let dir = temp_path("resume");
     let base = dir.join("run.mcap");
     let fail = Arc::new(AtomicBool::new(false));
-    let cfg =
-        RecorderConfig { chunk_size_bytes: 4096, retry: Duration::from_millis(20), ..RecorderConfig::new(&base) };
+    let cfg = RecorderConfig { chunk_size_bytes: 4096, retry: Duration::from_millis(20), ..RecorderConfig::new(&base) };
     let (mut sink, rec) = start_with(FlakyFiles { fail: Arc::clone(&fail) }, cfg, &[("config_toml", "x")]).unwrap();
     let records = cycles_then_frames(3000);
     let (a, rest) = records.split_at(7000);
@@ -517,7 +514,6 @@ fn a_file_cut_short_gives_a_prefix() {
     remove_quietly(&path);
     remove_quietly(&cut_path);
 }
-
 
 fn any_frame() -> impl Strategy<Value = Frame> {
     (any::<u32>(), 0u8..=15, any::<[u8; 8]>()).prop_map(|(id, len, mut data)| {

@@ -31,8 +31,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
-use thiserror::Error;
 use tandem_drivers::Frame;
+use thiserror::Error;
 
 use super::bus::{ReplayBus, ReplayClock};
 use super::summary::cut_short;
@@ -350,8 +350,7 @@ fn decode_send_error(data: &[u8]) -> Option<(u64, Frame, SendError)> {
 }
 
 fn is_master_heartbeat(topic: &str, data: &[u8], master_hb: u32) -> bool {
-    topic == TOPIC_FRAMES
-        && decode_frame(data).is_ok_and(|f| f.direction == Direction::Tx && f.frame.id == master_hb)
+    topic == TOPIC_FRAMES && decode_frame(data).is_ok_and(|f| f.direction == Direction::Tx && f.frame.id == master_hb)
 }
 
 fn topic_name(ch: ChannelIndex) -> &'static str {

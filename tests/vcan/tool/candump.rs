@@ -11,7 +11,7 @@
 //! every socket that receives the same frame: the daemon's recording carries it too.
 
 use tandem_drivers::Frame;
-use tandem_drivers::frame::{EFF_FLAG, ERR_FLAG, RTR_FLAG};
+use tandem_drivers::candump;
 
 /// One frame of the log.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -37,74 +37,22 @@ pub fn parse(text: &str) -> Result<Vec<WireFrame>, String> {
     Ok(out)
 }
 
-/// Parses one `(ts) iface ID#DATA` line.
+/// Parses one `(ts) iface ID#DATA` line, through socketcan's candump reader.
 pub fn parse_line(line: &str) -> Result<WireFrame, String> {
-    let mut parts = line.split_whitespace();
-    let (Some(ts), Some(_iface), Some(body), None) = (parts.next(), parts.next(), parts.next(), parts.next()) else {
-        return Err("not three fields".into());
-    };
-    let t_ns = parse_ts(ts).ok_or("bad timestamp")?;
-    let (id_text, data_text) = body.split_once('#').ok_or("no '#'")?;
-    if data_text.starts_with('#') {
-        return Err("CAN FD frames are not expected here".into());
-    }
-    let id_num = u32::from_str_radix(id_text, 16).map_err(|_| "bad id")?;
-    let mut id = match id_text.len() {
-        3 if id_num <= 0x7FF => id_num,
-        // 8 digits: extended, unless it is an error frame (candump prints ERR flag + class).
-        8 if id_num & ERR_FLAG != 0 => id_num & (ERR_FLAG | 0x1FFF_FFFF),
-        8 => (id_num & 0x1FFF_FFFF) | EFF_FLAG,
-        _ => return Err("id is neither 3 nor 8 hex digits".into()),
-    };
-    let mut data = [0u8; 8];
-    let len;
-    if let Some(dlc) = data_text.strip_prefix('R') {
-        id |= RTR_FLAG;
-        len = if dlc.is_empty() { 0 } else { dlc.parse::<u8>().map_err(|_| "bad remote dlc")?.min(8) };
-    } else {
-        let hex = data_text.replace('.', "");
-        if !hex.len().is_multiple_of(2) || hex.len() > 16 {
-            return Err("data is not 0-8 hex bytes".into());
-        }
-        for (k, b) in data.iter_mut().enumerate().take(hex.len() / 2) {
-            *b = u8::from_str_radix(&hex[2 * k..2 * k + 2], 16).map_err(|_| "bad data hex")?;
-        }
-        len = (hex.len() / 2) as u8;
-    }
-    Ok(WireFrame { t_ns, frame: Frame { id, len, data } })
-}
-
-fn parse_ts(ts: &str) -> Option<u64> {
-    let inner = ts.strip_prefix('(')?.strip_suffix(')')?;
-    let (s, us) = inner.split_once('.')?;
-    if us.len() != 6 {
-        return None;
-    }
-    let s: u64 = s.parse().ok()?;
-    let us: u64 = us.parse().ok()?;
-    Some(s * 1_000_000_000 + us * 1000)
+    let l = candump::parse_line(line).map_err(|e| e.to_string())?;
+    Ok(WireFrame { t_ns: l.t_us * 1000, frame: l.frame })
 }
 
 /// `ID#DATA` as candump prints it, for messages.
 pub fn show(f: &Frame) -> String {
-    let id = if f.is_error() {
-        format!("{:08X}", f.id & (ERR_FLAG | 0x1FFF_FFFF))
-    } else if f.is_extended() {
-        format!("{:08X}", f.raw_id())
-    } else {
-        format!("{:03X}", f.raw_id())
-    };
-    if f.is_remote() {
-        return format!("{id}#R");
-    }
-    let data: String = f.payload().iter().map(|b| format!("{b:02X}")).collect();
-    format!("{id}#{data}")
+    candump::frame_text(f)
 }
 
 #[cfg(test)]
 mod tests {
     #![allow(clippy::unwrap_used, clippy::expect_used)]
     use super::*;
+    use tandem_drivers::frame::{EFF_FLAG, ERR_FLAG};
 
     #[test]
     fn parses_every_kind_of_line() {

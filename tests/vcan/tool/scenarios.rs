@@ -722,6 +722,26 @@ impl Run {
         });
     }
 
+    /// `run/recording_finished`: the recording reads back as a finished file, and says what the
+    /// recorder lost. With `drives_disabled` (a run stopped with its axis up) it must also hold
+    /// the `drives_disabled` event; a run whose axis faulted first has no such event to expect.
+    fn recording_finished_check(&mut self, c: &mut Checks, drives_disabled: bool) {
+        let name = format!("{}/recording_finished", self.name);
+        c.check(&name, || {
+            let rec = self.finish(false).rec.as_ref().map_err(Clone::clone)?;
+            if drives_disabled && !rec.events.iter().any(|e| e["kind"] == "drives_disabled") {
+                return Err(format!("no drives_disabled event; {}", recorder_losses(rec)));
+            }
+            Ok(format!(
+                "{} frames, {} cycles, {} events; {}",
+                rec.frames.len(),
+                rec.cycles.len(),
+                rec.events.len(),
+                recorder_losses(rec)
+            ))
+        });
+    }
+
     /// Once the daemon has stopped: stops tandem-sim, drains candump (capture.rs) and reads
     /// the recording (cut short if `killed`). Done once; later calls return the same.
     fn finish(&mut self, killed: bool) -> &Outcome {
@@ -1070,19 +1090,7 @@ fn run_term(env: &Env, text: &str, c: &mut Checks) {
     run.move_check(c, "term/move_12.5deg", 12.5, VM_BIAS_TOL, 10);
     run.sigterm_check(c);
     run.report(c, false);
-    c.check("term/recording_finished", || {
-        let rec = run.finish(false).rec.as_ref().map_err(Clone::clone)?;
-        if !rec.events.iter().any(|e| e["kind"] == "drives_disabled") {
-            return Err(format!("no drives_disabled event; {}", recorder_losses(rec)));
-        }
-        Ok(format!(
-            "{} frames, {} cycles, {} events; {}",
-            rec.frames.len(),
-            rec.cycles.len(),
-            rec.events.len(),
-            recorder_losses(rec)
-        ))
-    });
+    run.recording_finished_check(c, true);
     run.wire_check(c, "term/drives_disabled", |wire, rec| drives_disabled(&run.cfg, wire, rec));
     run.wire_check(c, "term/crosscheck", |wire, rec| run.cross_check(wire, rec, Ending::Finished));
     run.wire_check(c, "term/rx_timestamps", |_, rec| {
@@ -1311,16 +1319,7 @@ fn run_fault(env: &Env, text: &str, c: &mut Checks) {
     }
     run.sigterm_check(c);
     run.report(c, false);
-    c.check("fault/recording_finished", || {
-        let rec = run.finish(false).rec.as_ref().map_err(Clone::clone)?;
-        Ok(format!(
-            "{} frames, {} cycles, {} events; {}",
-            rec.frames.len(),
-            rec.cycles.len(),
-            rec.events.len(),
-            recorder_losses(rec)
-        ))
-    });
+    run.recording_finished_check(c, false);
     let rec = run.finish(false).rec.as_ref().ok().cloned().unwrap_or_default();
     c.check("fault/torque_off_after_fault", || torque_off_after_fault(&run.cfg, &rec));
     run.wire_check(c, "fault/crosscheck", |wire, rec| run.cross_check(wire, rec, Ending::Finished));
