@@ -18,9 +18,9 @@ pub const THREAD_NAME: &str = "tandem-recorder";
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct RecorderConfig {
     /// The MCAP file to create (replaced if it exists). Missing parent folders are created.
-    /// With rotation on, the segments are named after it (see [`segment_path`]).
+    /// With rotation on, the segments are named after it (see [`segment_path`](super::segment_path)).
     pub path: PathBuf,
-    /// Records the ring holds before [`RecordSink::push`] starts dropping.
+    /// Records the ring holds before [`RecordSink::push`](super::RecordSink::push) starts dropping.
     pub queue_capacity: usize,
     /// Target uncompressed size of one MCAP chunk.
     pub chunk_size_bytes: u64,

@@ -2,7 +2,7 @@
 //! cycle, every command and every event, written to MCAP segments.
 //!
 //! The control thread must never wait on a disk. It holds a [`RecordSink`], whose
-//! [`push`](RecordSink::push) copies a plain [`Record`] into a pre-allocated `rtrb` ring and
+//! [`push`](RecordSink::push) copies a plain [`Record`](crate::telemetry::Record) into a pre-allocated `rtrb` ring and
 //! returns; when the ring is full the record is dropped and counted. A thread named
 //! `tandem-recorder` drains the ring, turns each record into JSON and writes it. When the ring is
 //! empty the thread sleeps about 1 ms. [`Recorder::finish`] stops the thread, which drains what

@@ -1,4 +1,4 @@
-//! Reads back the MCAP files that the writer ([`super::writer`]) writes. The reading side: it
+//! Reads back the MCAP files that the writer thread ([`start`](super::start)) writes. The reading side: it
 //! depends only on [`super::schema`], never on the writing side.
 //!
 //! Used by replay, by the determinism tests (which compare [`Recording::messages`] of two runs

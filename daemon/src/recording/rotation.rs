@@ -1,8 +1,9 @@
 //! Segments: how they are named ([`segment_path`]), opened (header, `tandem` metadata, schemas
-//! and channels), closed (the `tandem_stats` trailer), when the writer thread rotates to the next
-//! one and which old ones retention deletes. Part of the writing side: it never reads a file.
+//! and channels), closed (the `tandem_stats` trailer), when one is due to end and which old ones
+//! retention deletes. The writer thread calls these; this part does not know the thread, and it
+//! never reads a file.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::io;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -13,7 +14,6 @@ use mcap::records::Metadata;
 use super::config::{RecorderConfig, RecorderError, write_options};
 use super::output::{Counted, Opener, Output};
 use super::schema::{CHANNELS, METADATA_NAME, N_CHANNELS, STATS_METADATA_NAME};
-use super::writer::Worker;
 
 /// The file of segment `index` of a recording at `base`. With rotation on, every segment is
 /// numbered: `run.mcap` gives `run_000000.mcap`, `run_000001.mcap`, ... Without it, segment 0
@@ -99,95 +99,88 @@ pub(super) fn stats_metadata(counts: &Counts, dropped: u64) -> Metadata {
     }
 }
 
-impl<O: Opener> Worker<O> {
-    pub(super) fn rotation_due(&self, t_ns: u64, factor: u64) -> bool {
-        let Some(seg) = self.segment.as_ref() else { return false };
-        let bytes = seg.bytes.load(Ordering::Relaxed);
-        self.cfg.rotate_bytes.is_some_and(|b| bytes >= b.saturating_mul(factor))
-            || self
-                .cfg
+impl<W: Output> Segment<W> {
+    /// Whether a message at `t_ns` finds this segment at `factor` times a rotation limit of
+    /// `cfg` (bytes on disk, or time since its first message).
+    pub(super) fn rotation_due(&self, cfg: &RecorderConfig, t_ns: u64, factor: u64) -> bool {
+        let bytes = self.bytes.load(Ordering::Relaxed);
+        cfg.rotate_bytes.is_some_and(|b| bytes >= b.saturating_mul(factor))
+            || cfg
                 .rotate_ns
-                .is_some_and(|d| seg.first_t_ns.is_some_and(|f| t_ns.saturating_sub(f) >= d.saturating_mul(factor)))
+                .is_some_and(|d| self.first_t_ns.is_some_and(|f| t_ns.saturating_sub(f) >= d.saturating_mul(factor)))
     }
 
-    /// Finishes the current segment and opens the next; then applies the retention limits.
-    pub(super) fn rotate(&mut self, t_ns: u64) {
-        let Some(seg) = self.segment.take() else { return };
-        match self.close_segment(seg, true) {
-            Ok(()) => {}
-            Err(err) => return self.fail(err, t_ns),
-        }
-        self.open_next(t_ns);
-    }
-
-    pub(super) fn open_next(&mut self, t_ns: u64) {
-        // A file that already has the next name is not ours: leave it, take the next number.
-        let mut result = Err(RecorderError::InvalidConfig("no segment name left"));
-        for _ in 0..1000 {
-            let index = self.next_index;
-            self.next_index += 1;
-            result = open_segment(&mut self.opener, &self.cfg, &self.metadata, index);
-            match &result {
-                Err(RecorderError::Create { source, .. }) if source.kind() == io::ErrorKind::AlreadyExists => {}
-                _ => break,
-            }
-        }
-        match result {
-            Ok(seg) => {
-                self.segment = Some(seg);
-                self.stats.files += 1;
-                self.shared.files.fetch_add(1, Ordering::Relaxed);
-                self.apply_retention();
-            }
-            Err(err) => {
-                // Created, but the header did not go in: ours, with part of a header.
-                if let RecorderError::Start { path, .. } = &err {
-                    let size = std::fs::metadata(path).map_or(0, |m| m.len());
-                    self.finished.push_back((path.clone(), size));
-                }
-                self.fail(err, t_ns);
-            }
-        }
-    }
-
-    /// Writes the segment's `tandem_stats`, its summary and footer, and closes the file.
-    /// Writes the segment's trailer and summary and closes it; `soon`: the fsync may finish on
-    /// another thread (rotation), else it is waited for (the end of the recording).
-    pub(super) fn close_segment(&mut self, mut seg: Segment<O::Out>, soon: bool) -> Result<(), RecorderError> {
-        let path = seg.path.clone();
-        let messages = self.stats.messages;
+    /// Writes the segment's trailer (`tandem_stats` with `dropped` since the recording started
+    /// and `lost`) and summary and closes it; `soon`: the fsync may finish on another thread
+    /// (rotation), else it is waited for (the end of the recording). `messages` (written so
+    /// far) is for the error. Gives back the segment's path and size, also when it failed.
+    pub(super) fn close(
+        mut self,
+        dropped: u64,
+        lost: u64,
+        messages: u64,
+        soon: bool,
+    ) -> (PathBuf, u64, Result<(), RecorderError>) {
+        let path = self.path.clone();
         let write_err = |source| RecorderError::Write { path: path.clone(), messages, source };
-        let mut trailer = stats_metadata(&seg.counts, self.shared.dropped.load(Ordering::Relaxed));
-        trailer.metadata.insert("lost".to_owned(), self.stats.lost.to_string());
-        trailer.metadata.insert("segment".to_owned(), seg.index.to_string());
-        let result = seg.writer.write_metadata(&trailer).map_err(write_err).and_then(|()| {
-            seg.writer.finish().map_err(write_err)?;
+        let mut trailer = stats_metadata(&self.counts, dropped);
+        trailer.metadata.insert("lost".to_owned(), lost.to_string());
+        trailer.metadata.insert("segment".to_owned(), self.index.to_string());
+        let result = self.writer.write_metadata(&trailer).map_err(write_err).and_then(|()| {
+            self.writer.finish().map_err(write_err)?;
             Ok(())
         });
-        let size = seg.bytes.load(Ordering::Relaxed);
-        self.finished.push_back((path.clone(), size));
-        self.stats.bytes += size;
-        result?;
-        let mut out = seg.writer.into_inner().inner;
+        let size = self.bytes.load(Ordering::Relaxed);
+        if let Err(err) = result {
+            return (path, size, Err(err));
+        }
+        let mut out = self.writer.into_inner().inner;
         let closed = if soon { out.close_soon() } else { out.close() };
-        closed.map_err(|source| RecorderError::Close { path, source })
+        let result = closed.map_err(|source| RecorderError::Close { path: path.clone(), source });
+        (path, size, result)
     }
+}
 
-    /// Deletes the oldest finished segments of this recording while it holds more files or
-    /// bytes than allowed. The current segment is never deleted; nothing else is touched.
-    fn apply_retention(&mut self) {
-        let current = self.segment.as_ref().map_or(0, |s| s.bytes.load(Ordering::Relaxed));
-        loop {
-            let files = self.finished.len() as u64 + u64::from(self.segment.is_some());
-            let bytes = current + self.finished.iter().map(|(_, b)| b).sum::<u64>();
-            let over = self.cfg.keep_files.is_some_and(|k| files > k) || self.cfg.keep_bytes.is_some_and(|k| bytes > k);
-            if !over {
-                break;
-            }
-            let Some((path, _)) = self.finished.pop_front() else { break };
-            if let Err(e) = self.opener.remove(&path) {
-                tracing::warn!("retention: cannot delete old segment {}: {e}", path.display());
-            }
+/// Opens the next segment, from `*next_index` on. A file that already has the next name is not
+/// ours: it is left alone and the next number taken.
+pub(super) fn open_next_free<O: Opener>(
+    opener: &mut O,
+    cfg: &RecorderConfig,
+    metadata: &BTreeMap<String, String>,
+    next_index: &mut u64,
+) -> Result<Segment<O::Out>, RecorderError> {
+    let mut result = Err(RecorderError::InvalidConfig("no segment name left"));
+    for _ in 0..1000 {
+        let index = *next_index;
+        *next_index += 1;
+        result = open_segment(opener, cfg, metadata, index);
+        match &result {
+            Err(RecorderError::Create { source, .. }) if source.kind() == io::ErrorKind::AlreadyExists => {}
+            _ => break,
+        }
+    }
+    result
+}
+
+/// Deletes the oldest `finished` segments of this recording while it holds more files or bytes
+/// than `cfg` allows, counting the current one (`current`: its size). The current segment is
+/// never deleted; nothing else is touched.
+pub(super) fn apply_retention<O: Opener>(
+    cfg: &RecorderConfig,
+    opener: &mut O,
+    finished: &mut VecDeque<(PathBuf, u64)>,
+    current: Option<u64>,
+) {
+    loop {
+        let files = finished.len() as u64 + u64::from(current.is_some());
+        let bytes = current.unwrap_or(0) + finished.iter().map(|(_, b)| b).sum::<u64>();
+        let over = cfg.keep_files.is_some_and(|k| files > k) || cfg.keep_bytes.is_some_and(|k| bytes > k);
+        if !over {
+            break;
+        }
+        let Some((path, _)) = finished.pop_front() else { break };
+        if let Err(e) = opener.remove(&path) {
+            tracing::warn!("retention: cannot delete old segment {}: {e}", path.display());
         }
     }
 }
@@ -218,5 +211,40 @@ mod tests {
         let get = |k: &str| m.metadata[k].parse::<u64>().unwrap();
         assert_eq!((get("messages"), get("frames"), get("send_errors"), get("api_requests")), (15, 5, 3, 4));
         assert_eq!(get("dropped"), 7);
+    }
+
+    impl Output for io::Cursor<Vec<u8>> {}
+
+    /// Opens nothing; remembers what it was told to delete.
+    struct Deleter(Vec<PathBuf>);
+
+    impl Opener for Deleter {
+        type Out = io::Cursor<Vec<u8>>;
+        fn open(&mut self, _path: &Path, _replace: bool) -> Result<Self::Out, RecorderError> {
+            Ok(io::Cursor::new(Vec::new()))
+        }
+        fn remove(&mut self, path: &Path) -> io::Result<()> {
+            self.0.push(path.to_owned());
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn retention_deletes_the_oldest_finished_segments_only() {
+        let seg = |k: u64| (PathBuf::from(format!("run_{k:06}.mcap")), 100);
+        let mut opener = Deleter(Vec::new());
+        let cfg = RecorderConfig { keep_files: Some(3), ..RecorderConfig::new("run.mcap") };
+        let mut finished: VecDeque<_> = (0..5).map(seg).collect();
+        apply_retention(&cfg, &mut opener, &mut finished, Some(10));
+        assert_eq!(opener.0, [seg(0).0, seg(1).0, seg(2).0]);
+        assert_eq!(finished, [seg(3), seg(4)]);
+
+        // By bytes: the current segment counts, and is never deleted itself.
+        let cfg = RecorderConfig { keep_bytes: Some(250), ..RecorderConfig::new("run.mcap") };
+        let mut opener = Deleter(Vec::new());
+        let mut finished: VecDeque<_> = (0..3).map(seg).collect();
+        apply_retention(&cfg, &mut opener, &mut finished, Some(400));
+        assert!(finished.is_empty());
+        assert_eq!(opener.0.len(), 3);
     }
 }

@@ -86,7 +86,7 @@ impl RecordSink {
     }
 
     /// Queues `r` for the recorder, or drops and counts it if the ring is full. Never blocks,
-    /// allocates or formats: the ring was allocated by [`start`] and `Record` is `Copy`.
+    /// allocates or formats: the ring was allocated by [`start`](super::start) and `Record` is `Copy`.
     #[inline]
     pub fn push(&mut self, r: Record) {
         let mut r = r;

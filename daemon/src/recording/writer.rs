@@ -15,7 +15,7 @@ use mcap::records::MessageHeader;
 use super::config::{RecorderConfig, RecorderError, RecorderStats, THREAD_NAME, validate};
 use super::encode::{Encoder, encode_api};
 use super::output::{FileOpener, Opener};
-use super::rotation::{Segment, open_segment, segment_path};
+use super::rotation::{Segment, apply_retention, open_next_free, open_segment, segment_path};
 use super::schema::{ChannelIndex, N_CHANNELS};
 use super::sink::{ApiLog, ApiRecord, RecordSink, Shared, api_queue};
 use crate::telemetry::{Event, EventKind, Record};
@@ -134,35 +134,35 @@ pub(super) fn start_with<O: Opener>(
 }
 
 /// Why the recorder is not writing, since when.
-pub(super) struct Failure {
-    pub(super) error: RecorderError,
-    pub(super) errno: i32,
+struct Failure {
+    error: RecorderError,
+    errno: i32,
     /// Log time of the record that could not be written.
-    pub(super) at_ns: u64,
+    at_ns: u64,
     /// `stats.lost` when it failed.
-    pub(super) lost_before: u64,
-    pub(super) retry_at: Instant,
+    lost_before: u64,
+    retry_at: Instant,
 }
 
 /// The recorder thread's state.
-pub(super) struct Worker<O: Opener> {
-    pub(super) cfg: RecorderConfig,
-    pub(super) opener: O,
-    pub(super) metadata: BTreeMap<String, String>,
+struct Worker<O: Opener> {
+    cfg: RecorderConfig,
+    opener: O,
+    metadata: BTreeMap<String, String>,
     /// The segment being written; `None` while a failure keeps the recorder from writing.
-    pub(super) segment: Option<Segment<O::Out>>,
-    pub(super) next_index: u64,
+    segment: Option<Segment<O::Out>>,
+    next_index: u64,
     /// Finished (or abandoned) segments of this recording, oldest first, with their sizes.
-    pub(super) finished: VecDeque<(PathBuf, u64)>,
+    finished: VecDeque<(PathBuf, u64)>,
     /// Last sequence number used on each channel; continues across segments.
-    pub(super) sequences: [u32; N_CHANNELS],
-    pub(super) encoder: Encoder,
-    pub(super) buf: Vec<u8>,
-    pub(super) stats: RecorderStats,
-    pub(super) failure: Option<Failure>,
-    pub(super) shared: Arc<Shared>,
+    sequences: [u32; N_CHANNELS],
+    encoder: Encoder,
+    buf: Vec<u8>,
+    stats: RecorderStats,
+    failure: Option<Failure>,
+    shared: Arc<Shared>,
     /// The last record written was a cycle record: a segment may end here.
-    pub(super) last_was_cycle: bool,
+    last_was_cycle: bool,
 }
 
 impl<O: Opener> Worker<O> {
@@ -300,9 +300,52 @@ impl<O: Opener> Worker<O> {
         Ok(())
     }
 
+    fn rotation_due(&self, t_ns: u64, factor: u64) -> bool {
+        self.segment.as_ref().is_some_and(|seg| seg.rotation_due(&self.cfg, t_ns, factor))
+    }
+
+    /// Finishes the current segment and opens the next; then applies the retention limits.
+    fn rotate(&mut self, t_ns: u64) {
+        let Some(seg) = self.segment.take() else { return };
+        match self.close_segment(seg, true) {
+            Ok(()) => {}
+            Err(err) => return self.fail(err, t_ns),
+        }
+        self.open_next(t_ns);
+    }
+
+    fn open_next(&mut self, t_ns: u64) {
+        match open_next_free(&mut self.opener, &self.cfg, &self.metadata, &mut self.next_index) {
+            Ok(seg) => {
+                let current = seg.bytes.load(Ordering::Relaxed);
+                self.segment = Some(seg);
+                self.stats.files += 1;
+                self.shared.files.fetch_add(1, Ordering::Relaxed);
+                apply_retention(&self.cfg, &mut self.opener, &mut self.finished, Some(current));
+            }
+            Err(err) => {
+                // Created, but the header did not go in: ours, with part of a header.
+                if let RecorderError::Start { path, .. } = &err {
+                    let size = std::fs::metadata(path).map_or(0, |m| m.len());
+                    self.finished.push_back((path.clone(), size));
+                }
+                self.fail(err, t_ns);
+            }
+        }
+    }
+
+    /// Closes `seg` ([`Segment::close`]) and counts it among the finished segments.
+    fn close_segment(&mut self, seg: Segment<O::Out>, soon: bool) -> Result<(), RecorderError> {
+        let dropped = self.shared.dropped.load(Ordering::Relaxed);
+        let (path, size, result) = seg.close(dropped, self.stats.lost, self.stats.messages, soon);
+        self.finished.push_back((path, size));
+        self.stats.bytes += size;
+        result
+    }
+
     /// A write failed: abandon the segment (what reached the disk stays readable up to its last
     /// complete chunk), raise the flag and wait for the retry.
-    pub(super) fn fail(&mut self, err: RecorderError, t_ns: u64) {
+    fn fail(&mut self, err: RecorderError, t_ns: u64) {
         let errno = err.errno().unwrap_or(0);
         if let Some(seg) = self.segment.take() {
             let size = seg.bytes.load(Ordering::Relaxed);
