@@ -175,3 +175,63 @@ impl CanBus for ReplayBus {
         }
     }
 }
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
+mod tests {
+    use super::*;
+    use crate::telemetry::Direction;
+
+    fn rx(t_ns: u64, id: u16) -> RecordedFrame {
+        RecordedFrame { t_ns, direction: Direction::Rx, frame: Frame::new(id, &[1]).unwrap(), kernel_ts_ns: Some(t_ns) }
+    }
+
+    #[test]
+    fn recorded_frames_arrive_when_the_clock_reaches_them() {
+        let mut clock = ReplayClock::new(1_000);
+        let mut bus = ReplayBus::new(vec![rx(1_000, 0x181), rx(1_500, 0x182)], &clock, 100, Arc::default());
+        let got = bus.recv(0).unwrap().unwrap();
+        assert_eq!((got.frame.raw_id(), got.timestamp_ns), (0x181, Some(1_000)));
+        // 1500 is not due at 1000 + slack 100.
+        assert!(bus.recv(0).unwrap().is_none());
+        clock.wait_until(1_400);
+        assert_eq!(bus.recv(0).unwrap().unwrap().frame.raw_id(), 0x182);
+        assert_eq!(bus.remaining(), 0);
+    }
+
+    #[test]
+    fn with_a_send_order_a_frame_waits_for_the_sends_before_it() {
+        let clock = ReplayClock::new(0);
+        let hb = Frame::new(0x77F, &[5]).unwrap();
+        let mut bus =
+            ReplayBus::new(vec![rx(0, 0x181)], &clock, 0, Arc::default()).with_send_order(vec![1], Some(hb.raw_id()));
+        assert!(bus.recv(0).unwrap().is_none());
+        // The daemon's heartbeat does not count.
+        bus.send(&hb).unwrap();
+        assert!(bus.recv(0).unwrap().is_none());
+        bus.send(&Frame::new(0x080, &[]).unwrap()).unwrap();
+        assert!(bus.recv(0).unwrap().is_some());
+    }
+
+    #[test]
+    fn a_send_the_run_had_refused_is_refused_again_once() {
+        let clock = ReplayClock::new(10);
+        let f = Frame::new(0x201, &[0, 0, 0, 0]).unwrap();
+        let mut bus = ReplayBus::new(Vec::new(), &clock, 0, Arc::default()).with_refused_sends(vec![(
+            10,
+            f,
+            SendError::TxQueueFull,
+        )]);
+        assert!(matches!(bus.send(&f), Err(BusError::TxQueueFull(g)) if g == f));
+        assert!(bus.send(&f).is_ok());
+    }
+
+    #[test]
+    fn a_stopped_bus_hands_out_nothing() {
+        let clock = ReplayClock::new(0);
+        let stop = Arc::new(AtomicBool::new(true));
+        let mut bus = ReplayBus::new(vec![rx(0, 0x181)], &clock, 0, stop);
+        assert!(bus.recv(0).unwrap().is_none());
+        assert_eq!(bus.remaining(), 1);
+    }
+}

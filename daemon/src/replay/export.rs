@@ -110,4 +110,28 @@ mod tests {
             RecordedFrame { frame: Frame::from_raw(tandem_drivers::frame::EFF_FLAG | 0x1234567, &[1]).unwrap(), ..f };
         assert_eq!(candump_line(&ext, "can0"), "(12.000345) can0 01234567#01");
     }
+
+    #[test]
+    fn csv_has_a_row_per_cycle_with_exact_numbers_and_empty_non_finite_cells() {
+        let cycle = |k: u64, out: Option<f64>| {
+            serde_json::json!({
+                "cycle": k, "t_ns": k * 1000, "mode": "preload", "output_rad": out, "ramping": false,
+                "drives": [{"position_rad": 0.1, "state": "operation_enabled", "fresh": true}],
+            })
+        };
+        let rec = Recording { cycles: vec![cycle(0, Some(1.0 / 3.0)), cycle(1, None)], ..Recording::default() };
+        let mut out = Vec::new();
+        assert_eq!(export_csv(&rec, &mut out).unwrap(), 2);
+        let text = String::from_utf8(out).unwrap();
+        let rows: Vec<Vec<&str>> = text.lines().map(|l| l.split(',').collect()).collect();
+        assert_eq!(rows.len(), 3);
+        assert_eq!(rows[0].len(), CYCLE_FIELDS.len() + DRIVE_FIELDS.len());
+        assert!(rows.iter().all(|r| r.len() == rows[0].len()));
+        let col = |name: &str| rows[0].iter().position(|h| *h == name).unwrap();
+        assert_eq!(rows[1][col("output_rad")], "0.3333333333333333");
+        assert_eq!(rows[2][col("output_rad")], "");
+        assert_eq!(rows[1][col("mode")], "preload");
+        assert_eq!(rows[2][col("d0_state")], "operation_enabled");
+        assert_eq!(rows[1][col("d0_fresh")], "true");
+    }
 }
