@@ -389,7 +389,7 @@ fn cycles(graph: &Graph) -> Vec<String> {
 fn daemon_modules_have_no_cycles() {
     let graph = module_graph(&workspace_root().join("daemon/src"));
     // Guards the scanner: edges that certainly exist are seen.
-    assert!(graph.get("runner").is_some_and(|e| e.contains("control")), "runner -> control not seen: {graph:?}");
+    assert!(graph.get("cycle").is_some_and(|e| e.contains("control")), "cycle -> control not seen: {graph:?}");
     let found = cycles(&graph);
     assert!(found.is_empty(), "module cycles in daemon/src ({}):\n{}", found.len(), found.join("\n"));
 }
