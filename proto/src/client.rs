@@ -288,6 +288,8 @@ mod tests {
         let req = server.join().unwrap();
         assert_eq!(req, json!({"id": 1, "cmd": "move", "position": 0.5, "unit": "rad"}));
         let m: crate::StreamMessage = serde_json::from_value(c.next_message().unwrap()).unwrap();
-        assert!(matches!(m, crate::StreamMessage::Event(e) if e.event.kind == crate::EventKind::Target { target_rad: 1.0 }));
+        assert!(
+            matches!(m, crate::StreamMessage::Event(e) if e.event.kind == crate::EventKind::Target { target_rad: 1.0 })
+        );
     }
 }

@@ -223,9 +223,8 @@ pub struct RawRequest {
 impl RawRequest {
     /// Reads the JSON, the `id` and `cmd`. A refusal carries the id when there was one.
     pub fn split(line: &str) -> Result<RawRequest, (Value, Refusal)> {
-        let request: Value = serde_json::from_str(line).map_err(|e| {
-            (Value::Null, Refusal::new(code::BAD_JSON, format!("request is not valid JSON: {e}")))
-        })?;
+        let request: Value = serde_json::from_str(line)
+            .map_err(|e| (Value::Null, Refusal::new(code::BAD_JSON, format!("request is not valid JSON: {e}"))))?;
         Self::from_value(request)
     }
 

@@ -67,7 +67,8 @@ fn fill_elided(text: &str) -> Value {
         let end = start + s[start..].find("}").unwrap();
         s.replace_range(start..=end, "\"ELIDED\"");
     }
-    let mut v: Value = serde_json::from_str(&s).unwrap_or_else(|e| panic!("docs/api.md example is not JSON: {e}: {text}"));
+    let mut v: Value =
+        serde_json::from_str(&s).unwrap_or_else(|e| panic!("docs/api.md example is not JSON: {e}: {text}"));
     for key in ["status", "telemetry"] {
         if v.get(key) == Some(&json!("ELIDED")) {
             v[key] = serde_json::to_value(sample_status()).unwrap();

@@ -14,6 +14,10 @@ use crate::runner::Runner;
 use crate::telemetry::Mode;
 use tandem_drivers::MemEndpoint;
 
+// The pure parts (trials, statistics, histogram) are shared with tandemctl, which cannot link
+// the daemon.
+pub use tandem_proto::evaluate::{Outcome, Stats, Trial, histogram_text, random_trials, stats};
+
 pub type SimRunner = Runner<MemEndpoint, StepClock, EmbeddedSim>;
 
 /// A variant of a config: another mode and other delta gains (None keeps the value).
@@ -72,13 +76,6 @@ pub fn runner(cfg: &Config, seed: u64) -> Result<SimRunner, String> {
     Ok(r)
 }
 
-/// One positioning to evaluate.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Trial {
-    pub start_rad: f64,
-    pub target_rad: f64,
-}
-
 /// How long each part of a positioning lasts.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Window {
@@ -92,17 +89,6 @@ impl Default for Window {
     fn default() -> Self {
         Self { start_hold_cycles: 300, settle_cycles: 3000 }
     }
-}
-
-/// What one positioning gave.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Outcome {
-    pub trial: Trial,
-    /// True output minus target at the end of the window.
-    pub error_rad: f64,
-    /// Time from the move command until the output encoder stayed within 3 counts of its final
-    /// reading.
-    pub settle_s: f64,
 }
 
 /// Run `trials` on a fresh runner of `cfg` with `table` in force.
@@ -179,18 +165,6 @@ pub fn run_trials_parallel(
     })
 }
 
-/// `n` random targets in [lo, hi] deg, approached alternately from `approach_deg` below and above.
-pub fn random_trials(n: usize, seed: u64, lo_deg: f64, hi_deg: f64, approach_deg: f64) -> Vec<Trial> {
-    let mut rng = super::Rng::new(seed);
-    (0..n)
-        .map(|k| {
-            let target = lo_deg + (hi_deg - lo_deg) * rng.next_f64();
-            let start = if k % 2 == 0 { target - approach_deg } else { target + approach_deg };
-            Trial { start_rad: start.to_radians(), target_rad: target.to_radians() }
-        })
-        .collect()
-}
-
 /// The paper's figs. 3-5: every target, `repeats` times, the start angles cycled.
 pub fn figure_trials(targets_deg: &[f64], repeats: usize, starts_deg: &[f64]) -> Vec<Trial> {
     let mut v = Vec::with_capacity(targets_deg.len() * repeats);
@@ -201,64 +175,6 @@ pub fn figure_trials(targets_deg: &[f64], repeats: usize, starts_deg: &[f64]) ->
         }
     }
     v
-}
-
-/// Error statistics, deg.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct Stats {
-    pub n: usize,
-    pub mean_deg: f64,
-    pub var_deg2: f64,
-    pub sd_deg: f64,
-    pub max_abs_deg: f64,
-    pub settle_mean_s: f64,
-    pub settle_max_s: f64,
-}
-
-pub fn stats(outcomes: &[Outcome]) -> Stats {
-    let n = outcomes.len();
-    if n == 0 {
-        return Stats::default();
-    }
-    let e: Vec<f64> = outcomes.iter().map(|o| o.error_rad.to_degrees()).collect();
-    let mean = e.iter().sum::<f64>() / n as f64;
-    let var = if n > 1 { e.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n as f64 - 1.0) } else { 0.0 };
-    Stats {
-        n,
-        mean_deg: mean,
-        var_deg2: var,
-        sd_deg: var.sqrt(),
-        max_abs_deg: e.iter().fold(0.0f64, |m, x| m.max(x.abs())),
-        settle_mean_s: outcomes.iter().map(|o| o.settle_s).sum::<f64>() / n as f64,
-        settle_max_s: outcomes.iter().fold(0.0f64, |m, o| m.max(o.settle_s)),
-    }
-}
-
-/// A text histogram of the errors (deg), `bins` bars over [-range, range].
-pub fn histogram_text(outcomes: &[Outcome], bins: usize, range_deg: f64) -> String {
-    let bins = bins.max(1);
-    let mut count = vec![0usize; bins];
-    let mut outside = 0usize;
-    for o in outcomes {
-        let e = o.error_rad.to_degrees();
-        let k = ((e + range_deg) / (2.0 * range_deg) * bins as f64).floor();
-        if k >= 0.0 && (k as usize) < bins {
-            count[k as usize] += 1;
-        } else {
-            outside += 1;
-        }
-    }
-    let top = count.iter().copied().max().unwrap_or(0).max(1);
-    let mut s = String::new();
-    for (k, c) in count.iter().enumerate() {
-        let lo = -range_deg + 2.0 * range_deg * k as f64 / bins as f64;
-        let bar = "#".repeat((c * 50).div_ceil(top).min(50));
-        s.push_str(&format!("{:+9.4} .. {:+9.4} deg |{bar:<50}| {c}\n", lo, lo + 2.0 * range_deg / bins as f64));
-    }
-    if outside > 0 {
-        s.push_str(&format!("outside +/-{range_deg} deg: {outside}\n"));
-    }
-    s
 }
 
 /// Run the calibration job on the emulator, the grid split over `threads` runners (same plant

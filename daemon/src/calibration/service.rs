@@ -28,18 +28,19 @@ use std::sync::atomic::{AtomicBool, AtomicU8, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use serde_json::{Map, Value, json};
+use serde_json::{Map, Value};
 
 use super::Table;
 use super::file::{CalibrationFile, FitParams, load_for_config, now_rfc3339};
 use super::job::{Approach, EpsSearch, Job, JobError, JobParams, Step};
 use super::mlp::MlpParams;
-use crate::api::code;
 use crate::clock::Clock;
 use crate::config::Config;
 use crate::runner::{CoSim, Runner};
 use crate::telemetry::{AxisState, Command, Mode, StatusSnapshot};
 use tandem_drivers::CanBus;
+use tandem_proto::request::{self as proto, CalModel, CalibrateRequest, EpsRequest};
+use tandem_proto::{code, reply};
 
 /// Messages to the control thread.
 // A table travels by value: in a Box, the control thread would free the box when it moves the
@@ -238,6 +239,14 @@ pub struct CalError {
     pub message: String,
 }
 
+/// A reply body as the fields the API adds `ok` and `id` to.
+fn fields(body: &impl serde::Serialize) -> Map<String, Value> {
+    match serde_json::to_value(body) {
+        Ok(Value::Object(m)) => m,
+        _ => Map::new(),
+    }
+}
+
 fn refuse(code: &'static str, message: impl Into<String>) -> CalError {
     CalError { code, message: message.into() }
 }
@@ -251,48 +260,22 @@ pub struct Spec {
     pub out: Option<PathBuf>,
 }
 
-/// The fields `calibrate` takes.
-pub const CALIBRATE_FIELDS: &[&str] = &[
-    "id",
-    "cmd",
-    "grid_deg",
-    "eps",
-    "repeats",
-    "approaches",
-    "approach_distance_deg",
-    "knots",
-    "model",
-    "mlp_hidden",
-    "mlp_iterations",
-    "out",
-];
-
-fn triple(v: &Value, what: &str) -> Result<[f64; 3], CalError> {
-    match v.as_array().map(|a| a.iter().map(Value::as_f64).collect::<Option<Vec<f64>>>()) {
-        Some(Some(x)) if x.len() == 3 => Ok([x[0], x[1], x[2]]),
-        _ => Err(refuse(code::BAD_REQUEST, format!("field `{what}` must be an array of 3 numbers"))),
-    }
-}
-
-fn count(obj: &Map<String, Value>, key: &str, default: usize, max: usize) -> Result<usize, CalError> {
-    match obj.get(key) {
+fn count(v: Option<u64>, key: &str, default: usize, max: usize) -> Result<usize, CalError> {
+    match v {
         None => Ok(default),
-        Some(v) => match v.as_u64() {
-            Some(n) if n as usize <= max => Ok(n as usize),
-            Some(n) => Err(refuse(code::OUT_OF_RANGE, format!("field `{key}` is {n}, at most {max} is allowed"))),
-            None => Err(refuse(code::BAD_REQUEST, format!("field `{key}` must be a whole number"))),
-        },
+        Some(n) if n as usize <= max => Ok(n as usize),
+        Some(n) => Err(refuse(code::OUT_OF_RANGE, format!("field `{key}` is {n}, at most {max} is allowed"))),
     }
 }
 
-/// Parse a `calibrate` request (fields as in `docs/api.md`; each missing one takes the
-/// `tandem-calibrate calibrate` default). Checks the form; the axis checks come at start.
-pub fn parse_spec(obj: &Map<String, Value>) -> Result<Spec, CalError> {
+/// Checks a `calibrate` request (its form was read by serde, see
+/// [`tandem_proto::CalibrateRequest`]; each missing field takes the `tandem-calibrate
+/// calibrate` default). The axis checks come at start.
+pub fn parse_spec(req: &CalibrateRequest) -> Result<Spec, CalError> {
     let defaults = JobParams::modest();
-    let grid_rad = match obj.get("grid_deg") {
+    let grid_rad = match req.grid_deg {
         None => defaults.grid_rad.clone(),
-        Some(v) => {
-            let [start, stop, step] = triple(v, "grid_deg")?;
+        Some([start, stop, step]) => {
             if !(start.is_finite() && stop.is_finite() && step.is_finite() && step > 0.0 && stop >= start) {
                 return Err(refuse(
                     code::BAD_REQUEST,
@@ -305,77 +288,52 @@ pub fn parse_spec(obj: &Map<String, Value>) -> Result<Spec, CalError> {
             JobParams::grid_deg(start, stop, step)
         }
     };
-    let eps = match obj.get("eps") {
+    let eps = match &req.eps {
         None => defaults.eps.clone(),
-        Some(Value::Object(e)) => match (e.get("candidates_deg"), e.get("golden_deg"), e.len()) {
-            (Some(Value::Array(c)), None, 1) => EpsSearch::Candidates(
-                c.iter().map(|x| x.as_f64().map(f64::to_radians)).collect::<Option<Vec<f64>>>().ok_or_else(|| {
-                    refuse(code::BAD_REQUEST, "field `eps.candidates_deg` must be an array of numbers")
-                })?,
-            ),
-            (None, Some(g), 1) => {
-                let [lo, hi, n] = triple(g, "eps.golden_deg")?;
-                if !((0.0..=1000.0).contains(&n) && n.fract() == 0.0) {
-                    return Err(refuse(
-                        code::BAD_REQUEST,
-                        "eps.golden_deg is [lo, hi, evaluations], evaluations a whole number up to 1000",
-                    ));
-                }
-                EpsSearch::Golden { lo_rad: lo.to_radians(), hi_rad: hi.to_radians(), evaluations: n as usize }
-            }
-            _ => {
+        Some(EpsRequest::CandidatesDeg(c)) => EpsSearch::Candidates(c.iter().map(|x| x.to_radians()).collect()),
+        Some(EpsRequest::GoldenDeg(g)) => {
+            let [lo, hi, n] = *g;
+            if !((0.0..=1000.0).contains(&n) && n.fract() == 0.0) {
                 return Err(refuse(
                     code::BAD_REQUEST,
-                    "field `eps` must be {\"candidates_deg\":[...]} or {\"golden_deg\":[lo,hi,n]}",
+                    "eps.golden_deg is [lo, hi, evaluations], evaluations a whole number up to 1000",
                 ));
             }
-        },
-        Some(_) => return Err(refuse(code::BAD_REQUEST, "field `eps` must be an object")),
-    };
-    let repeats = count(obj, "repeats", defaults.repeats, 10_000)?;
-    let approaches = match obj.get("approaches") {
-        None => defaults.approaches.clone(),
-        Some(Value::Array(a)) => {
-            a.iter().map(|x| x.as_str().and_then(Approach::parse)).collect::<Option<Vec<Approach>>>().ok_or_else(
-                || refuse(code::BAD_REQUEST, "field `approaches` must be an array of \"below\" and \"above\""),
-            )?
+            EpsSearch::Golden { lo_rad: lo.to_radians(), hi_rad: hi.to_radians(), evaluations: n as usize }
         }
-        Some(_) => return Err(refuse(code::BAD_REQUEST, "field `approaches` must be an array")),
     };
-    let approach_distance_rad = match obj.get("approach_distance_deg") {
-        None => defaults.approach_distance_rad,
-        Some(v) => v
-            .as_f64()
-            .ok_or_else(|| refuse(code::BAD_REQUEST, "field `approach_distance_deg` must be a number"))?
-            .to_radians(),
+    let repeats = count(req.repeats, "repeats", defaults.repeats, 10_000)?;
+    let approaches = match &req.approaches {
+        None => defaults.approaches.clone(),
+        Some(a) => a
+            .iter()
+            .map(|x| match x {
+                proto::Approach::Below => Approach::Below,
+                proto::Approach::Above => Approach::Above,
+            })
+            .collect(),
     };
+    let approach_distance_rad = req.approach_distance_deg.map_or(defaults.approach_distance_rad, f64::to_radians);
     let fit_default = FitParams::default();
     let mlp_default = MlpParams::default();
-    let use_mlp = match obj.get("model") {
-        None => false,
-        Some(Value::String(s)) if s == "spline" => false,
-        Some(Value::String(s)) if s == "mlp" => true,
-        Some(_) => return Err(refuse(code::BAD_REQUEST, "field `model` must be \"spline\" or \"mlp\"")),
-    };
     let fit = FitParams {
-        n_knots: count(obj, "knots", fit_default.n_knots, 10_000)?,
+        n_knots: count(req.knots, "knots", fit_default.n_knots, 10_000)?,
         mlp: MlpParams {
-            hidden: count(obj, "mlp_hidden", mlp_default.hidden, 256)?.max(1),
-            iterations: count(obj, "mlp_iterations", mlp_default.iterations, 10_000_000)?,
+            hidden: count(req.mlp_hidden, "mlp_hidden", mlp_default.hidden, 256)?.max(1),
+            iterations: count(req.mlp_iterations, "mlp_iterations", mlp_default.iterations, 10_000_000)?,
             ..mlp_default
         },
-        use_mlp,
+        use_mlp: req.model == Some(CalModel::Mlp),
     };
-    let out = match obj.get("out") {
+    let out = match &req.out {
         None => None,
-        Some(Value::String(s)) => {
+        Some(s) => {
             let p = PathBuf::from(s);
             if !p.is_absolute() {
                 return Err(refuse(code::BAD_REQUEST, format!("field `out` must be an absolute path, got {s:?}")));
             }
             Some(p)
         }
-        Some(_) => return Err(refuse(code::BAD_REQUEST, "field `out` must be a string (a path)")),
     };
     let params = JobParams { grid_rad, eps, repeats, approaches, approach_distance_rad, ..defaults };
     Ok(Spec { params, fit, out })
@@ -419,14 +377,14 @@ struct InForce {
 }
 
 impl InForce {
-    fn json(&self) -> Value {
-        json!({
-            "origin": self.origin,
-            "file": self.file.as_ref().map(|p| p.display().to_string()),
-            "model": self.model,
-            "job": self.job,
-            "since": self.since,
-        })
+    fn view(&self) -> reply::InForce {
+        reply::InForce {
+            origin: self.origin.to_owned(),
+            file: self.file.as_ref().map(|p| p.display().to_string()),
+            model: self.model.clone(),
+            job: self.job,
+            since: self.since.clone(),
+        }
     }
 }
 
@@ -645,12 +603,12 @@ impl Service {
             s.job,
             out.display()
         );
-        let mut m = Map::new();
-        m.insert("job".into(), json!(s.job));
-        m.insert("positionings_total".into(), json!(total));
-        m.insert("points".into(), json!(points));
-        m.insert("out".into(), json!(out.display().to_string()));
-        Ok(m)
+        Ok(fields(&reply::CalibrateReply {
+            job: s.job,
+            points,
+            positionings_total: total,
+            out: out.display().to_string(),
+        }))
     }
 
     /// `calibration_status`.
@@ -665,9 +623,9 @@ impl Service {
             (s.done, s.elapsed_s)
         };
         let eta_s = match s.state {
-            JobState::Running if done > 0 => json!(elapsed_s * (s.total.saturating_sub(done)) as f64 / done as f64),
-            JobState::Done | JobState::Cancelled | JobState::Failed => json!(0.0),
-            _ => Value::Null,
+            JobState::Running if done > 0 => Some(elapsed_s * (s.total.saturating_sub(done)) as f64 / done as f64),
+            JobState::Done | JobState::Cancelled | JobState::Failed => Some(0.0),
+            _ => None,
         };
         let point = if running { self.shared.point.load(Ordering::Relaxed) as usize } else { s.point };
         let stage = match self.shared.stage.load(Ordering::Relaxed) {
@@ -676,22 +634,20 @@ impl Service {
             STAGE_RESTORING if running => "restoring the mode",
             _ => "",
         };
-        let mut m = Map::new();
-        m.insert("state".into(), json!(s.state.name()));
-        m.insert("job".into(), if s.job == 0 { Value::Null } else { json!(s.job) });
-        if !stage.is_empty() {
-            m.insert("stage".into(), json!(stage));
-        }
-        m.insert("positionings_done".into(), json!(done));
-        m.insert("positionings_total".into(), json!(s.total));
-        m.insert("point".into(), json!(point.min(s.points)));
-        m.insert("points".into(), json!(s.points));
-        m.insert("elapsed_s".into(), json!(elapsed_s));
-        m.insert("eta_s".into(), eta_s);
-        m.insert("error".into(), json!(s.error));
-        m.insert("out".into(), json!(s.out.as_ref().map(|p| p.display().to_string())));
-        m.insert("in_force".into(), s.in_force.json());
-        m
+        fields(&reply::CalibrationStatus {
+            state: s.state.name().to_owned(),
+            job: (s.job != 0).then_some(s.job),
+            stage: (!stage.is_empty()).then(|| stage.to_owned()),
+            positionings_done: done,
+            positionings_total: s.total,
+            point: point.min(s.points),
+            points: s.points,
+            elapsed_s,
+            eta_s,
+            error: s.error.clone(),
+            out: s.out.as_ref().map(|p| p.display().to_string()),
+            in_force: s.in_force.view(),
+        })
     }
 
     /// `calibration_cancel`.
@@ -708,10 +664,7 @@ impl Service {
             }
         }
         tracing::info!("calibration job {} cancelled by request", s.job);
-        let mut m = Map::new();
-        m.insert("job".into(), json!(s.job));
-        m.insert("state".into(), json!("cancelling"));
-        Ok(m)
+        Ok(fields(&reply::CancelReply { job: s.job, state: "cancelling".into() }))
     }
 
     /// Cancel a running job without a reply (the axis was told to stop or disable).
@@ -745,10 +698,7 @@ impl Service {
             since: None,
         });
         tracing::info!("calibration {} ({model}) loaded; installing", file.display());
-        let mut m = Map::new();
-        m.insert("file".into(), json!(file.display().to_string()));
-        m.insert("model".into(), json!(model));
-        m.insert("queued".into(), json!(true));
+        let m = fields(&reply::LoadReply { file: file.display().to_string(), model, queued: true });
         Ok(m)
     }
 
@@ -834,11 +784,10 @@ fn write_atomically(f: &CalibrationFile, out: &Path) -> Result<(), String> {
 mod tests {
     use super::*;
 
-    fn obj(s: &str) -> Map<String, Value> {
-        match serde_json::from_str(s) {
-            Ok(Value::Object(m)) => m,
-            other => panic!("{other:?}"),
-        }
+    /// A `calibrate` request's fields read by serde as the API does, then checked.
+    fn spec(s: &str) -> Result<Spec, String> {
+        let req: CalibrateRequest = serde_json::from_str(s).map_err(|e| e.to_string())?;
+        parse_spec(&req).map_err(|e| e.message)
     }
 
     #[test]
@@ -863,7 +812,7 @@ mod tests {
 
     #[test]
     fn spec_defaults_are_tandem_calibrates() {
-        let s = parse_spec(&obj(r#"{"cmd":"calibrate"}"#)).unwrap();
+        let s = spec(r#"{}"#).unwrap();
         assert_eq!(s.params, JobParams::modest());
         assert_eq!(s.fit, FitParams::default());
         assert_eq!(s.out, None);
@@ -871,10 +820,10 @@ mod tests {
 
     #[test]
     fn spec_fields() {
-        let s = parse_spec(&obj(
+        let s = spec(
             r#"{"grid_deg":[10,40,10],"eps":{"golden_deg":[0.3,1.5,4]},"repeats":3,"approaches":["above"],
                 "approach_distance_deg":1.5,"knots":3,"model":"mlp","mlp_iterations":100,"out":"/tmp/x.toml"}"#,
-        ))
+        )
         .unwrap();
         assert_eq!(s.params.grid_rad.len(), 4);
         assert_eq!(
@@ -900,8 +849,8 @@ mod tests {
             (r#"{"model":"cubic"}"#, "model"),
             (r#"{"out":"relative.toml"}"#, "out"),
         ] {
-            let e = parse_spec(&obj(req)).unwrap_err();
-            assert!(e.message.contains(field), "{req}: {}", e.message);
+            let e = spec(req).unwrap_err();
+            assert!(e.contains(field), "{req}: {e}");
         }
     }
 }

@@ -1,0 +1,217 @@
+//! The one-shot commands: move, stop, enable, disable, reset, mode, status, config, version.
+
+use std::time::{Duration, Instant};
+
+use serde_json::{Value, json};
+use tandem_proto::status::Status;
+use tandem_proto::{Client, check_ok};
+
+use crate::{
+    Failure, POLL_INTERVAL, TARGET_MATCH_RAD, WaitArgs, counts_per_rev, fault_text, print_pretty, rad_to_counts, text,
+    typed,
+};
+
+pub(crate) struct MoveRequest {
+    pub(crate) target_rad: f64,
+    pub(crate) velocity_rad_s: Option<f64>,
+    pub(crate) accel_rad_s2: Option<f64>,
+}
+
+/// Sends a command and, with `wait`, polls the status until the axis is in one of `states`.
+pub(crate) fn simple(
+    client: &mut Client,
+    json_out: bool,
+    cmd: &str,
+    fields: Value,
+    wait: Option<(&WaitArgs, &[&str])>,
+) -> Result<(), Failure> {
+    let mut req = fields;
+    req["cmd"] = json!(cmd);
+    req["id"] = json!(1);
+    let reply = raw_request(client, json_out, &req)?;
+    let Some((wait, states)) = wait.filter(|(w, _)| !w.no_wait) else {
+        if json_out {
+            println!("{reply}");
+        } else if reply.get("queued") == Some(&Value::Bool(false)) {
+            println!("{cmd}: nothing to do ({})", text(&reply, "note"));
+        } else {
+            println!("{cmd}: accepted");
+        }
+        return Ok(());
+    };
+    let deadline = Instant::now() + wait.timeout;
+    loop {
+        let raw = client.status()?;
+        let status: Status = typed(&raw, "status")?;
+        let state = status.axis_state.clone();
+        if states.contains(&state.as_str()) {
+            if json_out {
+                print_pretty(&raw);
+            } else {
+                println!("axis {state}");
+            }
+            return Ok(());
+        }
+        if state == "faulted" {
+            return Err(Failure::refused(format!("{cmd}: axis faulted (last fault: {})", fault_text(&status))));
+        }
+        if Instant::now() >= deadline {
+            return Err(Failure::timeout(format!(
+                "{cmd}: axis still {state} after {:.1} s (waiting for {})",
+                wait.timeout.as_secs_f64(),
+                states.join(" or ")
+            )));
+        }
+        std::thread::sleep(POLL_INTERVAL);
+    }
+}
+
+/// Sends `req`; with `--json` the reply is printed whether it is an error or not.
+pub(crate) fn raw_request(client: &mut Client, json_out: bool, req: &Value) -> Result<Value, Failure> {
+    let reply = client.request(req)?;
+    if json_out && reply.get("ok") == Some(&Value::Bool(false)) {
+        println!("{reply}");
+    }
+    Ok(check_ok(reply)?)
+}
+
+pub(crate) fn cmd_move(
+    client: &mut Client,
+    json_out: bool,
+    mv: MoveRequest,
+    no_wait: bool,
+    timeout: Duration,
+    tolerance_counts: u32,
+) -> Result<(), Failure> {
+    let target_rad = mv.target_rad;
+    // The tolerance is in the daemon's encoder counts, whatever its resolution.
+    let cpr = if no_wait { tandem_proto::OUTPUT_COUNTS_PER_REV } else { counts_per_rev(&client.get_config()?) };
+    let mut req = json!({"id": 1, "cmd": "move", "position": target_rad, "unit": "rad"});
+    if let Some(v) = mv.velocity_rad_s {
+        req["velocity"] = json!(v);
+    }
+    if let Some(a) = mv.accel_rad_s2 {
+        req["acceleration"] = json!(a);
+    }
+    let reply = raw_request(client, json_out, &req)?;
+    let accepted_rad = reply.get("target_rad").and_then(Value::as_f64).unwrap_or(target_rad);
+    if no_wait {
+        if json_out {
+            println!("{reply}");
+        } else {
+            println!("moving to {:.4} deg", accepted_rad.to_degrees());
+        }
+        return Ok(());
+    }
+
+    let deadline = Instant::now() + timeout;
+    loop {
+        let raw = client.status()?;
+        let status: Status = typed(&raw, "status")?;
+        let output_rad = status.output_position_rad;
+        let reported_target_rad = status.target_position_rad;
+        let error_rad = output_rad - accepted_rad;
+        let error_counts = rad_to_counts(error_rad, cpr);
+        let arrived = status.in_position
+            && (reported_target_rad - accepted_rad).abs() <= TARGET_MATCH_RAD
+            && error_counts.abs() <= f64::from(tolerance_counts);
+        if arrived {
+            if json_out {
+                print_pretty(&raw);
+            } else {
+                println!(
+                    "in position at {:.4} deg (target {:.4} deg): error {:+.4} deg, {:+.1} counts",
+                    output_rad.to_degrees(),
+                    accepted_rad.to_degrees(),
+                    error_rad.to_degrees(),
+                    error_counts
+                );
+            }
+            return Ok(());
+        }
+        let axis_state = status.axis_state.as_str();
+        if axis_state != "enabled" && axis_state != "degraded" {
+            return Err(Failure::refused(format!(
+                "axis is {axis_state} (last fault: {}) before reaching {:.4} deg; output at {:.4} deg",
+                fault_text(&status),
+                accepted_rad.to_degrees(),
+                output_rad.to_degrees()
+            )));
+        }
+        if Instant::now() >= deadline {
+            return Err(Failure::timeout(format!(
+                "not in position after {:.1} s: output at {:.4} deg, target {:.4} deg, \
+                 error {:+.4} deg ({:+.1} counts, tolerance {tolerance_counts})",
+                timeout.as_secs_f64(),
+                output_rad.to_degrees(),
+                accepted_rad.to_degrees(),
+                error_rad.to_degrees(),
+                error_counts
+            )));
+        }
+        std::thread::sleep(POLL_INTERVAL);
+    }
+}
+
+pub(crate) fn cmd_status(client: &mut Client, json_out: bool) -> Result<(), Failure> {
+    let reply = raw_request(client, json_out, &json!({"id": 1, "cmd": "status"}))?;
+    let raw = reply.get("status").cloned().unwrap_or(Value::Null);
+    if json_out {
+        print_pretty(&raw);
+        return Ok(());
+    }
+    let s: Status = typed(&raw, "status")?;
+    println!("axis      {} (mode {}, cycle {})", s.axis_state, s.mode, s.cycle);
+    println!(
+        "output    {:>10.4} deg   in position: {}",
+        s.output_position_rad.to_degrees(),
+        if s.in_position { "yes" } else { "no" }
+    );
+    println!(
+        "target    {:>10.4} deg   setpoint {:.4} deg",
+        s.target_position_rad.to_degrees(),
+        s.setpoint_rad.to_degrees()
+    );
+    println!("delta     {:>10.4} deg", s.delta_rad.to_degrees());
+    println!(
+        "fault     {}   missed frames {}   recorder dropped {}",
+        fault_text(&s),
+        s.missed_frames_total,
+        s.recorder_dropped
+    );
+    for d in &s.drives {
+        println!(
+            "drive {:>3}  {:<24} {:>10.4} deg {:>9.3} Nm",
+            d.node_id,
+            d.state,
+            d.position_rad.to_degrees(),
+            d.torque_nm
+        );
+    }
+    Ok(())
+}
+
+pub(crate) fn cmd_config(client: &mut Client, json_out: bool, toml: bool) -> Result<(), Failure> {
+    let format = if toml { "toml" } else { "json" };
+    let reply = raw_request(client, json_out, &json!({"id": 1, "cmd": "config", "format": format}))?;
+    let config = reply.get("config").cloned().unwrap_or(Value::Null);
+    match (&config, json_out) {
+        (_, true) => println!("{reply}"),
+        (Value::String(text), false) => print!("{text}"),
+        (other, false) => print_pretty(other),
+    }
+    Ok(())
+}
+
+pub(crate) fn cmd_version(client: &mut Client, json_out: bool) -> Result<(), Failure> {
+    let reply = raw_request(client, json_out, &json!({"id": 1, "cmd": "version"}))?;
+    if json_out {
+        println!("{reply}");
+        return Ok(());
+    }
+    println!("tandemctl {}", env!("CARGO_PKG_VERSION"));
+    let v: tandem_proto::reply::VersionReply = tandem_proto::reply::body(&reply)
+        .map_err(|e| Failure::from(tandem_proto::ApiError::BadReply(format!("version: {e}"))))?;
+    println!("tandemd   {} (protocol {})", v.version, v.protocol);
+    Ok(())
+}

@@ -1,0 +1,173 @@
+//! The connection's streams: the sampler that fans telemetry and events out to subscribers,
+//! the watchdog gate, and the bounded line reader. None of it waits on the control thread.
+
+use std::cell::RefCell;
+use std::io;
+use std::rc::Rc;
+use std::time::Duration;
+
+use serde_json::Value;
+use tokio::io::{AsyncBufRead, AsyncBufReadExt};
+
+use super::server::Shared;
+use super::views::{events_between, status_json};
+use crate::telemetry::StatusSnapshot;
+
+/// Samples the latest snapshot once per cycle (at most once per ms) while anyone subscribes,
+/// and fans telemetry and events out to the subscribers' queues without waiting.
+pub(super) async fn sampler(shared: Rc<RefCell<Shared>>, wake: Rc<tokio::sync::Notify>) {
+    let period_ns = shared.borrow().settings.period_ns.max(1_000_000);
+    let mut interval = tokio::time::interval(Duration::from_nanos(period_ns));
+    interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let mut prev: Option<StatusSnapshot> = None;
+    loop {
+        if shared.borrow().subscribers.is_empty() {
+            prev = None;
+            wake.notified().await;
+            continue;
+        }
+        interval.tick().await;
+        let mut guard = shared.borrow_mut();
+        let s = &mut *guard;
+        let now = *s.status.read();
+        let Some(before) = prev.replace(now) else { continue };
+        if before.cycle == now.cycle {
+            continue;
+        }
+        let events: Vec<String> = events_between(&before, &now).iter().map(Value::to_string).collect();
+        let half_cycle = s.settings.period_ns / 2;
+        let mut status_text: Option<String> = None;
+        for sub in &mut s.subscribers {
+            if sub.events {
+                for e in &events {
+                    let line = format!("{{\"id\":{},\"dropped\":{},\"event\":{e}}}\n", sub.id_json, sub.dropped);
+                    if sub.out.try_send(line).is_err() {
+                        sub.dropped += 1;
+                    }
+                }
+            }
+            if let Some(p) = sub.period_ns
+                && now.t_ns + half_cycle >= sub.next_due_ns
+            {
+                // At most one early message after a stall; the long-run rate stays the one asked.
+                sub.next_due_ns = (sub.next_due_ns + p).max(now.t_ns + p / 2);
+                let text = status_text.get_or_insert_with(|| status_json(&now).to_string());
+                let line = format!("{{\"id\":{},\"dropped\":{},\"telemetry\":{text}}}\n", sub.id_json, sub.dropped);
+                if sub.out.try_send(line).is_err() {
+                    sub.dropped += 1;
+                }
+            }
+        }
+    }
+}
+
+/// Decides each watchdog ping: only when the control cycle counter moved since the last one.
+#[derive(Debug, Default)]
+pub struct WatchdogGate {
+    last_cycle: Option<u64>,
+    stalled: bool,
+}
+
+impl WatchdogGate {
+    /// `true` when a ping should go out for this reading of the cycle counter.
+    pub fn check(&mut self, cycle: u64) -> bool {
+        let moved = self.last_cycle.is_some_and(|last| cycle > last);
+        self.last_cycle = Some(cycle);
+        moved
+    }
+}
+
+pub(super) async fn watchdog_task(shared: Rc<RefCell<Shared>>, interval: Duration) {
+    let mut gate = WatchdogGate::default();
+    let mut ticker = tokio::time::interval(interval);
+    ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        ticker.tick().await;
+        let cycle = shared.borrow_mut().status.read().cycle;
+        if gate.check(cycle) {
+            if gate.stalled {
+                tracing::info!("control thread cycling again at cycle {cycle}; watchdog pings resume");
+                gate.stalled = false;
+            }
+            if let Err(e) = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]) {
+                tracing::warn!("cannot send the watchdog ping: {e}");
+            }
+        } else if cycle > 0 && !gate.stalled {
+            tracing::error!("control thread stalled at cycle {cycle}; withholding the watchdog ping");
+            gate.stalled = true;
+        }
+    }
+}
+
+pub(super) enum ReadLine {
+    Line(Vec<u8>),
+    /// The line passed the limit; the rest of it will be skipped before the next line.
+    TooLarge,
+    /// End of stream. A partial last line without a newline is dropped, not executed: the
+    /// client went away mid-request.
+    Eof,
+}
+
+/// Reads newline-terminated lines with a length bound, never buffering more than the bound.
+pub(super) struct LineReader<R> {
+    inner: R,
+    max: usize,
+    buf: Vec<u8>,
+    discarding: bool,
+}
+
+impl<R: AsyncBufRead + Unpin> LineReader<R> {
+    pub(super) fn new(inner: R, max: usize) -> Self {
+        Self { inner, max, buf: Vec::new(), discarding: false }
+    }
+
+    pub(super) async fn next_line(&mut self) -> io::Result<ReadLine> {
+        loop {
+            let available = self.inner.fill_buf().await?;
+            if available.is_empty() {
+                self.buf.clear();
+                return Ok(ReadLine::Eof);
+            }
+            let newline = available.iter().position(|&b| b == b'\n');
+            let take = newline.unwrap_or(available.len());
+            if self.discarding {
+                self.inner.consume(newline.map_or(take, |i| i + 1));
+                if newline.is_some() {
+                    self.discarding = false;
+                }
+                continue;
+            }
+            if self.buf.len() + take > self.max {
+                self.buf.clear();
+                self.discarding = true;
+                // Leave the bytes to the discarding branch, which also finds the newline.
+                return Ok(ReadLine::TooLarge);
+            }
+            self.buf.extend_from_slice(&available[..take]);
+            match newline {
+                Some(i) => {
+                    self.inner.consume(i + 1);
+                    if self.buf.last() == Some(&b'\r') {
+                        self.buf.pop();
+                    }
+                    return Ok(ReadLine::Line(std::mem::take(&mut self.buf)));
+                }
+                None => self.inner.consume(take),
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn watchdog_pings_only_when_the_cycle_moves() {
+        let mut g = WatchdogGate::default();
+        assert!(!g.check(10), "no ping before a second reading");
+        assert!(g.check(11));
+        assert!(!g.check(11), "stuck counter: no ping");
+        assert!(g.check(500));
+    }
+}
