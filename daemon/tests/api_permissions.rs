@@ -5,6 +5,7 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod ctl_bin;
 mod api_common;
 mod skip;
 
@@ -105,7 +106,7 @@ fn strangers_are_refused_and_read_only_clients_cannot_move() {
     // The other users need a path they can reach, and a tandemctl they can run.
     std::fs::set_permissions(&d.dir, std::fs::Permissions::from_mode(0o755)).unwrap();
     let bin = d.dir.join("tandemctl");
-    std::fs::copy(env!("CARGO_BIN_EXE_tandemctl"), &bin).unwrap();
+    std::fs::copy(ctl_bin::tandemctl(), &bin).unwrap();
     std::fs::set_permissions(&bin, std::fs::Permissions::from_mode(0o755)).unwrap();
     let mut c = d.client();
     wait_state(&mut c, "enabled");

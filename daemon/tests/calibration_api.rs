@@ -5,6 +5,7 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod ctl_bin;
 mod api_common;
 
 use std::path::Path;
@@ -25,7 +26,7 @@ fn start() -> Daemon {
 
 /// Exit code, stdout, stderr.
 fn ctl(socket: &Path, args: &[&str]) -> (i32, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_tandemctl")).arg("--socket").arg(socket).args(args).output().unwrap();
+    let out = Command::new(ctl_bin::tandemctl()).arg("--socket").arg(socket).args(args).output().unwrap();
     (
         out.status.code().unwrap_or(-1),
         String::from_utf8_lossy(&out.stdout).into_owned(),

@@ -6,6 +6,7 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod ctl_bin;
 mod api_common;
 
 use std::path::Path;
@@ -22,7 +23,7 @@ use serde_json::Value;
 const REALTIME: &str = "[realtime]\npriority = 50\n";
 
 fn ctl(socket: &Path, args: &[&str]) -> (i32, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_tandemctl")).arg("--socket").arg(socket).args(args).output().unwrap();
+    let out = Command::new(ctl_bin::tandemctl()).arg("--socket").arg(socket).args(args).output().unwrap();
     (
         out.status.code().unwrap_or(-1),
         String::from_utf8_lossy(&out.stdout).into_owned(),
@@ -38,7 +39,7 @@ fn evaluate_reports_the_error_statistics_refuses_bad_ranges_and_stops_on_ctrl_c(
 
     let (code, help, _) = ctl(s, &["evaluate", "--help"]);
     assert_eq!(code, 0);
-    for word in ["--targets", "--seed", "--range", "--approach-deg", "--settle-s", "--plot", "output encoder", "Ctrl-C"]
+    for word in ["--targets", "--seed", "--range", "--approach-deg", "--settle-s", "plot-evaluation", "output encoder", "Ctrl-C"]
     {
         assert!(help.contains(word), "--help names {word}: {help}");
     }
@@ -105,19 +106,35 @@ fn evaluate_reports_the_error_statistics_refuses_bad_ranges_and_stops_on_ctrl_c(
     // Progress with the time left on stderr.
     assert!(err.contains("[6/6]") && err.contains("left"), "{err}");
 
-    // Text, with the histogram plot.
+    // The histogram as a PNG: tandemctl links no plotting library, so `--plot` points to
+    // tandem-calibrate plot-evaluation, which draws it from the JSON report.
     let png = d.dir.join("hist.png");
     let png_s = png.display().to_string();
-    let (code, out, err) = ctl(s, &["evaluate", "--targets", "2", "--settle-s", "1.5", "--plot", &png_s]);
+    let (code, _, err) = ctl(s, &["evaluate", "--targets", "2", "--plot", &png_s]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("tandem-calibrate plot-evaluation"), "{err}");
+    let report = d.dir.join("eval.json");
+    std::fs::write(&report, &out).unwrap();
+    let plot = Command::new(env!("CARGO_BIN_EXE_tandem-calibrate"))
+        .arg("plot-evaluation")
+        .arg(&report)
+        .arg("--out")
+        .arg(&png)
+        .output()
+        .unwrap();
+    assert!(plot.status.success(), "{}", String::from_utf8_lossy(&plot.stderr));
+    let bytes = std::fs::read(&png).unwrap();
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+
+    // Text, with the histogram.
+    let (code, out, err) = ctl(s, &["evaluate", "--targets", "2", "--settle-s", "1.5"]);
     assert_eq!(code, 0, "{out} {err}");
     eprintln!("{out}");
     assert!(out.contains("2 of 2 positionings") && out.contains("variance") && out.contains("output encoder"), "{out}");
     assert!(out.contains(" deg |"), "a histogram: {out}");
-    let bytes = std::fs::read(&png).unwrap();
-    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
 
     // Ctrl-C in the middle: the axis stops, what was measured is printed, exit 130.
-    let child = Command::new(env!("CARGO_BIN_EXE_tandemctl"))
+    let child = Command::new(ctl_bin::tandemctl())
         .arg("--socket")
         .arg(s)
         .args(["--json", "evaluate", "--targets", "50", "--settle-s", "1"])

@@ -6,6 +6,7 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod ctl_bin;
 mod api_common;
 
 use std::process::{Command, Stdio};
@@ -40,7 +41,7 @@ fn move_tolerance_is_in_the_daemons_encoder_counts() {
     // 1365.45 counts: the nearest reading is 0.45 count (3.6 counts of 2^17) away.
     let count_deg = 360.0 / f64::from(COUNTS_PER_REV);
     let target_deg = 1365.45 * count_deg;
-    let out = Command::new(env!("CARGO_BIN_EXE_tandemctl"))
+    let out = Command::new(ctl_bin::tandemctl())
         .arg("--socket")
         .arg(&d.socket)
         .args(["move", &format!("{target_deg}deg"), "--tolerance-counts", "3", "--timeout", "30"])

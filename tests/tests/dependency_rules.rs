@@ -4,7 +4,9 @@
 //!   and neither the emulator nor the daemon;
 //! - `sim-bus` (the emulator) pulls in no async runtime, no recording format and not the daemon;
 //! - the daemon built without its default `sim` feature (the hardware path) does not contain the
-//!   emulator.
+//!   emulator;
+//! - `tandemctl` (`ctl`) and the protocol crate (`proto`) are clients only: no async runtime, no
+//!   recording format, no plotting, no linear algebra, not the daemon.
 //!
 //! Only normal dependencies count (`-e normal`): tests may use anything. The tree is the host
 //! platform's: `--target all` would need crates for other platforms (Windows console support and
@@ -69,12 +71,26 @@ fn daemon_hardware_path_has_no_emulator() {
     assert_free_of("tandem-daemon", &["--no-default-features"], &["tandem-sim"]);
 }
 
+/// What a client of the socket API must not pull in.
+const NOT_IN_A_CLIENT: &[&str] = &["tokio", "mcap", "plotters", "nalgebra", "tandem-daemon"];
+
+#[test]
+fn tandemctl_is_a_client_only() {
+    assert_free_of("tandem-ctl", &[], NOT_IN_A_CLIENT);
+    assert!(dependency_names("tandem-ctl", &[]).contains("tandem-proto"), "tandemctl speaks through tandem-proto");
+}
+
+#[test]
+fn the_protocol_crate_is_a_client_only() {
+    assert_free_of("tandem-proto", &[], NOT_IN_A_CLIENT);
+}
+
 #[test]
 fn the_check_sees_real_edges() {
     // Guards the parser: with its default features the daemon does list the emulator and tokio,
     // so an empty or misparsed tree cannot pass the rules above by accident.
     let names = dependency_names("tandem-daemon", &[]);
-    for expected in ["tandem-sim", "tandem-drivers", "tokio", "mcap"] {
+    for expected in ["tandem-sim", "tandem-drivers", "tandem-proto", "tokio", "mcap", "plotters", "nalgebra"] {
         assert!(names.contains(expected), "tandem-daemon should list {expected}: {names:?}");
     }
 }

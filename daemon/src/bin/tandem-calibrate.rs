@@ -126,6 +126,15 @@ enum Cmd {
         #[arg(long, default_value_t = 2)]
         jobs: usize,
     },
+    /// Draw the error histogram (the paper's Fig. 7) of a `tandemctl --json evaluate` report
+    /// as a PNG (tandemctl itself links no plotting library).
+    PlotEvaluation {
+        /// The JSON report of `tandemctl --json evaluate`.
+        report: PathBuf,
+        /// The PNG to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Reproduce the paper (figs. 3, 4, 5 and 7) and the comparisons beyond it; writes
     /// results.md and img/*.png under DIR.
     Paper {
@@ -303,6 +312,27 @@ fn print_stats(name: &str, s: &Stats, count_deg: f64) {
     );
 }
 
+/// `plot-evaluation`: the histogram of a `tandemctl evaluate` report, over the range tandemctl
+/// used for its text histogram.
+fn plot_evaluation(report: &Path, out: &Path) -> Result<()> {
+    let text = std::fs::read_to_string(report).with_context(|| format!("{}", report.display()))?;
+    let r: tandem_proto::evaluate::Report =
+        serde_json::from_str(&text).with_context(|| format!("{}: not a tandemctl evaluate report", report.display()))?;
+    let done: Vec<Outcome> = r.positionings.iter().map(|p| p.outcome()).collect();
+    if done.is_empty() {
+        bail!("{}: no positionings to plot", report.display());
+    }
+    let range = tandem_proto::evaluate::histogram_range_deg(&bench::stats(&done), r.count_deg);
+    let fonts = tandem_daemon::calibration::plot::fonts();
+    if !fonts.ok {
+        eprintln!("warning: {}", tandem_daemon::calibration::plot::NO_FONT_HINT);
+    }
+    let title = format!("error on the output encoder, {} targets, mode {}", done.len(), r.mode);
+    tandem_daemon::calibration::plot::histograms(out, &[(&title, &done)], range, &fonts).map_err(|e| anyhow!("{}: {e}", out.display()))?;
+    eprintln!("wrote {}", out.display());
+    Ok(())
+}
+
 fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
@@ -381,6 +411,7 @@ fn main() -> Result<()> {
                 eprintln!("wrote {}", p.display());
             }
         }
+        Cmd::PlotEvaluation { report, out } => plot_evaluation(&report, &out)?,
         Cmd::Paper { config, out, repeats, step_deg, targets, jobs, save_calibration, plants } => {
             let others = plants.iter().map(|p| load_config(&Some(p.clone()))).collect::<Result<Vec<_>>>()?;
             let p = PaperArgs { repeats, step_deg, n_targets: targets, jobs, save: save_calibration.as_deref() };
