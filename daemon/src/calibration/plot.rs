@@ -1,6 +1,6 @@
-//! PNG plots shared by `tandem-calibrate` and `tandemctl evaluate`: the error histogram of the
-//! paper's Fig. 7. Text needs a TTF font, loaded at run time from /usr/share/fonts; without one
-//! the plots are drawn without labels.
+//! PNG plots of `tandem-calibrate` (`evaluate --plot`, and `plot-evaluation` for a
+//! `tandemctl --json evaluate` report): the error histogram of the paper's Fig. 7. Text needs a
+//! TTF font, loaded at run time from /usr/share/fonts; without one the plots have no labels.
 
 use std::path::Path;
 
