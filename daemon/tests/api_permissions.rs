@@ -5,8 +5,8 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-mod ctl_bin;
 mod api_common;
+mod ctl_bin;
 mod skip;
 
 use std::os::unix::fs::PermissionsExt;

@@ -6,8 +6,8 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-mod ctl_bin;
 mod api_common;
+mod ctl_bin;
 
 use std::path::Path;
 use std::process::{Command, Stdio};
@@ -39,8 +39,16 @@ fn evaluate_reports_the_error_statistics_refuses_bad_ranges_and_stops_on_ctrl_c(
 
     let (code, help, _) = ctl(s, &["evaluate", "--help"]);
     assert_eq!(code, 0);
-    for word in ["--targets", "--seed", "--range", "--approach-deg", "--settle-s", "plot-evaluation", "output encoder", "Ctrl-C"]
-    {
+    for word in [
+        "--targets",
+        "--seed",
+        "--range",
+        "--approach-deg",
+        "--settle-s",
+        "plot-evaluation",
+        "output encoder",
+        "Ctrl-C",
+    ] {
         assert!(help.contains(word), "--help names {word}: {help}");
     }
     // Refused with one line each, before any move.

@@ -6,8 +6,8 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-mod ctl_bin;
 mod api_common;
+mod ctl_bin;
 
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};

@@ -44,7 +44,8 @@ pub use server::{ApiServer, Listen, ServerError, ServerSettings, spawn};
 pub use stream::WatchdogGate;
 pub use views::{config_json, events_between, status_json};
 
-// The protocol moved to tandem-proto; these keep `crate::api::...` paths compiling.
+// transitional (issue 16 merge): the protocol moved to tandem-proto; these keep the
+// `crate::api::...` / `tandem_daemon::api::...` paths of other code and of the tests compiling.
 pub use tandem_proto::{
     ApiError, CLIENT_TIMEOUT, COMMANDS, Client, DEFAULT_SOCKET_PATH, MAX_LINE_BYTES, MAX_TELEMETRY_HZ,
     OUTPUT_COUNTS_PER_REV, PROTOCOL_VERSION, check_ok, code, error_reply, parse_angle,

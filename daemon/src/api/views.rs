@@ -292,6 +292,6 @@ mod tests {
         assert_eq!(j["axis"]["output_encoder"]["counts_per_rev"], cfg.axis.output_encoder.counts_per_rev);
         let back: ConfigJson = serde_json::from_value(j).unwrap();
         assert_eq!(back, config_view(&cfg));
-        assert_eq!(status::nan(json!(null)).unwrap().is_nan(), true);
+        assert!(status::nan(json!(null)).unwrap().is_nan());
     }
 }

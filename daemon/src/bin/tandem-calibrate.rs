@@ -316,8 +316,8 @@ fn print_stats(name: &str, s: &Stats, count_deg: f64) {
 /// used for its text histogram.
 fn plot_evaluation(report: &Path, out: &Path) -> Result<()> {
     let text = std::fs::read_to_string(report).with_context(|| format!("{}", report.display()))?;
-    let r: tandem_proto::evaluate::Report =
-        serde_json::from_str(&text).with_context(|| format!("{}: not a tandemctl evaluate report", report.display()))?;
+    let r: tandem_proto::evaluate::Report = serde_json::from_str(&text)
+        .with_context(|| format!("{}: not a tandemctl evaluate report", report.display()))?;
     let done: Vec<Outcome> = r.positionings.iter().map(|p| p.outcome()).collect();
     if done.is_empty() {
         bail!("{}: no positionings to plot", report.display());
@@ -328,7 +328,8 @@ fn plot_evaluation(report: &Path, out: &Path) -> Result<()> {
         eprintln!("warning: {}", tandem_daemon::calibration::plot::NO_FONT_HINT);
     }
     let title = format!("error on the output encoder, {} targets, mode {}", done.len(), r.mode);
-    tandem_daemon::calibration::plot::histograms(out, &[(&title, &done)], range, &fonts).map_err(|e| anyhow!("{}: {e}", out.display()))?;
+    tandem_daemon::calibration::plot::histograms(out, &[(&title, &done)], range, &fonts)
+        .map_err(|e| anyhow!("{}: {e}", out.display()))?;
     eprintln!("wrote {}", out.display());
     Ok(())
 }
