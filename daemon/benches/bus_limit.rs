@@ -26,8 +26,8 @@
 
 use std::process::ExitCode;
 
-use tandem_daemon::clock::BusClock;
 use tandem_daemon::config::{Config, EMBEDDED_SIM_TOML, bits_per_cycle};
+use tandem_daemon::cycle::clock::BusClock;
 use tandem_daemon::embedded;
 use tandem_daemon::telemetry::{AxisState, FaultCode, StatusSnapshot};
 use tandem_drivers::bus::{Transmission, frame_duration_ns};

@@ -6,9 +6,9 @@
 use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use tandem_daemon::clock::StepClock;
 use tandem_daemon::config::Config;
 use tandem_daemon::control::{ControlParams, Controller, Inputs};
+use tandem_daemon::cycle::clock::StepClock;
 use tandem_daemon::embedded;
 use tandem_daemon::telemetry::{MAX_DRIVES, Mode};
 

@@ -2,7 +2,7 @@
 //! positioning (paper section 6) and interpolated. The runner asks the table for the offsets of
 //! each accepted target; the eq. 15 integral then works on top of the feed-forward.
 //!
-//! - [`job`]: the calibration job, on any [`crate::runner::Runner`] (emulator or hardware);
+//! - [`job`]: the calibration job, on any [`crate::cycle::runner::Runner`] (emulator or hardware);
 //! - [`service`]: the same job run by the daemon, behind the socket API;
 //! - the table itself, with [`spline`] and [`mlp`] (the two fits of the paper), is
 //!   [`crate::calibration_table`], re-exported here: the control thread evaluates it, so it

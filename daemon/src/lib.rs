@@ -16,16 +16,3 @@ pub mod embedded;
 pub mod recording;
 pub mod replay;
 pub mod telemetry;
-
-// transitional (issue 16 merge): the old paths of the modules now under `cycle`.
-pub use crate::cycle::clock;
-// transitional (issue 16 merge)
-pub use crate::cycle::cob;
-// transitional (issue 16 merge)
-pub use crate::cycle::runner;
-// transitional (issue 16 merge): `[api]` and `[realtime]` moved into `config`.
-pub use crate::config::service as service_config;
-// transitional (issue 16 merge): the recorder and the reader are one folder module now.
-pub use crate::recording as recorder;
-// transitional (issue 16 merge): playback is a part of replay now.
-pub use crate::replay::playback;

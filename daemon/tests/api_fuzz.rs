@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 
 use api_common::{COUNT_RAD, Daemon, wait_in_position, wait_state};
 use tandem_daemon::api::{Action, ApiLimits, ConfigView, RequestContext, handle_request};
-use tandem_daemon::service_config::Access;
+use tandem_daemon::config::service::Access;
 use tandem_daemon::telemetry::{AxisState, Command, StatusSnapshot};
 
 /// Requests sent in all (the issue asks for 100,000).

@@ -11,7 +11,8 @@ use std::time::{Duration, Instant};
 
 use api_common::{Daemon, code_of, wait_in_position, wait_state};
 use serde_json::{Value, json};
-use tandem_daemon::api::{ApiError, Client, MAX_CLIENTS, MAX_LINE_BYTES};
+use tandem_daemon::api::MAX_CLIENTS;
+use tandem_proto::{ApiError, Client, MAX_LINE_BYTES};
 
 fn req(c: &mut Client, v: Value) -> Value {
     c.request(&v).unwrap()
@@ -111,13 +112,24 @@ fn every_command_and_error_code_over_the_socket() {
         // Whether the ring of 64 fills depends on how far the API thread gets ahead of the
         // control thread, that is on the machine's load; every command gets exactly one reply,
         // queued or busy, at any speed. (That a full ring answers busy is
-        // api::tests::full_command_ring_replies_busy, on a ring nothing drains.)
+        // api::server_tests::full_command_ring_replies_busy, on a ring nothing drains.)
         eprintln!("pipelined stops: {ok} queued, {busy} busy (a figure, not asserted)");
         assert_eq!(ok + busy, n);
     }
 
-    // stop, quick_stop, set_mode.
-    assert_eq!(req(&mut c, json!({"cmd": "stop"}))["queued"], true);
+    // stop, quick_stop, set_mode. The burst above may still fill the ring when it ends (the
+    // control thread drains 64 a cycle, whenever it gets a CPU): a stop then answers busy until
+    // it has drained, and is queued after that, at any speed.
+    let t0 = Instant::now();
+    let reply = loop {
+        let reply = req(&mut c, json!({"cmd": "stop"}));
+        if reply["ok"] == true || code_of(&reply) != "busy" {
+            break reply;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(60), "the command ring never drained after the burst");
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    assert_eq!(reply["queued"], true, "{reply}");
     assert_eq!(req(&mut c, json!({"cmd": "quick_stop"}))["queued"], true);
     assert_eq!(req(&mut c, json!({"cmd": "set_mode", "mode": "preload_bias"}))["queued"], false);
     assert_eq!(req(&mut c, json!({"cmd": "set_mode", "mode": "single"}))["queued"], true);

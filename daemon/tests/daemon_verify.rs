@@ -113,7 +113,7 @@ fn verify_run(clock: &str, supervision: &str, exactness: &str) {
 
     // Straight from this process: a refused move, an unknown command and a status query. The
     // first two must be in the request log with this process's credentials, the third not.
-    let mut client = tandem_daemon::api::Client::connect(&socket).unwrap();
+    let mut client = tandem_proto::Client::connect(&socket).unwrap();
     let far = client.request(&serde_json::json!({"cmd": "move", "position": 400, "unit": "deg"})).unwrap();
     assert_eq!(far["ok"], false, "{far}");
     let bogus = client.request(&serde_json::json!({"cmd": "bogus"})).unwrap();

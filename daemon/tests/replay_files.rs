@@ -10,8 +10,8 @@ mod skip;
 use std::path::{Path, PathBuf};
 use std::process::Command as Process;
 
-use tandem_daemon::clock::StepClock;
 use tandem_daemon::config::Config;
+use tandem_daemon::cycle::clock::StepClock;
 use tandem_daemon::embedded;
 use tandem_daemon::recording::{self, RecorderConfig, Recording};
 use tandem_daemon::replay;

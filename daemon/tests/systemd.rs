@@ -16,7 +16,7 @@ use std::time::{Duration, Instant};
 use api_common::{Daemon, wait_state};
 use nix::sys::signal::{Signal, kill};
 use nix::unistd::Pid;
-use tandem_daemon::api::Client;
+use tandem_proto::Client;
 
 fn recv(sock: &UnixDatagram) -> Option<String> {
     let mut buf = [0u8; 4096];

@@ -1,9 +1,9 @@
 //! Shared helpers for the integration tests: stepped runners on the embedded emulator.
 
-use tandem_daemon::clock::StepClock;
 use tandem_daemon::config::Config;
+use tandem_daemon::cycle::clock::StepClock;
+use tandem_daemon::cycle::runner::Runner;
 use tandem_daemon::embedded::{self, EmbeddedSim};
-use tandem_daemon::runner::Runner;
 use tandem_daemon::telemetry::Mode;
 use tandem_drivers::MemEndpoint;
 

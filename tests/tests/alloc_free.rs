@@ -9,10 +9,10 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
-use tandem_daemon::clock::StepClock;
 use tandem_daemon::config::Config;
+use tandem_daemon::cycle::clock::StepClock;
 use tandem_daemon::embedded;
-use tandem_daemon::recorder::{self, RecorderConfig};
+use tandem_daemon::recording::{self, RecorderConfig};
 use tandem_daemon::telemetry::{AxisState, Command, Mode, StatusSnapshot};
 use tandem_drivers::MemBus;
 use tandem_sim::faults::{Fault, FaultKind};
@@ -87,7 +87,7 @@ fn no_allocation_in_100k_cycles_with_moves_modes_a_fault_and_a_reset() {
     let plant = embedded::plant_for(&cfg).unwrap();
     let bus = MemBus::new();
     let path = std::env::temp_dir().join(format!("tandem-alloc-{}.mcap", std::process::id()));
-    let (sink, rec) = recorder::start(RecorderConfig::new(&path), &[]).unwrap();
+    let (sink, rec) = recording::start(RecorderConfig::new(&path), &[]).unwrap();
     let (st_in, mut st_out) = triple_buffer::triple_buffer(&StatusSnapshot::default());
     let (mut tx, rx) = rtrb::RingBuffer::new(64);
     let mut r = embedded::runner_on(&cfg, StepClock::new(), &plant, &bus)
@@ -193,7 +193,7 @@ fn the_calibration_path_neither_allocates_nor_frees_on_the_control_thread() {
             let ((), a, f) = armed_both(|| {
                 for _ in 0..1000 {
                     control.before_cycle(r);
-                    tandem_daemon::runner::Runner::run_cycle(r);
+                    tandem_daemon::cycle::runner::Runner::run_cycle(r);
                 }
             });
             allocs += a;
@@ -272,7 +272,7 @@ fn no_allocation_recording_every_command_and_refused_sends() {
     let plant = embedded::plant_for(&cfg).unwrap();
     let bus = MemBus::new();
     let path = std::env::temp_dir().join(format!("tandem-alloc-cmds-{}.mcap", std::process::id()));
-    let (mut sink, rec) = recorder::start(RecorderConfig::new(&path), &[]).unwrap();
+    let (mut sink, rec) = recording::start(RecorderConfig::new(&path), &[]).unwrap();
     // Stepped: wait for the recorder rather than drop, so the count below is exact.
     sink.set_lossless(true);
     let (st_in, _st_out) = triple_buffer::triple_buffer(&StatusSnapshot::default());
@@ -346,8 +346,9 @@ fn no_allocation_on_the_timed_bus_with_moves_and_frames_waiting_for_the_wire() {
     let plant = embedded::plant_for(&cfg).unwrap();
     let bus = MemBus::new().with_bit_rate(1_000_000);
     let (st_in, mut st_out) = triple_buffer::triple_buffer(&StatusSnapshot::default());
-    let mut r =
-        embedded::runner_on(&cfg, tandem_daemon::clock::BusClock::new(&bus), &plant, &bus).unwrap().with_status(st_in);
+    let mut r = embedded::runner_on(&cfg, tandem_daemon::cycle::clock::BusClock::new(&bus), &plant, &bus)
+        .unwrap()
+        .with_status(st_in);
     r.bring_up().unwrap();
     r.set_target(30f64.to_radians());
     for _ in 0..2000 {
@@ -378,10 +379,10 @@ fn no_allocation_taking_late_tpdos_and_raising_the_late_event() {
     let plant = embedded::plant_for(&cfg).unwrap();
     let bus = MemBus::new().with_bit_rate(1_000_000);
     let path = std::env::temp_dir().join(format!("tandem-alloc-late-{}.mcap", std::process::id()));
-    let (mut sink, rec) = recorder::start(RecorderConfig::new(&path), &[]).unwrap();
+    let (mut sink, rec) = recording::start(RecorderConfig::new(&path), &[]).unwrap();
     sink.set_lossless(true);
     let (st_in, mut st_out) = triple_buffer::triple_buffer(&StatusSnapshot::default());
-    let mut r = embedded::runner_on(&cfg, tandem_daemon::clock::BusClock::new(&bus), &plant, &bus)
+    let mut r = embedded::runner_on(&cfg, tandem_daemon::cycle::clock::BusClock::new(&bus), &plant, &bus)
         .unwrap()
         .with_recorder(sink)
         .with_status(st_in);
@@ -440,7 +441,7 @@ fn no_allocation_when_every_send_and_receive_fails_with_an_errno() {
     let plant = embedded::plant_for(&cfg).unwrap();
     let bus = MemBus::new();
     let path = std::env::temp_dir().join(format!("tandem-alloc-eio-{}.mcap", std::process::id()));
-    let (mut sink, rec) = recorder::start(RecorderConfig::new(&path), &[]).unwrap();
+    let (mut sink, rec) = recording::start(RecorderConfig::new(&path), &[]).unwrap();
     sink.set_lossless(true);
     let (st_in, _st_out) = triple_buffer::triple_buffer(&StatusSnapshot::default());
     let failing = std::rc::Rc::new(Cell::new(false));

@@ -4,8 +4,8 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use tandem_daemon::clock::{BusClock, StepClock};
 use tandem_daemon::config::{Config, EMBEDDED_SIM_TOML};
+use tandem_daemon::cycle::clock::{BusClock, StepClock};
 use tandem_daemon::embedded;
 use tandem_daemon::telemetry::{AxisState, StatusSnapshot};
 use tandem_drivers::MemBus;
@@ -218,13 +218,12 @@ fn a_tpdo_after_its_window_is_counted_late_and_never_taken_as_the_next_cycles_sa
 /// says the law runs on samples a cycle old, and the law still brings the axis into position.
 #[test]
 fn a_tpdo_late_in_every_cycle_raises_one_event_and_no_timeout() {
-    use tandem_daemon::recorder::{self, RecorderConfig};
-    use tandem_daemon::recording;
-    use tandem_daemon::runner::LATE_ALARM_CYCLES;
+    use tandem_daemon::cycle::runner::LATE_ALARM_CYCLES;
+    use tandem_daemon::recording::{self, RecorderConfig};
     let cfg = config(1000, 380);
     let plant = embedded::plant_for(&cfg).unwrap();
     let path = std::env::temp_dir().join(format!("tandem-late-{}.mcap", std::process::id()));
-    let (mut sink, rec) = recorder::start(RecorderConfig::new(&path), &[]).unwrap();
+    let (mut sink, rec) = recording::start(RecorderConfig::new(&path), &[]).unwrap();
     sink.set_lossless(true);
     let bus = MemBus::new().with_bit_rate(1_000_000);
     let mut r = embedded::runner_on(&cfg, BusClock::new(&bus), &plant, &bus).unwrap().with_recorder(sink);

@@ -151,7 +151,7 @@ fn embedded_default_is_the_emulator_in_preload_bias() {
     assert_eq!(cfg.axis.mode, Mode::PreloadBias);
     plant_for(&cfg).unwrap_or_else(|e| panic!("{e}"));
     // tandemctl's default --socket is this constant; it must find the default daemon.
-    assert_eq!(cfg.daemon.socket_path, Path::new(tandem_daemon::api::DEFAULT_SOCKET_PATH));
+    assert_eq!(cfg.daemon.socket_path, Path::new(tandem_proto::DEFAULT_SOCKET_PATH));
 }
 
 #[test]

@@ -8,11 +8,10 @@
 use std::path::PathBuf;
 
 use tandem_daemon::api::status_json;
-use tandem_daemon::clock::StepClock;
 use tandem_daemon::config::Config;
+use tandem_daemon::cycle::clock::StepClock;
 use tandem_daemon::embedded;
-use tandem_daemon::recorder::{self, RecorderConfig};
-use tandem_daemon::recording;
+use tandem_daemon::recording::{self, RecorderConfig};
 use tandem_daemon::telemetry::{AxisState, Command, FaultCode, Policy, StatusSnapshot};
 use tandem_drivers::MemBus;
 use tandem_drivers::cia402::State402;
@@ -31,7 +30,7 @@ struct Rig {
     r: SimRunner,
     status: triple_buffer::Output<StatusSnapshot>,
     commands: rtrb::Producer<Command>,
-    rec: Option<recorder::Recorder>,
+    rec: Option<recording::Recorder>,
     path: PathBuf,
 }
 
@@ -40,7 +39,7 @@ fn rig(policy: Policy, tag: &str) -> Rig {
     let plant = embedded::plant_for(&cfg).unwrap();
     let bus = MemBus::new();
     let path = std::env::temp_dir().join(format!("tandem-faults-{}-{tag}.mcap", std::process::id()));
-    let (mut sink, rec) = recorder::start(RecorderConfig::new(&path), &[]).unwrap();
+    let (mut sink, rec) = recording::start(RecorderConfig::new(&path), &[]).unwrap();
     sink.set_lossless(true);
     let (st_in, status) = triple_buffer::triple_buffer(&StatusSnapshot::default());
     let (commands, cmd_rx) = rtrb::RingBuffer::new(16);

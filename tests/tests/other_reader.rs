@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use serde_json::Value;
-use tandem_daemon::clock::StepClock;
+use tandem_daemon::cycle::clock::StepClock;
 use tandem_daemon::embedded;
 use tandem_daemon::recording::{self, RecorderConfig, Recording};
 use tandem_daemon::replay::{self, Summary};

@@ -9,8 +9,8 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use tandem_daemon::clock::StepClock;
 use tandem_daemon::config::Config;
+use tandem_daemon::cycle::clock::StepClock;
 use tandem_daemon::embedded;
 use tandem_daemon::telemetry::{AxisState, Command, FaultCode, LiveParams};
 

@@ -5,7 +5,7 @@
 
 use std::path::PathBuf;
 
-use tandem_daemon::clock::StepClock;
+use tandem_daemon::cycle::clock::StepClock;
 use tandem_daemon::embedded;
 use tandem_daemon::recording::{self, RecorderConfig};
 use tandem_daemon::telemetry::{Direction, Mode};

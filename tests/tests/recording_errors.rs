@@ -13,7 +13,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use tandem_daemon::clock::RealClock;
+use tandem_daemon::cycle::clock::RealClock;
 use tandem_daemon::embedded;
 use tandem_daemon::recording::{self, RecorderConfig, segment_path};
 use tandem_daemon::telemetry::{AxisState, Command, StatusSnapshot};
@@ -193,7 +193,7 @@ fn a_full_disk_is_a_status_flag_and_an_event_and_control_goes_on() {
 /// refuses the same sends, so a run with a full transmit queue and one with bus-off verify.
 #[test]
 fn refused_sends_are_recorded_and_replayed() {
-    use tandem_daemon::clock::StepClock;
+    use tandem_daemon::cycle::clock::StepClock;
     use tandem_daemon::replay;
     use tandem_sim::faults::{Fault, FaultKind};
 

@@ -6,8 +6,8 @@
 
 use std::path::{Path, PathBuf};
 
-use tandem_daemon::clock::StepClock;
 use tandem_daemon::config::Config;
+use tandem_daemon::cycle::clock::StepClock;
 use tandem_daemon::embedded;
 use tandem_daemon::recording::{self, RecorderConfig, Recording};
 use tandem_daemon::replay::{self, Exactness};

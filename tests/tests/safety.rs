@@ -4,11 +4,10 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use tandem_daemon::clock::StepClock;
 use tandem_daemon::config::Config;
+use tandem_daemon::cycle::clock::StepClock;
 use tandem_daemon::embedded;
-use tandem_daemon::recorder::{self, RecorderConfig};
-use tandem_daemon::recording;
+use tandem_daemon::recording::{self, RecorderConfig};
 use tandem_daemon::telemetry::{AxisState, Command, FaultCode, Mode, Policy};
 use tandem_drivers::MemBus;
 use tandem_drivers::cia402::State402;
@@ -89,7 +88,7 @@ fn torque_never_steps_at_enable_degrade_or_disable() {
     let ramp_cycles = cfg.supervision.preload_ramp_ns / cfg.daemon.period_ns;
     let plant = embedded::plant_for(&cfg).unwrap();
     let path = std::env::temp_dir().join(format!("tandem-ramps-{}.mcap", std::process::id()));
-    let (mut sink, rec) = recorder::start(RecorderConfig::new(&path), &[]).unwrap();
+    let (mut sink, rec) = recording::start(RecorderConfig::new(&path), &[]).unwrap();
     sink.set_lossless(true);
     let (mut tx, rx) = rtrb::RingBuffer::new(8);
     let bus = MemBus::new();
@@ -163,7 +162,7 @@ fn error_frames_are_events_and_bus_off_stops_all() {
     let cfg = policy_config(Policy::Degrade);
     let plant = embedded::plant_for(&cfg).unwrap();
     let path = std::env::temp_dir().join(format!("tandem-errframes-{}.mcap", std::process::id()));
-    let (mut sink, rec) = recorder::start(RecorderConfig::new(&path), &[]).unwrap();
+    let (mut sink, rec) = recording::start(RecorderConfig::new(&path), &[]).unwrap();
     sink.set_lossless(true);
     let bus = MemBus::new();
     let mut kernel = bus.endpoint(); // stands in for the controller reporting errors

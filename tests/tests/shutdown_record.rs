@@ -8,7 +8,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use tandem_daemon::clock::StepClock;
+use tandem_daemon::cycle::clock::StepClock;
 use tandem_daemon::embedded;
 use tandem_daemon::recording;
 use tandem_daemon::telemetry::{EventKind, Mode, Record};

@@ -13,11 +13,11 @@
 use std::cell::Cell;
 use std::rc::Rc;
 
-use tandem_daemon::clock::{Clock, StepClock};
 use tandem_daemon::config::Config;
+use tandem_daemon::cycle::clock::{Clock, StepClock};
+use tandem_daemon::cycle::runner::Runner;
 use tandem_daemon::embedded::{self, EmbeddedSim};
-use tandem_daemon::recorder;
-use tandem_daemon::runner::Runner;
+use tandem_daemon::recording;
 use tandem_daemon::telemetry::{AxisState, CycleRecord, FaultCode, Policy, Record};
 use tandem_drivers::cia402::{Controlword, DriveRpdo};
 use tandem_drivers::{CanBus, MemBus, MemEndpoint};
@@ -69,7 +69,7 @@ fn rig(cfg: &Config) -> Rig {
     let plant = embedded::plant_for(cfg).unwrap();
     let bus = MemBus::new();
     let tap = bus.endpoint_with_capacity(1 << 16);
-    let (sink, records) = recorder::memory_sink(1 << 16);
+    let (sink, records) = recording::memory_sink(1 << 16);
     let mut r = embedded::runner_on(cfg, clock, &plant, &bus).unwrap().with_recorder(sink);
     r.bring_up().unwrap();
     let mut rig = Rig { r, stall_ns, records, tap };
@@ -202,11 +202,11 @@ fn the_stall_limit_is_configured_in_milliseconds() {
 /// that depend on the deadlines (the output's speed for `overspeed`) are taken again alike.
 #[test]
 fn a_recording_with_skipped_deadlines_replays_byte_for_byte() {
-    use tandem_daemon::recorder::RecorderConfig;
+    use tandem_daemon::recording::RecorderConfig;
     use tandem_daemon::{recording, replay};
     let cfg = config(Policy::StopAll, "");
     let path = std::env::temp_dir().join(format!("tandem-stall-replay-{}.mcap", std::process::id()));
-    let (mut sink, rec) = recorder::start(RecorderConfig::new(&path), &[("config_toml", &cfg.text)]).unwrap();
+    let (mut sink, rec) = recording::start(RecorderConfig::new(&path), &[("config_toml", &cfg.text)]).unwrap();
     sink.set_lossless(true);
     let stall_ns = Rc::new(Cell::new(0));
     let clock = StallClock { inner: StepClock::new(), stall_ns: Rc::clone(&stall_ns) };

@@ -14,7 +14,7 @@
 //! is disconnected.
 //!
 //! Who may connect is decided per connection from its peer credentials (SO_PEERCRED) against
-//! `[api]` (see [`crate::service_config`]): command access, read-only access, or a `forbidden`
+//! `[api]` (see [`crate::config::service`]): command access, read-only access, or a `forbidden`
 //! line and the connection closed.
 //!
 //! - [`request`]: one line in, a refusal or a reply and an [`Action`] out (pure);
@@ -44,16 +44,9 @@ pub use server::{ApiServer, Listen, ServerError, ServerSettings, spawn};
 pub use stream::WatchdogGate;
 pub use views::{config_json, events_between, status_json};
 
-// transitional (issue 16 merge): the protocol moved to tandem-proto; these keep the
-// `crate::api::...` / `tandem_daemon::api::...` paths of other code and of the tests compiling.
-pub use tandem_proto::{
-    ApiError, CLIENT_TIMEOUT, COMMANDS, Client, DEFAULT_SOCKET_PATH, MAX_LINE_BYTES, MAX_TELEMETRY_HZ,
-    OUTPUT_COUNTS_PER_REV, PROTOCOL_VERSION, check_ok, code, error_reply, parse_angle,
-};
-
 /// Most clients connected at once by default (`[api] max_clients`); further connections get
 /// one `busy` line and are closed.
-pub const MAX_CLIENTS: usize = crate::service_config::DEFAULT_MAX_CLIENTS;
+pub const MAX_CLIENTS: usize = crate::config::service::DEFAULT_MAX_CLIENTS;
 /// Mode of the socket file: owner and group may connect, nobody else.
 pub const SOCKET_MODE: u32 = 0o660;
 /// A client that does not take its reply within this long is dropped, so it cannot hold a slot.

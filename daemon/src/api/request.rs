@@ -12,7 +12,7 @@ use tandem_proto::{PROTOCOL_VERSION, Request, code, error_reply, ok_reply};
 
 use crate::calibration::service::{self as calibration, Spec};
 use crate::config::Config;
-use crate::service_config::Access;
+use crate::config::service::Access;
 use crate::telemetry::{AxisState, Command, Mode, StatusSnapshot};
 
 use super::views;

@@ -2,11 +2,11 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 use super::*;
-use crate::api::COMMANDS;
 use crate::telemetry::DriveStatus;
 use proptest::prelude::*;
 use serde_json::json;
 use tandem_drivers::cia402::State402;
+use tandem_proto::COMMANDS;
 use tandem_proto::parse_angle;
 
 pub(crate) const LIMITS: ApiLimits = ApiLimits {

@@ -21,7 +21,7 @@ use super::request::{Action, ApiLimits, CalRequest, ConfigView, RequestContext, 
 use super::stream::{LineReader, ReadLine, sampler, watchdog_task};
 use super::{SOCKET_MODE, WRITE_TIMEOUT};
 use crate::calibration::service::Service as CalibrationService;
-use crate::service_config::{Access, ApiConfig};
+use crate::config::service::{Access, ApiConfig};
 use crate::telemetry::{Command, StatusSnapshot};
 
 /// Back-off after a failed `accept` (for example EMFILE), so the loop does not spin.
@@ -77,7 +77,7 @@ pub struct ServerSettings {
     pub calibration: Option<std::sync::Arc<CalibrationService>>,
     /// The recording's request log (`/api/requests`): every request that commands the axis or
     /// is refused, with the client's credentials (None: not recording).
-    pub api_log: Option<crate::recorder::ApiLog>,
+    pub api_log: Option<crate::recording::ApiLog>,
 }
 
 impl ServerSettings {
@@ -478,8 +478,8 @@ fn log_request(shared: &Shared, conn: u64, peer: Option<Peer>, line: &str, reply
         }
     }
     let mut request = line.trim_end().to_owned();
-    if request.len() > crate::recorder::ApiRecord::MAX_REQUEST_BYTES {
-        let mut cut = crate::recorder::ApiRecord::MAX_REQUEST_BYTES;
+    if request.len() > crate::recording::ApiRecord::MAX_REQUEST_BYTES {
+        let mut cut = crate::recording::ApiRecord::MAX_REQUEST_BYTES;
         while !request.is_char_boundary(cut) {
             cut -= 1;
         }
@@ -487,7 +487,7 @@ fn log_request(shared: &Shared, conn: u64, peer: Option<Peer>, line: &str, reply
     }
     let error = reply.get("error");
     let text = |k: &str| error.and_then(|e| e.get(k)).and_then(Value::as_str).map(str::to_owned);
-    log.push(crate::recorder::ApiRecord {
+    log.push(crate::recording::ApiRecord {
         t_ns: tandem_drivers::clock::monotonic_now_ns(),
         conn,
         uid: peer.map_or(u32::MAX, |p| p.uid),

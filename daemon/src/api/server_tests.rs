@@ -4,13 +4,14 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use super::*;
+use crate::api::MAX_CLIENTS;
 use crate::api::request::tests::{LIMITS, enabled};
-use crate::api::{ApiError, CLIENT_TIMEOUT, Client, MAX_CLIENTS};
 use crate::telemetry::AxisState;
 use serde_json::json;
 use std::io::{BufRead, BufReader, Write};
 use std::os::unix::net::UnixStream as StdStream;
 use std::sync::atomic::{AtomicU32, Ordering};
+use tandem_proto::{ApiError, CLIENT_TIMEOUT, Client};
 
 fn temp_socket(name: &str) -> PathBuf {
     static N: AtomicU32 = AtomicU32::new(0);

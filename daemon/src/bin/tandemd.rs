@@ -18,11 +18,11 @@ use tandem_daemon::api::{self, ApiLimits, ConfigView, Listen, ServerSettings};
 use tandem_daemon::calibration::Table;
 use tandem_daemon::calibration::file::load_configured;
 use tandem_daemon::calibration::service::{self as calibration, ControlSide};
-use tandem_daemon::clock::{Clock, RealClock};
 use tandem_daemon::config::service::{CONTROL_STACK_KIB, RealtimeConfig};
 use tandem_daemon::config::{Config, reload};
-use tandem_daemon::recorder::{self, RecordSink, Recorder, RecorderConfig};
-use tandem_daemon::runner::{CoSim, NoSim, Runner};
+use tandem_daemon::cycle::clock::{Clock, RealClock};
+use tandem_daemon::cycle::runner::{CoSim, NoSim, Runner};
+use tandem_daemon::recording::{self, RecordSink, Recorder, RecorderConfig};
 use tandem_daemon::telemetry::{Command, LiveParams, StatusSnapshot};
 use tandem_drivers::CanBus;
 use tandem_drivers::socketcan_bus::SocketCanBus;
@@ -156,7 +156,7 @@ fn run(args: &Args) -> Result<(), String> {
     }
     let plant = match &cfg.bus {
         Some(b) => Plant::Hardware(
-            SocketCanBus::open(&b.interface, &tandem_daemon::cob::receive_filters(&cfg), true)
+            SocketCanBus::open(&b.interface, &tandem_daemon::cycle::cob::receive_filters(&cfg), true)
                 .map_err(|e| format!("{}: bus: {e}", cfg.source))?,
         ),
         #[cfg(feature = "sim")]
@@ -180,7 +180,7 @@ fn run(args: &Args) -> Result<(), String> {
                 ("version", version),
                 ("clock", clock_name),
             ];
-            let (s, r) = recorder::start(recorder_config(&cfg, p, args.record.is_some()), &meta)
+            let (s, r) = recording::start(recorder_config(&cfg, p, args.record.is_some()), &meta)
                 .map_err(|e| format!("recording {}: {e}", p.display()))?;
             (Some(s), Some(r))
         }
@@ -243,7 +243,7 @@ fn run(args: &Args) -> Result<(), String> {
                         control_loop(r.with_reloads(reload_rx), sink, status_in, cmd_rx, cal_control, &stop_c, opts)
                     }
                     tandem_daemon::config::ClockKind::Simulated => {
-                        let clock = tandem_daemon::clock::SimClock::new();
+                        let clock = tandem_daemon::cycle::clock::SimClock::new();
                         let mut r = tandem_daemon::embedded::runner(&cfg_c, clock, None).map_err(|e| e.to_string())?;
                         r.set_calibration(table);
                         control_loop(r.with_reloads(reload_rx), sink, status_in, cmd_rx, cal_control, &stop_c, opts)

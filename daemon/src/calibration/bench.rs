@@ -7,10 +7,10 @@ use std::sync::atomic::AtomicBool;
 
 use super::Table;
 use super::job::{self, JobParams, PointResult, Progress};
-use crate::clock::StepClock;
 use crate::config::Config;
+use crate::cycle::clock::StepClock;
+use crate::cycle::runner::Runner;
 use crate::embedded::{self, EmbeddedSim};
-use crate::runner::Runner;
 use crate::telemetry::Mode;
 use tandem_drivers::MemEndpoint;
 

@@ -20,9 +20,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use super::Table;
-use crate::clock::Clock;
 use crate::control::ControlParams;
-use crate::runner::{CoSim, Runner};
+use crate::cycle::clock::Clock;
+use crate::cycle::runner::{CoSim, Runner};
 use crate::telemetry::{AxisState, MAX_DRIVES, Mode};
 use tandem_drivers::CanBus;
 

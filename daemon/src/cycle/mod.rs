@@ -13,7 +13,7 @@
 //! The embedded emulator (`crate::embedded`) stays outside: it is one adapter plugged into the
 //! runner (a bus and a [`runner::CoSim`]), built only with the `sim` feature, and the cycle must
 //! not depend on it. Nothing here depends on the API, the recorder's internals (only its
-//! [`crate::recorder::RecordSink`]), replay or calibration jobs.
+//! [`crate::recording::RecordSink`]), replay or calibration jobs.
 
 pub mod bringup;
 pub mod clock;

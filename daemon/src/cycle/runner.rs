@@ -28,7 +28,7 @@ use super::supervision::{Limits, Member, Reaction, Sample, Supervisor};
 use super::transitions::Transitions;
 use crate::config::Config;
 use crate::control::{Controller, Inputs};
-use crate::recorder::RecordSink;
+use crate::recording::RecordSink;
 use crate::telemetry::{
     AxisState, Command, CommandRecord, CycleRecord, Direction, DriveCycle, DriveStatus, Event, EventKind, FaultCode,
     FrameRecord, LatenessHistogram, MAX_DRIVES, Mode, Policy, Record, RecordingStatus, SendError, SendFailure,

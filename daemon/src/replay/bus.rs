@@ -1,4 +1,4 @@
-//! The stand-ins a replayed [`Runner`](crate::runner::Runner) runs on: a [`ReplayClock`] that
+//! The stand-ins a replayed [`Runner`](crate::cycle::runner::Runner) runs on: a [`ReplayClock`] that
 //! starts where the recording started and jumps to each deadline, and a [`ReplayBus`] that hands
 //! back the recorded received frames and refuses the sends the run's bus refused.
 
@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use tandem_drivers::{BusError, CanBus, Frame, Received};
 
-use crate::clock::Clock;
+use crate::cycle::clock::Clock;
 use crate::recording::{RecordedFrame, Recording};
 use crate::telemetry::SendError;
 

@@ -37,6 +37,7 @@ use thiserror::Error;
 use super::bus::{ReplayBus, ReplayClock};
 use super::summary::cut_short;
 use crate::config::Config;
+use crate::cycle::runner::{NoSim, Runner};
 use crate::recording::encode::{CommandMsg, Encoder};
 use crate::recording::reader::decode_frame;
 use crate::recording::schema::ChannelIndex;
@@ -44,7 +45,6 @@ use crate::recording::{
     self, RawMessage, RecordedFrame, Recording, TOPIC_API, TOPIC_COMMANDS, TOPIC_CYCLE, TOPIC_EVENTS, TOPIC_FRAMES,
     TOPIC_SEND_ERRORS,
 };
-use crate::runner::{NoSim, Runner};
 use crate::telemetry::{Command, Direction, EventKind, Mode, Record, SendError};
 
 /// Why a replay could not be done.

@@ -10,8 +10,8 @@ use std::time::{Duration, Instant};
 use nix::sys::signal::{Signal, kill};
 use nix::unistd::Pid;
 use serde_json::Value;
-use tandem_daemon::api::Client;
 use tandem_daemon::config::EMBEDDED_SIM_TOML;
+use tandem_proto::Client;
 
 /// How long a wait for the daemon (socket, state, position, exit) may take before the test
 /// gives up: a guard against hanging, not a figure. A loaded machine slows the embedded

@@ -3,7 +3,7 @@
 //! The wire is split by direction as the daemon sees it:
 //! - tx: the identifiers only the daemon sends (NMT 0x000, SYNC 0x080, RPDO1 0x200+n, SDO
 //!   requests 0x600+n, its heartbeat 0x700+own id);
-//! - rx: what the daemon's kernel filters accept (`tandem_daemon::cob::receive_filters`, the
+//! - rx: what the daemon's kernel filters accept (`tandem_daemon::cycle::cob::receive_filters`, the
 //!   list tandemd gives its socket: 0x080/0x180/0x580/0x700 + drive, 0x080/0x280/0x580/0x700 +
 //!   encoder) plus error frames (its socket asks for every error class);
 //! - everything else is for other nodes: the kernel drops it before the daemon, so it must not
@@ -35,7 +35,7 @@ pub struct AxisIds {
 
 impl AxisIds {
     pub fn from_config(cfg: &Config) -> Self {
-        Self { tx: tandem_daemon::cob::transmit_ids(cfg), rx: tandem_daemon::cob::receive_filters(cfg) }
+        Self { tx: tandem_daemon::cycle::cob::transmit_ids(cfg), rx: tandem_daemon::cycle::cob::receive_filters(cfg) }
     }
 
     /// Direction of a wire frame for the daemon; `None` = for other nodes (kernel-filtered).
