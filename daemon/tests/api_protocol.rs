@@ -112,7 +112,7 @@ fn every_command_and_error_code_over_the_socket() {
         // Whether the ring of 64 fills depends on how far the API thread gets ahead of the
         // control thread, that is on the machine's load; every command gets exactly one reply,
         // queued or busy, at any speed. (That a full ring answers busy is
-        // api::server_tests::full_command_ring_replies_busy, on a ring nothing drains.)
+        // api::server::tests::full_command_ring_replies_busy, on a ring nothing drains.)
         eprintln!("pipelined stops: {ok} queued, {busy} busy (a figure, not asserted)");
         assert_eq!(ok + busy, n);
     }
