@@ -6,7 +6,7 @@ use std::path::Path;
 
 use plotters::prelude::*;
 
-use super::bench::Outcome;
+use tandem_proto::evaluate::Outcome;
 
 /// Whether text can be drawn.
 #[derive(Debug, Clone, Copy)]
