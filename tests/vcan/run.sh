@@ -44,7 +44,7 @@ build() {
   (cd "$ROOT" && CARGO_TARGET_DIR="$OUT" CARGO_PROFILE_RELEASE_DEBUG=0 \
     RUSTFLAGS="-C target-feature=+crt-static" \
     cargo build --release --locked --quiet --target "$TARGET" \
-      -p tandem-daemon --bin tandemd --bin tandemctl --bin tandem-replay -p tandem-sim --bin tandem-sim \
+      -p tandem-daemon --bin tandemd --bin tandem-replay -p tandem-ctl --bin tandemctl -p tandem-sim --bin tandem-sim \
       -p tandem-tests --bin tandem-vcan) >&2 || fail "the static build failed"
   BIN_DIR="$OUT/$TARGET/release"
   for b in "${BINS[@]}"; do

@@ -578,6 +578,18 @@ impl Run {
                 )
             })
         });
+        // No fault at all: the bring-up ran out of its time (`bringup_timeout_ms`) with every
+        // device answering, stepping the drives towards Operation enabled a SYNC at a time. No
+        // cycle record exists then, so the lateness is the wire's: the gaps between the SYNCs
+        // the daemon sent over the whole bring-up. A bring-up stopped by anything else (an SDO
+        // abort, a silent node, a fault) is judged as before.
+        let timed_out = first.is_none() && tail(&self.dir.join("tandemd.log"), 3).contains("bring-up timed out");
+        let excuse = excuse.or_else(|| {
+            let l = an.lateness_between(0, u64::MAX / 2, limit * an.period_ns);
+            (timed_out && !l.kept_period()).then(|| {
+                format!("{period_ms} ms period, over the bring-up, which timed out without a fault: {}", l.figures())
+            })
+        });
         c.judge(name, Err(why), excuse)
     }
 
@@ -1321,7 +1333,13 @@ fn run_fault(env: &Env, text: &str, c: &mut Checks) {
     run.report(c, false);
     run.recording_finished_check(c, false);
     let rec = run.finish(false).rec.as_ref().ok().cloned().unwrap_or_default();
-    c.check("fault/torque_off_after_fault", || torque_off_after_fault(&run.cfg, &rec));
+    if run.bringup == Some(Judged::Excused) && !rec.events.iter().any(|e| e["kind"] == "fault") {
+        // The axis never came up (the bring-up is not judged): no fault was injected, and the
+        // torque was never on.
+        c.info("fault/torque_off_after_fault", "not run: the axis never came up (after fault/bringup, not judged)");
+    } else {
+        c.check("fault/torque_off_after_fault", || torque_off_after_fault(&run.cfg, &rec));
+    }
     run.wire_check(c, "fault/crosscheck", |wire, rec| run.cross_check(wire, rec, Ending::Finished));
 }
 
