@@ -358,8 +358,11 @@ fn start_capture(iface: &str, filter: &str, log: &Path, err: &Path) -> Result<Ca
 const STOP_TIMEOUT: Duration = Duration::from_secs(60);
 
 /// Fault codes that say the devices or the control thread did not keep time: a bring-up that
-/// ends in one of them is judged only if the VM kept the period.
-const TIMING_FAULTS: [&str; 3] = ["tpdo_timeout", "encoder_timeout", "control_stalled"];
+/// ends in one of them is judged only if the VM kept the period. `unexpected_state` is among
+/// them because an emulated drive leaves Operation enabled by itself when the daemon's RPDOs or
+/// heartbeats stop reaching it in time (0x6007, 0x1016): seen under load with 41 deadlines
+/// skipped in the 40 cycles before it; on a VM that kept time it is judged.
+const TIMING_FAULTS: [&str; 4] = ["tpdo_timeout", "encoder_timeout", "control_stalled", "unexpected_state"];
 
 impl Run {
     /// candump, then tandem-sim, then tandemd, on `cfg_text` written into the run's folder.
