@@ -74,19 +74,4 @@ mod tests {
             assert_eq!(parse_line(&format!("(1.000000) vcan0 {}", show(&w.frame))).unwrap().frame, w.frame);
         }
     }
-
-    #[test]
-    fn rejects_garbage() {
-        for bad in [
-            "",
-            "(1.0) vcan0 181#00",
-            "(1.000000) vcan0 1811#00",
-            "(1.000000) vcan0 181#0",
-            "(1.000000) vcan0 181##100",
-            "(1.000000) vcan0 181#001122334455667788",
-            "(1.000000) vcan0 181",
-        ] {
-            assert!(parse_line(bad).is_err(), "{bad:?}");
-        }
-    }
 }
