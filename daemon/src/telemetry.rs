@@ -117,6 +117,9 @@ pub enum EventKind {
     /// A device's TPDO came after the receive window `cycles` cycles in a row: the law runs on
     /// samples a cycle old (not a fault: the device is there).
     LateFrames { node_id: u8, cycles: u32 },
+    /// The bus dropped frames from the daemon's full receive queue before the control thread
+    /// read them (SocketCAN's SO_RXQ_OVFL); `total` since the socket opened.
+    RxDropped { total: u64 },
     /// Written by the recorder itself, first in the segment it resumes in: writing failed at
     /// `t_ns` (`errno` 0: not an OS error).
     RecordingFailed { errno: i32 },
@@ -383,6 +386,10 @@ pub struct StatusSnapshot {
     pub unexpected_frames: u64,
     /// Sends refused with a full transmit queue.
     pub tx_queue_full: u64,
+    /// Frames the bus dropped from the daemon's full receive queue, since it opened.
+    pub rx_dropped: u64,
+    /// Receives that failed with an OS error other than bus-off.
+    pub rx_errors: u64,
     /// Drives still carrying the axis, as a bit mask of drive indices.
     pub active_drives: u8,
     /// The output encoder is in use (false after it was lost, until a reset).

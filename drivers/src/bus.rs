@@ -57,6 +57,12 @@ pub enum BusError {
 pub trait CanBus {
     fn send(&mut self, frame: &Frame) -> Result<(), BusError>;
     fn recv(&mut self, deadline_ns: u64) -> Result<Option<Received>, BusError>;
+    /// Frames this endpoint lost because its receive queue was full, since it was opened
+    /// (SocketCAN: the kernel's SO_RXQ_OVFL count, as of the last frame read). A backend that
+    /// cannot lose frames, or cannot tell, answers 0.
+    fn rx_dropped(&self) -> u64 {
+        0
+    }
 }
 
 impl<B: CanBus + ?Sized> CanBus for Box<B> {
@@ -65,6 +71,9 @@ impl<B: CanBus + ?Sized> CanBus for Box<B> {
     }
     fn recv(&mut self, deadline_ns: u64) -> Result<Option<Received>, BusError> {
         (**self).recv(deadline_ns)
+    }
+    fn rx_dropped(&self) -> u64 {
+        (**self).rx_dropped()
     }
 }
 
@@ -564,6 +573,10 @@ impl CanBus for MemEndpoint {
                 }
             }
         }
+    }
+
+    fn rx_dropped(&self) -> u64 {
+        self.dropped()
     }
 }
 

@@ -8,7 +8,7 @@
 //! ```
 //!
 //! The socket is opened non-blocking with kernel ID filters, optional error frames and
-//! SO_TIMESTAMPNS receive timestamps; [`CanBus::recv`] waits with ppoll(2) up to an absolute
+//! SO_TIMESTAMPNS receive timestamps and SO_RXQ_OVFL drop counts; [`CanBus::recv`] waits with ppoll(2) up to an absolute
 //! CLOCK_MONOTONIC deadline, with nanosecond resolution.
 //!
 //! What the bus does on start/stop/error: a frame sent while the interface is down fails with
@@ -21,7 +21,7 @@
 
 use std::io;
 use std::os::fd::AsFd;
-use std::time::{Duration, SystemTime};
+use std::time::Duration;
 
 use nix::errno::Errno;
 use nix::poll::{PollFd, PollFlags, ppoll};
@@ -41,6 +41,11 @@ const ERR_MASK_ALL: u32 = 0x1FFF_FFFF;
 pub struct SocketCanBus {
     sock: CanSocket,
     iface: IfName,
+    /// recvmsg's control buffer (timestamp and drop count), allocated once at open.
+    cmsg: Vec<u8>,
+    /// The kernel's count of frames dropped from this socket's receive queue, as of the last
+    /// frame read (SO_RXQ_OVFL).
+    rx_dropped: u64,
 }
 
 impl SocketCanBus {
@@ -60,7 +65,12 @@ impl SocketCanBus {
         sock.set_recv_timestamp(true).map_err(err)?;
         sock.set_nonblocking(true).map_err(err)?;
         enlarge_receive_buffer(&sock);
-        Ok(SocketCanBus { sock, iface: name })
+        {
+            use nix::sys::socket::{setsockopt, sockopt};
+            setsockopt(&sock.as_fd(), sockopt::RxqOvfl, &1).map_err(|e| error_from_errno(name, e as i32, None))?;
+        }
+        let cmsg = nix::cmsg_space!(nix::sys::time::TimeSpec, u32);
+        Ok(SocketCanBus { sock, iface: name, cmsg, rx_dropped: 0 })
     }
 
     pub fn iface(&self) -> &str {
@@ -68,22 +78,71 @@ impl SocketCanBus {
     }
 
     /// One non-blocking read: `Ok(None)` when the queue is empty.
+    ///
+    /// recvmsg(2) by hand rather than socketcan's `read_frame_with_timestamps`, which reads
+    /// only the timestamp cmsg: SO_RXQ_OVFL's count of frames the kernel dropped from this
+    /// socket's full queue comes in the same control buffer, and nothing else tells the daemon
+    /// that frames were lost before it read them. The control buffer was allocated at open.
     fn try_read(&mut self) -> Result<Option<Received>, BusError> {
+        use std::io::IoSliceMut;
+
+        use nix::sys::socket::{ControlMessageOwned, MsgFlags, recvmsg};
         loop {
-            match self.sock.read_frame_with_timestamps() {
-                Ok((frame, ts)) => {
-                    let timestamp_ns = ts.socket.and_then(system_time_ns);
-                    return Ok(Some(Received { frame: from_socketcan(&frame), timestamp_ns }));
+            let mut buf = [0u8; CAN_MTU];
+            let (bytes, timestamp_ns) = {
+                let mut iov = [IoSliceMut::new(&mut buf)];
+                let fd = std::os::fd::AsRawFd::as_raw_fd(&self.sock);
+                match recvmsg::<()>(fd, &mut iov, Some(&mut self.cmsg), MsgFlags::MSG_TRUNC) {
+                    Ok(msg) => {
+                        let mut ts = None;
+                        // Err: the control buffer was truncated (MSG_CTRUNC); the frame is
+                        // still good, only without its timestamp.
+                        if let Ok(cmsgs) = msg.cmsgs() {
+                            for c in cmsgs {
+                                match c {
+                                    ControlMessageOwned::ScmTimestampns(t) => ts = timespec_ns(t),
+                                    ControlMessageOwned::RxqOvfl(n) => self.rx_dropped = u64::from(n),
+                                    _ => {}
+                                }
+                            }
+                        }
+                        (msg.bytes, ts)
+                    }
+                    Err(Errno::EAGAIN) => return Ok(None),
+                    Err(Errno::EINTR) => continue,
+                    Err(e) => return Err(error_from_errno(self.iface, e as i32, None)),
                 }
-                Err(e) if e.kind() == io::ErrorKind::WouldBlock => return Ok(None),
-                Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
-                // A datagram that is not one classic frame (cannot happen on a non-FD socket):
-                // it is consumed, skip it.
-                Err(e) if e.kind() == io::ErrorKind::InvalidData => continue,
-                Err(e) => return Err(error_from_io(self.iface, &e, None)),
+            };
+            // A datagram that is not one classic frame (cannot happen on a non-FD socket): it
+            // is consumed, skip it.
+            if bytes != CAN_MTU {
+                continue;
             }
+            return Ok(Some(Received { frame: frame_from_bytes(&buf), timestamp_ns }));
         }
     }
+}
+
+/// sizeof(struct can_frame).
+const CAN_MTU: usize = 16;
+
+/// A `struct can_frame` as the kernel gives it (native-endian can_id, len, 3 pad bytes, data)
+/// as our frame; error frames keep ERR_FLAG and their 8 data bytes, remote frames their DLC.
+fn frame_from_bytes(buf: &[u8; CAN_MTU]) -> Frame {
+    let id = u32::from_ne_bytes([buf[0], buf[1], buf[2], buf[3]]);
+    let len = buf[4].min(8);
+    if id & crate::frame::RTR_FLAG != 0 {
+        let mut f = Frame::from_raw(id, &[]).unwrap_or(Frame { id, len: 0, data: [0; 8] });
+        f.len = len;
+        return f;
+    }
+    Frame::from_raw(id, &buf[8..8 + usize::from(len)]).unwrap_or(Frame { id, len: 0, data: [0; 8] })
+}
+
+fn timespec_ns(t: TimeSpec) -> Option<u64> {
+    let s = u64::try_from(t.tv_sec()).ok()?;
+    let ns = u64::try_from(t.tv_nsec()).ok()?;
+    s.checked_mul(1_000_000_000)?.checked_add(ns)
 }
 
 impl CanBus for SocketCanBus {
@@ -115,6 +174,10 @@ impl CanBus for SocketCanBus {
             }
         }
     }
+
+    fn rx_dropped(&self) -> u64 {
+        self.rx_dropped
+    }
 }
 
 /// Frames the kernel queues for this socket while the control thread does not read (a stall):
@@ -130,11 +193,6 @@ fn enlarge_receive_buffer(sock: &CanSocket) {
     if setsockopt(&sock.as_fd(), sockopt::RcvBufForce, &RECEIVE_BUFFER_BYTES).is_err() {
         let _ = setsockopt(&sock.as_fd(), sockopt::RcvBuf, &RECEIVE_BUFFER_BYTES);
     }
-}
-
-fn system_time_ns(t: SystemTime) -> Option<u64> {
-    let d = t.duration_since(SystemTime::UNIX_EPOCH).ok()?;
-    u64::try_from(d.as_nanos()).ok()
 }
 
 /// Our frame as a kernel frame.
@@ -279,6 +337,41 @@ mod tests {
         let os = io::Error::from_raw_os_error(libc::EIO);
         assert_eq!(e.to_string(), format!("CAN I/O error on 'can0': {os} (errno 5)"));
         assert_eq!(BusError::NoSuchInterface("vcan0".into()).to_string(), "CAN interface 'vcan0' does not exist");
+    }
+
+    /// `struct can_frame` bytes as the kernel lays them out.
+    fn kernel_bytes(id: u32, len: u8, data: &[u8]) -> [u8; CAN_MTU] {
+        let mut b = [0u8; CAN_MTU];
+        b[..4].copy_from_slice(&id.to_ne_bytes());
+        b[4] = len;
+        b[8..8 + data.len()].copy_from_slice(data);
+        b
+    }
+
+    #[test]
+    fn kernel_frame_bytes_read_as_the_socketcan_crate_reads_them() {
+        for f in [
+            Frame::new(0x181, &[1, 2, 3, 4, 5, 6, 7, 8]).unwrap(),
+            Frame::new(0x080, &[]).unwrap(),
+            Frame::new(0x701, &[5]).unwrap(),
+            Frame::from_raw(EFF_FLAG | 0x1234_5678, &[9]).unwrap(),
+            Frame::from_raw(ERR_FLAG | 0x040, &[0, 0x20, 0, 0, 0, 0, 0x80, 0x10]).unwrap(),
+        ] {
+            let bytes = kernel_bytes(f.id, f.len, f.payload());
+            assert_eq!(frame_from_bytes(&bytes), f, "{f:?}");
+            assert_eq!(frame_from_bytes(&bytes), from_socketcan(&to_socketcan(&f)));
+        }
+        // A remote frame keeps its DLC and carries no data, whatever the buffer holds.
+        let rtr = frame_from_bytes(&kernel_bytes(RTR_FLAG | 0x2C, 8, &[0xAA; 8]));
+        assert_eq!((rtr.id, rtr.len, rtr.data), (RTR_FLAG | 0x2C, 8, [0; 8]));
+        // A length past 8 is cut to 8, as the kernel never sends on a classic socket.
+        assert_eq!(frame_from_bytes(&kernel_bytes(0x181, 15, &[1; 8])).len, 8);
+    }
+
+    #[test]
+    fn kernel_timestamps_convert_to_ns() {
+        assert_eq!(timespec_ns(TimeSpec::new(1_700_000_000, 123_456_789)), Some(1_700_000_000_123_456_789));
+        assert_eq!(timespec_ns(TimeSpec::new(-1, 0)), None);
     }
 
     #[test]

@@ -37,6 +37,10 @@ pub struct Status {
     pub recording: Recording,
     pub unexpected_frames: u64,
     pub tx_queue_full: u64,
+    /// Frames the bus dropped from the daemon's full receive queue (SO_RXQ_OVFL).
+    pub rx_dropped: u64,
+    /// Receives that failed with an OS error other than bus-off.
+    pub rx_errors: u64,
     pub health: Health,
     pub encoder_ok: bool,
     pub timing: Timing,

@@ -88,7 +88,7 @@ fn sample_status() -> Status {
         "missed_frames_total": 0, "late_frames_total": 0, "recorder_dropped": 0,
         "recording": {"enabled": false, "ok": true, "error": null, "last_error": null, "dropped": 0, "lost": 0,
                       "files": 0, "failures": 0},
-        "unexpected_frames": 0, "tx_queue_full": 0,
+        "unexpected_frames": 0, "tx_queue_full": 0, "rx_dropped": 0, "rx_errors": 0,
         "health": {"torque_difference_nm": 0.0, "backlash_crossings": 0, "preload_torque_nm": 1.0,
                    "preload_loss_w": 0.1, "preload_energy_j": 2.0},
         "encoder_ok": true,

@@ -235,3 +235,59 @@ fn a_recording_with_skipped_deadlines_replays_byte_for_byte() {
     assert!(report.passed(), "{report}");
     std::fs::remove_file(&path).ok();
 }
+
+/// While the control thread stalls, frames pile up in its receive queue; what the queue cannot
+/// hold is lost before the daemon reads it. The bus's count of those (SO_RXQ_OVFL on SocketCAN,
+/// the endpoint's on the in-memory bus) reaches the status exactly and the recording as an
+/// `rx_dropped` event at the cycle it was seen, and replay reproduces that event. Before this,
+/// nothing counted such frames: the vcan tier's loaded VM lost TPDOs and an error frame that
+/// way, and neither the status nor the recording said so (issue 17).
+#[test]
+fn frames_the_bus_dropped_before_the_daemon_read_them_are_counted_and_recorded() {
+    use tandem_daemon::recording::RecorderConfig;
+    use tandem_daemon::{recording, replay};
+    use tandem_drivers::bus::DEFAULT_QUEUE_FRAMES;
+    use tandem_drivers::cia301::{self, NmtState};
+    use tandem_drivers::units::NodeId;
+    let cfg = config(Policy::StopAll, "");
+    let path = std::env::temp_dir().join(format!("tandem-rx-dropped-{}.mcap", std::process::id()));
+    let (mut sink, rec) = recording::start(RecorderConfig::new(&path), &[("config_toml", &cfg.text)]).unwrap();
+    sink.set_lossless(true);
+    let plant = embedded::plant_for(&cfg).unwrap();
+    let bus = MemBus::new();
+    let mut noise = bus.endpoint();
+    let clock = StallClock { inner: StepClock::new(), stall_ns: Rc::default() };
+    let mut r = embedded::runner_on(&cfg, clock, &plant, &bus).unwrap().with_recorder(sink);
+    r.bring_up().unwrap();
+    assert!(r.set_target(10f64.to_radians()));
+    for _ in 0..50 {
+        r.run_cycle();
+    }
+    assert_eq!(r.rx_losses(), (0, 0));
+    // Between two cycles (the thread is away), a burst the daemon's queue cannot hold: node 1's
+    // heartbeat, a frame the daemon takes, 3000 times.
+    let burst = 3000;
+    let hb = cia301::encode_heartbeat(NodeId::new(1).unwrap(), NmtState::Operational);
+    for _ in 0..burst {
+        noise.send(&hb).unwrap();
+    }
+    let lost = (burst - DEFAULT_QUEUE_FRAMES) as u64;
+    for _ in 0..20 {
+        r.run_cycle();
+    }
+    assert_eq!(r.rx_losses(), (lost, 0), "the queue held {DEFAULT_QUEUE_FRAMES} of the {burst}");
+    assert_eq!(r.axis_state(), AxisState::Enabled, "lost heartbeats are counted, not a fault");
+    r.stop_and_disable();
+    r.shutdown();
+    drop(r);
+    rec.finish().unwrap();
+    let file = recording::read(&path).unwrap();
+    let events: Vec<_> = file.events.iter().filter(|e| e["kind"] == "rx_dropped").collect();
+    assert_eq!(events.len(), 1, "one event, when the count grew: {events:?}");
+    assert_eq!(events[0]["value"].as_f64(), Some(lost as f64));
+    let msg = events[0]["message"].as_str().unwrap();
+    assert!(msg.contains(&lost.to_string()) && !msg.contains('\n'), "{msg}");
+    let report = replay::verify(&file, None, &mut |_, _| {}).unwrap();
+    assert!(report.passed(), "{report}");
+    std::fs::remove_file(&path).ok();
+}

@@ -78,6 +78,8 @@ pub fn status(s: &StatusSnapshot) -> Status {
         recording: recording(&s.recording),
         unexpected_frames: s.unexpected_frames,
         tx_queue_full: s.tx_queue_full,
+        rx_dropped: s.rx_dropped,
+        rx_errors: s.rx_errors,
         health: Health {
             torque_difference_nm: h.torque_difference_nm,
             backlash_crossings: h.backlash_crossings,

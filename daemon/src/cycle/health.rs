@@ -17,6 +17,11 @@ pub struct Counters {
     pub unexpected_frames: u64,
     pub tx_errors: u64,
     pub tx_full_total: u64,
+    /// Frames the bus dropped from the daemon's full receive queue (SO_RXQ_OVFL), as of the
+    /// last frame read.
+    pub rx_dropped: u64,
+    /// Receives that failed with an error other than bus-off (the cycle carried on).
+    pub rx_errors: u64,
     /// Loop timing, last and worst (`next_deadline_ns` is the schedule's, filled in on read).
     pub timing: TimingSnapshot,
     /// Wake-up lateness of every cycle (real-time clock only).

@@ -354,8 +354,22 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
                     self.fault(0, FaultCode::BusOff);
                     return;
                 }
-                Err(_) => return,
+                Err(_) => {
+                    self.counters.rx_errors += 1;
+                    return;
+                }
             }
+        }
+    }
+
+    /// Frames the kernel dropped before this thread read them (its queue overflowed while the
+    /// thread was starved): counted in the status and, each time the count grows, an
+    /// `rx_dropped` event, so a recording with holes says so at the time they happened.
+    fn note_rx_dropped(&mut self) {
+        let total = self.bus.rx_dropped();
+        if total > self.counters.rx_dropped {
+            self.counters.rx_dropped = total;
+            self.event(EventKind::RxDropped { total });
         }
     }
 
@@ -487,6 +501,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         self.send_heartbeat_if_due();
         self.sim.poll(t);
         self.collect(t, false);
+        self.note_rx_dropped();
     }
 
     /// The first half of every cycle: wait for the deadline, take what came after the last
@@ -506,6 +521,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         self.send_heartbeat_if_due();
         self.sim.poll(t);
         self.collect(t + self.timing.window_ns, true);
+        self.note_rx_dropped();
         t
     }
 

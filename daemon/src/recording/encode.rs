@@ -492,6 +492,15 @@ impl Encoder {
                 value = Some(f64::from(cycles));
                 ("late_frames", Some(node_id), None, None)
             }
+            EventKind::RxDropped { total } => {
+                let _ = write!(
+                    self.text,
+                    "the kernel dropped received frames before the control thread read them \
+                     (its socket queue was full); {total} since the socket opened"
+                );
+                value = Some(total as f64);
+                ("rx_dropped", None, None, None)
+            }
             EventKind::RecordingFailed { errno } => {
                 if errno == 0 {
                     self.text.push_str("recording failed (not an OS error); records were lost from here");

@@ -70,6 +70,13 @@ impl ApiLog {
 }
 
 /// The control thread's end of the recorder: push records, never wait.
+///
+/// The last [`reserve`](Self::reserve) slots of the ring are kept for the rare records a user
+/// diagnoses with ([`is_rare`]: events, commands, refused sends, error frames, EMCY, SDO, NMT
+/// and heartbeat frames): when the recorder thread falls behind (a starved CPU), the ring fills
+/// with the bulk of SYNCs, PDOs and cycle records, and those are dropped first. Seen in the
+/// loaded vcan VM: 114,492 records dropped, among them the one error frame of the run and its
+/// `bus_error_frame` event.
 #[derive(Debug)]
 pub struct RecordSink {
     pub(super) producer: rtrb::Producer<Record>,
@@ -77,18 +84,51 @@ pub struct RecordSink {
     /// Wait for room instead of dropping: only for the stepped clock, where no deadline
     /// exists and a lost record would make a run irreproducible.
     lossless: bool,
+    /// Free slots below which only rare records are queued.
+    reserve: usize,
+}
+
+/// Whether `r` is one of the few records that are kept when the ring is nearly full: anything
+/// but the per-cycle bulk (cycle records, SYNC and PDO frames).
+pub fn is_rare(r: &Record) -> bool {
+    use tandem_drivers::cia301::{CobKind, classify};
+    match r {
+        Record::Cycle(_) => false,
+        Record::Frame(f) => {
+            f.frame.is_error()
+                || !matches!(
+                    f.frame.standard_id().map(classify),
+                    Some(CobKind::Sync | CobKind::Tpdo { .. } | CobKind::Rpdo { .. })
+                )
+        }
+        Record::Event(_) | Record::Command(_) | Record::SendFailed(_) => true,
+    }
 }
 
 impl RecordSink {
+    /// Share of the ring kept for rare records: 1/RESERVE_DIVISOR (8,192 of the default 65,536).
+    const RESERVE_DIVISOR: usize = 8;
+
     /// A sink pushing into `producer`, counting into `shared`; not lossless.
     pub(super) fn new(producer: rtrb::Producer<Record>, shared: Arc<Shared>) -> Self {
-        Self { producer, shared, lossless: false }
+        let reserve = producer.buffer().capacity() / Self::RESERVE_DIVISOR;
+        Self { producer, shared, lossless: false, reserve }
     }
 
-    /// Queues `r` for the recorder, or drops and counts it if the ring is full. Never blocks,
-    /// allocates or formats: the ring was allocated by [`start`](super::start) and `Record` is `Copy`.
+    /// Free slots kept for rare records.
+    pub fn reserve(&self) -> usize {
+        self.reserve
+    }
+
+    /// Queues `r` for the recorder, or drops and counts it if the ring is full (for bulk
+    /// records: if no more than the reserve is free). Never blocks, allocates or formats: the
+    /// ring was allocated by [`start`](super::start) and `Record` is `Copy`.
     #[inline]
     pub fn push(&mut self, r: Record) {
+        if !self.lossless && self.reserve > 0 && self.producer.slots() <= self.reserve && !is_rare(&r) {
+            self.shared.dropped.fetch_add(1, Ordering::Relaxed);
+            return;
+        }
         let mut r = r;
         loop {
             match self.producer.push(r) {
@@ -151,10 +191,61 @@ pub(super) fn api_queue() -> (ApiLog, rtrb::Consumer<ApiRecord>) {
 #[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
-    use crate::telemetry::{Event, EventKind};
+    use crate::telemetry::{Direction, Event, EventKind, FrameRecord};
 
     fn event(t_ns: u64) -> Record {
         Record::Event(Event { t_ns, kind: EventKind::DrivesEnabled })
+    }
+
+    fn sync(t_ns: u64) -> Record {
+        let frame = tandem_drivers::cia301::encode_sync(None);
+        Record::Frame(FrameRecord { t_ns, direction: Direction::Tx, frame, kernel_ts_ns: None })
+    }
+
+    fn rx(t_ns: u64, id: u32, data: &[u8]) -> Record {
+        let frame = tandem_drivers::Frame::from_raw(id, data).unwrap();
+        Record::Frame(FrameRecord { t_ns, direction: Direction::Rx, frame, kernel_ts_ns: None })
+    }
+
+    #[test]
+    fn bulk_records_leave_the_reserve_to_rare_ones() {
+        let (mut sink, mut consumer) = memory_sink(64);
+        assert_eq!(sink.reserve(), 8);
+        // A stalled recorder: 100 SYNCs fill the ring up to its reserve, and no further.
+        for t in 0..100 {
+            sink.push(sync(t));
+        }
+        assert_eq!(consumer.slots(), 56);
+        assert_eq!(sink.dropped(), 44);
+        // The rare records of the stall still get in: an error frame, its event, an EMCY, a
+        // heartbeat, a TPDO is not rare and is dropped.
+        sink.push(rx(100, tandem_drivers::frame::ERR_FLAG | 0x004, &[0, 0x20, 0, 0, 0, 0, 0, 0]));
+        sink.push(Record::Event(Event { t_ns: 100, kind: EventKind::BusErrorFrame { class: 0x004 } }));
+        sink.push(rx(101, 0x081, &[0x10, 0x81, 0x11, 0, 0, 0, 0, 0]));
+        sink.push(rx(102, 0x701, &[0x05]));
+        sink.push(rx(103, 0x181, &[0; 8]));
+        assert_eq!(consumer.slots(), 60);
+        assert_eq!(sink.dropped(), 45);
+        // Rare records use the reserve to its end; then they are dropped and counted too.
+        for t in 0..10 {
+            sink.push(event(200 + t));
+        }
+        assert_eq!(consumer.slots(), 64);
+        assert_eq!(sink.dropped(), 51);
+        let kept: Vec<Record> = std::iter::from_fn(|| consumer.pop().ok()).collect();
+        assert!(kept[..56].iter().all(|r| !is_rare(r)));
+        assert!(kept[56..].iter().all(is_rare), "{:?}", &kept[56..]);
+    }
+
+    #[test]
+    fn a_lossless_sink_does_not_drop_bulk_for_the_reserve() {
+        let (mut sink, mut consumer) = memory_sink(16);
+        sink.set_lossless(true);
+        for t in 0..16 {
+            sink.push(sync(t));
+        }
+        assert_eq!((consumer.slots(), sink.dropped()), (16, 0));
+        assert!(consumer.pop().is_ok());
     }
 
     #[test]

@@ -80,6 +80,8 @@ pub struct ReplayBus {
     now_ns: Arc<AtomicU64>,
     slack_ns: u64,
     stop: Arc<AtomicBool>,
+    /// The recorded run's `rx_dropped` events: (time, frames the kernel had dropped by then).
+    rx_dropped: Vec<(u64, u64)>,
 }
 
 impl ReplayBus {
@@ -96,7 +98,16 @@ impl ReplayBus {
             now_ns: Arc::clone(&clock.now_ns),
             slack_ns,
             stop,
+            rx_dropped: Vec::new(),
         }
+    }
+
+    /// Report the recorded run's receive-queue drops as its bus did: from each `rx_dropped`
+    /// event's time (less the slack) on, [`CanBus::rx_dropped`] answers its total, so the
+    /// re-run writes the same events in the same cycles.
+    pub fn with_rx_dropped(mut self, drops: Vec<(u64, u64)>) -> Self {
+        self.rx_dropped = drops;
+        self
     }
 
     /// Refuse these sends as the recorded run's bus did: the next refused frame, once the
@@ -174,6 +185,16 @@ impl CanBus for ReplayBus {
             _ => Ok(None),
         }
     }
+
+    fn rx_dropped(&self) -> u64 {
+        let now = self.now_ns.load(Ordering::Relaxed);
+        self.rx_dropped
+            .iter()
+            .take_while(|&&(t, _)| t <= now.saturating_add(self.slack_ns))
+            .map(|&(_, n)| n)
+            .max()
+            .unwrap_or(0)
+    }
 }
 
 #[cfg(test)]
@@ -184,6 +205,17 @@ mod tests {
 
     fn rx(t_ns: u64, id: u16) -> RecordedFrame {
         RecordedFrame { t_ns, direction: Direction::Rx, frame: Frame::new(id, &[1]).unwrap(), kernel_ts_ns: Some(t_ns) }
+    }
+
+    #[test]
+    fn recorded_receive_drops_are_reported_from_their_time_on() {
+        let mut clock = ReplayClock::new(1_000);
+        let bus = ReplayBus::new(Vec::new(), &clock, 100, Arc::default()).with_rx_dropped(vec![(1_500, 7), (3_000, 9)]);
+        assert_eq!(bus.rx_dropped(), 0);
+        clock.wait_until(1_400);
+        assert_eq!(bus.rx_dropped(), 7);
+        clock.wait_until(2_950);
+        assert_eq!(bus.rx_dropped(), 9);
     }
 
     #[test]

@@ -449,7 +449,14 @@ pub fn verify(
         .filter(|m| m.topic == TOPIC_SEND_ERRORS)
         .filter_map(|m| decode_send_error(&m.data))
         .collect();
-    let mut bus = ReplayBus::new(rx, &clock, slack, Arc::clone(&stop)).with_refused_sends(refused);
+    let drops: Vec<(u64, u64)> = rec
+        .events
+        .iter()
+        .filter(|e| e["kind"] == "rx_dropped")
+        .filter_map(|e| Some((e["t_ns"].as_u64()?, e["value"].as_f64()? as u64)))
+        .collect();
+    let mut bus =
+        ReplayBus::new(rx, &clock, slack, Arc::clone(&stop)).with_refused_sends(refused).with_rx_dropped(drops);
     // Received frames go back in the order the run handled them relative to its sends (and, for
     // a stepped recording, not before their time).
     // A refused send counts as a send on both sides: the run tried it at that point.

@@ -157,7 +157,8 @@ pub fn run_all(env: &Env, only: &[String]) -> Checks {
             return c;
         }
     };
-    let runs: [(&str, RunFn); 6] = [
+    let runs: [(&str, RunFn); 7] = [
+        ("socket", run_socket),
         ("term", run_term),
         ("to_bus", run_to_bus),
         ("fault", run_fault),
@@ -928,23 +929,33 @@ impl Run {
         // missing than the recorder declared dropped or lost (nothing lost uncounted, as far as
         // a count of records of every kind can say: an uncounted loss smaller than the declared
         // drops cannot be told apart, which the line says).
+        // Frames the kernel dropped from the daemon's socket before it read them: the daemon's
+        // rx_dropped events say how many (SO_RXQ_OVFL), so those are declared too.
+        let kernel = rec
+            .events
+            .iter()
+            .filter(|e| e["kind"] == "rx_dropped")
+            .filter_map(|e| e["value"].as_f64())
+            .fold(0.0, f64::max) as u64;
         let declared = ["dropped", "lost"]
             .iter()
             .filter_map(|k| rec.stats.get(*k).and_then(|v| v.parse::<u64>().ok()))
-            .sum::<u64>();
+            .sum::<u64>()
+            + kernel;
         let invented = r.extra - r.extra_further_on;
         if declared > 0 && r.missing as u64 <= declared && invented == 0 && r.recorded_other == 0 {
             return Ok(format!(
-                "{}; not frame for frame: {} missing, within the {declared} records the recorder declared dropped or \
-                 lost (an uncounted loss smaller than that cannot be told apart); every recorded frame is on the wire",
+                "{}; not frame for frame: {} missing, within the {declared} declared: records the recorder dropped or \
+                 lost, and {kernel} frames the kernel dropped from the daemon's socket (an uncounted loss smaller than \
+                 that cannot be told apart); every recorded frame is on the wire",
                 r.line(),
                 r.missing
             ));
         }
         let note = if declared > 0 {
             format!(
-                "; {} missing {} the {declared} records the recorder declared dropped or lost, {invented} recorded \
-                 frames with no equal on the wire",
+                "; {} missing {} the {declared} declared (records the recorder dropped or lost, {kernel} frames the \
+                 kernel dropped), {invented} recorded frames with no equal on the wire",
                 r.missing,
                 if r.missing as u64 <= declared { "within" } else { "MORE THAN" }
             )
@@ -1141,21 +1152,17 @@ fn run_term(env: &Env, text: &str, c: &mut Checks) {
         let is_err = |f: &tandem_drivers::Frame| f.is_error();
         let on_wire = wire.iter().filter(|w| is_err(&w.frame)).count();
         let recorded: Vec<_> = rec.frames.iter().filter(|f| is_err(&f.frame)).collect();
-        // The frame's record can be among those a starved recorder dropped (counted); the
-        // daemon still saw it if its `bus_error_frame` event is in the recording.
+        // Error frames and their events are rare records: the recorder keeps room for them
+        // when the bulk of SYNCs, PDOs and cycle records fills its ring (a starved recorder in a
+        // loaded VM dropped 114,492 records once, this frame and its event among them), so
+        // both must be in the recording, loaded or not.
         let event = rec.events.iter().any(|e| e["kind"] == "bus_error_frame");
-        if on_wire == 1 && recorded.is_empty() && event {
-            return Ok(format!(
-                "the injected error frame reached the daemon (its bus_error_frame event is recorded; the frame's own \
-                 record was among the dropped: {})",
-                recorder_losses(rec)
-            ));
-        }
-        if on_wire != 1 || recorded.len() != 1 || recorded[0].direction != Direction::Rx {
+        if on_wire != 1 || recorded.len() != 1 || recorded[0].direction != Direction::Rx || !event {
             return Err(format!(
-                "{on_wire} error frames on the wire, {} in the recording, bus_error_frame event {}",
+                "{on_wire} error frames on the wire, {} in the recording, bus_error_frame event {}; {}",
                 recorded.len(),
-                if event { "recorded" } else { "absent" }
+                if event { "recorded" } else { "absent" },
+                recorder_losses(rec)
             ));
         }
         Ok(format!(
@@ -1382,6 +1389,57 @@ fn torque_off_if_faulted(c: &mut Checks, name: &str, run: &mut Run, killed: bool
 }
 
 /// Reads one object from a drive by expedited SDO upload on our own socket.
+/// Frames sent at a socket that does not read, far more than its receive queue holds.
+const OVERFLOW_FRAMES: u32 = 120_000;
+
+/// The SocketCAN backend's receive path on a real kernel socket, without the daemon: a queue
+/// overflowed on purpose must lose frames only as counted (SO_RXQ_OVFL), and keep the order of
+/// what it kept. This is how the daemon learns of frames it never read (issue 17).
+fn run_socket(_env: &Env, _text: &str, c: &mut Checks) {
+    c.check("socket/rx_dropped_counted", || {
+        let id = 0x7E5;
+        let mut rx = SocketCanBus::open("vcan0", &[IdFilter::exact(id)], false).map_err(|e| e.to_string())?;
+        let mut tx = SocketCanBus::open("vcan0", &[IdFilter::exact(0x7FF)], false).map_err(|e| e.to_string())?;
+        let mut refused = 0u64;
+        for seq in 0..OVERFLOW_FRAMES {
+            let f = tandem_drivers::Frame::new(id, &seq.to_le_bytes()).map_err(|e| e.to_string())?;
+            while let Err(e) = tx.send(&f) {
+                if !matches!(e, tandem_drivers::BusError::TxQueueFull(_)) {
+                    return Err(format!("send {seq}: {e}"));
+                }
+                refused += 1;
+                std::thread::sleep(Duration::from_micros(200));
+            }
+        }
+        let mut kept = 0u64;
+        let mut last: Option<u32> = None;
+        while let Some(r) = rx.recv(0).map_err(|e| e.to_string())? {
+            let p = r.frame.payload();
+            let seq = u32::from_le_bytes([p[0], p[1], p[2], p[3]]);
+            if last.is_some_and(|l| seq <= l) {
+                return Err(format!("frame {seq} read after {}: order not kept", last.unwrap_or(0)));
+            }
+            if r.timestamp_ns.is_none() {
+                return Err(format!("frame {seq} has no kernel timestamp"));
+            }
+            last = Some(seq);
+            kept += 1;
+        }
+        let dropped = rx.rx_dropped();
+        let sent = u64::from(OVERFLOW_FRAMES);
+        let figures = format!(
+            "{sent} frames sent at a socket that did not read ({refused} sends retried on ENOBUFS): {kept} read, in order, {dropped} counted as dropped by the kernel"
+        );
+        if dropped == 0 {
+            return Err(format!("{figures}: the queue never overflowed, so this proves nothing; send more"));
+        }
+        if kept + dropped != sent {
+            return Err(format!("{figures}: {} frames neither read nor counted", sent as i64 - (kept + dropped) as i64));
+        }
+        Ok(figures)
+    });
+}
+
 fn sdo_upload(bus: &mut SocketCanBus, node: u8, index: u16, sub: u8) -> Result<u32, String> {
     let id = NodeId::new(node).map_err(|_| format!("bad node {node}"))?;
     let mut client = SdoClient::new(id);

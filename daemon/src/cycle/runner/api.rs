@@ -111,6 +111,12 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         self.counters.unexpected_frames
     }
 
+    /// Frames the bus dropped from the receive queue before this runner read them, as last
+    /// seen, and receives that failed with an error other than bus-off (both as in the status).
+    pub fn rx_losses(&self) -> (u64, u64) {
+        (self.counters.rx_dropped, self.counters.rx_errors)
+    }
+
     /// Set a new target directly (tests; the daemon uses the command ring).
     /// Recorded as a `move` command, like one from the ring.
     pub fn set_target(&mut self, target_rad: f64) -> bool {

@@ -48,6 +48,8 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             health: self.health.health(),
             unexpected_frames: self.counters.unexpected_frames,
             tx_queue_full: self.counters.tx_full_total,
+            rx_dropped: self.counters.rx_dropped,
+            rx_errors: self.counters.rx_errors,
             active_drives,
             encoder_ok: !self.supervisor.encoder_lost(),
             timing: self.timing(),
