@@ -15,6 +15,7 @@
 //! and checks not judged (never counted), and ends with `vcan: N passed, M failed`; the exit
 //! status is 0 only if every check passed.
 
+mod alloc;
 mod analysis;
 mod candump;
 mod capture;

@@ -1401,40 +1401,59 @@ fn run_socket(_env: &Env, _text: &str, c: &mut Checks) {
         let mut rx = SocketCanBus::open("vcan0", &[IdFilter::exact(id)], false).map_err(|e| e.to_string())?;
         let mut tx = SocketCanBus::open("vcan0", &[IdFilter::exact(0x7FF)], false).map_err(|e| e.to_string())?;
         let mut refused = 0u64;
+        let mut send_allocs = 0u64;
         for seq in 0..OVERFLOW_FRAMES {
             let f = tandem_drivers::Frame::new(id, &seq.to_le_bytes()).map_err(|e| e.to_string())?;
-            while let Err(e) = tx.send(&f) {
-                if !matches!(e, tandem_drivers::BusError::TxQueueFull(_)) {
-                    return Err(format!("send {seq}: {e}"));
+            loop {
+                let (r, n) = crate::alloc::counted(|| tx.send(&f));
+                send_allocs += n;
+                match r {
+                    Ok(()) => break,
+                    Err(tandem_drivers::BusError::TxQueueFull(_)) => {
+                        refused += 1;
+                        std::thread::sleep(Duration::from_micros(200));
+                    }
+                    Err(e) => return Err(format!("send {seq}: {e}")),
                 }
-                refused += 1;
-                std::thread::sleep(Duration::from_micros(200));
             }
         }
-        let mut kept = 0u64;
-        let mut last: Option<u32> = None;
-        while let Some(r) = rx.recv(0).map_err(|e| e.to_string())? {
-            let p = r.frame.payload();
-            let seq = u32::from_le_bytes([p[0], p[1], p[2], p[3]]);
-            if last.is_some_and(|l| seq <= l) {
-                return Err(format!("frame {seq} read after {}: order not kept", last.unwrap_or(0)));
+        // The read loop allocates nothing itself, so every allocation counted is the backend's.
+        let (read, recv_allocs) = crate::alloc::counted(|| {
+            let (mut kept, mut out_of_order, mut untimed, mut last) = (0u64, 0u64, 0u64, None::<u32>);
+            loop {
+                match rx.recv(0) {
+                    Ok(Some(r)) => {
+                        let p = r.frame.payload();
+                        let seq = u32::from_le_bytes([p[0], p[1], p[2], p[3]]);
+                        out_of_order += u64::from(last.is_some_and(|l| seq <= l));
+                        untimed += u64::from(r.timestamp_ns.is_none());
+                        last = Some(seq);
+                        kept += 1;
+                    }
+                    Ok(None) => return Ok((kept, out_of_order, untimed)),
+                    Err(e) => return Err(e),
+                }
             }
-            if r.timestamp_ns.is_none() {
-                return Err(format!("frame {seq} has no kernel timestamp"));
-            }
-            last = Some(seq);
-            kept += 1;
-        }
+        });
+        let (kept, out_of_order, untimed) = read.map_err(|e| e.to_string())?;
         let dropped = rx.rx_dropped();
         let sent = u64::from(OVERFLOW_FRAMES);
         let figures = format!(
-            "{sent} frames sent at a socket that did not read ({refused} sends retried on ENOBUFS): {kept} read, in order, {dropped} counted as dropped by the kernel"
+            "{sent} frames sent at a socket that did not read ({refused} sends retried on ENOBUFS): {kept} read, \
+             {dropped} counted as dropped by the kernel; allocations: {send_allocs} in the sends, {recv_allocs} in \
+             the reads"
         );
         if dropped == 0 {
             return Err(format!("{figures}: the queue never overflowed, so this proves nothing; send more"));
         }
         if kept + dropped != sent {
             return Err(format!("{figures}: {} frames neither read nor counted", sent as i64 - (kept + dropped) as i64));
+        }
+        if out_of_order > 0 || untimed > 0 {
+            return Err(format!("{figures}: {out_of_order} read out of order, {untimed} without a kernel timestamp"));
+        }
+        if send_allocs + recv_allocs > 0 {
+            return Err(format!("{figures}: the control thread's bus calls must not allocate"));
         }
         Ok(figures)
     });
