@@ -11,6 +11,8 @@ use tandem_daemon::config::Config;
 use tandem_daemon::recording::Recording;
 use tandem_daemon::telemetry::Direction;
 
+use crate::candump::WireFrame;
+
 /// One cycle record, the fields this module reads.
 #[derive(Debug, Clone, Default)]
 pub struct Cycle {
@@ -105,6 +107,8 @@ pub struct Run {
     pub answers: Vec<Answer>,
     /// When the daemon sent each SYNC (daemon clock).
     pub syncs: Vec<u64>,
+    /// `syncs` and `answers` are the wire's ([`Run::on_wire`]), not the recording's.
+    pub lateness_from_wire: bool,
 }
 
 impl Run {
@@ -133,7 +137,31 @@ impl Run {
             window_ns: cfg.supervision.receive_window_ns,
             answers: answers(rec, cfg, mono_minus_real_ns),
             syncs: syncs(rec),
+            lateness_from_wire: false,
         }
+    }
+
+    /// The SYNCs and the TPDO answers as the wire had them (a complete candump capture, whose
+    /// kernel timestamps are CLOCK_REALTIME) in place of the recording's: a starved recorder
+    /// drops SYNCs, PDOs and cycle records first, and the gaps it leaves must not read as the
+    /// VM's lateness, nor hide it. `mono_minus_real_ns` puts the wire on the daemon's clock.
+    pub fn on_wire(mut self, wire: &[WireFrame], cfg: &Config, mono_minus_real_ns: i64) -> Self {
+        let mono = |w: &WireFrame| u64::try_from(w.t_ns as i64 + mono_minus_real_ns).ok();
+        let data = |w: &&WireFrame| !w.frame.is_error() && !w.frame.is_remote();
+        self.syncs = wire
+            .iter()
+            .filter(data)
+            .filter(|w| w.frame.standard_id() == Some(0x080) && w.frame.len == 0)
+            .filter_map(mono)
+            .collect();
+        let tpdo = tpdo_ids(cfg);
+        let arrivals = wire.iter().filter(data).filter_map(|w| {
+            let id = u32::from(w.frame.standard_id()?);
+            tpdo.contains(&id).then_some((id, mono(w)?))
+        });
+        self.answers = answers_to(arrivals, &self.syncs, cfg.daemon.period_ns);
+        self.lateness_from_wire = true;
+        self
     }
 
     /// TPDOs arriving in `[t0, t1]` that came more than the receive window after the SYNC
@@ -203,8 +231,7 @@ fn syncs(rec: &Recording) -> Vec<u64> {
 
 /// See [`Run::answers`].
 fn answers(rec: &Recording, cfg: &Config, mono_minus_real_ns: Option<i64>) -> Vec<Answer> {
-    let mut tpdo: Vec<u32> = cfg.axis.drives.iter().map(|d| 0x180 + u32::from(d.node_id)).collect();
-    tpdo.push(0x280 + u32::from(cfg.axis.output_encoder.node_id));
+    let tpdo = tpdo_ids(cfg);
     let rx: Vec<(u32, u64, u64)> = rec
         .frames
         .iter()
@@ -215,13 +242,23 @@ fn answers(rec: &Recording, cfg: &Config, mono_minus_real_ns: Option<i64>) -> Ve
         })
         .collect();
     let off = mono_minus_real_ns.or_else(|| rx.iter().map(|(_, t, k)| *t as i64 - *k as i64).min()).unwrap_or(0);
-    let syncs = syncs(rec);
-    let period = cfg.daemon.period_ns;
+    let arrivals = rx.iter().filter_map(|&(id, _, k)| Some((id, u64::try_from(k as i64 + off).ok()?)));
+    answers_to(arrivals, &syncs(rec), cfg.daemon.period_ns)
+}
+
+/// The TPDO identifiers of the axis's devices.
+fn tpdo_ids(cfg: &Config) -> Vec<u32> {
+    let mut tpdo: Vec<u32> = cfg.axis.drives.iter().map(|d| 0x180 + u32::from(d.node_id)).collect();
+    tpdo.push(0x280 + u32::from(cfg.axis.output_encoder.node_id));
+    tpdo
+}
+
+/// TPDO arrivals (identifier, time on the daemon's clock, in order) as answers to the SYNCs
+/// before them.
+fn answers_to(arrivals: impl Iterator<Item = (u32, u64)>, syncs: &[u64], period: u64) -> Vec<Answer> {
     let mut last: Vec<(u32, u64)> = Vec::new();
-    let mut out: Vec<Answer> = rx
-        .iter()
-        .filter_map(|&(id, _, k)| {
-            let arrival = u64::try_from(k as i64 + off).ok()?;
+    let mut out: Vec<Answer> = arrivals
+        .filter_map(|(id, arrival)| {
             let i = syncs.partition_point(|&s| s <= arrival).checked_sub(1)?;
             let prev = last.iter_mut().find(|(n, _)| *n == id);
             let burst = prev.as_ref().is_some_and(|(_, t)| arrival.saturating_sub(*t) < period / 4);
@@ -623,7 +660,42 @@ mod tests {
             window_ns: 1_500_000,
             answers: Vec::new(),
             syncs: Vec::new(),
+            lateness_from_wire: false,
         }
+    }
+
+    #[test]
+    fn the_wire_gives_the_syncs_and_answers_when_the_recording_lost_them() {
+        use crate::candump::WireFrame;
+        let cfg = tandem_daemon::config::Config::from_toml(
+            "config/sim.toml",
+            tandem_daemon::config::EMBEDDED_SIM_TOML,
+        )
+        .unwrap();
+        let period = cfg.daemon.period_ns;
+        let real0 = 1_700_000_000_000_000_000u64;
+        let off = -1_699_999_000_000_000_000i64;
+        let f = |id: u16, len: usize| tandem_drivers::Frame::new(id, &[0u8; 8][..len]).unwrap();
+        let node = u16::from(cfg.axis.drives[0].node_id);
+        // SYNCs at 0, 1, 2 and 5 periods (one gap of 3), each answered by the first drive a
+        // tenth of a period later.
+        let mut wire = Vec::new();
+        for k in [0u64, 1, 2, 5] {
+            wire.push(WireFrame { t_ns: real0 + k * period, frame: f(0x080, 0) });
+            wire.push(WireFrame { t_ns: real0 + k * period + period / 10, frame: f(0x180 + node, 8) });
+        }
+        // A recording that kept none of them.
+        let mut an = run(vec![cyc(0, "enabled", 0.0, 0.0)], &[]);
+        an.period_ns = period;
+        let an = an.on_wire(&wire, &cfg, off);
+        let mono0 = (real0 as i64 + off) as u64;
+        assert!(an.lateness_from_wire);
+        assert_eq!(an.syncs, [0, 1, 2, 5].map(|k| mono0 + k * period));
+        assert_eq!(an.answers.len(), 4);
+        assert!(an.answers.iter().all(|a| a.response_ns == period / 10 && !a.burst));
+        let l = an.lateness_between(mono0, mono0 + 6 * period, 0);
+        assert_eq!((l.sync_gaps, l.sync_gap_max_ns), (1, 3 * period));
+        assert!(!l.kept_period());
     }
 
     #[test]

@@ -424,8 +424,19 @@ impl Run {
         d.env("NO_COLOR", "1").arg("--config").arg(&run.cfg_path).arg("--record").arg(&run.record);
         let log = run.dir.join("tandemd.log");
         let daemon = spawn(&mut d, &log)?;
+        let record = run.record.clone();
         let daemon = run.daemon.insert(daemon);
-        let (tid, secs) = wait_thread(daemon, "tandem-control", &log)?;
+        let (tid, secs) = match wait_thread(daemon, "tandem-control", &log) {
+            Ok(t) => t,
+            // It exited after it had opened its recording: the control thread ran its
+            // bring-up and ended (a fault within the few ms this loop, descheduled in a loaded
+            // VM, did not look). That is the bring-up check's to judge, from the recording.
+            Err(e) if daemon.try_wait().ok().flatten().is_some() && record.exists() => {
+                eprintln!("vcan: {name}: {e}; its recording exists, so the bring-up check judges it");
+                return Ok(run);
+            }
+            Err(e) => return Err(e),
+        };
         // The config gives the thread SCHED_FIFO itself (`[realtime] priority`); this makes
         // sure of it. A daemon that exited meanwhile (its bring-up failed) is the bring-up
         // check's to judge, from its recording.
@@ -787,7 +798,15 @@ impl Run {
             } else {
                 (read_recording(&self.record), None)
             };
-            let an = rec.as_ref().ok().map(|r| analysis::Run::new(r, &self.cfg, Some(self.mono_minus_real_ns)));
+            // The VM's lateness from the wire where the capture is whole: the recording's SYNCs
+            // and TPDOs have holes where a starved recorder dropped them.
+            let an = rec.as_ref().ok().map(|r| {
+                let an = analysis::Run::new(r, &self.cfg, Some(self.mono_minus_real_ns));
+                match &wire {
+                    Ok(d) => an.on_wire(&d.wire, &self.cfg, self.mono_minus_real_ns),
+                    Err(_) => an,
+                }
+            });
             Outcome { wire, rec, cut, an }
         }
     }
