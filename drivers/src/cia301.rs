@@ -17,8 +17,10 @@
 //!
 //! Expedited SDO command bytes: download 23/27/2B/2F (4/3/2/1 bytes) answered by 60; upload 40
 //! answered by 43/47/4B/4F (4/3/2/1 bytes) or 42 (size not given, read as 4); abort 80 with the
-//! abort code in bytes 4..8. Segmented and block transfers are out of scope and decode as
-//! [`DecodeError::Unsupported`].
+//! abort code in bytes 4..8. The codecs and [`SdoClient`] here are expedited-only, and decode a
+//! segmented frame as [`DecodeError::Unsupported`]: [`SdoRequest`] and [`SdoResponse`] are
+//! matched exhaustively by their users, so segmented transfers (values over 4 bytes, strings)
+//! live in [`crate::sdo`] with their own message enums. Block transfers are out of scope.
 //!
 //! What a node does: after power-on it sends the boot-up heartbeat `700+id#00` and enters
 //! pre-operational by itself (SDO, SYNC, EMCY and NMT work; PDOs do not). NMT *start* makes it
@@ -431,38 +433,76 @@ impl SdoAbortCode {
     pub const NO_OBJECT_DICTIONARY: Self = Self(0x0800_0023);
     pub const NO_DATA: Self = Self(0x0800_0024);
 
+    /// Every code of the CiA 301 abort code table, in its order.
+    pub const TABLE: [Self; 31] = [
+        Self::TOGGLE_BIT,
+        Self::TIMEOUT,
+        Self::UNKNOWN_COMMAND,
+        Self::INVALID_BLOCK_SIZE,
+        Self::INVALID_SEQUENCE,
+        Self::CRC_ERROR,
+        Self::OUT_OF_MEMORY,
+        Self::UNSUPPORTED_ACCESS,
+        Self::WRITE_ONLY,
+        Self::READ_ONLY,
+        Self::OBJECT_DOES_NOT_EXIST,
+        Self::NOT_MAPPABLE,
+        Self::PDO_LENGTH_EXCEEDED,
+        Self::PARAMETER_INCOMPATIBLE,
+        Self::INTERNAL_INCOMPATIBLE,
+        Self::HARDWARE_ERROR,
+        Self::TYPE_MISMATCH,
+        Self::LENGTH_TOO_HIGH,
+        Self::LENGTH_TOO_LOW,
+        Self::SUBINDEX_DOES_NOT_EXIST,
+        Self::INVALID_VALUE,
+        Self::VALUE_TOO_HIGH,
+        Self::VALUE_TOO_LOW,
+        Self::MAX_BELOW_MIN,
+        Self::RESOURCE_NOT_AVAILABLE,
+        Self::GENERAL,
+        Self::CANNOT_STORE,
+        Self::LOCAL_CONTROL,
+        Self::DEVICE_STATE,
+        Self::NO_OBJECT_DICTIONARY,
+        Self::NO_DATA,
+    ];
+
+    /// The meaning CiA 301 gives the code (its abort code table), "unknown abort code" otherwise.
     pub fn text(self) -> &'static str {
         match self.0 {
             0x0503_0000 => "toggle bit not alternated",
             0x0504_0000 => "SDO protocol timed out",
-            0x0504_0001 => "invalid or unknown command specifier",
-            0x0504_0002 => "invalid block size",
-            0x0504_0003 => "invalid sequence number",
-            0x0504_0004 => "CRC error",
+            0x0504_0001 => "client/server command specifier not valid or unknown",
+            0x0504_0002 => "invalid block size (block mode only)",
+            0x0504_0003 => "invalid sequence number (block mode only)",
+            0x0504_0004 => "CRC error (block mode only)",
             0x0504_0005 => "out of memory",
             0x0601_0000 => "unsupported access to an object",
             0x0601_0001 => "attempt to read a write-only object",
             0x0601_0002 => "attempt to write a read-only object",
             0x0602_0000 => "object does not exist in the object dictionary",
             0x0604_0041 => "object cannot be mapped to the PDO",
-            0x0604_0042 => "mapped objects would exceed the PDO length",
+            0x0604_0042 => "the number and length of the objects to be mapped would exceed the PDO length",
             0x0604_0043 => "general parameter incompatibility",
             0x0604_0047 => "general internal incompatibility in the device",
             0x0606_0000 => "access failed due to a hardware error",
             0x0607_0010 => "data type does not match, length of service parameter does not match",
-            0x0607_0012 => "data type does not match, length too high",
-            0x0607_0013 => "data type does not match, length too low",
+            0x0607_0012 => "data type does not match, length of service parameter too high",
+            0x0607_0013 => "data type does not match, length of service parameter too low",
             0x0609_0011 => "subindex does not exist",
-            0x0609_0030 => "invalid value for parameter",
-            0x0609_0031 => "value of parameter written too high",
-            0x0609_0032 => "value of parameter written too low",
+            0x0609_0030 => "invalid value for parameter (download only)",
+            0x0609_0031 => "value of parameter written too high (download only)",
+            0x0609_0032 => "value of parameter written too low (download only)",
             0x0609_0036 => "maximum value is less than minimum value",
-            0x060A_0023 => "resource not available",
+            0x060A_0023 => "resource not available: SDO connection",
             0x0800_0000 => "general error",
-            0x0800_0020 => "data cannot be transferred or stored",
-            0x0800_0021 => "data cannot be transferred or stored because of local control",
-            0x0800_0022 => "data cannot be transferred or stored because of the present device state",
-            0x0800_0023 => "object dictionary not present",
+            0x0800_0020 => "data cannot be transferred or stored to the application",
+            0x0800_0021 => "data cannot be transferred or stored to the application because of local control",
+            0x0800_0022 => {
+                "data cannot be transferred or stored to the application because of the present device state"
+            }
+            0x0800_0023 => "object dictionary dynamic generation failed or no object dictionary is present",
             0x0800_0024 => "no data available",
             _ => "unknown abort code",
         }
@@ -1119,6 +1159,55 @@ mod tests {
             SdoError::Timeout { index: 0x1000, sub: 0 }.to_string(),
             "SDO 0x1000:0 got no response before the deadline"
         );
+    }
+
+    #[test]
+    fn every_abort_code_of_the_cia301_table_has_its_meaning() {
+        let expected: [(u32, &str); 31] = [
+            (0x0503_0000, "toggle bit not alternated"),
+            (0x0504_0000, "SDO protocol timed out"),
+            (0x0504_0001, "client/server command specifier not valid or unknown"),
+            (0x0504_0002, "invalid block size (block mode only)"),
+            (0x0504_0003, "invalid sequence number (block mode only)"),
+            (0x0504_0004, "CRC error (block mode only)"),
+            (0x0504_0005, "out of memory"),
+            (0x0601_0000, "unsupported access to an object"),
+            (0x0601_0001, "attempt to read a write-only object"),
+            (0x0601_0002, "attempt to write a read-only object"),
+            (0x0602_0000, "object does not exist in the object dictionary"),
+            (0x0604_0041, "object cannot be mapped to the PDO"),
+            (0x0604_0042, "the number and length of the objects to be mapped would exceed the PDO length"),
+            (0x0604_0043, "general parameter incompatibility"),
+            (0x0604_0047, "general internal incompatibility in the device"),
+            (0x0606_0000, "access failed due to a hardware error"),
+            (0x0607_0010, "data type does not match, length of service parameter does not match"),
+            (0x0607_0012, "data type does not match, length of service parameter too high"),
+            (0x0607_0013, "data type does not match, length of service parameter too low"),
+            (0x0609_0011, "subindex does not exist"),
+            (0x0609_0030, "invalid value for parameter (download only)"),
+            (0x0609_0031, "value of parameter written too high (download only)"),
+            (0x0609_0032, "value of parameter written too low (download only)"),
+            (0x0609_0036, "maximum value is less than minimum value"),
+            (0x060A_0023, "resource not available: SDO connection"),
+            (0x0800_0000, "general error"),
+            (0x0800_0020, "data cannot be transferred or stored to the application"),
+            (0x0800_0021, "data cannot be transferred or stored to the application because of local control"),
+            (
+                0x0800_0022,
+                "data cannot be transferred or stored to the application because of the present device state",
+            ),
+            (0x0800_0023, "object dictionary dynamic generation failed or no object dictionary is present"),
+            (0x0800_0024, "no data available"),
+        ];
+        for (code, (value, text)) in SdoAbortCode::TABLE.iter().zip(expected) {
+            assert_eq!(code.0, value);
+            assert_eq!(code.text(), text, "0x{value:08X}");
+            assert_eq!(code.to_string(), format!("0x{value:08X} ({text})"));
+        }
+        for unknown in [0, 0x0503_0001, 0x0609_0033, 0x0800_0025, 0xFFFF_FFFF] {
+            assert_eq!(SdoAbortCode(unknown).text(), "unknown abort code");
+        }
+        assert_eq!(SdoAbortCode(0x1234_5678).to_string(), "0x12345678 (unknown abort code)");
     }
 
     #[test]
