@@ -13,6 +13,7 @@ pub mod cia402;
 pub mod cia406;
 pub mod clock;
 pub mod config_text;
+pub mod eds;
 pub mod frame;
 pub mod ifname;
 pub mod rng;
