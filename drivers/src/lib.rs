@@ -16,6 +16,7 @@ pub mod config_text;
 pub mod eds;
 pub mod frame;
 pub mod ifname;
+pub mod pdo;
 pub mod rng;
 pub mod sdo;
 pub mod socketcan_bus;

@@ -96,3 +96,25 @@ fn canopennode_ds301_profile() {
         "0x6041:0 (Statusword) is not in canopennode-DS301_profile.eds"
     );
 }
+
+#[test]
+fn pdo_mappings_against_the_cia402_drive() {
+    use tandem_drivers::pdo::{MapEntry, PdoKind, cia402_default, tandem};
+    let eds = load("ros2_canopen-cia402_slave.eds");
+    // The predefined mappings equal the file's 0x1600.. / 0x1A00.. defaults.
+    for (base, mappings) in [(0x1600u16, cia402_default::RPDO), (0x1A00, cia402_default::TPDO)] {
+        for (i, m) in (0u16..).zip(mappings) {
+            let count = eds.object(base + i, 0).unwrap().default_value.as_ref().unwrap().integer(None).unwrap();
+            assert_eq!(count, m.entries().len() as i128, "0x{:04X}", base + i);
+            for (k, e) in (1u8..).zip(m.entries()) {
+                let raw = eds.object(base + i, k).unwrap().default_value.as_ref().unwrap().integer(None).unwrap();
+                assert_eq!(MapEntry::from_raw(u32::try_from(raw).unwrap()), *e);
+            }
+        }
+    }
+    assert_eq!(tandem::DRIVE_TPDO1.check_against(&eds, PdoKind::Tpdo), Ok(()));
+    assert_eq!(
+        tandem::DRIVE_RPDO1.check_against(&eds, PdoKind::Rpdo).unwrap_err().to_string(),
+        "0x6071:0 (Target torque) is not in ros2_canopen-cia402_slave.eds"
+    );
+}
