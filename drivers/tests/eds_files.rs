@@ -112,7 +112,12 @@ fn pdo_mappings_against_the_cia402_drive() {
             }
         }
     }
-    assert_eq!(tandem::DRIVE_TPDO1.check_against(&eds, PdoKind::Tpdo), Ok(()));
+    // This fake drive does position and velocity modes only: no torque objects at all.
+    assert_eq!(
+        tandem::DRIVE_TPDO1.check_against(&eds, PdoKind::Tpdo).unwrap_err().to_string(),
+        "0x6077:0 (Torque actual value) is not in ros2_canopen-cia402_slave.eds"
+    );
+    assert_eq!(cia402_default::TPDO3.check_against(&eds, PdoKind::Tpdo), Ok(()));
     assert_eq!(
         tandem::DRIVE_RPDO1.check_against(&eds, PdoKind::Rpdo).unwrap_err().to_string(),
         "0x6071:0 (Target torque) is not in ros2_canopen-cia402_slave.eds"
