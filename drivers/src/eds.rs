@@ -63,7 +63,7 @@ pub enum DataType {
     Unsigned48,
     Unsigned56,
     Unsigned64,
-    /// 0x0011 (reserved) and anything else not in the basic table.
+    /// 0x000E, 0x0017 (not basic types) and anything above 0x001B.
     Other(u16),
 }
 
@@ -85,7 +85,7 @@ impl DataType {
             0x000D => Self::TimeDifference,
             0x000F => Self::Domain,
             0x0010 => Self::Integer24,
-            0x0011 => Self::Other(0x0011),
+            0x0011 => Self::Real64,
             0x0012 => Self::Integer40,
             0x0013 => Self::Integer48,
             0x0014 => Self::Integer56,
@@ -95,7 +95,6 @@ impl DataType {
             0x0019 => Self::Unsigned48,
             0x001A => Self::Unsigned56,
             0x001B => Self::Unsigned64,
-            0x000E | 0x0017 => Self::Other(code),
             _ => Self::Other(code),
         }
     }
