@@ -13,9 +13,12 @@ pub mod cia402;
 pub mod cia406;
 pub mod clock;
 pub mod config_text;
+pub mod eds;
 pub mod frame;
 pub mod ifname;
+pub mod pdo;
 pub mod rng;
+pub mod sdo;
 pub mod socketcan_bus;
 pub mod units;
 
