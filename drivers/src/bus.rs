@@ -57,9 +57,11 @@ pub enum BusError {
 pub trait CanBus {
     fn send(&mut self, frame: &Frame) -> Result<(), BusError>;
     fn recv(&mut self, deadline_ns: u64) -> Result<Option<Received>, BusError>;
-    /// Frames this endpoint lost because its receive queue was full, since it was opened
-    /// (SocketCAN: the kernel's SO_RXQ_OVFL count, as of the last frame read). A backend that
-    /// cannot lose frames, or cannot tell, answers 0.
+    /// Frames this endpoint lost because its receive queue was full, since it was opened. A
+    /// backend that cannot lose frames, or cannot tell, answers 0. SocketCAN: the kernel's
+    /// SO_RXQ_OVFL count, which the kernel stamps on each frame when it queues it, so drops
+    /// become known with the first frame read that was queued after them (on a live bus, the
+    /// next SYNC answer).
     fn rx_dropped(&self) -> u64 {
         0
     }

@@ -485,6 +485,10 @@ impl Emulator {
                 for d in &mut self.drives {
                     if d.consumer.is_some_and(|(n, _)| n == node) {
                         d.last_master_hb_ns = Some(now);
+                        // A heartbeat after a timeout re-arms the consumer (CiA 301: the
+                        // timeout is an event; monitoring resumes with the next heartbeat), so
+                        // a master that comes back and then goes silent again is seen again.
+                        d.consumer_tripped = false;
                     }
                 }
             }

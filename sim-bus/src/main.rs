@@ -100,7 +100,12 @@ fn run(args: &Args) -> Result<(), String> {
             }
         }
     });
-    let stats = realtime::run_with_commands(&mut emu, &mut bus, &stop, monotonic_now_ns, Some(&rx))
+    // Kernel receive timestamps are CLOCK_REALTIME; the loop runs on CLOCK_MONOTONIC.
+    let mono_minus_real = monotonic_now_ns() as i128 - realtime_now_ns() as i128;
+    let arrival = |r: &tandem_drivers::Received| {
+        r.timestamp_ns.and_then(|ts| u64::try_from(i128::from(ts) + mono_minus_real).ok())
+    };
+    let stats = realtime::run_with_arrival(&mut emu, &mut bus, &stop, monotonic_now_ns, Some(&rx), arrival)
         .map_err(|e| bus_error(iface, &e))?;
     println!(
         "tandem-sim: stopped: {} frames in, {} out, {} dropped (tx queue full), {} error frames, {} extended/remote frames ignored",
@@ -190,4 +195,11 @@ fn describe(cfg: &PlantConfig) -> String {
         p.friction_ripple * 100.0
     ));
     s
+}
+
+/// CLOCK_REALTIME now, ns since the epoch.
+fn realtime_now_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
 }

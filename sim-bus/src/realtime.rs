@@ -11,7 +11,7 @@
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use tandem_drivers::{BusError, CanBus, Frame};
+use tandem_drivers::{BusError, CanBus, Frame, Received};
 
 use crate::emulator::Emulator;
 use crate::faults::SimCommand;
@@ -55,12 +55,51 @@ pub fn run_with_commands<B: CanBus>(
     clock: impl Fn() -> u64,
     commands: Option<&std::sync::mpsc::Receiver<SimCommand>>,
 ) -> Result<RunStats, BusError> {
+    run_with_arrival(emu, bus, stop, clock, commands, |_| None)
+}
+
+/// [`run_with_commands`], with each frame taken at the time it reached this process's socket
+/// (`arrival`: the kernel receive timestamp on `clock`'s time line, where the bus has one).
+///
+/// A device's controller receives a frame when it is on the bus, however late its firmware
+/// looks at it. This process can be descheduled for longer than a heartbeat-consumer timeout
+/// (a loaded VM did so for 150+ ms): without this, the tick after the stall advanced the
+/// emulator past the timeout before it read the heartbeat queued meanwhile, and the drives
+/// dropped out as if the master had gone silent. So every tick first takes what is queued,
+/// each frame at its arrival time, and only then advances to now.
+pub fn run_with_arrival<B: CanBus>(
+    emu: &mut Emulator,
+    bus: &mut B,
+    stop: &AtomicBool,
+    clock: impl Fn() -> u64,
+    commands: Option<&std::sync::mpsc::Receiver<SimCommand>>,
+    arrival: impl Fn(&Received) -> Option<u64>,
+) -> Result<RunStats, BusError> {
     let mut stats = RunStats::default();
     // Filled by the emulator's callback, drained to the bus after each call; the emulator
     // sends at most a few frames per device per call, so this never grows past its start size.
     let mut outbox: Vec<Frame> = Vec::with_capacity(64);
     let t0 = clock();
     let mut next_tick_ns = t0;
+    // Emulator time never goes back: a frame is taken no earlier than the last one.
+    let last_ns = std::cell::Cell::new(t0);
+    let take = |emu: &mut Emulator, received: Received, outbox: &mut Vec<Frame>, stats: &mut RunStats| {
+        stats.frames_in += 1;
+        let frame = received.frame;
+        if frame.is_error() {
+            stats.error_frames += 1;
+            return;
+        }
+        if frame.standard_id().is_none() {
+            stats.foreign_frames += 1;
+            return;
+        }
+        let now = clock();
+        let at = arrival(&received).map_or(now, |a| a.min(now)).max(last_ns.get());
+        last_ns.set(at);
+        emu.advance_to(at.saturating_sub(t0), &mut |f| outbox.push(f));
+        emu.on_frame(&frame, &mut |f| outbox.push(f));
+    };
     while !stop.load(Ordering::Relaxed) {
         while let Some(cmd) = commands.and_then(|c| c.try_recv().ok()) {
             match cmd {
@@ -71,24 +110,18 @@ pub fn run_with_commands<B: CanBus>(
         }
         let now = clock();
         if now >= next_tick_ns {
+            while let Some(received) = bus.recv(0)? {
+                take(emu, received, &mut outbox, &mut stats);
+                flush(bus, &mut outbox, &mut stats)?;
+            }
+            let now = clock();
+            last_ns.set(last_ns.get().max(now));
             emu.advance_to(now.saturating_sub(t0), &mut |f| outbox.push(f));
             flush(bus, &mut outbox, &mut stats)?;
             next_tick_ns = next_tick_after(t0, now);
         }
         let Some(received) = bus.recv(next_tick_ns)? else { continue };
-        stats.frames_in += 1;
-        let frame = received.frame;
-        if frame.is_error() {
-            stats.error_frames += 1;
-            continue;
-        }
-        if frame.standard_id().is_none() {
-            stats.foreign_frames += 1;
-            continue;
-        }
-        let now = clock();
-        emu.advance_to(now.saturating_sub(t0), &mut |f| outbox.push(f));
-        emu.on_frame(&frame, &mut |f| outbox.push(f));
+        take(emu, received, &mut outbox, &mut stats);
         flush(bus, &mut outbox, &mut stats)?;
     }
     Ok(stats)
@@ -234,6 +267,57 @@ mod tests {
         assert_eq!(stats.frames_out, got.len() as u64);
         let lag_ns = 350_000_000 - emu.time_ns().min(350_000_000);
         assert!(lag_ns <= TICK_NS, "emulator time {} ns lags the clock", emu.time_ns());
+    }
+
+    /// The master's heartbeats every 20 ms (consumer timeout 50 ms) while this process stalls
+    /// for 200 ms: the heartbeats queued meanwhile are taken at their arrival times, so the
+    /// consumer does not trip. Then the master goes silent twice, with heartbeats between: two
+    /// EMCYs, the second because a heartbeat after a timeout re-arms the consumer.
+    #[test]
+    fn a_stalled_emulator_takes_queued_heartbeats_at_their_arrival_and_the_consumer_rearms() {
+        use std::cell::RefCell;
+        use std::collections::VecDeque;
+        let bus = MemBus::new();
+        let mut sim = bus.endpoint();
+        let master = RefCell::new(bus.endpoint());
+        let node1 = tandem_drivers::NodeId::new(1).unwrap();
+        let entry = cia301::od::heartbeat_consumer_entry(127, 50);
+        let req = cia301::SdoRequest::download_u32(cia301::od::HEARTBEAT_CONSUMER, 1, entry);
+        master.borrow_mut().send(&cia301::encode_sdo_request(node1, &req)).unwrap();
+        let hb = cia301::encode_heartbeat(tandem_drivers::NodeId::new(127).unwrap(), NmtState::Operational);
+        const MS: u64 = 1_000_000;
+        // The master beats every 20 ms except over [400, 500) and from 700 ms on.
+        let beating = |t: u64| t < T0_NS + 400 * MS || (T0_NS + 500 * MS..T0_NS + 700 * MS).contains(&t);
+        let sent_at: RefCell<VecDeque<u64>> = RefCell::default();
+        let next_hb = Cell::new(T0_NS);
+        let now = Cell::new(T0_NS);
+        let stop = AtomicBool::new(false);
+        let clock = || {
+            let t = now.get();
+            // A 200 ms stall at 100 ms; 250 us per reading otherwise.
+            let step = if (T0_NS + 100 * MS..T0_NS + 100 * MS + 250_000).contains(&t) { 200 * MS } else { 250_000 };
+            now.set(t + step);
+            while next_hb.get() <= t + step {
+                let at = next_hb.get();
+                if beating(at) {
+                    master.borrow_mut().send(&hb).unwrap();
+                    sent_at.borrow_mut().push_back(at);
+                }
+                next_hb.set(at + 20 * MS);
+            }
+            if t >= T0_NS + 900 * MS {
+                stop.store(true, Ordering::Relaxed);
+            }
+            t
+        };
+        let arrival = |r: &Received| (r.frame == hb).then(|| sent_at.borrow_mut().pop_front()).flatten();
+        let mut emu = emulator();
+        run_with_arrival(&mut emu, &mut sim, &stop, clock, None, arrival).unwrap();
+        let emcys = drain(&mut master.borrow_mut())
+            .iter()
+            .filter(|f| f.raw_id() == 0x081 && f.payload().starts_with(&[0x30, 0x81]))
+            .count();
+        assert_eq!(emcys, 2, "one EMCY per silence, none for the stall");
     }
 
     #[test]

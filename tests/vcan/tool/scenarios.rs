@@ -1455,12 +1455,22 @@ fn run_socket(_env: &Env, _text: &str, c: &mut Checks) {
             }
         });
         let (kept, out_of_order, untimed) = read.map_err(|e| e.to_string())?;
+        // The kernel stamps each frame with the socket's drop count when it queues it, so the
+        // drops after the last queued frame show with the next one: one more, read alone.
+        let probe = tandem_drivers::Frame::new(id, &u32::MAX.to_le_bytes()).map_err(|e| e.to_string())?;
+        tx.send(&probe).map_err(|e| format!("probe: {e}"))?;
+        let (got, probe_allocs) = crate::alloc::counted(|| rx.recv(monotonic_now_ns() + 1_000_000_000));
+        match got {
+            Ok(Some(r)) if r.frame == probe => {}
+            other => return Err(format!("the probe frame after the reads did not come back: {other:?}")),
+        }
+        let recv_allocs = recv_allocs + probe_allocs;
         let dropped = rx.rx_dropped();
         let sent = u64::from(OVERFLOW_FRAMES);
         let figures = format!(
             "{sent} frames sent at a socket that did not read ({refused} sends retried on ENOBUFS): {kept} read, \
-             {dropped} counted as dropped by the kernel; allocations: {send_allocs} in the sends, {recv_allocs} in \
-             the reads"
+             {dropped} counted as dropped by the kernel (as of a probe frame sent after the reads); allocations: \
+             {send_allocs} in the sends, {recv_allocs} in the reads"
         );
         if dropped == 0 {
             return Err(format!("{figures}: the queue never overflowed, so this proves nothing; send more"));
