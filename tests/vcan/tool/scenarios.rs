@@ -1272,21 +1272,34 @@ fn run_to_bus(env: &Env, _text: &str, c: &mut Checks) {
     // judged when the player itself says it sent frames later than that (its own lateness
     // against its due times, on the VM's CPU); a player that computes wrong due times does not
     // see itself late, and fails.
+    // Offsets are taken against the playback's start as the frames place it (the median of
+    // wire time less recorded time), not against the first frame alone: a first frame sent a
+    // few ms late (the player starting up on a loaded CPU) would otherwise make every later,
+    // punctual frame read as that much off.
     let (w0, r0) = (wire[0].t_ns, want[0].t_ns);
+    let mut signed: Vec<i64> = wire
+        .iter()
+        .zip(&want)
+        .map(|(w, r)| w.t_ns.saturating_sub(w0) as i64 - r.t_ns.saturating_sub(r0) as i64)
+        .collect();
+    signed.sort_unstable();
+    let start_ns = signed[signed.len() / 2];
     let mut err: Vec<u64> = wire
         .iter()
         .zip(&want)
-        .map(|(w, r)| (w.t_ns.saturating_sub(w0) as i64 - r.t_ns.saturating_sub(r0) as i64).unsigned_abs())
+        .map(|(w, r)| (w.t_ns.saturating_sub(w0) as i64 - r.t_ns.saturating_sub(r0) as i64 - start_ns).unsigned_abs())
         .collect();
     let span_wire = wire[wire.len() - 1].t_ns.saturating_sub(w0) as f64;
     let span_rec = want[want.len() - 1].t_ns.saturating_sub(r0) as f64;
     err.sort_unstable();
     let q = |p: f64| err[((err.len() - 1) as f64 * p).round() as usize];
     let line = format!(
-        "offset error p50 {} us, p99 {} us, max {} us; span {:.3} s on the wire for {:.3} s recorded",
+        "offset error p50 {} us, p99 {} us, max {} us (against the start the frames give, {} us after the first \
+         frame's); span {:.3} s on the wire for {:.3} s recorded",
         q(0.5) / 1000,
         q(0.99) / 1000,
         q(1.0) / 1000,
+        start_ns / 1000,
         span_wire * 1e-9,
         span_rec * 1e-9
     );
