@@ -382,3 +382,49 @@ fn a_disable_in_motion_brakes_and_ramps_out_without_a_fault() {
     assert_eq!(t.state, AxisState::Disabled);
     assert!(t.worst_scale_step <= 0.005 + 1e-12);
 }
+
+/// Every shutdown after the first (tandemd's error paths can reach `shutdown` again, and a
+/// cut-short one is retried) only disables: no RPDO of it asks a drive for anything but
+/// Disable voltage with zero torque, whatever state the first one left the axis in.
+#[test]
+fn a_second_shutdown_sends_nothing_but_disable_voltage() {
+    use tandem_daemon::telemetry::{Direction, Record};
+    use tandem_drivers::cia402::{Controlword, DriveRpdo};
+    for faulted_first in [false, true] {
+        let cfg = config_with_mode(Mode::PreloadBias);
+        let (sink, mut records) = recording::memory_sink(1 << 16);
+        let mut r = embedded::runner(&cfg, StepClock::new(), Some(3)).unwrap().with_recorder(sink);
+        r.bring_up().unwrap();
+        assert!(r.set_target(5f64.to_radians()));
+        run(&mut r, 300);
+        if faulted_first {
+            r.sim_mut().inject(Fault::node(1, FaultKind::Emcy { code: 0x2310 }));
+            run(&mut r, 20);
+        }
+        r.stop_and_disable();
+        r.shutdown();
+        let first = r.axis_state();
+        while records.pop().is_ok() {}
+        r.shutdown();
+        let mut rpdos = 0;
+        while let Ok(rec) = records.pop() {
+            if let Record::Frame(f) = rec
+                && f.direction == Direction::Tx
+                && (0x201..=0x202).contains(&f.frame.id)
+            {
+                let p = DriveRpdo::decode(f.frame.payload()).unwrap();
+                assert_eq!(
+                    (p.controlword, p.target_torque.0),
+                    (Controlword::DISABLE_VOLTAGE.0, 0),
+                    "after a first shutdown that left the axis {first:?}"
+                );
+                rpdos += 1;
+            }
+        }
+        assert!(rpdos >= 2, "{rpdos} RPDOs");
+        for i in 0..2 {
+            assert_eq!(r.sim().emulator().applied_torque_nm(i), 0.0);
+        }
+        eprintln!("second shutdown after {first:?}: {rpdos} RPDOs, all Disable voltage at 0 torque");
+    }
+}
