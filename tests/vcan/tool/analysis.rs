@@ -667,11 +667,8 @@ mod tests {
     #[test]
     fn the_wire_gives_the_syncs_and_answers_when_the_recording_lost_them() {
         use crate::candump::WireFrame;
-        let cfg = tandem_daemon::config::Config::from_toml(
-            "config/sim.toml",
-            tandem_daemon::config::EMBEDDED_SIM_TOML,
-        )
-        .unwrap();
+        let cfg = tandem_daemon::config::Config::from_toml("config/sim.toml", tandem_daemon::config::EMBEDDED_SIM_TOML)
+            .unwrap();
         let period = cfg.daemon.period_ns;
         let real0 = 1_700_000_000_000_000_000u64;
         let off = -1_699_999_000_000_000_000i64;

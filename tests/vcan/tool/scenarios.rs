@@ -1489,7 +1489,10 @@ fn run_socket(_env: &Env, _text: &str, c: &mut Checks) {
             return Err(format!("{figures}: the queue never overflowed, so this proves nothing; send more"));
         }
         if kept + dropped != sent {
-            return Err(format!("{figures}: {} frames neither read nor counted", sent as i64 - (kept + dropped) as i64));
+            return Err(format!(
+                "{figures}: {} frames neither read nor counted",
+                sent as i64 - (kept + dropped) as i64
+            ));
         }
         if out_of_order > 0 || untimed > 0 {
             return Err(format!("{figures}: {out_of_order} read out of order, {untimed} without a kernel timestamp"));
