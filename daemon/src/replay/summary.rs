@@ -439,19 +439,27 @@ impl fmt::Display for Summary {
             "  {:>3} {:>10} {:>11} {:>8} {:>9} {:>10} {:>10} {:>10}  ({unit})",
             "#", "start s", "target deg", "cycles", "profile s", "mean", "sd", "max |e|"
         )?;
+        // A move whose profile never ended (cut by the next target, a fault or the end of the
+        // file) has no settled cycles, so no error figures: a dash, not NaN.
+        let fig = |m: &MoveStats, x: f64| {
+            if m.settled_cycles == 0 { "-".to_string() } else { format!("{:.2}", scale(x)) }
+        };
         for (i, m) in self.moves.iter().enumerate() {
             writeln!(
                 f,
-                "  {:>3} {:>10.3} {:>11.4} {:>8} {:>9} {:>10.2} {:>10.2} {:>10.2}",
+                "  {:>3} {:>10.3} {:>11.4} {:>8} {:>9} {:>10} {:>10} {:>10}",
                 i + 1,
                 m.start_ns as f64 * 1e-9,
                 m.target_rad.to_degrees(),
                 m.cycles,
                 m.profile_s.map_or("never".into(), |p| format!("{p:.3}")),
-                scale(m.mean_rad),
-                scale(m.sd_rad),
-                scale(m.max_abs_rad)
+                fig(m, m.mean_rad),
+                fig(m, m.sd_rad),
+                fig(m, m.max_abs_rad)
             )?;
+        }
+        if self.moves.iter().any(|m| m.settled_cycles == 0) {
+            writeln!(f, "  (-: the profile never ended, so the move has no settled error)")?;
         }
         Ok(())
     }
@@ -468,5 +476,28 @@ mod tests {
         let p = Percentiles::of(&mut v);
         assert_eq!((p.p50, p.p90, p.p99, p.p999, p.max), (500, 900, 990, 999, 1000));
         assert_eq!(Percentiles::of(&mut []), Percentiles::default());
+    }
+
+    #[test]
+    fn a_move_that_never_settled_prints_dashes_not_nan() {
+        let settled = MoveStats {
+            target_rad: 0.1,
+            start_ns: 1_000_000_000,
+            first_cycle: 10,
+            cycles: 500,
+            profile_s: Some(0.4),
+            settled_cycles: 300,
+            mean_rad: 1e-6,
+            sd_rad: 2e-6,
+            max_abs_rad: 5e-6,
+        };
+        let cut = MoveStats { profile_s: None, settled_cycles: 0, mean_rad: f64::NAN, ..settled };
+        let s = Summary { last_ns: 2_000_000_000, moves: vec![settled, cut], ..Summary::default() };
+        let text = s.to_string();
+        assert!(!text.to_lowercase().contains("nan"), "{text}");
+        let rows: Vec<&str> = text.lines().filter(|l| l.trim_start().starts_with(['1', '2'])).collect();
+        assert!(rows[0].contains("1.00") && rows[0].contains("5.00"), "{}", rows[0]);
+        assert!(rows[1].contains("never") && rows[1].trim_end().ends_with('-'), "{}", rows[1]);
+        assert!(text.contains("the profile never ended"), "{text}");
     }
 }
