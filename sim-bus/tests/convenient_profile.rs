@@ -127,7 +127,7 @@ fn run(config: &str) -> String {
     for _ in 0..400 {
         cycle += 1;
         advance!(cycle * 1_000_000);
-        if cycle % 50 == 0 && cycle < 300 {
+        if cycle % 50 == 0 && cycle < 200 {
             send!(hb);
         }
         send!(cia301::encode_sync(None));
@@ -137,7 +137,7 @@ fn run(config: &str) -> String {
             send!(DriveRpdo { controlword: cw, target_torque: PerMille(sign * torque) }.encode(node(n)));
         }
     }
-    // The master's heartbeat stopped at 250 ms: by now the consumers have tripped.
+    // The master's heartbeat stopped at 150 ms: by now the consumers have tripped.
     send!(cia301::encode_nmt(NmtCommand::Stop, Some(node(drives[0]))));
     send!(cia301::encode_sync(None));
     send!(cia301::encode_nmt(NmtCommand::ResetNode, None));
