@@ -7,5 +7,6 @@
 pub mod config;
 pub mod emulator;
 pub mod faults;
+pub mod od;
 pub mod plant;
 pub mod realtime;
