@@ -31,9 +31,12 @@ pub struct RawPlant {
     pub friction_ripple: f64,
     #[serde(default)]
     pub initial_position_deg: f64,
-    /// Heartbeat period the emulated devices produce, ms (0 = off).
-    #[serde(default = "default_heartbeat_ms")]
-    pub heartbeat_ms: u16,
+    /// How the emulated devices start: `convenient` (the default for now) or `out_of_box`.
+    #[serde(default)]
+    pub profile: Profile,
+    /// Heartbeat period the emulated devices produce, ms (0 = off). `convenient` only: an
+    /// `out_of_box` device produces none until the master writes 0x1017.
+    pub heartbeat_ms: Option<toml::Spanned<u16>>,
     pub actuator: RawActuator,
     pub output: RawOutput,
     pub drives: Vec<RawDrive>,
@@ -43,8 +46,32 @@ pub struct RawPlant {
     pub faults: Vec<crate::faults::RawFault>,
 }
 
-fn default_heartbeat_ms() -> u16 {
-    100
+/// Heartbeat period of a `convenient` device when the config gives none.
+const DEFAULT_HEARTBEAT_MS: u16 = 100;
+
+/// How the emulated devices come up, `[plant] profile`.
+///
+/// `Convenient` is the emulator as it was before issue 12: devices that already agree with
+/// tandem (heartbeat every `heartbeat_ms` without 0x1017 being written, tandem's PDO
+/// mapping, encoders aligned with the output). `OutOfBox` is a device fresh from its box,
+/// described by the EDS files in `config/eds/`: the master has to configure it. The default
+/// stays `Convenient` until the daemon's bring-up configures devices itself; then it flips to
+/// `OutOfBox` and `Convenient` remains for tests that need it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Profile {
+    #[default]
+    Convenient,
+    OutOfBox,
+}
+
+impl Profile {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Convenient => "convenient",
+            Self::OutOfBox => "out_of_box",
+        }
+    }
 }
 
 /// `[plant.actuator]`: mechanics shared by every emulated actuator, output-referred.
@@ -113,6 +140,8 @@ pub struct PlantConfig {
     pub drives: Vec<DriveSpec>,
     pub encoder_node_id: u8,
     pub seed: u64,
+    pub profile: Profile,
+    /// `convenient` devices' heartbeat period, ms (unused by `out_of_box` devices).
     pub heartbeat_ms: u16,
     /// The fault plan, sorted by start time.
     pub faults: Vec<crate::faults::PlannedFault>,
@@ -214,7 +243,26 @@ impl RawPlant {
             faults.push(f.validate().map_err(|m| SpannedError::new(m, None))?);
         }
         faults.sort_by_key(|f| f.at_ns);
-        Ok(PlantConfig { params, drives, encoder_node_id, seed: self.seed, heartbeat_ms: self.heartbeat_ms, faults })
+        let heartbeat_ms = match (&self.heartbeat_ms, self.profile) {
+            (Some(h), Profile::OutOfBox) => {
+                return Err(SpannedError::new(
+                    "plant.heartbeat_ms: only for profile = \"convenient\"; an out_of_box device sends no \
+                     heartbeat until the master writes 0x1017",
+                    Some(h.span()),
+                ));
+            }
+            (Some(h), Profile::Convenient) => *h.get_ref(),
+            (None, _) => DEFAULT_HEARTBEAT_MS,
+        };
+        Ok(PlantConfig {
+            params,
+            drives,
+            encoder_node_id,
+            seed: self.seed,
+            profile: self.profile,
+            heartbeat_ms,
+            faults,
+        })
     }
 }
 

@@ -13,6 +13,23 @@
 //!
 //! Frames go out through a callback so the same code runs on the in-memory bus (stepped by the
 //! daemon's cycle) and on SocketCAN (`tandem-sim --iface`).
+//!
+//! Two profiles (`[plant] profile`, [`Profile`]):
+//! - `convenient`: the devices already agree with tandem. They send heartbeats every
+//!   `heartbeat_ms` without 0x1017 being written, their PDOs carry tandem's mapping
+//!   ([`DriveRpdo`], [`DriveTpdo`], [`EncoderTpdo`]) on every SYNC once operational, and the
+//!   encoders read the plant's counts unshifted. This code path is frozen: a golden-frame test
+//!   (`tests/convenient_profile.rs`) holds it byte-identical to the emulator before issue 12.
+//! - `out_of_box`: each device is what its EDS in `config/eds/` describes, fresh from the box.
+//!   Its object dictionary ([`crate::od`]) is served by the drivers' [`SdoServer`] (expedited
+//!   and segmented) under CiA 301's rules; the producer heartbeat is off until 0x1017 is
+//!   written; the PDOs start with CiA 402's default mapping and encode and decode whatever the
+//!   mapping is now, sent or applied as their transmission type says (0 = on change at SYNC,
+//!   1..=240 = every n-th SYNC; 254/255 are accepted but such TPDOs are not sent, and such
+//!   RPDOs apply on arrival); a disabled PDO (COB-ID bit 31) is neither sent nor received.
+//!   0x6064 is in user units through the factor group (0x608F, 0x6091, 0x6092) and 0x6063 in
+//!   increments; every encoder starts at a random offset from the plant seed, so absolute
+//!   readings never line up with the output.
 
 use tandem_drivers::Frame;
 use tandem_drivers::cia301::{
@@ -20,15 +37,118 @@ use tandem_drivers::cia301::{
 };
 use tandem_drivers::cia402::{self, AbortConnectionOption, DriveRpdo, DriveStateMachine, DriveTpdo};
 use tandem_drivers::cia406::EncoderTpdo;
+use tandem_drivers::eds::Eds;
+use tandem_drivers::pdo::{MAX_ENTRIES, PdoKind};
+use tandem_drivers::sdo::{ObjectAccess, SdoBuf, SdoServer};
 use tandem_drivers::units::{EncoderCounts, NodeId, PerMille};
 
 use std::collections::VecDeque;
+use std::f64::consts::TAU;
 
-use crate::config::{DriveSpec, PlantConfig};
+use crate::config::{DriveSpec, PlantConfig, Profile};
 use crate::faults::{Fault, FaultKind, FaultTarget, PlannedFault};
+use crate::od::{DRIVE_EDS, ENCODER_EDS, ObjectDictionary};
 use crate::plant::{Plant, SplitMix64};
 
 const DEVICE_TYPE_DRIVE: u32 = 0x0002_0192;
+
+// CiA 402 objects of the out_of_box drive that `cia301::od` does not name.
+const POSITION_INTERNAL: u16 = 0x6063;
+const GEAR_RATIO: u16 = 0x6091;
+const FEED_CONSTANT: u16 = 0x6092;
+const IDENTITY_SERIAL: u8 = 4;
+
+/// PDOs per direction an out_of_box device has at most (the EDS files have 4 or fewer).
+const PDOS: usize = 4;
+
+/// PDO traffic of an out_of_box device between SYNCs.
+#[derive(Debug, Clone, Default)]
+struct PdoRuntime {
+    /// SYNCs counted towards each TPDO's transmission type 1..=240.
+    syncs: [u8; PDOS],
+    /// The last frame each TPDO sent: type 0 sends only when it changed.
+    last_sent: [Option<Frame>; PDOS],
+    /// RPDOs of types 0..=240 received since the last SYNC, applied at the next one.
+    pending: [Option<Frame>; PDOS],
+    /// An RPDO shorter than its mapping was reported (EMCY 0x8210); the next good one clears it.
+    length_error: bool,
+}
+
+/// What an out_of_box device has beyond the convenient one: its dictionary, its SDO server
+/// and its PDO state. Boxed and built once in [`Emulator::new`].
+#[derive(Debug, Clone)]
+struct Strict {
+    od: ObjectDictionary,
+    /// `None` only while a request is being answered (it is moved out to borrow the device).
+    sdo: Option<SdoServer>,
+    pdo: PdoRuntime,
+    /// Increments added to the plant's encoder reading, random from the seed.
+    offset_counts: i64,
+}
+
+impl Strict {
+    fn new(eds: &Eds, node: NodeId, offset_counts: i64) -> Result<Self, String> {
+        let od = ObjectDictionary::from_eds(eds, node.get()).map_err(|e| e.to_string())?;
+        Ok(Self { od, sdo: Some(SdoServer::new(node)), pdo: PdoRuntime::default(), offset_counts })
+    }
+
+    /// NMT reset node (everything) or reset communication (0x1000..=0x1FFF) back to defaults.
+    fn reset(&mut self, cmd: NmtCommand, node: NodeId) {
+        match cmd {
+            NmtCommand::ResetNode => self.od.reset(0x0000..=0xFFFF),
+            NmtCommand::ResetCommunication => self.od.reset(0x1000..=0x1FFF),
+            _ => return,
+        }
+        self.sdo = Some(SdoServer::new(node));
+        self.pdo = PdoRuntime::default();
+    }
+
+    /// At a SYNC: each valid TPDO that its transmission type makes due, from the current values.
+    fn send_tpdos(&mut self, out: &mut impl FnMut(Frame)) {
+        for n in 1..=PDOS as u16 {
+            let i = usize::from(n - 1);
+            let Some(frame) = self.od.tpdo_frame(n) else {
+                self.pdo.syncs[i] = 0;
+                continue;
+            };
+            let due = match self.od.transmission_type(PdoKind::Tpdo, n) {
+                0 => self.pdo.last_sent[i] != Some(frame),
+                tt @ 1..=240 => {
+                    self.pdo.syncs[i] = self.pdo.syncs[i].saturating_add(1);
+                    let due = self.pdo.syncs[i] >= tt;
+                    if due {
+                        self.pdo.syncs[i] = 0;
+                    }
+                    due
+                }
+                // 254/255: event-driven, which the emulator does not model; never sent.
+                _ => false,
+            };
+            if due {
+                self.pdo.last_sent[i] = Some(frame);
+                out(frame);
+            }
+        }
+    }
+
+    /// The RPDO number whose valid COB-ID is `id`.
+    fn rpdo_for(&self, id: u16) -> Option<u16> {
+        (1..=PDOS as u16).find(|&n| self.od.pdo_cob_id(PdoKind::Rpdo, n) == Some(id))
+    }
+}
+
+/// Smallest fraction p/q (q <= 1000) equal to `ratio` within 1e-9, else ratio*1000/1000, for
+/// 0x6091's two UNSIGNED32 revolutions.
+fn fraction(ratio: f64) -> (u64, u64) {
+    for q in 1..=1000u64 {
+        let p = (ratio * q as f64).round();
+        if (p / q as f64 - ratio).abs() < 1e-9 && p >= 1.0 && p <= f64::from(u32::MAX) {
+            // p is a whole number in 1..=u32::MAX.
+            return (p as u64, q);
+        }
+    }
+    (((ratio * 1000.0).round().clamp(1.0, f64::from(u32::MAX))) as u64, 1000)
+}
 
 #[derive(Debug, Clone)]
 struct Device {
@@ -64,6 +184,8 @@ struct EmulatedDrive {
     consumer_tripped: bool,
     abort_option: i16,
     error_code: u16,
+    /// The out_of_box dictionary and PDOs; `None` in the convenient profile.
+    strict: Option<Box<Strict>>,
 }
 
 /// A fault the emulator was told to raise.
@@ -80,6 +202,9 @@ pub struct Emulator {
     drives: Vec<EmulatedDrive>,
     encoder: Device,
     encoder_cpr: u32,
+    /// The out_of_box encoder's dictionary and PDOs; `None` in the convenient profile.
+    encoder_strict: Option<Box<Strict>>,
+    profile: Profile,
     time_ns: u64,
     started: bool,
     /// Faults in force, each with its end time (None = until cleared).
@@ -124,15 +249,38 @@ impl Emulator {
     pub fn new(cfg: &PlantConfig) -> Result<Self, String> {
         let plant = Plant::new(cfg.params.clone(), cfg.seed);
         let bad = |id: u8| format!("plant: node id {id} is out of range 1..=127");
+        let out_of_box = cfg.profile == Profile::OutOfBox;
+        let heartbeat_ms = if out_of_box { 0 } else { cfg.heartbeat_ms };
+        let (drive_eds, encoder_eds) = if out_of_box {
+            let parse = |text, name| Eds::parse(text, name).map_err(|e| e.to_string());
+            (
+                Some(parse(DRIVE_EDS, "config/eds/tandem-sim-drive.eds")?),
+                Some(parse(ENCODER_EDS, "config/eds/tandem-sim-encoder.eds")?),
+            )
+        } else {
+            (None, None)
+        };
+        // A stream of its own, so the plant's and the faults' random choices stay as they were.
+        let mut unbox = SplitMix64::new(cfg.seed ^ 0x0B0C_5EED_0FF5_E700);
         let drives = cfg
             .drives
             .iter()
             .enumerate()
             .map(|(index, d)| {
                 let node = NodeId::new(d.node_id).map_err(|_| bad(d.node_id))?;
+                let strict = match &drive_eds {
+                    Some(eds) => {
+                        // Within +/-2^24 increments, so 0x6064 stays far from wrapping.
+                        let offset = (unbox.next_u64() % (1 << 25)) as i64 - (1 << 24);
+                        let serial = unbox.next_u64() as u32;
+                        Some(Box::new(strict_drive(eds, d, node, serial, offset)?))
+                    }
+                    None => None,
+                };
                 Ok(EmulatedDrive {
                     index,
-                    dev: Device::new(node, cfg.heartbeat_ms),
+                    strict,
+                    dev: Device::new(node, heartbeat_ms),
                     spec: d.clone(),
                     sm: DriveStateMachine::new(),
                     mode: cia402::MODE_NONE,
@@ -148,11 +296,26 @@ impl Emulator {
             })
             .collect::<Result<Vec<_>, String>>()?;
         let encoder_node = NodeId::new(cfg.encoder_node_id).map_err(|_| bad(cfg.encoder_node_id))?;
+        let encoder_cpr = cfg.params.output.encoder_counts_per_rev;
+        let encoder_strict = match &encoder_eds {
+            Some(eds) => {
+                let offset = (unbox.next_u64() % u64::from(encoder_cpr)) as i64;
+                let mut s = Strict::new(eds, encoder_node, offset)?;
+                let cpr = u64::from(encoder_cpr);
+                s.od.set_default(od::ENCODER_UNITS_PER_REV, 0, cpr);
+                s.od.set_default(od::ENCODER_TOTAL_RANGE, 0, cpr);
+                s.od.set_default(od::IDENTITY, IDENTITY_SERIAL, unbox.next_u64() & 0xFFFF_FFFF);
+                Some(Box::new(s))
+            }
+            None => None,
+        };
         Ok(Self {
             plant,
             drives,
-            encoder: Device::new(encoder_node, cfg.heartbeat_ms),
-            encoder_cpr: cfg.params.output.encoder_counts_per_rev,
+            encoder: Device::new(encoder_node, heartbeat_ms),
+            encoder_cpr,
+            encoder_strict,
+            profile: cfg.profile,
             time_ns: 0,
             started: false,
             faults: Vec::with_capacity(MAX_FAULTS),
@@ -362,6 +525,31 @@ impl Emulator {
         self.time_ns
     }
 
+    /// How the devices came up.
+    pub fn profile(&self) -> Profile {
+        self.profile
+    }
+
+    /// Drive `i`'s object dictionary (out_of_box only).
+    pub fn drive_od(&self, i: usize) -> Option<&ObjectDictionary> {
+        self.drives.get(i)?.strict.as_deref().map(|s| &s.od)
+    }
+
+    /// The output encoder's object dictionary (out_of_box only).
+    pub fn encoder_od(&self) -> Option<&ObjectDictionary> {
+        self.encoder_strict.as_deref().map(|s| &s.od)
+    }
+
+    /// Increments drive `i`'s encoder reads above the plant's count (out_of_box only).
+    pub fn drive_offset_counts(&self, i: usize) -> Option<i64> {
+        self.drives.get(i)?.strict.as_deref().map(|s| s.offset_counts)
+    }
+
+    /// Counts the output encoder reads above the plant's count (out_of_box only).
+    pub fn encoder_offset_counts(&self) -> Option<i64> {
+        self.encoder_strict.as_deref().map(|s| s.offset_counts)
+    }
+
     /// CiA 402 state of drive `i`.
     pub fn drive_state(&self, i: usize) -> Option<cia402::State402> {
         self.drives.get(i).map(|d| d.sm.state())
@@ -453,18 +641,48 @@ impl Emulator {
                     }
                     if target == 0 || target == self.encoder.node.get() {
                         nmt_device(&mut self.encoder, cmd, now, out);
+                        if let Some(s) = self.encoder_strict.as_deref_mut() {
+                            s.reset(cmd, self.encoder.node);
+                            // 0x1017 is back to its default (0: no heartbeat).
+                            self.encoder.heartbeat_ms = s.od.get(od::HEARTBEAT_PRODUCER, 0) as u16;
+                            if self.encoder.nmt != NmtState::Operational {
+                                s.pdo = PdoRuntime { last_sent: s.pdo.last_sent, ..PdoRuntime::default() };
+                            }
+                        }
                     }
                 }
             }
             CobKind::Sync if cia301::decode_sync(payload).is_ok() => {
                 self.on_sync(out);
             }
-            CobKind::Rpdo { n: 1, node } => {
-                if let Some(d) = self.drives.iter_mut().find(|d| d.dev.node.get() == node)
-                    && d.dev.nmt == NmtState::Operational
-                    && let Ok(r) = DriveRpdo::decode(payload)
-                {
-                    d.pending = Some(r);
+            CobKind::SdoRx(node) if self.profile == Profile::OutOfBox => {
+                let now = self.time_ns;
+                if let Some(i) = self.drive_index(node) {
+                    let counts = self.actuator_counts(i);
+                    let d = &mut self.drives[i];
+                    if d.dev.nmt == NmtState::Stopped {
+                        return;
+                    }
+                    refresh_drive(d, counts, &self.plant);
+                    let Some(mut server) = d.strict.as_deref_mut().and_then(|s| s.sdo.take()) else { return };
+                    let answer = server.on_request(payload, &mut DriveAccess { d: &mut *d, now_ns: now });
+                    if let Some(s) = d.strict.as_deref_mut() {
+                        s.sdo = Some(server);
+                    }
+                    if let Some(f) = answer {
+                        out(f);
+                    }
+                } else if node == self.encoder.node.get() && self.encoder.nmt != NmtState::Stopped {
+                    let position = self.strict_encoder_position();
+                    let Some(s) = self.encoder_strict.as_deref_mut() else { return };
+                    s.od.set(od::ENCODER_POSITION, 0, u64::from(position));
+                    let Some(mut server) = s.sdo.take() else { return };
+                    let answer = server
+                        .on_request(payload, &mut EncoderAccess { s: &mut *s, dev: &mut self.encoder, now_ns: now });
+                    s.sdo = Some(server);
+                    if let Some(f) = answer {
+                        out(f);
+                    }
                 }
             }
             CobKind::SdoRx(node) => {
@@ -488,12 +706,102 @@ impl Emulator {
                     }
                 }
             }
+            CobKind::Rpdo { n: 1, node } if self.profile == Profile::Convenient => {
+                if let Some(d) = self.drives.iter_mut().find(|d| d.dev.node.get() == node)
+                    && d.dev.nmt == NmtState::Operational
+                    && let Ok(r) = DriveRpdo::decode(payload)
+                {
+                    d.pending = Some(r);
+                }
+            }
+            _ if self.profile == Profile::OutOfBox => self.strict_rpdo(frame, out),
             _ => {}
         }
         self.apply_torques();
     }
 
+    /// An out_of_box drive's RPDO, matched by its COB-ID as configured now.
+    fn strict_rpdo(&mut self, frame: &Frame, out: &mut impl FnMut(Frame)) {
+        let Some(id) = frame.standard_id() else { return };
+        let now = self.time_ns;
+        for d in &mut self.drives {
+            let Some(n) = d.strict.as_deref().and_then(|s| s.rpdo_for(id)) else { continue };
+            if d.dev.nmt != NmtState::Operational {
+                return;
+            }
+            let Some(s) = d.strict.as_deref_mut() else { return };
+            let need = s.od.pdo_len(PdoKind::Rpdo, n);
+            if need == 0 {
+                return;
+            }
+            if frame.payload().len() < need {
+                // CiA 301: a PDO shorter than its mapping is not processed; EMCY 0x8210 once.
+                if !s.pdo.length_error {
+                    s.pdo.length_error = true;
+                    out(cia301::encode_emcy(d.dev.node, &Emcy::new(emcy_codes::PDO_LENGTH, 0x10)));
+                }
+                return;
+            }
+            s.pdo.length_error = false;
+            if s.od.transmission_type(PdoKind::Rpdo, n) <= 240 {
+                if let Some(slot) = s.pdo.pending.get_mut(usize::from(n - 1)) {
+                    *slot = Some(*frame);
+                }
+            } else {
+                apply_rpdo(d, n, frame.payload(), now);
+            }
+            return;
+        }
+    }
+
+    fn strict_sync(&mut self, out: &mut impl FnMut(Frame)) {
+        let now = self.time_ns;
+        for i in 0..self.drives.len() {
+            if self.drives[i].dev.nmt != NmtState::Operational {
+                continue;
+            }
+            let counts = self.actuator_counts(i);
+            let d = &mut self.drives[i];
+            for n in 1..=PDOS as u16 {
+                let pending = d.strict.as_deref_mut().and_then(|s| s.pdo.pending.get_mut(usize::from(n - 1))?.take());
+                if let Some(f) = pending {
+                    apply_rpdo(d, n, f.payload(), now);
+                }
+            }
+            refresh_drive(d, counts, &self.plant);
+            if let Some(s) = d.strict.as_deref_mut() {
+                s.send_tpdos(out);
+            }
+        }
+        self.apply_torques();
+        if self.encoder.nmt == NmtState::Operational {
+            let position = self.strict_encoder_position();
+            if let Some(s) = self.encoder_strict.as_deref_mut() {
+                s.od.set(od::ENCODER_POSITION, 0, u64::from(position));
+                s.send_tpdos(out);
+            }
+        }
+    }
+
+    /// The out_of_box encoder's 0x6004: the plant's reading plus its offset, in 0..cpr, counting
+    /// down instead when 0x6000 bit 0 (code sequence) is set.
+    fn strict_encoder_position(&self) -> u32 {
+        let Some(s) = self.encoder_strict.as_deref() else { return 0 };
+        let cpr = i64::from(self.encoder_cpr);
+        let counts = self.frozen_output.unwrap_or_else(|| self.plant.output_encoder_counts());
+        let mut p = (counts + s.offset_counts).rem_euclid(cpr);
+        if s.od.get(od::ENCODER_OPERATING_PARAMETERS, 0) & 1 != 0 {
+            p = (cpr - p) % cpr;
+        }
+        // 0 <= p < cpr <= u32::MAX.
+        p as u32
+    }
+
     fn on_sync(&mut self, out: &mut impl FnMut(Frame)) {
+        if self.profile == Profile::OutOfBox {
+            self.strict_sync(out);
+            return;
+        }
         for i in 0..self.drives.len() {
             let d = &mut self.drives[i];
             if d.dev.nmt != NmtState::Operational {
@@ -590,6 +898,188 @@ fn nmt_drive(d: &mut EmulatedDrive, cmd: NmtCommand, now: u64, out: &mut impl Fn
         d.last_master_hb_ns = None;
         d.consumer_tripped = false;
         d.error_code = 0;
+    }
+    let node = d.dev.node;
+    if let Some(s) = d.strict.as_deref_mut() {
+        s.reset(cmd, node);
+        if d.dev.nmt != NmtState::Operational {
+            s.pdo.pending = [None; PDOS];
+        }
+        if cmd == NmtCommand::ResetCommunication {
+            // 0x1016 is a communication object: its reset disarms the consumer.
+            d.consumer = None;
+            d.last_master_hb_ns = None;
+            d.consumer_tripped = false;
+        }
+        // Mirror the reset dictionary: 0x1017 = 0 (no heartbeat), 0x6007, 0x6072 as shipped.
+        d.dev.heartbeat_ms = s.od.get(od::HEARTBEAT_PRODUCER, 0) as u16;
+        if cmd == NmtCommand::ResetNode {
+            d.abort_option = s.od.get_signed(od::ABORT_CONNECTION, 0) as i16;
+            d.max_torque_permille = s.od.get(od::MAX_TORQUE, 0) as u16;
+        }
+    }
+}
+
+/// An out_of_box drive as its EDS ships, with what the config knows about this one.
+fn strict_drive(eds: &Eds, spec: &DriveSpec, node: NodeId, serial: u32, offset: i64) -> Result<Strict, String> {
+    let mut s = Strict::new(eds, node, offset)?;
+    let (motor_revs, shaft_revs) = fraction(spec.gear_ratio);
+    let o = &mut s.od;
+    o.set_default(od::POSITION_ENCODER_RESOLUTION, 1, u64::from(spec.encoder_counts_per_rev));
+    o.set_default(od::POSITION_ENCODER_RESOLUTION, 2, 1);
+    o.set_default(GEAR_RATIO, 1, motor_revs);
+    o.set_default(GEAR_RATIO, 2, shaft_revs);
+    o.set_default(od::RATED_TORQUE, 0, (spec.rated_torque_nm * 1000.0).round().max(0.0) as u64);
+    o.set_default(od::MAX_TORQUE, 0, u64::from(spec.max_torque_permille));
+    o.set_default(od::IDENTITY, IDENTITY_SERIAL, u64::from(serial));
+    Ok(s)
+}
+
+/// 0x6064 from increments: increments / position factor, where position factor =
+/// (0x608F:1 / 0x608F:2) * (0x6091:1 / 0x6091:2) / (0x6092:1 / 0x6092:2) increments per user
+/// unit (CiA 402's factor group, as e.g. Kollmorgen's S300/S700 CANopen manual, object 6093h,
+/// and TR-Electronic's MP-200 manual §5.8 state it). Rounded towards minus infinity.
+fn user_position(o: &ObjectDictionary, increments: i64) -> i64 {
+    let g = |i, s| i128::from(o.get(i, s));
+    let num = i128::from(increments) * g(od::POSITION_ENCODER_RESOLUTION, 2) * g(GEAR_RATIO, 2) * g(FEED_CONSTANT, 1);
+    let den = g(od::POSITION_ENCODER_RESOLUTION, 1) * g(GEAR_RATIO, 1) * g(FEED_CONSTANT, 2);
+    if den == 0 {
+        return increments;
+    }
+    num.div_euclid(den).clamp(i128::from(i64::MIN), i128::from(i64::MAX)) as i64
+}
+
+/// Put the live values into an out_of_box drive's dictionary before it is read (SDO) or sent
+/// (TPDO): the dictionary is the drive's process image.
+fn refresh_drive(d: &mut EmulatedDrive, counts: i64, plant: &Plant) {
+    let statusword = d.sm.statusword().0;
+    let fault = d.sm.state().is_fault();
+    let torque = torque_actual(d, plant.torque(d.index));
+    let velocity_rad_s = plant.actuator_velocity_rad_s(d.index);
+    let (mode, error_code) = (d.mode, d.error_code);
+    let Some(s) = d.strict.as_deref_mut() else { return };
+    let increments = counts + s.offset_counts;
+    let user = user_position(&s.od, increments);
+    let o = &mut s.od;
+    // The velocity's user unit is the position's per second: feed per shaft revolution.
+    let feed = o.get(FEED_CONSTANT, 1) as f64 / (o.get(FEED_CONSTANT, 2).max(1)) as f64;
+    let velocity = (velocity_rad_s / TAU * feed).round().clamp(f64::from(i32::MIN), f64::from(i32::MAX)) as i32;
+    o.set(od::STATUSWORD, 0, u64::from(statusword));
+    o.set(od::ERROR_REGISTER, 0, u64::from(fault));
+    o.set(od::ERROR_CODE, 0, u64::from(error_code));
+    o.set(od::MODES_DISPLAY, 0, u64::from(mode as u8));
+    o.set(POSITION_INTERNAL, 0, u64::from(wrap_i32(increments) as u32));
+    o.set(od::POSITION_ACTUAL, 0, u64::from(wrap_i32(user) as u32));
+    o.set(od::VELOCITY_ACTUAL, 0, u64::from(velocity as u32));
+    o.set(od::TORQUE_ACTUAL, 0, u64::from(torque.0 as u16));
+}
+
+/// The checks an out_of_box drive makes on values of its own objects, beyond CiA 301's.
+fn check_drive_value(d: &EmulatedDrive, index: u16, sub: u8, raw: u64) -> Result<(), SdoAbortCode> {
+    match (index, sub) {
+        (od::MODES_OF_OPERATION, 0) => {
+            // 0x6502 says CST only.
+            let m = raw as u8 as i8;
+            if m == cia402::MODE_CST || m == cia402::MODE_NONE { Ok(()) } else { Err(SdoAbortCode::INVALID_VALUE) }
+        }
+        (od::MAX_TORQUE, 0) if raw > u64::from(d.spec.max_torque_permille) => Err(SdoAbortCode::VALUE_TOO_HIGH),
+        (GEAR_RATIO | FEED_CONSTANT, 1 | 2) if raw == 0 => Err(SdoAbortCode::VALUE_TOO_LOW),
+        _ => Ok(()),
+    }
+}
+
+/// What a stored value does to the out_of_box drive (by SDO or RPDO).
+fn after_drive_write(d: &mut EmulatedDrive, index: u16, sub: u8, raw: u64, now_ns: u64) {
+    match (index, sub) {
+        (od::HEARTBEAT_PRODUCER, 0) => {
+            d.dev.heartbeat_ms = raw as u16;
+            d.dev.next_heartbeat_ns = now_ns + raw * 1_000_000;
+        }
+        (od::HEARTBEAT_CONSUMER, 1) => {
+            let (n, t) = od::parse_heartbeat_consumer_entry(raw as u32);
+            d.consumer = if t == 0 || n == 0 { None } else { Some((n, t)) };
+            d.last_master_hb_ns = None;
+            d.consumer_tripped = false;
+        }
+        (od::ABORT_CONNECTION, 0) => d.abort_option = raw as u16 as i16,
+        (od::MODES_OF_OPERATION, 0) => d.mode = raw as u8 as i8,
+        (od::MAX_TORQUE, 0) => d.max_torque_permille = raw as u16,
+        (od::CONTROLWORD, 0) => d.sm.on_controlword(raw as u16),
+        (od::TARGET_TORQUE, 0) => d.target_torque = PerMille(raw as u16 as i16),
+        _ => {}
+    }
+}
+
+/// Store an RPDO's mapped values; a value the drive refuses (a mode it lacks) is dropped.
+fn apply_rpdo(d: &mut EmulatedDrive, n: u16, payload: &[u8], now_ns: u64) {
+    let mut values = [(0u16, 0u8, 0u64); MAX_ENTRIES];
+    let count = match d.strict.as_deref() {
+        Some(s) => s.od.rpdo_values(n, payload, &mut values),
+        None => return,
+    };
+    for &(index, sub, raw) in values.iter().take(count) {
+        if check_drive_value(d, index, sub, raw).is_err() {
+            continue;
+        }
+        if let Some(s) = d.strict.as_deref_mut() {
+            s.od.set(index, sub, raw);
+        }
+        after_drive_write(d, index, sub, raw, now_ns);
+    }
+}
+
+/// The out_of_box drive's dictionary as its SDO server sees it.
+struct DriveAccess<'a> {
+    d: &'a mut EmulatedDrive,
+    now_ns: u64,
+}
+
+impl ObjectAccess for DriveAccess<'_> {
+    fn read(&mut self, index: u16, sub: u8, out: &mut SdoBuf) -> Result<(), SdoAbortCode> {
+        match self.d.strict.as_deref() {
+            Some(s) => s.od.read(index, sub, out),
+            None => Err(SdoAbortCode::NO_OBJECT_DICTIONARY),
+        }
+    }
+
+    fn write(&mut self, index: u16, sub: u8, value: &[u8]) -> Result<(), SdoAbortCode> {
+        let raw = match self.d.strict.as_deref() {
+            Some(s) => s.od.check_write(index, sub, value)?,
+            None => return Err(SdoAbortCode::NO_OBJECT_DICTIONARY),
+        };
+        check_drive_value(self.d, index, sub, raw)?;
+        if let Some(s) = self.d.strict.as_deref_mut() {
+            s.od.set(index, sub, raw);
+        }
+        after_drive_write(self.d, index, sub, raw, self.now_ns);
+        Ok(())
+    }
+}
+
+/// The out_of_box encoder's dictionary as its SDO server sees it.
+struct EncoderAccess<'a> {
+    s: &'a mut Strict,
+    dev: &'a mut Device,
+    now_ns: u64,
+}
+
+impl ObjectAccess for EncoderAccess<'_> {
+    fn read(&mut self, index: u16, sub: u8, out: &mut SdoBuf) -> Result<(), SdoAbortCode> {
+        self.s.od.read(index, sub, out)
+    }
+
+    fn write(&mut self, index: u16, sub: u8, value: &[u8]) -> Result<(), SdoAbortCode> {
+        let raw = self.s.od.check_write(index, sub, value)?;
+        // Only the code sequence (bit 0) of 0x6000 is emulated; scaling (bit 2) is not.
+        if index == od::ENCODER_OPERATING_PARAMETERS && raw & !1 != 0 {
+            return Err(SdoAbortCode::INVALID_VALUE);
+        }
+        self.s.od.set(index, sub, raw);
+        if (index, sub) == (od::HEARTBEAT_PRODUCER, 0) {
+            self.dev.heartbeat_ms = raw as u16;
+            self.dev.next_heartbeat_ns = self.now_ns + raw * 1_000_000;
+        }
+        Ok(())
     }
 }
 

@@ -13,7 +13,7 @@ use signal_hook::consts::{SIGINT, SIGTERM};
 use tandem_drivers::clock::monotonic_now_ns;
 use tandem_drivers::socketcan_bus::SocketCanBus;
 use tandem_drivers::{BusError, IdFilter};
-use tandem_sim::config::{PlantConfig, plant_from_file_text, render};
+use tandem_sim::config::{PlantConfig, Profile, plant_from_file_text, render};
 use tandem_sim::emulator::Emulator;
 use tandem_sim::realtime;
 
@@ -146,11 +146,15 @@ fn describe(cfg: &PlantConfig) -> String {
     let mut line = |text: String| {
         let _ = writeln!(s, "{text}");
     };
+    let heartbeat = match cfg.profile {
+        Profile::Convenient => format!("heartbeat {} ms", cfg.heartbeat_ms),
+        Profile::OutOfBox => "heartbeat off until 0x1017 is written".to_string(),
+    };
     line(format!(
-        "plant: seed {}, substep {:.0} us, heartbeat {} ms, initial position {:.3} deg",
+        "plant: profile {}, seed {}, substep {:.0} us, {heartbeat}, initial position {:.3} deg",
+        cfg.profile.name(),
         cfg.seed,
         p.substep_s * 1e6,
-        cfg.heartbeat_ms,
         p.initial_position_rad.to_degrees()
     ));
     for (d, a) in cfg.drives.iter().zip(&p.actuators) {

@@ -281,11 +281,7 @@ impl ObjectDictionary {
     /// An entry a master may put in a `kind` mapping: an object that exists, maps that way,
     /// and is mapped at its full size.
     fn check_entry(&self, kind: PdoKind, e: MapEntry) -> Result<(), SdoAbortCode> {
-        let s = self
-            .position(e.index, e.sub)
-            .ok()
-            .and_then(|p| self.slots.get(p))
-            .ok_or(SdoAbortCode::NOT_MAPPABLE)?;
+        let s = self.position(e.index, e.sub).ok().and_then(|p| self.slots.get(p)).ok_or(SdoAbortCode::NOT_MAPPABLE)?;
         if !s.can_map(kind) || s.bits() != u32::from(e.bits) {
             return Err(SdoAbortCode::NOT_MAPPABLE);
         }
