@@ -645,9 +645,6 @@ impl Emulator {
                             s.reset(cmd, self.encoder.node);
                             // 0x1017 is back to its default (0: no heartbeat).
                             self.encoder.heartbeat_ms = s.od.get(od::HEARTBEAT_PRODUCER, 0) as u16;
-                            if self.encoder.nmt != NmtState::Operational {
-                                s.pdo = PdoRuntime { last_sent: s.pdo.last_sent, ..PdoRuntime::default() };
-                            }
                         }
                     }
                 }

@@ -32,7 +32,7 @@ fn run(config: &str) -> String {
     let cfg = plant_from_file_text(config).unwrap();
     let mut emu = Emulator::new(&cfg).unwrap();
     let mut log = String::new();
-    let mut t_ns = 0u64;
+    let mut t_ns;
     let drives: Vec<u8> = cfg.drives.iter().map(|d| d.node_id).collect();
     let enc = cfg.encoder_node_id;
 
@@ -115,7 +115,7 @@ fn run(config: &str) -> String {
     send!(cia301::encode_nmt(NmtCommand::Start, None));
     let hb = cia301::encode_heartbeat(node(127), cia301::NmtState::Operational);
     let mut cycle = 0u64;
-    let mut step = |emu_cycle: u64| -> (u16, i16) {
+    let step = |emu_cycle: u64| -> (u16, i16) {
         let cw = match emu_cycle {
             0..=2 => 0x0006,
             3..=5 => 0x0007,
@@ -127,7 +127,7 @@ fn run(config: &str) -> String {
     for _ in 0..400 {
         cycle += 1;
         advance!(cycle * 1_000_000);
-        if cycle % 50 == 0 && cycle < 200 {
+        if cycle.is_multiple_of(50) && cycle < 200 {
             send!(hb);
         }
         send!(cia301::encode_sync(None));
