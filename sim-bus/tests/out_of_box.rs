@@ -530,3 +530,61 @@ fn profile_key_defaults_to_convenient_and_is_strict() {
     assert!(e.message.starts_with("plant.heartbeat_ms: only for profile = \"convenient\""), "{}", e.message);
     assert!(e.span.is_some());
 }
+
+#[test]
+fn same_seed_same_frames() {
+    let run = |seed| {
+        let mut rig = Rig::new(&out_of_box_config(seed));
+        for n in [1, 2] {
+            bring_up(&mut rig, n, cia402::MODE_CST);
+            enable(&mut rig, n);
+        }
+        for _ in 0..100 {
+            rig.cycle(&[torque_rpdo(1, 300), torque_rpdo(2, -300)]);
+        }
+        rig.log.iter().map(|(t, f)| format!("{t} {f:?}")).collect::<Vec<_>>()
+    };
+    assert_eq!(run(9), run(9));
+    assert_ne!(run(9), run(10), "serial numbers and offsets come from the seed");
+}
+
+mod fuzz {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn frame() -> impl Strategy<Value = Frame> {
+        let id = prop_oneof![
+            Just(0x000u16),
+            Just(0x080),
+            Just(0x201),
+            Just(0x301),
+            Just(0x601),
+            Just(0x602),
+            Just(0x60A),
+            Just(0x77F),
+            0u16..0x800,
+        ];
+        (id, proptest::collection::vec(any::<u8>(), 0..=8)).prop_map(|(id, data)| Frame::new(id, &data).unwrap())
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+
+        /// Whatever arrives (SDO segments out of order, NMT, odd RPDOs), an out_of_box plant
+        /// answers with well-formed frames or not at all, and never panics.
+        #[test]
+        fn any_frames_any_order(frames in proptest::collection::vec(frame(), 1..300)) {
+            let mut emu = Emulator::new(&out_of_box_config(1)).unwrap();
+            let mut t = 0;
+            for f in &frames {
+                t += 100_000;
+                emu.advance_to(t, &mut |r| assert!(r.payload().len() <= 8));
+                emu.on_frame(f, &mut |r| {
+                    if (0x581..=0x5FF).contains(&r.raw_id()) {
+                        assert_eq!(r.payload().len(), 8, "SDO answers are DLC 8: {r:?}");
+                    }
+                });
+            }
+        }
+    }
+}
