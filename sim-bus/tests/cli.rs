@@ -111,6 +111,31 @@ fn print_config_reads_the_given_file() {
 }
 
 #[test]
+fn print_config_names_the_profile() {
+    assert!(stdout(&sim(&["--print-config"])).contains("plant: profile convenient, seed 1,"));
+    let text = include_str!("../../config/sim.toml")
+        .replace("[plant]\nseed = 1\n", "[plant]\nprofile = \"out_of_box\"\nseed = 1\n")
+        .replace("heartbeat_ms = 100\n\n[plant.actuator]", "\n[plant.actuator]");
+    let path = config_file("unboxed.toml", &text);
+    let o = sim(&["--config", path.to_str().unwrap(), "--print-config"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stdout(&o).contains("plant: profile out_of_box, seed 1, substep 100 us, heartbeat off until 0x1017 is written"),
+        "{}",
+        stdout(&o)
+    );
+    // The convenient heartbeat with the strict profile: refused, with the line.
+    let both = text.replace("seed = 1\n", "seed = 1\nheartbeat_ms = 100\n");
+    let line = both.lines().position(|l| l == "heartbeat_ms = 100").unwrap() + 1;
+    let path = config_file("both.toml", &both);
+    let e = assert_one_line_error(&sim(&["--config", path.to_str().unwrap(), "--print-config"]));
+    assert!(
+        e.contains(&format!("both.toml:{line}:16: plant.heartbeat_ms: only for profile = \"convenient\"")),
+        "{e:?}"
+    );
+}
+
+#[test]
 fn a_config_without_plant_is_one_line() {
     let path = config_file("noplant.toml", "[daemon]\nperiod_us = 1000\n");
     let o = sim(&["--config", path.to_str().unwrap(), "--iface", "vcan0"]);
