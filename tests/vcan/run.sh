@@ -54,7 +54,7 @@ build() {
 }
 
 run_host() {
-  for t in candump cansend; do
+  for t in candump cansend canplayer; do
     command -v "$t" >/dev/null 2>&1 || fail "$t is missing (apt-get install can-utils)"
   done
   build
@@ -70,7 +70,8 @@ need_packages() {
   command -v qemu-system-x86_64 >/dev/null 2>&1 || missing+=(qemu-system-x86)
   compgen -G "/boot/vmlinuz-*" >/dev/null || missing+=(linux-image-amd64)
   [ -x /bin/busybox ] && file -L /bin/busybox 2>/dev/null | grep -q "statically linked" || missing+=(busybox-static)
-  command -v candump >/dev/null 2>&1 && command -v cansend >/dev/null 2>&1 || missing+=(can-utils)
+  command -v candump >/dev/null 2>&1 && command -v cansend >/dev/null 2>&1 && command -v canplayer >/dev/null 2>&1 ||
+    missing+=(can-utils)
   command -v cpio >/dev/null 2>&1 || missing+=(cpio)
   command -v file >/dev/null 2>&1 || missing+=(file)
   if [ ${#missing[@]} -gt 0 ]; then
@@ -127,6 +128,7 @@ pack_initramfs() {
   for b in "${BINS[@]}"; do cp "$BIN_DIR/$b" "$root/bin/"; done
   add_program "$(command -v candump)" "$root"
   add_program "$(command -v cansend)" "$root"
+  add_program "$(command -v canplayer)" "$root"
   # busybox-static has no chrt; util-linux's needs only libc.
   add_program "$(command -v chrt)" "$root"
   # can-dev before vcan (vcan depends on it), can before can-raw.

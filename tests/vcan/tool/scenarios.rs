@@ -157,10 +157,11 @@ pub fn run_all(env: &Env, only: &[String]) -> Checks {
             return c;
         }
     };
-    let runs: [(&str, RunFn); 7] = [
+    let runs: [(&str, RunFn); 8] = [
         ("socket", run_socket),
         ("term", run_term),
         ("to_bus", run_to_bus),
+        ("canplayer", run_canplayer),
         ("fault", run_fault),
         ("kill", run_kill),
         ("mode_single", |e, t, c| run_mode(e, t, c, "single")),
@@ -1329,6 +1330,93 @@ fn run_to_bus(env: &Env, _text: &str, c: &mut Checks) {
     };
     let r = if median_ok && span_ok { Ok(line) } else { Err(format!("timing not kept: {line}")) };
     c.judge("to_bus/timing", r, excuse);
+}
+
+/// can-utils on a recording: `tandem-replay --export candump` of the `term` run, played by
+/// can-utils' `canplayer` onto the quiet vcan0 (`-t`: back to back, the timing is `to_bus`'s
+/// check) while candump listens. The capture must equal the export frame for frame: identifier,
+/// flags, length and data, in order, error frames included (a raw socket sends them as
+/// written). So the export is a log the standard tools play, and what they play is what was
+/// recorded.
+fn run_canplayer(env: &Env, _text: &str, c: &mut Checks) {
+    let dir = env.work.join("canplayer");
+    let record = env.work.join("term").join("recording.mcap");
+    let export = dir.join("export.log");
+    let iface = "vcan0";
+    let mut want = Vec::new();
+    if !c.essential("canplayer/export", || {
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).map_err(|e| e.to_string())?;
+        let out = Command::new(env.bin_dir.join("tandem-replay"))
+            .arg(&record)
+            .args(["--quiet", "--iface", iface, "--export", "candump"])
+            .arg(&export)
+            .stdin(Stdio::null())
+            .output()
+            .map_err(|e| format!("cannot run tandem-replay: {e}"))?;
+        if !out.status.success() {
+            return Err(format!(
+                "tandem-replay --export candump {}: {} (the term run makes {})",
+                out.status,
+                String::from_utf8_lossy(&out.stderr).trim(),
+                record.display()
+            ));
+        }
+        let text = std::fs::read_to_string(&export).map_err(|e| format!("{}: {e}", export.display()))?;
+        want = crate::candump::parse(&text)?;
+        let errors = want.iter().filter(|w| w.frame.is_error()).count();
+        Ok(format!("{} lines ({errors} error frames) in {}", want.len(), export.display()))
+    }) {
+        return;
+    }
+    let mut capture = None;
+    c.essential("canplayer/play", || {
+        let cap =
+            capture.insert(start_capture(iface, ",0:0,#FFFFFFFF", &dir.join("candump.log"), &dir.join("candump.err"))?);
+        std::thread::sleep(Duration::from_millis(300));
+        let t0 = Instant::now();
+        let out = Command::new("canplayer")
+            .args(["-t", "-I"])
+            .arg(&export)
+            .stdin(Stdio::null())
+            .output()
+            .map_err(|e| format!("cannot run canplayer: {e}"));
+        let out = match out {
+            Ok(o) => o,
+            Err(e) => {
+                let _ = cap.child.kill();
+                return Err(e);
+            }
+        };
+        if !out.status.success() {
+            return Err(format!("canplayer {}: {}", out.status, String::from_utf8_lossy(&out.stderr).trim()));
+        }
+        Ok(format!("canplayer -t played {} frames in {:.2} s", want.len(), t0.elapsed().as_secs_f64()))
+    });
+    let Some(drained) = capture.map(Capture::drain) else { return };
+    c.check("canplayer/capture", || drained.as_ref().map(|d| d.detail.clone()).map_err(Clone::clone));
+    let Ok(drained) = drained else {
+        c.info("canplayer/wire", "not judged: the capture is incomplete (canplayer/capture failed)");
+        return;
+    };
+    c.check("canplayer/wire", || {
+        let wire = &drained.wire;
+        if let Some(i) = (0..wire.len().min(want.len())).find(|&i| wire[i].frame != want[i].frame) {
+            return Err(format!(
+                "frame {i}: {} on the wire, {} in the export",
+                show(&wire[i].frame),
+                show(&want[i].frame)
+            ));
+        }
+        if wire.len() != want.len() {
+            return Err(format!("{} frames on the wire, {} in the export", wire.len(), want.len()));
+        }
+        let errors = wire.iter().filter(|w| w.frame.is_error()).count();
+        Ok(format!(
+            "{} frames ({errors} error frames), the same identifiers, flags, lengths and data in the same order as the export",
+            wire.len()
+        ))
+    });
 }
 
 fn run_fault(env: &Env, text: &str, c: &mut Checks) {
