@@ -439,6 +439,20 @@ pub fn following_error(run: &Run, limit_rad: f64) -> Result<String, String> {
         if run.enabled_at.is_empty() {
             return Ok("the drives were never enabled: no cycle to supervise".into());
         }
+        // Enabled, then a fault in the first cycle or the one after, with no cycle record
+        // after that: the axis stopped before a setpoint could be compared with an output (a
+        // stalled VM gives control_stalled in the very first cycle).
+        let first = run.cycle_at(run.enabled_at[0]).unwrap_or(0);
+        if let Some(f) = (first..c.len().min(first + 2)).find_map(|k| run.fault_in(k))
+            && c.len() <= first + 2
+        {
+            return Ok(format!(
+                "the axis faulted ({} at {:.1} ms) in its first cycle after drives_enabled: no supervised cycle to \
+                 compare",
+                f.code,
+                run.ms(f.t_ns)
+            ));
+        }
         return Err(format!(
             "drives_enabled at {:.1} ms but no supervised cycle after it in the recording ({} cycles)",
             run.ms(run.enabled_at[0]),
@@ -693,6 +707,17 @@ mod tests {
         let l = an.lateness_between(mono0, mono0 + 6 * period, 0);
         assert_eq!((l.sync_gaps, l.sync_gap_max_ns), (1, 3 * period));
         assert!(!l.kept_period());
+    }
+
+    #[test]
+    fn a_fault_in_the_first_cycle_after_enabling_leaves_nothing_to_supervise_and_passes() {
+        // Enabled at 1000 ns (before cycle 0's record), faulted in cycle 0: no cycle pair.
+        let an = run(vec![cyc(0, "faulted", 0.0, 0.0)], &[(1_500, "control_stalled")]);
+        let r = following_error(&an, 0.5);
+        assert!(r.as_ref().is_ok_and(|d| d.contains("control_stalled")), "{r:?}");
+        // The same without the fault: records are missing, which is not a pass.
+        let an = run(vec![cyc(0, "enabled", 0.0, 0.0)], &[]);
+        assert!(following_error(&an, 0.5).is_err());
     }
 
     #[test]
