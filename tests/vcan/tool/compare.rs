@@ -81,6 +81,9 @@ pub struct Report {
     pub outside: usize,
     /// Wire frames after the last recorded one of their direction, for a killed daemon.
     pub after_cut: usize,
+    /// rx frames after the last one the daemon read, within [`UNDELIVERED_TAIL_NS`] before its
+    /// last frame: enqueued but not yet delivered to its socket when it stopped reading.
+    pub undelivered_tail: usize,
     pub rx_without_timestamp: usize,
     pub timestamp_mismatch: usize,
     /// Recorded frames whose identifier the kernel filters should have dropped.
@@ -121,6 +124,14 @@ impl Report {
         if self.after_cut > 0 {
             s.push_str(&format!(", {} after the last closed chunk", self.after_cut));
         }
+        if self.undelivered_tail > 0 {
+            s.push_str(&format!(
+                ", {} rx after the last one it read and within {} ms of its last frame (not yet delivered to its socket \
+                 when it stopped reading)",
+                self.undelivered_tail,
+                UNDELIVERED_TAIL_NS / 1_000_000
+            ));
+        }
         if self.extra_further_on > 0 {
             s.push_str(&format!(
                 "; {} of the extra have an equal frame further on the wire, past the {LOOKAHEAD}-frame lookahead",
@@ -134,6 +145,16 @@ impl Report {
         s
     }
 }
+
+/// How long before the daemon's last frame an rx frame on the wire may be one its socket never
+/// got before the daemon stopped reading. candump's time stamp is taken when the kernel queues
+/// a frame for the network stack (netdev_tstamp_prequeue); the stack's softirq then delivers it
+/// to every socket, and in a loaded VM the real-time processes starve that softirq for tens of
+/// ms. At the end of a run, frames queued before the daemon's last read then reach its socket
+/// after it: seen as 3 heartbeats 35 ms before the daemon's last SYNC in a loaded run. The
+/// backlog is FIFO, so every rx frame before one the daemon did read must be in the recording;
+/// only the tail after its last read is excused, and only this close to its end.
+pub const UNDELIVERED_TAIL_NS: u64 = 300_000_000;
 
 /// Compares `wire` (already cut at the end of the scenario) with the recorded frames.
 pub fn compare(ids: &AxisIds, wire: &[WireFrame], recorded: &[RecordedFrame], ending: Ending) -> Report {
@@ -231,6 +252,7 @@ pub fn compare(ids: &AxisIds, wire: &[WireFrame], recorded: &[RecordedFrame], en
                 }
             }
         }
+        let last_tx_ns = wire.get(last_tx).map_or(0, |w| w.t_ns);
         for (j, &pos) in positions.iter().enumerate() {
             if matched[j] {
                 continue;
@@ -242,6 +264,12 @@ pub fn compare(ids: &AxisIds, wire: &[WireFrame], recorded: &[RecordedFrame], en
                 r.after_cut += 1;
             } else if rx && ending == Ending::Finished && pos > last_tx {
                 r.outside += 1;
+            } else if rx
+                && ending == Ending::Finished
+                && last_match.is_some_and(|m| j > m)
+                && last_tx_ns.saturating_sub(wire[pos].t_ns) <= UNDELIVERED_TAIL_NS
+            {
+                r.undelivered_tail += 1;
             } else {
                 r.missing += 1;
                 r.first_missing = Some(r.first_missing.map_or(pos, |m| m.min(pos)));
@@ -360,6 +388,35 @@ mod tests {
         recorded.push(rec(&wire[3], Direction::Rx));
         let r = compare(&ids(), &wire, &recorded, Ending::Finished);
         assert_eq!((r.extra, r.recorded_other), (1, 1), "{r:?}");
+    }
+
+    #[test]
+    fn only_rx_after_the_last_read_and_close_to_the_end_is_an_undelivered_tail() {
+        let ids = ids();
+        let ms = 1000;
+        // SYNC, TPDO (read), a heartbeat 35 ms before the daemon's last SYNC: not read.
+        let wire = vec![
+            w(0, 0x080, &[]),
+            w(1, 0x181, &[0x27, 0, 1, 2, 3, 4, 5, 6]),
+            w(10 * ms, 0x701, &[5]),
+            w(45 * ms, 0x080, &[]),
+        ];
+        let recorded = vec![rec(&wire[0], Direction::Tx), rec(&wire[1], Direction::Rx), rec(&wire[3], Direction::Tx)];
+        let r = compare(&ids, &wire, &recorded, Ending::Finished);
+        assert!(r.ok() && r.undelivered_tail == 1, "{r:?}");
+        assert!(r.line().contains("1 rx after the last one it read"), "{}", r.line());
+        // The same heartbeat 400 ms before the end: the daemon stopped reading too early.
+        let mut late = wire.clone();
+        late[3].t_ns = 410 * ms * 1000;
+        let recorded = vec![rec(&late[0], Direction::Tx), rec(&late[1], Direction::Rx), rec(&late[3], Direction::Tx)];
+        let r = compare(&ids, &late, &recorded, Ending::Finished);
+        assert_eq!((r.missing, r.undelivered_tail), (1, 0), "{r:?}");
+        // A heartbeat before a frame the daemon did read is never excused.
+        let mid =
+            vec![w(0, 0x080, &[]), w(1, 0x701, &[5]), w(2, 0x181, &[0x27, 0, 1, 2, 3, 4, 5, 6]), w(3, 0x080, &[])];
+        let recorded = vec![rec(&mid[0], Direction::Tx), rec(&mid[2], Direction::Rx), rec(&mid[3], Direction::Tx)];
+        let r = compare(&ids, &mid, &recorded, Ending::Finished);
+        assert_eq!((r.missing, r.undelivered_tail), (1, 0), "{r:?}");
     }
 
     #[test]
