@@ -349,7 +349,7 @@ pub struct Eds {
     pub origin: String,
     pub file_info: FileInfo,
     pub device_info: DeviceInfo,
-    /// DCF [DeviceComissioning] NodeID.
+    /// DCF `[DeviceComissioning]` NodeID.
     pub node_id: Option<u8>,
     pub mandatory_objects: Vec<u16>,
     pub optional_objects: Vec<u16>,

@@ -72,7 +72,7 @@ impl ApiLog {
 /// The control thread's end of the recorder: push records, never wait.
 ///
 /// The last [`reserve`](Self::reserve) slots of the ring are kept for the rare records a user
-/// diagnoses with ([`is_rare`]: events, commands, refused sends, error frames, EMCY, SDO, NMT
+/// diagnoses with (`is_rare`: events, commands, refused sends, error frames, EMCY, SDO, NMT
 /// and heartbeat frames): when the recorder thread falls behind (a starved CPU), the ring fills
 /// with the bulk of SYNCs, PDOs and cycle records, and those are dropped first. Seen in the
 /// loaded vcan VM: 114,492 records dropped, among them the one error frame of the run and its
