@@ -428,3 +428,46 @@ fn a_second_shutdown_sends_nothing_but_disable_voltage() {
         eprintln!("second shutdown after {first:?}: {rpdos} RPDOs, all Disable voltage at 0 torque");
     }
 }
+
+/// Whenever a fault comes, every RPDO after it is Disable voltage with exactly zero torque: in
+/// particular just after the enable ramp, while the offset the slew limit left behind is still
+/// fading (`Transitions::limit` added that offset to every controlword, Disable voltage
+/// included; seen in a loaded vcan run as 53 RPDOs after an overspeed fault that were not).
+#[test]
+fn every_rpdo_after_a_fault_has_zero_torque_even_while_the_release_offset_fades() {
+    use tandem_daemon::telemetry::{Direction, EventKind, Record};
+    use tandem_drivers::cia402::{Controlword, DriveRpdo};
+    let cfg = config_with_mode(Mode::PreloadBias);
+    let mut worst = 0i16;
+    for k in [0u64, 1, 2, 3, 5, 8, 12, 20, 40, 80] {
+        let (sink, mut records) = recording::memory_sink(1 << 16);
+        let mut r = embedded::runner(&cfg, StepClock::new(), Some(7)).unwrap().with_recorder(sink);
+        r.bring_up().unwrap();
+        assert!(r.set_target(12f64.to_radians()));
+        run(&mut r, k);
+        r.sim_mut().inject(Fault::node(1, FaultKind::Emcy { code: 0x2310 }));
+        run(&mut r, 30);
+        let mut after_fault = false;
+        let mut rpdos = 0;
+        while let Ok(rec) = records.pop() {
+            match rec {
+                Record::Event(e) if matches!(e.kind, EventKind::Fault { .. }) => after_fault = true,
+                Record::Frame(f)
+                    if after_fault && f.direction == Direction::Tx && (0x201..=0x202).contains(&f.frame.id) =>
+                {
+                    let p = DriveRpdo::decode(f.frame.payload()).unwrap();
+                    worst = worst.max(p.target_torque.0.abs());
+                    assert_eq!(
+                        (p.controlword, p.target_torque.0),
+                        (Controlword::DISABLE_VOLTAGE.0, 0),
+                        "fault {k} cycles after enabling: an RPDO after it"
+                    );
+                    rpdos += 1;
+                }
+                _ => {}
+            }
+        }
+        assert!(after_fault && rpdos >= 40, "fault {k} cycles after enabling: {rpdos} RPDOs after it");
+    }
+    assert_eq!(worst, 0);
+}

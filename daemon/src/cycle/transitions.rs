@@ -238,8 +238,11 @@ impl Transitions {
             let last = self.last_cmd_nm[i];
             let torque_nm = wanted_nm.clamp(last - max_step, last + max_step);
             (torque_nm, (wanted_nm - torque_nm).abs() > 0.0)
-        } else {
+        } else if cw == Controlword::ENABLE_OPERATION {
             (wanted_nm + self.transfer_nm[i], false)
+        } else {
+            // Disable voltage, a lost member, the enable sequence: no torque rides on these.
+            (wanted_nm, false)
         }
     }
 
@@ -359,6 +362,26 @@ mod tests {
         assert_eq!(t.limit(0, EN, 4.0), (2.0, false));
         t.end_cycle(true, false, false, &law_nm(16.0), carrying());
         assert_eq!(t.limit(0, EN, 4.0), (3.0, false));
+    }
+
+    /// The offset a release leaves fades only into enabled torque: a drive sent anything but
+    /// Enable operation (Disable voltage after a fault, a lost member, the enable sequence)
+    /// gets exactly the torque asked for, zero. Before, the offset was added to every
+    /// controlword, so the Disable voltage RPDOs right after a fault carried it (a loaded vcan
+    /// run: 53 of them after an overspeed fault).
+    #[test]
+    fn the_release_offset_never_rides_on_a_disable() {
+        let mut t = Transitions::new(2, 0.25, limits(4.0));
+        t.drives_enabled();
+        t.sent(0, EN, 1.0);
+        t.advance_ramp(&mut law());
+        t.end_cycle(true, false, false, &law_nm(16.0), carrying());
+        // The offset is there for Enable operation...
+        assert_eq!(t.limit(0, EN, 4.0), (2.0, false));
+        // ...and never for anything else.
+        for cw in [Controlword::DISABLE_VOLTAGE, Controlword::SHUTDOWN, Controlword::SWITCH_ON] {
+            assert_eq!(t.limit(0, cw, 0.0), (0.0, false), "{cw:?}");
+        }
     }
 
     #[test]

@@ -363,8 +363,12 @@ const STOP_TIMEOUT: Duration = Duration::from_secs(60);
 /// ends in one of them is judged only if the VM kept the period. `unexpected_state` is among
 /// them because an emulated drive leaves Operation enabled by itself when the daemon's RPDOs or
 /// heartbeats stop reaching it in time (0x6007, 0x1016): seen under load with 41 deadlines
-/// skipped in the 40 cycles before it; on a VM that kept time it is judged.
-const TIMING_FAULTS: [&str; 4] = ["tpdo_timeout", "encoder_timeout", "control_stalled", "unexpected_state"];
+/// skipped in the 40 cycles before it; on a VM that kept time it is judged. `overspeed` too:
+/// with TPDOs late and in bursts the loop runs on feedback cycles old, goes unstable and runs
+/// away, and overspeed is what stops it (a loaded run: 29 bursts in the 25 ms before one in the
+/// ramp-in); the torque-off check after it is judged whatever the VM did.
+const TIMING_FAULTS: [&str; 5] =
+    ["tpdo_timeout", "encoder_timeout", "control_stalled", "unexpected_state", "overspeed"];
 
 impl Run {
     /// candump, then tandem-sim, then tandemd, on `cfg_text` written into the run's folder.
