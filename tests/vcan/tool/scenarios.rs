@@ -1493,9 +1493,24 @@ fn torque_off_after_fault(cfg: &Config, rec: &Recording) -> Result<String, Strin
         .filter(|f| nodes.iter().any(|&n| f.frame.raw_id() == 0x200 + n))
         .collect();
     let cw_off = Controlword::DISABLE_VOLTAGE.0.to_le_bytes();
-    let bad = after.iter().filter(|f| f.frame.payload() != [cw_off[0], cw_off[1], 0, 0]).count();
-    if after.is_empty() || bad > 0 {
-        return Err(format!("{bad} of {} RPDOs after the fault are not Disable voltage with 0 torque", after.len()));
+    let bad: Vec<_> = after.iter().filter(|f| f.frame.payload() != [cw_off[0], cw_off[1], 0, 0]).collect();
+    if after.is_empty() || !bad.is_empty() {
+        // Which ones, for whoever reads the console (the VM's files are gone).
+        let shown: Vec<String> = bad
+            .iter()
+            .take(6)
+            .map(|f| format!("{} at +{:.1} ms", show(&f.frame), f.t_ns.saturating_sub(t_fault) as f64 * 1e-6))
+            .collect();
+        return Err(format!(
+            "{} of {} RPDOs after the fault are not Disable voltage with 0 torque: {}{}",
+            bad.len(),
+            after.len(),
+            shown.join(", "),
+            bad.last().map_or(String::new(), |f| format!(
+                "; the last at +{:.1} ms",
+                f.t_ns.saturating_sub(t_fault) as f64 * 1e-6
+            ))
+        ));
     }
     Ok(format!("all {} RPDOs after the fault: Disable voltage, torque 0", after.len()))
 }
