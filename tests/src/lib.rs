@@ -54,3 +54,30 @@ pub fn true_output_rad(r: &SimRunner) -> f64 {
 pub const COUNT_RAD: f64 = std::f64::consts::TAU / 131072.0;
 
 pub use skip::skip_or_fail;
+
+/// Runs `cmd` and returns its standard output; panics with both outputs if it fails.
+pub fn run_ok(cmd: &mut std::process::Command) -> String {
+    let out = cmd.output().unwrap_or_else(|e| panic!("cannot run {cmd:?}: {e}"));
+    let text = |b: &[u8]| String::from_utf8_lossy(b).into_owned();
+    assert!(out.status.success(), "{cmd:?}: {}\n{}\n{}", out.status, text(&out.stdout), text(&out.stderr));
+    text(&out.stdout)
+}
+
+/// The python of the virtualenv at `venv` with `pins` installed from PyPI, made (or remade
+/// when the pins changed) on first use. The tests that read our files with other projects'
+/// parsers (`mcap`, python-can) share it.
+pub fn python_venv(venv: &std::path::Path, pins: &[&str]) -> std::path::PathBuf {
+    use std::process::Command;
+    let py = venv.join("bin").join("python");
+    let stamp = venv.join("pins.txt");
+    let wanted = pins.join("\n");
+    if std::fs::read_to_string(&stamp).ok().as_deref() != Some(wanted.as_str()) {
+        let _ = std::fs::remove_dir_all(venv);
+        run_ok(Command::new("python3").args(["-m", "venv"]).arg(venv));
+        run_ok(Command::new(&py).args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check"]).args(pins));
+        if let Err(e) = std::fs::write(&stamp, wanted) {
+            panic!("{}: {e}", stamp.display());
+        }
+    }
+    py
+}

@@ -35,25 +35,12 @@ fn temp(name: &str) -> PathBuf {
 }
 
 fn run(cmd: &mut Command) -> String {
-    let out = cmd.output().unwrap_or_else(|e| panic!("cannot run {cmd:?}: {e}"));
-    let text = |b: &[u8]| String::from_utf8_lossy(b).into_owned();
-    assert!(out.status.success(), "{cmd:?}: {}\n{}\n{}", out.status, text(&out.stdout), text(&out.stderr));
-    text(&out.stdout)
+    tandem_tests::run_ok(cmd)
 }
 
 /// The virtualenv's python, with the pinned packages installed.
 fn python() -> PathBuf {
-    let venv = Path::new(env!("CARGO_TARGET_TMPDIR")).join("pyvenv-mcap");
-    let py = venv.join("bin").join("python");
-    let stamp = venv.join("pins.txt");
-    let pins = PYPI_PINS.join("\n");
-    if std::fs::read_to_string(&stamp).ok().as_deref() != Some(pins.as_str()) {
-        let _ = std::fs::remove_dir_all(&venv);
-        run(Command::new("python3").args(["-m", "venv"]).arg(&venv));
-        run(Command::new(&py).args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check"]).args(PYPI_PINS));
-        std::fs::write(&stamp, pins).unwrap();
-    }
-    py
+    tandem_tests::python_venv(&Path::new(env!("CARGO_TARGET_TMPDIR")).join("pyvenv-mcap"), &PYPI_PINS)
 }
 
 /// What the Python reader found in each file, in order.
