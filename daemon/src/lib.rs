@@ -16,3 +16,4 @@ pub mod embedded;
 pub mod recording;
 pub mod replay;
 pub mod telemetry;
+pub mod tuning;
