@@ -7,15 +7,12 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use serde_json::json;
-use tandem_proto::evaluate::{self as bench, Outcome, Positioning, Report, ReportStats, Trial};
+use tandem_proto::evaluate::{self as bench, Outcome, Positioning, Report, ReportStats, SETTLE_BAND_COUNTS, Trial};
 use tandem_proto::status::Status;
 use tandem_proto::{ApiError, Client};
 
 use crate::{EvaluateArgs, Failure, POLL_INTERVAL, TARGET_MATCH_RAD, counts_per_rev, fault_text, print_pretty};
 
-/// The error band, in output-encoder counts, within which the output counts as settled
-/// (as `tandem-calibrate evaluate`).
-const SETTLE_BAND_COUNTS: f64 = 3.0;
 /// Longest wait for a move to the start angle to finish its profile.
 const PROFILE_TIMEOUT: Duration = Duration::from_secs(30);
 
@@ -84,12 +81,13 @@ pub(crate) fn run(client: &mut Client, json_out: bool, a: &EvaluateArgs) -> Resu
                 let left = per * (trials.len() - done.len()) as f64;
                 let from = if t.start_rad < t.target_rad { "below" } else { "above" };
                 let line = format!(
-                    "[{}/{}] {:.3} deg from {from}: error {:+.4} deg ({:+.1} counts), settled in {:.2} s; {} left",
+                    "[{}/{}] {:.3} deg from {from}: error {:+.4} deg ({:+.1} counts), {} {:.3} s after the profile; {} left",
                     k + 1,
                     trials.len(),
                     t.target_rad.to_degrees(),
                     o.error_rad.to_degrees(),
                     o.error_rad / axis.count_rad,
+                    if o.settled { "settled" } else { "NOT settled" },
                     o.settle_s,
                     duration_text(left)
                 );
@@ -195,12 +193,17 @@ fn position(client: &mut Client, t: &Trial, a: &EvaluateArgs, axis: &Axis, quit:
     let what = format!("the move to {:.3} deg", t.target_rad.to_degrees());
     let target = client.move_to(t.target_rad)?;
     let mut t_cmd: Option<f64> = None;
+    let mut arrival_s: Option<f64> = None;
     let mut trace: Vec<(f64, f64)> = Vec::new();
     loop {
         let st = client.get_status()?;
         check_axis(&st, &what)?;
         let now = axis_s(&st);
         let elapsed = now - *t_cmd.get_or_insert(now);
+        // The profile has ended when the setpoint is the target.
+        if arrival_s.is_none() && st.setpoint_rad == st.target_position_rad {
+            arrival_s = Some(elapsed);
+        }
         trace.push((elapsed, st.output_position_rad));
         if elapsed >= a.settle_s.as_secs_f64() {
             break;
@@ -209,12 +212,12 @@ fn position(client: &mut Client, t: &Trial, a: &EvaluateArgs, axis: &Axis, quit:
     }
     let last = trace.last().map_or(f64::NAN, |p| p.1);
     let band = SETTLE_BAND_COUNTS * axis.count_rad;
-    // Settled from the first sample after the last one outside the band around the final reading.
-    let settle_s = match trace.iter().rposition(|p| (p.1 - last).abs() > band) {
-        Some(i) => trace.get(i + 1).map_or(trace[i].0, |p| p.0),
-        None => 0.0,
+    // From the end of the profile until the output stayed within the band around the target.
+    let (settle_s, settled) = match arrival_s {
+        Some(a) => bench::settle_time(&trace, a, target, band),
+        None => (trace.last().map_or(0.0, |p| p.0), false),
     };
-    Ok(Outcome { trial: Trial { start_rad: start, target_rad: target }, error_rad: last - target, settle_s })
+    Ok(Outcome { trial: Trial { start_rad: start, target_rad: target }, error_rad: last - target, settle_s, settled })
 }
 
 fn report(
@@ -265,14 +268,16 @@ fn report(
     if s.n > 0 {
         println!(
             "mean {:+.5} deg  variance {:.3e} deg^2  sd {:.5} deg ({:.2} counts)  max {:.5} deg  \
-             settle {:.2} s (max {:.2})",
+             settle after the profile p50 {:.3} s p95 {:.3} s max {:.3} s, {} not settled",
             s.mean_deg,
             s.var_deg2,
             s.sd_deg,
             s.sd_deg / count_deg,
             s.max_abs_deg,
-            s.settle_mean_s,
-            s.settle_max_s
+            s.settle_p50_s,
+            s.settle_p95_s,
+            s.settle_max_s,
+            s.unsettled
         );
         print!("{}", bench::histogram_text(done, 21, bench::histogram_range_deg(&s, count_deg)));
     }

@@ -18,8 +18,33 @@ pub struct Outcome {
     pub trial: Trial,
     /// Output minus target at the end of the window.
     pub error_rad: f64,
-    /// Time from the move command until the output stayed within 3 counts of its final reading.
+    /// Time from the end of the motion profile (the setpoint reached the target) until the
+    /// output encoder stayed within 3 counts of the target ([`settle_time`]); when it never
+    /// did, the time from the profile's end to the end of the window.
     pub settle_s: f64,
+    /// The output was within 3 counts of the target from `settle_s` to the end of the window.
+    pub settled: bool,
+}
+
+/// The band around the target within which the output counts as settled, in output-encoder
+/// counts.
+pub const SETTLE_BAND_COUNTS: f64 = 3.0;
+
+/// Settling of one positioning from its trace of `(time_s, output_rad)` samples: the time from
+/// `arrival_s` (the end of the motion profile) until the output stayed within `band_rad` of
+/// `target_rad` to the end of the trace, and whether it did. Samples before `arrival_s` do not
+/// count; an output already inside the band at the arrival, and staying there, settles in 0.
+/// One that is still outside at the last sample has not settled: its time is the whole span from
+/// the arrival to the end.
+pub fn settle_time(trace: &[(f64, f64)], arrival_s: f64, target_rad: f64, band_rad: f64) -> (f64, bool) {
+    let end = trace.last().map_or(arrival_s, |p| p.0);
+    match trace.iter().rposition(|p| p.0 >= arrival_s && (p.1 - target_rad).abs() > band_rad) {
+        None => (0.0, !trace.is_empty()),
+        Some(i) => match trace.get(i + 1) {
+            Some(next) => ((next.0 - arrival_s).max(0.0), true),
+            None => ((end - arrival_s).max(0.0), false),
+        },
+    }
 }
 
 /// SplitMix64, the generator of `tandem_drivers::rng` (a test keeps the two alike; this crate
@@ -64,6 +89,22 @@ pub struct Stats {
     pub max_abs_deg: f64,
     pub settle_mean_s: f64,
     pub settle_max_s: f64,
+    /// Median and 95th percentile of the settle times (nearest rank).
+    pub settle_p50_s: f64,
+    pub settle_p95_s: f64,
+    /// Positionings that had not settled when their window ended.
+    pub unsettled: usize,
+}
+
+/// The `q` quantile (0..=1) of `xs` by nearest rank; NaN for none.
+pub fn quantile(xs: &[f64], q: f64) -> f64 {
+    if xs.is_empty() {
+        return f64::NAN;
+    }
+    let mut v = xs.to_vec();
+    v.sort_by(f64::total_cmp);
+    let rank = (q.clamp(0.0, 1.0) * v.len() as f64).ceil().max(1.0) as usize;
+    v[rank.min(v.len()) - 1]
 }
 
 pub fn stats(outcomes: &[Outcome]) -> Stats {
@@ -74,6 +115,7 @@ pub fn stats(outcomes: &[Outcome]) -> Stats {
     let e: Vec<f64> = outcomes.iter().map(|o| o.error_rad.to_degrees()).collect();
     let mean = e.iter().sum::<f64>() / n as f64;
     let var = if n > 1 { e.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n as f64 - 1.0) } else { 0.0 };
+    let settle: Vec<f64> = outcomes.iter().map(|o| o.settle_s).collect();
     Stats {
         n,
         mean_deg: mean,
@@ -82,6 +124,9 @@ pub fn stats(outcomes: &[Outcome]) -> Stats {
         max_abs_deg: e.iter().fold(0.0f64, |m, x| m.max(x.abs())),
         settle_mean_s: outcomes.iter().map(|o| o.settle_s).sum::<f64>() / n as f64,
         settle_max_s: outcomes.iter().fold(0.0f64, |m, o| m.max(o.settle_s)),
+        settle_p50_s: quantile(&settle, 0.5),
+        settle_p95_s: quantile(&settle, 0.95),
+        unsettled: outcomes.iter().filter(|o| !o.settled).count(),
     }
 }
 
@@ -148,6 +193,13 @@ pub struct ReportStats {
     pub max_abs_deg: f64,
     pub settle_mean_s: f64,
     pub settle_max_s: f64,
+    /// Absent in reports written before settling was measured from the profile's end.
+    #[serde(default)]
+    pub settle_p50_s: f64,
+    #[serde(default)]
+    pub settle_p95_s: f64,
+    #[serde(default)]
+    pub unsettled: usize,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -158,6 +210,13 @@ pub struct Positioning {
     pub error_deg: f64,
     pub error_counts: f64,
     pub settle_s: f64,
+    /// Absent in reports written before settling was measured from the profile's end.
+    #[serde(default = "yes")]
+    pub settled: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 impl Positioning {
@@ -168,6 +227,7 @@ impl Positioning {
             error_deg: o.error_rad.to_degrees(),
             error_counts: o.error_rad / count_rad,
             settle_s: o.settle_s,
+            settled: o.settled,
         }
     }
 
@@ -177,6 +237,7 @@ impl Positioning {
             trial: Trial { start_rad: self.start_deg.to_radians(), target_rad: self.target_deg.to_radians() },
             error_rad: self.error_deg.to_radians(),
             settle_s: self.settle_s,
+            settled: self.settled,
         }
     }
 }
@@ -192,6 +253,9 @@ impl ReportStats {
             max_abs_deg: s.max_abs_deg,
             settle_mean_s: s.settle_mean_s,
             settle_max_s: s.settle_max_s,
+            settle_p50_s: s.settle_p50_s,
+            settle_p95_s: s.settle_p95_s,
+            unsettled: s.unsettled,
         }
     }
 }
@@ -226,11 +290,40 @@ mod tests {
     }
 
     #[test]
+    fn settling_counts_from_the_arrival_to_the_last_sample_outside_the_band() {
+        let trace = |ys: &[f64]| ys.iter().enumerate().map(|(k, y)| (k as f64 * 0.1, *y)).collect::<Vec<_>>();
+        // Outside before the arrival (0.2 s) does not count; inside from 0.3 s on.
+        assert_eq!(settle_time(&trace(&[5.0, 5.0, 5.0, 0.5, 0.0]), 0.2, 0.0, 1.0), (0.1 * 3.0 - 0.2, true));
+        // Inside at the arrival and after: 0.
+        assert_eq!(settle_time(&trace(&[5.0, 0.0, 0.0]), 0.1, 0.0, 1.0), (0.0, true));
+        // Back out after entering: the last exit counts.
+        let (t, ok) = settle_time(&trace(&[0.0, 0.0, 2.0, 0.0, 0.0]), 0.0, 0.0, 1.0);
+        assert!(ok && (t - 0.3).abs() < 1e-12, "{t}");
+        // Still outside at the end: not settled, the whole span.
+        let (t, ok) = settle_time(&trace(&[0.0, 2.0, 2.0]), 0.1, 0.0, 1.0);
+        assert!(!ok && (t - 0.1).abs() < 1e-12, "{t}");
+        // A band around the target, not around the final reading: a static error of 2 counts
+        // with a band of 1 never settles.
+        assert!(!settle_time(&trace(&[2.0, 2.0, 2.0]), 0.0, 0.0, 1.0).1);
+    }
+
+    #[test]
+    fn quantiles_by_nearest_rank() {
+        let xs: Vec<f64> = (1..=100).map(f64::from).collect();
+        assert_eq!(quantile(&xs, 0.5), 50.0);
+        assert_eq!(quantile(&xs, 0.95), 95.0);
+        assert_eq!(quantile(&xs, 1.0), 100.0);
+        assert_eq!(quantile(&[3.0], 0.95), 3.0);
+        assert!(quantile(&[], 0.5).is_nan());
+    }
+
+    #[test]
     fn stats_and_histogram() {
         let o = |e_deg: f64, settle_s: f64| Outcome {
             trial: Trial { start_rad: 0.0, target_rad: 0.0 },
             error_rad: e_deg.to_radians(),
             settle_s,
+            settled: settle_s < 3.0,
         };
         let set = [o(1.0, 1.0), o(-1.0, 3.0), o(3.0, 2.0)];
         let s = stats(&set);
@@ -239,6 +332,7 @@ mod tests {
         assert!((s.var_deg2 - 4.0).abs() < 1e-12);
         assert!((s.max_abs_deg - 3.0).abs() < 1e-12);
         assert_eq!((s.settle_mean_s, s.settle_max_s), (2.0, 3.0));
+        assert_eq!((s.settle_p50_s, s.settle_p95_s, s.unsettled), (2.0, 3.0, 1));
         assert_eq!(stats(&[]), Stats::default());
         let h = histogram_text(&set, 4, 2.0);
         assert_eq!(h.lines().count(), 5, "{h}");

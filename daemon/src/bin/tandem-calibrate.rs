@@ -309,15 +309,17 @@ fn calibrate(cfg: &Config, job: &JobParams, fit: &FitParams, seed: u64, jobs: us
 
 fn print_stats(name: &str, s: &Stats, count_deg: f64) {
     println!(
-        "{name:32} n {:4}  mean {:+.5} deg  var {:.3e} deg^2  sd {:.5} deg ({:.2} counts)  max {:.5} deg  settle {:.3} s (max {:.3})",
+        "{name:32} n {:4}  mean {:+.5} deg  var {:.3e} deg^2  sd {:.5} deg ({:.2} counts)  max {:.5} deg  settle p50 {:.3} p95 {:.3} max {:.3} s, {} unsettled",
         s.n,
         s.mean_deg,
         s.var_deg2,
         s.sd_deg,
         s.sd_deg / count_deg,
         s.max_abs_deg,
-        s.settle_mean_s,
-        s.settle_max_s
+        s.settle_p50_s,
+        s.settle_p95_s,
+        s.settle_max_s,
+        s.unsettled
     );
 }
 

@@ -16,7 +16,9 @@ use tandem_drivers::MemEndpoint;
 
 // The pure parts (trials, statistics, histogram) are shared with tandemctl, which cannot link
 // the daemon.
-pub use tandem_proto::evaluate::{Outcome, Stats, Trial, histogram_text, random_trials, stats};
+pub use tandem_proto::evaluate::{
+    Outcome, SETTLE_BAND_COUNTS, Stats, Trial, histogram_text, random_trials, settle_time, stats,
+};
 
 pub type SimRunner = Runner<MemEndpoint, StepClock, EmbeddedSim>;
 
@@ -104,7 +106,7 @@ pub fn run_trials(
     let mut r = runner(cfg, seed)?;
     r.set_calibration(table.cloned());
     let period_s = cfg.daemon.period_ns as f64 * 1e-9;
-    let band = 3.0 * cfg.output_count_rad();
+    let band = SETTLE_BAND_COUNTS * cfg.output_count_rad();
     let mut trace = Vec::with_capacity(window.settle_cycles as usize);
     let mut out = Vec::with_capacity(trials.len());
     for t in trials {
@@ -124,16 +126,26 @@ pub fn run_trials(
             return Err(format!("move to {:.3} deg refused: {:?}", t.target_rad.to_degrees(), r.last_fault()));
         }
         trace.clear();
-        for _ in 0..window.settle_cycles {
+        let mut arrival_s = None;
+        for k in 0..window.settle_cycles {
             r.run_cycle();
-            trace.push(r.output_position_rad());
+            let now = f64::from(k + 1) * period_s;
+            if arrival_s.is_none() && r.controller().profile().done() {
+                arrival_s = Some(now);
+            }
+            trace.push((now, r.output_position_rad()));
         }
-        let last = trace.last().copied().unwrap_or(f64::NAN);
-        let settled_at = trace.iter().rposition(|y| (y - last).abs() > band).map_or(0, |i| i + 1);
+        let end_s = f64::from(window.settle_cycles) * period_s;
+        let (settle_s, settled) = match arrival_s {
+            Some(a) => settle_time(&trace, a, t.target_rad, band),
+            // The profile never ended inside the window.
+            None => (end_s, false),
+        };
         out.push(Outcome {
             trial: *t,
             error_rad: r.sim().emulator().plant().output_position_rad() - t.target_rad,
-            settle_s: settled_at as f64 * period_s,
+            settle_s,
+            settled,
         });
     }
     if let Some(f) = r.last_fault() {
