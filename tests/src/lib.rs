@@ -37,6 +37,11 @@ pub fn convenient_sim_toml() -> String {
 /// A brought-up stepped runner on the default plant, with the table the config's
 /// `axis.calibration_file` names (if any) in force, as `tandemd` starts.
 pub fn stepped_runner(cfg: &Config, seed: u64) -> SimRunner {
+    // A tuning in the file is in force, as tandemd starts.
+    let cfg = &match tandem_daemon::calibration::file::tuned_configured(cfg) {
+        Ok(c) => c,
+        Err(e) => panic!("{e}"),
+    };
     let mut r = match embedded::runner(cfg, StepClock::new(), Some(seed)) {
         Ok(r) => r,
         Err(e) => panic!("runner: {e}"),

@@ -373,7 +373,7 @@ fn per_direction_delta_is_fitted_written_and_read_back() {
     let fit =
         FitParams { n_knots: 6, mlp: MlpParams { iterations: 500, ..MlpParams::default() }, ..FitParams::default() };
     let f = CalibrationFile::build_directional(&cfg, &JobParams::modest(), &below, &above, &fit, 0, 0.0).unwrap();
-    assert_eq!(f.format, 2);
+    assert_eq!(f.format, tandem_daemon::calibration::file::FORMAT);
     assert!(f.search.per_direction);
     for p in &f.points {
         // eps of least pooled spread, delta per direction and their mean.
@@ -425,12 +425,12 @@ fn format_1_files_still_load_and_cannot_carry_per_direction_delta() {
     let mut wild = good.clone();
     wild.points[4].delta_above_deg = Some(-3.0);
     let mut future = good.clone();
-    future.format = 3;
+    future.format = 4;
     for (name, f, want) in [
         ("v1", &as_v1, "has no per-direction delta"),
         ("half", &half, "come together"),
         ("wild", &wild, "per-direction delta -3 deg is out of range"),
-        ("future", &future, "format 3 is not supported"),
+        ("future", &future, "format 4 is not supported"),
     ] {
         let p = dir.join(format!("{name}.toml"));
         f.save(&p).unwrap();

@@ -16,14 +16,14 @@ use std::time::Duration;
 use clap::Parser;
 use tandem_daemon::api::{self, ApiLimits, ConfigView, Listen, ServerSettings};
 use tandem_daemon::calibration::Table;
-use tandem_daemon::calibration::file::load_configured;
+use tandem_daemon::calibration::file::{load_configured, tuned_configured};
 use tandem_daemon::calibration::service::{self as calibration, ControlSide};
 use tandem_daemon::config::service::{CONTROL_STACK_KIB, RealtimeConfig};
 use tandem_daemon::config::{Config, reload};
 use tandem_daemon::cycle::clock::{Clock, RealClock};
 use tandem_daemon::cycle::runner::{CoSim, NoSim, Runner};
 use tandem_daemon::recording::{self, RecordSink, Recorder, RecorderConfig};
-use tandem_daemon::telemetry::{Command, LiveParams, StatusSnapshot};
+use tandem_daemon::telemetry::{Command, StatusSnapshot};
 use tandem_drivers::CanBus;
 use tandem_drivers::socketcan_bus::SocketCanBus;
 
@@ -81,6 +81,9 @@ fn load(args: &Args) -> Result<(Config, Option<Table>), String> {
         None => Config::embedded(),
     }
     .map_err(|e| e.0)?;
+    // A tuning in the calibration file is in force from the start: its gains and eps replace
+    // the config's, and the recording carries the config that ran.
+    let cfg = tuned_configured(&cfg)?;
     let table = load_configured(&cfg)?;
     Ok((cfg, table))
 }
@@ -318,13 +321,7 @@ fn reload_config(args: &Args, in_force: &mut Config, reloads: &mut rtrb::Produce
                             return;
                         }
                     };
-                    let live = LiveParams {
-                        control: new.control,
-                        in_position_rad: new.axis.in_position_counts as f64 * new.output_count_rad(),
-                        following_error_limit_rad: new.supervision.following_error_limit_rad,
-                        torque_difference_limit_nm: new.supervision.torque_difference_limit_nm,
-                    };
-                    match reloads.push(Command::SetParams(live)) {
+                    match reloads.push(Command::SetParams(new.live_params())) {
                         Ok(()) => {
                             for line in &plan.apply {
                                 tracing::info!("SIGHUP: applied {line}");

@@ -74,6 +74,8 @@ pub fn variant(base: &Config, law: &Law) -> Result<Config, String> {
 /// A brought-up stepped runner on the config's plant, with the table its
 /// `axis.calibration_file` names (if any) in force.
 pub fn runner(cfg: &Config, seed: u64) -> Result<SimRunner, String> {
+    // The file's tuning, if any, is in force as in tandemd.
+    let cfg = &super::file::tuned_configured(cfg)?;
     let mut r = embedded::runner(cfg, StepClock::new(), Some(seed)).map_err(|e| e.to_string())?;
     r.set_calibration(super::file::load_configured(cfg)?);
     r.bring_up().map_err(|e| e.to_string())?;

@@ -8,7 +8,16 @@
 //! Format 2 adds, optionally, delta per approach direction (`delta_below_deg` / `delta_above_deg`
 //! at each point and their spline coefficients), measured by running the job once from below
 //! and once from above ([`CalibrationFile::build_directional`]). Format 1 files still load.
+//!
+//! Format 3 adds, optionally, `[tuning]` (issue 14): the model identification found
+//! ([`crate::tuning::model::PlantModel`], every figure with its uncertainty) and the eps and
+//! `[control]` gains chosen from it. A file may hold only that (`model = "tuning"`, written by
+//! `tandemctl calibrate --tune-only` / `tandem-calibrate tune`): its table is the tuned eps,
+//! constant over the range, with no delta feed-forward. Loading a file puts its gains in force
+//! over the config's `[control]` ([`apply_tuning`]): at startup in the config itself, live
+//! through the same parameter command a SIGHUP reload sends.
 
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
@@ -21,9 +30,11 @@ use crate::config::Config;
 use crate::telemetry::MAX_DRIVES;
 
 /// Format version written.
-pub const FORMAT: u32 = 2;
-/// Format versions read (1: no per-direction delta).
-pub const FORMATS_READ: [u32; 2] = [1, 2];
+pub const FORMAT: u32 = 3;
+/// Format versions read (1: no per-direction delta; 2: no tuning).
+pub const FORMATS_READ: [u32; 3] = [1, 2, 3];
+/// `model` of a file that holds only a tuning: the table is the tuned eps, constant.
+pub const TUNING_ONLY_MODEL: &str = "tuning";
 /// Largest eps magnitude a file may give anywhere in its range, deg.
 pub const MAX_EPS_DEG: f64 = 5.0;
 /// Largest delta feed-forward a file may give anywhere in its range, deg.
@@ -118,6 +129,25 @@ pub struct MlpRecord {
     pub residual_max_delta_deg: f64,
 }
 
+/// What identification found and the tuning chose (format 3).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TuningRecord {
+    /// How long the identification experiments took on the axis (its own clock), s.
+    pub experiment_s: f64,
+    /// Wall time of identification and tuning, s.
+    pub wall_s: f64,
+    /// eps per drive, in config order, deg.
+    pub eps_deg: Vec<f64>,
+    /// Why the tuning chose what it chose, one line each.
+    #[serde(default)]
+    pub notes: Vec<String>,
+    /// `[control]` keys and values (the config's units) that replace the config's.
+    pub control: BTreeMap<String, f64>,
+    /// The identified plant.
+    pub model: crate::tuning::model::PlantModel,
+}
+
 /// A calibration file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -141,6 +171,9 @@ pub struct CalibrationFile {
     pub points: Vec<PointRecord>,
     pub spline: Option<SplineRecord>,
     pub mlp: Option<MlpRecord>,
+    /// Identification and tuning (format 3).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tuning: Option<TuningRecord>,
 }
 
 /// FNV-1a, 64 bit, as 16 hex digits.
@@ -284,7 +317,46 @@ impl CalibrationFile {
                 residual_max_eps_deg: rn.max_abs[0],
                 residual_max_delta_deg: rn.max_abs[1],
             }),
+            tuning: None,
         })
+    }
+
+    /// A file that holds only a tuning: the table is its eps, constant over the axis' range,
+    /// with no delta feed-forward (the law's integral does the rest).
+    pub fn tuning_only(cfg: &Config, tuning: TuningRecord) -> Result<Self, String> {
+        let n = cfg.axis.drives.len();
+        if tuning.eps_deg.len() != n {
+            return Err(format!("the tuning gives {} eps for {n} drives", tuning.eps_deg.len()));
+        }
+        let mut pattern = [0.0; MAX_DRIVES];
+        for (p, e) in pattern.iter_mut().zip(&tuning.eps_deg) {
+            *p = e.to_radians();
+        }
+        let pattern = super::normalise(pattern, n);
+        let (lo, hi) = (cfg.axis.position_min_rad.to_degrees(), cfg.axis.position_max_rad.to_degrees());
+        let f = Self {
+            format: FORMAT,
+            axis: cfg.axis.name.clone(),
+            created: now_rfc3339(),
+            config_source: cfg.source.clone(),
+            config_hash: fnv1a_hex(&cfg.text),
+            n_drives: n,
+            eps_pattern: pattern[..n].to_vec(),
+            range_deg: vec![lo, hi],
+            model: TUNING_ONLY_MODEL.into(),
+            search: SearchRecord { method: "none".into(), ..SearchRecord::default() },
+            points: Vec::new(),
+            spline: None,
+            mlp: None,
+            tuning: Some(tuning),
+        };
+        f.table(None)?;
+        Ok(f)
+    }
+
+    /// This file with `tuning` added (a calibration measured with the tuned gains).
+    pub fn with_tuning(self, tuning: Option<TuningRecord>) -> Self {
+        Self { tuning, ..self }
     }
 
     /// Fit from two runs of the job on the same grid and eps candidates, one with every
@@ -366,6 +438,12 @@ impl CalibrationFile {
         }
         if self.format < 2 && self.points.iter().any(|p| p.delta_below_deg.is_some() || p.delta_above_deg.is_some()) {
             return Err(format!("format {} has no per-direction delta, but the points give one", self.format));
+        }
+        if let Some(t) = &self.tuning {
+            if self.format < 3 {
+                return Err(format!("format {} has no [tuning], but the file gives one", self.format));
+            }
+            check_tuning(t, self.n_drives)?;
         }
         let n = self.n_drives;
         if !(2..=MAX_DRIVES).contains(&n) || self.eps_pattern.len() != n {
@@ -471,7 +549,12 @@ impl CalibrationFile {
                 net.validate()?;
                 Model::Mlp(net)
             }
-            other => return Err(format!("model \"{other}\" is not one of spline, mlp")),
+            TUNING_ONLY_MODEL => {
+                let t = self.tuning.as_ref().ok_or("model is \"tuning\" but the file has no [tuning]")?;
+                let eps = t.eps_deg.iter().fold(0.0f64, |m, e| m.max(e.abs()));
+                Model::Constant { eps_rad: r(eps), delta_rad: 0.0 }
+            }
+            other => return Err(format!("model \"{other}\" is not one of spline, mlp, {TUNING_ONLY_MODEL}")),
         };
         let table = Table::new(n, pattern, r(lo), r(hi), m).with_directional(directional);
         // The fit must stay in range everywhere, not only at the points (per-direction deltas
@@ -492,6 +575,67 @@ impl CalibrationFile {
             }
         }
         Ok(table)
+    }
+}
+
+/// A tuning's own checks: one eps per drive, finite, of both signs and at most
+/// [`MAX_EPS_DEG`]; finite gains.
+fn check_tuning(t: &TuningRecord, n_drives: usize) -> Result<(), String> {
+    if t.eps_deg.len() != n_drives {
+        return Err(format!("tuning.eps_deg has {} values for {n_drives} drives", t.eps_deg.len()));
+    }
+    if t.eps_deg.iter().any(|e| !e.is_finite() || e.abs() > MAX_EPS_DEG)
+        || !(t.eps_deg.iter().any(|e| *e > 0.0) && t.eps_deg.iter().any(|e| *e < 0.0))
+    {
+        return Err(format!(
+            "tuning.eps_deg {:?} needs finite values of both signs, at most {MAX_EPS_DEG} deg",
+            t.eps_deg
+        ));
+    }
+    if let Some((k, v)) = t.control.iter().find(|(_, v)| !v.is_finite()) {
+        return Err(format!("tuning.control.{k} = {v} is not a finite number"));
+    }
+    Ok(())
+}
+
+/// `cfg` with a tuning in force: its `[control]` keys replace the config's and its eps replace
+/// each drive's `eps_deg`. The text is edited and parsed again, so the result is checked like
+/// any config (an unknown key or a value out of range is refused in one line) and a recording
+/// made with it carries the gains that ran.
+pub fn apply_tuning(cfg: &Config, t: &TuningRecord) -> Result<Config, String> {
+    check_tuning(t, cfg.axis.drives.len())?;
+    let mut doc: toml::Table = toml::from_str(&cfg.text).map_err(|e| format!("{}: {}", cfg.source, e.message()))?;
+    let control = doc
+        .entry("control")
+        .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+        .as_table_mut()
+        .ok_or_else(|| format!("{}: [control] is not a table", cfg.source))?;
+    for (k, v) in &t.control {
+        control.insert(k.clone(), toml::Value::Float(*v));
+    }
+    let drives = doc
+        .get_mut("axis")
+        .and_then(|a| a.get_mut("drives"))
+        .and_then(|d| d.as_array_mut())
+        .ok_or_else(|| format!("{}: no [[axis.drives]]", cfg.source))?;
+    for (d, e) in drives.iter_mut().zip(&t.eps_deg) {
+        if let Some(d) = d.as_table_mut() {
+            d.insert("eps_deg".into(), toml::Value::Float(*e));
+        }
+    }
+    let text = toml::to_string(&doc).map_err(|e| format!("{}: {e}", cfg.source))?;
+    Config::from_toml(&cfg.source, &text).map_err(|e| format!("the tuning does not fit the config: {}", e.0))
+}
+
+/// The config with the tuning of the calibration file it names in force (itself when the file
+/// has none, or it names none). Checked like [`load_configured`]; the error is one line.
+pub fn tuned_configured(cfg: &Config) -> Result<Config, String> {
+    let Some(c) = &cfg.calibration_file else { return Ok(cfg.clone()) };
+    let f = CalibrationFile::read(&c.path).map_err(|e| format!("{}: axis.calibration_file: {e}", cfg.source))?;
+    match &f.tuning {
+        None => Ok(cfg.clone()),
+        Some(t) => apply_tuning(cfg, t)
+            .map_err(|e| format!("{}: axis.calibration_file: {}: {e}", cfg.source, c.path.display())),
     }
 }
 

@@ -31,13 +31,13 @@ use std::time::{Duration, Instant};
 use serde_json::{Map, Value};
 
 use super::Table;
-use super::file::{CalibrationFile, FitParams, load_for_config, now_rfc3339};
+use super::file::{CalibrationFile, FitParams, apply_tuning, load_for_config, now_rfc3339};
 use super::job::{Approach, EpsSearch, Job, JobError, JobParams, Step};
 use super::mlp::MlpParams;
 use crate::config::Config;
 use crate::cycle::clock::Clock;
 use crate::cycle::runner::{CoSim, Runner};
-use crate::telemetry::{AxisState, Command, Mode, StatusSnapshot};
+use crate::telemetry::{AxisState, Command, LiveParams, Mode, StatusSnapshot};
 use tandem_drivers::CanBus;
 use tandem_proto::request::{self as proto, CalModel, CalibrateRequest, EpsRequest};
 use tandem_proto::{code, reply};
@@ -50,8 +50,8 @@ use tandem_proto::{code, reply};
 pub enum ToControl {
     /// Run this job.
     Start(Box<Job>),
-    /// Put this table in force.
-    Install(Table),
+    /// Put this table in force, and these parameters (a file's tuning) with it.
+    Install(Table, Option<LiveParams>),
 }
 
 /// Messages from the control thread.
@@ -143,8 +143,12 @@ impl ControlSide {
             && let Ok(msg) = self.rx.pop()
         {
             match msg {
-                ToControl::Install(table) => {
+                ToControl::Install(table, params) => {
                     let old = r.replace_calibration(Some(table));
+                    if let Some(p) = params {
+                        // As a SIGHUP reload: recorded, and replayed, as a command.
+                        r.command(Command::SetParams(p));
+                    }
                     self.send(FromControl::Retired(old));
                 }
                 ToControl::Start(mut job) => {
@@ -489,7 +493,7 @@ fn configured_file(cfg: &Config) -> Option<PathBuf> {
 fn model_name(t: &Table) -> &'static str {
     match t.model() {
         super::Model::Empty => "none",
-        super::Model::Constant { .. } => "constant",
+        super::Model::Constant { .. } => super::file::TUNING_ONLY_MODEL,
         super::Model::Spline { .. } => "spline",
         super::Model::Mlp(_) => "mlp",
     }
@@ -671,6 +675,17 @@ impl Service {
         }
     }
 
+    /// A calibration file's table, and the parameters its tuning puts in force (None: it has
+    /// no tuning), both checked against the config.
+    fn read_file(&self, file: &Path, model: Option<&str>) -> Result<(Table, Option<LiveParams>), String> {
+        let table = load_for_config(file, &self.cfg, model)?;
+        let params = match CalibrationFile::read(file)?.tuning {
+            None => None,
+            Some(t) => Some(apply_tuning(&self.cfg, &t).map_err(|e| format!("{}: {e}", file.display()))?.live_params()),
+        };
+        Ok((table, params))
+    }
+
     /// `calibration_load`: read and validate the file; refused with its one-line message (the
     /// table in force stays), or sent to the control thread to be installed.
     pub fn load(&self, file: &Path, model: Option<&str>) -> Result<Map<String, Value>, CalError> {
@@ -681,9 +696,9 @@ impl Service {
                 format!("calibration job {} is {}; wait or cancel it", s.job, s.state.name()),
             ));
         }
-        let table = load_for_config(file, &self.cfg, model).map_err(|e| refuse(code::BAD_FILE, e))?;
+        let (table, params) = self.read_file(file, model).map_err(|e| refuse(code::BAD_FILE, e))?;
         let model = model_name(&table).to_string();
-        self.send(ToControl::Install(table))?;
+        self.send(ToControl::Install(table, params))?;
         s.pending.push_back(InForce {
             origin: "load",
             file: Some(file.to_path_buf()),
@@ -722,7 +737,7 @@ impl Service {
         let fitted = CalibrationFile::build(&self.cfg, &spec.params, &results, &spec.fit, positionings, wall_s)
             .map_err(|e| format!("fit: {e}"))
             .and_then(|f| write_atomically(&f, &out))
-            .and_then(|()| load_for_config(&out, &self.cfg, None));
+            .and_then(|()| self.read_file(&out, None));
         let mut s = self.lock();
         s.elapsed_s = started.map_or(0.0, |t| t.elapsed().as_secs_f64());
         if s.cancel_fit {
@@ -736,10 +751,10 @@ impl Service {
                 s.state = JobState::Failed;
                 s.error = Some(format!("{e}; the previous calibration stays in force"));
             }
-            Ok(table) => {
+            Ok((table, params)) => {
                 let model = model_name(&table).to_string();
                 drop(s);
-                let sent = self.send(ToControl::Install(table));
+                let sent = self.send(ToControl::Install(table, params));
                 let mut s = self.lock();
                 match sent {
                     Ok(()) => {

@@ -342,6 +342,17 @@ pub fn bus_load(bitrate: u32, period_ns: u64, n_drives: usize) -> f64 {
 }
 
 impl Config {
+    /// What of this config may change while the axis runs (a SIGHUP reload, a tuning loaded
+    /// with a calibration file), as the control thread takes it.
+    pub fn live_params(&self) -> crate::telemetry::LiveParams {
+        crate::telemetry::LiveParams {
+            control: self.control,
+            in_position_rad: self.axis.in_position_counts as f64 * self.output_count_rad(),
+            following_error_limit_rad: self.supervision.following_error_limit_rad,
+            torque_difference_limit_nm: self.supervision.torque_difference_limit_nm,
+        }
+    }
+
     /// Worst-case bus load of this configuration, if it has a bus.
     pub fn bus_load(&self) -> Option<f64> {
         self.bus.as_ref().map(|b| bus_load(b.bitrate, self.daemon.period_ns, self.axis.drives.len()))
