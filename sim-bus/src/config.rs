@@ -3,13 +3,21 @@
 //! Parsed strictly (unknown keys are errors) into raw structs, then converted to
 //! [`crate::plant::PlantParams`] and a device list with units converted and ranges checked.
 //! The same section drives the in-process emulator of `tandemd` and the `tandem-sim` binary.
+//!
+//! `[plant.actuator]` gives every actuator's mechanics; a `[[plant.drives]]` entry may override
+//! any of them for its own actuator (its mesh's gap, its friction, its encoder's dead zone...).
+//! Friction may differ by direction: `coulomb_asymmetry = a` makes the Coulomb level
+//! `coulomb_nm × (1 + a)` for positive velocity and `coulomb_nm × (1 − a)` for negative, so
+//! `coulomb_nm` stays the mean of both (`a` between −1 and 1, default 0: symmetric);
+//! `stiction_asymmetry` does the same for the breakaway torque, by the direction it is pushed
+//! in. Stiction below the Coulomb level of the same direction is raised to it.
 
 use std::ops::Range;
 
 use serde::Deserialize;
 pub use tandem_drivers::config_text::{SpannedError, from_toml_error, line_col, node_id, render};
 
-use crate::plant::{ActuatorParams, OutputParams, PlantParams};
+use crate::plant::{ActuatorParams, Directional, OutputParams, PlantParams};
 
 fn default_substep_us() -> f64 {
     100.0
@@ -37,6 +45,7 @@ pub struct RawPlant {
     /// Heartbeat period the emulated devices produce, ms (0 = off). `convenient` only: an
     /// `out_of_box` device produces none until the master writes 0x1017.
     pub heartbeat_ms: Option<toml::Spanned<u16>>,
+    #[serde(default)]
     pub actuator: RawActuator,
     pub output: RawOutput,
     pub drives: Vec<RawDrive>,
@@ -74,18 +83,25 @@ impl Profile {
     }
 }
 
-/// `[plant.actuator]`: mechanics shared by every emulated actuator, output-referred.
-#[derive(Debug, Clone, Deserialize)]
+/// `[plant.actuator]`: mechanics shared by every emulated actuator, output-referred. Each key
+/// may instead (or also) be given in a `[[plant.drives]]` entry, for that drive's actuator
+/// alone; a key must be in one of the two places for every drive.
+#[derive(Debug, Clone, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawActuator {
-    pub inertia_kgm2: f64,
-    pub coulomb_nm: f64,
-    pub stiction_nm: f64,
-    pub viscous_nms_per_rad: f64,
-    pub backlash_deg: f64,
-    pub mesh_stiffness_nm_per_rad: f64,
-    pub mesh_damping_nms_per_rad: f64,
-    pub encoder_dead_zone_deg: f64,
+    pub inertia_kgm2: Option<f64>,
+    /// Mean of the two directions' Coulomb levels.
+    pub coulomb_nm: Option<f64>,
+    /// Mean of the two directions' breakaway torques.
+    pub stiction_nm: Option<f64>,
+    /// Positive direction `× (1 + a)`, negative `× (1 − a)` (absent: 0).
+    pub coulomb_asymmetry: Option<f64>,
+    pub stiction_asymmetry: Option<f64>,
+    pub viscous_nms_per_rad: Option<f64>,
+    pub backlash_deg: Option<f64>,
+    pub mesh_stiffness_nm_per_rad: Option<f64>,
+    pub mesh_damping_nms_per_rad: Option<f64>,
+    pub encoder_dead_zone_deg: Option<f64>,
 }
 
 /// `[plant.output]`.
@@ -95,6 +111,10 @@ pub struct RawOutput {
     pub inertia_kgm2: f64,
     pub coulomb_nm: f64,
     pub stiction_nm: f64,
+    #[serde(default)]
+    pub coulomb_asymmetry: f64,
+    #[serde(default)]
+    pub stiction_asymmetry: f64,
     pub viscous_nms_per_rad: f64,
     #[serde(default)]
     pub gravity_nm: f64,
@@ -113,6 +133,18 @@ pub struct RawDrive {
     pub rated_torque_nm: f64,
     /// Max torque, per mille of rated (0x6072).
     pub max_torque_permille: u16,
+    // This actuator's mechanics where they differ from `[plant.actuator]` (same keys, same
+    // meaning; absent: the `[plant.actuator]` value).
+    pub inertia_kgm2: Option<f64>,
+    pub coulomb_nm: Option<f64>,
+    pub stiction_nm: Option<f64>,
+    pub coulomb_asymmetry: Option<f64>,
+    pub stiction_asymmetry: Option<f64>,
+    pub viscous_nms_per_rad: Option<f64>,
+    pub backlash_deg: Option<f64>,
+    pub mesh_stiffness_nm_per_rad: Option<f64>,
+    pub mesh_damping_nms_per_rad: Option<f64>,
+    pub encoder_dead_zone_deg: Option<f64>,
 }
 
 /// `[plant.encoder]`: the emulated CiA 406 output encoder.
@@ -169,6 +201,86 @@ fn non_negative(name: &str, v: f64) -> Result<f64, SpannedError> {
     }
 }
 
+fn asymmetry(name: &str, v: f64) -> Result<f64, SpannedError> {
+    if v.is_finite() && (-1.0..=1.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err(SpannedError::new(format!("plant: {name} must be between -1 and 1, got {v}"), None))
+    }
+}
+
+/// A body's Coulomb and stiction levels per direction, from their means and asymmetries
+/// (`body` names the section in errors). Stiction is at least Coulomb in each direction.
+fn friction(
+    body: &str,
+    coulomb_nm: f64,
+    stiction_nm: f64,
+    coulomb_asymmetry: f64,
+    stiction_asymmetry: f64,
+) -> Result<(Directional, Directional), SpannedError> {
+    let c = non_negative(&format!("{body}.coulomb_nm"), coulomb_nm)?;
+    let s = non_negative(&format!("{body}.stiction_nm"), stiction_nm)?;
+    let ca = asymmetry(&format!("{body}.coulomb_asymmetry"), coulomb_asymmetry)?;
+    let sa = asymmetry(&format!("{body}.stiction_asymmetry"), stiction_asymmetry)?;
+    let coulomb = Directional { pos: c * (1.0 + ca), neg: c * (1.0 - ca) };
+    let stiction = Directional { pos: (s * (1.0 + sa)).max(coulomb.pos), neg: (s * (1.0 - sa)).max(coulomb.neg) };
+    Ok((coulomb, stiction))
+}
+
+/// Drive `index`'s actuator: `[plant.actuator]` with the drive's own overrides.
+fn actuator_params(a: &RawActuator, d: &RawDrive, index: usize) -> Result<ActuatorParams, SpannedError> {
+    // Errors name the section the value came from.
+    let drive = format!("drives[{index}]");
+    let pick = |own: Option<f64>, shared: Option<f64>, key: &str| match (own, shared) {
+        (Some(v), _) => Ok((v, format!("{drive}.{key}"))),
+        (None, Some(v)) => Ok((v, format!("actuator.{key}"))),
+        (None, None) => Err(SpannedError::new(
+            format!(
+                "plant.drives[{index}] (node {}): {key} is given neither there nor in [plant.actuator]",
+                d.node_id.get_ref()
+            ),
+            Some(d.node_id.span()),
+        )),
+    };
+    let (v, name) = pick(d.inertia_kgm2, a.inertia_kgm2, "inertia_kgm2")?;
+    let inertia_kgm2 = positive(&name, v)?;
+    let (v, name) = pick(d.viscous_nms_per_rad, a.viscous_nms_per_rad, "viscous_nms_per_rad")?;
+    let viscous_nms_per_rad = non_negative(&name, v)?;
+    let (v, name) = pick(d.backlash_deg, a.backlash_deg, "backlash_deg")?;
+    let backlash_rad = non_negative(&name, v)?.to_radians();
+    let (v, name) = pick(d.mesh_stiffness_nm_per_rad, a.mesh_stiffness_nm_per_rad, "mesh_stiffness_nm_per_rad")?;
+    let mesh_stiffness_nm_per_rad = positive(&name, v)?;
+    let (v, name) = pick(d.mesh_damping_nms_per_rad, a.mesh_damping_nms_per_rad, "mesh_damping_nms_per_rad")?;
+    let mesh_damping_nms_per_rad = non_negative(&name, v)?;
+    let (v, name) = pick(d.encoder_dead_zone_deg, a.encoder_dead_zone_deg, "encoder_dead_zone_deg")?;
+    let encoder_dead_zone_rad = non_negative(&name, v)?.to_radians();
+    let (coulomb, _) = pick(d.coulomb_nm, a.coulomb_nm, "coulomb_nm")?;
+    let (stiction, _) = pick(d.stiction_nm, a.stiction_nm, "stiction_nm")?;
+    let overridden = d.coulomb_nm.is_some()
+        || d.stiction_nm.is_some()
+        || d.coulomb_asymmetry.is_some()
+        || d.stiction_asymmetry.is_some();
+    let (coulomb_nm, stiction_nm) = friction(
+        if overridden { &drive } else { "actuator" },
+        coulomb,
+        stiction,
+        d.coulomb_asymmetry.or(a.coulomb_asymmetry).unwrap_or(0.0),
+        d.stiction_asymmetry.or(a.stiction_asymmetry).unwrap_or(0.0),
+    )?;
+    Ok(ActuatorParams {
+        inertia_kgm2,
+        coulomb_nm,
+        stiction_nm,
+        viscous_nms_per_rad,
+        torque_limit_nm: d.rated_torque_nm * f64::from(d.max_torque_permille) / 1000.0 * d.gear_ratio,
+        backlash_rad,
+        mesh_stiffness_nm_per_rad,
+        mesh_damping_nms_per_rad,
+        encoder_resolution_rad: 2.0 * std::f64::consts::PI / (f64::from(d.encoder_counts_per_rev) * d.gear_ratio),
+        encoder_dead_zone_rad,
+    })
+}
+
 impl RawPlant {
     pub fn validate(&self) -> Result<PlantConfig, SpannedError> {
         let a = &self.actuator;
@@ -205,37 +317,20 @@ impl RawPlant {
         if self.encoder.counts_per_rev == 0 {
             return Err(SpannedError::new("plant.encoder.counts_per_rev must be > 0", None));
         }
-        let actuators = drives
+        let actuators = self
+            .drives
             .iter()
-            .map(|d| {
-                Ok(ActuatorParams {
-                    inertia_kgm2: positive("actuator.inertia_kgm2", a.inertia_kgm2)?,
-                    coulomb_nm: non_negative("actuator.coulomb_nm", a.coulomb_nm)?,
-                    stiction_nm: non_negative("actuator.stiction_nm", a.stiction_nm)?.max(a.coulomb_nm),
-                    viscous_nms_per_rad: non_negative("actuator.viscous_nms_per_rad", a.viscous_nms_per_rad)?,
-                    torque_limit_nm: d.rated_torque_nm * f64::from(d.max_torque_permille) / 1000.0 * d.gear_ratio,
-                    backlash_rad: non_negative("actuator.backlash_deg", a.backlash_deg)?.to_radians(),
-                    mesh_stiffness_nm_per_rad: positive(
-                        "actuator.mesh_stiffness_nm_per_rad",
-                        a.mesh_stiffness_nm_per_rad,
-                    )?,
-                    mesh_damping_nms_per_rad: non_negative(
-                        "actuator.mesh_damping_nms_per_rad",
-                        a.mesh_damping_nms_per_rad,
-                    )?,
-                    encoder_resolution_rad: 2.0 * std::f64::consts::PI
-                        / (f64::from(d.encoder_counts_per_rev) * d.gear_ratio),
-                    encoder_dead_zone_rad: non_negative("actuator.encoder_dead_zone_deg", a.encoder_dead_zone_deg)?
-                        .to_radians(),
-                })
-            })
+            .enumerate()
+            .map(|(i, d)| actuator_params(a, d, i))
             .collect::<Result<Vec<_>, SpannedError>>()?;
+        let (coulomb_nm, stiction_nm) =
+            friction("output", o.coulomb_nm, o.stiction_nm, o.coulomb_asymmetry, o.stiction_asymmetry)?;
         let params = PlantParams {
             actuators,
             output: OutputParams {
                 inertia_kgm2: positive("output.inertia_kgm2", o.inertia_kgm2)?,
-                coulomb_nm: non_negative("output.coulomb_nm", o.coulomb_nm)?,
-                stiction_nm: non_negative("output.stiction_nm", o.stiction_nm)?.max(o.coulomb_nm),
+                coulomb_nm,
+                stiction_nm,
                 viscous_nms_per_rad: non_negative("output.viscous_nms_per_rad", o.viscous_nms_per_rad)?,
                 gravity_nm: o.gravity_nm,
                 encoder_counts_per_rev: self.encoder.counts_per_rev,

@@ -6,6 +6,7 @@
 
 pub mod config;
 pub mod emulator;
+pub mod family;
 pub mod faults;
 pub mod od;
 pub mod plant;

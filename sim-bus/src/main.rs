@@ -29,8 +29,11 @@ const EMBEDDED_NAME: &str = "config/sim.toml (embedded)";
 ///
 /// Example: ip link add dev vcan0 type vcan && ip link set vcan0 up && tandem-sim --iface vcan0
 #[derive(Debug, Parser)]
-#[command(name = "tandem-sim", version)]
+#[command(name = "tandem-sim", version, subcommand_negates_reqs = true, args_conflicts_with_subcommands = true)]
 struct Args {
+    #[command(subcommand)]
+    command: Option<Command>,
+
     /// SocketCAN interface to put the devices on (e.g. vcan0, can0).
     #[arg(long, value_name = "IFACE", required_unless_present = "print_config")]
     iface: Option<String>,
@@ -43,6 +46,25 @@ struct Args {
     /// Print the validated plant (drives, encoder, backlash, friction) and exit.
     #[arg(long)]
     print_config: bool,
+}
+
+#[derive(Debug, clap::Subcommand)]
+enum Command {
+    /// Write the tandemd config of plant SEED of the seeded family (issue 14; config/family/README.md).
+    ///
+    /// The same seed gives the same plant on any machine. The config goes to --out (or stdout),
+    /// every drawn parameter as JSON to --truth-json.
+    Family {
+        /// Which plant of the family.
+        #[arg(long)]
+        seed: u64,
+        /// Where to write the config [default: stdout].
+        #[arg(long, value_name = "FILE")]
+        out: Option<std::path::PathBuf>,
+        /// Where to write the drawn parameters, as JSON.
+        #[arg(long, value_name = "FILE")]
+        truth_json: Option<std::path::PathBuf>,
+    },
 }
 
 fn main() -> ExitCode {
@@ -58,6 +80,9 @@ fn main() -> ExitCode {
 
 /// Everything after argument parsing; an error is the one line to print.
 fn run(args: &Args) -> Result<(), String> {
+    if let Some(Command::Family { seed, out, truth_json }) = &args.command {
+        return family(*seed, out.as_deref(), truth_json.as_deref());
+    }
     let cfg = load_plant(args.config.as_deref())?;
     if args.print_config {
         print!("{}", describe(&cfg));
@@ -111,6 +136,22 @@ fn run(args: &Args) -> Result<(), String> {
         "tandem-sim: stopped: {} frames in, {} out, {} dropped (tx queue full), {} error frames, {} extended/remote frames ignored",
         stats.frames_in, stats.frames_out, stats.frames_dropped, stats.error_frames, stats.foreign_frames
     );
+    Ok(())
+}
+
+fn family(seed: u64, out: Option<&std::path::Path>, truth_json: Option<&std::path::Path>) -> Result<(), String> {
+    let truth = tandem_sim::family::truth(seed);
+    let write = |path: &std::path::Path, text: &str| {
+        std::fs::write(path, text).map_err(|e| format!("{}: cannot write: {e}", path.display()))
+    };
+    let text = truth.config_toml();
+    match out {
+        Some(path) => write(path, &text)?,
+        None => print!("{text}"),
+    }
+    if let Some(path) = truth_json {
+        write(path, &truth.to_json())?;
+    }
     Ok(())
 }
 

@@ -3,21 +3,70 @@
 //! Everything is output-referred: an actuator's angle is its motor angle divided by the gear
 //! ratio, its inertia and friction are reflected through the gear. Each actuator's pinion
 //! meshes with the output gear through a backlash gap; in contact the mesh is a stiff spring
-//! with damping. Each body has Coulomb friction with stiction and viscous friction.
+//! with damping. Each mesh has its own gap. Each body has Coulomb friction with stiction and
+//! viscous friction; the Coulomb and stiction levels may differ by direction ([`Directional`]).
 //!
 //! Integration is semi-implicit Euler at a fixed substep. Stiction follows the Karnopp idea:
-//! a body at rest stays at rest while the other torques on it stay inside its breakaway torque,
-//! and a body whose velocity would cross zero within a step stops there. Nothing here reads a
+//! a body at rest stays at rest while the other torques on it stay inside its breakaway torque
+//! in their direction, and a body whose velocity would cross zero within a step stops there. Nothing here reads a
 //! clock or a global random source, so a run is a pure function of its parameters and seed.
 
 use std::f64::consts::PI;
+use std::fmt;
+
+/// A friction level that may differ by direction of motion: `pos` while the body moves (or,
+/// for stiction, is pushed to break away) in the positive direction, `neg` in the negative.
+/// Both are magnitudes (zero or more).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Directional {
+    pub pos: f64,
+    pub neg: f64,
+}
+
+impl Directional {
+    /// The same level both ways.
+    pub const fn symmetric(level: f64) -> Self {
+        Self { pos: level, neg: level }
+    }
+
+    /// The level for motion (or a push) of sign `direction`: `pos` for a positive one, `neg`
+    /// for a negative one (zero counts as positive; callers use it only with a sign).
+    pub fn toward(self, direction: f64) -> f64 {
+        if direction < 0.0 { self.neg } else { self.pos }
+    }
+
+    /// The mean of both directions.
+    pub fn mean(self) -> f64 {
+        0.5 * (self.pos + self.neg)
+    }
+
+    fn scaled(self, factor: f64) -> Self {
+        Self { pos: self.pos * factor, neg: self.neg * factor }
+    }
+}
+
+/// One number when symmetric (as the plain level always printed), `+pos/-neg` otherwise.
+/// Precision and width options apply to each number.
+impl fmt::Display for Directional {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        if self.pos == self.neg {
+            fmt::Display::fmt(&self.pos, f)
+        } else {
+            f.write_str("+")?;
+            fmt::Display::fmt(&self.pos, f)?;
+            f.write_str("/-")?;
+            fmt::Display::fmt(&self.neg, f)
+        }
+    }
+}
 
 /// Parameters of one actuator, output-referred.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ActuatorParams {
     pub inertia_kgm2: f64,
-    pub coulomb_nm: f64,
-    pub stiction_nm: f64,
+    pub coulomb_nm: Directional,
+    /// Breakaway torque (at least the Coulomb level in each direction).
+    pub stiction_nm: Directional,
     pub viscous_nms_per_rad: f64,
     /// Largest torque the drive can apply, output-referred.
     pub torque_limit_nm: f64,
@@ -35,8 +84,9 @@ pub struct ActuatorParams {
 #[derive(Debug, Clone, PartialEq)]
 pub struct OutputParams {
     pub inertia_kgm2: f64,
-    pub coulomb_nm: f64,
-    pub stiction_nm: f64,
+    pub coulomb_nm: Directional,
+    /// Breakaway torque (at least the Coulomb level in each direction).
+    pub stiction_nm: Directional,
     pub viscous_nms_per_rad: f64,
     /// Gravity torque at 0 rad, varying as cos(angle) (0 for a horizontal axis).
     pub gravity_nm: f64,
@@ -205,14 +255,22 @@ impl Plant {
             let mesh = mesh_torque(a, b.x - y.x, b.v - y.v);
             out_torque += mesh;
             let external = self.torque_nm[i] - mesh;
-            let fc = a.coulomb_nm * self.ripple(i, b.x);
-            let fs = a.stiction_nm * self.ripple(i, b.x);
-            self.actuators[i] = step_body(b, external, a.inertia_kgm2, fc, fs, a.viscous_nms_per_rad, h);
+            let r = self.ripple(i, b.x);
+            let friction = Friction {
+                coulomb: a.coulomb_nm.scaled(r),
+                stiction: a.stiction_nm.scaled(r),
+                viscous: a.viscous_nms_per_rad,
+            };
+            self.actuators[i] = step_body(b, external, a.inertia_kgm2, &friction, h);
         }
         let o = &self.params.output;
-        let fc = o.coulomb_nm * self.ripple(n, y.x);
-        let fs = o.stiction_nm * self.ripple(n, y.x);
-        self.output = step_body(y, out_torque, o.inertia_kgm2, fc, fs, o.viscous_nms_per_rad, h);
+        let r = self.ripple(n, y.x);
+        let friction = Friction {
+            coulomb: o.coulomb_nm.scaled(r),
+            stiction: o.stiction_nm.scaled(r),
+            viscous: o.viscous_nms_per_rad,
+        };
+        self.output = step_body(y, out_torque, o.inertia_kgm2, &friction, h);
         for i in 0..n {
             let dz = self.params.actuators[i].encoder_dead_zone_rad;
             let x = self.actuators[i].x;
@@ -235,17 +293,30 @@ fn mesh_torque(a: &ActuatorParams, rel: f64, rel_v: f64) -> f64 {
     }
 }
 
+/// The friction on one body in one substep (ripple applied).
+#[derive(Debug, Clone, Copy)]
+struct Friction {
+    coulomb: Directional,
+    stiction: Directional,
+    viscous: f64,
+}
+
 /// One semi-implicit Euler step of a body with Coulomb + stiction + viscous friction.
-fn step_body(b: Body, external: f64, inertia: f64, coulomb: f64, stiction: f64, viscous: f64, h: f64) -> Body {
+///
+/// At rest the body breaks away only when the external torque exceeds the stiction level of
+/// the direction it pushes in, and then moves against that direction's Coulomb level. Moving,
+/// it feels the Coulomb level of its direction of motion; a velocity that would change sign
+/// within the step stops at zero, and the next step asks the stiction of the new direction.
+fn step_body(b: Body, external: f64, inertia: f64, f: &Friction, h: f64) -> Body {
     let v = if b.v == 0.0 {
-        if external.abs() <= stiction {
+        if external.abs() <= f.stiction.toward(external) {
             0.0
         } else {
-            let net = external - coulomb * external.signum();
+            let net = external - f.coulomb.toward(external) * external.signum();
             net / inertia * h
         }
     } else {
-        let net = external - coulomb * b.v.signum() - viscous * b.v;
+        let net = external - f.coulomb.toward(b.v) * b.v.signum() - f.viscous * b.v;
         let v_new = b.v + net / inertia * h;
         if v_new.signum() != b.v.signum() { 0.0 } else { v_new }
     };
@@ -265,8 +336,8 @@ mod tests {
             actuators: (0..n)
                 .map(|_| ActuatorParams {
                     inertia_kgm2: 0.004,
-                    coulomb_nm: 0.5,
-                    stiction_nm: 0.6,
+                    coulomb_nm: Directional::symmetric(0.5),
+                    stiction_nm: Directional::symmetric(0.6),
                     viscous_nms_per_rad: 0.05,
                     torque_limit_nm: 10.0,
                     backlash_rad: deg(1.0),
@@ -278,8 +349,8 @@ mod tests {
                 .collect(),
             output: OutputParams {
                 inertia_kgm2: 0.02,
-                coulomb_nm: 0.5,
-                stiction_nm: 0.6,
+                coulomb_nm: Directional::symmetric(0.5),
+                stiction_nm: Directional::symmetric(0.6),
                 viscous_nms_per_rad: 0.05,
                 gravity_nm: 0.0,
                 encoder_counts_per_rev: 1 << 17,
@@ -330,5 +401,87 @@ mod tests {
         };
         assert_eq!(run(7), run(7));
         assert_ne!(run(7), run(8));
+    }
+
+    #[test]
+    fn each_mesh_takes_up_its_own_gap() {
+        let mut params = test_params(2);
+        params.actuators[0].backlash_rad = deg(0.5);
+        params.actuators[1].backlash_rad = deg(2.0);
+        let mut p = Plant::new(params, 3);
+        p.set_torque(0, 3.0);
+        p.set_torque(1, 3.0);
+        p.advance(0.3);
+        assert!(p.output_position_rad() > deg(2.0), "output moved: {}", p.output_position_rad());
+        for (i, half_gap_deg) in [(0, 0.25), (1, 1.0)] {
+            let lead_deg = (p.actuator_position_rad(i) - p.output_position_rad()).to_degrees();
+            // In contact: half the gap plus the mesh's deflection under at most 3 Nm (0.06 deg).
+            assert!(
+                lead_deg >= half_gap_deg && lead_deg < half_gap_deg + 0.1,
+                "actuator {i} leads by {lead_deg} deg, half its gap is {half_gap_deg}"
+            );
+        }
+    }
+
+    /// The output alone (no actuator), pushed by gravity at 0 rad: `gravity_nm` = -t pushes it
+    /// with +t, and t pushes it with -t.
+    fn output_pushed(stiction: Directional, push_nm: f64) -> f64 {
+        let mut params = test_params(0);
+        params.output.coulomb_nm = Directional { pos: 0.5 * stiction.pos, neg: 0.5 * stiction.neg };
+        params.output.stiction_nm = stiction;
+        params.output.gravity_nm = -push_nm;
+        let mut p = Plant::new(params, 4);
+        p.advance(0.05);
+        p.output_position_rad()
+    }
+
+    #[test]
+    fn a_body_breaks_away_at_the_level_of_the_direction_it_is_pushed() {
+        let s = Directional { pos: 0.6, neg: 0.9 };
+        assert!(output_pushed(s, 0.7) > 0.0, "0.7 Nm beats the positive breakaway of 0.6");
+        assert_eq!(output_pushed(s, -0.7), 0.0, "-0.7 Nm does not beat the negative breakaway of 0.9");
+        assert!(output_pushed(s, -0.95) < 0.0, "-0.95 Nm beats it");
+        assert_eq!(output_pushed(s, 0.55), 0.0, "0.55 Nm stays below the positive one");
+        // And the other way round, with an actuator (through its own stiction, inside its gap).
+        let mut params = test_params(1);
+        params.actuators[0].coulomb_nm = Directional { pos: 0.8, neg: 0.3 };
+        params.actuators[0].stiction_nm = Directional { pos: 1.0, neg: 0.4 };
+        let mut p = Plant::new(params.clone(), 5);
+        p.set_torque(0, 0.9);
+        p.advance(0.1);
+        assert_eq!(p.actuator_velocity_rad_s(0), 0.0, "+0.9 Nm stays below the positive breakaway of 1.0");
+        let mut p = Plant::new(params, 5);
+        let x0 = p.actuator_position_rad(0);
+        p.set_torque(0, -0.5);
+        p.advance(0.01);
+        assert!(p.actuator_position_rad(0) < x0, "-0.5 Nm beats the negative breakaway of 0.4");
+    }
+
+    #[test]
+    fn a_moving_body_feels_the_coulomb_level_of_its_direction() {
+        let f = Friction {
+            coulomb: Directional { pos: 0.5, neg: 1.0 },
+            stiction: Directional { pos: 0.6, neg: 1.2 },
+            viscous: 0.0,
+        };
+        let (inertia, h) = (0.01, 1e-4);
+        let up = step_body(Body { x: 0.0, v: 1.0 }, 0.0, inertia, &f, h);
+        let down = step_body(Body { x: 0.0, v: -1.0 }, 0.0, inertia, &f, h);
+        assert!((up.v - (1.0 - 0.5 / inertia * h)).abs() < 1e-12, "{}", up.v);
+        assert!((down.v - (-1.0 + 1.0 / inertia * h)).abs() < 1e-12, "{}", down.v);
+        // Breaking away, the net torque is the push less the Coulomb level of its direction.
+        let away = step_body(Body::default(), -1.5, inertia, &f, h);
+        assert!((away.v - (-0.5 / inertia * h)).abs() < 1e-12, "{}", away.v);
+        // A velocity that would cross zero stops, and stays stopped below the new direction's
+        // breakaway (0.6 positive) although the push (0.55) is above the old Coulomb level.
+        let stopped = step_body(Body { x: 0.0, v: -1e-6 }, 0.55, inertia, &f, h);
+        assert_eq!(stopped.v, 0.0);
+        assert_eq!(step_body(stopped, 0.55, inertia, &f, h).v, 0.0);
+    }
+
+    #[test]
+    fn symmetric_levels_print_as_one_number() {
+        assert_eq!(format!("{}", Directional::symmetric(0.5)), "0.5");
+        assert_eq!(format!("{:.2}", Directional { pos: 0.55, neg: 0.45 }), "+0.55/-0.45");
     }
 }
