@@ -9,7 +9,9 @@ use anyhow::{Context, Result, anyhow, bail};
 use clap::{Parser, Subcommand};
 use tandem_daemon::calibration::Table;
 use tandem_daemon::calibration::bench::{self, Law, Outcome, Stats, Window};
-use tandem_daemon::calibration::file::{CalibrationFile, FitParams, load_configured, load_for_config};
+use tandem_daemon::calibration::file::{
+    CalibrationFile, FitParams, apply_tuning, load_configured, load_for_config, tuned_configured,
+};
 use tandem_daemon::calibration::job::{Approach, EpsSearch, JobParams, Progress};
 use tandem_daemon::calibration::mlp::MlpParams;
 use tandem_daemon::config::Config;
@@ -170,12 +172,14 @@ fn load_config(path: &Option<PathBuf>) -> Result<Config> {
     load_with_table(path).map(|(cfg, _)| cfg)
 }
 
-/// The config and the table its `axis.calibration_file` names, if any.
+/// The config and the table its `axis.calibration_file` names, if any, with that file's tuning
+/// in force (as tandemd starts).
 fn load_with_table(path: &Option<PathBuf>) -> Result<(Config, Option<Table>)> {
     let cfg = match path {
         Some(p) => Config::from_path(p).map_err(|e| anyhow!("{}", e.0)),
         None => Config::embedded().map_err(|e| anyhow!("{}", e.0)),
     }?;
+    let cfg = tuned_configured(&cfg).map_err(|e| anyhow!(e))?;
     let table = load_configured(&cfg).map_err(|e| anyhow!(e))?;
     Ok((cfg, table))
 }
@@ -385,6 +389,14 @@ fn main() -> Result<()> {
             jobs,
         } => {
             let (base, configured) = load_with_table(&config)?;
+            // A file given here puts its tuning in force too, as `tandemctl calibration load`.
+            let base = match &calibration {
+                Some(p) => match CalibrationFile::read(p).map_err(|e| anyhow!(e))?.tuning {
+                    Some(t) => apply_tuning(&base, &t).map_err(|e| anyhow!("{}: {e}", p.display()))?,
+                    None => base,
+                },
+                None => base,
+            };
             let mode = match mode.as_deref() {
                 None => base.axis.mode,
                 Some("single") => Mode::Single,
