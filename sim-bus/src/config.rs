@@ -402,3 +402,119 @@ pub fn plant_from_file_text(text: &str) -> Result<PlantConfig, SpannedError> {
         None => Err(SpannedError::new("no [plant] section: the emulator needs one", None)),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+
+    use super::*;
+
+    const SIM: &str = include_str!("../../config/sim.toml");
+
+    /// config/sim.toml with `to` put after the first line that is exactly `after`.
+    fn with(after: &str, to: &str) -> String {
+        let i =
+            SIM.find(&format!("\n{after}\n")).unwrap_or_else(|| panic!("no {after:?} in sim.toml")) + after.len() + 2;
+        format!("{}{to}\n{}", &SIM[..i], &SIM[i..])
+    }
+
+    fn parse(text: &str) -> Result<PlantConfig, String> {
+        plant_from_file_text(text).map_err(|e| e.message)
+    }
+
+    /// The second `[[plant.drives]]` entry, with `line` added.
+    fn second_drive(line: &str) -> String {
+        let at = SIM.find("[[plant.drives]]\nnode_id = 2\n").unwrap_or(0) + "[[plant.drives]]\nnode_id = 2\n".len();
+        format!("{}{line}\n{}", &SIM[..at], &SIM[at..])
+    }
+
+    #[test]
+    fn the_default_plant_is_symmetric_with_one_gap() {
+        let p = parse(SIM).unwrap_or_else(|e| panic!("{e}"));
+        for a in &p.params.actuators {
+            assert_eq!(a.coulomb_nm, Directional::symmetric(0.5));
+            assert_eq!(a.stiction_nm, Directional::symmetric(0.6));
+            assert_eq!(a.backlash_rad, 1f64.to_radians());
+        }
+        assert_eq!(p.params.output.coulomb_nm, Directional::symmetric(0.5));
+    }
+
+    #[test]
+    fn a_drive_overrides_its_own_actuator_only() {
+        let p = parse(&second_drive("backlash_deg = 2.0\ncoulomb_nm = 0.8\nencoder_dead_zone_deg = 0.2"))
+            .unwrap_or_else(|e| panic!("{e}"));
+        let [a, b] = [&p.params.actuators[0], &p.params.actuators[1]];
+        assert_eq!((a.backlash_rad, b.backlash_rad), (1f64.to_radians(), 2f64.to_radians()));
+        assert_eq!((a.coulomb_nm.pos, b.coulomb_nm.pos), (0.5, 0.8));
+        // Stiction 0.6 shared, below the drive's own Coulomb level: raised to it.
+        assert_eq!((a.stiction_nm.pos, b.stiction_nm.pos), (0.6, 0.8));
+        assert_eq!((a.encoder_dead_zone_rad, b.encoder_dead_zone_rad), (0.1f64.to_radians(), 0.2f64.to_radians()));
+    }
+
+    #[test]
+    fn asymmetry_splits_the_mean_by_direction() {
+        let text = with("[plant.actuator]", "coulomb_asymmetry = 0.2\nstiction_asymmetry = -0.1");
+        let p = parse(&text).unwrap_or_else(|e| panic!("{e}"));
+        let a = &p.params.actuators[0];
+        assert!((a.coulomb_nm.pos - 0.6).abs() < 1e-12 && (a.coulomb_nm.neg - 0.4).abs() < 1e-12, "{:?}", a.coulomb_nm);
+        // Stiction 0.6 × 0.9 = 0.54 positive is below Coulomb's 0.6 there: raised to it.
+        assert!(
+            (a.stiction_nm.pos - 0.6).abs() < 1e-12 && (a.stiction_nm.neg - 0.66).abs() < 1e-12,
+            "{:?}",
+            a.stiction_nm
+        );
+        assert_eq!(p.params.output.coulomb_nm, Directional::symmetric(0.5), "the output keeps its own");
+        let p = parse(&with("[plant.output]", "coulomb_asymmetry = -0.5")).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!((p.params.output.coulomb_nm.pos, p.params.output.coulomb_nm.neg), (0.25, 0.75));
+        let p = parse(&second_drive("stiction_asymmetry = 0.5")).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(p.params.actuators[0].stiction_nm, Directional::symmetric(0.6));
+        assert!((p.params.actuators[1].stiction_nm.pos - 0.9).abs() < 1e-12);
+    }
+
+    #[test]
+    fn bad_values_are_refused_in_one_line_naming_the_key() {
+        for (text, expected) in [
+            (
+                with("[plant.actuator]", "coulomb_asymmetry = 1.5"),
+                "plant: actuator.coulomb_asymmetry must be between -1 and 1, got 1.5",
+            ),
+            (
+                with("[plant.output]", "stiction_asymmetry = -2.0"),
+                "plant: output.stiction_asymmetry must be between -1 and 1, got -2",
+            ),
+            (second_drive("backlash_deg = -1.0"), "plant: drives[1].backlash_deg must be zero or more, got -1"),
+            (
+                second_drive("mesh_stiffness_nm_per_rad = 0.0"),
+                "plant: drives[1].mesh_stiffness_nm_per_rad must be a positive number, got 0",
+            ),
+            (
+                second_drive("coulomb_asymmetry = nan"),
+                "plant: drives[1].coulomb_asymmetry must be between -1 and 1, got NaN",
+            ),
+        ] {
+            let e = parse(&text).map(|_| ()).unwrap_err();
+            assert_eq!(e, expected);
+        }
+    }
+
+    #[test]
+    fn unknown_and_missing_drive_keys_are_refused() {
+        let e = parse(&second_drive("backlash = 2.0")).map(|_| ()).unwrap_err();
+        assert!(e.contains("unknown field `backlash`"), "{e}");
+        // Without [plant.actuator] backlash_deg, a drive that gives none is refused by name.
+        let text = SIM.replacen("backlash_deg = 1.0\n", "", 1);
+        assert_eq!(text.len() + "backlash_deg = 1.0\n".len(), SIM.len());
+        let e = parse(&text).map(|_| ()).unwrap_err();
+        assert_eq!(e, "plant.drives[0] (node 1): backlash_deg is given neither there nor in [plant.actuator]");
+        let both =
+            text.replacen("[[plant.drives]]\nnode_id = 1\n", "[[plant.drives]]\nnode_id = 1\nbacklash_deg = 1.5\n", 1);
+        let e = parse(&both).map(|_| ()).unwrap_err();
+        assert!(e.starts_with("plant.drives[1] (node 2)"), "{e}");
+        let p = parse(&second_drive_in(&both, "backlash_deg = 0.5")).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(p.params.actuators[1].backlash_rad, 0.5f64.to_radians());
+    }
+
+    fn second_drive_in(text: &str, line: &str) -> String {
+        text.replacen("[[plant.drives]]\nnode_id = 2\n", &format!("[[plant.drives]]\nnode_id = 2\n{line}\n"), 1)
+    }
+}

@@ -371,6 +371,7 @@ impl Truth {
         let o = &self.output_friction;
         let mut s = String::new();
         // Writing to a String cannot fail.
+        let fo = format!("{}/{} {:+}", f(o.coulomb_nm), f(o.stiction_nm), o.asymmetry);
         let mut w = |text: &str| s.push_str(text);
         w(&format!(
             "# tandem plant family, seed {seed}: written by `tandem-sim family --seed {seed}` \
@@ -404,7 +405,6 @@ impl Truth {
                 ))
                 .collect::<Vec<_>>()
                 .join(", "),
-            fo = format!("{}/{} {:+}", f(o.coulomb_nm), f(o.stiction_nm), o.asymmetry),
             eps = d.iter().map(|d| format!("{:+}", d.eps_deg)).collect::<Vec<_>>().join(" "),
             ml = f(self.encoder_mismatch_limit_deg),
         ));
@@ -521,11 +521,11 @@ impl Truth {
                 )
             })
             .collect();
-        let _ = write!(
+        let _ = writeln!(
             s,
             "{{\"seed\":{},\"nominal_backlash_deg\":{},\"mesh_stiffness_factor\":{},\"output_inertia_factor\":{},\
              \"output_inertia_kgm2\":{},\"gravity_nm\":{},\"output_friction\":{},\"output_counts_per_rev\":{},\
-             \"encoder_mismatch_limit_deg\":{},\"drives\":[{}]}}\n",
+             \"encoder_mismatch_limit_deg\":{},\"drives\":[{}]}}",
             self.seed,
             f(self.nominal_backlash_deg),
             f(self.mesh_stiffness_factor),

@@ -226,7 +226,9 @@ fn describe(cfg: &PlantConfig) -> String {
         ));
         line(format!(
             "  friction: coulomb {} Nm, stiction {} Nm, viscous {} Nm s/rad",
-            a.coulomb_nm, a.stiction_nm, a.viscous_nms_per_rad
+            level(a.coulomb_nm),
+            level(a.stiction_nm),
+            a.viscous_nms_per_rad
         ));
     }
     let o = &p.output;
@@ -234,12 +236,18 @@ fn describe(cfg: &PlantConfig) -> String {
     line(format!("output: inertia {} kg m2, gravity {} Nm", o.inertia_kgm2, o.gravity_nm));
     line(format!(
         "  friction: coulomb {} Nm, stiction {} Nm, viscous {} Nm s/rad, ripple +/-{:.0} %",
-        o.coulomb_nm,
-        o.stiction_nm,
+        level(o.coulomb_nm),
+        level(o.stiction_nm),
         o.viscous_nms_per_rad,
         p.friction_ripple * 100.0
     ));
     s
+}
+
+/// A friction level as the config gave it when symmetric, else `+pos/-neg` to 0.1 mNm (the
+/// product of a mean and an asymmetry has more digits than anyone typed).
+fn level(l: tandem_sim::plant::Directional) -> String {
+    if l.pos == l.neg { format!("{l}") } else { format!("{l:.4}") }
 }
 
 /// CLOCK_REALTIME now, ns since the epoch.

@@ -174,3 +174,29 @@ fn help_and_missing_iface() {
     assert!(!o.status.success());
     assert!(stderr(&o).contains("--iface"), "{}", stderr(&o));
 }
+
+#[test]
+fn family_writes_the_config_and_the_truth_of_its_seed() {
+    let dir = config_file("family-placeholder", "").parent().unwrap().to_path_buf();
+    let (out, truth) = (dir.join("family-5.toml"), dir.join("family-5.json"));
+    let o = sim(&["family", "--seed", "5", "--out", out.to_str().unwrap(), "--truth-json", truth.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).is_empty(), "{}", stdout(&o));
+    let text = std::fs::read_to_string(&out).unwrap();
+    assert_eq!(text, tandem_sim::family::draw(5));
+    assert!(text.starts_with("# tandem plant family, seed 5:"), "{text}");
+    assert_eq!(std::fs::read_to_string(&truth).unwrap(), tandem_sim::family::truth(5).to_json());
+    // Without --out the config goes to stdout, and --print-config reads it back.
+    let o = sim(&["family", "--seed", "5"]);
+    assert_eq!(stdout(&o), text);
+    let o = sim(&["--config", out.to_str().unwrap(), "--print-config"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("plant: profile out_of_box, seed 5,"), "{}", stdout(&o));
+}
+
+#[test]
+fn family_that_cannot_write_says_so_in_one_line() {
+    let o = sim(&["family", "--seed", "1", "--out", "/nonexistent-dir/family.toml"]);
+    let e = assert_one_line_error(&o);
+    assert!(e.starts_with("tandem-sim: /nonexistent-dir/family.toml: cannot write: "), "{e:?}");
+}
