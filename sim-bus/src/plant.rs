@@ -8,8 +8,9 @@
 //!
 //! Integration is semi-implicit Euler at a fixed substep. Stiction follows the Karnopp idea:
 //! a body at rest stays at rest while the other torques on it stay inside its breakaway torque
-//! in their direction, and a body whose velocity would cross zero within a step stops there. Nothing here reads a
-//! clock or a global random source, so a run is a pure function of its parameters and seed.
+//! in their direction, and a body whose velocity would cross zero within a step stops there.
+//! Nothing here reads a clock or a global random source, so a run is a pure function of its
+//! parameters and seed.
 
 use std::f64::consts::PI;
 use std::fmt;
