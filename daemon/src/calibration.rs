@@ -8,6 +8,7 @@
 //!   [`crate::calibration_table`], re-exported here: the control thread evaluates it, so it
 //!   depends on nothing that drives a runner;
 //! - [`mod@file`]: the calibration file (TOML), its validation and loading;
+//! - [`identify`]: the plant model from experiments on the bus (issue 14);
 //! - `bench` (with the `sim` feature): evaluations on the embedded emulator.
 //!
 //! A table stores one eps magnitude per target; drive `i` gets `eps(y*) * pattern[i]`, where the
@@ -22,6 +23,7 @@
 #[cfg(feature = "sim")]
 pub mod bench;
 pub mod file;
+pub mod identify;
 pub mod job;
 pub mod plot;
 pub mod service;

@@ -7,6 +7,7 @@
 //! - [`supervision`]: fault detection and the fault policies;
 //! - [`transitions`]: enable, ramps and the torque slew limit;
 //! - [`seat`]: referencing each actuator across its backlash at enable;
+//! - [`experiment`]: torques an identification experiment chooses instead of the law's;
 //! - [`health`]: counters, health figures, status publishing;
 //! - [`cob`]: the COB-IDs the cycle sends and the receive filters for what it hears. It sits
 //!   here because it must change with the frames the runner sends and handles.
@@ -19,6 +20,7 @@
 pub mod bringup;
 pub mod clock;
 pub mod cob;
+pub mod experiment;
 pub mod health;
 pub mod runner;
 pub mod seat;

@@ -298,6 +298,8 @@ pub struct Runner<B: CanBus, C: Clock, S: CoSim> {
     identities: [Option<DeviceIdentity>; SLOTS],
     /// The device's identity read since its bring-up last started over was handed out.
     identity_out: [bool; SLOTS],
+    /// An experiment's torques went out last cycle (the law takes over bumplessly).
+    experimenting: bool,
 }
 
 impl<B: CanBus, C: Clock, S: CoSim> std::fmt::Debug for Runner<B, C, S> {
@@ -412,6 +414,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             seat: super::seat::Seat::default(),
             identities: [None; SLOTS],
             identity_out: [false; SLOTS],
+            experimenting: false,
         })
     }
 
@@ -748,6 +751,17 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
 
     /// One cycle while running.
     pub fn run_cycle(&mut self) {
+        self.run_cycle_inner(None);
+    }
+
+    /// One cycle with `experiment` stepped after the law: while the axis is enabled with no
+    /// ramp in progress, its torques replace the law's, every supervision still on
+    /// ([`super::experiment`]).
+    pub fn run_cycle_with(&mut self, experiment: &mut dyn super::experiment::Experiment) {
+        self.run_cycle_inner(Some(experiment));
+    }
+
+    fn run_cycle_inner(&mut self, experiment: Option<&mut dyn super::experiment::Experiment>) {
         // Commands first: a new target takes effect in this cycle's profile step.
         while let Some(cmd) = self.commands.as_mut().and_then(|c| c.pop().ok()) {
             self.handle_command(cmd);
@@ -788,6 +802,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         let dt = self.schedule.period_ns() as f64 * 1e-9;
         let mut out = self.ctl.step(&inputs, dt);
         let seating = self.seat_step(&mut out);
+        let experimenting = !seating && self.experiment_step(experiment, &mut out);
         // A torque that is not a number (a NaN or infinite gain, limit or input) must not reach
         // a drive, nor become the slew limit's bounds: the axis stops, whatever the policy.
         if (0..self.n).any(|i| !out.torque_nm[i].is_finite()) {
@@ -799,7 +814,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             }
         }
         let mut missed = 0u32;
-        let settled = self.send_rpdos(&out.torque_nm, seating, &mut missed);
+        let settled = self.send_rpdos(&out.torque_nm, seating || experimenting, &mut missed);
         let ramping = self.transitions.slewing();
         let mut carrying = [false; MAX_DRIVES];
         for (i, c) in carrying.iter_mut().enumerate() {

@@ -297,6 +297,17 @@ impl Transitions {
         }
     }
 
+    /// An experiment's own torques go out (`cycle::experiment`): no fading offset rides on them.
+    pub fn clear_transfer(&mut self) {
+        self.transfer_nm = [0.0; MAX_DRIVES];
+    }
+
+    /// The law takes over from an experiment's torques without a step: the difference fades at
+    /// the ramp's rate, as after a slew limit.
+    pub fn hand_back(&mut self, law_nm: &[f64; MAX_DRIVES], carrying: [bool; MAX_DRIVES]) {
+        self.release_slew(law_nm, carrying);
+    }
+
     /// End the slew limit without a step: the difference between what was sent and what the
     /// law wants becomes an offset that fades at the ramp's rate.
     fn release_slew(&mut self, law_nm: &[f64; MAX_DRIVES], carrying: [bool; MAX_DRIVES]) {

@@ -33,6 +33,28 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         ok
     }
 
+    /// A move under its own velocity and acceleration limits with these offsets instead of the
+    /// table's (identification's sweeps at a chosen speed and preload).
+    pub fn set_target_limited_with_offsets(
+        &mut self,
+        target_rad: f64,
+        velocity_rad_s: f64,
+        accel_rad_s2: f64,
+        eps_rad: [f64; MAX_DRIVES],
+    ) -> bool {
+        let ok = self.move_to(target_rad, velocity_rad_s, accel_rad_s2);
+        if ok {
+            self.ctl.set_offsets(eps_rad, 0.0);
+        }
+        ok
+    }
+
+    /// One count of drive `i`'s encoder, output-referred (rad; what the drive said at bring-up),
+    /// or None for a drive the axis does not have.
+    pub fn actuator_count_rad(&self, i: usize) -> Option<f64> {
+        self.drives.get(i).copied().flatten().filter(|_| i < self.n).map(|d| d.params.rad_per_count)
+    }
+
     /// Apply `cmd` now, as if it had come through the command ring (the daemon's calibration
     /// job switches the mode and stops the axis this way).
     pub fn command(&mut self, cmd: Command) {

@@ -178,6 +178,73 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         }
     }
 
+    /// One cycle of `experiment`, if one is given and the axis is enabled with no ramp going:
+    /// its torques replace the law's in `out` (true), clamped to the torque limits; the output
+    /// leaving its band is a following-error fault (and the law's torques stay). When an
+    /// experiment's torques stop, the law takes over without a step.
+    pub(super) fn experiment_step(
+        &mut self,
+        experiment: Option<&mut dyn crate::cycle::experiment::Experiment>,
+        out: &mut crate::control::Outputs,
+    ) -> bool {
+        use crate::cycle::experiment::{Action, Observation};
+        let allowed = self.axis_state == AxisState::Enabled
+            && self.transitions.ramp() == crate::cycle::transitions::Ramp::None
+            && !self.seat.active();
+        let action = match experiment {
+            Some(e) if allowed => {
+                let mut obs = Observation {
+                    cycle: self.cycle,
+                    period_ns: self.schedule.period_ns(),
+                    n: self.n,
+                    output_rad: self.encoder.position_rad,
+                    output_fresh: self.encoder.fresh,
+                    law_nm: out.torque_nm,
+                    torque_limit_nm: self.ctl.params().torque_limit_nm,
+                    profile_rad: self.ctl.profile().position_rad,
+                    ..Observation::default()
+                };
+                for (i, d) in self.drives.iter().enumerate().take(self.n) {
+                    if let Some(d) = d {
+                        obs.actuator_rad[i] = d.raw_position_rad;
+                        obs.actuator_fresh[i] = d.fresh;
+                        obs.applied_nm[i] = d.torque_cmd_nm;
+                    }
+                }
+                e.step(&obs)
+            }
+            _ => Action::Law,
+        };
+        let on = match action {
+            Action::Law => false,
+            Action::Torques { torque_nm, band } if band.contains(self.encoder.position_rad) => {
+                let limit = self.ctl.params().torque_limit_nm;
+                for i in 0..self.n {
+                    if let Some(t) = torque_nm[i] {
+                        // NaN stays NaN: the runner turns it into the law_not_finite fault.
+                        out.torque_nm[i] = if t.is_nan() { t } else { t.clamp(-limit[i], limit[i]) };
+                    }
+                }
+                true
+            }
+            Action::Torques { .. } => {
+                self.fault(0, FaultCode::FollowingError);
+                false
+            }
+        };
+        if on {
+            self.transitions.clear_transfer();
+        } else if self.experimenting {
+            let mut carrying = [false; MAX_DRIVES];
+            for (i, c) in carrying.iter_mut().enumerate() {
+                *c = self.supervisor.carrying(i);
+            }
+            self.transitions.hand_back(&out.torque_nm, carrying);
+        }
+        self.experimenting = on;
+        on
+    }
+
     /// Progress of enabling, ramps and disabling, once per cycle.
     pub(super) fn advance_state(&mut self) {
         match self.axis_state {

@@ -1,0 +1,1239 @@
+//! Identification: the axis's plant model from experiments on the bus (issue 14).
+//!
+//! Everything here works from what the runner sees: the torques it commanded (as applied, one
+//! cycle after they were sent), the drives' own encoder readings and the output encoder. Never
+//! from an emulator's parameters. The result is a [`PlantModel`], every figure with its
+//! uncertainty: each experiment is repeated at [`Plan::repeats`] places along the range, each
+//! repeat gives one estimate of every figure, and the model holds their mean and the standard
+//! error of that mean ([`Estimate::of_samples`]), so what varies with the position (the gears'
+//! friction ripple) is in the sd.
+//!
+//! The experiments, per repeat `r` at output position `p_r`:
+//!
+//! 1. **Gap shuttle** (per drive, [`GapShuttle`]): the other drives hold the output under the
+//!    law while this one, with its own torque, leaves its preload flank, crosses its backlash to
+//!    the other flank and back: first with a slow torque ramp each way (the breakaway), then with
+//!    torque steps of 1.5 and 2.2 times the breakaway. Inside the gap the actuator moves alone, so
+//!    each flight is `J a = u - F(dir) - B v`: a quadratic fitted to its encoder over the flight
+//!    gives `a` and `v`, and a least-squares fit over the flights gives the actuator's inertia,
+//!    Coulomb friction by direction and viscous friction ([`fit_actuator`]). Its stiction is the
+//!    torque at which the flight of a ramp started, found by simulating the flight from each
+//!    candidate start with the fitted `J`, `F`, `B` and the recorded torques ([`breakaway`]).
+//! 2. **Axis breakaway** ([`AxisPush`]): every drive adds the same slowly ramped torque to what
+//!    held the output, each way, until the output moves: the torque sum at the start of the
+//!    motion (found as in 1, on the whole axis) is gravity plus every body's stiction.
+//! 3. **Sweeps** (recorded while the law moves the axis, [`Watch`]): over the range both ways,
+//!    slow and fast in `preload`, slow with 1.8 times the preload, slow in `single`. The torque
+//!    sum against the output's motion, `sum u = J_tot y'' + B_tot y' + C(dir) + G cos y`, gives the
+//!    total inertia, viscous and Coulomb friction by direction and gravity ([`fit_axis`]); the
+//!    output's own figures are these minus the actuators'. Each actuator in contact during a
+//!    steady part reads `r - y = offset + sgn(m) b/2 + m/k - dir dz/2`, with `m` its mesh torque
+//!    (its torque minus its friction; minus its friction alone when the output drags it in
+//!    `single`): over the steady parts (preloads, directions, pushing or dragged) a weighted fit
+//!    gives its backlash `b`, mesh compliance `1/k` and encoder dead zone `dz` ([`fit_contact`]).
+//!
+//! [`record`] runs the plan on a runner (stepped or live, the same code), into storage
+//! allocated before it starts, so the control thread's part allocates nothing; [`estimate`]
+//! turns the record into the model (allocates; off the control thread in a daemon).
+
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use nalgebra::{DMatrix, DVector};
+
+use crate::control::MAX_DRIVES;
+use crate::cycle::clock::Clock;
+use crate::cycle::experiment::{Action, Band, Experiment, Observation, Watch};
+use crate::cycle::runner::{CoSim, Runner};
+use crate::telemetry::{AxisState, Command, Mode};
+use crate::tuning::model::{ActuatorModel, Estimate, Friction, OutputModel, PlantModel};
+use tandem_drivers::CanBus;
+
+// ---- the record ----
+
+/// One recorded cycle.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Sample {
+    pub output_rad: f64,
+    /// Where the law's profile was.
+    pub profile_rad: f64,
+    /// Each drive's reading (output-referred, without its reference offset).
+    pub actuator_rad: [f64; MAX_DRIVES],
+    /// The torque applied from this sample to the next.
+    pub applied_nm: [f64; MAX_DRIVES],
+}
+
+impl Sample {
+    fn of(o: &Observation) -> Self {
+        Self { output_rad: o.output_rad, profile_rad: o.profile_rad, actuator_rad: o.actuator_rad, applied_nm: o.applied_nm }
+    }
+}
+
+/// Samples in storage allocated up front: a full trace drops the rest (never reallocates).
+#[derive(Debug, Clone, Default)]
+pub struct Trace {
+    pub samples: Vec<Sample>,
+}
+
+impl Trace {
+    pub fn with_capacity(n: usize) -> Self {
+        Self { samples: Vec::with_capacity(n) }
+    }
+
+    fn push(&mut self, s: Sample) {
+        if self.samples.len() < self.samples.capacity() {
+            self.samples.push(s);
+        }
+    }
+
+    fn last_index(&self) -> usize {
+        self.samples.len().saturating_sub(1)
+    }
+}
+
+// ---- experiment 1: the gap shuttle ----
+
+/// How a traverse of the gap is pushed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Push {
+    /// A slow ramp until the actuator moves; then held.
+    Ramp,
+    /// A step of this many times the breakaway torque the ramp found in the same direction.
+    Step(f64),
+}
+
+/// One traverse of the gap, as recorded.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Flight {
+    /// Direction of the push (+1 or -1).
+    pub dir: f64,
+    pub ramp: bool,
+    /// The sample the push started at (the reading before it is the reference).
+    pub push_start: usize,
+    /// The first sample with the held torque applied.
+    pub held_from: usize,
+    /// The first sample at the far flank (the flight ends before it).
+    pub contact: usize,
+    /// It reached the far flank within its limits.
+    pub ok: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Shuttle {
+    Unload,
+    Rest,
+    Push,
+    Fly,
+    Settle,
+    Done,
+}
+
+/// Traverses per shuttle.
+pub const SHUTTLE_TRAVERSES: usize = 6;
+const UNLOAD_CYCLES: u32 = 20;
+const REST_CYCLES: u32 = 20;
+const SETTLE_CYCLES: u32 = 30;
+/// Cycles the relative reading must stay within a count for a contact.
+const CONTACT_CYCLES: usize = 6;
+
+/// Experiment 1 on one drive: see the module's text.
+#[derive(Debug, Clone)]
+pub struct GapShuttle {
+    drive: usize,
+    /// The side its preload pushes (the sign of its eps).
+    side: f64,
+    count_rad: f64,
+    plan: [(Push, f64); SHUTTLE_TRAVERSES],
+    k: usize,
+    phase: Shuttle,
+    cycles: u32,
+    start_nm: f64,
+    torque_nm: f64,
+    reference_rad: f64,
+    /// The torque each ramp found, by direction (0: positive, 1: negative).
+    breakaway_nm: [f64; 2],
+    rel: [f64; CONTACT_CYCLES + 1],
+    ramp_nm_per_cycle: f64,
+    max_nm: f64,
+    max_travel_rad: f64,
+    band_half_rad: f64,
+    band: Option<Band>,
+    pub trace: Trace,
+    pub flights: Vec<Flight>,
+}
+
+fn dir_index(dir: f64) -> usize {
+    usize::from(dir < 0.0)
+}
+
+impl GapShuttle {
+    /// Drive `drive` (preload side `side`), with encoder counts of `count_rad`, torque limit
+    /// `limit_nm`, the output kept within `band_half_rad` of where it starts, and room for
+    /// `capacity` samples.
+    pub fn new(drive: usize, side: f64, count_rad: f64, limit_nm: f64, band_half_rad: f64, capacity: usize) -> Self {
+        let s = if side < 0.0 { -1.0 } else { 1.0 };
+        let plan = [
+            (Push::Ramp, -s),
+            (Push::Ramp, s),
+            (Push::Step(1.5), -s),
+            (Push::Step(1.5), s),
+            (Push::Step(2.2), -s),
+            (Push::Step(2.2), s),
+        ];
+        Self {
+            drive,
+            side: s,
+            count_rad: count_rad.max(1e-9),
+            plan,
+            k: 0,
+            phase: Shuttle::Unload,
+            cycles: 0,
+            start_nm: f64::NAN,
+            torque_nm: 0.0,
+            reference_rad: 0.0,
+            breakaway_nm: [f64::NAN; 2],
+            rel: [0.0; CONTACT_CYCLES + 1],
+            // 40 % of the limit in 400 cycles: slow against the breakaway, quick enough.
+            ramp_nm_per_cycle: 0.001 * limit_nm,
+            max_nm: 0.4 * limit_nm,
+            max_travel_rad: 6f64.to_radians(),
+            band_half_rad,
+            band: None,
+            trace: Trace::with_capacity(capacity),
+            flights: Vec::with_capacity(SHUTTLE_TRAVERSES),
+        }
+    }
+
+    pub fn done(&self) -> bool {
+        self.phase == Shuttle::Done
+    }
+
+    pub fn drive(&self) -> usize {
+        self.drive
+    }
+
+    pub fn side(&self) -> f64 {
+        self.side
+    }
+
+    fn end_traverse(&mut self, ok: bool, idx: usize) {
+        if let Some(f) = self.flights.last_mut() {
+            f.ok = ok;
+            if f.contact == 0 {
+                f.contact = idx;
+            }
+        }
+        self.phase = Shuttle::Settle;
+        self.cycles = 0;
+    }
+}
+
+impl Experiment for GapShuttle {
+    fn step(&mut self, obs: &Observation) -> Action {
+        if self.phase == Shuttle::Done {
+            return Action::Law;
+        }
+        let d = self.drive.min(MAX_DRIVES - 1);
+        self.trace.push(Sample::of(obs));
+        let idx = self.trace.last_index();
+        let band = *self.band.get_or_insert(Band::around(obs.output_rad, self.band_half_rad));
+        if self.start_nm.is_nan() {
+            self.start_nm = obs.applied_nm[d];
+        }
+        let r = obs.actuator_rad[d];
+        let rel = r - obs.output_rad;
+        let (push, dir) = self.plan[self.k.min(SHUTTLE_TRAVERSES - 1)];
+        self.cycles += 1;
+        match self.phase {
+            Shuttle::Unload => {
+                self.torque_nm = self.start_nm * (1.0 - f64::from(self.cycles) / f64::from(UNLOAD_CYCLES)).max(0.0);
+                if self.cycles >= UNLOAD_CYCLES {
+                    self.phase = Shuttle::Rest;
+                    self.cycles = 0;
+                }
+            }
+            Shuttle::Rest => {
+                self.torque_nm = 0.0;
+                if self.cycles >= REST_CYCLES {
+                    self.reference_rad = r;
+                    self.phase = Shuttle::Push;
+                    self.cycles = 0;
+                    self.flights.push(Flight { dir, ramp: push == Push::Ramp, push_start: idx, ..Flight::default() });
+                }
+            }
+            Shuttle::Push => {
+                let c = f64::from(self.cycles);
+                self.torque_nm = match push {
+                    Push::Ramp => dir * (self.ramp_nm_per_cycle * c).min(self.max_nm),
+                    Push::Step(f) => {
+                        let b = self.breakaway_nm[dir_index(dir)];
+                        let b = if b.is_finite() { b } else { 0.5 * self.max_nm };
+                        dir * (f * b).min(self.max_nm)
+                    }
+                };
+                if (r - self.reference_rad) * dir >= 3.0 * self.count_rad {
+                    if push == Push::Ramp {
+                        self.breakaway_nm[dir_index(dir)] = self.torque_nm.abs();
+                    }
+                    if let Some(f) = self.flights.last_mut() {
+                        // Held from the next cycle's SYNC on (a step: from the start).
+                        f.held_from = if push == Push::Ramp { idx + 1 } else { f.push_start + 1 };
+                    }
+                    self.rel = [rel; CONTACT_CYCLES + 1];
+                    self.phase = Shuttle::Fly;
+                    self.cycles = 0;
+                } else if self.cycles > 600 {
+                    self.end_traverse(false, idx);
+                }
+            }
+            Shuttle::Fly => {
+                self.rel.rotate_left(1);
+                self.rel[CONTACT_CYCLES] = rel;
+                let still = (self.rel[CONTACT_CYCLES] - self.rel[0]).abs() <= self.count_rad;
+                if self.cycles as usize > CONTACT_CYCLES && still {
+                    if let Some(f) = self.flights.last_mut() {
+                        f.contact = idx + 1 - CONTACT_CYCLES;
+                    }
+                    self.end_traverse(true, idx);
+                } else if (r - self.reference_rad).abs() > self.max_travel_rad || self.cycles > 500 {
+                    self.end_traverse(false, idx);
+                }
+            }
+            Shuttle::Settle => {
+                if self.cycles >= SETTLE_CYCLES {
+                    self.k += 1;
+                    if self.k >= SHUTTLE_TRAVERSES {
+                        self.phase = Shuttle::Done;
+                        return Action::Law;
+                    }
+                    self.start_nm = self.torque_nm;
+                    self.phase = Shuttle::Unload;
+                    self.cycles = 0;
+                }
+            }
+            Shuttle::Done => {}
+        }
+        let mut t = [None; MAX_DRIVES];
+        t[d] = Some(self.torque_nm);
+        Action::Torques { torque_nm: t, band }
+    }
+}
+
+// ---- experiment 2: the axis breakaway ----
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum AxisPhase {
+    Wait,
+    Ramp,
+    Done,
+}
+
+/// Experiment 2, one direction: see the module's text.
+#[derive(Debug, Clone)]
+pub struct AxisPush {
+    pub dir: f64,
+    n: usize,
+    phase: AxisPhase,
+    cycles: u32,
+    start_nm: [f64; MAX_DRIVES],
+    start_rad: f64,
+    rate_nm_per_cycle: f64,
+    max_added_nm: f64,
+    threshold_rad: f64,
+    band: Option<Band>,
+    band_half_rad: f64,
+    /// The sample the ramp started at, and the one where the output had moved the threshold.
+    pub ramp_start: usize,
+    pub moved: Option<usize>,
+    pub trace: Trace,
+}
+
+impl AxisPush {
+    pub fn new(dir: f64, n: usize, limit_nm: f64, capacity: usize) -> Self {
+        let n = n.clamp(1, MAX_DRIVES);
+        Self {
+            dir: if dir < 0.0 { -1.0 } else { 1.0 },
+            n,
+            phase: AxisPhase::Wait,
+            cycles: 0,
+            start_nm: [0.0; MAX_DRIVES],
+            start_rad: 0.0,
+            // Per drive: 0.1 % of its limit a cycle.
+            rate_nm_per_cycle: 0.001 * limit_nm,
+            max_added_nm: 0.5 * limit_nm,
+            threshold_rad: 0.1f64.to_radians(),
+            band: None,
+            band_half_rad: 1f64.to_radians(),
+            ramp_start: 0,
+            moved: None,
+            trace: Trace::with_capacity(capacity),
+        }
+    }
+
+    pub fn done(&self) -> bool {
+        self.phase == AxisPhase::Done
+    }
+}
+
+impl Experiment for AxisPush {
+    fn step(&mut self, obs: &Observation) -> Action {
+        if self.phase == AxisPhase::Done {
+            return Action::Law;
+        }
+        self.trace.push(Sample::of(obs));
+        let idx = self.trace.last_index();
+        let band = *self.band.get_or_insert(Band::around(obs.output_rad, self.band_half_rad));
+        self.cycles += 1;
+        let mut t = [None; MAX_DRIVES];
+        match self.phase {
+            AxisPhase::Wait => {
+                // A few cycles of the law, recorded, so the ramp starts from its torques.
+                if self.cycles >= 10 {
+                    self.start_nm = obs.applied_nm;
+                    self.start_rad = obs.output_rad;
+                    self.ramp_start = idx;
+                    self.phase = AxisPhase::Ramp;
+                    self.cycles = 0;
+                }
+                return Action::Law;
+            }
+            AxisPhase::Ramp => {
+                let added = (self.rate_nm_per_cycle * f64::from(self.cycles)).min(self.max_added_nm);
+                if (obs.output_rad - self.start_rad) * self.dir >= self.threshold_rad
+                    || added >= self.max_added_nm && self.cycles > 2_000
+                {
+                    if (obs.output_rad - self.start_rad) * self.dir >= self.threshold_rad {
+                        self.moved = Some(idx);
+                    }
+                    self.phase = AxisPhase::Done;
+                    return Action::Law;
+                }
+                for (i, t) in t.iter_mut().enumerate().take(self.n) {
+                    *t = Some(self.start_nm[i] + self.dir * added);
+                }
+            }
+            AxisPhase::Done => return Action::Law,
+        }
+        Action::Torques { torque_nm: t, band }
+    }
+}
+
+// ---- the plan and the record ----
+
+/// What identification does.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Plan {
+    /// Places along the range (each experiment once at each).
+    pub repeats: usize,
+    /// Sweep speeds, rad/s, and their acceleration, rad/s^2.
+    pub slow_rad_s: f64,
+    pub fast_rad_s: f64,
+    pub slow_accel_rad_s2: f64,
+    /// Margin kept from each position limit, rad.
+    pub margin_rad: f64,
+    /// The preload of the second slow sweep, in eps of the configured one.
+    pub high_preload: f64,
+    /// Sweep in `single` too (the output drags the other actuators: their backlash).
+    pub single: bool,
+}
+
+impl Default for Plan {
+    fn default() -> Self {
+        Self {
+            repeats: 4,
+            slow_rad_s: 20f64.to_radians(),
+            fast_rad_s: 90f64.to_radians(),
+            slow_accel_rad_s2: 400f64.to_radians(),
+            margin_rad: 8f64.to_radians(),
+            high_preload: 1.8,
+            single: true,
+        }
+    }
+}
+
+/// One sweep, as recorded.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sweep {
+    pub mode: Mode,
+    /// Its cruise speed, signed.
+    pub velocity_rad_s: f64,
+    pub eps_scale: f64,
+    pub start: usize,
+    pub end: usize,
+}
+
+/// Everything one repeat recorded.
+#[derive(Debug, Clone, Default)]
+pub struct Repeat {
+    pub position_rad: f64,
+    pub shuttles: Vec<GapShuttle>,
+    pub pushes: Vec<AxisPush>,
+    pub sweeps: Vec<Sweep>,
+    pub sweep_trace: Trace,
+}
+
+/// What [`record`] gathered.
+#[derive(Debug, Clone, Default)]
+pub struct Recorded {
+    pub n: usize,
+    pub period_s: f64,
+    /// Preload side of each drive (the sign of its eps).
+    pub sides: [f64; MAX_DRIVES],
+    pub count_rad: [f64; MAX_DRIVES],
+    pub repeats: Vec<Repeat>,
+    /// Cycles the experiments ran (times the period: their duration on the axis).
+    pub cycles: u64,
+}
+
+/// Why identification stopped.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum IdentifyError {
+    #[error("identification cancelled")]
+    Cancelled,
+    #[error("the axis left the enabled state (it is {0}) during {1}")]
+    NotEnabled(&'static str, &'static str),
+    #[error("the axis refused the move to {0:.3} deg")]
+    Refused(f64),
+    #[error("cannot identify this axis: {0}")]
+    Invalid(String),
+}
+
+struct Driver<'a, B: CanBus, C: Clock, S: CoSim> {
+    runner: &'a mut Runner<B, C, S>,
+    cancel: &'a AtomicBool,
+    cycles: u64,
+}
+
+impl<B: CanBus, C: Clock, S: CoSim> Driver<'_, B, C, S> {
+    fn check(&self, what: &'static str) -> Result<(), IdentifyError> {
+        if self.cancel.load(Ordering::Relaxed) {
+            return Err(IdentifyError::Cancelled);
+        }
+        match self.runner.axis_state() {
+            AxisState::Enabled => Ok(()),
+            s => Err(IdentifyError::NotEnabled(s.name(), what)),
+        }
+    }
+
+    fn cycle(&mut self, e: &mut dyn Experiment, what: &'static str) -> Result<(), IdentifyError> {
+        self.check(what)?;
+        self.runner.run_cycle_with(e);
+        self.cycles += 1;
+        Ok(())
+    }
+
+    fn idle(&mut self, n: u32, what: &'static str) -> Result<(), IdentifyError> {
+        for _ in 0..n {
+            self.check(what)?;
+            self.runner.run_cycle();
+            self.cycles += 1;
+        }
+        Ok(())
+    }
+
+    /// Move (the law) and wait until the profile is done and `hold` cycles more.
+    fn move_to(&mut self, target: f64, v: f64, a: f64, hold: u32) -> Result<(), IdentifyError> {
+        let eps = self.runner.controller().params().eps_rad;
+        if !self.runner.set_target_limited_with_offsets(target, v, a, eps) {
+            return Err(IdentifyError::Refused(target.to_degrees()));
+        }
+        for _ in 0..200_000 {
+            self.idle(1, "a move")?;
+            if self.runner.controller().profile().done() {
+                break;
+            }
+        }
+        self.idle(hold, "a move")
+    }
+
+    fn sweep(&mut self, rep: &mut Repeat, target: f64, v: f64, a: f64, eps_scale: f64) -> Result<(), IdentifyError> {
+        let mut eps = self.runner.controller().params().eps_rad;
+        for e in &mut eps {
+            *e *= eps_scale;
+        }
+        let start = rep.sweep_trace.samples.len();
+        if !self.runner.set_target_limited_with_offsets(target, v, a, eps) {
+            return Err(IdentifyError::Refused(target.to_degrees()));
+        }
+        let here = self.runner.output_position_rad();
+        let mode = self.runner.controller().mode();
+        let trace = &mut rep.sweep_trace;
+        let mut w = Watch(|o: &Observation| trace.push(Sample::of(o)));
+        for _ in 0..2_000_000 {
+            self.check("a sweep")?;
+            self.runner.run_cycle_with(&mut w);
+            self.cycles += 1;
+            if self.runner.controller().profile().done() {
+                break;
+            }
+        }
+        let end = rep.sweep_trace.samples.len();
+        rep.sweeps.push(Sweep { mode, velocity_rad_s: v * (target - here).signum(), eps_scale, start, end });
+        Ok(())
+    }
+
+    fn set_mode(&mut self, mode: Mode) -> Result<(), IdentifyError> {
+        self.runner.command(Command::SetMode(mode));
+        self.idle(800, "a mode change")?;
+        if self.runner.controller().mode() != mode {
+            return Err(IdentifyError::Invalid(format!("the axis did not switch to {}", mode.name())));
+        }
+        Ok(())
+    }
+}
+
+/// Run `plan` on `runner` (brought up and enabled). The storage is allocated before each
+/// repeat starts; the cycles themselves allocate nothing. The axis ends in the mode it had, at
+/// the position it started from.
+pub fn record<B: CanBus, C: Clock, S: CoSim>(
+    runner: &mut Runner<B, C, S>,
+    plan: &Plan,
+    cancel: &AtomicBool,
+    progress: &mut dyn FnMut(&str),
+) -> Result<Recorded, IdentifyError> {
+    let p = *runner.controller().params();
+    let n = p.n_drives.min(MAX_DRIVES);
+    let mut sides = [0.0; MAX_DRIVES];
+    let mut count_rad = [0.0; MAX_DRIVES];
+    for i in 0..n {
+        sides[i] = p.eps_rad[i].signum();
+        count_rad[i] = runner.actuator_count_rad(i).unwrap_or(0.0);
+        if p.eps_rad[i] == 0.0 || count_rad[i] <= 0.0 {
+            return Err(IdentifyError::Invalid(format!("drive {} has no preload side or no encoder scale", i + 1)));
+        }
+    }
+    if !(sides.iter().any(|s| *s > 0.0) && sides.iter().any(|s| *s < 0.0)) {
+        return Err(IdentifyError::Invalid("identification needs preloaded drives on both sides".into()));
+    }
+    let lo = p.position_min_rad + plan.margin_rad;
+    let hi = p.position_max_rad - plan.margin_rad;
+    if !(hi - lo > 10f64.to_radians()) || plan.repeats < 2 {
+        return Err(IdentifyError::Invalid("the range or the repeats are too small".into()));
+    }
+    let start_mode = runner.controller().mode();
+    let home = runner.output_position_rad();
+    let period_s = runner.period_ns() as f64 * 1e-9;
+    let per_s = (1.0 / period_s).ceil() as usize;
+    let mut d = Driver { runner, cancel, cycles: 0 };
+    if start_mode != Mode::Preload {
+        d.set_mode(Mode::Preload)?;
+    }
+    let mut out = Recorded { n, period_s, sides, count_rad, repeats: Vec::with_capacity(plan.repeats), cycles: 0 };
+    let fast_a = p.accel_limit_rad_s2;
+    let following = 4f64.to_radians();
+    for r in 0..plan.repeats {
+        let frac = (r as f64 + 0.5) / plan.repeats as f64;
+        let pos = lo + frac * (hi - lo);
+        // Each repeat sweeps a slightly different stretch, so the ripple differs between them.
+        let shift = (r as f64 / plan.repeats as f64) * 4f64.to_radians();
+        let (a, b) = (lo + shift, hi - 4f64.to_radians() + shift);
+        let sweep_len = ((b - a) / plan.slow_rad_s * 1.3 + 2.0) as usize * per_s;
+        let mut rep = Repeat {
+            position_rad: pos,
+            shuttles: Vec::with_capacity(n),
+            pushes: Vec::with_capacity(2),
+            sweeps: Vec::with_capacity(10),
+            sweep_trace: Trace::with_capacity(sweep_len * 8),
+        };
+        progress(&format!("repeat {}/{}: gap shuttles at {:.1} deg", r + 1, plan.repeats, pos.to_degrees()));
+        d.move_to(pos, 0.0, 0.0, 300)?;
+        for i in 0..n {
+            let mut s = GapShuttle::new(i, sides[i], count_rad[i], p.torque_limit_nm[i], following, 12 * per_s);
+            while !s.done() {
+                d.cycle(&mut s, "a gap shuttle")?;
+            }
+            d.idle(200, "a gap shuttle")?;
+            rep.shuttles.push(s);
+        }
+        progress(&format!("repeat {}/{}: axis breakaway", r + 1, plan.repeats));
+        for dir in [1.0, -1.0] {
+            d.move_to(pos, 0.0, 0.0, 300)?;
+            let mut e = AxisPush::new(dir, n, p.torque_limit_nm[0], 4 * per_s);
+            while !e.done() {
+                d.cycle(&mut e, "an axis breakaway")?;
+            }
+            d.idle(100, "an axis breakaway")?;
+            rep.pushes.push(e);
+        }
+        progress(&format!("repeat {}/{}: sweeps", r + 1, plan.repeats));
+        d.move_to(a, 0.0, 0.0, 300)?;
+        for (v, acc, eps) in [
+            (plan.slow_rad_s, plan.slow_accel_rad_s2, 1.0),
+            (plan.fast_rad_s, fast_a, 1.0),
+            (plan.slow_rad_s, plan.slow_accel_rad_s2, plan.high_preload),
+        ] {
+            d.sweep(&mut rep, b, v, acc, eps)?;
+            d.idle(200, "a sweep")?;
+            d.sweep(&mut rep, a, v, acc, eps)?;
+            d.idle(200, "a sweep")?;
+        }
+        if plan.single {
+            d.move_to(a, 0.0, 0.0, 100)?;
+            d.set_mode(Mode::Single)?;
+            d.sweep(&mut rep, b, plan.slow_rad_s, plan.slow_accel_rad_s2, 1.0)?;
+            d.idle(200, "a sweep")?;
+            d.sweep(&mut rep, a, plan.slow_rad_s, plan.slow_accel_rad_s2, 1.0)?;
+            d.idle(200, "a sweep")?;
+            d.set_mode(Mode::Preload)?;
+        }
+        out.repeats.push(rep);
+    }
+    d.move_to(home, 0.0, 0.0, 200)?;
+    if start_mode != Mode::Preload {
+        d.set_mode(start_mode)?;
+    }
+    out.cycles = d.cycles;
+    Ok(out)
+}
+
+// ---- estimation ----
+
+/// Weighted least squares: coefficients and their standard errors (from the weighted residual
+/// variance), or None when singular or with no degree of freedom left.
+pub fn lstsq(rows: &[Vec<f64>], y: &[f64], w: &[f64]) -> Option<(Vec<f64>, Vec<f64>)> {
+    let m = rows.len();
+    let p = rows.first()?.len();
+    if m <= p || y.len() != m || w.len() != m {
+        return None;
+    }
+    let x = DMatrix::from_fn(m, p, |i, j| rows[i][j] * w[i].sqrt());
+    let yy = DVector::from_fn(m, |i, _| y[i] * w[i].sqrt());
+    // Columns scaled to unit norm for the conditioning.
+    let scale: Vec<f64> = (0..p).map(|j| x.column(j).norm().max(1e-300)).collect();
+    let xs = DMatrix::from_fn(m, p, |i, j| x[(i, j)] / scale[j]);
+    let xtx = xs.transpose() * &xs;
+    let inv = xtx.clone().try_inverse()?;
+    let beta_s = &inv * (xs.transpose() * &yy);
+    let resid = &yy - &xs * &beta_s;
+    let sigma2 = resid.norm_squared() / (m - p) as f64;
+    let beta: Vec<f64> = (0..p).map(|j| beta_s[j] / scale[j]).collect();
+    let sd: Vec<f64> = (0..p).map(|j| (sigma2 * inv[(j, j)]).max(0.0).sqrt() / scale[j]).collect();
+    if beta.iter().chain(&sd).all(|v| v.is_finite()) { Some((beta, sd)) } else { None }
+}
+
+/// A quadratic `c0 + c1 t + c2 t^2` through `(t, x)`.
+pub fn quadratic(t: &[f64], x: &[f64]) -> Option<[f64; 3]> {
+    let rows: Vec<Vec<f64>> = t.iter().map(|t| vec![1.0, *t, t * t]).collect();
+    let w = vec![1.0; t.len()];
+    let (c, _) = lstsq(&rows, x, &w)?;
+    Some([c[0], c[1], c[2]])
+}
+
+/// What one flight's fit gave: its acceleration, its velocity in the middle of the window and
+/// the torque held through it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FlightFit {
+    pub dir: f64,
+    pub accel: f64,
+    pub velocity: f64,
+    pub torque_nm: f64,
+}
+
+/// The window of a flight the fits use: from the first sample the reading followed the shaft
+/// with the held torque applied, to the contact.
+fn flight_window(trace: &Trace, f: &Flight, drive: usize) -> Option<(usize, usize)> {
+    let s = &trace.samples;
+    let r0 = s.get(f.push_start)?.actuator_rad[drive];
+    let first_move = (f.push_start..f.contact.min(s.len())).find(|&k| s[k].actuator_rad[drive] != r0)?;
+    let from = first_move.max(f.held_from);
+    let to = f.contact.min(s.len());
+    (f.ok && to >= from + 5).then_some((from, to))
+}
+
+/// Fit one flight of `drive` (period `dt`).
+pub fn fit_flight(trace: &Trace, f: &Flight, drive: usize, dt: f64) -> Option<FlightFit> {
+    let (from, to) = flight_window(trace, f, drive)?;
+    let s = &trace.samples[from..to];
+    let t: Vec<f64> = (0..s.len()).map(|k| k as f64 * dt).collect();
+    let x: Vec<f64> = s.iter().map(|s| s.actuator_rad[drive]).collect();
+    let c = quadratic(&t, &x)?;
+    let t_mid = 0.5 * t[t.len() - 1];
+    let accel = 2.0 * c[2];
+    let velocity = c[1] + 2.0 * c[2] * t_mid;
+    let torque_nm = s.iter().map(|s| s.applied_nm[drive]).sum::<f64>() / s.len() as f64;
+    (accel * f.dir > 0.0 && velocity * f.dir > 0.0).then_some(FlightFit { dir: f.dir, accel, velocity, torque_nm })
+}
+
+/// An actuator's inertia, Coulomb friction (positive, negative direction) and viscous friction
+/// from its flights: `u = J a + Fc(dir) dir + B v` by least squares.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BodyFit {
+    pub inertia: f64,
+    pub coulomb_pos: f64,
+    pub coulomb_neg: f64,
+    pub viscous: f64,
+}
+
+pub fn fit_actuator(flights: &[FlightFit]) -> Option<BodyFit> {
+    let rows: Vec<Vec<f64>> = flights
+        .iter()
+        .map(|f| vec![f.accel, f64::from(u8::from(f.dir > 0.0)), -f64::from(u8::from(f.dir < 0.0)), f.velocity])
+        .collect();
+    let y: Vec<f64> = flights.iter().map(|f| f.torque_nm).collect();
+    let w = vec![1.0; y.len()];
+    let (c, _) = lstsq(&rows, &y, &w)?;
+    Some(BodyFit { inertia: c[0], coulomb_pos: c[1], coulomb_neg: c[2], viscous: c[3] })
+}
+
+/// The torque at which a body started to move under a ramp of torque: the start time whose
+/// simulated motion (with the body's `fit`, the recorded torques `torque(k)` applied from
+/// sample k to k+1, and a constant `load` against them) best matches the positions `x(k)` over
+/// `from..to`, found among starts in `start..from` at a quarter of a period; the applied torque
+/// minus the load at that start. `dir` is the direction of the push.
+#[allow(clippy::too_many_arguments)]
+pub fn breakaway(
+    x: &dyn Fn(usize) -> f64,
+    torque: &dyn Fn(usize) -> f64,
+    load: f64,
+    fit: &BodyFit,
+    dir: f64,
+    start: usize,
+    from: usize,
+    to: usize,
+    dt: f64,
+) -> Option<f64> {
+    if to <= from + 3 || from <= start || !(fit.inertia > 0.0) {
+        return None;
+    }
+    let coulomb = if dir > 0.0 { fit.coulomb_pos } else { fit.coulomb_neg };
+    let sub = 8;
+    let h = dt / sub as f64;
+    let mut best = (f64::INFINITY, f64::NAN);
+    let mut pred = vec![0.0; to - from];
+    let quarters = 4 * (from - start);
+    for q in 0..quarters {
+        let t0 = start as f64 + q as f64 / 4.0;
+        // Simulate from rest at t0 (in samples) to `to`.
+        let (mut pos, mut vel) = (0.0f64, 0.0f64);
+        let mut t = t0;
+        let mut k = t0.floor() as usize;
+        let mut moving = false;
+        while k < to {
+            let u = torque(k) - load;
+            while t < (k + 1) as f64 - 1e-9 {
+                let step = h.min(((k + 1) as f64 - t) * dt);
+                if !moving {
+                    moving = (u * dir) > 0.0;
+                }
+                if moving {
+                    let a = (u - dir * coulomb - fit.viscous * vel) / fit.inertia;
+                    let v_new = vel + a * step;
+                    vel = if v_new * dir < 0.0 { 0.0 } else { v_new };
+                    pos += vel * step;
+                }
+                t += step / dt;
+            }
+            k += 1;
+            if k >= from && k < to {
+                pred[k - from] = pos;
+            }
+        }
+        let off = (from..to).map(|k| x(k) - pred[k - from]).sum::<f64>() / (to - from) as f64;
+        let sse: f64 = (from..to).map(|k| (x(k) - pred[k - from] - off).powi(2)).sum();
+        if sse < best.0 {
+            best = (sse, t0);
+        }
+    }
+    let k = best.1.floor() as usize;
+    best.1.is_finite().then(|| ((torque(k) - load) * dir).abs())
+}
+
+/// The whole axis from the sweeps: `sum u = J y'' + B y' + Cp [y' > 0] - Cn [y' < 0] + G cos y`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AxisFit {
+    pub inertia: f64,
+    pub viscous: f64,
+    pub coulomb_pos: f64,
+    pub coulomb_neg: f64,
+    pub gravity: f64,
+}
+
+/// Half-width, in samples, of the differences that give the output's speed and acceleration.
+const DIFF_HALF: usize = 10;
+
+/// The axis fit over `sweeps` of `trace` (`n` drives, period `dt`): samples moving faster
+/// than a quarter of their sweep's cruise speed.
+pub fn fit_axis(trace: &Trace, sweeps: &[Sweep], n: usize, dt: f64) -> Option<AxisFit> {
+    let s = &trace.samples;
+    let h = DIFF_HALF;
+    let hf = h as f64;
+    let (mut rows, mut y) = (Vec::new(), Vec::new());
+    for sw in sweeps {
+        let (a, b) = (sw.start + h, sw.end.min(s.len()).saturating_sub(h));
+        for k in a..b {
+            let v = (s[k + h].output_rad - s[k - h].output_rad) / (2.0 * hf * dt);
+            if v.abs() < 0.25 * sw.velocity_rad_s.abs() || v * sw.velocity_rad_s < 0.0 {
+                continue;
+            }
+            let acc = (s[k + h].output_rad - 2.0 * s[k].output_rad + s[k - h].output_rad) / (hf * dt).powi(2);
+            // The second difference is the acceleration averaged with triangular weights; the
+            // torque of sample m acts from m to m + 1: the same weights, half a sample on.
+            let mut u = 0.0;
+            for m in (k - h)..(k + h) {
+                let o = m as f64 - k as f64 + 0.5;
+                let wgt = (hf - o.abs()) / (hf * hf);
+                u += wgt * s[m].applied_nm.iter().take(n).sum::<f64>();
+            }
+            rows.push(vec![
+                acc,
+                v,
+                f64::from(u8::from(v > 0.0)),
+                -f64::from(u8::from(v < 0.0)),
+                s[k].output_rad.cos(),
+            ]);
+            y.push(u);
+        }
+    }
+    let w = vec![1.0; y.len()];
+    let (c, _) = lstsq(&rows, &y, &w)?;
+    Some(AxisFit { inertia: c[0], viscous: c[1], coulomb_pos: c[2], coulomb_neg: c[3], gravity: c[4] })
+}
+
+/// One steady stretch of a sweep, for an actuator in contact.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ContactRow {
+    /// Mean of its reading minus the output.
+    pub rel_rad: f64,
+    /// Its mean mesh torque (its torque minus its friction), Nm.
+    pub mesh_nm: f64,
+    /// Direction of motion.
+    pub dir: f64,
+    /// Counts its reading went through (the mean's weight).
+    pub counts: f64,
+}
+
+/// An actuator's backlash, mesh compliance and encoder dead zone from its contact rows:
+/// `rel = offset + sgn(m) b/2 + m c - dir dz/2`. Returns (b, c, dz).
+pub fn fit_contact(rows: &[ContactRow]) -> Option<(f64, f64, f64)> {
+    let x: Vec<Vec<f64>> =
+        rows.iter().map(|r| vec![1.0, 0.5 * r.mesh_nm.signum(), r.mesh_nm, -0.5 * r.dir]).collect();
+    let y: Vec<f64> = rows.iter().map(|r| r.rel_rad).collect();
+    let w: Vec<f64> = rows.iter().map(|r| r.counts.max(1.0)).collect();
+    let (c, _) = lstsq(&x, &y, &w)?;
+    Some((c[1], c[2], c[3]))
+}
+
+/// The steady stretches of the sweeps for actuator `i`: cruising (the profile at its sweep's
+/// speed) after `skip` samples of it. Its mesh torque is its applied torque minus its friction
+/// (`fit`) at the output's speed.
+fn contact_rows(trace: &Trace, sweeps: &[Sweep], i: usize, fit: &BodyFit, count: f64, dt: f64) -> Vec<ContactRow> {
+    let s = &trace.samples;
+    let skip = (0.1 / dt) as usize;
+    let mut out = Vec::new();
+    for sw in sweeps {
+        let v = sw.velocity_rad_s;
+        let cruise: Vec<usize> = (sw.start + 1..sw.end.min(s.len()))
+            .filter(|&k| ((s[k].profile_rad - s[k - 1].profile_rad) / dt - v).abs() < 1e-6 * v.abs().max(1e-3))
+            .collect();
+        if cruise.len() <= skip + 20 {
+            continue;
+        }
+        let ks = &cruise[skip..];
+        let dir = v.signum();
+        let coulomb = if dir > 0.0 { fit.coulomb_pos } else { fit.coulomb_neg };
+        let nk = ks.len() as f64;
+        let rel = ks.iter().map(|&k| s[k].actuator_rad[i] - s[k].output_rad).sum::<f64>() / nk;
+        let u = ks.iter().map(|&k| s[k].applied_nm[i]).sum::<f64>() / nk;
+        let mesh = u - dir * coulomb - fit.viscous * v;
+        let travel = (s[ks[ks.len() - 1]].actuator_rad[i] - s[ks[0]].actuator_rad[i]).abs();
+        out.push(ContactRow { rel_rad: rel, mesh_nm: mesh, dir, counts: travel / count.max(1e-12) });
+    }
+    out
+}
+
+/// One repeat's estimates, every figure a plain number.
+#[derive(Debug, Clone, Default)]
+struct RepeatEstimates {
+    act: Vec<Option<BodyFit>>,
+    stiction: Vec<[Vec<f64>; 2]>,
+    contact: Vec<Option<(f64, f64, f64)>>,
+    axis: Option<AxisFit>,
+    axis_stiction: [Option<f64>; 2],
+}
+
+fn estimate_repeat(rec: &Recorded, rep: &Repeat) -> RepeatEstimates {
+    let n = rec.n;
+    let dt = rec.period_s;
+    let mut e = RepeatEstimates {
+        act: vec![None; n],
+        stiction: vec![[Vec::new(), Vec::new()]; n],
+        contact: vec![None; n],
+        ..Default::default()
+    };
+    for sh in &rep.shuttles {
+        let i = sh.drive();
+        if i >= n {
+            continue;
+        }
+        let fits: Vec<FlightFit> = sh.flights.iter().filter_map(|f| fit_flight(&sh.trace, f, i, dt)).collect();
+        let Some(body) = fit_actuator(&fits) else { continue };
+        e.act[i] = Some(body);
+        for f in sh.flights.iter().filter(|f| f.ramp) {
+            let Some((from, to)) = flight_window(&sh.trace, f, i) else { continue };
+            let s = &sh.trace.samples;
+            let x = |k: usize| s[k].actuator_rad[i];
+            let u = |k: usize| s[k].applied_nm[i];
+            if let Some(fs) = breakaway(&x, &u, 0.0, &body, f.dir, f.push_start, from, to, dt) {
+                e.stiction[i][dir_index(f.dir)].push(fs);
+            }
+        }
+    }
+    e.axis = fit_axis(&rep.sweep_trace, &rep.sweeps, n, dt);
+    for i in 0..n {
+        let Some(body) = e.act[i] else { continue };
+        let rows = contact_rows(&rep.sweep_trace, &rep.sweeps, i, &body, rec.count_rad[i], dt);
+        e.contact[i] = fit_contact(&rows);
+    }
+    if let Some(ax) = e.axis {
+        let body = BodyFit {
+            inertia: ax.inertia,
+            coulomb_pos: ax.coulomb_pos,
+            coulomb_neg: ax.coulomb_neg,
+            viscous: ax.viscous,
+        };
+        for p in &rep.pushes {
+            let Some(moved) = p.moved else { continue };
+            let s = &p.trace.samples;
+            let y0 = s.get(p.ramp_start).map_or(0.0, |s| s.output_rad);
+            // The motion from 10 output counts on (the meshes' give is below that), to the end.
+            let count = 1e-4;
+            let Some(from) = (p.ramp_start..=moved).find(|&k| (s[k].output_rad - y0) * p.dir > 10.0 * count * 0.48)
+            else {
+                continue;
+            };
+            let x = |k: usize| s[k].output_rad;
+            let u = |k: usize| s[k].applied_nm.iter().take(n).sum::<f64>();
+            let load = ax.gravity * y0.cos();
+            let to = (moved + 1).min(s.len());
+            if let Some(fs) = breakaway(&x, &u, load, &body, p.dir, p.ramp_start, from.max(p.ramp_start + 1), to, dt)
+            {
+                e.axis_stiction[dir_index(p.dir)] = Some(fs);
+            }
+        }
+    }
+    e
+}
+
+fn est(xs: &[f64]) -> Estimate {
+    let v: Vec<f64> = xs.iter().copied().filter(|x| x.is_finite()).collect();
+    Estimate::of_samples(&v)
+}
+
+/// The plant model from what [`record`] gathered.
+pub fn estimate(rec: &Recorded) -> PlantModel {
+    let n = rec.n;
+    let reps: Vec<RepeatEstimates> = rec.repeats.iter().map(|r| estimate_repeat(rec, r)).collect();
+    let per = |f: &dyn Fn(&RepeatEstimates) -> Option<f64>| -> Estimate {
+        let v: Vec<f64> = reps.iter().filter_map(f).collect();
+        est(&v)
+    };
+    let mut actuators = Vec::with_capacity(n);
+    for i in 0..n {
+        let stiction = |d: usize| {
+            // One figure per repeat: the mean of its ramps.
+            let v: Vec<f64> = reps
+                .iter()
+                .filter(|r| !r.stiction[i][d].is_empty())
+                .map(|r| r.stiction[i][d].iter().sum::<f64>() / r.stiction[i][d].len() as f64)
+                .collect();
+            est(&v)
+        };
+        let compliance = per(&|r| r.contact[i].map(|c| c.1));
+        let stiffness = Estimate::new(1.0 / compliance.value, compliance.sd / compliance.value.powi(2));
+        actuators.push(ActuatorModel {
+            inertia_kgm2: per(&|r| r.act[i].map(|b| b.inertia)),
+            friction: Friction {
+                coulomb_pos_nm: per(&|r| r.act[i].map(|b| b.coulomb_pos)),
+                coulomb_neg_nm: per(&|r| r.act[i].map(|b| b.coulomb_neg)),
+                stiction_pos_nm: stiction(0),
+                stiction_neg_nm: stiction(1),
+                viscous_nms_per_rad: per(&|r| r.act[i].map(|b| b.viscous)),
+            },
+            backlash_rad: per(&|r| r.contact[i].map(|c| c.0)),
+            mesh_stiffness_nm_per_rad: stiffness,
+            encoder_dead_zone_rad: per(&|r| r.contact[i].map(|c| c.2)),
+        });
+    }
+    // The output: the axis's figures minus the actuators' (per repeat, all of them found).
+    let minus = |r: &RepeatEstimates, total: f64, part: &dyn Fn(&BodyFit) -> f64| -> Option<f64> {
+        let mut sum = 0.0;
+        for a in r.act.iter().take(n) {
+            sum += part(a.as_ref()?);
+        }
+        Some(total - sum)
+    };
+    let stiction_out = |d: usize| {
+        let v: Vec<f64> = reps
+            .iter()
+            .filter_map(|r| {
+                let total = r.axis_stiction[d]?;
+                let mut sum = 0.0;
+                for s in r.stiction.iter().take(n) {
+                    if s[d].is_empty() {
+                        return None;
+                    }
+                    sum += s[d].iter().sum::<f64>() / s[d].len() as f64;
+                }
+                Some(total - sum)
+            })
+            .collect();
+        est(&v)
+    };
+    let output = OutputModel {
+        inertia_kgm2: per(&|r| r.axis.and_then(|a| minus(r, a.inertia, &|b| b.inertia))),
+        friction: Friction {
+            coulomb_pos_nm: per(&|r| r.axis.and_then(|a| minus(r, a.coulomb_pos, &|b| b.coulomb_pos))),
+            coulomb_neg_nm: per(&|r| r.axis.and_then(|a| minus(r, a.coulomb_neg, &|b| b.coulomb_neg))),
+            stiction_pos_nm: stiction_out(0),
+            stiction_neg_nm: stiction_out(1),
+            viscous_nms_per_rad: per(&|r| r.axis.and_then(|a| minus(r, a.viscous, &|b| b.viscous))),
+        },
+        gravity_nm: per(&|r| r.axis.map(|a| a.gravity)),
+    };
+    PlantModel { actuators, output }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+
+    use super::*;
+
+    const DT: f64 = 1e-3;
+
+    /// A body of inertia `j`, Coulomb `fc` (both ways), stiction `fs`, viscous `b`, under
+    /// `torque(k)` from sample k to k+1, integrated finely; its position at each sample.
+    fn simulate(j: f64, fc: f64, fs: f64, b: f64, n: usize, torque: &dyn Fn(usize) -> f64) -> Vec<f64> {
+        let (mut x, mut v) = (0.0f64, 0.0f64);
+        let mut out = Vec::with_capacity(n);
+        let sub = 100;
+        let h = DT / sub as f64;
+        for k in 0..n {
+            out.push(x);
+            let u = torque(k);
+            for _ in 0..sub {
+                if v == 0.0 {
+                    if u.abs() > fs {
+                        v = (u - fc * u.signum()) / j * h;
+                    }
+                } else {
+                    let nv = v + (u - fc * v.signum() - b * v) / j * h;
+                    v = if nv.signum() != v.signum() { 0.0 } else { nv };
+                }
+                x += v * h;
+            }
+        }
+        out
+    }
+
+    fn quantise(x: f64, q: f64) -> f64 {
+        (x / q).floor() * q
+    }
+
+    #[test]
+    fn least_squares_recovers_a_line_and_its_uncertainty() {
+        let rows: Vec<Vec<f64>> = (0..50).map(|k| vec![1.0, k as f64]).collect();
+        let y: Vec<f64> = (0..50).map(|k| 2.0 + 0.5 * k as f64 + if k % 2 == 0 { 0.1 } else { -0.1 }).collect();
+        let (c, sd) = lstsq(&rows, &y, &vec![1.0; 50]).unwrap();
+        assert!((c[0] - 2.0).abs() < 0.05 && (c[1] - 0.5).abs() < 0.005, "{c:?}");
+        assert!(sd[1] > 0.0 && sd[1] < 0.01, "{sd:?}");
+        assert!(lstsq(&rows[..2], &y[..2], &[1.0, 1.0]).is_none(), "no degree of freedom");
+    }
+
+    /// Flights of a synthetic actuator through a quantised encoder give back its inertia,
+    /// friction by direction and viscous friction.
+    #[test]
+    fn flights_give_the_actuator() {
+        let (j, fp, fneg, b) = (0.004, 0.5, 0.4, 0.05);
+        let q = 0.05f64.to_radians();
+        let mut fits = Vec::new();
+        for (dir, u) in [(1.0, 0.8), (1.0, 1.2), (1.0, 1.7), (-1.0, 0.7), (-1.0, 1.1), (-1.0, 1.6)] {
+            let fc = if dir > 0.0 { fp } else { fneg };
+            let x = simulate(j, fc, fc, b, 40, &|_| dir * u);
+            let gap = 0.0175;
+            let mut trace = Trace::with_capacity(60);
+            let mut contact = 40;
+            for (k, x) in x.iter().enumerate() {
+                if x.abs() > gap && contact == 40 {
+                    contact = k;
+                }
+                let mut s = Sample { applied_nm: [dir * u; MAX_DRIVES], ..Default::default() };
+                s.actuator_rad[0] = quantise(x.clamp(-gap, gap) + 1.0, q);
+                trace.push(s);
+            }
+            let f = Flight { dir, ramp: false, push_start: 0, held_from: 1, contact, ok: true };
+            fits.push(fit_flight(&trace, &f, 0, DT).unwrap());
+        }
+        let body = fit_actuator(&fits).unwrap();
+        assert!((body.inertia - j).abs() < 0.05 * j, "{body:?}");
+        assert!((body.coulomb_pos - fp).abs() < 0.05, "{body:?}");
+        assert!((body.coulomb_neg - fneg).abs() < 0.05, "{body:?}");
+        assert!((body.viscous - b).abs() < 0.05, "{body:?}");
+    }
+
+    /// A ramp of torque on a body with stiction above its Coulomb friction: the simulated start
+    /// that matches what a coarse encoder saw gives the breakaway torque.
+    #[test]
+    fn the_start_of_a_ramped_flight_is_the_stiction() {
+        let (j, fc, fs, b) = (0.004, 0.5, 0.65, 0.05);
+        let rate = 0.01;
+        let torque = |k: usize| rate * k as f64;
+        let x = simulate(j, fc, fs, b, 140, &torque);
+        let q = 0.05f64.to_radians();
+        // A dead zone of 0.1 deg hides the first of the motion: the encoder follows from there.
+        let dz = 0.1f64.to_radians();
+        let seen: Vec<f64> = x.iter().map(|x| quantise((x - dz).max(0.0), q)).collect();
+        let from = seen.iter().position(|v| *v > 0.0).unwrap();
+        let fit = BodyFit { inertia: j, coulomb_pos: fc, coulomb_neg: fc, viscous: b };
+        let got = breakaway(&|k| seen[k], &torque, 0.0, &fit, 1.0, 0, from, 140, DT).unwrap();
+        assert!((got - fs).abs() < 0.02, "breakaway {got}, stiction {fs}");
+    }
+
+    /// The sweeps' torque sum of a rigid axis with gravity gives back its inertia, friction by
+    /// direction and gravity.
+    #[test]
+    fn sweeps_give_the_axis() {
+        let (j, b, cp, cn, g) = (0.03, 0.15, 1.6, 1.4, 2.0);
+        let mut trace = Trace::with_capacity(20_000);
+        let mut sweeps = Vec::new();
+        for (v0, a0) in [(0.35f64, 7.0f64), (-0.35, 7.0), (1.5, 30.0), (-1.5, 30.0)] {
+            let start = trace.samples.len();
+            let (mut y, mut v): (f64, f64) = (if v0 > 0.0 { 0.1 } else { 1.4 }, 0.0);
+            let dist: f64 = 1.3;
+            let mut travelled = 0.0;
+            while travelled < dist {
+                // Accelerate, cruise, brake, with the torque that does it.
+                let left = dist - travelled;
+                let a = if left < v * v / (2.0 * a0) { -a0 * v0.signum() } else if v.abs() < v0.abs() { a0 * v0.signum() } else { 0.0 };
+                let fric = if v > 0.0 { cp } else if v < 0.0 { -cn } else { 0.0 };
+                let u = j * a + b * v + fric + g * y.cos();
+                let mut s = Sample { output_rad: y, ..Default::default() };
+                s.applied_nm[0] = 0.5 * u;
+                s.applied_nm[1] = 0.5 * u;
+                trace.push(s);
+                v += a * DT;
+                y += v * DT;
+                travelled += (v * DT).abs();
+            }
+            sweeps.push(Sweep { mode: Mode::Preload, velocity_rad_s: v0, eps_scale: 1.0, start, end: trace.samples.len() });
+        }
+        let ax = fit_axis(&trace, &sweeps, 2, DT).unwrap();
+        assert!((ax.inertia - j).abs() < 0.1 * j, "{ax:?}");
+        assert!((ax.coulomb_pos - cp).abs() < 0.05 && (ax.coulomb_neg - cn).abs() < 0.05, "{ax:?}");
+        assert!((ax.gravity - g).abs() < 0.05, "{ax:?}");
+        assert!((ax.viscous - b).abs() < 0.05, "{ax:?}");
+    }
+
+    /// Contact rows of an actuator pushing, preloaded at two levels, and dragged, both ways:
+    /// its backlash, compliance and dead zone come back.
+    #[test]
+    fn contact_rows_give_backlash_compliance_and_dead_zone() {
+        let (b, c, dz, off) = (0.0175, 1.0 / 3000.0, 0.00175, 0.3);
+        let mut rows = Vec::new();
+        for (m, dir) in [(1.3, 1.0), (0.8, -1.0), (2.9, 1.0), (2.2, -1.0), (-0.5, 1.0), (0.5, -1.0), (1.6, 1.0), (1.0, -1.0)] {
+            let rel = off + 0.5 * b * f64::signum(m) + m * c - 0.5 * dir * dz;
+            rows.push(ContactRow { rel_rad: rel + 1e-6 * dir, mesh_nm: m, dir, counts: 100.0 });
+        }
+        let (gb, gc, gdz) = fit_contact(&rows).unwrap();
+        assert!((gb - b).abs() < 1e-4 && (gc - c).abs() < 0.05 * c && (gdz - dz).abs() < 1e-4, "{gb} {gc} {gdz}");
+    }
+}
