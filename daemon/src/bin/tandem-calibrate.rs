@@ -25,6 +25,7 @@ use tandem_daemon::telemetry::Mode;
                   tandem-calibrate calibrate --config config/sim.toml --out cal.toml --paper-grid --repeats 30\n  \
                   tandem-calibrate calibrate --config config/sim.toml --out cal-dir.toml --paper-grid --repeats 15 --per-direction\n  \
                   tandem-calibrate evaluate --config config/sim.toml --calibration cal.toml --targets 1000 --seed 7 --plot hist.png\n  \
+                  tandem-calibrate identify --config config/sim.toml --out model.toml --truth\n  \
                   tandem-calibrate paper --out docs/ --plants config/sim-plant-b.toml,config/sim-3drives.toml"
 )]
 struct Cli {
@@ -125,6 +126,25 @@ enum Cmd {
         plot: Option<PathBuf>,
         #[arg(long, default_value_t = 2)]
         jobs: usize,
+    },
+    /// Identify the axis from experiments on the bus (gap shuttles, axis breakaway, sweeps) in
+    /// stepped time on the config's emulated plant; print every estimate with its sd and write
+    /// the plant model as TOML.
+    Identify {
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Plant model to write (TOML).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Also print the emulator's true values beside the estimates (comparison only).
+        #[arg(long)]
+        truth: bool,
+        /// Repeats of every experiment, at as many places along the range.
+        #[arg(long, default_value_t = 4)]
+        repeats: usize,
+        /// Emulator seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
     },
     /// Draw the error histogram (the paper's Fig. 7) of a `tandemctl --json evaluate` report
     /// as a PNG (tandemctl itself links no plotting library).
@@ -424,6 +444,23 @@ fn main() -> Result<()> {
             }
         }
         Cmd::PlotEvaluation { report, out } => plot_evaluation(&report, &out)?,
+        Cmd::Identify { config, out, truth, repeats, seed } => {
+            use tandem_daemon::calibration::identify::{Plan, sim};
+            let cfg = load_config(&config)?;
+            let plan = Plan { repeats, ..Plan::default() };
+            let run = sim::identify(&cfg, &plan, seed, &mut |p| eprintln!("  {p}")).map_err(|e| anyhow!(e))?;
+            let t = if truth { Some(sim::truth(&cfg).map_err(|e| anyhow!(e))?) } else { None };
+            print!("{}", sim::table(&run.model, t.as_deref()));
+            println!(
+                "experiments: {} cycles = {:.1} s on the axis (stepped); wall {:.1} s, estimation {:.2} s",
+                run.recorded.cycles, run.stepped_s, run.wall_s, run.estimate_wall_s
+            );
+            if let Some(out) = out {
+                let text = toml::to_string(&run.model).context("plant model to TOML")?;
+                std::fs::write(&out, text).with_context(|| format!("{}", out.display()))?;
+                eprintln!("wrote {}", out.display());
+            }
+        }
         Cmd::Paper { config, out, repeats, step_deg, targets, jobs, save_calibration, plants } => {
             let others = plants.iter().map(|p| load_config(&Some(p.clone()))).collect::<Result<Vec<_>>>()?;
             let p = PaperArgs { repeats, step_deg, n_targets: targets, jobs, save: save_calibration.as_deref() };

@@ -13,10 +13,10 @@
 //! 1. **Gap shuttle** (per drive, [`GapShuttle`]): the other drives hold the output under the
 //!    law while this one, with its own torque, leaves its preload flank, crosses its backlash to
 //!    the other flank and back: first with a slow torque ramp each way (the breakaway), then with
-//!    torque steps of 1.5 and 2.2 times the breakaway. Inside the gap the actuator moves alone, so
-//!    each flight is `J a = u - F(dir) - B v`: a quadratic fitted to its encoder over the flight
-//!    gives `a` and `v`, and a least-squares fit over the flights gives the actuator's inertia,
-//!    Coulomb friction by direction and viscous friction ([`fit_actuator`]). Its stiction is the
+//!    torque steps of 1.2 to 2.1 times the breakaway. Inside the gap the actuator moves alone, so
+//!    each flight is `J a = u - F(dir)`: a quadratic fitted to its encoder over the flight gives
+//!    `a`, and a least-squares fit over the flights gives the actuator's inertia and Coulomb
+//!    friction by direction ([`fit_actuator`]; viscous friction is the axis's, shared out). Its stiction is the
 //!    torque at which the flight of a ramp started, found by simulating the flight from each
 //!    candidate start with the fitted `J`, `F`, `B` and the recorded torques ([`breakaway`]).
 //! 2. **Axis breakaway** ([`AxisPush`]): every drive adds the same slowly ramped torque to what
@@ -128,7 +128,7 @@ enum Shuttle {
 }
 
 /// Traverses per shuttle.
-pub const SHUTTLE_TRAVERSES: usize = 6;
+pub const SHUTTLE_TRAVERSES: usize = 10;
 const UNLOAD_CYCLES: u32 = 20;
 const REST_CYCLES: u32 = 20;
 const SETTLE_CYCLES: u32 = 30;
@@ -171,13 +171,18 @@ impl GapShuttle {
     /// `capacity` samples.
     pub fn new(drive: usize, side: f64, count_rad: f64, limit_nm: f64, band_half_rad: f64, capacity: usize) -> Self {
         let s = if side < 0.0 { -1.0 } else { 1.0 };
+        // Steps not far above the breakaway: slow flights, many samples of a coarse encoder.
         let plan = [
             (Push::Ramp, -s),
             (Push::Ramp, s),
-            (Push::Step(1.5), -s),
-            (Push::Step(1.5), s),
-            (Push::Step(2.2), -s),
-            (Push::Step(2.2), s),
+            (Push::Step(1.2), -s),
+            (Push::Step(1.2), s),
+            (Push::Step(1.45), -s),
+            (Push::Step(1.45), s),
+            (Push::Step(1.75), -s),
+            (Push::Step(1.75), s),
+            (Push::Step(2.1), -s),
+            (Push::Step(2.1), s),
         ];
         Self {
             drive,
@@ -753,8 +758,7 @@ pub fn fit_flight(trace: &Trace, f: &Flight, drive: usize, dt: f64) -> Option<Fl
     (accel * f.dir > 0.0 && velocity * f.dir > 0.0).then_some(FlightFit { dir: f.dir, accel, velocity, torque_nm })
 }
 
-/// An actuator's inertia, Coulomb friction (positive, negative direction) and viscous friction
-/// from its flights: `u = J a + Fc(dir) dir + B v` by least squares.
+/// A body's inertia, Coulomb friction (positive, negative direction) and viscous friction.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BodyFit {
     pub inertia: f64,
@@ -763,15 +767,19 @@ pub struct BodyFit {
     pub viscous: f64,
 }
 
+/// An actuator's inertia and Coulomb friction by direction from its flights: `u = J a + Fc(dir)
+/// dir` by least squares. Its viscous friction is not fitted: across a gap of a degree or two the
+/// flights are too short for a coarse encoder to tell it from inertia (a fit with it put a
+/// synthetic actuator's inertia 15 % off and its viscous friction 3x), so the viscous torque of
+/// a flight (B times its mean speed) reads as a little more Coulomb friction. The result's
+/// `viscous` is 0; [`estimate`] gives each body a share of the axis's.
 pub fn fit_actuator(flights: &[FlightFit]) -> Option<BodyFit> {
-    let rows: Vec<Vec<f64>> = flights
-        .iter()
-        .map(|f| vec![f.accel, f64::from(u8::from(f.dir > 0.0)), -f64::from(u8::from(f.dir < 0.0)), f.velocity])
-        .collect();
+    let rows: Vec<Vec<f64>> =
+        flights.iter().map(|f| vec![f.accel, f64::from(u8::from(f.dir > 0.0)), -f64::from(u8::from(f.dir < 0.0))]).collect();
     let y: Vec<f64> = flights.iter().map(|f| f.torque_nm).collect();
     let w = vec![1.0; y.len()];
     let (c, _) = lstsq(&rows, &y, &w)?;
-    Some(BodyFit { inertia: c[0], coulomb_pos: c[1], coulomb_neg: c[2], viscous: c[3] })
+    Some(BodyFit { inertia: c[0], coulomb_pos: c[1], coulomb_neg: c[2], viscous: 0.0 })
 }
 
 /// The torque at which a body started to move under a ramp of torque: the start time whose
@@ -959,13 +967,17 @@ fn estimate_repeat(rec: &Recorded, rep: &Repeat) -> RepeatEstimates {
         contact: vec![None; n],
         ..Default::default()
     };
+    e.axis = fit_axis(&rep.sweep_trace, &rep.sweeps, n, dt);
+    // The viscous friction of the axis, shared out evenly (see fit_actuator).
+    let share = e.axis.map_or(0.0, |a| a.viscous / (n + 1) as f64);
     for sh in &rep.shuttles {
         let i = sh.drive();
         if i >= n {
             continue;
         }
         let fits: Vec<FlightFit> = sh.flights.iter().filter_map(|f| fit_flight(&sh.trace, f, i, dt)).collect();
-        let Some(body) = fit_actuator(&fits) else { continue };
+        let Some(mut body) = fit_actuator(&fits) else { continue };
+        body.viscous = share;
         e.act[i] = Some(body);
         for f in sh.flights.iter().filter(|f| f.ramp) {
             let Some((from, to)) = flight_window(&sh.trace, f, i) else { continue };
@@ -977,7 +989,6 @@ fn estimate_repeat(rec: &Recorded, rep: &Repeat) -> RepeatEstimates {
             }
         }
     }
-    e.axis = fit_axis(&rep.sweep_trace, &rep.sweeps, n, dt);
     for i in 0..n {
         let Some(body) = e.act[i] else { continue };
         let rows = contact_rows(&rep.sweep_trace, &rep.sweeps, i, &body, rec.count_rad[i], dt);
@@ -994,9 +1005,8 @@ fn estimate_repeat(rec: &Recorded, rep: &Repeat) -> RepeatEstimates {
             let Some(moved) = p.moved else { continue };
             let s = &p.trace.samples;
             let y0 = s.get(p.ramp_start).map_or(0.0, |s| s.output_rad);
-            // The motion from 10 output counts on (the meshes' give is below that), to the end.
-            let count = 1e-4;
-            let Some(from) = (p.ramp_start..=moved).find(|&k| (s[k].output_rad - y0) * p.dir > 10.0 * count * 0.48)
+            // The motion from 0.03 deg on (the meshes give below that), to the end.
+            let Some(from) = (p.ramp_start..=moved).find(|&k| (s[k].output_rad - y0) * p.dir > 0.03f64.to_radians())
             else {
                 continue;
             };
@@ -1018,7 +1028,14 @@ fn est(xs: &[f64]) -> Estimate {
     Estimate::of_samples(&v)
 }
 
-/// The plant model from what [`record`] gathered.
+/// A share of the axis's viscous friction: known only to within the share itself.
+fn shared(e: Estimate) -> Estimate {
+    Estimate::new(e.value, e.sd.max(e.value.abs()))
+}
+
+/// The plant model from what [`record`] gathered. Viscous friction is identified for the
+/// whole axis (the sweeps at two speeds); each body's is an even share of it, with an
+/// uncertainty as large as the share.
 pub fn estimate(rec: &Recorded) -> PlantModel {
     let n = rec.n;
     let reps: Vec<RepeatEstimates> = rec.repeats.iter().map(|r| estimate_repeat(rec, r)).collect();
@@ -1046,7 +1063,7 @@ pub fn estimate(rec: &Recorded) -> PlantModel {
                 coulomb_neg_nm: per(&|r| r.act[i].map(|b| b.coulomb_neg)),
                 stiction_pos_nm: stiction(0),
                 stiction_neg_nm: stiction(1),
-                viscous_nms_per_rad: per(&|r| r.act[i].map(|b| b.viscous)),
+                viscous_nms_per_rad: shared(per(&|r| r.act[i].map(|b| b.viscous))),
             },
             backlash_rad: per(&|r| r.contact[i].map(|c| c.0)),
             mesh_stiffness_nm_per_rad: stiffness,
@@ -1085,11 +1102,122 @@ pub fn estimate(rec: &Recorded) -> PlantModel {
             coulomb_neg_nm: per(&|r| r.axis.and_then(|a| minus(r, a.coulomb_neg, &|b| b.coulomb_neg))),
             stiction_pos_nm: stiction_out(0),
             stiction_neg_nm: stiction_out(1),
-            viscous_nms_per_rad: per(&|r| r.axis.and_then(|a| minus(r, a.viscous, &|b| b.viscous))),
+            viscous_nms_per_rad: shared(per(&|r| r.axis.and_then(|a| minus(r, a.viscous, &|b| b.viscous)))),
         },
         gravity_nm: per(&|r| r.axis.map(|a| a.gravity)),
     };
     PlantModel { actuators, output }
+}
+
+/// Every figure of `m` with its name, in a fixed order (the tables' rows).
+pub fn rows(m: &PlantModel) -> Vec<(String, Estimate)> {
+    let mut out = Vec::new();
+    let fr = |out: &mut Vec<(String, Estimate)>, who: &str, f: &Friction| {
+        out.push((format!("{who} coulomb + (Nm)"), f.coulomb_pos_nm));
+        out.push((format!("{who} coulomb - (Nm)"), f.coulomb_neg_nm));
+        out.push((format!("{who} stiction + (Nm)"), f.stiction_pos_nm));
+        out.push((format!("{who} stiction - (Nm)"), f.stiction_neg_nm));
+        out.push((format!("{who} viscous (Nm s/rad)"), f.viscous_nms_per_rad));
+    };
+    for (i, a) in m.actuators.iter().enumerate() {
+        let who = format!("actuator {}", i + 1);
+        out.push((format!("{who} inertia (kg m^2)"), a.inertia_kgm2));
+        fr(&mut out, &who, &a.friction);
+        out.push((format!("{who} backlash (deg)"), deg(a.backlash_rad)));
+        out.push((format!("{who} mesh stiffness (Nm/rad)"), a.mesh_stiffness_nm_per_rad));
+        out.push((format!("{who} encoder dead zone (deg)"), deg(a.encoder_dead_zone_rad)));
+    }
+    out.push(("output inertia (kg m^2)".into(), m.output.inertia_kgm2));
+    fr(&mut out, "output", &m.output.friction);
+    out.push(("output gravity (Nm)".into(), m.output.gravity_nm));
+    out
+}
+
+fn deg(e: Estimate) -> Estimate {
+    Estimate::new(e.value.to_degrees(), e.sd.to_degrees())
+}
+
+/// The embedded emulator: identification in stepped time, and the emulator's truth to compare
+/// with (for tables and tests only: nothing above reads it).
+#[cfg(feature = "sim")]
+pub mod sim {
+    use super::*;
+    use crate::config::Config;
+
+    /// What a stepped identification run gave.
+    #[derive(Debug, Clone)]
+    pub struct Run {
+        pub model: PlantModel,
+        pub recorded: Recorded,
+        /// Duration of the experiments on the axis (cycles x period), s.
+        pub stepped_s: f64,
+        /// Wall time of the experiments and of the estimation, s.
+        pub wall_s: f64,
+        pub estimate_wall_s: f64,
+    }
+
+    /// Bring up `cfg`'s emulated axis in stepped time (plant seed `seed`) and identify it.
+    pub fn identify(cfg: &Config, plan: &Plan, seed: u64, progress: &mut dyn FnMut(&str)) -> Result<Run, String> {
+        let t0 = std::time::Instant::now();
+        let mut r = super::super::bench::runner(cfg, seed)?;
+        let cancel = AtomicBool::new(false);
+        let recorded = record(&mut r, plan, &cancel, progress).map_err(|e| e.to_string())?;
+        let wall_s = t0.elapsed().as_secs_f64();
+        let t1 = std::time::Instant::now();
+        let model = estimate(&recorded);
+        let stepped_s = recorded.cycles as f64 * recorded.period_s;
+        Ok(Run { model, recorded, stepped_s, wall_s, estimate_wall_s: t1.elapsed().as_secs_f64() })
+    }
+
+    /// The emulator's true value of every row of [`rows`], for `cfg`'s plant (its mean
+    /// friction: the emulator's ripple varies it along the range).
+    pub fn truth(cfg: &Config) -> Result<Vec<(String, f64)>, String> {
+        let plant = crate::embedded::plant_for(cfg).map_err(|e| e.0)?;
+        let p = &plant.params;
+        let mut out = Vec::new();
+        let fr = |out: &mut Vec<(String, f64)>, who: &str, c: (f64, f64), s: (f64, f64), v: f64| {
+            out.push((format!("{who} coulomb + (Nm)"), c.0));
+            out.push((format!("{who} coulomb - (Nm)"), c.1));
+            out.push((format!("{who} stiction + (Nm)"), s.0));
+            out.push((format!("{who} stiction - (Nm)"), s.1));
+            out.push((format!("{who} viscous (Nm s/rad)"), v));
+        };
+        for (i, a) in p.actuators.iter().enumerate() {
+            let who = format!("actuator {}", i + 1);
+            out.push((format!("{who} inertia (kg m^2)"), a.inertia_kgm2));
+            fr(&mut out, &who, directional(&a.coulomb_nm), directional(&a.stiction_nm), a.viscous_nms_per_rad);
+            out.push((format!("{who} backlash (deg)"), a.backlash_rad.to_degrees()));
+            out.push((format!("{who} mesh stiffness (Nm/rad)"), a.mesh_stiffness_nm_per_rad));
+            out.push((format!("{who} encoder dead zone (deg)"), a.encoder_dead_zone_rad.to_degrees()));
+        }
+        let o = &p.output;
+        out.push(("output inertia (kg m^2)".into(), o.inertia_kgm2));
+        fr(&mut out, "output", directional(&o.coulomb_nm), directional(&o.stiction_nm), o.viscous_nms_per_rad);
+        out.push(("output gravity (Nm)".into(), o.gravity_nm));
+        Ok(out)
+    }
+
+    /// A friction level by direction (positive, negative).
+    fn directional(x: &f64) -> (f64, f64) {
+        (*x, *x)
+    }
+
+    /// The table: every estimate with its sd, and with `truth` the true value, the error and
+    /// the error in sds.
+    pub fn table(model: &PlantModel, truth: Option<&[(String, f64)]>) -> String {
+        let mut s = String::new();
+        let head = if truth.is_some() { format!("{:>12} {:>9} {:>7}", "truth", "error", "err/sd") } else { String::new() };
+        s.push_str(&format!("{:40} {:>12} {:>11} {head}\n", "figure", "estimate", "sd"));
+        for (name, e) in rows(model) {
+            s.push_str(&format!("{name:40} {:>12.5} {:>11.5}", e.value, e.sd));
+            if let Some(t) = truth.and_then(|t| t.iter().find(|(n, _)| *n == name)) {
+                let err = if t.1 != 0.0 { format!("{:+8.1}%", 100.0 * (e.value - t.1) / t.1) } else { format!("{:+9.4}", e.value) };
+                s.push_str(&format!(" {:>12.5} {err:>9} {:>7.1}", t.1, (e.value - t.1) / e.sd));
+            }
+            s.push('\n');
+        }
+        s
+    }
 }
 
 #[cfg(test)]
@@ -1146,14 +1274,15 @@ mod tests {
         let (j, fp, fneg, b) = (0.004, 0.5, 0.4, 0.05);
         let q = 0.05f64.to_radians();
         let mut fits = Vec::new();
-        for (dir, u) in [(1.0, 0.8), (1.0, 1.2), (1.0, 1.7), (-1.0, 0.7), (-1.0, 1.1), (-1.0, 1.6)] {
+        for (dir, du) in [1.0, -1.0].into_iter().flat_map(|d| [0.15, 0.3, 0.5, 0.75, 1.0].map(|x| (d, x))) {
             let fc = if dir > 0.0 { fp } else { fneg };
-            let x = simulate(j, fc, fc, b, 40, &|_| dir * u);
+            let u = fc + du;
+            let x = simulate(j, fc, fc, b, 80, &|_| dir * u);
             let gap = 0.0175;
-            let mut trace = Trace::with_capacity(60);
-            let mut contact = 40;
+            let mut trace = Trace::with_capacity(80);
+            let mut contact = 80;
             for (k, x) in x.iter().enumerate() {
-                if x.abs() > gap && contact == 40 {
+                if x.abs() > gap && contact == 80 {
                     contact = k;
                 }
                 let mut s = Sample { applied_nm: [dir * u; MAX_DRIVES], ..Default::default() };
@@ -1165,9 +1294,10 @@ mod tests {
         }
         let body = fit_actuator(&fits).unwrap();
         assert!((body.inertia - j).abs() < 0.05 * j, "{body:?}");
-        assert!((body.coulomb_pos - fp).abs() < 0.05, "{body:?}");
-        assert!((body.coulomb_neg - fneg).abs() < 0.05, "{body:?}");
-        assert!((body.viscous - b).abs() < 0.05, "{body:?}");
+        // The viscous torque over a flight (b times its mean speed, up to 0.08 Nm here) is taken
+        // for Coulomb friction: the fit reads a little high, never low.
+        assert!(body.coulomb_pos - fp > -0.01 && body.coulomb_pos - fp < 0.06, "{body:?}");
+        assert!(body.coulomb_neg - fneg > -0.01 && body.coulomb_neg - fneg < 0.06, "{body:?}");
     }
 
     /// A ramp of torque on a body with stiction above its Coulomb friction: the simulated start
