@@ -7,7 +7,7 @@ use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use tandem_daemon::config::Config;
-use tandem_daemon::control::{ControlParams, Controller, Inputs};
+use tandem_daemon::control::{Assist, ControlParams, Controller, Inputs};
 use tandem_daemon::cycle::clock::StepClock;
 use tandem_daemon::embedded;
 use tandem_daemon::telemetry::{MAX_DRIVES, Mode};
@@ -34,6 +34,7 @@ fn params(n: usize) -> ControlParams {
         accel_limit_rad_s2: 30.0,
         position_min_rad: -1.0,
         position_max_rad: 2.0,
+        assist: Assist::default(),
     }
 }
 

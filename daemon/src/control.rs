@@ -74,6 +74,49 @@ pub struct ControlParams {
     pub accel_limit_rad_s2: f64,
     pub position_min_rad: f64,
     pub position_max_rad: f64,
+    /// What the law knows of the plant beyond the paper (feed-forwards, the integral's band);
+    /// all zero is the law without them. Used in `preload` and `preload_bias`, never in `single`.
+    pub assist: Assist,
+}
+
+/// The model-based parts of the law (issue 14), all output-referred and for the whole axis:
+/// each drive adds its share (1 / active drives) of the feed-forward torque to its PD loop.
+/// Every field at 0 switches its part off; all at 0 is the law as it was (the paper's with
+/// delta's P and D).
+///
+/// - Friction: the axis Coulomb friction in the direction of the profile's velocity. When the
+///   profile has arrived it stays, in the direction of the approach: the output is still
+///   moving (or stuck) that way, and the torque that carried it is what keeps it from stopping
+///   short. At rest it is below the breakaway torque, so it cannot move the axis alone.
+/// - Viscous, inertia: `b v` and `J a` of the profile.
+/// - Gravity: `g cos(s)`, the torque that holds the load at the setpoint.
+/// - Integral band: delta's integral stops while the output is this close to the target, so a
+///   resting output is not pushed through stiction into a hunting limit cycle.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Assist {
+    /// Axis Coulomb friction moving toward positive angles, Nm.
+    pub friction_pos_nm: f64,
+    /// Axis Coulomb friction moving toward negative angles (a positive magnitude), Nm.
+    pub friction_neg_nm: f64,
+    pub viscous_nms_per_rad: f64,
+    pub inertia_kgm2: f64,
+    /// Gravity torque on the output at angle 0 (it acts as `-gravity_nm * cos(y)`).
+    pub gravity_nm: f64,
+    /// No integration of delta while `|target - output| <= integral_band_rad`.
+    pub integral_band_rad: f64,
+    /// Axis breakaway minus Coulomb friction, Nm: what delta's integral gives back, in the
+    /// direction the output breaks away, when a resting output starts to move while it
+    /// integrates. The integral had to reach the breakaway torque to move it, and once moving
+    /// only the Coulomb level is needed: the excess is what makes a stick-slip jump.
+    pub stiction_excess_nm: f64,
+}
+
+impl Assist {
+    /// Every part switched off.
+    pub fn is_off(&self) -> bool {
+        *self == Self::default()
+    }
 }
 
 /// Measurements for one cycle.
@@ -189,7 +232,19 @@ pub struct Controller {
     /// so that they mean the torque of the whole axis as tuned on two drives
     /// (see `delta_gain_scale`).
     delta_gain_scale: f64,
+    /// The profile's velocity last cycle (its acceleration for the inertia feed-forward).
+    last_v_ref: f64,
+    /// Sign of the last move's velocity (0 before any move): the direction friction is fed
+    /// forward in once the profile has arrived.
+    approach_dir: f64,
+    /// Output reading the output rests at (unchanged for `REST_CYCLES`), and the cycles it
+    /// has been unchanged: a breakaway from it gives back `Assist::stiction_excess_nm`.
+    rest_rad: f64,
+    rest_cycles: u32,
 }
+
+/// Cycles of an unchanged output reading after which the output is taken as resting.
+const REST_CYCLES: u32 = 5;
 
 /// What the delta gains are multiplied by with `active` drives carrying the axis: 2 / active,
 /// never above 1.
@@ -236,6 +291,10 @@ impl Controller {
             sample_age: [0; MAX_DRIVES],
             output_age: 0,
             output_age_at_sample: 1,
+            last_v_ref: 0.0,
+            approach_dir: 0.0,
+            rest_rad: start_rad,
+            rest_cycles: 0,
         }
     }
 
@@ -391,6 +450,8 @@ impl Controller {
         self.frozen_delta_rad = 0.0;
         self.single_integral = 0.0;
         self.primed = false;
+        self.approach_dir = 0.0;
+        self.last_v_ref = 0.0;
         // A non-finite input or gain may have left NaN in the filters; a restart clears it.
         for v in self.velocity_rad_s.iter_mut().chain([&mut self.output_velocity_rad_s]) {
             if !v.is_finite() {
@@ -406,6 +467,11 @@ impl Controller {
         let s = self.profile.position_rad;
         let v_ref = self.profile.velocity_rad_s;
         let done = self.profile.done();
+        let a_ref = (v_ref - self.last_v_ref) / dt;
+        self.last_v_ref = v_ref;
+        if v_ref != 0.0 {
+            self.approach_dir = v_ref.signum();
+        }
 
         // Velocity estimate per actuator: filtered difference of its encoder.
         let a = {
@@ -468,9 +534,26 @@ impl Controller {
                 // taken: a missing encoder TPDO must not be counted twice.
                 if bias && done && output_sample {
                     let e = s - inputs.output_rad;
-                    let span = dt * f64::from(self.output_age_at_sample.max(1));
                     let lim = p.delta_limit_rad;
-                    self.delta_rad = clamp_or_nan(self.delta_rad + g * p.alpha_per_s * e * span, -lim, lim);
+                    if inputs.output_rad == self.rest_rad {
+                        self.rest_cycles = self.rest_cycles.saturating_add(1);
+                    } else {
+                        if self.rest_cycles >= REST_CYCLES && p.assist.stiction_excess_nm > 0.0 {
+                            // Broke away from rest: the integral keeps only the Coulomb level.
+                            let active = self.active.iter().take(n).filter(|a| **a).count().max(1) as f64;
+                            let dir = (inputs.output_rad - self.rest_rad).signum();
+                            let give = p.assist.stiction_excess_nm / (active * p.kp_nm_per_rad);
+                            // Never past zero: only what the integral pushed that way.
+                            let d = self.delta_rad;
+                            self.delta_rad = if d * dir > 0.0 { d - dir * give.min(d.abs()) } else { d };
+                        }
+                        self.rest_rad = inputs.output_rad;
+                        self.rest_cycles = 0;
+                    }
+                    if e.abs() > p.assist.integral_band_rad {
+                        let span = dt * f64::from(self.output_age_at_sample.max(1));
+                        self.delta_rad = clamp_or_nan(self.delta_rad + g * p.alpha_per_s * e * span, -lim, lim);
+                    }
                 }
                 let delta = if bias {
                     let e = s - inputs.output_rad;
@@ -483,6 +566,8 @@ impl Controller {
                 } else {
                     self.frozen_delta_rad
                 };
+                let ff = self.feed_forward_nm(s, v_ref, a_ref);
+                let share = 1.0 / self.active.iter().take(n).filter(|a| **a).count().max(1) as f64;
                 for i in 0..n {
                     if !self.active[i] {
                         continue;
@@ -491,7 +576,8 @@ impl Controller {
                     let r = s + eps + delta;
                     let lim = p.torque_limit_nm[i];
                     let u = p.kp_nm_per_rad * (r - inputs.actuator_rad[i])
-                        + p.kd_nms_per_rad * (v_ref - self.velocity_rad_s[i]);
+                        + p.kd_nms_per_rad * (v_ref - self.velocity_rad_s[i])
+                        + ff * share;
                     out.reference_rad[i] = r;
                     out.eps_rad[i] = eps;
                     out.torque_nm[i] = clamp_or_nan(u, -lim, lim);
@@ -500,6 +586,26 @@ impl Controller {
             }
         }
         out
+    }
+}
+
+impl Controller {
+    /// The axis feed-forward torque of [`Assist`] at setpoint `s`, profile velocity `v_ref`
+    /// and acceleration `a_ref`.
+    fn feed_forward_nm(&self, s: f64, v_ref: f64, a_ref: f64) -> f64 {
+        let m = &self.params.assist;
+        if m.is_off() {
+            return 0.0;
+        }
+        let dir = if v_ref != 0.0 { v_ref.signum() } else { self.approach_dir };
+        let friction = if dir > 0.0 {
+            m.friction_pos_nm
+        } else if dir < 0.0 {
+            -m.friction_neg_nm
+        } else {
+            0.0
+        };
+        friction + m.viscous_nms_per_rad * v_ref + m.inertia_kgm2 * a_ref + m.gravity_nm * s.cos()
     }
 }
 
@@ -544,6 +650,7 @@ mod tests {
             accel_limit_rad_s2: 30.0,
             position_min_rad: -0.1,
             position_max_rad: 1.6,
+            assist: Assist::default(),
         }
     }
 

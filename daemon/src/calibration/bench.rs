@@ -29,19 +29,39 @@ pub struct Law {
     pub alpha_per_s: Option<f64>,
     pub delta_kp: Option<f64>,
     pub delta_kd_s: Option<f64>,
+    /// Switch off every model-based part of the law (`control::Assist`: feed-forwards and the
+    /// integral's band), as the paper's law and the table alone have them.
+    pub no_assist: bool,
 }
 
 impl Law {
     /// The paper's law: pure eq. 15 (no P or D on delta).
     pub fn paper(mode: Mode) -> Self {
-        Self { mode: Some(mode), alpha_per_s: None, delta_kp: Some(0.0), delta_kd_s: Some(0.0) }
+        Self { mode: Some(mode), alpha_per_s: None, delta_kp: Some(0.0), delta_kd_s: Some(0.0), no_assist: true }
     }
 
     /// The table alone: delta is the feed-forward only (preload_bias with every delta gain 0).
     pub fn table_alone() -> Self {
-        Self { mode: Some(Mode::PreloadBias), alpha_per_s: Some(0.0), delta_kp: Some(0.0), delta_kd_s: Some(0.0) }
+        Self {
+            mode: Some(Mode::PreloadBias),
+            alpha_per_s: Some(0.0),
+            delta_kp: Some(0.0),
+            delta_kd_s: Some(0.0),
+            no_assist: true,
+        }
     }
 }
+
+/// The `[control]` keys of the model-based parts of the law (`control::Assist`); 0 is off.
+pub const ASSIST_KEYS: [&str; 7] = [
+    "stiction_excess_nm",
+    "friction_ff_pos_nm",
+    "friction_ff_neg_nm",
+    "viscous_ff_nms_per_rad",
+    "inertia_ff_kgm2",
+    "gravity_ff_nm",
+    "integral_band_counts",
+];
 
 /// `base` with the law's changes applied (the text is edited and parsed again, so the result
 /// is checked like any config).
@@ -66,6 +86,11 @@ pub fn variant(base: &Config, law: &Law) -> Result<Config, String> {
     }
     if let Some(v) = law.delta_kd_s {
         set("control", "delta_kd_s", toml::Value::Float(v))?;
+    }
+    if law.no_assist {
+        for key in ASSIST_KEYS {
+            set("control", key, toml::Value::Float(0.0))?;
+        }
     }
     let text = toml::to_string(&doc).map_err(|e| format!("{}: {e}", base.source))?;
     Config::from_toml(&base.source, &text).map_err(|e| e.0)

@@ -16,7 +16,7 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 use tandem_drivers::config_text::{SpannedError, from_toml_error, node_id, render};
 
-use crate::control::ControlParams;
+use crate::control::{Assist, ControlParams};
 use crate::telemetry::{MAX_DRIVES, Mode, Policy};
 
 pub mod pdo;
@@ -321,6 +321,10 @@ fn positive(key: &str, v: f64) -> Result<f64, SpannedError> {
     if v.is_finite() && v > 0.0 { Ok(v) } else { Err(err(format!("{key} must be a positive number, got {v}"), None)) }
 }
 
+fn finite(key: &str, v: f64) -> Result<f64, SpannedError> {
+    if v.is_finite() { Ok(v) } else { Err(err(format!("{key} must be a finite number, got {v}"), None)) }
+}
+
 fn non_negative(key: &str, v: f64) -> Result<f64, SpannedError> {
     if v.is_finite() && v >= 0.0 { Ok(v) } else { Err(err(format!("{key} must be zero or more, got {v}"), None)) }
 }
@@ -552,6 +556,18 @@ impl Config {
             accel_limit_rad_s2: axis.accel_limit_rad_s2,
             position_min_rad: axis.position_min_rad,
             position_max_rad: axis.position_max_rad,
+            assist: Assist {
+                friction_pos_nm: non_negative("control.friction_ff_pos_nm", c.friction_ff_pos_nm)?,
+                friction_neg_nm: non_negative("control.friction_ff_neg_nm", c.friction_ff_neg_nm)?,
+                viscous_nms_per_rad: non_negative("control.viscous_ff_nms_per_rad", c.viscous_ff_nms_per_rad)?,
+                inertia_kgm2: non_negative("control.inertia_ff_kgm2", c.inertia_ff_kgm2)?,
+                gravity_nm: finite("control.gravity_ff_nm", c.gravity_ff_nm)?,
+                integral_band_rad: non_negative("control.integral_band_counts", c.integral_band_counts)?
+                    * 2.0
+                    * std::f64::consts::PI
+                    / f64::from(axis.output_encoder.counts_per_rev),
+                stiction_excess_nm: non_negative("control.stiction_excess_nm", c.stiction_excess_nm)?,
+            },
         };
         let s = &raw.supervision;
         let stall_limit_cycles = match s.stall_limit_ms {

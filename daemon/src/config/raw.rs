@@ -196,6 +196,21 @@ pub(super) struct RawControl {
     pub(super) delta_limit_deg: f64,
     pub(super) delta_kp: f64,
     pub(super) delta_kd_s: f64,
+    /// The model-based parts of the law (`control::Assist`), absent = 0 = off.
+    #[serde(default)]
+    pub(super) friction_ff_pos_nm: f64,
+    #[serde(default)]
+    pub(super) friction_ff_neg_nm: f64,
+    #[serde(default)]
+    pub(super) viscous_ff_nms_per_rad: f64,
+    #[serde(default)]
+    pub(super) inertia_ff_kgm2: f64,
+    #[serde(default)]
+    pub(super) gravity_ff_nm: f64,
+    #[serde(default)]
+    pub(super) integral_band_counts: f64,
+    #[serde(default)]
+    pub(super) stiction_excess_nm: f64,
 }
 
 #[derive(Debug, Deserialize)]

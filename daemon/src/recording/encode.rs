@@ -14,7 +14,7 @@ use tandem_drivers::frame::{EFF_MASK, ERR_FLAG, RTR_FLAG};
 
 use super::schema::{ChannelIndex, device_keys};
 use super::sink::ApiRecord;
-use crate::control::ControlParams;
+use crate::control::{Assist, ControlParams};
 use crate::telemetry::{
     Command, CommandRecord, CycleRecord, DriveCycle, Event, EventKind, FaultCode, FrameRecord, IdentityRecord,
     LiveParams, MAX_DRIVES, Mode, Record,
@@ -218,6 +218,9 @@ pub(crate) struct ParamsMsg {
     in_position_rad: f64,
     following_error_limit_rad: f64,
     torque_difference_limit_nm: f64,
+    /// Absent when every part is off (records from before it existed read as off).
+    #[serde(default, skip_serializing_if = "Assist::is_off")]
+    assist: Assist,
 }
 
 impl From<LiveParams> for ParamsMsg {
@@ -243,6 +246,7 @@ impl From<LiveParams> for ParamsMsg {
             in_position_rad: lp.in_position_rad,
             following_error_limit_rad: lp.following_error_limit_rad,
             torque_difference_limit_nm: lp.torque_difference_limit_nm,
+            assist: c.assist,
         }
     }
 }
@@ -267,6 +271,7 @@ impl From<ParamsMsg> for LiveParams {
                 accel_limit_rad_s2: p.accel_limit_rad_s2,
                 position_min_rad: p.position_min_rad,
                 position_max_rad: p.position_max_rad,
+                assist: p.assist,
             },
             in_position_rad: p.in_position_rad,
             following_error_limit_rad: p.following_error_limit_rad,
@@ -746,6 +751,7 @@ mod tests {
                 accel_limit_rad_s2: 30.0,
                 position_min_rad: -1.0,
                 position_max_rad: 1.0,
+                assist: Assist::default(),
             },
             in_position_rad: 1e-4,
             following_error_limit_rad: 0.2,
