@@ -201,6 +201,14 @@ fn non_negative(name: &str, v: f64) -> Result<f64, SpannedError> {
     }
 }
 
+fn finite(name: &str, v: f64) -> Result<f64, SpannedError> {
+    if v.is_finite() {
+        Ok(v)
+    } else {
+        Err(SpannedError::new(format!("plant: {name} must be a finite number, got {v}"), None))
+    }
+}
+
 fn asymmetry(name: &str, v: f64) -> Result<f64, SpannedError> {
     if v.is_finite() && (-1.0..=1.0).contains(&v) {
         Ok(v)
@@ -224,6 +232,14 @@ fn friction(
     let sa = asymmetry(&format!("{body}.stiction_asymmetry"), stiction_asymmetry)?;
     let coulomb = Directional { pos: c * (1.0 + ca), neg: c * (1.0 - ca) };
     let stiction = Directional { pos: (s * (1.0 + sa)).max(coulomb.pos), neg: (s * (1.0 - sa)).max(coulomb.neg) };
+    for (key, level) in [("coulomb_nm", coulomb), ("stiction_nm", stiction)] {
+        if !(level.pos.is_finite() && level.neg.is_finite()) {
+            return Err(SpannedError::new(
+                format!("plant: {body}.{key} is too large: with its asymmetry it is not a finite number"),
+                None,
+            ));
+        }
+    }
     Ok((coulomb, stiction))
 }
 
@@ -332,7 +348,7 @@ impl RawPlant {
                 coulomb_nm,
                 stiction_nm,
                 viscous_nms_per_rad: non_negative("output.viscous_nms_per_rad", o.viscous_nms_per_rad)?,
-                gravity_nm: o.gravity_nm,
+                gravity_nm: finite("output.gravity_nm", o.gravity_nm)?,
                 encoder_counts_per_rev: self.encoder.counts_per_rev,
             },
             substep_s: positive("substep_us", self.substep_us)? * 1e-6,
@@ -482,6 +498,10 @@ mod tests {
                 with("[plant.output]", "stiction_asymmetry = -2.0"),
                 "plant: output.stiction_asymmetry must be between -1 and 1, got -2",
             ),
+            (
+                with("[plant.output]", "gravity_nm = inf").replacen("gravity_nm = 0.0\n", "", 1),
+                "plant: output.gravity_nm must be a finite number, got inf",
+            ),
             (second_drive("backlash_deg = -1.0"), "plant: drives[1].backlash_deg must be zero or more, got -1"),
             (
                 second_drive("mesh_stiffness_nm_per_rad = 0.0"),
@@ -516,5 +536,40 @@ mod tests {
 
     fn second_drive_in(text: &str, line: &str) -> String {
         text.replacen("[[plant.drives]]\nnode_id = 2\n", &format!("[[plant.drives]]\nnode_id = 2\n{line}\n"), 1)
+    }
+
+    /// A float as TOML writes it.
+    fn toml_float(v: f64) -> String {
+        if v.is_nan() {
+            "nan".into()
+        } else if v.is_infinite() {
+            if v > 0.0 { "inf".into() } else { "-inf".into() }
+        } else {
+            format!("{v:?}")
+        }
+    }
+
+    proptest::proptest! {
+        /// Whatever friction a drive is given, the plant is refused or has finite levels with
+        /// stiction at least Coulomb in each direction (what the stick/slip logic needs).
+        #[test]
+        fn any_friction_gives_a_sound_plant_or_an_error(
+            c in proptest::num::f64::ANY,
+            s in proptest::num::f64::ANY,
+            ca in -1.5..1.5f64,
+            sa in proptest::num::f64::ANY,
+        ) {
+            let lines = format!(
+                "coulomb_nm = {}\nstiction_nm = {}\ncoulomb_asymmetry = {}\nstiction_asymmetry = {}",
+                toml_float(c), toml_float(s), toml_float(ca), toml_float(sa)
+            );
+            if let Ok(p) = parse(&second_drive(&lines)) {
+                for a in &p.params.actuators {
+                    for (cl, st) in [(a.coulomb_nm.pos, a.stiction_nm.pos), (a.coulomb_nm.neg, a.stiction_nm.neg)] {
+                        proptest::prop_assert!(cl.is_finite() && st.is_finite() && cl >= 0.0 && st >= cl, "{a:?}");
+                    }
+                }
+            }
+        }
     }
 }
