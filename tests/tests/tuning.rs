@@ -1,0 +1,68 @@
+//! Tuning from the plant model (issue 14): the gains `tuning::gains::tune` chooses make the
+//! axis settle fast and precisely on plants nobody tuned it for, where the untuned defaults do
+//! not. The model here is the emulator's truth (what a perfect identification would give).
+
+use tandem_daemon::calibration::bench::{self, Stats, Window};
+use tandem_daemon::config::Config;
+use tandem_daemon::telemetry::Mode;
+use tandem_daemon::tuning::gains;
+use tandem_tests::truth_model;
+
+fn plant(name: &str) -> Config {
+    if let Some(seed) = name.strip_prefix("family:") {
+        let seed: u64 = seed.parse().unwrap();
+        Config::from_toml(&format!("family-{seed}"), &tandem_sim::family::draw(seed)).unwrap()
+    } else {
+        let path = format!("{}/../{name}", env!("CARGO_MANIFEST_DIR"));
+        Config::from_toml(name, &std::fs::read_to_string(&path).unwrap()).unwrap()
+    }
+}
+
+fn tuned(cfg: &Config) -> Config {
+    let t = gains::tune(&truth_model(cfg), cfg);
+    gains::apply(cfg, &t).unwrap()
+}
+
+fn evaluate(cfg: &Config, targets: usize, seed: u64) -> Result<Stats, String> {
+    let trials = bench::random_trials(targets, seed, 5.0, 90.0, 3.0);
+    let out = bench::run_trials_parallel(cfg, None, seed, &trials, &Window::default(), 2)?;
+    Ok(bench::stats(&out))
+}
+
+fn line(name: &str, cfg: &Config, s: &Result<Stats, String>) -> String {
+    let count_deg = cfg.output_count_rad().to_degrees();
+    match s {
+        Ok(s) => format!(
+            "{name:<28} sd {:5.2} counts  settle p50 {:.3} p95 {:.3} max {:.3} s  unsettled {}",
+            s.sd_deg / count_deg,
+            s.settle_p50_s,
+            s.settle_p95_s,
+            s.settle_max_s,
+            s.unsettled
+        ),
+        Err(e) => format!("{name:<28} {e}"),
+    }
+}
+
+/// The figures of the report: `TUNING_PLANTS` (comma-separated config paths or `family:N`),
+/// `TUNING_TARGETS` targets each, untuned and tuned, and `single` with the tuned gains.
+#[test]
+#[ignore = "a report, minutes long: cargo test --release -p tandem-tests --test tuning -- --ignored --nocapture"]
+fn report() {
+    let plants = std::env::var("TUNING_PLANTS")
+        .unwrap_or_else(|_| "config/sim.toml,config/sim-plant-b.toml,config/sim-3drives.toml".into());
+    let targets = std::env::var("TUNING_TARGETS").map_or(200, |s| s.parse().unwrap());
+    let untuned = std::env::var("TUNING_UNTUNED").is_ok();
+    for name in plants.split(',') {
+        let cfg = plant(name);
+        let t = tuned(&cfg);
+        if untuned {
+            println!("{}", line(&format!("{name} untuned"), &cfg, &evaluate(&cfg, targets, 1)));
+        }
+        println!("{}", line(&format!("{name} tuned"), &t, &evaluate(&t, targets, 1)));
+        if std::env::var("TUNING_SINGLE").is_ok() {
+            let single = bench::variant(&t, &bench::Law { mode: Some(Mode::Single), ..bench::Law::default() }).unwrap();
+            println!("{}", line(&format!("{name} single tuned"), &single, &evaluate(&single, targets / 4, 1)));
+        }
+    }
+}
