@@ -27,6 +27,8 @@ pub mod identify;
 pub mod job;
 pub mod plot;
 pub mod service;
+#[cfg(feature = "sim")]
+pub mod suite;
 
 pub use file::{CalibrationFile, load_configured, load_for_axis};
 

@@ -14,6 +14,7 @@ use tandem_daemon::calibration::file::{
 };
 use tandem_daemon::calibration::job::{Approach, EpsSearch, JobParams, Progress};
 use tandem_daemon::calibration::mlp::MlpParams;
+use tandem_daemon::calibration::suite;
 use tandem_daemon::config::Config;
 use tandem_daemon::telemetry::Mode;
 
@@ -184,6 +185,62 @@ enum Cmd {
         #[arg(long, value_delimiter = ',', value_name = "CONFIG,...")]
         plants: Vec<PathBuf>,
     },
+    /// Identify the axis (experiments on the bus: torque steps in the backlash, breakaways, sweeps)
+    /// and choose eps and every gain from what was found; write a calibration file holding only
+    /// that tuning (`tandemctl calibration load` puts it in force).
+    Tune {
+        /// Config with a `[plant]` (default: the embedded config/sim.toml).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Calibration file to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Emulator seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Also print the emulator's truth beside every estimate.
+        #[arg(long)]
+        truth: bool,
+    },
+    /// The tuning suite (issue 14): for each plant, evaluate the untuned config, tune, calibrate
+    /// with the tuned gains, evaluate single, the tuned law without the table and with it; write
+    /// the tables into the tuning section of DIR/results.md (the rest of the file is kept).
+    Suite {
+        /// Seeds of the plant family (`tandem-sim family`), START..=END or a list.
+        #[arg(long, value_name = "A..B|A,B,...", default_value = "1..20")]
+        family: String,
+        /// Configs to run as well, before the family (e.g. the default plant).
+        #[arg(long, value_delimiter = ',', value_name = "CONFIG,...")]
+        plants: Vec<PathBuf>,
+        /// Also the embedded default plant (config/sim.toml), first.
+        #[arg(long)]
+        default_plant: bool,
+        /// Random targets per evaluated variant.
+        #[arg(long, default_value_t = 1000)]
+        targets: usize,
+        /// The calibration's grid START:STOP:STEP (deg) and repeats per eps candidate.
+        #[arg(long, default_value = "5:90:2.5", value_name = "START:STOP:STEP")]
+        grid: String,
+        #[arg(long, default_value_t = 10)]
+        repeats: usize,
+        /// Where results.md is (its tuning section is replaced).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long, default_value_t = 2)]
+        jobs: usize,
+    },
+}
+
+/// `A..B` (inclusive) or `A,B,...`.
+fn seeds(s: &str) -> Result<Vec<u64>> {
+    if let Some((a, b)) = s.split_once("..") {
+        let (a, b): (u64, u64) = (a.trim().parse().context("--family")?, b.trim().parse().context("--family")?);
+        if b < a {
+            bail!("--family: {a}..{b} is empty");
+        }
+        return Ok((a..=b).collect());
+    }
+    s.split(',').map(|x| x.trim().parse::<u64>().with_context(|| format!("--family: {x}"))).collect()
 }
 
 /// The config; a calibration file it names is loaded and checked too (refused like a bad
@@ -471,6 +528,89 @@ fn main() -> Result<()> {
                 let text = toml::to_string(&run.model).context("plant model to TOML")?;
                 std::fs::write(&out, text).with_context(|| format!("{}", out.display()))?;
                 eprintln!("wrote {}", out.display());
+            }
+        }
+        Cmd::Tune { config, out, seed, truth } => {
+            let cfg = load_config(&config)?;
+            let cancel = AtomicBool::new(false);
+            eprintln!("tuning {}: identification experiments in stepped time", cfg.source);
+            let t = suite::tune_on_emulator(&cfg, seed, &cancel).map_err(|e| anyhow!(e))?;
+            let truth = if truth { Some(suite::truth_model(&cfg).map_err(|e| anyhow!(e))?) } else { None };
+            print!("{}", suite::model_text(&t.model, truth.as_ref()));
+            println!("eps (deg): {:?}", t.eps_deg);
+            for (k, v) in &t.control {
+                println!("control.{k} = {v}");
+            }
+            for n in &t.notes {
+                println!("note: {n}");
+            }
+            println!(
+                "experiments: {:.1} s on the axis (what they take in real time on the live axis); {:.1} s wall",
+                t.experiment_s, t.wall_s
+            );
+            CalibrationFile::tuning_only(&cfg, t).map_err(|e| anyhow!(e))?.save(&out).map_err(|e| anyhow!(e))?;
+            eprintln!("wrote {}", out.display());
+        }
+        Cmd::Suite { family, plants, default_plant, targets, grid, repeats, out, jobs } => {
+            let mut cfgs = Vec::new();
+            if default_plant {
+                cfgs.push(load_config(&None)?);
+            }
+            for p in &plants {
+                cfgs.push(load_config(&Some(p.clone()))?);
+            }
+            for seed in seeds(&family)? {
+                let text = tandem_sim::family::draw(seed);
+                let c = Config::from_toml(&format!("family {seed}"), &text).map_err(|e| anyhow!("{}", e.0))?;
+                cfgs.push(c);
+            }
+            let (a, b, c) = triple(&grid, "--grid")?;
+            let p = suite::SuiteParams {
+                targets,
+                seed: 1,
+                window: Window::default(),
+                job: JobParams { grid_rad: JobParams::grid_deg(a, b, c), repeats, ..JobParams::modest() },
+                fit: FitParams::default(),
+                threads: jobs,
+            };
+            let cancel = AtomicBool::new(false);
+            let t_all = Instant::now();
+            let mut results = Vec::new();
+            for (k, cfg) in cfgs.iter().enumerate() {
+                eprintln!("[{}/{}] {}", k + 1, cfgs.len(), cfg.source);
+                let printer = progress_printer();
+                let say = |m: &str| eprintln!("  {m}");
+                let r =
+                    suite::run_plant(cfg, &p, &cancel, &printer, &say).map_err(|e| anyhow!("{}: {e}", cfg.source))?;
+                let cd = cfg.output_count_rad().to_degrees();
+                eprintln!(
+                    "  untuned sd {:.2} p95 {:.0} ms | single {:.1} | no table sd {:.2} p95 {:.0} ms | table sd {:.2} p95 {:.0} ms",
+                    r.untuned.sd_deg / cd,
+                    r.untuned.settle_p95_s * 1e3,
+                    r.single.sd_deg / cd,
+                    r.no_table.sd_deg / cd,
+                    r.no_table.settle_p95_s * 1e3,
+                    r.with_table.sd_deg / cd,
+                    r.with_table.settle_p95_s * 1e3
+                );
+                results.push(r);
+            }
+            let base = cfgs.first().ok_or_else(|| anyhow!("no plants"))?;
+            let limit = base.axis.drives.first().map_or(10.0, |d| d.torque_limit_nm);
+            let md = suite::section(
+                &results,
+                base.output_count_rad().to_degrees(),
+                limit,
+                &p,
+                t_all.elapsed().as_secs_f64(),
+            );
+            match out {
+                Some(dir) => {
+                    let path = dir.join("results.md");
+                    suite::replace_section(&path, &md).map_err(|e| anyhow!(e))?;
+                    eprintln!("wrote the tuning section of {}", path.display());
+                }
+                None => print!("{md}"),
             }
         }
         Cmd::Paper { config, out, repeats, step_deg, targets, jobs, save_calibration, plants } => {

@@ -64,7 +64,12 @@ pub struct Sample {
 
 impl Sample {
     fn of(o: &Observation) -> Self {
-        Self { output_rad: o.output_rad, profile_rad: o.profile_rad, actuator_rad: o.actuator_rad, applied_nm: o.applied_nm }
+        Self {
+            output_rad: o.output_rad,
+            profile_rad: o.profile_rad,
+            actuator_rad: o.actuator_rad,
+            applied_nm: o.applied_nm,
+        }
     }
 }
 
@@ -774,8 +779,10 @@ pub struct BodyFit {
 /// a flight (B times its mean speed) reads as a little more Coulomb friction. The result's
 /// `viscous` is 0; [`estimate`] gives each body a share of the axis's.
 pub fn fit_actuator(flights: &[FlightFit]) -> Option<BodyFit> {
-    let rows: Vec<Vec<f64>> =
-        flights.iter().map(|f| vec![f.accel, f64::from(u8::from(f.dir > 0.0)), -f64::from(u8::from(f.dir < 0.0))]).collect();
+    let rows: Vec<Vec<f64>> = flights
+        .iter()
+        .map(|f| vec![f.accel, f64::from(u8::from(f.dir > 0.0)), -f64::from(u8::from(f.dir < 0.0))])
+        .collect();
     let y: Vec<f64> = flights.iter().map(|f| f.torque_nm).collect();
     let w = vec![1.0; y.len()];
     let (c, _) = lstsq(&rows, &y, &w)?;
@@ -881,13 +888,7 @@ pub fn fit_axis(trace: &Trace, sweeps: &[Sweep], n: usize, dt: f64) -> Option<Ax
                 let wgt = (hf - o.abs()) / (hf * hf);
                 u += wgt * s[m].applied_nm.iter().take(n).sum::<f64>();
             }
-            rows.push(vec![
-                acc,
-                v,
-                f64::from(u8::from(v > 0.0)),
-                -f64::from(u8::from(v < 0.0)),
-                s[k].output_rad.cos(),
-            ]);
+            rows.push(vec![acc, v, f64::from(u8::from(v > 0.0)), -f64::from(u8::from(v < 0.0)), s[k].output_rad.cos()]);
             y.push(u);
         }
     }
@@ -912,8 +913,7 @@ pub struct ContactRow {
 /// An actuator's backlash, mesh compliance and encoder dead zone from its contact rows:
 /// `rel = offset + sgn(m) b/2 + m c - dir dz/2`. Returns (b, c, dz).
 pub fn fit_contact(rows: &[ContactRow]) -> Option<(f64, f64, f64)> {
-    let x: Vec<Vec<f64>> =
-        rows.iter().map(|r| vec![1.0, 0.5 * r.mesh_nm.signum(), r.mesh_nm, -0.5 * r.dir]).collect();
+    let x: Vec<Vec<f64>> = rows.iter().map(|r| vec![1.0, 0.5 * r.mesh_nm.signum(), r.mesh_nm, -0.5 * r.dir]).collect();
     let y: Vec<f64> = rows.iter().map(|r| r.rel_rad).collect();
     let w: Vec<f64> = rows.iter().map(|r| r.counts.max(1.0)).collect();
     let (c, _) = lstsq(&x, &y, &w)?;
@@ -1014,8 +1014,7 @@ fn estimate_repeat(rec: &Recorded, rep: &Repeat) -> RepeatEstimates {
             let u = |k: usize| s[k].applied_nm.iter().take(n).sum::<f64>();
             let load = ax.gravity * y0.cos();
             let to = (moved + 1).min(s.len());
-            if let Some(fs) = breakaway(&x, &u, load, &body, p.dir, p.ramp_start, from.max(p.ramp_start + 1), to, dt)
-            {
+            if let Some(fs) = breakaway(&x, &u, load, &body, p.dir, p.ramp_start, from.max(p.ramp_start + 1), to, dt) {
                 e.axis_stiction[dir_index(p.dir)] = Some(fs);
             }
         }
@@ -1198,20 +1197,25 @@ pub mod sim {
     }
 
     /// A friction level by direction (positive, negative).
-    fn directional(x: &f64) -> (f64, f64) {
-        (*x, *x)
+    fn directional(x: &tandem_sim::plant::Directional) -> (f64, f64) {
+        (x.pos, x.neg)
     }
 
     /// The table: every estimate with its sd, and with `truth` the true value, the error and
     /// the error in sds.
     pub fn table(model: &PlantModel, truth: Option<&[(String, f64)]>) -> String {
         let mut s = String::new();
-        let head = if truth.is_some() { format!("{:>12} {:>9} {:>7}", "truth", "error", "err/sd") } else { String::new() };
+        let head =
+            if truth.is_some() { format!("{:>12} {:>9} {:>7}", "truth", "error", "err/sd") } else { String::new() };
         s.push_str(&format!("{:40} {:>12} {:>11} {head}\n", "figure", "estimate", "sd"));
         for (name, e) in rows(model) {
             s.push_str(&format!("{name:40} {:>12.5} {:>11.5}", e.value, e.sd));
             if let Some(t) = truth.and_then(|t| t.iter().find(|(n, _)| *n == name)) {
-                let err = if t.1 != 0.0 { format!("{:+8.1}%", 100.0 * (e.value - t.1) / t.1) } else { format!("{:+9.4}", e.value) };
+                let err = if t.1 != 0.0 {
+                    format!("{:+8.1}%", 100.0 * (e.value - t.1) / t.1)
+                } else {
+                    format!("{:+9.4}", e.value)
+                };
                 s.push_str(&format!(" {:>12.5} {err:>9} {:>7.1}", t.1, (e.value - t.1) / e.sd));
             }
             s.push('\n');
@@ -1333,8 +1337,20 @@ mod tests {
             while travelled < dist {
                 // Accelerate, cruise, brake, with the torque that does it.
                 let left = dist - travelled;
-                let a = if left < v * v / (2.0 * a0) { -a0 * v0.signum() } else if v.abs() < v0.abs() { a0 * v0.signum() } else { 0.0 };
-                let fric = if v > 0.0 { cp } else if v < 0.0 { -cn } else { 0.0 };
+                let a = if left < v * v / (2.0 * a0) {
+                    -a0 * v0.signum()
+                } else if v.abs() < v0.abs() {
+                    a0 * v0.signum()
+                } else {
+                    0.0
+                };
+                let fric = if v > 0.0 {
+                    cp
+                } else if v < 0.0 {
+                    -cn
+                } else {
+                    0.0
+                };
                 let u = j * a + b * v + fric + g * y.cos();
                 let mut s = Sample { output_rad: y, ..Default::default() };
                 s.applied_nm[0] = 0.5 * u;
@@ -1344,7 +1360,13 @@ mod tests {
                 y += v * DT;
                 travelled += (v * DT).abs();
             }
-            sweeps.push(Sweep { mode: Mode::Preload, velocity_rad_s: v0, eps_scale: 1.0, start, end: trace.samples.len() });
+            sweeps.push(Sweep {
+                mode: Mode::Preload,
+                velocity_rad_s: v0,
+                eps_scale: 1.0,
+                start,
+                end: trace.samples.len(),
+            });
         }
         let ax = fit_axis(&trace, &sweeps, 2, DT).unwrap();
         assert!((ax.inertia - j).abs() < 0.1 * j, "{ax:?}");
@@ -1359,7 +1381,9 @@ mod tests {
     fn contact_rows_give_backlash_compliance_and_dead_zone() {
         let (b, c, dz, off) = (0.0175, 1.0 / 3000.0, 0.00175, 0.3);
         let mut rows = Vec::new();
-        for (m, dir) in [(1.3, 1.0), (0.8, -1.0), (2.9, 1.0), (2.2, -1.0), (-0.5, 1.0), (0.5, -1.0), (1.6, 1.0), (1.0, -1.0)] {
+        for (m, dir) in
+            [(1.3, 1.0), (0.8, -1.0), (2.9, 1.0), (2.2, -1.0), (-0.5, 1.0), (0.5, -1.0), (1.6, 1.0), (1.0, -1.0)]
+        {
             let rel = off + 0.5 * b * f64::signum(m) + m * c - 0.5 * dir * dz;
             rows.push(ContactRow { rel_rad: rel + 1e-6 * dir, mesh_nm: m, dir, counts: 100.0 });
         }
