@@ -29,18 +29,17 @@ fn absolute(p: &std::path::Path) -> Result<PathBuf, Failure> {
 
 pub(crate) fn calibrate_request(a: &CalibrateArgs) -> Result<Value, Failure> {
     let grid = if a.paper_grid { [5.0, 90.0, 0.5] } else { triple(&a.grid, "--grid")? };
-    let eps = match &a.golden {
-        Some(g) => json!({"golden_deg": triple(g, "--golden")?}),
-        None => {
+    let eps = match (&a.golden, &a.eps_candidates) {
+        (Some(g), _) => Some(json!({"golden_deg": triple(g, "--golden")?})),
+        (None, Some(list)) => {
             let c: Vec<f64> =
-                a.eps_candidates.split(',').map(|x| x.trim().parse::<f64>()).collect::<Result<_, _>>().map_err(
-                    |_| Failure {
-                        exit: 2,
-                        message: format!("--eps-candidates: expected numbers, got {:?}", a.eps_candidates),
-                    },
-                )?;
-            json!({"candidates_deg": c})
+                list.split(',').map(|x| x.trim().parse::<f64>()).collect::<Result<_, _>>().map_err(|_| Failure {
+                    exit: 2,
+                    message: format!("--eps-candidates: expected numbers, got {list:?}"),
+                })?;
+            Some(json!({"candidates_deg": c}))
         }
+        (None, None) => None,
     };
     let approaches: Vec<&str> = a.approach.split(',').map(str::trim).collect();
     if let Some(bad) = approaches.iter().find(|x| !matches!(**x, "below" | "above")) {
@@ -50,7 +49,6 @@ pub(crate) fn calibrate_request(a: &CalibrateArgs) -> Result<Value, Failure> {
         "id": 1,
         "cmd": "calibrate",
         "grid_deg": grid,
-        "eps": eps,
         "repeats": a.repeats,
         "approaches": approaches,
         "approach_distance_deg": a.approach_distance_deg,
@@ -61,6 +59,19 @@ pub(crate) fn calibrate_request(a: &CalibrateArgs) -> Result<Value, Failure> {
     if let Some(out) = &a.out {
         req["out"] = json!(absolute(out)?.display().to_string());
     }
+    if let Some(eps) = eps {
+        req["eps"] = eps;
+    }
+    req["tune"] = json!(if a.tune_only {
+        "only"
+    } else if a.no_tune {
+        "no"
+    } else {
+        "first"
+    });
+    if let Some(n) = a.tune_repeats {
+        req["tune_repeats"] = json!(n);
+    }
     Ok(req)
 }
 
@@ -69,6 +80,13 @@ fn calibration_status(client: &mut Client) -> Result<Value, Failure> {
 }
 
 fn progress_line(st: &Value) -> String {
+    if st.get("stage").and_then(Value::as_str) == Some("identifying") {
+        return format!(
+            "calibration {}: identifying the axis (torque experiments on the bus), elapsed {:.0} s",
+            text(st, "state"),
+            num(st, "elapsed_s")
+        );
+    }
     let done = st.get("positionings_done").and_then(Value::as_u64).unwrap_or(0);
     let total = st.get("positionings_total").and_then(Value::as_u64).unwrap_or(0);
     let eta = match st.get("eta_s").and_then(Value::as_f64) {
@@ -109,7 +127,8 @@ pub(crate) fn cmd_calibrate(client: &mut Client, json_out: bool, a: &CalibrateAr
             println!("{reply}");
         } else {
             println!(
-                "calibration job {job} started: {} points, {} positionings, to {}",
+                "calibration job {job} started (tuning: {}): {} points, {} positionings, to {}",
+                reply.get("tune").and_then(Value::as_str).unwrap_or("no"),
                 reply.get("points").unwrap_or(&Value::Null),
                 reply.get("positionings_total").unwrap_or(&Value::Null),
                 text(&reply, "out")

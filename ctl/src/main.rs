@@ -233,9 +233,10 @@ struct CalibrateArgs {
     /// The paper's grid: 5:90:0.5 (171 points)
     #[arg(long)]
     paper_grid: bool,
-    /// eps candidates in degrees (the paper's search: the one of least spread is kept)
-    #[arg(long, value_name = "LIST", default_value = "0.3,0.5,0.75,1.0,1.3,1.8", conflicts_with = "golden")]
-    eps_candidates: String,
+    /// eps candidates in degrees (the paper's search: the one of least spread is kept); default:
+    /// around the tuned eps (x0.7 .. x1.4), or 0.3,0.5,0.75,1.0,1.3,1.8 with --no-tune
+    #[arg(long, value_name = "LIST", conflicts_with = "golden")]
+    eps_candidates: Option<String>,
     /// Golden-section search of the spread over [LO, HI] degrees with N evaluations instead
     #[arg(long, value_name = "LO:HI:N")]
     golden: Option<String>,
@@ -266,6 +267,16 @@ struct CalibrateArgs {
     /// Give up waiting after this many seconds (exit code 4; the job carries on)
     #[arg(long, value_name = "SECS", value_parser = parse_timeout)]
     timeout: Option<Duration>,
+    /// Only tune: identify the axis (experiments on the bus) and choose eps and every gain, no
+    /// table; the file holds the tuning alone
+    #[arg(long, conflicts_with = "no_tune")]
+    tune_only: bool,
+    /// No tuning: measure the table with the gains in force (as before tuning existed)
+    #[arg(long)]
+    no_tune: bool,
+    /// Identification repeats of each experiment (the estimates' sd comes from their scatter)
+    #[arg(long, value_name = "N")]
+    tune_repeats: Option<u64>,
 }
 
 #[derive(Debug, clap::Args)]

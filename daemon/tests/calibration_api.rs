@@ -21,7 +21,12 @@ use tandem_daemon::calibration::file::CalibrationFile;
 /// (load 8 on 2 cores), and the drives rightly stopped on the daemon's late heartbeat. Where
 /// SCHED_FIFO is not permitted the daemon runs without it.
 fn start() -> Daemon {
-    Daemon::start("calibration-api", "[realtime]\npriority = 50")
+    start_named("calibration-api")
+}
+
+/// The same, under its own name (its own socket and directory): the tests run side by side.
+fn start_named(name: &str) -> Daemon {
+    Daemon::start(name, "[realtime]\npriority = 50")
 }
 
 /// Exit code, stdout, stderr.
@@ -51,8 +56,19 @@ fn wait_for(what: &str, timeout_s: u64, mut f: impl FnMut() -> bool) {
     }
 }
 
-const SMALL: &[&str] =
-    &["calibrate", "--grid", "10:40:10", "--eps-candidates", "0.75", "--repeats", "2", "--mlp-iterations", "2000"];
+/// A small table job with the gains in force (`--no-tune`: the tuning has its own test).
+const SMALL: &[&str] = &[
+    "calibrate",
+    "--no-tune",
+    "--grid",
+    "10:40:10",
+    "--eps-candidates",
+    "0.75",
+    "--repeats",
+    "2",
+    "--mlp-iterations",
+    "2000",
+];
 
 #[test]
 fn calibrate_cancel_and_refuse_bad_files_over_the_socket() {
@@ -108,6 +124,7 @@ fn calibrate_cancel_and_refuse_bad_files_over_the_socket() {
         s,
         &[
             "calibrate",
+            "--no-tune",
             "--grid",
             "10:80:10",
             "--eps-candidates",
@@ -120,7 +137,7 @@ fn calibrate_cancel_and_refuse_bad_files_over_the_socket() {
         ],
     );
     assert_eq!(code, 0, "{o} {e}");
-    assert!(o.contains("job 2 started: 8 points, 48 positionings"), "{o}");
+    assert!(o.contains("job 2 started (tuning: no): 8 points, 48 positionings"), "{o}");
     let (code, _, e) = ctl(s, &["calibrate", "--out", &out2_s, "--no-wait"]);
     assert_eq!(code, 1, "a second job is refused while one runs");
     assert!(e.contains("bad_state") && e.contains("calibration job 2 is running"), "{e}");
@@ -212,4 +229,73 @@ fn a_bad_calibration_file_is_refused_at_startup() {
         assert!(out.stdout.is_empty(), "{name}: no summary: {}", String::from_utf8_lossy(&out.stdout));
     }
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `tandemctl calibrate --tune-only` on the live axis (real time, the embedded emulator):
+/// identification experiments on the bus with progress, the tuning chosen from them, the file
+/// holding the tuning alone and in force; the axis enabled and movable after. A second one,
+/// cancelled while it identifies, leaves the first in force and the axis safe and movable.
+#[test]
+fn tune_only_identifies_the_live_axis_and_puts_the_tuning_in_force() {
+    let d = start_named("calibration-tune");
+    let s = d.socket.as_path();
+    wait_for("the axis enabled", 10, || json(s, &["status"])["axis_state"] == "enabled");
+    let out = d.dir.join("tuned.toml");
+    let out_s = out.display().to_string();
+    let t0 = Instant::now();
+    let (code, stdout, stderr) = ctl(s, &["calibrate", "--tune-only", "--tune-repeats", "2", "--out", &out_s]);
+    let wall = t0.elapsed();
+    assert_eq!(code, 0, "{stdout} {stderr} {}", json(s, &["calibration", "status"]));
+    assert!(stderr.contains("identifying the axis"), "progress while it identifies: {stderr}");
+    assert!(stdout.contains(&out_s), "{stdout}");
+    let file = CalibrationFile::read(&out).unwrap();
+    let tuning = file.tuning.as_ref().expect("the file holds a tuning");
+    assert_eq!(file.model, "tuning");
+    assert!(file.points.is_empty() && file.spline.is_none(), "a tuning alone, no table");
+    assert_eq!(tuning.eps_deg.len(), 2);
+    assert!(tuning.eps_deg[0] > 0.0 && tuning.eps_deg[1] < 0.0, "opposed eps: {:?}", tuning.eps_deg);
+    assert!(tuning.control.contains_key("kp_nm_per_rad"), "{:?}", tuning.control);
+    assert_eq!(tuning.model.actuators.len(), 2);
+    assert!(tuning.experiment_s > 0.0);
+    eprintln!(
+        "tune-only: experiments {:.1} s on the axis, {:.1} s wall for the whole command; eps {:?}",
+        tuning.experiment_s,
+        wall.as_secs_f64(),
+        tuning.eps_deg
+    );
+    let st = json(s, &["calibration", "status"]);
+    assert_eq!((st["state"].as_str(), st["in_force"]["model"].as_str()), (Some("done"), Some("tuning")), "{st}");
+    assert_eq!(st["in_force"]["file"], out_s.as_str());
+    let status = json(s, &["status"]);
+    assert_eq!(status["axis_state"], "enabled", "{status}");
+    assert_eq!(status["last_fault"], Value::Null);
+    let (code, o, e) = ctl(s, &["move", "30deg"]);
+    assert_eq!(code, 0, "the tuned axis moves: {o} {e}");
+
+    // Cancelled while it identifies: the first tuning stays, the axis is safe and moves.
+    let out2 = d.dir.join("tuned2.toml");
+    let out2_s = out2.display().to_string();
+    let (code, o, e) = ctl(s, &["calibrate", "--tune-only", "--out", &out2_s, "--no-wait"]);
+    assert_eq!(code, 0, "{o} {e}");
+    assert!(o.contains("(tuning: only)"), "{o}");
+    wait_for("identification running", 10, || json(s, &["calibration", "status"])["stage"] == "identifying");
+    let (code, _, e) = ctl(s, &["move", "20deg", "--no-wait"]);
+    assert_eq!(code, 1, "moves are refused while it identifies: {e}");
+    let (code, o, e) = ctl(s, &["calibration", "cancel"]);
+    assert_eq!(code, 0, "{o} {e}");
+    wait_for("the tuning cancelled", 10, || json(s, &["calibration", "status"])["state"] == "cancelled");
+    let st = json(s, &["calibration", "status"]);
+    assert_eq!(st["in_force"]["file"], out_s.as_str(), "the first tuning stays in force: {st}");
+    assert!(!out2.exists(), "a cancelled tuning writes no file");
+    wait_for("the axis back at rest", 10, || {
+        let st = json(s, &["status"]);
+        st["axis_state"] == "enabled" && st["accepts_moves"] == true
+    });
+    let status = json(s, &["status"]);
+    assert_eq!(status["last_fault"], Value::Null, "{status}");
+    let y = status["output_position_rad"].as_f64().unwrap().to_degrees();
+    assert!((-5.0..=95.0).contains(&y), "output {y} deg within the limits");
+    let (code, o, e) = ctl(s, &["move", "40deg"]);
+    assert_eq!(code, 0, "{o} {e}");
+    d.stop();
 }

@@ -124,6 +124,9 @@ pub struct CalibrateReply {
     pub points: usize,
     pub positionings_total: u64,
     pub out: String,
+    /// `first`, `only` or `no` (absent from daemons before tuning).
+    #[serde(default)]
+    pub tune: Option<String>,
 }
 
 /// `calibration_status`.

@@ -65,6 +65,28 @@ impl CalModel {
     }
 }
 
+/// What a calibration does about tuning: `first` (the default: identify the axis, choose eps
+/// and gains, put them in force, then measure the table with them), `only` (the tuning alone,
+/// no table) or `no` (the table with the gains in force, as before tuning existed).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Tune {
+    #[default]
+    First,
+    Only,
+    No,
+}
+
+impl Tune {
+    pub fn name(self) -> &'static str {
+        match self {
+            Tune::First => "first",
+            Tune::Only => "only",
+            Tune::No => "no",
+        }
+    }
+}
+
 /// The side a calibration positioning comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -180,6 +202,13 @@ pub struct CalibrateRequest {
     /// Absolute path of the file to write.
     #[serde(default, skip_serializing_if = "Option::is_none", deserialize_with = "field_out")]
     pub out: Option<String>,
+    /// Tuning: `first` (default), `only` or `no`.
+    #[serde(default, skip_serializing_if = "Option::is_none", deserialize_with = "field_tune")]
+    pub tune: Option<Tune>,
+    /// How many times identification repeats each experiment (its estimates' sd comes from the
+    /// scatter).
+    #[serde(default, skip_serializing_if = "Option::is_none", deserialize_with = "field_tune_repeats")]
+    pub tune_repeats: Option<u64>,
 }
 
 /// How the calibration picks eps: `{"candidates_deg": [...]}` or `{"golden_deg": [lo, hi, n]}`.
@@ -288,6 +317,8 @@ field!(some field_knots, u64, "field `knots` must be a whole number");
 field!(some field_mlp_hidden, u64, "field `mlp_hidden` must be a whole number");
 field!(some field_mlp_iterations, u64, "field `mlp_iterations` must be a whole number");
 field!(some field_out, String, "field `out` must be a string (a path)");
+field!(some field_tune_repeats, u64, "field `tune_repeats` must be a whole number");
+field!(some field_tune, Tune, "field `tune` must be \"first\", \"only\" or \"no\"");
 
 /// `eps`, with a message for each way it can be wrong.
 fn field_eps<'de, D: Deserializer<'de>>(d: D) -> Result<Option<EpsRequest>, D::Error> {

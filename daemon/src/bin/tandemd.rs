@@ -206,6 +206,7 @@ fn run(args: &Args) -> Result<(), String> {
     let (cal_service, cal_control, cal_worker) = calibration::start(&cfg, table.as_ref())?;
     // Every device's EDS against what bring-up will do with it, before any thread or frame.
     tandem_daemon::cycle::runner::check_eds(&cfg).map_err(|e| e.to_string())?;
+    let cal_stop = Arc::clone(&cal_service);
     let settings = ServerSettings {
         calibration: Some(cal_service),
         limits: ApiLimits::from_config(&cfg),
@@ -267,6 +268,9 @@ fn run(args: &Args) -> Result<(), String> {
         if stop.load(Ordering::Relaxed) && !stopping_told {
             stopping_told = true;
             notify(&[sd_notify::NotifyState::Stopping]);
+            // Identification experiments run on the control thread for many cycles: cancel
+            // them, so the control loop sees the stop at once.
+            cal_stop.cancel_quietly();
         }
         if reload.swap(false, Ordering::Relaxed) {
             reload_config(args, &mut in_force, &mut reload_tx);

@@ -37,6 +37,11 @@ pub enum EpsSearch {
 }
 
 impl EpsSearch {
+    /// Candidates around a tuned eps magnitude (deg): x0.7, x0.85, x1, x1.2, x1.4.
+    pub fn around_deg(eps_deg: f64) -> Self {
+        Self::Candidates([0.7, 0.85, 1.0, 1.2, 1.4].iter().map(|k| (k * eps_deg).to_radians()).collect())
+    }
+
     fn evaluations(&self) -> usize {
         match self {
             Self::Candidates(c) => c.len(),

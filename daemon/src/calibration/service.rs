@@ -31,7 +31,8 @@ use std::time::{Duration, Instant};
 use serde_json::{Map, Value};
 
 use super::Table;
-use super::file::{CalibrationFile, FitParams, apply_tuning, load_for_config, now_rfc3339};
+use super::file::{CalibrationFile, FitParams, TuningRecord, apply_tuning, load_for_config, now_rfc3339};
+use super::identify::{self, IdentifyError, Plan, Recorded};
 use super::job::{Approach, EpsSearch, Job, JobError, JobParams, Step};
 use super::mlp::MlpParams;
 use crate::config::Config;
@@ -39,7 +40,7 @@ use crate::cycle::clock::Clock;
 use crate::cycle::runner::{CoSim, Runner};
 use crate::telemetry::{AxisState, Command, LiveParams, Mode, StatusSnapshot};
 use tandem_drivers::CanBus;
-use tandem_proto::request::{self as proto, CalModel, CalibrateRequest, EpsRequest};
+use tandem_proto::request::{self as proto, CalModel, CalibrateRequest, EpsRequest, Tune};
 use tandem_proto::{code, reply};
 
 /// Messages to the control thread.
@@ -50,6 +51,10 @@ use tandem_proto::{code, reply};
 pub enum ToControl {
     /// Run this job.
     Start(Box<Job>),
+    /// Run these identification experiments (the tuning's first half).
+    Identify(Box<IdentifyJob>),
+    /// Put these parameters in force (a tuning's gains, before its calibration job).
+    Params(LiveParams),
     /// Put this table in force, and these parameters (a file's tuning) with it.
     Install(Table, Option<LiveParams>),
 }
@@ -60,8 +65,18 @@ pub enum ToControl {
 pub enum FromControl {
     /// The job ended (its outcome says how).
     Finished(Box<Job>),
+    /// The identification experiments ended (their outcome says how).
+    Identified(Box<IdentifyJob>),
     /// A table was installed; this is the one it replaced, to be dropped here.
     Retired(Option<Table>),
+}
+
+/// Identification experiments for the control thread: the plan, and what they gave.
+#[derive(Debug)]
+pub struct IdentifyJob {
+    pub plan: Plan,
+    /// Set by the control thread when they end.
+    pub outcome: Option<Result<Recorded, IdentifyError>>,
 }
 
 /// Ring sizes. The control thread takes a message only when the other ring has room for its
@@ -78,6 +93,7 @@ const STAGE_IDLE: u8 = 0;
 const STAGE_PREPARING: u8 = 1;
 const STAGE_RUNNING: u8 = 2;
 const STAGE_RESTORING: u8 = 3;
+const STAGE_IDENTIFYING: u8 = 4;
 
 /// Progress the control thread publishes, and the cancel flag it reads: atomics only.
 #[derive(Debug, Default)]
@@ -150,6 +166,25 @@ impl ControlSide {
                         r.command(Command::SetParams(p));
                     }
                     self.send(FromControl::Retired(old));
+                }
+                ToControl::Params(p) => r.command(Command::SetParams(p)),
+                ToControl::Identify(mut job) => {
+                    // The experiments run here, cycle after cycle at the axis' own deadlines
+                    // (the runner's, as every cycle), with every supervision on; their storage
+                    // was allocated by the API thread. A cancel (the API's, or the daemon
+                    // stopping) ends them at the next cycle.
+                    let outcome = if self.active.is_some() {
+                        Err(IdentifyError::Invalid("a calibration job is running".into()))
+                    } else if r.axis_state() != AxisState::Enabled {
+                        Err(IdentifyError::NotEnabled(r.axis_state().name(), "the start of identification"))
+                    } else {
+                        self.shared.stage.store(STAGE_IDENTIFYING, Ordering::Relaxed);
+                        let out = identify::record(r, &job.plan, &self.shared.cancel, &mut |_| {});
+                        self.shared.stage.store(STAGE_IDLE, Ordering::Relaxed);
+                        out
+                    };
+                    job.outcome = Some(outcome);
+                    self.send(FromControl::Identified(job));
                 }
                 ToControl::Start(mut job) => {
                     if self.active.is_some() {
@@ -262,6 +297,13 @@ pub struct Spec {
     pub fit: FitParams,
     /// Where the file goes (absolute); None: the default next to the socket.
     pub out: Option<PathBuf>,
+    /// Tune first (identify, choose eps and gains), tune only, or not.
+    pub tune: Tune,
+    /// The request named its eps search; otherwise, after a tuning, the job tries eps around
+    /// the tuned one.
+    pub eps_given: bool,
+    /// Identification repeats (each experiment this many times, for the estimates' sd).
+    pub tune_repeats: usize,
 }
 
 fn count(v: Option<u64>, key: &str, default: usize, max: usize) -> Result<usize, CalError> {
@@ -340,7 +382,8 @@ pub fn parse_spec(req: &CalibrateRequest) -> Result<Spec, CalError> {
         }
     };
     let params = JobParams { grid_rad, eps, repeats, approaches, approach_distance_rad, ..defaults };
-    Ok(Spec { params, fit, out })
+    let tune_repeats = count(req.tune_repeats, "tune_repeats", Plan::default().repeats, 100)?.max(1);
+    Ok(Spec { params, fit, out, tune: req.tune.unwrap_or_default(), eps_given: req.eps.is_some(), tune_repeats })
 }
 
 /// Where a job is, as `calibration_status` names it.
@@ -409,6 +452,15 @@ struct State {
     point: usize,
     /// A cancel came while fitting: the result is not installed.
     cancel_fit: bool,
+    /// The tuning this job found (it goes into the file with the table).
+    tuning: Option<TuningRecord>,
+    /// When the identification started (its wall time goes into the tuning).
+    identify_started: Option<Instant>,
+    /// The config with that tuning in force (the table is measured and fitted on it).
+    tuned_cfg: Option<Config>,
+    /// The parameters of the calibration in force (the config's, or its tuning's): what comes
+    /// back when a job that put a new tuning's gains in force ends without a result.
+    live: Option<LiveParams>,
     in_force: InForce,
     /// Installs sent to the control thread, not yet acknowledged (in order).
     pending: VecDeque<InForce>,
@@ -470,7 +522,7 @@ pub fn start(cfg: &Config, table: Option<&Table>) -> Result<(Arc<Service>, Contr
         default_out: dir.join(format!("calibration-{}.toml", cfg.axis.name)),
         to_control: Mutex::new(to_tx),
         shared: Arc::clone(&shared),
-        state: Mutex::new(State { in_force, ..State::default() }),
+        state: Mutex::new(State { in_force, live: Some(cfg.live_params()), ..State::default() }),
     });
     let control = ControlSide { rx: to_rx, tx: from_tx, shared, active: None, outbox: None };
     let stop = Arc::new(AtomicBool::new(false));
@@ -503,6 +555,7 @@ fn worker(service: &Service, mut rx: rtrb::Consumer<FromControl>, stop: &AtomicB
     while !stop.load(Ordering::Relaxed) {
         match rx.pop() {
             Ok(FromControl::Finished(job)) => service.job_ended(*job),
+            Ok(FromControl::Identified(job)) => service.identified(*job),
             Ok(FromControl::Retired(old)) => {
                 drop(old);
                 let mut s = service.lock();
@@ -574,22 +627,36 @@ impl Service {
             JobError::Invalid(m) => refuse(code::OUT_OF_RANGE, m),
             other => refuse(code::BAD_STATE, other.to_string()),
         })?;
-        if spec.params.grid_rad.len() < 4 {
+        if spec.tune != Tune::Only && spec.params.grid_rad.len() < 4 {
             return Err(refuse(
                 code::OUT_OF_RANGE,
                 format!("a fit needs at least 4 grid points, the grid has {}", spec.params.grid_rad.len()),
             ));
         }
-        let (total, points) = (job.positionings_total(), job.points());
+        let (total, points) = match spec.tune {
+            Tune::Only => (0, 0),
+            _ => (job.positionings_total(), job.points()),
+        };
         self.shared.cancel.store(false, Ordering::Relaxed);
         self.shared.done.store(0, Ordering::Relaxed);
         self.shared.point.store(0, Ordering::Relaxed);
-        self.send(ToControl::Start(Box::new(job)))?;
+        match spec.tune {
+            Tune::No => self.send(ToControl::Start(Box::new(job)))?,
+            // Identification first; the worker tunes from it, then starts the table's job.
+            Tune::First | Tune::Only => self.send(ToControl::Identify(Box::new(IdentifyJob {
+                plan: Plan { repeats: spec.tune_repeats, ..Plan::default() },
+                outcome: None,
+            })))?,
+        }
         s.job += 1;
         s.state = JobState::Running;
         s.started = Some(Instant::now());
+        s.identify_started = (spec.tune != Tune::No).then(Instant::now);
+        s.tuning = None;
+        s.tuned_cfg = None;
         s.error = None;
         s.out = Some(out.clone());
+        let tune = spec.tune;
         s.spec = Some(spec);
         s.total = total;
         s.points = points;
@@ -597,8 +664,9 @@ impl Service {
         s.point = 0;
         s.cancel_fit = false;
         tracing::info!(
-            "calibration job {} started: {points} points, {total} positionings, to {}",
+            "calibration job {} started (tuning: {}): {points} points, {total} positionings, to {}",
             s.job,
+            tune.name(),
             out.display()
         );
         Ok(fields(&reply::CalibrateReply {
@@ -606,7 +674,117 @@ impl Service {
             points,
             positionings_total: total,
             out: out.display().to_string(),
+            tune: Some(tune.name().to_owned()),
         }))
+    }
+
+    /// The worker: the identification experiments came back. Estimate the model, choose eps
+    /// and gains; then either write the tuning alone and put it in force (`tune: only`), or
+    /// put its gains in force and start the table's job with them (`tune: first`).
+    fn identified(&self, job: IdentifyJob) {
+        let (spec, out, id, started) = {
+            let s = self.lock();
+            (s.spec.clone(), s.out.clone(), s.job, s.identify_started)
+        };
+        let fail = |state: JobState, e: String| {
+            let mut s = self.lock();
+            tracing::info!("calibration job {id}: {e}");
+            s.state = state;
+            s.error = Some(format!("{e}; the previous calibration stays in force"));
+            s.elapsed_s = s.started.map_or(0.0, |t| t.elapsed().as_secs_f64());
+        };
+        let recorded = match job.outcome {
+            Some(Ok(r)) => r,
+            Some(Err(IdentifyError::Cancelled)) => return fail(JobState::Cancelled, "identification cancelled".into()),
+            Some(Err(e)) => return fail(JobState::Failed, format!("identification: {e}")),
+            None => return fail(JobState::Failed, "identification did not run".into()),
+        };
+        let (Some(spec), Some(out)) = (spec, out) else { return };
+        if self.lock().cancel_fit || self.shared.cancel.load(Ordering::Relaxed) {
+            return fail(JobState::Cancelled, "cancelled".into());
+        }
+        let experiment_s = recorded.cycles as f64 * recorded.period_s;
+        let model = identify::estimate(&recorded);
+        let tuned = crate::tuning::gains::tune(&model, &self.cfg);
+        let record = TuningRecord {
+            experiment_s,
+            wall_s: started.map_or(0.0, |t| t.elapsed().as_secs_f64()),
+            eps_deg: tuned.eps_deg,
+            notes: tuned.notes,
+            control: tuned.control,
+            model,
+        };
+        let tuned_cfg = match apply_tuning(&self.cfg, &record) {
+            Ok(c) => c,
+            Err(e) => return fail(JobState::Failed, format!("tuning: {e}")),
+        };
+        tracing::info!(
+            "calibration job {id}: identified in {experiment_s:.1} s of experiments; eps {:?} deg",
+            record.eps_deg
+        );
+        if spec.tune == Tune::Only {
+            let written = CalibrationFile::tuning_only(&self.cfg, record)
+                .and_then(|f| write_atomically(&f, &out))
+                .and_then(|()| self.read_file(&out, None));
+            return match written {
+                Err(e) => fail(JobState::Failed, e),
+                Ok((table, params)) => self.install_result(id, &out, table, params),
+            };
+        }
+        // The table is measured with the tuned gains, at eps around the tuned one unless the
+        // request named its own.
+        let eps_mag = record.eps_deg.iter().fold(0.0f64, |m, e| m.max(e.abs()));
+        let params = if spec.eps_given {
+            spec.params.clone()
+        } else {
+            JobParams { eps: EpsSearch::around_deg(eps_mag), ..spec.params.clone() }
+        };
+        let job = match Job::new(params.clone(), &tuned_cfg.control) {
+            Ok(j) => j,
+            Err(e) => return fail(JobState::Failed, format!("the table's job with the tuned gains: {e}")),
+        };
+        let total = job.positionings_total();
+        if let Err(e) = self.send(ToControl::Params(tuned_cfg.live_params())) {
+            return fail(JobState::Failed, e.message);
+        }
+        if let Err(e) = self.send(ToControl::Start(Box::new(job))) {
+            return fail(JobState::Failed, e.message);
+        }
+        let mut s = self.lock();
+        s.total = total;
+        s.tuning = Some(record);
+        s.tuned_cfg = Some(tuned_cfg);
+        if let Some(sp) = s.spec.as_mut() {
+            sp.params = params;
+        }
+    }
+
+    /// Put a finished job's file in force: its table and its tuning's gains.
+    fn install_result(&self, id: u64, out: &Path, table: Table, params: Option<LiveParams>) {
+        let model = model_name(&table).to_string();
+        let sent = self.send(ToControl::Install(table, params));
+        let mut s = self.lock();
+        s.elapsed_s = s.started.map_or(0.0, |t| t.elapsed().as_secs_f64());
+        match sent {
+            Ok(()) => {
+                if params.is_some() {
+                    s.live = params;
+                }
+                s.pending.push_back(InForce {
+                    origin: "job",
+                    file: Some(out.to_path_buf()),
+                    model: Some(model),
+                    job: Some(id),
+                    since: None,
+                });
+                s.state = JobState::Done;
+                tracing::info!("calibration job {id}: written to {} and installed", out.display());
+            }
+            Err(e) => {
+                s.state = JobState::Failed;
+                s.error = Some(format!("{}; {} is written, load it with calibration_load", e.message, out.display()));
+            }
+        }
     }
 
     /// `calibration_status`.
@@ -630,6 +808,7 @@ impl Service {
             STAGE_PREPARING if running => "switching to preload",
             STAGE_RUNNING if running => "positioning",
             STAGE_RESTORING if running => "restoring the mode",
+            STAGE_IDENTIFYING if running => "identifying",
             _ => "",
         };
         fields(&reply::CalibrationStatus {
@@ -699,6 +878,9 @@ impl Service {
         let (table, params) = self.read_file(file, model).map_err(|e| refuse(code::BAD_FILE, e))?;
         let model = model_name(&table).to_string();
         self.send(ToControl::Install(table, params))?;
+        if params.is_some() {
+            s.live = params;
+        }
         s.pending.push_back(InForce {
             origin: "load",
             file: Some(file.to_path_buf()),
@@ -713,17 +895,30 @@ impl Service {
 
     /// The worker: a job came back. Fit, write, validate, install; or record why not.
     fn job_ended(&self, job: Job) {
-        let (spec, out, started, id) = {
+        let (spec, out, started, id, tuning, tuned_cfg) = {
             let mut s = self.lock();
             s.done = job.positionings_done();
             s.point = job.point();
             s.elapsed_s = s.started.map_or(0.0, |t| t.elapsed().as_secs_f64());
-            (s.spec.clone(), s.out.clone(), s.started, s.job)
+            (s.spec.clone(), s.out.clone(), s.started, s.job, s.tuning.take(), s.tuned_cfg.take())
+        };
+        // A tuning's gains went in force for the job: if the job ends without a result, the
+        // gains of the calibration in force come back.
+        let restore = |s: &Self| {
+            if tuning.is_some() {
+                let live = s.lock().live;
+                if let Some(live) = live
+                    && s.send(ToControl::Params(live)).is_err()
+                {
+                    tracing::error!("calibration job {id}: the tuned gains stay in force (the control ring is full)");
+                }
+            }
         };
         let positionings = job.positionings_done();
         let results = match job.into_results() {
             Ok(r) => r,
             Err(e) => {
+                restore(self);
                 let mut s = self.lock();
                 s.state = if e == JobError::Cancelled { JobState::Cancelled } else { JobState::Failed };
                 tracing::info!("calibration job {id}: {e}");
@@ -734,47 +929,33 @@ impl Service {
         let (Some(spec), Some(out)) = (spec, out) else { return };
         self.lock().state = JobState::Fitting;
         let wall_s = started.map_or(0.0, |t| t.elapsed().as_secs_f64());
-        let fitted = CalibrationFile::build(&self.cfg, &spec.params, &results, &spec.fit, positionings, wall_s)
+        let cfg = tuned_cfg.as_ref().unwrap_or(&self.cfg);
+        let fitted = CalibrationFile::build(cfg, &spec.params, &results, &spec.fit, positionings, wall_s)
+            .map(|f| f.with_tuning(tuning.clone()))
             .map_err(|e| format!("fit: {e}"))
             .and_then(|f| write_atomically(&f, &out))
             .and_then(|()| self.read_file(&out, None));
-        let mut s = self.lock();
-        s.elapsed_s = started.map_or(0.0, |t| t.elapsed().as_secs_f64());
-        if s.cancel_fit {
+        let cancelled = {
+            let mut s = self.lock();
+            s.elapsed_s = started.map_or(0.0, |t| t.elapsed().as_secs_f64());
+            s.cancel_fit
+        };
+        if cancelled {
+            restore(self);
+            let mut s = self.lock();
             s.state = JobState::Cancelled;
             s.error = Some(JobError::Cancelled.to_string());
             return;
         }
         match fitted {
             Err(e) => {
+                restore(self);
                 tracing::error!("calibration job {id}: {e}");
+                let mut s = self.lock();
                 s.state = JobState::Failed;
                 s.error = Some(format!("{e}; the previous calibration stays in force"));
             }
-            Ok((table, params)) => {
-                let model = model_name(&table).to_string();
-                drop(s);
-                let sent = self.send(ToControl::Install(table, params));
-                let mut s = self.lock();
-                match sent {
-                    Ok(()) => {
-                        s.pending.push_back(InForce {
-                            origin: "job",
-                            file: Some(out.clone()),
-                            model: Some(model),
-                            job: Some(id),
-                            since: None,
-                        });
-                        s.state = JobState::Done;
-                        tracing::info!("calibration job {id}: written to {} and installed", out.display());
-                    }
-                    Err(e) => {
-                        s.state = JobState::Failed;
-                        s.error =
-                            Some(format!("{}; {} is written, load it with calibration_load", e.message, out.display()));
-                    }
-                }
-            }
+            Ok((table, params)) => self.install_result(id, &out, table, params),
         }
     }
 }

@@ -23,7 +23,7 @@ pub struct SuiteParams {
     pub seed: u64,
     pub window: Window,
     /// The calibration job's grid, repeats and approaches (its eps candidates are set around
-    /// the tuned eps, see [`candidates_around`]).
+    /// the tuned eps, see [`EpsSearch::around_deg`]).
     pub job: JobParams,
     pub fit: FitParams,
     pub threads: usize,
@@ -48,11 +48,6 @@ pub struct PlantResult {
     pub calibrate_wall_s: f64,
     pub evaluate_wall_s: f64,
     pub calibration_positionings: u64,
-}
-
-/// eps candidates for the calibration job around a tuned eps magnitude: x0.7 .. x1.4.
-pub fn candidates_around(eps_deg: f64) -> EpsSearch {
-    EpsSearch::Candidates([0.7, 0.85, 1.0, 1.2, 1.4].iter().map(|k| (k * eps_deg).to_radians()).collect())
 }
 
 /// Identify the config's emulated axis and choose eps and gains from what was found (stepped
@@ -103,7 +98,7 @@ pub fn run_plant(
 
     say("calibrating with the tuned gains");
     let eps_mag = tuning.eps_deg.iter().fold(0.0f64, |m, e| m.max(e.abs()));
-    let job = JobParams { eps: candidates_around(eps_mag), ..p.job.clone() };
+    let job = JobParams { eps: EpsSearch::around_deg(eps_mag), ..p.job.clone() };
     let t0 = Instant::now();
     let results = bench::calibrate(&tuned, &job, p.seed, p.threads, cancel, progress)?;
     let calibrate_wall_s = t0.elapsed().as_secs_f64();
