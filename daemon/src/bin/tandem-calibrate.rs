@@ -576,12 +576,19 @@ fn main() -> Result<()> {
             let cancel = AtomicBool::new(false);
             let t_all = Instant::now();
             let mut results = Vec::new();
+            let mut failures: Vec<(String, String)> = Vec::new();
             for (k, cfg) in cfgs.iter().enumerate() {
                 eprintln!("[{}/{}] {}", k + 1, cfgs.len(), cfg.source);
                 let printer = progress_printer();
                 let say = |m: &str| eprintln!("  {m}");
-                let r =
-                    suite::run_plant(cfg, &p, &cancel, &printer, &say).map_err(|e| anyhow!("{}: {e}", cfg.source))?;
+                let r = match suite::run_plant(cfg, &p, &cancel, &printer, &say) {
+                    Ok(r) => r,
+                    Err(e) => {
+                        eprintln!("  FAILED: {e}");
+                        failures.push((cfg.source.clone(), e));
+                        continue;
+                    }
+                };
                 let cd = cfg.output_count_rad().to_degrees();
                 eprintln!(
                     "  untuned sd {:.2} p95 {:.0} ms | single {:.1} | no table sd {:.2} p95 {:.0} ms | table sd {:.2} p95 {:.0} ms",
@@ -599,6 +606,7 @@ fn main() -> Result<()> {
             let limit = base.axis.drives.first().map_or(10.0, |d| d.torque_limit_nm);
             let md = suite::section(
                 &results,
+                &failures,
                 base.output_count_rad().to_degrees(),
                 limit,
                 &p,

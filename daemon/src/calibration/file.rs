@@ -35,6 +35,9 @@ pub const FORMAT: u32 = 3;
 pub const FORMATS_READ: [u32; 3] = [1, 2, 3];
 /// `model` of a file that holds only a tuning: the table is the tuned eps, constant.
 pub const TUNING_ONLY_MODEL: &str = "tuning";
+/// Largest eps a tuning may give one drive, deg. Above the table's [`MAX_EPS_DEG`]: a drive that
+/// carries the preload of two others on a 3 deg backlash needs twice that of each.
+pub const MAX_TUNED_EPS_DEG: f64 = 12.0;
 /// Largest eps magnitude a file may give anywhere in its range, deg.
 pub const MAX_EPS_DEG: f64 = 5.0;
 /// Largest delta feed-forward a file may give anywhere in its range, deg.
@@ -557,6 +560,10 @@ impl CalibrationFile {
             other => return Err(format!("model \"{other}\" is not one of spline, mlp, {TUNING_ONLY_MODEL}")),
         };
         let table = Table::new(n, pattern, r(lo), r(hi), m).with_directional(directional);
+        if which == TUNING_ONLY_MODEL {
+            // The tuning's eps were checked above (check_tuning); nothing is fitted.
+            return Ok(table);
+        }
         // The fit must stay in range everywhere, not only at the points (per-direction deltas
         // too: from below is y - 1, from above y + 1).
         let steps = 2000;
@@ -584,11 +591,11 @@ fn check_tuning(t: &TuningRecord, n_drives: usize) -> Result<(), String> {
     if t.eps_deg.len() != n_drives {
         return Err(format!("tuning.eps_deg has {} values for {n_drives} drives", t.eps_deg.len()));
     }
-    if t.eps_deg.iter().any(|e| !e.is_finite() || e.abs() > MAX_EPS_DEG)
+    if t.eps_deg.iter().any(|e| !e.is_finite() || e.abs() > MAX_TUNED_EPS_DEG)
         || !(t.eps_deg.iter().any(|e| *e > 0.0) && t.eps_deg.iter().any(|e| *e < 0.0))
     {
         return Err(format!(
-            "tuning.eps_deg {:?} needs finite values of both signs, at most {MAX_EPS_DEG} deg",
+            "tuning.eps_deg {:?} needs finite values of both signs, at most {MAX_TUNED_EPS_DEG} deg",
             t.eps_deg
         ));
     }

@@ -286,7 +286,21 @@ pub fn markdown(results: &[PlantResult], count_deg: f64, limit_nm: f64) -> Strin
 pub const SECTION_HEADING: &str = "## Tuning on plants the project has not seen (issue 14)";
 
 /// The whole tuning section of results.md.
-pub fn section(results: &[PlantResult], count_deg: f64, limit_nm: f64, p: &SuiteParams, wall_s: f64) -> String {
+pub fn section(
+    results: &[PlantResult],
+    failures: &[(String, String)],
+    count_deg: f64,
+    limit_nm: f64,
+    p: &SuiteParams,
+    wall_s: f64,
+) -> String {
+    let mut failed = String::new();
+    if !failures.is_empty() {
+        failed.push_str("\nPlants the suite could not finish, and why:\n\n");
+        for (source, why) in failures {
+            failed.push_str(&format!("- {source}: {why}\n"));
+        }
+    }
     let grid = &p.job.grid_rad;
     let (lo, hi) =
         (grid.first().copied().unwrap_or(0.0).to_degrees(), grid.last().copied().unwrap_or(0.0).to_degrees());
@@ -299,8 +313,8 @@ pub fn section(results: &[PlantResult], count_deg: f64, limit_nm: f64, p: &Suite
          with the tuned gains), the tuned law without its table and with it. sd in output-encoder counts (one count is \
          {count_deg:.5} deg); settle is from the end of the motion profile until the output stays within 3 counts of \
          the target, in ms; unsettled ones (still outside at the end of the 3 s window) count with the time they \
-         had.\n\n{}",
-        results.len(),
+         had.\n\n{}{failed}",
+        results.len() + failures.len(),
         wall_s,
         p.threads,
         grid.len(),
