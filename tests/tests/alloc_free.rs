@@ -164,6 +164,7 @@ fn no_allocation_in_100k_cycles_with_moves_modes_a_fault_and_a_reset() {
 fn the_calibration_path_neither_allocates_nor_frees_on_the_control_thread() {
     use tandem_daemon::calibration::service::{self, Spec};
     use tandem_daemon::calibration::{file::FitParams, job::EpsSearch, job::JobParams, mlp::MlpParams};
+    use tandem_proto::request::Tune;
 
     let dir = std::env::temp_dir().join(format!("tandem-alloc-cal-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -184,12 +185,15 @@ fn the_calibration_path_neither_allocates_nor_frees_on_the_control_thread() {
         params: JobParams { grid_rad: JobParams::grid_deg(10.0, 40.0, 10.0), eps, repeats, ..JobParams::modest() },
         fit: FitParams { mlp: MlpParams { iterations: 500, ..MlpParams::default() }, ..FitParams::default() },
         out: Some(dir.join(out)),
+        tune: Tune::No,
+        eps_given: true,
+        tune_repeats: 2,
     };
     let (mut allocs, mut frees, mut cycles) = (0, 0, 0u64);
     // Run cycles in counted chunks of 1000 until the service reports `want` (the status is
     // read between chunks, outside the count: it builds JSON).
     let mut run_until = |r: &mut _, control: &mut service::ControlSide, want: &dyn Fn(&serde_json::Value) -> bool| {
-        for _ in 0..200 {
+        for _ in 0..400 {
             let ((), a, f) = armed_both(|| {
                 for _ in 0..1000 {
                     control.before_cycle(r);
