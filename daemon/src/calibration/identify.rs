@@ -13,7 +13,7 @@
 //! 1. **Gap shuttle** (per drive, [`GapShuttle`]): the other drives hold the output under the
 //!    law while this one, with its own torque, leaves its preload flank, crosses its backlash to
 //!    the other flank and back: first with a slow torque ramp each way (the breakaway), then with
-//!    torque steps of 1.2 to 2.1 times the breakaway. Inside the gap the actuator moves alone, so
+//!    torque steps of 1.0 to 1.4 times the breakaway. Inside the gap the actuator moves alone, so
 //!    each flight is `J a = u - F(dir)`: a quadratic fitted to its encoder over the flight gives
 //!    `a`, and a least-squares fit over the flights gives the actuator's inertia and Coulomb
 //!    friction by direction ([`fit_actuator`]; viscous friction is the axis's, shared out). Its stiction is the
@@ -157,6 +157,12 @@ pub struct GapShuttle {
     max_travel_rad: f64,
     band_half_rad: f64,
     band: Option<Band>,
+    /// What the other drives apply while this one shuttles (ramped to from what they had):
+    /// none of the law's preload, only a share of the gravity load, so the output stays.
+    hold_nm: [f64; MAX_DRIVES],
+    others_from_nm: [f64; MAX_DRIVES],
+    /// The output over the last cycles (a contact pushes it).
+    out: [f64; 4],
     pub trace: Trace,
     pub flights: Vec<Flight>,
 }
@@ -175,14 +181,14 @@ impl GapShuttle {
         let plan = [
             (Push::Ramp, -s),
             (Push::Ramp, s),
+            (Push::Step(1.0), -s),
+            (Push::Step(1.0), s),
+            (Push::Step(1.1), -s),
+            (Push::Step(1.1), s),
             (Push::Step(1.2), -s),
             (Push::Step(1.2), s),
-            (Push::Step(1.45), -s),
-            (Push::Step(1.45), s),
-            (Push::Step(1.75), -s),
-            (Push::Step(1.75), s),
-            (Push::Step(2.1), -s),
-            (Push::Step(2.1), s),
+            (Push::Step(1.4), -s),
+            (Push::Step(1.4), s),
         ];
         Self {
             drive,
@@ -203,9 +209,18 @@ impl GapShuttle {
             max_travel_rad: 6f64.to_radians(),
             band_half_rad,
             band: None,
+            hold_nm: [0.0; MAX_DRIVES],
+            others_from_nm: [f64::NAN; MAX_DRIVES],
+            out: [0.0; 4],
             trace: Trace::with_capacity(capacity),
             flights: Vec::with_capacity(SHUTTLE_TRAVERSES),
         }
+    }
+
+    /// The other drives apply `hold_nm` while this one shuttles (its own entry is ignored).
+    pub fn with_hold(mut self, hold_nm: [f64; MAX_DRIVES]) -> Self {
+        self.hold_nm = hold_nm;
+        self
     }
 
     pub fn done(&self) -> bool {
@@ -243,7 +258,12 @@ impl Experiment for GapShuttle {
         let band = *self.band.get_or_insert(Band::around(obs.output_rad, self.band_half_rad));
         if self.start_nm.is_nan() {
             self.start_nm = obs.applied_nm[d];
+            self.others_from_nm = obs.applied_nm;
+            self.out = [obs.output_rad; 4];
         }
+        self.out.rotate_left(1);
+        self.out[3] = obs.output_rad;
+        let pushed = (self.out[3] - self.out[0]).abs() > 2.5 * obs.output_count_rad;
         let r = obs.actuator_rad[d];
         let rel = r - obs.output_rad;
         let (push, dir) = self.plan[self.k.min(SHUTTLE_TRAVERSES - 1)];
@@ -294,10 +314,13 @@ impl Experiment for GapShuttle {
                 self.rel.rotate_left(1);
                 self.rel[CONTACT_CYCLES] = rel;
                 let still = (self.rel[CONTACT_CYCLES] - self.rel[0]).abs() <= self.count_rad;
-                if self.cycles as usize > CONTACT_CYCLES && still {
+                if self.cycles as usize > CONTACT_CYCLES && still || self.cycles > 3 && pushed {
                     if let Some(f) = self.flights.last_mut() {
-                        f.contact = idx + 1 - CONTACT_CYCLES;
+                        f.contact = if pushed { idx.saturating_sub(3) } else { idx + 1 - CONTACT_CYCLES };
                     }
+                    // At the flank: push no harder than it takes to stay there, so the output
+                    // is not driven away.
+                    self.torque_nm *= 0.3;
                     self.end_traverse(true, idx);
                 } else if (r - self.reference_rad).abs() > self.max_travel_rad || self.cycles > 500 {
                     self.end_traverse(false, idx);
@@ -318,7 +341,13 @@ impl Experiment for GapShuttle {
             Shuttle::Done => {}
         }
         let mut t = [None; MAX_DRIVES];
-        t[d] = Some(self.torque_nm);
+        // The others go from what they had to their hold over the first unload.
+        let first = self.k == 0 && self.phase == Shuttle::Unload;
+        let f = if first { (f64::from(self.cycles) / f64::from(UNLOAD_CYCLES)).min(1.0) } else { 1.0 };
+        for (i, t) in t.iter_mut().enumerate().take(obs.n.min(MAX_DRIVES)) {
+            let from = self.others_from_nm[i];
+            *t = Some(if i == d { self.torque_nm } else { from + (self.hold_nm[i] - from) * f });
+        }
         Action::Torques { torque_nm: t, band }
     }
 }
@@ -639,26 +668,6 @@ pub fn record<B: CanBus, C: Clock, S: CoSim>(
             sweeps: Vec::with_capacity(10),
             sweep_trace: Trace::with_capacity(sweep_len * 8),
         };
-        progress(&format!("repeat {}/{}: gap shuttles at {:.1} deg", r + 1, plan.repeats, pos.to_degrees()));
-        d.move_to(pos, 0.0, 0.0, 300)?;
-        for i in 0..n {
-            let mut s = GapShuttle::new(i, sides[i], count_rad[i], p.torque_limit_nm[i], following, 12 * per_s);
-            while !s.done() {
-                d.cycle(&mut s, "a gap shuttle")?;
-            }
-            d.idle(200, "a gap shuttle")?;
-            rep.shuttles.push(s);
-        }
-        progress(&format!("repeat {}/{}: axis breakaway", r + 1, plan.repeats));
-        for dir in [1.0, -1.0] {
-            d.move_to(pos, 0.0, 0.0, 300)?;
-            let mut e = AxisPush::new(dir, n, p.torque_limit_nm[0], 4 * per_s);
-            while !e.done() {
-                d.cycle(&mut e, "an axis breakaway")?;
-            }
-            d.idle(100, "an axis breakaway")?;
-            rep.pushes.push(e);
-        }
         progress(&format!("repeat {}/{}: sweeps", r + 1, plan.repeats));
         d.move_to(a, 0.0, 0.0, 300)?;
         for (v, acc, eps) in [
@@ -679,6 +688,36 @@ pub fn record<B: CanBus, C: Clock, S: CoSim>(
             d.sweep(&mut rep, a, plan.slow_rad_s, plan.slow_accel_rad_s2, 1.0)?;
             d.idle(200, "a sweep")?;
             d.set_mode(Mode::Preload)?;
+        }
+        progress(&format!("repeat {}/{}: gap shuttles at {:.1} deg", r + 1, plan.repeats, pos.to_degrees()));
+        d.move_to(pos, 0.0, 0.0, 300)?;
+        // Gravity from this repeat's sweeps: the other drives hold it (those whose preload side
+        // pushes against it) while one shuttles, and nothing else.
+        let gravity = fit_axis(&rep.sweep_trace, &rep.sweeps, n, period_s).map_or(0.0, |a| a.gravity);
+        let load = gravity * pos.cos();
+        for i in 0..n {
+            let mut hold = [0.0; MAX_DRIVES];
+            let helpers = (0..n).filter(|&j| j != i && sides[j] * load > 0.0).count();
+            for j in (0..n).filter(|&j| j != i && sides[j] * load > 0.0) {
+                hold[j] = load / helpers as f64;
+            }
+            let mut s = GapShuttle::new(i, sides[i], count_rad[i], p.torque_limit_nm[i], following, 12 * per_s)
+                .with_hold(hold);
+            while !s.done() {
+                d.cycle(&mut s, "a gap shuttle")?;
+            }
+            d.idle(200, "a gap shuttle")?;
+            rep.shuttles.push(s);
+        }
+        progress(&format!("repeat {}/{}: axis breakaway", r + 1, plan.repeats));
+        for dir in [1.0, -1.0] {
+            d.move_to(pos, 0.0, 0.0, 300)?;
+            let mut e = AxisPush::new(dir, n, p.torque_limit_nm[0], 4 * per_s);
+            while !e.done() {
+                d.cycle(&mut e, "an axis breakaway")?;
+            }
+            d.idle(100, "an axis breakaway")?;
+            rep.pushes.push(e);
         }
         out.repeats.push(rep);
     }
@@ -731,16 +770,30 @@ pub struct FlightFit {
     pub accel: f64,
     pub velocity: f64,
     pub torque_nm: f64,
+    /// Samples in the window.
+    pub samples: usize,
+}
+
+/// The output encoder's count, as the smallest step its readings made in `trace`.
+fn output_count(trace: &Trace) -> f64 {
+    let s = &trace.samples;
+    let step = s.windows(2).map(|w| (w[1].output_rad - w[0].output_rad).abs()).filter(|d| *d > 0.0).fold(f64::INFINITY, f64::min);
+    if step.is_finite() { step } else { 1e-4 }
 }
 
 /// The window of a flight the fits use: from the first sample the reading followed the shaft
-/// with the held torque applied, to the contact.
+/// with the held torque applied, to the contact: where the state machine saw the actuator stop
+/// against the output, or earlier, where the output started to move (the actuator reached it
+/// and pushes it; it bounces, and its reading holds in the dead zone while it does).
 fn flight_window(trace: &Trace, f: &Flight, drive: usize) -> Option<(usize, usize)> {
     let s = &trace.samples;
     let r0 = s.get(f.push_start)?.actuator_rad[drive];
     let first_move = (f.push_start..f.contact.min(s.len())).find(|&k| s[k].actuator_rad[drive] != r0)?;
-    let from = first_move.max(f.held_from);
-    let to = f.contact.min(s.len());
+    // The sample of the first change has just crossed a count: its error is not the others'.
+    let from = (first_move + 1).max(f.held_from);
+    let count = output_count(trace);
+    let pushed = (from + 3..f.contact.min(s.len())).find(|&k| (s[k].output_rad - s[k - 3].output_rad).abs() > 2.5 * count);
+    let to = pushed.map_or(f.contact, |k| k - 2).min(f.contact).min(s.len());
     (f.ok && to >= from + 5).then_some((from, to))
 }
 
@@ -749,13 +802,20 @@ pub fn fit_flight(trace: &Trace, f: &Flight, drive: usize, dt: f64) -> Option<Fl
     let (from, to) = flight_window(trace, f, drive)?;
     let s = &trace.samples[from..to];
     let t: Vec<f64> = (0..s.len()).map(|k| k as f64 * dt).collect();
-    let x: Vec<f64> = s.iter().map(|s| s.actuator_rad[drive]).collect();
+    // From the first reading: a drive's encoder may count from far away (1e4 rad).
+    let x: Vec<f64> = s.iter().map(|p| p.actuator_rad[drive] - s[0].actuator_rad[drive]).collect();
     let c = quadratic(&t, &x)?;
     let t_mid = 0.5 * t[t.len() - 1];
     let accel = 2.0 * c[2];
     let velocity = c[1] + 2.0 * c[2] * t_mid;
     let torque_nm = s.iter().map(|s| s.applied_nm[drive]).sum::<f64>() / s.len() as f64;
-    (accel * f.dir > 0.0 && velocity * f.dir > 0.0).then_some(FlightFit { dir: f.dir, accel, velocity, torque_nm })
+    (accel * f.dir > 0.0 && velocity * f.dir > 0.0).then_some(FlightFit {
+        dir: f.dir,
+        accel,
+        velocity,
+        torque_nm,
+        samples: s.len(),
+    })
 }
 
 /// A body's inertia, Coulomb friction (positive, negative direction) and viscous friction.
@@ -767,19 +827,26 @@ pub struct BodyFit {
     pub viscous: f64,
 }
 
-/// An actuator's inertia and Coulomb friction by direction from its flights: `u = J a + Fc(dir)
-/// dir` by least squares. Its viscous friction is not fitted: across a gap of a degree or two the
+/// An actuator's inertia and Coulomb friction by direction from its flights, `J a = u - Fc(dir)
+/// dir`, by weighted least squares. Its viscous friction is not fitted: across a gap of a degree or two the
 /// flights are too short for a coarse encoder to tell it from inertia (a fit with it put a
-/// synthetic actuator's inertia 15 % off and its viscous friction 3x), so the viscous torque of
-/// a flight (B times its mean speed) reads as a little more Coulomb friction. The result's
-/// `viscous` is 0; [`estimate`] gives each body a share of the axis's.
-pub fn fit_actuator(flights: &[FlightFit]) -> Option<BodyFit> {
-    let rows: Vec<Vec<f64>> =
-        flights.iter().map(|f| vec![f.accel, f64::from(u8::from(f.dir > 0.0)), -f64::from(u8::from(f.dir < 0.0))]).collect();
-    let y: Vec<f64> = flights.iter().map(|f| f.torque_nm).collect();
-    let w = vec![1.0; y.len()];
+/// synthetic actuator's inertia 15 % off and its viscous friction 3x): it is given, `viscous`
+/// (the share of the axis's that [`estimate`] gives each body).
+pub fn fit_actuator(flights: &[FlightFit], viscous: f64) -> Option<BodyFit> {
+    // The torque is known; the acceleration is what the coarse encoder gets wrong, and the
+    // more so the shorter the flight (its sd goes as samples^-2.5): fit
+    // `a = (u - B v) / J - Fc(dir) dir / J` with weights samples^5, B given.
+    let rows: Vec<Vec<f64>> = flights
+        .iter()
+        .map(|f| {
+            vec![f.torque_nm - viscous * f.velocity, -f64::from(u8::from(f.dir > 0.0)), f64::from(u8::from(f.dir < 0.0))]
+        })
+        .collect();
+    let y: Vec<f64> = flights.iter().map(|f| f.accel).collect();
+    let w: Vec<f64> = flights.iter().map(|f| (f.samples as f64 / 10.0).powi(5)).collect();
     let (c, _) = lstsq(&rows, &y, &w)?;
-    Some(BodyFit { inertia: c[0], coulomb_pos: c[1], coulomb_neg: c[2], viscous: 0.0 })
+    let inertia = 1.0 / c[0];
+    (inertia > 0.0).then_some(BodyFit { inertia, coulomb_pos: c[1] * inertia, coulomb_neg: c[2] * inertia, viscous })
 }
 
 /// The torque at which a body started to move under a ramp of torque: the start time whose
@@ -807,6 +874,8 @@ pub fn breakaway(
     let h = dt / sub as f64;
     let mut best = (f64::INFINITY, f64::NAN);
     let mut pred = vec![0.0; to - from];
+    // Not before the torque beat the Coulomb friction (before that nothing could move).
+    let Some(start) = (start..from).find(|&k| (torque(k) - load) * dir >= coulomb) else { return None };
     let quarters = 4 * (from - start);
     for q in 0..quarters {
         let t0 = start as f64 + q as f64 / 4.0;
@@ -853,6 +922,8 @@ pub struct AxisFit {
     pub coulomb_pos: f64,
     pub coulomb_neg: f64,
     pub gravity: f64,
+    /// The standard errors of the five, in that order (from the fit's residuals).
+    pub sd: [f64; 5],
 }
 
 /// Half-width, in samples, of the differences that give the output's speed and acceleration.
@@ -892,8 +963,15 @@ pub fn fit_axis(trace: &Trace, sweeps: &[Sweep], n: usize, dt: f64) -> Option<Ax
         }
     }
     let w = vec![1.0; y.len()];
-    let (c, _) = lstsq(&rows, &y, &w)?;
-    Some(AxisFit { inertia: c[0], viscous: c[1], coulomb_pos: c[2], coulomb_neg: c[3], gravity: c[4] })
+    let (c, sd) = lstsq(&rows, &y, &w)?;
+    Some(AxisFit {
+        inertia: c[0],
+        viscous: c[1],
+        coulomb_pos: c[2],
+        coulomb_neg: c[3],
+        gravity: c[4],
+        sd: [sd[0], sd[1], sd[2], sd[3], sd[4]],
+    })
 }
 
 /// One steady stretch of a sweep, for an actuator in contact.
@@ -910,14 +988,16 @@ pub struct ContactRow {
 }
 
 /// An actuator's backlash, mesh compliance and encoder dead zone from its contact rows:
-/// `rel = offset + sgn(m) b/2 + m c - dir dz/2`. Returns (b, c, dz).
-pub fn fit_contact(rows: &[ContactRow]) -> Option<(f64, f64, f64)> {
+/// `rel = offset + sgn(m) b/2 + m c - dir dz/2`. Returns (b, c, dz) and their standard errors.
+pub fn fit_contact(rows: &[ContactRow]) -> Option<([f64; 3], [f64; 3])> {
     let x: Vec<Vec<f64>> =
         rows.iter().map(|r| vec![1.0, 0.5 * r.mesh_nm.signum(), r.mesh_nm, -0.5 * r.dir]).collect();
-    let y: Vec<f64> = rows.iter().map(|r| r.rel_rad).collect();
+    // From the first row's: the offset may be large (a drive's encoder counts from anywhere).
+    let r0 = rows.first()?.rel_rad;
+    let y: Vec<f64> = rows.iter().map(|r| r.rel_rad - r0).collect();
     let w: Vec<f64> = rows.iter().map(|r| r.counts.max(1.0)).collect();
-    let (c, _) = lstsq(&x, &y, &w)?;
-    Some((c[1], c[2], c[3]))
+    let (c, sd) = lstsq(&x, &y, &w)?;
+    Some(([c[1], c[2], c[3]], [sd[1], sd[2], sd[3]]))
 }
 
 /// The steady stretches of the sweeps for actuator `i`: cruising (the profile at its sweep's
@@ -953,7 +1033,7 @@ fn contact_rows(trace: &Trace, sweeps: &[Sweep], i: usize, fit: &BodyFit, count:
 struct RepeatEstimates {
     act: Vec<Option<BodyFit>>,
     stiction: Vec<[Vec<f64>; 2]>,
-    contact: Vec<Option<(f64, f64, f64)>>,
+    contact: Vec<Option<([f64; 3], [f64; 3])>>,
     axis: Option<AxisFit>,
     axis_stiction: [Option<f64>; 2],
 }
@@ -976,13 +1056,13 @@ fn estimate_repeat(rec: &Recorded, rep: &Repeat) -> RepeatEstimates {
             continue;
         }
         let fits: Vec<FlightFit> = sh.flights.iter().filter_map(|f| fit_flight(&sh.trace, f, i, dt)).collect();
-        let Some(mut body) = fit_actuator(&fits) else { continue };
-        body.viscous = share;
+        let Some(body) = fit_actuator(&fits, share) else { continue };
         e.act[i] = Some(body);
         for f in sh.flights.iter().filter(|f| f.ramp) {
             let Some((from, to)) = flight_window(&sh.trace, f, i) else { continue };
             let s = &sh.trace.samples;
-            let x = |k: usize| s[k].actuator_rad[i];
+            let x0 = s[from].actuator_rad[i];
+            let x = |k: usize| s[k].actuator_rad[i] - x0;
             let u = |k: usize| s[k].applied_nm[i];
             if let Some(fs) = breakaway(&x, &u, 0.0, &body, f.dir, f.push_start, from, to, dt) {
                 e.stiction[i][dir_index(f.dir)].push(fs);
@@ -1010,7 +1090,7 @@ fn estimate_repeat(rec: &Recorded, rep: &Repeat) -> RepeatEstimates {
             else {
                 continue;
             };
-            let x = |k: usize| s[k].output_rad;
+            let x = |k: usize| s[k].output_rad - y0;
             let u = |k: usize| s[k].applied_nm.iter().take(n).sum::<f64>();
             let load = ax.gravity * y0.cos();
             let to = (moved + 1).min(s.len());
@@ -1043,6 +1123,16 @@ pub fn estimate(rec: &Recorded) -> PlantModel {
         let v: Vec<f64> = reps.iter().filter_map(f).collect();
         est(&v)
     };
+    // Figures a fit gives with its own standard error: the mean over the repeats, with the
+    // larger of the two standard errors of that mean (from the scatter between the repeats,
+    // and from each fit's residuals).
+    let per_fit = |f: &dyn Fn(&RepeatEstimates) -> Option<(f64, f64)>| -> Estimate {
+        let v: Vec<(f64, f64)> = reps.iter().filter_map(f).filter(|(x, s)| x.is_finite() && s.is_finite()).collect();
+        let values: Vec<f64> = v.iter().map(|p| p.0).collect();
+        let e = est(&values);
+        let rms = (v.iter().map(|p| p.1 * p.1).sum::<f64>() / v.len().max(1) as f64).sqrt();
+        Estimate::new(e.value, e.sd.max(rms / (v.len().max(1) as f64).sqrt()))
+    };
     let mut actuators = Vec::with_capacity(n);
     for i in 0..n {
         let stiction = |d: usize| {
@@ -1054,7 +1144,7 @@ pub fn estimate(rec: &Recorded) -> PlantModel {
                 .collect();
             est(&v)
         };
-        let compliance = per(&|r| r.contact[i].map(|c| c.1));
+        let compliance = per_fit(&|r| r.contact[i].map(|c| (c.0[1], c.1[1])));
         let stiffness = Estimate::new(1.0 / compliance.value, compliance.sd / compliance.value.powi(2));
         actuators.push(ActuatorModel {
             inertia_kgm2: per(&|r| r.act[i].map(|b| b.inertia)),
@@ -1065,9 +1155,9 @@ pub fn estimate(rec: &Recorded) -> PlantModel {
                 stiction_neg_nm: stiction(1),
                 viscous_nms_per_rad: shared(per(&|r| r.act[i].map(|b| b.viscous))),
             },
-            backlash_rad: per(&|r| r.contact[i].map(|c| c.0)),
+            backlash_rad: per_fit(&|r| r.contact[i].map(|c| (c.0[0], c.1[0]))),
             mesh_stiffness_nm_per_rad: stiffness,
-            encoder_dead_zone_rad: per(&|r| r.contact[i].map(|c| c.2)),
+            encoder_dead_zone_rad: per_fit(&|r| r.contact[i].map(|c| (c.0[2], c.1[2]))),
         });
     }
     // The output: the axis's figures minus the actuators' (per repeat, all of them found).
@@ -1104,7 +1194,7 @@ pub fn estimate(rec: &Recorded) -> PlantModel {
             stiction_neg_nm: stiction_out(1),
             viscous_nms_per_rad: shared(per(&|r| r.axis.and_then(|a| minus(r, a.viscous, &|b| b.viscous)))),
         },
-        gravity_nm: per(&|r| r.axis.map(|a| a.gravity)),
+        gravity_nm: per_fit(&|r| r.axis.map(|a| (a.gravity, a.sd[4]))),
     };
     PlantModel { actuators, output }
 }
@@ -1164,9 +1254,36 @@ pub mod sim {
         let recorded = record(&mut r, plan, &cancel, progress).map_err(|e| e.to_string())?;
         let wall_s = t0.elapsed().as_secs_f64();
         let t1 = std::time::Instant::now();
+        if std::env::var_os("TANDEM_IDENTIFY_DEBUG").is_some() {
+            debug(&recorded);
+        }
         let model = estimate(&recorded);
         let stepped_s = recorded.cycles as f64 * recorded.period_s;
         Ok(Run { model, recorded, stepped_s, wall_s, estimate_wall_s: t1.elapsed().as_secs_f64() })
+    }
+
+    /// What each experiment of the first repeat recorded, on stderr.
+    fn debug(rec: &Recorded) {
+        let Some(rep) = rec.repeats.first() else { return };
+        for sh in &rep.shuttles {
+            let i = sh.drive();
+            eprintln!("shuttle {i}: {} samples", sh.trace.samples.len());
+            for f in &sh.flights {
+                let fit = fit_flight(&sh.trace, f, i, rec.period_s);
+                eprintln!("  {f:?} window {:?} fit {fit:?}", flight_window(&sh.trace, f, i));
+            }
+            if std::env::var_os("TANDEM_IDENTIFY_TRACE").is_some() {
+                for (k, s) in sh.trace.samples.iter().enumerate() {
+                    eprintln!("    {k} y {:.6} r {:.6} u {:.3} rel {:.6}", s.output_rad, s.actuator_rad[i], s.applied_nm[i], s.actuator_rad[i] - s.output_rad);
+                }
+            }
+        }
+        for p in &rep.pushes {
+            eprintln!("push {}: start {} moved {:?} samples {}", p.dir, p.ramp_start, p.moved, p.trace.samples.len());
+        }
+        for sw in &rep.sweeps {
+            eprintln!("sweep {sw:?}");
+        }
     }
 
     /// The emulator's true value of every row of [`rows`], for `cfg`'s plant (its mean
@@ -1292,12 +1409,10 @@ mod tests {
             let f = Flight { dir, ramp: false, push_start: 0, held_from: 1, contact, ok: true };
             fits.push(fit_flight(&trace, &f, 0, DT).unwrap());
         }
-        let body = fit_actuator(&fits).unwrap();
+        let body = fit_actuator(&fits, b).unwrap();
         assert!((body.inertia - j).abs() < 0.05 * j, "{body:?}");
-        // The viscous torque over a flight (b times its mean speed, up to 0.08 Nm here) is taken
-        // for Coulomb friction: the fit reads a little high, never low.
-        assert!(body.coulomb_pos - fp > -0.01 && body.coulomb_pos - fp < 0.06, "{body:?}");
-        assert!(body.coulomb_neg - fneg > -0.01 && body.coulomb_neg - fneg < 0.06, "{body:?}");
+        assert!((body.coulomb_pos - fp).abs() < 0.03, "{body:?}");
+        assert!((body.coulomb_neg - fneg).abs() < 0.03, "{body:?}");
     }
 
     /// A ramp of torque on a body with stiction above its Coulomb friction: the simulated start
@@ -1363,7 +1478,7 @@ mod tests {
             let rel = off + 0.5 * b * f64::signum(m) + m * c - 0.5 * dir * dz;
             rows.push(ContactRow { rel_rad: rel + 1e-6 * dir, mesh_nm: m, dir, counts: 100.0 });
         }
-        let (gb, gc, gdz) = fit_contact(&rows).unwrap();
+        let ([gb, gc, gdz], _) = fit_contact(&rows).unwrap();
         assert!((gb - b).abs() < 1e-4 && (gc - c).abs() < 0.05 * c && (gdz - dz).abs() < 1e-4, "{gb} {gc} {gdz}");
     }
 }

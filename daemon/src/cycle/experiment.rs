@@ -32,6 +32,8 @@ pub struct Observation {
     /// The output encoder (rad, continuous), and whether its sample is this cycle's.
     pub output_rad: f64,
     pub output_fresh: bool,
+    /// One count of the output encoder, rad.
+    pub output_count_rad: f64,
     /// Each drive's own reading, output-referred, without the reference offset (rad).
     pub actuator_rad: [f64; MAX_DRIVES],
     pub actuator_fresh: [bool; MAX_DRIVES],

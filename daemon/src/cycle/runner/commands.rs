@@ -199,6 +199,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
                     n: self.n,
                     output_rad: self.encoder.position_rad,
                     output_fresh: self.encoder.fresh,
+                    output_count_rad: std::f64::consts::TAU / f64::from(self.encoder.counts_per_rev.max(1)),
                     law_nm: out.torque_nm,
                     torque_limit_nm: self.ctl.params().torque_limit_nm,
                     profile_rad: self.ctl.profile().position_rad,
