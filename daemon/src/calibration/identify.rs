@@ -964,6 +964,12 @@ pub fn fit_axis(trace: &Trace, sweeps: &[Sweep], n: usize, dt: f64) -> Option<Ax
     }
     let w = vec![1.0; y.len()];
     let (c, sd) = lstsq(&rows, &y, &w)?;
+    // The residuals are a time series (the gears' ripple, the meshes' ringing): correlated
+    // samples count for fewer, so the standard errors grow by the root of the residuals'
+    // integrated autocorrelation time.
+    let resid: Vec<f64> = rows.iter().zip(&y).map(|(r, y)| y - r.iter().zip(&c).map(|(x, c)| x * c).sum::<f64>()).collect();
+    let inflate = autocorrelation_time(&resid).sqrt();
+    let sd: Vec<f64> = sd.iter().map(|s| s * inflate).collect();
     Some(AxisFit {
         inertia: c[0],
         viscous: c[1],
@@ -972,6 +978,29 @@ pub fn fit_axis(trace: &Trace, sweeps: &[Sweep], n: usize, dt: f64) -> Option<Ax
         gravity: c[4],
         sd: [sd[0], sd[1], sd[2], sd[3], sd[4]],
     })
+}
+
+/// The integrated autocorrelation time of `x`, in samples: 1 + 2 sum of its autocorrelation
+/// up to where that first falls below 0.05 (1 for white noise).
+pub fn autocorrelation_time(x: &[f64]) -> f64 {
+    let n = x.len();
+    if n < 4 {
+        return 1.0;
+    }
+    let mean = x.iter().sum::<f64>() / n as f64;
+    let var = x.iter().map(|v| (v - mean).powi(2)).sum::<f64>();
+    if var <= 0.0 {
+        return 1.0;
+    }
+    let mut tau = 1.0;
+    for lag in 1..(n / 4).min(5_000) {
+        let c = (0..n - lag).map(|k| (x[k] - mean) * (x[k + lag] - mean)).sum::<f64>() / var;
+        if c < 0.05 {
+            break;
+        }
+        tau += 2.0 * c;
+    }
+    tau
 }
 
 /// One steady stretch of a sweep, for an actuator in contact.
@@ -1185,13 +1214,40 @@ pub fn estimate(rec: &Recorded) -> PlantModel {
             .collect();
         est(&v)
     };
+    // What the output's figures inherit from the actuators' (their uncertainties add), with
+    // the axis fit's own, if that is more than the scatter of the differences says.
+    let inherit = |e: Estimate, part: &dyn Fn(&ActuatorModel) -> Estimate, total: &dyn Fn(&AxisFit) -> f64| {
+        let parts: f64 = actuators.iter().map(|a| part(a).sd.powi(2)).sum();
+        let fits: Vec<f64> = reps.iter().filter_map(|r| r.axis.map(|a| total(&a))).collect();
+        let fit = (fits.iter().map(|s| s * s).sum::<f64>() / fits.len().max(1) as f64 / fits.len().max(1) as f64).sqrt();
+        Estimate::new(e.value, e.sd.max((parts + fit * fit).sqrt()))
+    };
+    let stiction_sum = |e: Estimate, d: usize| {
+        let parts: f64 = actuators
+            .iter()
+            .map(|a| if d == 0 { a.friction.stiction_pos_nm.sd } else { a.friction.stiction_neg_nm.sd }.powi(2))
+            .sum();
+        Estimate::new(e.value, e.sd.max(parts.sqrt()))
+    };
     let output = OutputModel {
-        inertia_kgm2: per(&|r| r.axis.and_then(|a| minus(r, a.inertia, &|b| b.inertia))),
+        inertia_kgm2: inherit(
+            per(&|r| r.axis.and_then(|a| minus(r, a.inertia, &|b| b.inertia))),
+            &|a| a.inertia_kgm2,
+            &|f| f.sd[0],
+        ),
         friction: Friction {
-            coulomb_pos_nm: per(&|r| r.axis.and_then(|a| minus(r, a.coulomb_pos, &|b| b.coulomb_pos))),
-            coulomb_neg_nm: per(&|r| r.axis.and_then(|a| minus(r, a.coulomb_neg, &|b| b.coulomb_neg))),
-            stiction_pos_nm: stiction_out(0),
-            stiction_neg_nm: stiction_out(1),
+            coulomb_pos_nm: inherit(
+                per(&|r| r.axis.and_then(|a| minus(r, a.coulomb_pos, &|b| b.coulomb_pos))),
+                &|a| a.friction.coulomb_pos_nm,
+                &|f| f.sd[2],
+            ),
+            coulomb_neg_nm: inherit(
+                per(&|r| r.axis.and_then(|a| minus(r, a.coulomb_neg, &|b| b.coulomb_neg))),
+                &|a| a.friction.coulomb_neg_nm,
+                &|f| f.sd[3],
+            ),
+            stiction_pos_nm: stiction_sum(stiction_out(0), 0),
+            stiction_neg_nm: stiction_sum(stiction_out(1), 1),
             viscous_nms_per_rad: shared(per(&|r| r.axis.and_then(|a| minus(r, a.viscous, &|b| b.viscous)))),
         },
         gravity_nm: per_fit(&|r| r.axis.map(|a| (a.gravity, a.sd[4]))),
