@@ -163,6 +163,9 @@ pub struct GapShuttle {
     others_from_nm: [f64; MAX_DRIVES],
     /// The output over the last cycles (a contact pushes it).
     out: [f64; 4],
+    /// Travel before the output moving counts as the contact (a part of the backlash the
+    /// sweeps found; the output may still creep at the start of a flight).
+    min_travel_rad: f64,
     pub trace: Trace,
     pub flights: Vec<Flight>,
 }
@@ -212,9 +215,16 @@ impl GapShuttle {
             hold_nm: [0.0; MAX_DRIVES],
             others_from_nm: [f64::NAN; MAX_DRIVES],
             out: [0.0; 4],
+            min_travel_rad: 0.0,
             trace: Trace::with_capacity(capacity),
             flights: Vec::with_capacity(SHUTTLE_TRAVERSES),
         }
+    }
+
+    /// The output moving counts as the far flank only after `rad` of travel.
+    pub fn with_min_travel(mut self, rad: f64) -> Self {
+        self.min_travel_rad = if rad.is_finite() { rad.max(0.0) } else { 0.0 };
+        self
     }
 
     /// The other drives apply `hold_nm` while this one shuttles (its own entry is ignored).
@@ -314,7 +324,8 @@ impl Experiment for GapShuttle {
                 self.rel.rotate_left(1);
                 self.rel[CONTACT_CYCLES] = rel;
                 let still = (self.rel[CONTACT_CYCLES] - self.rel[0]).abs() <= self.count_rad;
-                if self.cycles as usize > CONTACT_CYCLES && still || self.cycles > 3 && pushed {
+                let far = (r - self.reference_rad) * dir >= self.min_travel_rad;
+                if self.cycles as usize > CONTACT_CYCLES && still || self.cycles > 3 && pushed && far {
                     if let Some(f) = self.flights.last_mut() {
                         f.contact = if pushed { idx.saturating_sub(3) } else { idx + 1 - CONTACT_CYCLES };
                     }
@@ -701,8 +712,13 @@ pub fn record<B: CanBus, C: Clock, S: CoSim>(
             for j in (0..n).filter(|&j| j != i && sides[j] * load > 0.0) {
                 hold[j] = load / helpers as f64;
             }
+            // Half the backlash the sweeps show (friction not yet known: taken as none).
+            let none = BodyFit { inertia: 1.0, coulomb_pos: 0.0, coulomb_neg: 0.0, viscous: 0.0 };
+            let rows = contact_rows(&rep.sweep_trace, &rep.sweeps, i, &none, count_rad[i], period_s);
+            let gap = fit_contact(&rows).map_or(0.0, |c| 0.5 * c.0[0]);
             let mut s = GapShuttle::new(i, sides[i], count_rad[i], p.torque_limit_nm[i], following, 12 * per_s)
-                .with_hold(hold);
+                .with_hold(hold)
+                .with_min_travel(gap);
             while !s.done() {
                 d.cycle(&mut s, "a gap shuttle")?;
             }
@@ -853,7 +869,10 @@ pub fn fit_actuator(flights: &[FlightFit], viscous: f64) -> Option<BodyFit> {
 /// simulated motion (with the body's `fit`, the recorded torques `torque(k)` applied from
 /// sample k to k+1, and a constant `load` against them) best matches the positions `x(k)` over
 /// `from..to`, found among starts in `start..from` at a quarter of a period; the applied torque
-/// minus the load at that start. `dir` is the direction of the push.
+/// minus the load at that start, and its uncertainty: half the spread of the torques at the
+/// starts that fit about as well (a squared residual within one residual variance of the
+/// best, the profile-likelihood interval), with the ramp's step per sample. `dir` is the
+/// direction of the push.
 #[allow(clippy::too_many_arguments)]
 pub fn breakaway(
     x: &dyn Fn(usize) -> f64,
@@ -865,7 +884,7 @@ pub fn breakaway(
     from: usize,
     to: usize,
     dt: f64,
-) -> Option<f64> {
+) -> Option<(f64, f64)> {
     if to <= from + 3 || from <= start || !(fit.inertia > 0.0) {
         return None;
     }
@@ -873,6 +892,7 @@ pub fn breakaway(
     let sub = 8;
     let h = dt / sub as f64;
     let mut best = (f64::INFINITY, f64::NAN);
+    let mut landscape = Vec::new();
     let mut pred = vec![0.0; to - from];
     // Not before the torque beat the Coulomb friction (before that nothing could move).
     let Some(start) = (start..from).find(|&k| (torque(k) - load) * dir >= coulomb) else { return None };
@@ -906,12 +926,22 @@ pub fn breakaway(
         }
         let off = (from..to).map(|k| x(k) - pred[k - from]).sum::<f64>() / (to - from) as f64;
         let sse: f64 = (from..to).map(|k| (x(k) - pred[k - from] - off).powi(2)).sum();
+        landscape.push((sse, t0));
         if sse < best.0 {
             best = (sse, t0);
         }
     }
+    if !best.1.is_finite() {
+        return None;
+    }
+    let at = |t: f64| ((torque(t.floor() as usize) - load) * dir).abs();
+    let value = at(best.1);
+    let var = best.0 / (to - from).saturating_sub(2).max(1) as f64;
+    let near = landscape.iter().filter(|(e, _)| *e <= best.0 + var).map(|(_, t)| at(*t));
+    let (lo, hi) = near.fold((value, value), |(lo, hi), v| (lo.min(v), hi.max(v)));
     let k = best.1.floor() as usize;
-    best.1.is_finite().then(|| ((torque(k) - load) * dir).abs())
+    let step = (torque(k + 1) - torque(k)).abs();
+    Some((value, (0.25 * (hi - lo).powi(2) + step * step / 12.0).sqrt()))
 }
 
 /// The whole axis from the sweeps: `sum u = J y'' + B y' + Cp [y' > 0] - Cn [y' < 0] + G cos y`.
@@ -1038,8 +1068,12 @@ fn contact_rows(trace: &Trace, sweeps: &[Sweep], i: usize, fit: &BodyFit, count:
     let mut out = Vec::new();
     for sw in sweeps {
         let v = sw.velocity_rad_s;
+        let Some(y0) = s.get(sw.start).map(|p| p.output_rad) else { continue };
+        // Cruising, 0.1 s into it and 8 deg from the start: a dragged actuator has crossed its
+        // gap (up to 3 deg, from the other flank) by then.
         let cruise: Vec<usize> = (sw.start + 1..sw.end.min(s.len()))
             .filter(|&k| ((s[k].profile_rad - s[k - 1].profile_rad) / dt - v).abs() < 1e-6 * v.abs().max(1e-3))
+            .filter(|&k| (s[k].output_rad - y0).abs() > 8f64.to_radians())
             .collect();
         if cruise.len() <= skip + 20 {
             continue;
@@ -1061,10 +1095,10 @@ fn contact_rows(trace: &Trace, sweeps: &[Sweep], i: usize, fit: &BodyFit, count:
 #[derive(Debug, Clone, Default)]
 struct RepeatEstimates {
     act: Vec<Option<BodyFit>>,
-    stiction: Vec<[Vec<f64>; 2]>,
+    stiction: Vec<[Vec<(f64, f64)>; 2]>,
     contact: Vec<Option<([f64; 3], [f64; 3])>>,
     axis: Option<AxisFit>,
-    axis_stiction: [Option<f64>; 2],
+    axis_stiction: [Option<(f64, f64)>; 2],
 }
 
 fn estimate_repeat(rec: &Recorded, rep: &Repeat) -> RepeatEstimates {
@@ -1165,28 +1199,38 @@ pub fn estimate(rec: &Recorded) -> PlantModel {
     let mut actuators = Vec::with_capacity(n);
     for i in 0..n {
         let stiction = |d: usize| {
-            // One figure per repeat: the mean of its ramps.
-            let v: Vec<f64> = reps
-                .iter()
-                .filter(|r| !r.stiction[i][d].is_empty())
-                .map(|r| r.stiction[i][d].iter().sum::<f64>() / r.stiction[i][d].len() as f64)
-                .collect();
-            est(&v)
+            // One figure per repeat: the mean of its ramps, with their uncertainty.
+            per_fit(&|r| {
+                let v = &r.stiction[i][d];
+                let m = v.len();
+                (m > 0).then(|| {
+                    let mean = v.iter().map(|p| p.0).sum::<f64>() / m as f64;
+                    let sd = (v.iter().map(|p| p.1 * p.1).sum::<f64>()).sqrt() / m as f64;
+                    (mean, sd)
+                })
+            })
         };
         let compliance = per_fit(&|r| r.contact[i].map(|c| (c.0[1], c.1[1])));
         let stiffness = Estimate::new(1.0 / compliance.value, compliance.sd / compliance.value.powi(2));
+        let coulomb_pos = per(&|r| r.act[i].map(|b| b.coulomb_pos));
+        let coulomb_neg = per(&|r| r.act[i].map(|b| b.coulomb_neg));
+        // The mesh torques the contact fit works from are the drive's torque minus this
+        // friction: its uncertainty, through the compliance, is the backlash's and the dead
+        // zone's too.
+        let through = (coulomb_pos.sd.powi(2) + coulomb_neg.sd.powi(2)).sqrt() * compliance.value.abs();
+        let widen = |e: Estimate| Estimate::new(e.value, (e.sd * e.sd + through * through).sqrt());
         actuators.push(ActuatorModel {
             inertia_kgm2: per(&|r| r.act[i].map(|b| b.inertia)),
             friction: Friction {
-                coulomb_pos_nm: per(&|r| r.act[i].map(|b| b.coulomb_pos)),
-                coulomb_neg_nm: per(&|r| r.act[i].map(|b| b.coulomb_neg)),
+                coulomb_pos_nm: coulomb_pos,
+                coulomb_neg_nm: coulomb_neg,
                 stiction_pos_nm: stiction(0),
                 stiction_neg_nm: stiction(1),
                 viscous_nms_per_rad: shared(per(&|r| r.act[i].map(|b| b.viscous))),
             },
-            backlash_rad: per_fit(&|r| r.contact[i].map(|c| (c.0[0], c.1[0]))),
+            backlash_rad: widen(per_fit(&|r| r.contact[i].map(|c| (c.0[0], c.1[0])))),
             mesh_stiffness_nm_per_rad: stiffness,
-            encoder_dead_zone_rad: per_fit(&|r| r.contact[i].map(|c| (c.0[2], c.1[2]))),
+            encoder_dead_zone_rad: widen(per_fit(&|r| r.contact[i].map(|c| (c.0[2], c.1[2])))),
         });
     }
     // The output: the axis's figures minus the actuators' (per repeat, all of them found).
@@ -1198,21 +1242,17 @@ pub fn estimate(rec: &Recorded) -> PlantModel {
         Some(total - sum)
     };
     let stiction_out = |d: usize| {
-        let v: Vec<f64> = reps
-            .iter()
-            .filter_map(|r| {
-                let total = r.axis_stiction[d]?;
-                let mut sum = 0.0;
-                for s in r.stiction.iter().take(n) {
-                    if s[d].is_empty() {
-                        return None;
-                    }
-                    sum += s[d].iter().sum::<f64>() / s[d].len() as f64;
+        per_fit(&|r| {
+            let (total, sd) = r.axis_stiction[d]?;
+            let mut sum = 0.0;
+            for s in r.stiction.iter().take(n) {
+                if s[d].is_empty() {
+                    return None;
                 }
-                Some(total - sum)
-            })
-            .collect();
-        est(&v)
+                sum += s[d].iter().map(|p| p.0).sum::<f64>() / s[d].len() as f64;
+            }
+            Some((total - sum, sd))
+        })
     };
     // What the output's figures inherit from the actuators' (their uncertainties add), with
     // the axis fit's own, if that is more than the scatter of the differences says.
@@ -1371,8 +1411,8 @@ pub mod sim {
     }
 
     /// A friction level by direction (positive, negative).
-    fn directional(x: &f64) -> (f64, f64) {
-        (*x, *x)
+    fn directional(x: &tandem_sim::plant::Directional) -> (f64, f64) {
+        (x.pos, x.neg)
     }
 
     /// The table: every estimate with its sd, and with `truth` the true value, the error and
@@ -1485,8 +1525,9 @@ mod tests {
         let seen: Vec<f64> = x.iter().map(|x| quantise((x - dz).max(0.0), q)).collect();
         let from = seen.iter().position(|v| *v > 0.0).unwrap();
         let fit = BodyFit { inertia: j, coulomb_pos: fc, coulomb_neg: fc, viscous: b };
-        let got = breakaway(&|k| seen[k], &torque, 0.0, &fit, 1.0, 0, from, 140, DT).unwrap();
-        assert!((got - fs).abs() < 0.02, "breakaway {got}, stiction {fs}");
+        let (got, sd) = breakaway(&|k| seen[k], &torque, 0.0, &fit, 1.0, 0, from, 140, DT).unwrap();
+        assert!((got - fs).abs() < 0.02, "breakaway {got} (sd {sd}), stiction {fs}");
+        assert!(sd < 0.02, "{sd}");
     }
 
     /// The sweeps' torque sum of a rigid axis with gravity gives back its inertia, friction by
