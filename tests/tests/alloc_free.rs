@@ -527,3 +527,54 @@ fn no_allocation_in_an_out_of_box_bring_up_and_its_reconfiguration() {
     std::fs::remove_file(&path).ok();
     assert_eq!(file.devices.len(), 2 * (cfg.axis.drives.len() + 1), "read at bring-up and again after the reset");
 }
+
+/// Identification's experiments run on the control thread: a gap shuttle and an axis breakaway
+/// stepped by the runner, their traces in storage allocated before, and the recorded sweep (the
+/// law moving, a watcher recording) allocate nothing; nor does the bumpless hand-back.
+#[test]
+fn identification_experiments_do_not_allocate() {
+    use tandem_daemon::calibration::identify::{AxisPush, GapShuttle};
+    use tandem_daemon::cycle::experiment::{Observation, Watch};
+    let cfg = Config::embedded().unwrap();
+    let plant = embedded::plant_for(&cfg).unwrap();
+    let bus = MemBus::new();
+    let mut r = embedded::runner_on(&cfg, StepClock::new(), &plant, &bus).unwrap();
+    r.bring_up().unwrap();
+    r.command(Command::SetMode(Mode::Preload));
+    for _ in 0..800 {
+        r.run_cycle();
+    }
+    let eps = r.controller().params().eps_rad;
+    let count = r.actuator_count_rad(0).unwrap();
+    let mut shuttle = GapShuttle::new(0, eps[0].signum(), count, 10.0, 4f64.to_radians(), 20_000);
+    let mut push = AxisPush::new(1.0, 2, 10.0, 5_000);
+    let mut seen = Vec::with_capacity(10_000);
+    let ((), allocs, frees) = armed_both(|| {
+        while !shuttle.done() {
+            r.run_cycle_with(&mut shuttle);
+        }
+        for _ in 0..300 {
+            r.run_cycle();
+        }
+        while !push.done() {
+            r.run_cycle_with(&mut push);
+        }
+        for _ in 0..300 {
+            r.run_cycle();
+        }
+        r.set_target(40f64.to_radians());
+        let mut w = Watch(|o: &Observation| {
+            if seen.len() < seen.capacity() {
+                seen.push(o.output_rad);
+            }
+        });
+        for _ in 0..3000 {
+            r.run_cycle_with(&mut w);
+        }
+    });
+    assert_eq!(r.axis_state(), AxisState::Enabled, "{:?}", r.last_fault());
+    assert!(shuttle.flights.iter().filter(|f| f.ok).count() >= 6, "{:?}", shuttle.flights);
+    assert!(push.moved.is_some());
+    assert!(!seen.is_empty());
+    assert_eq!((allocs, frees), (0, 0));
+}

@@ -713,7 +713,7 @@ pub fn record<B: CanBus, C: Clock, S: CoSim>(
                 hold[j] = load / helpers as f64;
             }
             // Half the backlash the sweeps show (friction not yet known: taken as none).
-            let none = BodyFit { inertia: 1.0, coulomb_pos: 0.0, coulomb_neg: 0.0, viscous: 0.0 };
+            let none = BodyFit { inertia: 1.0, coulomb_pos: 0.0, coulomb_neg: 0.0, viscous: 0.0, sd: [0.0; 3] };
             let rows = contact_rows(&rep.sweep_trace, &rep.sweeps, i, &none, count_rad[i], period_s);
             let gap = fit_contact(&rows).map_or(0.0, |c| 0.5 * c.0[0]);
             let mut s = GapShuttle::new(i, sides[i], count_rad[i], p.torque_limit_nm[i], following, 12 * per_s)
@@ -841,6 +841,9 @@ pub struct BodyFit {
     pub coulomb_pos: f64,
     pub coulomb_neg: f64,
     pub viscous: f64,
+    /// Standard errors of the inertia and the two Coulomb levels, from the fit's residuals
+    /// (0 where none was fitted).
+    pub sd: [f64; 3],
 }
 
 /// An actuator's inertia and Coulomb friction by direction from its flights, `J a = u - Fc(dir)
@@ -860,9 +863,17 @@ pub fn fit_actuator(flights: &[FlightFit], viscous: f64) -> Option<BodyFit> {
         .collect();
     let y: Vec<f64> = flights.iter().map(|f| f.accel).collect();
     let w: Vec<f64> = flights.iter().map(|f| (f.samples as f64 / 10.0).powi(5)).collect();
-    let (c, _) = lstsq(&rows, &y, &w)?;
+    let (c, sd) = lstsq(&rows, &y, &w)?;
     let inertia = 1.0 / c[0];
-    (inertia > 0.0).then_some(BodyFit { inertia, coulomb_pos: c[1] * inertia, coulomb_neg: c[2] * inertia, viscous })
+    // J = 1/c0, Fc = c/c0: their standard errors to first order.
+    let sd_fc = |k: usize| ((sd[k] * inertia).powi(2) + (c[k] * sd[0] * inertia * inertia).powi(2)).sqrt();
+    (inertia > 0.0).then_some(BodyFit {
+        inertia,
+        coulomb_pos: c[1] * inertia,
+        coulomb_neg: c[2] * inertia,
+        viscous,
+        sd: [sd[0] * inertia * inertia, sd_fc(1), sd_fc(2)],
+    })
 }
 
 /// The torque at which a body started to move under a ramp of torque: the start time whose
@@ -1143,6 +1154,7 @@ fn estimate_repeat(rec: &Recorded, rep: &Repeat) -> RepeatEstimates {
             coulomb_pos: ax.coulomb_pos,
             coulomb_neg: ax.coulomb_neg,
             viscous: ax.viscous,
+            sd: [ax.sd[0], ax.sd[2], ax.sd[3]],
         };
         for p in &rep.pushes {
             let Some(moved) = p.moved else { continue };
@@ -1212,15 +1224,15 @@ pub fn estimate(rec: &Recorded) -> PlantModel {
         };
         let compliance = per_fit(&|r| r.contact[i].map(|c| (c.0[1], c.1[1])));
         let stiffness = Estimate::new(1.0 / compliance.value, compliance.sd / compliance.value.powi(2));
-        let coulomb_pos = per(&|r| r.act[i].map(|b| b.coulomb_pos));
-        let coulomb_neg = per(&|r| r.act[i].map(|b| b.coulomb_neg));
+        let coulomb_pos = per_fit(&|r| r.act[i].map(|b| (b.coulomb_pos, b.sd[1])));
+        let coulomb_neg = per_fit(&|r| r.act[i].map(|b| (b.coulomb_neg, b.sd[2])));
         // The mesh torques the contact fit works from are the drive's torque minus this
         // friction: its uncertainty, through the compliance, is the backlash's and the dead
         // zone's too.
         let through = (coulomb_pos.sd.powi(2) + coulomb_neg.sd.powi(2)).sqrt() * compliance.value.abs();
         let widen = |e: Estimate| Estimate::new(e.value, (e.sd * e.sd + through * through).sqrt());
         actuators.push(ActuatorModel {
-            inertia_kgm2: per(&|r| r.act[i].map(|b| b.inertia)),
+            inertia_kgm2: per_fit(&|r| r.act[i].map(|b| (b.inertia, b.sd[0]))),
             friction: Friction {
                 coulomb_pos_nm: coulomb_pos,
                 coulomb_neg_nm: coulomb_neg,
@@ -1524,7 +1536,7 @@ mod tests {
         let dz = 0.1f64.to_radians();
         let seen: Vec<f64> = x.iter().map(|x| quantise((x - dz).max(0.0), q)).collect();
         let from = seen.iter().position(|v| *v > 0.0).unwrap();
-        let fit = BodyFit { inertia: j, coulomb_pos: fc, coulomb_neg: fc, viscous: b };
+        let fit = BodyFit { inertia: j, coulomb_pos: fc, coulomb_neg: fc, viscous: b, sd: [0.0; 3] };
         let (got, sd) = breakaway(&|k| seen[k], &torque, 0.0, &fit, 1.0, 0, from, 140, DT).unwrap();
         assert!((got - fs).abs() < 0.02, "breakaway {got} (sd {sd}), stiction {fs}");
         assert!(sd < 0.02, "{sd}");
