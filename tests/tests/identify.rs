@@ -56,3 +56,51 @@ fn three_drives_are_identified_within_their_uncertainty() {
 fn plant_b_is_identified_within_its_uncertainty() {
     check("config/sim-plant-b.toml");
 }
+
+/// An experiment's torques stay supervised: one that drives the output out of its band is a
+/// following-error fault, and with `stop_all` the drives go to torque off at once.
+#[test]
+fn an_experiment_leaving_its_band_faults_the_axis() {
+    use tandem_daemon::cycle::experiment::{Action, Band, Experiment, Observation};
+    use tandem_daemon::telemetry::{AxisState, FaultCode, MAX_DRIVES};
+    struct Shove(Option<f64>);
+    impl Experiment for Shove {
+        fn step(&mut self, o: &Observation) -> Action {
+            let start = *self.0.get_or_insert(o.output_rad);
+            let mut t = [None; MAX_DRIVES];
+            t[0] = Some(5.0);
+            t[1] = Some(5.0);
+            Action::Torques { torque_nm: t, band: Band::around(start, 0.5f64.to_radians()) }
+        }
+    }
+    let cfg = Config::embedded().unwrap();
+    let mut r = tandem_daemon::calibration::bench::runner(&cfg, 1).unwrap();
+    let mut e = Shove(None);
+    for _ in 0..2000 {
+        r.run_cycle_with(&mut e);
+        if r.axis_state() != AxisState::Enabled {
+            break;
+        }
+    }
+    assert_eq!(r.axis_state(), AxisState::Faulted);
+    assert_eq!(r.last_fault().map(|f| f.1), Some(FaultCode::FollowingError));
+    let y = r.output_position_rad();
+    assert!((y - 10f64.to_radians()).abs() < 1.5f64.to_radians(), "stopped near the band: {}", y.to_degrees());
+}
+
+/// Cancelling identification stops it at once, with the axis still enabled under the law.
+#[test]
+fn identification_is_cancelled_with_the_axis_held() {
+    use std::sync::atomic::AtomicBool;
+    use tandem_daemon::calibration::identify::{IdentifyError, record};
+    use tandem_daemon::telemetry::AxisState;
+    let cfg = Config::embedded().unwrap();
+    let mut r = tandem_daemon::calibration::bench::runner(&cfg, 1).unwrap();
+    let cancel = AtomicBool::new(true);
+    let got = record(&mut r, &Plan::default(), &cancel, &mut |_| {});
+    assert_eq!(got.err(), Some(IdentifyError::Cancelled));
+    for _ in 0..500 {
+        r.run_cycle();
+    }
+    assert_eq!(r.axis_state(), AxisState::Enabled);
+}
