@@ -64,7 +64,12 @@ pub struct Sample {
 
 impl Sample {
     fn of(o: &Observation) -> Self {
-        Self { output_rad: o.output_rad, profile_rad: o.profile_rad, actuator_rad: o.actuator_rad, applied_nm: o.applied_nm }
+        Self {
+            output_rad: o.output_rad,
+            profile_rad: o.profile_rad,
+            actuator_rad: o.actuator_rad,
+            applied_nm: o.applied_nm,
+        }
     }
 }
 
@@ -651,7 +656,7 @@ pub fn record<B: CanBus, C: Clock, S: CoSim>(
     }
     let lo = p.position_min_rad + plan.margin_rad;
     let hi = p.position_max_rad - plan.margin_rad;
-    if !(hi - lo > 10f64.to_radians()) || plan.repeats < 2 {
+    if hi - lo <= 10f64.to_radians() || hi.is_nan() || lo.is_nan() || plan.repeats < 2 {
         return Err(IdentifyError::Invalid("the range or the repeats are too small".into()));
     }
     let start_mode = runner.controller().mode();
@@ -793,7 +798,11 @@ pub struct FlightFit {
 /// The output encoder's count, as the smallest step its readings made in `trace`.
 fn output_count(trace: &Trace) -> f64 {
     let s = &trace.samples;
-    let step = s.windows(2).map(|w| (w[1].output_rad - w[0].output_rad).abs()).filter(|d| *d > 0.0).fold(f64::INFINITY, f64::min);
+    let step = s
+        .windows(2)
+        .map(|w| (w[1].output_rad - w[0].output_rad).abs())
+        .filter(|d| *d > 0.0)
+        .fold(f64::INFINITY, f64::min);
     if step.is_finite() { step } else { 1e-4 }
 }
 
@@ -808,7 +817,8 @@ fn flight_window(trace: &Trace, f: &Flight, drive: usize) -> Option<(usize, usiz
     // The sample of the first change has just crossed a count: its error is not the others'.
     let from = (first_move + 1).max(f.held_from);
     let count = output_count(trace);
-    let pushed = (from + 3..f.contact.min(s.len())).find(|&k| (s[k].output_rad - s[k - 3].output_rad).abs() > 2.5 * count);
+    let pushed =
+        (from + 3..f.contact.min(s.len())).find(|&k| (s[k].output_rad - s[k - 3].output_rad).abs() > 2.5 * count);
     let to = pushed.map_or(f.contact, |k| k - 2).min(f.contact).min(s.len());
     (f.ok && to >= from + 5).then_some((from, to))
 }
@@ -858,7 +868,11 @@ pub fn fit_actuator(flights: &[FlightFit], viscous: f64) -> Option<BodyFit> {
     let rows: Vec<Vec<f64>> = flights
         .iter()
         .map(|f| {
-            vec![f.torque_nm - viscous * f.velocity, -f64::from(u8::from(f.dir > 0.0)), f64::from(u8::from(f.dir < 0.0))]
+            vec![
+                f.torque_nm - viscous * f.velocity,
+                -f64::from(u8::from(f.dir > 0.0)),
+                f64::from(u8::from(f.dir < 0.0)),
+            ]
         })
         .collect();
     let y: Vec<f64> = flights.iter().map(|f| f.accel).collect();
@@ -896,7 +910,7 @@ pub fn breakaway(
     to: usize,
     dt: f64,
 ) -> Option<(f64, f64)> {
-    if to <= from + 3 || from <= start || !(fit.inertia > 0.0) {
+    if to <= from + 3 || from <= start || fit.inertia.is_nan() || fit.inertia <= 0.0 {
         return None;
     }
     let coulomb = if dir > 0.0 { fit.coulomb_pos } else { fit.coulomb_neg };
@@ -906,7 +920,7 @@ pub fn breakaway(
     let mut landscape = Vec::new();
     let mut pred = vec![0.0; to - from];
     // Not before the torque beat the Coulomb friction (before that nothing could move).
-    let Some(start) = (start..from).find(|&k| (torque(k) - load) * dir >= coulomb) else { return None };
+    let start = (start..from).find(|&k| (torque(k) - load) * dir >= coulomb)?;
     let quarters = 4 * (from - start);
     for q in 0..quarters {
         let t0 = start as f64 + q as f64 / 4.0;
@@ -988,18 +1002,12 @@ pub fn fit_axis(trace: &Trace, sweeps: &[Sweep], n: usize, dt: f64) -> Option<Ax
             // The second difference is the acceleration averaged with triangular weights; the
             // torque of sample m acts from m to m + 1: the same weights, half a sample on.
             let mut u = 0.0;
-            for m in (k - h)..(k + h) {
-                let o = m as f64 - k as f64 + 0.5;
+            for (j, p) in s[k - h..k + h].iter().enumerate() {
+                let o = j as f64 - hf + 0.5;
                 let wgt = (hf - o.abs()) / (hf * hf);
-                u += wgt * s[m].applied_nm.iter().take(n).sum::<f64>();
+                u += wgt * p.applied_nm.iter().take(n).sum::<f64>();
             }
-            rows.push(vec![
-                acc,
-                v,
-                f64::from(u8::from(v > 0.0)),
-                -f64::from(u8::from(v < 0.0)),
-                s[k].output_rad.cos(),
-            ]);
+            rows.push(vec![acc, v, f64::from(u8::from(v > 0.0)), -f64::from(u8::from(v < 0.0)), s[k].output_rad.cos()]);
             y.push(u);
         }
     }
@@ -1008,7 +1016,8 @@ pub fn fit_axis(trace: &Trace, sweeps: &[Sweep], n: usize, dt: f64) -> Option<Ax
     // The residuals are a time series (the gears' ripple, the meshes' ringing): correlated
     // samples count for fewer, so the standard errors grow by the root of the residuals'
     // integrated autocorrelation time.
-    let resid: Vec<f64> = rows.iter().zip(&y).map(|(r, y)| y - r.iter().zip(&c).map(|(x, c)| x * c).sum::<f64>()).collect();
+    let resid: Vec<f64> =
+        rows.iter().zip(&y).map(|(r, y)| y - r.iter().zip(&c).map(|(x, c)| x * c).sum::<f64>()).collect();
     let inflate = autocorrelation_time(&resid).sqrt();
     let sd: Vec<f64> = sd.iter().map(|s| s * inflate).collect();
     Some(AxisFit {
@@ -1060,8 +1069,7 @@ pub struct ContactRow {
 /// An actuator's backlash, mesh compliance and encoder dead zone from its contact rows:
 /// `rel = offset + sgn(m) b/2 + m c - dir dz/2`. Returns (b, c, dz) and their standard errors.
 pub fn fit_contact(rows: &[ContactRow]) -> Option<([f64; 3], [f64; 3])> {
-    let x: Vec<Vec<f64>> =
-        rows.iter().map(|r| vec![1.0, 0.5 * r.mesh_nm.signum(), r.mesh_nm, -0.5 * r.dir]).collect();
+    let x: Vec<Vec<f64>> = rows.iter().map(|r| vec![1.0, 0.5 * r.mesh_nm.signum(), r.mesh_nm, -0.5 * r.dir]).collect();
     // From the first row's: the offset may be large (a drive's encoder counts from anywhere).
     let r0 = rows.first()?.rel_rad;
     let y: Vec<f64> = rows.iter().map(|r| r.rel_rad - r0).collect();
@@ -1169,8 +1177,7 @@ fn estimate_repeat(rec: &Recorded, rep: &Repeat) -> RepeatEstimates {
             let u = |k: usize| s[k].applied_nm.iter().take(n).sum::<f64>();
             let load = ax.gravity * y0.cos();
             let to = (moved + 1).min(s.len());
-            if let Some(fs) = breakaway(&x, &u, load, &body, p.dir, p.ramp_start, from.max(p.ramp_start + 1), to, dt)
-            {
+            if let Some(fs) = breakaway(&x, &u, load, &body, p.dir, p.ramp_start, from.max(p.ramp_start + 1), to, dt) {
                 e.axis_stiction[dir_index(p.dir)] = Some(fs);
             }
         }
@@ -1271,7 +1278,8 @@ pub fn estimate(rec: &Recorded) -> PlantModel {
     let inherit = |e: Estimate, part: &dyn Fn(&ActuatorModel) -> Estimate, total: &dyn Fn(&AxisFit) -> f64| {
         let parts: f64 = actuators.iter().map(|a| part(a).sd.powi(2)).sum();
         let fits: Vec<f64> = reps.iter().filter_map(|r| r.axis.map(|a| total(&a))).collect();
-        let fit = (fits.iter().map(|s| s * s).sum::<f64>() / fits.len().max(1) as f64 / fits.len().max(1) as f64).sqrt();
+        let fit =
+            (fits.iter().map(|s| s * s).sum::<f64>() / fits.len().max(1) as f64 / fits.len().max(1) as f64).sqrt();
         Estimate::new(e.value, e.sd.max((parts + fit * fit).sqrt()))
     };
     let stiction_sum = |e: Estimate, d: usize| {
@@ -1382,7 +1390,13 @@ pub mod sim {
             }
             if std::env::var_os("TANDEM_IDENTIFY_TRACE").is_some() {
                 for (k, s) in sh.trace.samples.iter().enumerate() {
-                    eprintln!("    {k} y {:.6} r {:.6} u {:.3} rel {:.6}", s.output_rad, s.actuator_rad[i], s.applied_nm[i], s.actuator_rad[i] - s.output_rad);
+                    eprintln!(
+                        "    {k} y {:.6} r {:.6} u {:.3} rel {:.6}",
+                        s.output_rad,
+                        s.actuator_rad[i],
+                        s.applied_nm[i],
+                        s.actuator_rad[i] - s.output_rad
+                    );
                 }
             }
         }
@@ -1431,12 +1445,17 @@ pub mod sim {
     /// the error in sds.
     pub fn table(model: &PlantModel, truth: Option<&[(String, f64)]>) -> String {
         let mut s = String::new();
-        let head = if truth.is_some() { format!("{:>12} {:>9} {:>7}", "truth", "error", "err/sd") } else { String::new() };
+        let head =
+            if truth.is_some() { format!("{:>12} {:>9} {:>7}", "truth", "error", "err/sd") } else { String::new() };
         s.push_str(&format!("{:40} {:>12} {:>11} {head}\n", "figure", "estimate", "sd"));
         for (name, e) in rows(model) {
             s.push_str(&format!("{name:40} {:>12.5} {:>11.5}", e.value, e.sd));
             if let Some(t) = truth.and_then(|t| t.iter().find(|(n, _)| *n == name)) {
-                let err = if t.1 != 0.0 { format!("{:+8.1}%", 100.0 * (e.value - t.1) / t.1) } else { format!("{:+9.4}", e.value) };
+                let err = if t.1 != 0.0 {
+                    format!("{:+8.1}%", 100.0 * (e.value - t.1) / t.1)
+                } else {
+                    format!("{:+9.4}", e.value)
+                };
                 s.push_str(&format!(" {:>12.5} {err:>9} {:>7.1}", t.1, (e.value - t.1) / e.sd));
             }
             s.push('\n');
@@ -1557,8 +1576,20 @@ mod tests {
             while travelled < dist {
                 // Accelerate, cruise, brake, with the torque that does it.
                 let left = dist - travelled;
-                let a = if left < v * v / (2.0 * a0) { -a0 * v0.signum() } else if v.abs() < v0.abs() { a0 * v0.signum() } else { 0.0 };
-                let fric = if v > 0.0 { cp } else if v < 0.0 { -cn } else { 0.0 };
+                let a = if left < v * v / (2.0 * a0) {
+                    -a0 * v0.signum()
+                } else if v.abs() < v0.abs() {
+                    a0 * v0.signum()
+                } else {
+                    0.0
+                };
+                let fric = if v > 0.0 {
+                    cp
+                } else if v < 0.0 {
+                    -cn
+                } else {
+                    0.0
+                };
                 let u = j * a + b * v + fric + g * y.cos();
                 let mut s = Sample { output_rad: y, ..Default::default() };
                 s.applied_nm[0] = 0.5 * u;
@@ -1568,7 +1599,13 @@ mod tests {
                 y += v * DT;
                 travelled += (v * DT).abs();
             }
-            sweeps.push(Sweep { mode: Mode::Preload, velocity_rad_s: v0, eps_scale: 1.0, start, end: trace.samples.len() });
+            sweeps.push(Sweep {
+                mode: Mode::Preload,
+                velocity_rad_s: v0,
+                eps_scale: 1.0,
+                start,
+                end: trace.samples.len(),
+            });
         }
         let ax = fit_axis(&trace, &sweeps, 2, DT).unwrap();
         assert!((ax.inertia - j).abs() < 0.1 * j, "{ax:?}");
@@ -1583,7 +1620,9 @@ mod tests {
     fn contact_rows_give_backlash_compliance_and_dead_zone() {
         let (b, c, dz, off) = (0.0175, 1.0 / 3000.0, 0.00175, 0.3);
         let mut rows = Vec::new();
-        for (m, dir) in [(1.3, 1.0), (0.8, -1.0), (2.9, 1.0), (2.2, -1.0), (-0.5, 1.0), (0.5, -1.0), (1.6, 1.0), (1.0, -1.0)] {
+        for (m, dir) in
+            [(1.3, 1.0), (0.8, -1.0), (2.9, 1.0), (2.2, -1.0), (-0.5, 1.0), (0.5, -1.0), (1.6, 1.0), (1.0, -1.0)]
+        {
             let rel = off + 0.5 * b * f64::signum(m) + m * c - 0.5 * dir * dz;
             rows.push(ContactRow { rel_rad: rel + 1e-6 * dir, mesh_nm: m, dir, counts: 100.0 });
         }

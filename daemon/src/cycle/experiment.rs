@@ -107,11 +107,12 @@ mod tests {
     #[test]
     fn watch_sees_and_leaves_the_law() {
         let mut seen = 0;
-        let mut w = Watch(|o: &Observation| seen += o.cycle);
         let obs = Observation { cycle: 3, ..Default::default() };
-        assert_eq!(w.step(&obs), Action::Law);
-        assert_eq!(w.step(&obs), Action::Law);
-        drop(w);
+        {
+            let mut w = Watch(|o: &Observation| seen += o.cycle);
+            assert_eq!(w.step(&obs), Action::Law);
+            assert_eq!(w.step(&obs), Action::Law);
+        }
         assert_eq!(seen, 6);
     }
 }
