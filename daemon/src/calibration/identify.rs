@@ -13,7 +13,7 @@
 //! 1. **Gap shuttle** (per drive, [`GapShuttle`]): the other drives hold the output under the
 //!    law while this one, with its own torque, leaves its preload flank, crosses its backlash to
 //!    the other flank and back: first with a slow torque ramp each way (the breakaway), then with
-//!    torque steps of 1.2 to 2.1 times the breakaway. Inside the gap the actuator moves alone, so
+//!    torque steps of 1.0 to 1.4 times the breakaway. Inside the gap the actuator moves alone, so
 //!    each flight is `J a = u - F(dir)`: a quadratic fitted to its encoder over the flight gives
 //!    `a`, and a least-squares fit over the flights gives the actuator's inertia and Coulomb
 //!    friction by direction ([`fit_actuator`]; viscous friction is the axis's, shared out). Its stiction is the
@@ -162,6 +162,15 @@ pub struct GapShuttle {
     max_travel_rad: f64,
     band_half_rad: f64,
     band: Option<Band>,
+    /// What the other drives apply while this one shuttles (ramped to from what they had):
+    /// none of the law's preload, only a share of the gravity load, so the output stays.
+    hold_nm: [f64; MAX_DRIVES],
+    others_from_nm: [f64; MAX_DRIVES],
+    /// The output over the last cycles (a contact pushes it).
+    out: [f64; 4],
+    /// Travel before the output moving counts as the contact (a part of the backlash the
+    /// sweeps found; the output may still creep at the start of a flight).
+    min_travel_rad: f64,
     pub trace: Trace,
     pub flights: Vec<Flight>,
 }
@@ -180,14 +189,14 @@ impl GapShuttle {
         let plan = [
             (Push::Ramp, -s),
             (Push::Ramp, s),
+            (Push::Step(1.0), -s),
+            (Push::Step(1.0), s),
+            (Push::Step(1.1), -s),
+            (Push::Step(1.1), s),
             (Push::Step(1.2), -s),
             (Push::Step(1.2), s),
-            (Push::Step(1.45), -s),
-            (Push::Step(1.45), s),
-            (Push::Step(1.75), -s),
-            (Push::Step(1.75), s),
-            (Push::Step(2.1), -s),
-            (Push::Step(2.1), s),
+            (Push::Step(1.4), -s),
+            (Push::Step(1.4), s),
         ];
         Self {
             drive,
@@ -208,9 +217,25 @@ impl GapShuttle {
             max_travel_rad: 6f64.to_radians(),
             band_half_rad,
             band: None,
+            hold_nm: [0.0; MAX_DRIVES],
+            others_from_nm: [f64::NAN; MAX_DRIVES],
+            out: [0.0; 4],
+            min_travel_rad: 0.0,
             trace: Trace::with_capacity(capacity),
             flights: Vec::with_capacity(SHUTTLE_TRAVERSES),
         }
+    }
+
+    /// The output moving counts as the far flank only after `rad` of travel.
+    pub fn with_min_travel(mut self, rad: f64) -> Self {
+        self.min_travel_rad = if rad.is_finite() { rad.max(0.0) } else { 0.0 };
+        self
+    }
+
+    /// The other drives apply `hold_nm` while this one shuttles (its own entry is ignored).
+    pub fn with_hold(mut self, hold_nm: [f64; MAX_DRIVES]) -> Self {
+        self.hold_nm = hold_nm;
+        self
     }
 
     pub fn done(&self) -> bool {
@@ -248,7 +273,12 @@ impl Experiment for GapShuttle {
         let band = *self.band.get_or_insert(Band::around(obs.output_rad, self.band_half_rad));
         if self.start_nm.is_nan() {
             self.start_nm = obs.applied_nm[d];
+            self.others_from_nm = obs.applied_nm;
+            self.out = [obs.output_rad; 4];
         }
+        self.out.rotate_left(1);
+        self.out[3] = obs.output_rad;
+        let pushed = (self.out[3] - self.out[0]).abs() > 2.5 * obs.output_count_rad;
         let r = obs.actuator_rad[d];
         let rel = r - obs.output_rad;
         let (push, dir) = self.plan[self.k.min(SHUTTLE_TRAVERSES - 1)];
@@ -299,10 +329,14 @@ impl Experiment for GapShuttle {
                 self.rel.rotate_left(1);
                 self.rel[CONTACT_CYCLES] = rel;
                 let still = (self.rel[CONTACT_CYCLES] - self.rel[0]).abs() <= self.count_rad;
-                if self.cycles as usize > CONTACT_CYCLES && still {
+                let far = (r - self.reference_rad) * dir >= self.min_travel_rad;
+                if self.cycles as usize > CONTACT_CYCLES && still || self.cycles > 3 && pushed && far {
                     if let Some(f) = self.flights.last_mut() {
-                        f.contact = idx + 1 - CONTACT_CYCLES;
+                        f.contact = if pushed { idx.saturating_sub(3) } else { idx + 1 - CONTACT_CYCLES };
                     }
+                    // At the flank: push no harder than it takes to stay there, so the output
+                    // is not driven away.
+                    self.torque_nm *= 0.3;
                     self.end_traverse(true, idx);
                 } else if (r - self.reference_rad).abs() > self.max_travel_rad || self.cycles > 500 {
                     self.end_traverse(false, idx);
@@ -323,7 +357,13 @@ impl Experiment for GapShuttle {
             Shuttle::Done => {}
         }
         let mut t = [None; MAX_DRIVES];
-        t[d] = Some(self.torque_nm);
+        // The others go from what they had to their hold over the first unload.
+        let first = self.k == 0 && self.phase == Shuttle::Unload;
+        let f = if first { (f64::from(self.cycles) / f64::from(UNLOAD_CYCLES)).min(1.0) } else { 1.0 };
+        for (i, t) in t.iter_mut().enumerate().take(obs.n.min(MAX_DRIVES)) {
+            let from = self.others_from_nm[i];
+            *t = Some(if i == d { self.torque_nm } else { from + (self.hold_nm[i] - from) * f });
+        }
         Action::Torques { torque_nm: t, band }
     }
 }
@@ -616,7 +656,7 @@ pub fn record<B: CanBus, C: Clock, S: CoSim>(
     }
     let lo = p.position_min_rad + plan.margin_rad;
     let hi = p.position_max_rad - plan.margin_rad;
-    if !(hi - lo > 10f64.to_radians()) || plan.repeats < 2 {
+    if hi - lo <= 10f64.to_radians() || hi.is_nan() || lo.is_nan() || plan.repeats < 2 {
         return Err(IdentifyError::Invalid("the range or the repeats are too small".into()));
     }
     let start_mode = runner.controller().mode();
@@ -644,26 +684,6 @@ pub fn record<B: CanBus, C: Clock, S: CoSim>(
             sweeps: Vec::with_capacity(10),
             sweep_trace: Trace::with_capacity(sweep_len * 8),
         };
-        progress(&format!("repeat {}/{}: gap shuttles at {:.1} deg", r + 1, plan.repeats, pos.to_degrees()));
-        d.move_to(pos, 0.0, 0.0, 300)?;
-        for i in 0..n {
-            let mut s = GapShuttle::new(i, sides[i], count_rad[i], p.torque_limit_nm[i], following, 12 * per_s);
-            while !s.done() {
-                d.cycle(&mut s, "a gap shuttle")?;
-            }
-            d.idle(200, "a gap shuttle")?;
-            rep.shuttles.push(s);
-        }
-        progress(&format!("repeat {}/{}: axis breakaway", r + 1, plan.repeats));
-        for dir in [1.0, -1.0] {
-            d.move_to(pos, 0.0, 0.0, 300)?;
-            let mut e = AxisPush::new(dir, n, p.torque_limit_nm[0], 4 * per_s);
-            while !e.done() {
-                d.cycle(&mut e, "an axis breakaway")?;
-            }
-            d.idle(100, "an axis breakaway")?;
-            rep.pushes.push(e);
-        }
         progress(&format!("repeat {}/{}: sweeps", r + 1, plan.repeats));
         d.move_to(a, 0.0, 0.0, 300)?;
         for (v, acc, eps) in [
@@ -684,6 +704,41 @@ pub fn record<B: CanBus, C: Clock, S: CoSim>(
             d.sweep(&mut rep, a, plan.slow_rad_s, plan.slow_accel_rad_s2, 1.0)?;
             d.idle(200, "a sweep")?;
             d.set_mode(Mode::Preload)?;
+        }
+        progress(&format!("repeat {}/{}: gap shuttles at {:.1} deg", r + 1, plan.repeats, pos.to_degrees()));
+        d.move_to(pos, 0.0, 0.0, 300)?;
+        // Gravity from this repeat's sweeps: the other drives hold it (those whose preload side
+        // pushes against it) while one shuttles, and nothing else.
+        let gravity = fit_axis(&rep.sweep_trace, &rep.sweeps, n, period_s).map_or(0.0, |a| a.gravity);
+        let load = gravity * pos.cos();
+        for i in 0..n {
+            let mut hold = [0.0; MAX_DRIVES];
+            let helpers = (0..n).filter(|&j| j != i && sides[j] * load > 0.0).count();
+            for j in (0..n).filter(|&j| j != i && sides[j] * load > 0.0) {
+                hold[j] = load / helpers as f64;
+            }
+            // Half the backlash the sweeps show (friction not yet known: taken as none).
+            let none = BodyFit { inertia: 1.0, coulomb_pos: 0.0, coulomb_neg: 0.0, viscous: 0.0, sd: [0.0; 3] };
+            let rows = contact_rows(&rep.sweep_trace, &rep.sweeps, i, &none, count_rad[i], period_s);
+            let gap = fit_contact(&rows).map_or(0.0, |c| 0.5 * c.0[0]);
+            let mut s = GapShuttle::new(i, sides[i], count_rad[i], p.torque_limit_nm[i], following, 12 * per_s)
+                .with_hold(hold)
+                .with_min_travel(gap);
+            while !s.done() {
+                d.cycle(&mut s, "a gap shuttle")?;
+            }
+            d.idle(200, "a gap shuttle")?;
+            rep.shuttles.push(s);
+        }
+        progress(&format!("repeat {}/{}: axis breakaway", r + 1, plan.repeats));
+        for dir in [1.0, -1.0] {
+            d.move_to(pos, 0.0, 0.0, 300)?;
+            let mut e = AxisPush::new(dir, n, p.torque_limit_nm[0], 4 * per_s);
+            while !e.done() {
+                d.cycle(&mut e, "an axis breakaway")?;
+            }
+            d.idle(100, "an axis breakaway")?;
+            rep.pushes.push(e);
         }
         out.repeats.push(rep);
     }
@@ -736,16 +791,35 @@ pub struct FlightFit {
     pub accel: f64,
     pub velocity: f64,
     pub torque_nm: f64,
+    /// Samples in the window.
+    pub samples: usize,
+}
+
+/// The output encoder's count, as the smallest step its readings made in `trace`.
+fn output_count(trace: &Trace) -> f64 {
+    let s = &trace.samples;
+    let step = s
+        .windows(2)
+        .map(|w| (w[1].output_rad - w[0].output_rad).abs())
+        .filter(|d| *d > 0.0)
+        .fold(f64::INFINITY, f64::min);
+    if step.is_finite() { step } else { 1e-4 }
 }
 
 /// The window of a flight the fits use: from the first sample the reading followed the shaft
-/// with the held torque applied, to the contact.
+/// with the held torque applied, to the contact: where the state machine saw the actuator stop
+/// against the output, or earlier, where the output started to move (the actuator reached it
+/// and pushes it; it bounces, and its reading holds in the dead zone while it does).
 fn flight_window(trace: &Trace, f: &Flight, drive: usize) -> Option<(usize, usize)> {
     let s = &trace.samples;
     let r0 = s.get(f.push_start)?.actuator_rad[drive];
     let first_move = (f.push_start..f.contact.min(s.len())).find(|&k| s[k].actuator_rad[drive] != r0)?;
-    let from = first_move.max(f.held_from);
-    let to = f.contact.min(s.len());
+    // The sample of the first change has just crossed a count: its error is not the others'.
+    let from = (first_move + 1).max(f.held_from);
+    let count = output_count(trace);
+    let pushed =
+        (from + 3..f.contact.min(s.len())).find(|&k| (s[k].output_rad - s[k - 3].output_rad).abs() > 2.5 * count);
+    let to = pushed.map_or(f.contact, |k| k - 2).min(f.contact).min(s.len());
     (f.ok && to >= from + 5).then_some((from, to))
 }
 
@@ -754,13 +828,20 @@ pub fn fit_flight(trace: &Trace, f: &Flight, drive: usize, dt: f64) -> Option<Fl
     let (from, to) = flight_window(trace, f, drive)?;
     let s = &trace.samples[from..to];
     let t: Vec<f64> = (0..s.len()).map(|k| k as f64 * dt).collect();
-    let x: Vec<f64> = s.iter().map(|s| s.actuator_rad[drive]).collect();
+    // From the first reading: a drive's encoder may count from far away (1e4 rad).
+    let x: Vec<f64> = s.iter().map(|p| p.actuator_rad[drive] - s[0].actuator_rad[drive]).collect();
     let c = quadratic(&t, &x)?;
     let t_mid = 0.5 * t[t.len() - 1];
     let accel = 2.0 * c[2];
     let velocity = c[1] + 2.0 * c[2] * t_mid;
     let torque_nm = s.iter().map(|s| s.applied_nm[drive]).sum::<f64>() / s.len() as f64;
-    (accel * f.dir > 0.0 && velocity * f.dir > 0.0).then_some(FlightFit { dir: f.dir, accel, velocity, torque_nm })
+    (accel * f.dir > 0.0 && velocity * f.dir > 0.0).then_some(FlightFit {
+        dir: f.dir,
+        accel,
+        velocity,
+        torque_nm,
+        samples: s.len(),
+    })
 }
 
 /// A body's inertia, Coulomb friction (positive, negative direction) and viscous friction.
@@ -770,30 +851,53 @@ pub struct BodyFit {
     pub coulomb_pos: f64,
     pub coulomb_neg: f64,
     pub viscous: f64,
+    /// Standard errors of the inertia and the two Coulomb levels, from the fit's residuals
+    /// (0 where none was fitted).
+    pub sd: [f64; 3],
 }
 
-/// An actuator's inertia and Coulomb friction by direction from its flights: `u = J a + Fc(dir)
-/// dir` by least squares. Its viscous friction is not fitted: across a gap of a degree or two the
+/// An actuator's inertia and Coulomb friction by direction from its flights, `J a = u - Fc(dir)
+/// dir`, by weighted least squares. Its viscous friction is not fitted: across a gap of a degree or two the
 /// flights are too short for a coarse encoder to tell it from inertia (a fit with it put a
-/// synthetic actuator's inertia 15 % off and its viscous friction 3x), so the viscous torque of
-/// a flight (B times its mean speed) reads as a little more Coulomb friction. The result's
-/// `viscous` is 0; [`estimate`] gives each body a share of the axis's.
-pub fn fit_actuator(flights: &[FlightFit]) -> Option<BodyFit> {
+/// synthetic actuator's inertia 15 % off and its viscous friction 3x): it is given, `viscous`
+/// (the share of the axis's that [`estimate`] gives each body).
+pub fn fit_actuator(flights: &[FlightFit], viscous: f64) -> Option<BodyFit> {
+    // The torque is known; the acceleration is what the coarse encoder gets wrong, and the
+    // more so the shorter the flight (its sd goes as samples^-2.5): fit
+    // `a = (u - B v) / J - Fc(dir) dir / J` with weights samples^5, B given.
     let rows: Vec<Vec<f64>> = flights
         .iter()
-        .map(|f| vec![f.accel, f64::from(u8::from(f.dir > 0.0)), -f64::from(u8::from(f.dir < 0.0))])
+        .map(|f| {
+            vec![
+                f.torque_nm - viscous * f.velocity,
+                -f64::from(u8::from(f.dir > 0.0)),
+                f64::from(u8::from(f.dir < 0.0)),
+            ]
+        })
         .collect();
-    let y: Vec<f64> = flights.iter().map(|f| f.torque_nm).collect();
-    let w = vec![1.0; y.len()];
-    let (c, _) = lstsq(&rows, &y, &w)?;
-    Some(BodyFit { inertia: c[0], coulomb_pos: c[1], coulomb_neg: c[2], viscous: 0.0 })
+    let y: Vec<f64> = flights.iter().map(|f| f.accel).collect();
+    let w: Vec<f64> = flights.iter().map(|f| (f.samples as f64 / 10.0).powi(5)).collect();
+    let (c, sd) = lstsq(&rows, &y, &w)?;
+    let inertia = 1.0 / c[0];
+    // J = 1/c0, Fc = c/c0: their standard errors to first order.
+    let sd_fc = |k: usize| ((sd[k] * inertia).powi(2) + (c[k] * sd[0] * inertia * inertia).powi(2)).sqrt();
+    (inertia > 0.0).then_some(BodyFit {
+        inertia,
+        coulomb_pos: c[1] * inertia,
+        coulomb_neg: c[2] * inertia,
+        viscous,
+        sd: [sd[0] * inertia * inertia, sd_fc(1), sd_fc(2)],
+    })
 }
 
 /// The torque at which a body started to move under a ramp of torque: the start time whose
 /// simulated motion (with the body's `fit`, the recorded torques `torque(k)` applied from
 /// sample k to k+1, and a constant `load` against them) best matches the positions `x(k)` over
 /// `from..to`, found among starts in `start..from` at a quarter of a period; the applied torque
-/// minus the load at that start. `dir` is the direction of the push.
+/// minus the load at that start, and its uncertainty: half the spread of the torques at the
+/// starts that fit about as well (a squared residual within one residual variance of the
+/// best, the profile-likelihood interval), with the ramp's step per sample. `dir` is the
+/// direction of the push.
 #[allow(clippy::too_many_arguments)]
 pub fn breakaway(
     x: &dyn Fn(usize) -> f64,
@@ -805,15 +909,18 @@ pub fn breakaway(
     from: usize,
     to: usize,
     dt: f64,
-) -> Option<f64> {
-    if to <= from + 3 || from <= start || !(fit.inertia > 0.0) {
+) -> Option<(f64, f64)> {
+    if to <= from + 3 || from <= start || fit.inertia.is_nan() || fit.inertia <= 0.0 {
         return None;
     }
     let coulomb = if dir > 0.0 { fit.coulomb_pos } else { fit.coulomb_neg };
     let sub = 8;
     let h = dt / sub as f64;
     let mut best = (f64::INFINITY, f64::NAN);
+    let mut landscape = Vec::new();
     let mut pred = vec![0.0; to - from];
+    // Not before the torque beat the Coulomb friction (before that nothing could move).
+    let start = (start..from).find(|&k| (torque(k) - load) * dir >= coulomb)?;
     let quarters = 4 * (from - start);
     for q in 0..quarters {
         let t0 = start as f64 + q as f64 / 4.0;
@@ -844,12 +951,22 @@ pub fn breakaway(
         }
         let off = (from..to).map(|k| x(k) - pred[k - from]).sum::<f64>() / (to - from) as f64;
         let sse: f64 = (from..to).map(|k| (x(k) - pred[k - from] - off).powi(2)).sum();
+        landscape.push((sse, t0));
         if sse < best.0 {
             best = (sse, t0);
         }
     }
+    if !best.1.is_finite() {
+        return None;
+    }
+    let at = |t: f64| ((torque(t.floor() as usize) - load) * dir).abs();
+    let value = at(best.1);
+    let var = best.0 / (to - from).saturating_sub(2).max(1) as f64;
+    let near = landscape.iter().filter(|(e, _)| *e <= best.0 + var).map(|(_, t)| at(*t));
+    let (lo, hi) = near.fold((value, value), |(lo, hi), v| (lo.min(v), hi.max(v)));
     let k = best.1.floor() as usize;
-    best.1.is_finite().then(|| ((torque(k) - load) * dir).abs())
+    let step = (torque(k + 1) - torque(k)).abs();
+    Some((value, (0.25 * (hi - lo).powi(2) + step * step / 12.0).sqrt()))
 }
 
 /// The whole axis from the sweeps: `sum u = J y'' + B y' + Cp [y' > 0] - Cn [y' < 0] + G cos y`.
@@ -860,6 +977,8 @@ pub struct AxisFit {
     pub coulomb_pos: f64,
     pub coulomb_neg: f64,
     pub gravity: f64,
+    /// The standard errors of the five, in that order (from the fit's residuals).
+    pub sd: [f64; 5],
 }
 
 /// Half-width, in samples, of the differences that give the output's speed and acceleration.
@@ -883,18 +1002,55 @@ pub fn fit_axis(trace: &Trace, sweeps: &[Sweep], n: usize, dt: f64) -> Option<Ax
             // The second difference is the acceleration averaged with triangular weights; the
             // torque of sample m acts from m to m + 1: the same weights, half a sample on.
             let mut u = 0.0;
-            for m in (k - h)..(k + h) {
-                let o = m as f64 - k as f64 + 0.5;
+            for (j, p) in s[k - h..k + h].iter().enumerate() {
+                let o = j as f64 - hf + 0.5;
                 let wgt = (hf - o.abs()) / (hf * hf);
-                u += wgt * s[m].applied_nm.iter().take(n).sum::<f64>();
+                u += wgt * p.applied_nm.iter().take(n).sum::<f64>();
             }
             rows.push(vec![acc, v, f64::from(u8::from(v > 0.0)), -f64::from(u8::from(v < 0.0)), s[k].output_rad.cos()]);
             y.push(u);
         }
     }
     let w = vec![1.0; y.len()];
-    let (c, _) = lstsq(&rows, &y, &w)?;
-    Some(AxisFit { inertia: c[0], viscous: c[1], coulomb_pos: c[2], coulomb_neg: c[3], gravity: c[4] })
+    let (c, sd) = lstsq(&rows, &y, &w)?;
+    // The residuals are a time series (the gears' ripple, the meshes' ringing): correlated
+    // samples count for fewer, so the standard errors grow by the root of the residuals'
+    // integrated autocorrelation time.
+    let resid: Vec<f64> =
+        rows.iter().zip(&y).map(|(r, y)| y - r.iter().zip(&c).map(|(x, c)| x * c).sum::<f64>()).collect();
+    let inflate = autocorrelation_time(&resid).sqrt();
+    let sd: Vec<f64> = sd.iter().map(|s| s * inflate).collect();
+    Some(AxisFit {
+        inertia: c[0],
+        viscous: c[1],
+        coulomb_pos: c[2],
+        coulomb_neg: c[3],
+        gravity: c[4],
+        sd: [sd[0], sd[1], sd[2], sd[3], sd[4]],
+    })
+}
+
+/// The integrated autocorrelation time of `x`, in samples: 1 + 2 sum of its autocorrelation
+/// up to where that first falls below 0.05 (1 for white noise).
+pub fn autocorrelation_time(x: &[f64]) -> f64 {
+    let n = x.len();
+    if n < 4 {
+        return 1.0;
+    }
+    let mean = x.iter().sum::<f64>() / n as f64;
+    let var = x.iter().map(|v| (v - mean).powi(2)).sum::<f64>();
+    if var <= 0.0 {
+        return 1.0;
+    }
+    let mut tau = 1.0;
+    for lag in 1..(n / 4).min(5_000) {
+        let c = (0..n - lag).map(|k| (x[k] - mean) * (x[k + lag] - mean)).sum::<f64>() / var;
+        if c < 0.05 {
+            break;
+        }
+        tau += 2.0 * c;
+    }
+    tau
 }
 
 /// One steady stretch of a sweep, for an actuator in contact.
@@ -911,13 +1067,15 @@ pub struct ContactRow {
 }
 
 /// An actuator's backlash, mesh compliance and encoder dead zone from its contact rows:
-/// `rel = offset + sgn(m) b/2 + m c - dir dz/2`. Returns (b, c, dz).
-pub fn fit_contact(rows: &[ContactRow]) -> Option<(f64, f64, f64)> {
+/// `rel = offset + sgn(m) b/2 + m c - dir dz/2`. Returns (b, c, dz) and their standard errors.
+pub fn fit_contact(rows: &[ContactRow]) -> Option<([f64; 3], [f64; 3])> {
     let x: Vec<Vec<f64>> = rows.iter().map(|r| vec![1.0, 0.5 * r.mesh_nm.signum(), r.mesh_nm, -0.5 * r.dir]).collect();
-    let y: Vec<f64> = rows.iter().map(|r| r.rel_rad).collect();
+    // From the first row's: the offset may be large (a drive's encoder counts from anywhere).
+    let r0 = rows.first()?.rel_rad;
+    let y: Vec<f64> = rows.iter().map(|r| r.rel_rad - r0).collect();
     let w: Vec<f64> = rows.iter().map(|r| r.counts.max(1.0)).collect();
-    let (c, _) = lstsq(&x, &y, &w)?;
-    Some((c[1], c[2], c[3]))
+    let (c, sd) = lstsq(&x, &y, &w)?;
+    Some(([c[1], c[2], c[3]], [sd[1], sd[2], sd[3]]))
 }
 
 /// The steady stretches of the sweeps for actuator `i`: cruising (the profile at its sweep's
@@ -929,8 +1087,12 @@ fn contact_rows(trace: &Trace, sweeps: &[Sweep], i: usize, fit: &BodyFit, count:
     let mut out = Vec::new();
     for sw in sweeps {
         let v = sw.velocity_rad_s;
+        let Some(y0) = s.get(sw.start).map(|p| p.output_rad) else { continue };
+        // Cruising, 0.1 s into it and 8 deg from the start: a dragged actuator has crossed its
+        // gap (up to 3 deg, from the other flank) by then.
         let cruise: Vec<usize> = (sw.start + 1..sw.end.min(s.len()))
             .filter(|&k| ((s[k].profile_rad - s[k - 1].profile_rad) / dt - v).abs() < 1e-6 * v.abs().max(1e-3))
+            .filter(|&k| (s[k].output_rad - y0).abs() > 8f64.to_radians())
             .collect();
         if cruise.len() <= skip + 20 {
             continue;
@@ -952,10 +1114,10 @@ fn contact_rows(trace: &Trace, sweeps: &[Sweep], i: usize, fit: &BodyFit, count:
 #[derive(Debug, Clone, Default)]
 struct RepeatEstimates {
     act: Vec<Option<BodyFit>>,
-    stiction: Vec<[Vec<f64>; 2]>,
-    contact: Vec<Option<(f64, f64, f64)>>,
+    stiction: Vec<[Vec<(f64, f64)>; 2]>,
+    contact: Vec<Option<([f64; 3], [f64; 3])>>,
     axis: Option<AxisFit>,
-    axis_stiction: [Option<f64>; 2],
+    axis_stiction: [Option<(f64, f64)>; 2],
 }
 
 fn estimate_repeat(rec: &Recorded, rep: &Repeat) -> RepeatEstimates {
@@ -976,13 +1138,13 @@ fn estimate_repeat(rec: &Recorded, rep: &Repeat) -> RepeatEstimates {
             continue;
         }
         let fits: Vec<FlightFit> = sh.flights.iter().filter_map(|f| fit_flight(&sh.trace, f, i, dt)).collect();
-        let Some(mut body) = fit_actuator(&fits) else { continue };
-        body.viscous = share;
+        let Some(body) = fit_actuator(&fits, share) else { continue };
         e.act[i] = Some(body);
         for f in sh.flights.iter().filter(|f| f.ramp) {
             let Some((from, to)) = flight_window(&sh.trace, f, i) else { continue };
             let s = &sh.trace.samples;
-            let x = |k: usize| s[k].actuator_rad[i];
+            let x0 = s[from].actuator_rad[i];
+            let x = |k: usize| s[k].actuator_rad[i] - x0;
             let u = |k: usize| s[k].applied_nm[i];
             if let Some(fs) = breakaway(&x, &u, 0.0, &body, f.dir, f.push_start, from, to, dt) {
                 e.stiction[i][dir_index(f.dir)].push(fs);
@@ -1000,6 +1162,7 @@ fn estimate_repeat(rec: &Recorded, rep: &Repeat) -> RepeatEstimates {
             coulomb_pos: ax.coulomb_pos,
             coulomb_neg: ax.coulomb_neg,
             viscous: ax.viscous,
+            sd: [ax.sd[0], ax.sd[2], ax.sd[3]],
         };
         for p in &rep.pushes {
             let Some(moved) = p.moved else { continue };
@@ -1010,7 +1173,7 @@ fn estimate_repeat(rec: &Recorded, rep: &Repeat) -> RepeatEstimates {
             else {
                 continue;
             };
-            let x = |k: usize| s[k].output_rad;
+            let x = |k: usize| s[k].output_rad - y0;
             let u = |k: usize| s[k].applied_nm.iter().take(n).sum::<f64>();
             let load = ax.gravity * y0.cos();
             let to = (moved + 1).min(s.len());
@@ -1042,31 +1205,51 @@ pub fn estimate(rec: &Recorded) -> PlantModel {
         let v: Vec<f64> = reps.iter().filter_map(f).collect();
         est(&v)
     };
+    // Figures a fit gives with its own standard error: the mean over the repeats, with the
+    // larger of the two standard errors of that mean (from the scatter between the repeats,
+    // and from each fit's residuals).
+    let per_fit = |f: &dyn Fn(&RepeatEstimates) -> Option<(f64, f64)>| -> Estimate {
+        let v: Vec<(f64, f64)> = reps.iter().filter_map(f).filter(|(x, s)| x.is_finite() && s.is_finite()).collect();
+        let values: Vec<f64> = v.iter().map(|p| p.0).collect();
+        let e = est(&values);
+        let rms = (v.iter().map(|p| p.1 * p.1).sum::<f64>() / v.len().max(1) as f64).sqrt();
+        Estimate::new(e.value, e.sd.max(rms / (v.len().max(1) as f64).sqrt()))
+    };
     let mut actuators = Vec::with_capacity(n);
     for i in 0..n {
         let stiction = |d: usize| {
-            // One figure per repeat: the mean of its ramps.
-            let v: Vec<f64> = reps
-                .iter()
-                .filter(|r| !r.stiction[i][d].is_empty())
-                .map(|r| r.stiction[i][d].iter().sum::<f64>() / r.stiction[i][d].len() as f64)
-                .collect();
-            est(&v)
+            // One figure per repeat: the mean of its ramps, with their uncertainty.
+            per_fit(&|r| {
+                let v = &r.stiction[i][d];
+                let m = v.len();
+                (m > 0).then(|| {
+                    let mean = v.iter().map(|p| p.0).sum::<f64>() / m as f64;
+                    let sd = (v.iter().map(|p| p.1 * p.1).sum::<f64>()).sqrt() / m as f64;
+                    (mean, sd)
+                })
+            })
         };
-        let compliance = per(&|r| r.contact[i].map(|c| c.1));
+        let compliance = per_fit(&|r| r.contact[i].map(|c| (c.0[1], c.1[1])));
         let stiffness = Estimate::new(1.0 / compliance.value, compliance.sd / compliance.value.powi(2));
+        let coulomb_pos = per_fit(&|r| r.act[i].map(|b| (b.coulomb_pos, b.sd[1])));
+        let coulomb_neg = per_fit(&|r| r.act[i].map(|b| (b.coulomb_neg, b.sd[2])));
+        // The mesh torques the contact fit works from are the drive's torque minus this
+        // friction: its uncertainty, through the compliance, is the backlash's and the dead
+        // zone's too.
+        let through = (coulomb_pos.sd.powi(2) + coulomb_neg.sd.powi(2)).sqrt() * compliance.value.abs();
+        let widen = |e: Estimate| Estimate::new(e.value, (e.sd * e.sd + through * through).sqrt());
         actuators.push(ActuatorModel {
-            inertia_kgm2: per(&|r| r.act[i].map(|b| b.inertia)),
+            inertia_kgm2: per_fit(&|r| r.act[i].map(|b| (b.inertia, b.sd[0]))),
             friction: Friction {
-                coulomb_pos_nm: per(&|r| r.act[i].map(|b| b.coulomb_pos)),
-                coulomb_neg_nm: per(&|r| r.act[i].map(|b| b.coulomb_neg)),
+                coulomb_pos_nm: coulomb_pos,
+                coulomb_neg_nm: coulomb_neg,
                 stiction_pos_nm: stiction(0),
                 stiction_neg_nm: stiction(1),
                 viscous_nms_per_rad: shared(per(&|r| r.act[i].map(|b| b.viscous))),
             },
-            backlash_rad: per(&|r| r.contact[i].map(|c| c.0)),
+            backlash_rad: widen(per_fit(&|r| r.contact[i].map(|c| (c.0[0], c.1[0])))),
             mesh_stiffness_nm_per_rad: stiffness,
-            encoder_dead_zone_rad: per(&|r| r.contact[i].map(|c| c.2)),
+            encoder_dead_zone_rad: widen(per_fit(&|r| r.contact[i].map(|c| (c.0[2], c.1[2])))),
         });
     }
     // The output: the axis's figures minus the actuators' (per repeat, all of them found).
@@ -1078,32 +1261,56 @@ pub fn estimate(rec: &Recorded) -> PlantModel {
         Some(total - sum)
     };
     let stiction_out = |d: usize| {
-        let v: Vec<f64> = reps
-            .iter()
-            .filter_map(|r| {
-                let total = r.axis_stiction[d]?;
-                let mut sum = 0.0;
-                for s in r.stiction.iter().take(n) {
-                    if s[d].is_empty() {
-                        return None;
-                    }
-                    sum += s[d].iter().sum::<f64>() / s[d].len() as f64;
+        per_fit(&|r| {
+            let (total, sd) = r.axis_stiction[d]?;
+            let mut sum = 0.0;
+            for s in r.stiction.iter().take(n) {
+                if s[d].is_empty() {
+                    return None;
                 }
-                Some(total - sum)
-            })
-            .collect();
-        est(&v)
+                sum += s[d].iter().map(|p| p.0).sum::<f64>() / s[d].len() as f64;
+            }
+            Some((total - sum, sd))
+        })
+    };
+    // What the output's figures inherit from the actuators' (their uncertainties add), with
+    // the axis fit's own, if that is more than the scatter of the differences says.
+    let inherit = |e: Estimate, part: &dyn Fn(&ActuatorModel) -> Estimate, total: &dyn Fn(&AxisFit) -> f64| {
+        let parts: f64 = actuators.iter().map(|a| part(a).sd.powi(2)).sum();
+        let fits: Vec<f64> = reps.iter().filter_map(|r| r.axis.map(|a| total(&a))).collect();
+        let fit =
+            (fits.iter().map(|s| s * s).sum::<f64>() / fits.len().max(1) as f64 / fits.len().max(1) as f64).sqrt();
+        Estimate::new(e.value, e.sd.max((parts + fit * fit).sqrt()))
+    };
+    let stiction_sum = |e: Estimate, d: usize| {
+        let parts: f64 = actuators
+            .iter()
+            .map(|a| if d == 0 { a.friction.stiction_pos_nm.sd } else { a.friction.stiction_neg_nm.sd }.powi(2))
+            .sum();
+        Estimate::new(e.value, e.sd.max(parts.sqrt()))
     };
     let output = OutputModel {
-        inertia_kgm2: per(&|r| r.axis.and_then(|a| minus(r, a.inertia, &|b| b.inertia))),
+        inertia_kgm2: inherit(
+            per(&|r| r.axis.and_then(|a| minus(r, a.inertia, &|b| b.inertia))),
+            &|a| a.inertia_kgm2,
+            &|f| f.sd[0],
+        ),
         friction: Friction {
-            coulomb_pos_nm: per(&|r| r.axis.and_then(|a| minus(r, a.coulomb_pos, &|b| b.coulomb_pos))),
-            coulomb_neg_nm: per(&|r| r.axis.and_then(|a| minus(r, a.coulomb_neg, &|b| b.coulomb_neg))),
-            stiction_pos_nm: stiction_out(0),
-            stiction_neg_nm: stiction_out(1),
+            coulomb_pos_nm: inherit(
+                per(&|r| r.axis.and_then(|a| minus(r, a.coulomb_pos, &|b| b.coulomb_pos))),
+                &|a| a.friction.coulomb_pos_nm,
+                &|f| f.sd[2],
+            ),
+            coulomb_neg_nm: inherit(
+                per(&|r| r.axis.and_then(|a| minus(r, a.coulomb_neg, &|b| b.coulomb_neg))),
+                &|a| a.friction.coulomb_neg_nm,
+                &|f| f.sd[3],
+            ),
+            stiction_pos_nm: stiction_sum(stiction_out(0), 0),
+            stiction_neg_nm: stiction_sum(stiction_out(1), 1),
             viscous_nms_per_rad: shared(per(&|r| r.axis.and_then(|a| minus(r, a.viscous, &|b| b.viscous)))),
         },
-        gravity_nm: per(&|r| r.axis.map(|a| a.gravity)),
+        gravity_nm: per_fit(&|r| r.axis.map(|a| (a.gravity, a.sd[4]))),
     };
     PlantModel { actuators, output }
 }
@@ -1163,9 +1370,42 @@ pub mod sim {
         let recorded = record(&mut r, plan, &cancel, progress).map_err(|e| e.to_string())?;
         let wall_s = t0.elapsed().as_secs_f64();
         let t1 = std::time::Instant::now();
+        if std::env::var_os("TANDEM_IDENTIFY_DEBUG").is_some() {
+            debug(&recorded);
+        }
         let model = estimate(&recorded);
         let stepped_s = recorded.cycles as f64 * recorded.period_s;
         Ok(Run { model, recorded, stepped_s, wall_s, estimate_wall_s: t1.elapsed().as_secs_f64() })
+    }
+
+    /// What each experiment of the first repeat recorded, on stderr.
+    fn debug(rec: &Recorded) {
+        let Some(rep) = rec.repeats.first() else { return };
+        for sh in &rep.shuttles {
+            let i = sh.drive();
+            eprintln!("shuttle {i}: {} samples", sh.trace.samples.len());
+            for f in &sh.flights {
+                let fit = fit_flight(&sh.trace, f, i, rec.period_s);
+                eprintln!("  {f:?} window {:?} fit {fit:?}", flight_window(&sh.trace, f, i));
+            }
+            if std::env::var_os("TANDEM_IDENTIFY_TRACE").is_some() {
+                for (k, s) in sh.trace.samples.iter().enumerate() {
+                    eprintln!(
+                        "    {k} y {:.6} r {:.6} u {:.3} rel {:.6}",
+                        s.output_rad,
+                        s.actuator_rad[i],
+                        s.applied_nm[i],
+                        s.actuator_rad[i] - s.output_rad
+                    );
+                }
+            }
+        }
+        for p in &rep.pushes {
+            eprintln!("push {}: start {} moved {:?} samples {}", p.dir, p.ramp_start, p.moved, p.trace.samples.len());
+        }
+        for sw in &rep.sweeps {
+            eprintln!("sweep {sw:?}");
+        }
     }
 
     /// The emulator's true value of every row of [`rows`], for `cfg`'s plant (its mean
@@ -1296,12 +1536,10 @@ mod tests {
             let f = Flight { dir, ramp: false, push_start: 0, held_from: 1, contact, ok: true };
             fits.push(fit_flight(&trace, &f, 0, DT).unwrap());
         }
-        let body = fit_actuator(&fits).unwrap();
+        let body = fit_actuator(&fits, b).unwrap();
         assert!((body.inertia - j).abs() < 0.05 * j, "{body:?}");
-        // The viscous torque over a flight (b times its mean speed, up to 0.08 Nm here) is taken
-        // for Coulomb friction: the fit reads a little high, never low.
-        assert!(body.coulomb_pos - fp > -0.01 && body.coulomb_pos - fp < 0.06, "{body:?}");
-        assert!(body.coulomb_neg - fneg > -0.01 && body.coulomb_neg - fneg < 0.06, "{body:?}");
+        assert!((body.coulomb_pos - fp).abs() < 0.03, "{body:?}");
+        assert!((body.coulomb_neg - fneg).abs() < 0.03, "{body:?}");
     }
 
     /// A ramp of torque on a body with stiction above its Coulomb friction: the simulated start
@@ -1317,9 +1555,10 @@ mod tests {
         let dz = 0.1f64.to_radians();
         let seen: Vec<f64> = x.iter().map(|x| quantise((x - dz).max(0.0), q)).collect();
         let from = seen.iter().position(|v| *v > 0.0).unwrap();
-        let fit = BodyFit { inertia: j, coulomb_pos: fc, coulomb_neg: fc, viscous: b };
-        let got = breakaway(&|k| seen[k], &torque, 0.0, &fit, 1.0, 0, from, 140, DT).unwrap();
-        assert!((got - fs).abs() < 0.02, "breakaway {got}, stiction {fs}");
+        let fit = BodyFit { inertia: j, coulomb_pos: fc, coulomb_neg: fc, viscous: b, sd: [0.0; 3] };
+        let (got, sd) = breakaway(&|k| seen[k], &torque, 0.0, &fit, 1.0, 0, from, 140, DT).unwrap();
+        assert!((got - fs).abs() < 0.02, "breakaway {got} (sd {sd}), stiction {fs}");
+        assert!(sd < 0.02, "{sd}");
     }
 
     /// The sweeps' torque sum of a rigid axis with gravity gives back its inertia, friction by
@@ -1387,7 +1626,7 @@ mod tests {
             let rel = off + 0.5 * b * f64::signum(m) + m * c - 0.5 * dir * dz;
             rows.push(ContactRow { rel_rad: rel + 1e-6 * dir, mesh_nm: m, dir, counts: 100.0 });
         }
-        let (gb, gc, gdz) = fit_contact(&rows).unwrap();
+        let ([gb, gc, gdz], _) = fit_contact(&rows).unwrap();
         assert!((gb - b).abs() < 1e-4 && (gc - c).abs() < 0.05 * c && (gdz - dz).abs() < 1e-4, "{gb} {gc} {gdz}");
     }
 }

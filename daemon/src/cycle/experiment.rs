@@ -32,6 +32,8 @@ pub struct Observation {
     /// The output encoder (rad, continuous), and whether its sample is this cycle's.
     pub output_rad: f64,
     pub output_fresh: bool,
+    /// One count of the output encoder, rad.
+    pub output_count_rad: f64,
     /// Each drive's own reading, output-referred, without the reference offset (rad).
     pub actuator_rad: [f64; MAX_DRIVES],
     pub actuator_fresh: [bool; MAX_DRIVES],
@@ -105,11 +107,12 @@ mod tests {
     #[test]
     fn watch_sees_and_leaves_the_law() {
         let mut seen = 0;
-        let mut w = Watch(|o: &Observation| seen += o.cycle);
         let obs = Observation { cycle: 3, ..Default::default() };
-        assert_eq!(w.step(&obs), Action::Law);
-        assert_eq!(w.step(&obs), Action::Law);
-        drop(w);
+        {
+            let mut w = Watch(|o: &Observation| seen += o.cycle);
+            assert_eq!(w.step(&obs), Action::Law);
+            assert_eq!(w.step(&obs), Action::Law);
+        }
         assert_eq!(seen, 6);
     }
 }
