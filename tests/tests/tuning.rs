@@ -56,6 +56,13 @@ fn report() {
     for name in plants.split(',') {
         let cfg = plant(name);
         let t = tuned(&cfg);
+        if let Ok(dir) = std::env::var("TUNING_WRITE") {
+            let file = format!("{dir}/{}.toml", name.replace(['/', ':'], "_"));
+            std::fs::write(&file, &t.text).unwrap();
+            for n in gains::tune(&truth_model(&cfg), &cfg).notes {
+                println!("  {n}");
+            }
+        }
         if untuned {
             println!("{}", line(&format!("{name} untuned"), &cfg, &evaluate(&cfg, targets, 1)));
         }

@@ -14,7 +14,9 @@
 //!   `w_c / 2.7`.
 //! - **The actuator loops** (kp, kd on their own encoders) track the move: 16.5 Hz on each
 //!   drive's share of the inertia, at most `w_r / 6`, damping ratio 0.52 (config/sim.toml's 150
-//!   and 1.5 on the default plant). `single` keeps the paper's PI: its integral zero stays at
+//!   and 1.5 on the default plant), never above the config's kp and kd: the actuator encoders'
+//!   step and dead zone (not in the model) make a stiffer, more damped loop on them noisier,
+//!   not better (kd 2.4 instead of 1.5 on a heavy plant hunted at 6-18 counts). `single` keeps the paper's PI: its integral zero stays at
 //!   3.3 rad/s.
 //! - **eps** puts each drive past half its gap, by the mesh's deflection and the actuator
 //!   loop's error at its preload torque. The preload must hold the two flanks in contact while
@@ -102,8 +104,11 @@ pub fn tune(model: &PlantModel, cfg: &Config) -> Tuned {
     // Actuator loops.
     let j_share = j / nf;
     let w_a = ACTUATOR_BANDWIDTH_RAD_S.min(w_r / 6.0);
-    let kp = j_share * w_a * w_a;
-    let kd = 2.0 * ACTUATOR_DAMPING * (kp * j_share).sqrt();
+    // The config's kp and kd are ceilings: the actuator encoders' step (not identified) turns
+    // every count into a velocity spike that kd multiplies, and their dead zone into a
+    // reference error that kp does; a heavier axis does not make them quieter.
+    let kp = (j_share * w_a * w_a).min(cfg.control.kp_nm_per_rad);
+    let kd = (2.0 * ACTUATOR_DAMPING * (kp * j_share).sqrt()).min(cfg.control.kd_nms_per_rad);
     t.notes.push(format!(
         "axis inertia {j:.4} kg m^2 (output {j_out:.4}), mesh mode {w_r:.0} rad/s: actuator loops at {w_a:.0} rad/s, \
          kp {kp:.1} Nm/rad, kd {kd:.3} Nm s/rad"
