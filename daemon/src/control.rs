@@ -85,9 +85,10 @@ pub struct ControlParams {
 /// delta's P and D).
 ///
 /// - Friction: the axis Coulomb friction in the direction of the profile's velocity. When the
-///   profile has arrived it stays, in the direction of the approach: the output is still
-///   moving (or stuck) that way, and the torque that carried it is what keeps it from stopping
-///   short. At rest it is below the breakaway torque, so it cannot move the axis alone.
+///   profile has arrived it stays in the direction of the approach, and in `preload_bias` turns
+///   toward the target whenever the output is outside the integral's band: the torque that
+///   keeps the output moving is what keeps it from stopping short. It is below the breakaway
+///   torque, so it cannot move a resting axis alone.
 /// - Viscous, inertia: `b v` and `J a` of the profile.
 /// - Gravity: `g cos(s)`, the torque that holds the load at the setpoint.
 /// - Integral band: delta's integral stops while the output is this close to the target, so a
@@ -105,11 +106,12 @@ pub struct Assist {
     pub gravity_nm: f64,
     /// No integration of delta while `|target - output| <= integral_band_rad`.
     pub integral_band_rad: f64,
-    /// Axis breakaway minus Coulomb friction, Nm: what delta's integral gives back, in the
-    /// direction the output breaks away, when a resting output starts to move while it
-    /// integrates. The integral had to reach the breakaway torque to move it, and once moving
-    /// only the Coulomb level is needed: the excess is what makes a stick-slip jump.
-    pub stiction_excess_nm: f64,
+    /// 1 - Coulomb / breakaway friction of the axis: the share of the torque that broke a
+    /// resting output away which delta's integral gives back when it starts to move (while
+    /// it integrates). The torque had to reach the breakaway level there, and once moving only
+    /// the Coulomb level is needed: the excess is what makes a stick-slip jump. A share, not a
+    /// torque, because the friction where the output rests differs from the mean (ripple).
+    pub breakaway_give_back: f64,
 }
 
 impl Assist {
@@ -234,13 +236,16 @@ pub struct Controller {
     delta_gain_scale: f64,
     /// The profile's velocity last cycle (its acceleration for the inertia feed-forward).
     last_v_ref: f64,
-    /// Sign of the last move's velocity (0 before any move): the direction friction is fed
-    /// forward in once the profile has arrived.
+    /// The direction friction is fed forward in once the profile has arrived: the last move's
+    /// (0 before any), then toward the target whenever the output is outside the integral's
+    /// band in `preload_bias`.
     approach_dir: f64,
     /// Output reading the output rests at (unchanged for `REST_CYCLES`), and the cycles it
     /// has been unchanged: a breakaway from it gives back `Assist::stiction_excess_nm`.
     rest_rad: f64,
     rest_cycles: u32,
+    /// The torque of the active drives together last cycle (the preloads cancel in it).
+    last_axis_torque_nm: f64,
 }
 
 /// Cycles of an unchanged output reading after which the output is taken as resting.
@@ -295,6 +300,7 @@ impl Controller {
             approach_dir: 0.0,
             rest_rad: start_rad,
             rest_cycles: 0,
+            last_axis_torque_nm: 0.0,
         }
     }
 
@@ -538,11 +544,13 @@ impl Controller {
                     if inputs.output_rad == self.rest_rad {
                         self.rest_cycles = self.rest_cycles.saturating_add(1);
                     } else {
-                        if self.rest_cycles >= REST_CYCLES && p.assist.stiction_excess_nm > 0.0 {
+                        if self.rest_cycles >= REST_CYCLES && p.assist.breakaway_give_back > 0.0 {
                             // Broke away from rest: the integral keeps only the Coulomb level.
                             let active = self.active.iter().take(n).filter(|a| **a).count().max(1) as f64;
                             let dir = (inputs.output_rad - self.rest_rad).signum();
-                            let give = p.assist.stiction_excess_nm / (active * p.kp_nm_per_rad);
+                            let pushed = (self.last_axis_torque_nm - p.assist.gravity_nm * s.cos()) * dir;
+                            let give = p.assist.breakaway_give_back.min(1.0) * pushed.max(0.0)
+                                / (active * p.kp_nm_per_rad);
                             // Never past zero: only what the integral pushed that way.
                             let d = self.delta_rad;
                             self.delta_rad = if d * dir > 0.0 { d - dir * give.min(d.abs()) } else { d };
@@ -566,6 +574,12 @@ impl Controller {
                 } else {
                     self.frozen_delta_rad
                 };
+                // At rest, friction is fed toward the target while the output is outside the
+                // integral's band (inside it, the direction it had stays).
+                let e_out = s - inputs.output_rad;
+                if done && bias && e_out.abs() > p.assist.integral_band_rad {
+                    self.approach_dir = e_out.signum();
+                }
                 let ff = self.feed_forward_nm(s, v_ref, a_ref);
                 let share = 1.0 / self.active.iter().take(n).filter(|a| **a).count().max(1) as f64;
                 for i in 0..n {
@@ -583,6 +597,7 @@ impl Controller {
                     out.torque_nm[i] = clamp_or_nan(u, -lim, lim);
                 }
                 out.delta_rad = delta;
+                self.last_axis_torque_nm = out.torque_nm.iter().take(n).sum();
             }
         }
         out

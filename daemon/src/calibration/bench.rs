@@ -54,7 +54,7 @@ impl Law {
 
 /// The `[control]` keys of the model-based parts of the law (`control::Assist`); 0 is off.
 pub const ASSIST_KEYS: [&str; 7] = [
-    "stiction_excess_nm",
+    "breakaway_give_back",
     "friction_ff_pos_nm",
     "friction_ff_neg_nm",
     "viscous_ff_nms_per_rad",

@@ -321,6 +321,14 @@ fn positive(key: &str, v: f64) -> Result<f64, SpannedError> {
     if v.is_finite() && v > 0.0 { Ok(v) } else { Err(err(format!("{key} must be a positive number, got {v}"), None)) }
 }
 
+fn fraction(key: &str, v: f64) -> Result<f64, SpannedError> {
+    if v.is_finite() && (0.0..=1.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err(err(format!("{key} must be between 0 and 1, got {v}"), None))
+    }
+}
+
 fn finite(key: &str, v: f64) -> Result<f64, SpannedError> {
     if v.is_finite() { Ok(v) } else { Err(err(format!("{key} must be a finite number, got {v}"), None)) }
 }
@@ -566,7 +574,7 @@ impl Config {
                     * 2.0
                     * std::f64::consts::PI
                     / f64::from(axis.output_encoder.counts_per_rev),
-                stiction_excess_nm: non_negative("control.stiction_excess_nm", c.stiction_excess_nm)?,
+                breakaway_give_back: fraction("control.breakaway_give_back", c.breakaway_give_back)?,
             },
         };
         let s = &raw.supervision;

@@ -210,7 +210,7 @@ pub(super) struct RawControl {
     #[serde(default)]
     pub(super) integral_band_counts: f64,
     #[serde(default)]
-    pub(super) stiction_excess_nm: f64,
+    pub(super) breakaway_give_back: f64,
 }
 
 #[derive(Debug, Deserialize)]

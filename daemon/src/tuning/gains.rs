@@ -13,7 +13,7 @@
 //!   the axis inertia J, its damping `J w_c` (a damping ratio of 0.5), its integral zero at
 //!   `w_c / 2.7`.
 //! - **The actuator loops** (kp, kd on their own encoders) track the move: 16.5 Hz on each
-//!   drive's share of the inertia, at most `w_r / 6`, damping ratio 0.52 (config/sim.toml's 150
+//!   drive's share of the inertia (the loop is collocated, so the mesh mode does not bound it), damping ratio 0.52 (config/sim.toml's 150
 //!   and 1.5 on the default plant), never above the config's kp and kd: the actuator encoders'
 //!   step and dead zone (not in the model) make a stiffer, more damped loop on them noisier,
 //!   not better (kd 2.4 instead of 1.5 on a heavy plant hunted at 6-18 counts). `single` keeps the paper's PI: its integral zero stays at
@@ -24,8 +24,9 @@
 //!   0.6 x (breakaway + gravity) plus what the actuator encoder's dead zone hides (kp x half of
 //!   it), capped at 35 % of the weakest drive's limit.
 //! - **Feed-forward** ([`crate::control::Assist`]): the axis inertia and viscous friction on the
-//!   profile, gravity at the setpoint, the breakaway-minus-Coulomb excess given back at each
-//!   breakaway, and an integral band of one output count.
+//!   profile, half the Coulomb friction by direction, gravity at the setpoint, the share of the
+//!   breakaway torque above the Coulomb level given back at each breakaway, and an integral band
+//!   of one output count.
 
 use std::collections::BTreeMap;
 
@@ -40,6 +41,11 @@ pub struct Tuned {
     pub eps_deg: Vec<f64>,
     pub notes: Vec<String>,
 }
+
+/// The share of the axis Coulomb friction fed forward. The whole of it, turned toward the
+/// target at every crossing, hunted (3.5 counts on the default plant, 11 on a heavy 4-drive
+/// one); half carries the move and leaves the rest to the loop.
+const FRICTION_FF_SHARE: f64 = 0.5;
 
 /// Damping ratio of the actuator loops (config/sim.toml's kd 1.5 on kp 150 on the default
 /// plant).
@@ -86,9 +92,13 @@ pub fn tune(model: &PlantModel, cfg: &Config) -> Tuned {
     let mut fs_axis = 0.0;
     let mut excess = 0.0;
     let mut viscous = finite_or(model.output.friction.viscous_nms_per_rad.value, 0.0).max(0.0);
+    let mut fc_pos = 0.0;
+    let mut fc_neg = 0.0;
     let mut add = |f: &Friction| {
         let (fs, fc) = levels(f);
         fs_axis += fs;
+        fc_pos += finite_or(f.coulomb_pos_nm.value, fc).max(0.0);
+        fc_neg += finite_or(f.coulomb_neg_nm.value, fc).max(0.0);
         let ex_pos = f.stiction_pos_nm.value - f.coulomb_pos_nm.value;
         let ex_neg = f.stiction_neg_nm.value - f.coulomb_neg_nm.value;
         excess += finite_or(0.5 * (ex_pos + ex_neg), fs - fc).max(0.0);
@@ -103,7 +113,7 @@ pub fn tune(model: &PlantModel, cfg: &Config) -> Tuned {
 
     // Actuator loops.
     let j_share = j / nf;
-    let w_a = ACTUATOR_BANDWIDTH_RAD_S.min(w_r / 6.0);
+    let w_a = ACTUATOR_BANDWIDTH_RAD_S;
     // The config's kp and kd are ceilings: the actuator encoders' step (not identified) turns
     // every count into a velocity spike that kd multiplies, and their dead zone into a
     // reference error that kp does; a heavier axis does not make them quieter.
@@ -176,9 +186,9 @@ pub fn tune(model: &PlantModel, cfg: &Config) -> Tuned {
     set("inertia_ff_kgm2", j);
     set("viscous_ff_nms_per_rad", viscous);
     set("gravity_ff_nm", gravity);
-    set("friction_ff_pos_nm", 0.0);
-    set("friction_ff_neg_nm", 0.0);
-    set("stiction_excess_nm", excess);
+    set("friction_ff_pos_nm", FRICTION_FF_SHARE * fc_pos);
+    set("friction_ff_neg_nm", FRICTION_FF_SHARE * fc_neg);
+    set("breakaway_give_back", if fs_axis > 0.0 { (excess / fs_axis).clamp(0.0, 1.0) } else { 0.0 });
     set("integral_band_counts", 1.0);
     t.notes.push(format!(
         "feed-forward: inertia {j:.4} kg m^2, viscous {viscous:.3} Nm s/rad, gravity {gravity:.2} Nm; \
