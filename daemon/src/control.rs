@@ -112,6 +112,10 @@ pub struct Assist {
     /// the Coulomb level is needed: the excess is what makes a stick-slip jump. A share, not a
     /// torque, because the friction where the output rests differs from the mean (ripple).
     pub breakaway_give_back: f64,
+    /// Nm/s: while the output rests outside the integral's band, delta's integral also ramps
+    /// the axis torque toward the target at this rate, so a small error breaks away in a time
+    /// of its own instead of one inversely proportional to it.
+    pub breakaway_ramp_nm_per_s: f64,
 }
 
 impl Assist {
@@ -250,6 +254,10 @@ pub struct Controller {
 
 /// Cycles of an unchanged output reading after which the output is taken as resting.
 const REST_CYCLES: u32 = 5;
+
+/// Cycles of rest outside the band before the breakaway ramp starts: a settling output often
+/// rests a few cycles between slips, and the ramp is for one that stays stuck.
+const RAMP_REST_CYCLES: u32 = 20;
 
 /// What the delta gains are multiplied by with `active` drives carrying the axis: 2 / active,
 /// never above 1.
@@ -560,7 +568,14 @@ impl Controller {
                     }
                     if e.abs() > p.assist.integral_band_rad {
                         let span = dt * f64::from(self.output_age_at_sample.max(1));
-                        self.delta_rad = clamp_or_nan(self.delta_rad + g * p.alpha_per_s * e * span, -lim, lim);
+                        let mut step = g * p.alpha_per_s * e * span;
+                        if self.rest_cycles >= RAMP_REST_CYCLES && p.assist.breakaway_ramp_nm_per_s > 0.0 {
+                            // Stuck outside the band: the torque ramps toward the target at a
+                            // rate of its own, however small the error.
+                            let active = self.active.iter().take(n).filter(|a| **a).count().max(1) as f64;
+                            step += e.signum() * p.assist.breakaway_ramp_nm_per_s * span / (active * p.kp_nm_per_rad);
+                        }
+                        self.delta_rad = clamp_or_nan(self.delta_rad + step, -lim, lim);
                     }
                 }
                 let delta = if bias {

@@ -53,8 +53,9 @@ impl Law {
 }
 
 /// The `[control]` keys of the model-based parts of the law (`control::Assist`); 0 is off.
-pub const ASSIST_KEYS: [&str; 7] = [
+pub const ASSIST_KEYS: [&str; 8] = [
     "breakaway_give_back",
+    "breakaway_ramp_nm_per_s",
     "friction_ff_pos_nm",
     "friction_ff_neg_nm",
     "viscous_ff_nms_per_rad",

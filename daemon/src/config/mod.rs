@@ -575,6 +575,7 @@ impl Config {
                     * std::f64::consts::PI
                     / f64::from(axis.output_encoder.counts_per_rev),
                 breakaway_give_back: fraction("control.breakaway_give_back", c.breakaway_give_back)?,
+                breakaway_ramp_nm_per_s: non_negative("control.breakaway_ramp_nm_per_s", c.breakaway_ramp_nm_per_s)?,
             },
         };
         let s = &raw.supervision;

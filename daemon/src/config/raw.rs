@@ -211,6 +211,8 @@ pub(super) struct RawControl {
     pub(super) integral_band_counts: f64,
     #[serde(default)]
     pub(super) breakaway_give_back: f64,
+    #[serde(default)]
+    pub(super) breakaway_ramp_nm_per_s: f64,
 }
 
 #[derive(Debug, Deserialize)]

@@ -47,6 +47,10 @@ pub struct Tuned {
 /// one); half carries the move and leaves the rest to the loop.
 const FRICTION_FF_SHARE: f64 = 0.5;
 
+/// The breakaway ramp, per second, as a multiple of the axis breakaway torque (10: 100 ms to
+/// reach it). Twice that ran the default plant to a p95 of 158 ms instead of 100.
+const BREAKAWAY_RAMP_PER_S: f64 = 10.0;
+
 /// Damping ratio of the actuator loops (config/sim.toml's kd 1.5 on kp 150 on the default
 /// plant).
 const ACTUATOR_DAMPING: f64 = 0.52;
@@ -190,6 +194,7 @@ pub fn tune(model: &PlantModel, cfg: &Config) -> Tuned {
     set("friction_ff_neg_nm", FRICTION_FF_SHARE * fc_neg);
     set("breakaway_give_back", if fs_axis > 0.0 { (excess / fs_axis).clamp(0.0, 1.0) } else { 0.0 });
     set("integral_band_counts", 1.0);
+    set("breakaway_ramp_nm_per_s", BREAKAWAY_RAMP_PER_S * fs_axis);
     t.notes.push(format!(
         "feed-forward: inertia {j:.4} kg m^2, viscous {viscous:.3} Nm s/rad, gravity {gravity:.2} Nm; \
          breakaway excess {excess:.3} Nm given back at each breakaway; integral band 1 count ({:.2e} rad)",
