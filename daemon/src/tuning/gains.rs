@@ -49,7 +49,7 @@ const FRICTION_FF_SHARE: f64 = 0.5;
 
 /// The breakaway ramp, per second, as a multiple of the axis breakaway torque (10: 100 ms to
 /// reach it). Twice that ran the default plant to a p95 of 158 ms instead of 100.
-const BREAKAWAY_RAMP_PER_S: f64 = 10.0;
+const BREAKAWAY_RAMP_PER_S: f64 = 5.0;
 
 /// Damping ratio of the actuator loops (config/sim.toml's kd 1.5 on kp 150 on the default
 /// plant).
