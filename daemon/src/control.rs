@@ -557,8 +557,8 @@ impl Controller {
                             let active = self.active.iter().take(n).filter(|a| **a).count().max(1) as f64;
                             let dir = (inputs.output_rad - self.rest_rad).signum();
                             let pushed = (self.last_axis_torque_nm - p.assist.gravity_nm * s.cos()) * dir;
-                            let give = p.assist.breakaway_give_back.min(1.0) * pushed.max(0.0)
-                                / (active * p.kp_nm_per_rad);
+                            let give =
+                                p.assist.breakaway_give_back.min(1.0) * pushed.max(0.0) / (active * p.kp_nm_per_rad);
                             // Never past zero: only what the integral pushed that way.
                             let d = self.delta_rad;
                             self.delta_rad = if d * dir > 0.0 { d - dir * give.min(d.abs()) } else { d };

@@ -73,3 +73,36 @@ fn report() {
         }
     }
 }
+
+/// Issue 14's targets for one plant: settle p95 and error sd (output counts), no unsettled
+/// positioning. `Err` says which missed, in numbers.
+fn meets(cfg: &Config, targets: usize, p95_s: f64, sd_counts: f64) -> Result<String, String> {
+    let s = evaluate(cfg, targets, 1)?;
+    let sd = s.sd_deg / cfg.output_count_rad().to_degrees();
+    let text = format!("sd {sd:.2} counts, settle p95 {:.3} s, {} unsettled", s.settle_p95_s, s.unsettled);
+    if s.settle_p95_s <= p95_s && sd <= sd_counts && s.unsettled == 0 { Ok(text) } else { Err(text) }
+}
+
+/// A reduced run of issue 14's targets on three plants: the default (p95 <= 100 ms, sd <= 1
+/// count), the 3-drive one and family plant 4 (a 4-drive plant the generator drew, soft meshes
+/// x0.17; p95 <= 200 ms, sd <= 2 counts). With the gains `tune` chose from the model each meets
+/// them; with the config's untuned gains (tuning switched off) each misses.
+#[test]
+fn tuned_gains_meet_the_settling_targets_and_untuned_ones_do_not() {
+    let plants = [
+        ("config/sim.toml", 60, 0.100, 1.0),
+        ("config/sim-3drives.toml", 30, 0.200, 2.0),
+        ("family:4", 30, 0.200, 2.0),
+    ];
+    for (name, targets, p95, sd) in plants {
+        let cfg = plant(name);
+        match meets(&tuned(&cfg), targets, p95, sd) {
+            Ok(t) => eprintln!("{name} tuned: {t}"),
+            Err(t) => panic!("{name} tuned misses p95 <= {p95} s, sd <= {sd} counts: {t}"),
+        }
+        match meets(&cfg, targets, p95, sd) {
+            Ok(t) => panic!("{name} untuned already meets p95 <= {p95} s, sd <= {sd} counts: {t}"),
+            Err(t) => eprintln!("{name} untuned: {t}"),
+        }
+    }
+}

@@ -151,7 +151,15 @@ pub fn tune(model: &PlantModel, cfg: &Config) -> Tuned {
         .drives
         .iter()
         .enumerate()
-        .map(|(i, d)| if d.eps_rad != 0.0 { d.eps_rad.signum() } else if i % 2 == 0 { 1.0 } else { -1.0 })
+        .map(|(i, d)| {
+            if d.eps_rad != 0.0 {
+                d.eps_rad.signum()
+            } else if i % 2 == 0 {
+                1.0
+            } else {
+                -1.0
+            }
+        })
         .collect();
     let n_pos = signs.iter().filter(|s| **s > 0.0).count().max(1) as f64;
     let n_neg = signs.iter().filter(|s| **s < 0.0).count().max(1) as f64;
