@@ -8,19 +8,27 @@ use tandem_daemon::telemetry::Mode;
 use tandem_daemon::tuning::gains;
 use tandem_tests::truth_model;
 
+fn ok<T, E: std::fmt::Display>(r: Result<T, E>, what: &str) -> T {
+    match r {
+        Ok(v) => v,
+        Err(e) => panic!("{what}: {e}"),
+    }
+}
+
+/// A config path from the repository's root, or `family:N` for the family's plant N.
 fn plant(name: &str) -> Config {
     if let Some(seed) = name.strip_prefix("family:") {
-        let seed: u64 = seed.parse().unwrap();
-        Config::from_toml(&format!("family-{seed}"), &tandem_sim::family::draw(seed)).unwrap()
+        let seed: u64 = ok(seed.parse(), name);
+        ok(Config::from_toml(&format!("family-{seed}"), &tandem_sim::family::draw(seed)), name)
     } else {
         let path = format!("{}/../{name}", env!("CARGO_MANIFEST_DIR"));
-        Config::from_toml(name, &std::fs::read_to_string(&path).unwrap()).unwrap()
+        ok(Config::from_toml(name, &ok(std::fs::read_to_string(&path), name)), name)
     }
 }
 
 fn tuned(cfg: &Config) -> Config {
     let t = gains::tune(&truth_model(cfg), cfg);
-    gains::apply(cfg, &t).unwrap()
+    ok(gains::apply(cfg, &t), &cfg.source)
 }
 
 fn evaluate(cfg: &Config, targets: usize, seed: u64) -> Result<Stats, String> {
@@ -51,14 +59,14 @@ fn line(name: &str, cfg: &Config, s: &Result<Stats, String>) -> String {
 fn report() {
     let plants = std::env::var("TUNING_PLANTS")
         .unwrap_or_else(|_| "config/sim.toml,config/sim-plant-b.toml,config/sim-3drives.toml".into());
-    let targets = std::env::var("TUNING_TARGETS").map_or(200, |s| s.parse().unwrap());
+    let targets = std::env::var("TUNING_TARGETS").map_or(200, |s| ok(s.parse(), "TUNING_TARGETS"));
     let untuned = std::env::var("TUNING_UNTUNED").is_ok();
     for name in plants.split(',') {
         let cfg = plant(name);
         let t = tuned(&cfg);
         if let Ok(dir) = std::env::var("TUNING_WRITE") {
             let file = format!("{dir}/{}.toml", name.replace(['/', ':'], "_"));
-            std::fs::write(&file, &t.text).unwrap();
+            ok(std::fs::write(&file, &t.text), &file);
             for n in gains::tune(&truth_model(&cfg), &cfg).notes {
                 println!("  {n}");
             }
@@ -68,7 +76,8 @@ fn report() {
         }
         println!("{}", line(&format!("{name} tuned"), &t, &evaluate(&t, targets, 1)));
         if std::env::var("TUNING_SINGLE").is_ok() {
-            let single = bench::variant(&t, &bench::Law { mode: Some(Mode::Single), ..bench::Law::default() }).unwrap();
+            let single =
+                ok(bench::variant(&t, &bench::Law { mode: Some(Mode::Single), ..bench::Law::default() }), name);
             println!("{}", line(&format!("{name} single tuned"), &single, &evaluate(&single, targets / 4, 1)));
         }
     }
