@@ -82,8 +82,16 @@ fn the_counter_counts() {
 
 #[test]
 fn no_allocation_in_100k_cycles_with_moves_modes_a_fault_and_a_reset() {
-    let text = tandem_daemon::config::EMBEDDED_SIM_TOML.replace("policy = \"stop_all\"", "policy = \"degrade\"");
+    // Every model-based part of the law on (control::Assist), as `tuning::gains::tune` sets them.
+    let text =
+        tandem_daemon::config::EMBEDDED_SIM_TOML.replace("policy = \"stop_all\"", "policy = \"degrade\"").replace(
+            "[control]\n",
+            "[control]\nfriction_ff_pos_nm = 0.75\nfriction_ff_neg_nm = 0.75\nviscous_ff_nms_per_rad = 0.15\n\
+         inertia_ff_kgm2 = 0.028\ngravity_ff_nm = 0.1\nintegral_band_counts = 1.0\nbreakaway_give_back = 0.17\n\
+         breakaway_ramp_nm_per_s = 9.0\n",
+        );
     let cfg = Config::from_toml("config/sim.toml", &text).unwrap();
+    assert!(!cfg.control.assist.is_off());
     let plant = embedded::plant_for(&cfg).unwrap();
     let bus = MemBus::new();
     let path = std::env::temp_dir().join(format!("tandem-alloc-{}.mcap", std::process::id()));
