@@ -176,7 +176,7 @@ fn calibrate_cancel_and_refuse_bad_files_over_the_socket() {
     let mut wrong_axis = good.clone();
     wrong_axis.axis = "joint7".into();
     let mut bad_eps = good.clone();
-    bad_eps.points[1].eps_deg = 12.0;
+    bad_eps.points[1].eps_deg = 20.0;
     let mut non_monotone = good.clone();
     non_monotone.points.swap(1, 2);
     for (name, f, want) in [

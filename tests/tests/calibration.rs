@@ -119,7 +119,7 @@ fn bad_calibration_files_are_refused_with_a_clear_message() {
     let mut wrong_axis = good.clone();
     wrong_axis.axis = "joint7".into();
     let mut bad_eps = good.clone();
-    bad_eps.points[3].eps_deg = 12.0;
+    bad_eps.points[3].eps_deg = 20.0;
     let mut bad_spline = good.clone();
     if let Some(s) = bad_spline.spline.as_mut() {
         s.delta_coef_deg[4] = 30.0;

@@ -589,17 +589,7 @@ fn main() -> Result<()> {
                         continue;
                     }
                 };
-                let cd = cfg.output_count_rad().to_degrees();
-                eprintln!(
-                    "  untuned sd {:.2} p95 {:.0} ms | single {:.1} | no table sd {:.2} p95 {:.0} ms | table sd {:.2} p95 {:.0} ms",
-                    r.untuned.sd_deg / cd,
-                    r.untuned.settle_p95_s * 1e3,
-                    r.single.sd_deg / cd,
-                    r.no_table.sd_deg / cd,
-                    r.no_table.settle_p95_s * 1e3,
-                    r.with_table.sd_deg / cd,
-                    r.with_table.settle_p95_s * 1e3
-                );
+                eprintln!("  {}", suite::summary_line(&r, cfg.output_count_rad().to_degrees()));
                 results.push(r);
             }
             let base = cfgs.first().ok_or_else(|| anyhow!("no plants"))?;

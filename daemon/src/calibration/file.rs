@@ -35,11 +35,11 @@ pub const FORMAT: u32 = 3;
 pub const FORMATS_READ: [u32; 3] = [1, 2, 3];
 /// `model` of a file that holds only a tuning: the table is the tuned eps, constant.
 pub const TUNING_ONLY_MODEL: &str = "tuning";
-/// Largest eps a tuning may give one drive, deg. Above the table's [`MAX_EPS_DEG`]: a drive that
-/// carries the preload of two others on a 3 deg backlash needs twice that of each.
-pub const MAX_TUNED_EPS_DEG: f64 = 12.0;
-/// Largest eps magnitude a file may give anywhere in its range, deg.
-pub const MAX_EPS_DEG: f64 = 5.0;
+
+/// Largest eps magnitude a file (a table or a tuning) may give anywhere, deg: a sanity bound.
+/// A drive that carries the preload of two others on a 3 deg backlash needs about 9 deg, and the
+/// calibration tries up to 1.4 times the tuned eps.
+pub const MAX_EPS_DEG: f64 = 15.0;
 /// Largest delta feed-forward a file may give anywhere in its range, deg.
 pub const MAX_DELTA_DEG: f64 = 2.0;
 
@@ -591,11 +591,11 @@ fn check_tuning(t: &TuningRecord, n_drives: usize) -> Result<(), String> {
     if t.eps_deg.len() != n_drives {
         return Err(format!("tuning.eps_deg has {} values for {n_drives} drives", t.eps_deg.len()));
     }
-    if t.eps_deg.iter().any(|e| !e.is_finite() || e.abs() > MAX_TUNED_EPS_DEG)
+    if t.eps_deg.iter().any(|e| !e.is_finite() || e.abs() > MAX_EPS_DEG)
         || !(t.eps_deg.iter().any(|e| *e > 0.0) && t.eps_deg.iter().any(|e| *e < 0.0))
     {
         return Err(format!(
-            "tuning.eps_deg {:?} needs finite values of both signs, at most {MAX_TUNED_EPS_DEG} deg",
+            "tuning.eps_deg {:?} needs finite values of both signs, at most {MAX_EPS_DEG} deg",
             t.eps_deg
         ));
     }

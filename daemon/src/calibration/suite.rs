@@ -37,12 +37,13 @@ pub struct PlantResult {
     pub tuning: TuningRecord,
     /// The emulator's truth, for the comparison table.
     pub truth: PlantModel,
-    /// The config as a user writes it, untuned (its own gains and eps).
-    pub untuned: Stats,
+    /// The config as a user writes it, untuned (its own gains and eps). Each evaluation is its
+    /// statistics, or why it could not finish (a fault ends it: the policy stops the axis).
+    pub untuned: Result<Stats, String>,
     /// `single` with the tuned gains.
-    pub single: Stats,
-    pub no_table: Stats,
-    pub with_table: Stats,
+    pub single: Result<Stats, String>,
+    pub no_table: Result<Stats, String>,
+    pub with_table: Result<Stats, String>,
     /// Wall times: tune (identify + choose), calibrate, evaluate the three tuned variants.
     pub tune_wall_s: f64,
     pub calibrate_wall_s: f64,
@@ -88,7 +89,7 @@ pub fn run_plant(
 ) -> Result<PlantResult, String> {
     let trials = bench::random_trials(p.targets, p.seed, 5.0, 90.0, 3.0);
     say("evaluating the untuned config");
-    let untuned = evaluate(cfg, None, p, &trials)?;
+    let untuned = evaluate(cfg, None, p, &trials);
 
     say("tuning (identification experiments, then eps and gains)");
     let t0 = Instant::now();
@@ -109,9 +110,9 @@ pub fn run_plant(
     say("evaluating the tuned law: single, without the table, with it");
     let t0 = Instant::now();
     let single_cfg = bench::variant(&tuned, &Law { mode: Some(Mode::Single), ..Law::default() })?;
-    let single = evaluate(&single_cfg, None, p, &trials)?;
-    let no_table = evaluate(&tuned, None, p, &trials)?;
-    let with_table = evaluate(&tuned, Some(&table), p, &trials)?;
+    let single = evaluate(&single_cfg, None, p, &trials);
+    let no_table = evaluate(&tuned, None, p, &trials);
+    let with_table = evaluate(&tuned, Some(&table), p, &trials);
     let evaluate_wall_s = t0.elapsed().as_secs_f64();
     Ok(PlantResult {
         source: cfg.source.clone(),
@@ -203,6 +204,28 @@ impl IdentErrors {
     }
 }
 
+/// One line for a person watching the suite run.
+pub fn summary_line(r: &PlantResult, count_deg: f64) -> String {
+    let f = |x: &Result<Stats, String>| match x {
+        Ok(s) => {
+            format!("sd {:.2} p95 {:.0} ms ({} unsettled)", counts(s, count_deg), s.settle_p95_s * 1e3, s.unsettled)
+        }
+        Err(e) => format!("FAILED {}", short(e)),
+    };
+    format!(
+        "untuned {} | single {} | no table {} | table {}",
+        f(&r.untuned),
+        f(&r.single),
+        f(&r.no_table),
+        f(&r.with_table)
+    )
+}
+
+/// A failure for a table cell: its first clause.
+fn short(e: &str) -> String {
+    e.split(';').next().unwrap_or(e).replace('|', "/")
+}
+
 /// One count of the output encoder in `r`'s stats units (deg) is `count_deg`.
 fn counts(s: &Stats, count_deg: f64) -> f64 {
     s.sd_deg / count_deg
@@ -221,26 +244,35 @@ pub fn markdown(results: &[PlantResult], count_deg: f64, limit_nm: f64) -> Strin
          |---|---|---|---|---|---|---|---|\n",
     );
     for r in results {
-        let (u, si, n, w) = (&r.untuned, &r.single, &r.no_table, &r.with_table);
-        let ok = counts(w, count_deg) <= 2.0 && w.settle_p95_s <= 0.2;
+        let sd = |x: &Result<Stats, String>| x.as_ref().map_or(f64::NAN, |s| counts(s, count_deg));
+        let cell = |x: &Result<Stats, String>| match x {
+            Ok(s) => format!(
+                "{:.2}, {} / {} / {}, {}",
+                counts(s, count_deg),
+                ms(s.settle_p50_s),
+                ms(s.settle_p95_s),
+                ms(s.settle_max_s),
+                s.unsettled
+            ),
+            Err(e) => format!("**{}**", short(e)),
+        };
+        let untuned = match &r.untuned {
+            Ok(u) => format!("{:.2} / {}", counts(u, count_deg), ms(u.settle_p95_s)),
+            Err(e) => format!("**{}**", short(e)),
+        };
+        let single = match &r.single {
+            Ok(s) => format!("{:.1}", counts(s, count_deg)),
+            Err(e) => format!("**{}**", short(e)),
+        };
+        let ok = r.with_table.as_ref().is_ok_and(|w| counts(w, count_deg) <= 2.0 && w.settle_p95_s <= 0.2)
+            && r.single.is_ok();
         s.push_str(&format!(
-            "| {} | {} | {:.2} / {} | {:.1} | {:.2}, {} / {} / {}, {} | {:.2}, {} / {} / {}, {} | {:.0}x | {} |\n",
+            "| {} | {} | {untuned} | {single} | {} | {} | {:.0}x | {} |\n",
             r.source,
             r.n_drives,
-            counts(u, count_deg),
-            ms(u.settle_p95_s),
-            counts(si, count_deg),
-            counts(n, count_deg),
-            ms(n.settle_p50_s),
-            ms(n.settle_p95_s),
-            ms(n.settle_max_s),
-            n.unsettled,
-            counts(w, count_deg),
-            ms(w.settle_p50_s),
-            ms(w.settle_p95_s),
-            ms(w.settle_max_s),
-            w.unsettled,
-            counts(si, count_deg) / counts(w, count_deg).max(1e-9),
+            cell(&r.no_table),
+            cell(&r.with_table),
+            sd(&r.single) / sd(&r.with_table).max(1e-9),
             if ok { "yes" } else { "**no**" }
         ));
     }
@@ -346,8 +378,14 @@ pub fn model_text(m: &PlantModel, truth: Option<&PlantModel>) -> String {
     let mut line = |what: String, f: Estimate, t: Option<Estimate>, unit: &str, scale: f64| {
         let found = format!("{:>12.5} +- {:<10.5}", f.value * scale, f.sd * scale);
         match t {
+            // A true 0 (no gravity) has no relative error: the difference instead.
+            Some(t) if t.value == 0.0 => s.push_str(&format!(
+                "{what:34} {found} {unit:8} truth {:>12.5} (off by {:+.5})\n",
+                t.value * scale,
+                (f.value - t.value) * scale
+            )),
             Some(t) => {
-                let err = 100.0 * (f.value - t.value) / t.value.abs().max(1e-12);
+                let err = 100.0 * (f.value - t.value) / t.value.abs();
                 s.push_str(&format!("{what:34} {found} {unit:8} truth {:>12.5} ({err:+.1} %)\n", t.value * scale));
             }
             None => s.push_str(&format!("{what:34} {found} {unit}\n")),
