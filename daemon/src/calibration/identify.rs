@@ -710,10 +710,21 @@ pub fn record<B: CanBus, C: Clock, S: CoSim>(
         // Gravity from this repeat's sweeps: the other drives hold it (those whose preload side
         // pushes against it) while one shuttles, and nothing else.
         let gravity = fit_axis(&rep.sweep_trace, &rep.sweeps, n, period_s).map_or(0.0, |a| a.gravity);
-        let load = gravity * pos.cos();
         for i in 0..n {
+            let mut at = pos;
+            let mut load = gravity * at.cos();
+            let mut helpers = (0..n).filter(|&j| j != i && sides[j] * load > 0.0).count();
+            if helpers == 0 && load.abs() > 0.01 * p.torque_limit_nm[i] {
+                // This drive alone holds the output against gravity here: shuttle it where
+                // gravity pulls least (near 90 deg), a degree further down each repeat.
+                let top = std::f64::consts::FRAC_PI_2.clamp(lo, hi);
+                let down = if top >= hi { -1.0 } else { 1.0 } * r as f64 * 1f64.to_radians();
+                at = (top + down).clamp(lo, hi);
+                d.move_to(at, 0.0, 0.0, 300)?;
+                load = gravity * at.cos();
+                helpers = (0..n).filter(|&j| j != i && sides[j] * load > 0.0).count();
+            }
             let mut hold = [0.0; MAX_DRIVES];
-            let helpers = (0..n).filter(|&j| j != i && sides[j] * load > 0.0).count();
             for j in (0..n).filter(|&j| j != i && sides[j] * load > 0.0) {
                 hold[j] = load / helpers as f64;
             }
@@ -729,6 +740,9 @@ pub fn record<B: CanBus, C: Clock, S: CoSim>(
             }
             d.idle(200, "a gap shuttle")?;
             rep.shuttles.push(s);
+            if at != pos {
+                d.move_to(pos, 0.0, 0.0, 300)?;
+            }
         }
         progress(&format!("repeat {}/{}: axis breakaway", r + 1, plan.repeats));
         for dir in [1.0, -1.0] {
