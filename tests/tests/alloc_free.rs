@@ -82,8 +82,16 @@ fn the_counter_counts() {
 
 #[test]
 fn no_allocation_in_100k_cycles_with_moves_modes_a_fault_and_a_reset() {
-    let text = tandem_daemon::config::EMBEDDED_SIM_TOML.replace("policy = \"stop_all\"", "policy = \"degrade\"");
+    // Every model-based part of the law on (control::Assist), as `tuning::gains::tune` sets them.
+    let text =
+        tandem_daemon::config::EMBEDDED_SIM_TOML.replace("policy = \"stop_all\"", "policy = \"degrade\"").replace(
+            "[control]\n",
+            "[control]\nfriction_ff_pos_nm = 0.75\nfriction_ff_neg_nm = 0.75\nviscous_ff_nms_per_rad = 0.15\n\
+         inertia_ff_kgm2 = 0.028\ngravity_ff_nm = 0.1\nintegral_band_counts = 1.0\nbreakaway_give_back = 0.17\n\
+         breakaway_ramp_nm_per_s = 9.0\n",
+        );
     let cfg = Config::from_toml("config/sim.toml", &text).unwrap();
+    assert!(!cfg.control.assist.is_off());
     let plant = embedded::plant_for(&cfg).unwrap();
     let bus = MemBus::new();
     let path = std::env::temp_dir().join(format!("tandem-alloc-{}.mcap", std::process::id()));
@@ -164,6 +172,7 @@ fn no_allocation_in_100k_cycles_with_moves_modes_a_fault_and_a_reset() {
 fn the_calibration_path_neither_allocates_nor_frees_on_the_control_thread() {
     use tandem_daemon::calibration::service::{self, Spec};
     use tandem_daemon::calibration::{file::FitParams, job::EpsSearch, job::JobParams, mlp::MlpParams};
+    use tandem_proto::request::Tune;
 
     let dir = std::env::temp_dir().join(format!("tandem-alloc-cal-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -184,12 +193,15 @@ fn the_calibration_path_neither_allocates_nor_frees_on_the_control_thread() {
         params: JobParams { grid_rad: JobParams::grid_deg(10.0, 40.0, 10.0), eps, repeats, ..JobParams::modest() },
         fit: FitParams { mlp: MlpParams { iterations: 500, ..MlpParams::default() }, ..FitParams::default() },
         out: Some(dir.join(out)),
+        tune: Tune::No,
+        eps_given: true,
+        tune_repeats: 2,
     };
     let (mut allocs, mut frees, mut cycles) = (0, 0, 0u64);
     // Run cycles in counted chunks of 1000 until the service reports `want` (the status is
     // read between chunks, outside the count: it builds JSON).
     let mut run_until = |r: &mut _, control: &mut service::ControlSide, want: &dyn Fn(&serde_json::Value) -> bool| {
-        for _ in 0..200 {
+        for _ in 0..400 {
             let ((), a, f) = armed_both(|| {
                 for _ in 0..1000 {
                     control.before_cycle(r);

@@ -16,7 +16,7 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 use tandem_drivers::config_text::{SpannedError, from_toml_error, node_id, render};
 
-use crate::control::ControlParams;
+use crate::control::{Assist, ControlParams};
 use crate::telemetry::{MAX_DRIVES, Mode, Policy};
 
 pub mod pdo;
@@ -321,6 +321,18 @@ fn positive(key: &str, v: f64) -> Result<f64, SpannedError> {
     if v.is_finite() && v > 0.0 { Ok(v) } else { Err(err(format!("{key} must be a positive number, got {v}"), None)) }
 }
 
+fn fraction(key: &str, v: f64) -> Result<f64, SpannedError> {
+    if v.is_finite() && (0.0..=1.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err(err(format!("{key} must be between 0 and 1, got {v}"), None))
+    }
+}
+
+fn finite(key: &str, v: f64) -> Result<f64, SpannedError> {
+    if v.is_finite() { Ok(v) } else { Err(err(format!("{key} must be a finite number, got {v}"), None)) }
+}
+
 fn non_negative(key: &str, v: f64) -> Result<f64, SpannedError> {
     if v.is_finite() && v >= 0.0 { Ok(v) } else { Err(err(format!("{key} must be zero or more, got {v}"), None)) }
 }
@@ -342,6 +354,17 @@ pub fn bus_load(bitrate: u32, period_ns: u64, n_drives: usize) -> f64 {
 }
 
 impl Config {
+    /// What of this config may change while the axis runs (a SIGHUP reload, a tuning loaded
+    /// with a calibration file), as the control thread takes it.
+    pub fn live_params(&self) -> crate::telemetry::LiveParams {
+        crate::telemetry::LiveParams {
+            control: self.control,
+            in_position_rad: self.axis.in_position_counts as f64 * self.output_count_rad(),
+            following_error_limit_rad: self.supervision.following_error_limit_rad,
+            torque_difference_limit_nm: self.supervision.torque_difference_limit_nm,
+        }
+    }
+
     /// Worst-case bus load of this configuration, if it has a bus.
     pub fn bus_load(&self) -> Option<f64> {
         self.bus.as_ref().map(|b| bus_load(b.bitrate, self.daemon.period_ns, self.axis.drives.len()))
@@ -552,6 +575,19 @@ impl Config {
             accel_limit_rad_s2: axis.accel_limit_rad_s2,
             position_min_rad: axis.position_min_rad,
             position_max_rad: axis.position_max_rad,
+            assist: Assist {
+                friction_pos_nm: non_negative("control.friction_ff_pos_nm", c.friction_ff_pos_nm)?,
+                friction_neg_nm: non_negative("control.friction_ff_neg_nm", c.friction_ff_neg_nm)?,
+                viscous_nms_per_rad: non_negative("control.viscous_ff_nms_per_rad", c.viscous_ff_nms_per_rad)?,
+                inertia_kgm2: non_negative("control.inertia_ff_kgm2", c.inertia_ff_kgm2)?,
+                gravity_nm: finite("control.gravity_ff_nm", c.gravity_ff_nm)?,
+                integral_band_rad: non_negative("control.integral_band_counts", c.integral_band_counts)?
+                    * 2.0
+                    * std::f64::consts::PI
+                    / f64::from(axis.output_encoder.counts_per_rev),
+                breakaway_give_back: fraction("control.breakaway_give_back", c.breakaway_give_back)?,
+                breakaway_ramp_nm_per_s: non_negative("control.breakaway_ramp_nm_per_s", c.breakaway_ramp_nm_per_s)?,
+            },
         };
         let s = &raw.supervision;
         let stall_limit_cycles = match s.stall_limit_ms {
