@@ -570,7 +570,9 @@ fn main() -> Result<()> {
                 seed: 1,
                 window: Window::default(),
                 job: JobParams { grid_rad: JobParams::grid_deg(a, b, c), repeats, ..JobParams::modest() },
-                fit: FitParams::default(),
+                // A third as many knots as points (the paper's 60 per 171): more interpolate the
+                // points' noise and can ring out of range at the ends.
+                fit: FitParams { n_knots: (JobParams::grid_deg(a, b, c).len() / 3).max(4), ..FitParams::default() },
                 threads: jobs,
             };
             let cancel = AtomicBool::new(false);
