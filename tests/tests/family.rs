@@ -22,14 +22,13 @@ const ARRIVED_DEG: f64 = 0.5;
 
 /// Plants tandemd cannot bring up today, with why, and the start of the error each gives.
 ///
-/// Seed 12 (2 drives, gravity 2.13 Nm, output stiction 0.57 Nm downwards): the seating at
-/// enable (daemon/src/cycle/seat.rs) has the drives push against each other with torques that
-/// sum to zero, so while the actuators cross their gaps nothing but the output's friction
-/// holds gravity, and the output sags from 10° to about 3°, beyond the 5° following error
-/// limit. With `gravity_nm = 0` the same plant comes up; with a 50° limit it comes up and sits
-/// at 2.7°. Not the gains: it faults before a gain matters.
-const KNOWN_BRING_UP_FAULTS: &[(u64, &str)] =
-    &[(12, "bring-up: bring-up timed out: ramp-in ended in faulted (fault Some((10, FollowingError)))")];
+/// None. Seed 12 (2 drives, gravity 2.13 Nm, output stiction 0.57 Nm downwards) was here
+/// until the seating held the output (daemon/src/cycle/seat.rs, `Hold`): with the drives'
+/// torques summing to zero, nothing but the output's friction held gravity while the actuators
+/// crossed their gaps, and the output sagged from 10° to about 3°, past the 5° following error
+/// limit (`bring-up: bring-up timed out: ramp-in ended in faulted (fault Some((10,
+/// FollowingError)))`).
+const KNOWN_BRING_UP_FAULTS: &[(u64, &str)] = &[];
 
 /// What one plant did: `Err` says where it stopped.
 fn bring_up_and_move(seed: u64) -> Result<Vec<f64>, String> {

@@ -115,22 +115,38 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             && let Some(t) = self.seating_torques()
         {
             // Timed in cycles (the deadlines'), so that a replay sends the same torques.
-            self.seat.start(self.seat_time_ns(), t, self.schedule.period_ns());
+            let hold = self.seating_hold(&t);
+            self.seat.start(self.seat_time_ns(), t, self.schedule.period_ns(), hold, y);
             return;
         }
         self.transitions.drives_enabled();
     }
 
-    /// Each active drive's full seating torque: the preload's (kp·|eps|, the smallest of them),
-    /// at most half the smallest torque limit, opposed so that the output feels none. `None`
-    /// unless active drives have eps of both signs.
+    /// Each active drive's full seating torque: its preload's (kp·|eps_i|), balanced between
+    /// the drives of each sign, at most half its torque limit, opposed so that the output feels
+    /// none (`seat::torques`). `None` unless active drives have eps of both signs.
     fn seating_torques(&self) -> Option<[f64; MAX_DRIVES]> {
         let p = self.ctl.params();
         let active = self.supervisor.active();
-        let on = |i: usize| active[i] && p.eps_rad[i] != 0.0;
-        let eps = (0..self.n).filter(|&i| on(i)).map(|i| p.eps_rad[i].abs()).fold(f64::INFINITY, f64::min);
-        let limit = (0..self.n).filter(|&i| on(i)).map(|i| p.torque_limit_nm[i]).fold(f64::INFINITY, f64::min);
-        seat::torques(&p.eps_rad, &active, (p.kp_nm_per_rad * eps).min(0.5 * limit))
+        let mut half = [0.0; MAX_DRIVES];
+        for (h, l) in half.iter_mut().zip(&p.torque_limit_nm).take(self.n) {
+            *h = 0.5 * l;
+        }
+        seat::torques(&p.eps_rad, &active, p.kp_nm_per_rad, &half)
+    }
+
+    /// The loop that holds the output while seating: the law's own output loop as axis torque,
+    /// with as much torque as keeps every seated drive within its limit. The drives that push
+    /// the hold's way carry it at the holds, up to `|f_i| · (1 + H / F)` (`Seat::torque`), so
+    /// `H` may reach `F · min(limit_i / |f_i| - 1)`.
+    fn seating_hold(&self, torques: &[f64; MAX_DRIVES]) -> seat::Hold {
+        let p = self.ctl.params();
+        let pair = 0.5 * torques.iter().map(|t| t.abs()).sum::<f64>();
+        let room = (0..self.n)
+            .filter(|&i| torques[i] != 0.0)
+            .map(|i| p.torque_limit_nm[i] / torques[i].abs() - 1.0)
+            .fold(f64::INFINITY, f64::min);
+        seat::Hold::from_law(p, pair * room.max(0.0))
     }
 
     /// The seating's clock: this cycle's number in periods (not the wall clock, which a late
