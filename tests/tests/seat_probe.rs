@@ -47,7 +47,11 @@ fn probe(name: &str, text: &str, seed: Option<u64>) -> Probe {
         .iter()
         .filter(|e| e["kind"] == "seated")
         .map(|e| {
-            (e["node_id"].as_u64().unwrap_or(0), e["value"].as_f64().unwrap_or(f64::NAN), e["t_ns"].as_u64().unwrap_or(0))
+            (
+                e["node_id"].as_u64().unwrap_or(0),
+                e["value"].as_f64().unwrap_or(f64::NAN),
+                e["t_ns"].as_u64().unwrap_or(0),
+            )
         })
         .collect();
     let t_seated = seated.first().map_or(u64::MAX, |s| s.2);
@@ -71,8 +75,9 @@ fn probe(name: &str, text: &str, seed: Option<u64>) -> Probe {
     }
     let last = last.expect("cycles");
     let drives = last["drives"].as_array().expect("drives");
-    let ref_err_deg =
-        (0..n).map(|i| drives[i]["position_rad"].as_f64().unwrap_or(f64::NAN).to_degrees() - truex[i].to_degrees()).collect();
+    let ref_err_deg = (0..n)
+        .map(|i| drives[i]["position_rad"].as_f64().unwrap_or(f64::NAN).to_degrees() - truex[i].to_degrees())
+        .collect();
     let mut b_err_deg = vec![f64::NAN; n];
     for (node, b, _) in &seated {
         let i = cfg.axis.drives.iter().position(|d| u64::from(d.node_id) == *node).expect("node");
@@ -181,10 +186,8 @@ fn dump() {
         }
         let d = c["drives"].as_array().expect("drives");
         let tq: Vec<String> = d.iter().map(|d| format!("{:+.3}", d["torque_cmd_nm"].as_f64().unwrap_or(0.0))).collect();
-        let pos: Vec<String> = d
-            .iter()
-            .map(|d| format!("{:+.4}", d["position_rad"].as_f64().unwrap_or(0.0).to_degrees()))
-            .collect();
+        let pos: Vec<String> =
+            d.iter().map(|d| format!("{:+.4}", d["position_rad"].as_f64().unwrap_or(0.0).to_degrees())).collect();
         eprintln!(
             "{} y {:.4} tq {} pos {}",
             c["cycle"],

@@ -65,8 +65,7 @@ pub struct Hold {
 
 impl Hold {
     /// No loop: the torques sum to zero (and the output's friction alone holds it).
-    pub const OFF: Hold =
-        Hold {
+    pub const OFF: Hold = Hold {
         kp_nm_per_rad: 0.0,
         ki_nm_per_rad_s: 0.0,
         kd_nms_per_rad: 0.0,
