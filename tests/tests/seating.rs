@@ -27,7 +27,9 @@ fn seat_on(seed: u64, with_hold: bool) -> (f64, Vec<f64>) {
     }
     let mut active = [false; MAX_DRIVES];
     active[..n].fill(true);
-    let t = seat::torques(&p.eps_rad, &active, p.kp_nm_per_rad, &half).expect("eps of both signs");
+    let Some(t) = seat::torques(&p.eps_rad, &active, p.kp_nm_per_rad, &half) else {
+        panic!("seed {seed}: eps of one sign only")
+    };
     // As the runner: as much hold as keeps every drive within its limit.
     let pair = 0.5 * t.iter().map(|t| t.abs()).sum::<f64>();
     let room = (0..n).map(|i| p.torque_limit_nm[i] / t[i].abs() - 1.0).fold(f64::INFINITY, f64::min);
