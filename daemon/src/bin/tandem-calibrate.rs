@@ -223,6 +223,9 @@ enum Cmd {
         grid: String,
         #[arg(long, default_value_t = 10)]
         repeats: usize,
+        /// The calibration's eps candidates, as multiples of the tuned eps.
+        #[arg(long, value_delimiter = ',', default_value = "0.7,0.85,1,1.2,1.4")]
+        eps_scales: Vec<f64>,
         /// Where results.md is (its tuning section is replaced).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -551,7 +554,7 @@ fn main() -> Result<()> {
             CalibrationFile::tuning_only(&cfg, t).map_err(|e| anyhow!(e))?.save(&out).map_err(|e| anyhow!(e))?;
             eprintln!("wrote {}", out.display());
         }
-        Cmd::Suite { family, plants, default_plant, targets, grid, repeats, out, jobs } => {
+        Cmd::Suite { family, plants, default_plant, targets, grid, repeats, eps_scales, out, jobs } => {
             let mut cfgs = Vec::new();
             if default_plant {
                 cfgs.push(load_config(&None)?);
@@ -574,6 +577,7 @@ fn main() -> Result<()> {
                 // points' noise and can ring out of range at the ends.
                 fit: FitParams { n_knots: (JobParams::grid_deg(a, b, c).len() / 3).max(4), ..FitParams::default() },
                 threads: jobs,
+                eps_scales,
             };
             let cancel = AtomicBool::new(false);
             let t_all = Instant::now();

@@ -27,6 +27,8 @@ pub struct SuiteParams {
     pub job: JobParams,
     pub fit: FitParams,
     pub threads: usize,
+    /// The calibration's eps candidates as multiples of the tuned eps.
+    pub eps_scales: Vec<f64>,
 }
 
 /// One plant's results.
@@ -99,7 +101,10 @@ pub fn run_plant(
 
     say("calibrating with the tuned gains");
     let eps_mag = tuning.eps_deg.iter().fold(0.0f64, |m, e| m.max(e.abs()));
-    let job = JobParams { eps: EpsSearch::around_deg(eps_mag), ..p.job.clone() };
+    let job = JobParams {
+        eps: EpsSearch::Candidates(p.eps_scales.iter().map(|k| (k * eps_mag).to_radians()).collect()),
+        ..p.job.clone()
+    };
     let t0 = Instant::now();
     let results = bench::calibrate(&tuned, &job, p.seed, p.threads, cancel, progress)?;
     let calibrate_wall_s = t0.elapsed().as_secs_f64();
