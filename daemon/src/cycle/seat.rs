@@ -83,11 +83,17 @@ impl Hold {
     /// (without it an actuator crossing its gap hits the flank fast enough for the output loop
     /// to ring: 3 drives of config/sim-3drives.toml faulted). The velocity filter is the law's.
     /// At most `limit_nm`.
+    /// The loop works on the error beyond a dead band ([`HOLD_DEADBAND_RAD`]) and has no
+    /// integral: its proportional part holds the heaviest plants of the family, and an integral
+    /// (winding up against stiction at hold B, so the two holds' torques differ) biased
+    /// config/sim-3drives.toml's references: its tandem-law sd after calibration went from 2.8
+    /// to 3.4 counts always engaged, and to 2.6 (more than twice the default plant's) with the
+    /// dead band.
     pub fn from_law(p: &ControlParams, limit_nm: f64) -> Self {
         let axis = 2.0 * p.kp_nm_per_rad;
         let h = Hold {
             kp_nm_per_rad: axis * p.delta_kp,
-            ki_nm_per_rad_s: axis * p.alpha_per_s,
+            ki_nm_per_rad_s: 0.0,
             kd_nms_per_rad: axis * p.delta_kd_s,
             kd_actuator_nms_per_rad: p.kd_nms_per_rad,
             velocity_filter_hz: p.velocity_filter_hz,
@@ -153,7 +159,20 @@ struct Holding {
     actuator_velocity_rad_s: [f64; MAX_DRIVES],
     /// Whether `last_reading_rad` holds a reading yet.
     primed: bool,
+    /// How far the loop is engaged, 0..=1 (see [`HOLD_DEADBAND_RAD`]).
+    engaged: f64,
 }
+
+/// The hold loop leaves the output alone while it stays this close to where seating found it,
+/// and is fully on from twice as far: on a plant whose output's own friction holds it (every
+/// committed config) seating is what it was before the loop existed, the torques summing to
+/// zero. The loop always on (its proportional part and the actuators' damping) shifted
+/// config/sim-3drives.toml's references enough to raise its tandem-law sd after calibration
+/// from 2.8 to 3.2-3.4 counts (3.15 with a 0.25 deg dead band; within 2x of the default plant,
+/// tests/tests/calibration.rs, from 0.4 deg); plant 12 of the family (1.6 N m of gravity
+/// beyond the output's stiction, 5 deg without the loop) strays 0.7 deg with it, plant 10 (soft
+/// meshes, 2.1 N m) 1.1 deg, a fifth of the 5 deg following-error limit.
+pub const HOLD_DEADBAND_RAD: f64 = 0.4 * std::f64::consts::PI / 180.0;
 
 /// The seating of one enable.
 #[derive(Debug, Clone, Copy)]
@@ -293,7 +312,8 @@ impl Seat {
         }
         let h = &self.holding;
         let share = (h.torque_nm + full.signum() * rho * h.torque_nm.abs()) * full.abs() / (2.0 * self.pair_nm);
-        let damping = self.hold.kd_actuator_nms_per_rad * h.actuator_velocity_rad_s.get(i).copied().unwrap_or(0.0);
+        let damping =
+            h.engaged * self.hold.kd_actuator_nms_per_rad * h.actuator_velocity_rad_s.get(i).copied().unwrap_or(0.0);
         full * rho + share - damping
     }
 
@@ -304,7 +324,10 @@ impl Seat {
             *h = Holding { at_rad: h.at_rad, ..Holding::default() };
             return;
         }
-        let e = h.at_rad - output_rad;
+        let e_raw = h.at_rad - output_rad;
+        // Soft dead band: nothing within it, the error beyond it, fully engaged from twice it.
+        h.engaged = ((e_raw.abs() - HOLD_DEADBAND_RAD) / HOLD_DEADBAND_RAD).clamp(0.0, 1.0);
+        let e = e_raw.signum() * (e_raw.abs() - HOLD_DEADBAND_RAD).max(0.0);
         if k.velocity_filter_hz > 0.0 {
             let tau = 1.0 / (2.0 * std::f64::consts::PI * k.velocity_filter_hz);
             let a = dt / (tau + dt);
@@ -321,7 +344,7 @@ impl Seat {
         h.last_rad = output_rad;
         let lim = k.limit_nm;
         h.integral_nm = (h.integral_nm + k.ki_nm_per_rad_s * e * dt).clamp(-lim, lim);
-        let u = k.kp_nm_per_rad * e + h.integral_nm - k.kd_nms_per_rad * h.velocity_rad_s;
+        let u = k.kp_nm_per_rad * e + h.integral_nm - h.engaged * k.kd_nms_per_rad * h.velocity_rad_s;
         h.torque_nm = if u.is_finite() { u.clamp(-lim, lim) } else { 0.0 };
     }
 
@@ -494,8 +517,8 @@ mod tests {
         let mut seat = Seat::default();
         seat.start(0, t, MS, hold, 0.0);
         let r = [0.0; MAX_DRIVES];
-        // The output 0.01 rad low: the loop asks 1 N m up.
-        let y = -0.01;
+        // The output 0.01 rad beyond the dead band, low: the loop asks 1 N m up.
+        let y = -0.01 - HOLD_DEADBAND_RAD;
         let sum = |s: &Seat, now: u64| s.torque(0, now) + s.torque(1, now);
         let mut now = 0;
         while now < RAMP_NS + HOLD_NS {
@@ -525,7 +548,7 @@ mod tests {
         let p = crate::config::Config::embedded().expect("config").control;
         let h = Hold::from_law(&p, 4.0);
         assert_eq!(h.kp_nm_per_rad, 2.0 * p.kp_nm_per_rad * p.delta_kp);
-        assert_eq!(h.ki_nm_per_rad_s, 2.0 * p.kp_nm_per_rad * p.alpha_per_s);
+        assert_eq!(h.ki_nm_per_rad_s, 0.0, "no integral (see from_law)");
         assert_eq!(h.kd_nms_per_rad, 2.0 * p.kp_nm_per_rad * p.delta_kd_s);
         assert_eq!(h.kd_actuator_nms_per_rad, p.kd_nms_per_rad);
         assert_eq!(h.limit_nm, 4.0);
