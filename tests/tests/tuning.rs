@@ -75,6 +75,17 @@ fn report() {
             println!("{}", line(&format!("{name} untuned"), &cfg, &evaluate(&cfg, targets, 1)));
         }
         println!("{}", line(&format!("{name} tuned"), &t, &evaluate(&t, targets, 1)));
+        if std::env::var("TUNING_IDENTIFIED").is_ok() {
+            use tandem_daemon::calibration::identify::{Plan, sim};
+            match sim::identify(&cfg, &Plan::default(), 1, &mut |_| {}) {
+                Ok(run) => {
+                    let ti = ok(gains::apply(&cfg, &gains::tune(&run.model, &cfg)), name);
+                    let what = format!("{name} identified ({:.0} s stepped)", run.stepped_s);
+                    println!("{}", line(&what, &ti, &evaluate(&ti, targets, 1)));
+                }
+                Err(e) => println!("{name} identification: {e}"),
+            }
+        }
         if std::env::var("TUNING_SINGLE").is_ok() {
             let single =
                 ok(bench::variant(&t, &bench::Law { mode: Some(Mode::Single), ..bench::Law::default() }), name);
