@@ -80,6 +80,10 @@ fn report() {
             match sim::identify(&cfg, &Plan::default(), 1, &mut |_| {}) {
                 Ok(run) => {
                     let ti = ok(gains::apply(&cfg, &gains::tune(&run.model, &cfg)), name);
+                    if let Ok(dir) = std::env::var("TUNING_WRITE") {
+                        let file = format!("{dir}/{}-identified.toml", name.replace(['/', ':'], "_"));
+                        ok(std::fs::write(&file, &ti.text), &file);
+                    }
                     let what = format!("{name} identified ({:.0} s stepped)", run.stepped_s);
                     println!("{}", line(&what, &ti, &evaluate(&ti, targets, 1)));
                 }

@@ -51,6 +51,9 @@ const FRICTION_FF_SHARE: f64 = 0.5;
 /// reach it). Twice that ran the default plant to a p95 of 158 ms instead of 100.
 const BREAKAWAY_RAMP_PER_S: f64 = 5.0;
 
+/// The largest share of the breakaway torque given back at a breakaway.
+const MAX_GIVE_BACK: f64 = 0.5;
+
 /// Damping ratio of the actuator loops (config/sim.toml's kd 1.5 on kp 150 on the default
 /// plant).
 const ACTUATOR_DAMPING: f64 = 0.52;
@@ -121,7 +124,11 @@ pub fn tune(model: &PlantModel, cfg: &Config) -> Tuned {
     // The config's kp and kd are ceilings: the actuator encoders' step (not identified) turns
     // every count into a velocity spike that kd multiplies, and their dead zone into a
     // reference error that kp does; a heavier axis does not make them quieter.
-    let kp = (j_share * w_a * w_a).min(cfg.control.kp_nm_per_rad);
+    //
+    // Nor below a quarter of the config's: an identified inertia that far under what the
+    // config was set up for is more likely a failed experiment than the plant (one came out
+    // at 2 % of the truth), and a loop that soft cannot follow the profile.
+    let kp = (j_share * w_a * w_a).clamp(0.25 * cfg.control.kp_nm_per_rad, cfg.control.kp_nm_per_rad);
     let kd = (2.0 * ACTUATOR_DAMPING * (kp * j_share).sqrt()).min(cfg.control.kd_nms_per_rad);
     t.notes.push(format!(
         "axis inertia {j:.4} kg m^2 (output {j_out:.4}), mesh mode {w_r:.0} rad/s: actuator loops at {w_a:.0} rad/s, \
@@ -200,7 +207,9 @@ pub fn tune(model: &PlantModel, cfg: &Config) -> Tuned {
     set("gravity_ff_nm", gravity);
     set("friction_ff_pos_nm", FRICTION_FF_SHARE * fc_pos);
     set("friction_ff_neg_nm", FRICTION_FF_SHARE * fc_neg);
-    set("breakaway_give_back", if fs_axis > 0.0 { (excess / fs_axis).clamp(0.0, 1.0) } else { 0.0 });
+    // At most half: breakaway at twice the Coulomb level is beyond any plant measured here (the
+    // family draws at most 1.3 times), and giving all of it back would stall every slip.
+    set("breakaway_give_back", if fs_axis > 0.0 { (excess / fs_axis).clamp(0.0, MAX_GIVE_BACK) } else { 0.0 });
     set("integral_band_counts", 1.0);
     set("breakaway_ramp_nm_per_s", BREAKAWAY_RAMP_PER_S * fs_axis);
     t.notes.push(format!(
