@@ -223,6 +223,9 @@ enum Cmd {
         grid: String,
         #[arg(long, default_value_t = 10)]
         repeats: usize,
+        /// The calibration's eps candidates, as multiples of the tuned eps.
+        #[arg(long, value_delimiter = ',', default_value = "0.7,0.85,1,1.2,1.4")]
+        eps_scales: Vec<f64>,
         /// Where results.md is (its tuning section is replaced).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -551,7 +554,7 @@ fn main() -> Result<()> {
             CalibrationFile::tuning_only(&cfg, t).map_err(|e| anyhow!(e))?.save(&out).map_err(|e| anyhow!(e))?;
             eprintln!("wrote {}", out.display());
         }
-        Cmd::Suite { family, plants, default_plant, targets, grid, repeats, out, jobs } => {
+        Cmd::Suite { family, plants, default_plant, targets, grid, repeats, eps_scales, out, jobs } => {
             let mut cfgs = Vec::new();
             if default_plant {
                 cfgs.push(load_config(&None)?);
@@ -570,8 +573,11 @@ fn main() -> Result<()> {
                 seed: 1,
                 window: Window::default(),
                 job: JobParams { grid_rad: JobParams::grid_deg(a, b, c), repeats, ..JobParams::modest() },
-                fit: FitParams::default(),
+                // A third as many knots as points (the paper's 60 per 171): more interpolate the
+                // points' noise and can ring out of range at the ends.
+                fit: FitParams { n_knots: (JobParams::grid_deg(a, b, c).len() / 3).max(4), ..FitParams::default() },
                 threads: jobs,
+                eps_scales,
             };
             let cancel = AtomicBool::new(false);
             let t_all = Instant::now();
@@ -589,17 +595,7 @@ fn main() -> Result<()> {
                         continue;
                     }
                 };
-                let cd = cfg.output_count_rad().to_degrees();
-                eprintln!(
-                    "  untuned sd {:.2} p95 {:.0} ms | single {:.1} | no table sd {:.2} p95 {:.0} ms | table sd {:.2} p95 {:.0} ms",
-                    r.untuned.sd_deg / cd,
-                    r.untuned.settle_p95_s * 1e3,
-                    r.single.sd_deg / cd,
-                    r.no_table.sd_deg / cd,
-                    r.no_table.settle_p95_s * 1e3,
-                    r.with_table.sd_deg / cd,
-                    r.with_table.settle_p95_s * 1e3
-                );
+                eprintln!("  {}", suite::summary_line(&r, cfg.output_count_rad().to_degrees()));
                 results.push(r);
             }
             let base = cfgs.first().ok_or_else(|| anyhow!("no plants"))?;
