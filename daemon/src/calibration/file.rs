@@ -611,27 +611,9 @@ fn check_tuning(t: &TuningRecord, n_drives: usize) -> Result<(), String> {
 /// made with it carries the gains that ran.
 pub fn apply_tuning(cfg: &Config, t: &TuningRecord) -> Result<Config, String> {
     check_tuning(t, cfg.axis.drives.len())?;
-    let mut doc: toml::Table = toml::from_str(&cfg.text).map_err(|e| format!("{}: {}", cfg.source, e.message()))?;
-    let control = doc
-        .entry("control")
-        .or_insert_with(|| toml::Value::Table(toml::Table::new()))
-        .as_table_mut()
-        .ok_or_else(|| format!("{}: [control] is not a table", cfg.source))?;
-    for (k, v) in &t.control {
-        control.insert(k.clone(), toml::Value::Float(*v));
-    }
-    let drives = doc
-        .get_mut("axis")
-        .and_then(|a| a.get_mut("drives"))
-        .and_then(|d| d.as_array_mut())
-        .ok_or_else(|| format!("{}: no [[axis.drives]]", cfg.source))?;
-    for (d, e) in drives.iter_mut().zip(&t.eps_deg) {
-        if let Some(d) = d.as_table_mut() {
-            d.insert("eps_deg".into(), toml::Value::Float(*e));
-        }
-    }
-    let text = toml::to_string(&doc).map_err(|e| format!("{}: {e}", cfg.source))?;
-    Config::from_toml(&cfg.source, &text).map_err(|e| format!("the tuning does not fit the config: {}", e.0))
+    let tuned =
+        crate::tuning::gains::Tuned { control: t.control.clone(), eps_deg: t.eps_deg.clone(), notes: Vec::new() };
+    crate::tuning::gains::apply(cfg, &tuned).map_err(|e| format!("the tuning does not fit the config: {e}"))
 }
 
 /// The config with the tuning of the calibration file it names in force (itself when the file
