@@ -235,6 +235,13 @@ fn the_calibration_path_neither_allocates_nor_frees_on_the_control_thread() {
     // 3. A file loaded over it: the job's table is handed back to be freed elsewhere.
     cal.load(&dir.join("cal.toml"), Some("mlp")).unwrap();
     run_until(&mut r, &mut control, &|s| s["in_force"]["origin"] == "load");
+    // 4. A tuning alone: the identification experiments run on the control thread (their
+    //    storage allocated by the API thread), the worker estimates, tunes and writes, the
+    //    tuning-only table comes in with its gains.
+    let tune_only = Spec { tune: Tune::Only, ..spec("tuned.toml", 2, EpsSearch::Candidates(vec![1f64.to_radians()])) };
+    cal.start(tune_only, st_out.read()).unwrap();
+    run_until(&mut r, &mut control, &|s| s["in_force"]["job"] == 3 || s["state"] == "failed");
+    assert_eq!(cal.status()["state"], "done", "{:?}", cal.status());
     assert_eq!(r.axis_state(), AxisState::Enabled);
     assert_eq!(r.controller().mode(), Mode::PreloadBias, "the configured mode is back");
     assert!(r.calibration().is_some());
