@@ -40,7 +40,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use nalgebra::{DMatrix, DVector};
 
-use crate::control::MAX_DRIVES;
+use crate::control::{ControlParams, MAX_DRIVES};
 use crate::cycle::clock::Clock;
 use crate::cycle::experiment::{Action, Band, Experiment, Observation, Watch};
 use crate::cycle::runner::{CoSim, Runner};
@@ -182,11 +182,44 @@ fn dir_index(dir: f64) -> usize {
 impl GapShuttle {
     /// Drive `drive` (preload side `side`), with encoder counts of `count_rad`, torque limit
     /// `limit_nm`, the output kept within `band_half_rad` of where it starts, and room for
-    /// `capacity` samples.
+    /// `capacity` samples. Allocates: before the experiments (see [`GapShuttle::reset`]).
     pub fn new(drive: usize, side: f64, count_rad: f64, limit_nm: f64, band_half_rad: f64, capacity: usize) -> Self {
+        let mut s = Self {
+            drive,
+            side: 1.0,
+            count_rad: 1e-9,
+            plan: [(Push::Ramp, 1.0); SHUTTLE_TRAVERSES],
+            k: 0,
+            phase: Shuttle::Unload,
+            cycles: 0,
+            start_nm: f64::NAN,
+            torque_nm: 0.0,
+            reference_rad: 0.0,
+            breakaway_nm: [f64::NAN; 2],
+            rel: [0.0; CONTACT_CYCLES + 1],
+            ramp_nm_per_cycle: 0.0,
+            max_nm: 0.0,
+            max_travel_rad: 6f64.to_radians(),
+            band_half_rad,
+            band: None,
+            hold_nm: [0.0; MAX_DRIVES],
+            others_from_nm: [f64::NAN; MAX_DRIVES],
+            out: [0.0; 4],
+            min_travel_rad: 0.0,
+            trace: Trace::with_capacity(capacity),
+            flights: Vec::with_capacity(SHUTTLE_TRAVERSES),
+        };
+        s.reset(drive, side, count_rad, limit_nm, band_half_rad);
+        s
+    }
+
+    /// Start afresh on drive `drive` (as [`GapShuttle::new`]), in the storage it has: its
+    /// trace and flights are emptied, never reallocated, so this runs on the control thread.
+    /// The hold and the minimum travel go back to none.
+    pub fn reset(&mut self, drive: usize, side: f64, count_rad: f64, limit_nm: f64, band_half_rad: f64) {
         let s = if side < 0.0 { -1.0 } else { 1.0 };
         // Steps not far above the breakaway: slow flights, many samples of a coarse encoder.
-        let plan = [
+        self.plan = [
             (Push::Ramp, -s),
             (Push::Ramp, s),
             (Push::Step(1.0), -s),
@@ -198,44 +231,51 @@ impl GapShuttle {
             (Push::Step(1.4), -s),
             (Push::Step(1.4), s),
         ];
-        Self {
-            drive,
-            side: s,
-            count_rad: count_rad.max(1e-9),
-            plan,
-            k: 0,
-            phase: Shuttle::Unload,
-            cycles: 0,
-            start_nm: f64::NAN,
-            torque_nm: 0.0,
-            reference_rad: 0.0,
-            breakaway_nm: [f64::NAN; 2],
-            rel: [0.0; CONTACT_CYCLES + 1],
-            // 40 % of the limit in 400 cycles: slow against the breakaway, quick enough.
-            ramp_nm_per_cycle: 0.001 * limit_nm,
-            max_nm: 0.4 * limit_nm,
-            max_travel_rad: 6f64.to_radians(),
-            band_half_rad,
-            band: None,
-            hold_nm: [0.0; MAX_DRIVES],
-            others_from_nm: [f64::NAN; MAX_DRIVES],
-            out: [0.0; 4],
-            min_travel_rad: 0.0,
-            trace: Trace::with_capacity(capacity),
-            flights: Vec::with_capacity(SHUTTLE_TRAVERSES),
-        }
+        self.drive = drive;
+        self.side = s;
+        self.count_rad = count_rad.max(1e-9);
+        self.k = 0;
+        self.phase = Shuttle::Unload;
+        self.cycles = 0;
+        self.start_nm = f64::NAN;
+        self.torque_nm = 0.0;
+        self.reference_rad = 0.0;
+        self.breakaway_nm = [f64::NAN; 2];
+        self.rel = [0.0; CONTACT_CYCLES + 1];
+        // 40 % of the limit in 400 cycles: slow against the breakaway, quick enough.
+        self.ramp_nm_per_cycle = 0.001 * limit_nm;
+        self.max_nm = 0.4 * limit_nm;
+        self.max_travel_rad = 6f64.to_radians();
+        self.band_half_rad = band_half_rad;
+        self.band = None;
+        self.hold_nm = [0.0; MAX_DRIVES];
+        self.others_from_nm = [f64::NAN; MAX_DRIVES];
+        self.out = [0.0; 4];
+        self.min_travel_rad = 0.0;
+        self.trace.samples.clear();
+        self.flights.clear();
     }
 
     /// The output moving counts as the far flank only after `rad` of travel.
     pub fn with_min_travel(mut self, rad: f64) -> Self {
-        self.min_travel_rad = if rad.is_finite() { rad.max(0.0) } else { 0.0 };
+        self.set_min_travel(rad);
         self
+    }
+
+    /// As [`GapShuttle::with_min_travel`], in place.
+    pub fn set_min_travel(&mut self, rad: f64) {
+        self.min_travel_rad = if rad.is_finite() { rad.max(0.0) } else { 0.0 };
     }
 
     /// The other drives apply `hold_nm` while this one shuttles (its own entry is ignored).
     pub fn with_hold(mut self, hold_nm: [f64; MAX_DRIVES]) -> Self {
-        self.hold_nm = hold_nm;
+        self.set_hold(hold_nm);
         self
+    }
+
+    /// As [`GapShuttle::with_hold`], in place.
+    pub fn set_hold(&mut self, hold_nm: [f64; MAX_DRIVES]) {
+        self.hold_nm = hold_nm;
     }
 
     pub fn done(&self) -> bool {
@@ -297,7 +337,9 @@ impl Experiment for GapShuttle {
                     self.reference_rad = r;
                     self.phase = Shuttle::Push;
                     self.cycles = 0;
-                    self.flights.push(Flight { dir, ramp: push == Push::Ramp, push_start: idx, ..Flight::default() });
+                    if self.flights.len() < self.flights.capacity() {
+                        self.flights.push(Flight { dir, ramp: push == Push::Ramp, push_start: idx, ..Flight::default() });
+                    }
                 }
             }
             Shuttle::Push => {
@@ -398,25 +440,46 @@ pub struct AxisPush {
 }
 
 impl AxisPush {
+    /// Direction `dir`, `n` drives, each adding up to half of `limit_nm`, room for `capacity`
+    /// samples. Allocates: before the experiments (see [`AxisPush::reset`]).
     pub fn new(dir: f64, n: usize, limit_nm: f64, capacity: usize) -> Self {
-        let n = n.clamp(1, MAX_DRIVES);
-        Self {
-            dir: if dir < 0.0 { -1.0 } else { 1.0 },
-            n,
+        let mut p = Self {
+            dir: 1.0,
+            n: 1,
             phase: AxisPhase::Wait,
             cycles: 0,
             start_nm: [0.0; MAX_DRIVES],
             start_rad: 0.0,
-            // Per drive: 0.1 % of its limit a cycle.
-            rate_nm_per_cycle: 0.001 * limit_nm,
-            max_added_nm: 0.5 * limit_nm,
+            rate_nm_per_cycle: 0.0,
+            max_added_nm: 0.0,
             threshold_rad: 0.1f64.to_radians(),
             band: None,
             band_half_rad: 1f64.to_radians(),
             ramp_start: 0,
             moved: None,
             trace: Trace::with_capacity(capacity),
-        }
+        };
+        p.reset(dir, n, limit_nm);
+        p
+    }
+
+    /// Start afresh (as [`AxisPush::new`]) in the storage it has: allocation-free.
+    pub fn reset(&mut self, dir: f64, n: usize, limit_nm: f64) {
+        self.dir = if dir < 0.0 { -1.0 } else { 1.0 };
+        self.n = n.clamp(1, MAX_DRIVES);
+        self.phase = AxisPhase::Wait;
+        self.cycles = 0;
+        self.start_nm = [0.0; MAX_DRIVES];
+        self.start_rad = 0.0;
+        // Per drive: 0.1 % of its limit a cycle.
+        self.rate_nm_per_cycle = 0.001 * limit_nm;
+        self.max_added_nm = 0.5 * limit_nm;
+        self.threshold_rad = 0.1f64.to_radians();
+        self.band = None;
+        self.band_half_rad = 1f64.to_radians();
+        self.ramp_start = 0;
+        self.moved = None;
+        self.trace.samples.clear();
     }
 
     pub fn done(&self) -> bool {
@@ -515,13 +578,23 @@ pub struct Sweep {
 #[derive(Debug, Clone, Default)]
 pub struct Repeat {
     pub position_rad: f64,
+    /// One per drive, in drive order (allocated by [`Recorded::prepare`], run in
+    /// [`Stage::Shuttles`]).
     pub shuttles: Vec<GapShuttle>,
+    /// The axis breakaway, up then down.
     pub pushes: Vec<AxisPush>,
     pub sweeps: Vec<Sweep>,
     pub sweep_trace: Trace,
+    /// Gravity at cos 1, from this repeat's sweeps ([`between_stages`]): who holds it while a
+    /// drive shuttles.
+    pub gravity_nm: f64,
+    /// Half the backlash each drive showed in the sweeps ([`between_stages`]): the travel
+    /// before the output moving counts as its far flank.
+    pub gap_rad: [f64; MAX_DRIVES],
 }
 
-/// What [`record`] gathered.
+/// What [`record`] gathered: storage allocated before the experiments ([`Recorded::prepare`]),
+/// filled by [`run_stage`] without allocating.
 #[derive(Debug, Clone, Default)]
 pub struct Recorded {
     pub n: usize,
@@ -532,9 +605,56 @@ pub struct Recorded {
     pub repeats: Vec<Repeat>,
     /// Cycles the experiments ran (times the period: their duration on the axis).
     pub cycles: u64,
+    /// Where the output was and the mode the axis had when the sweeps started: where
+    /// [`Stage::Shuttles`] leaves it.
+    pub home_rad: f64,
+    pub start_mode: Mode,
 }
 
-/// Why identification stopped.
+/// The two halves of the experiments, run on the control thread with the fits that the second
+/// needs from the first ([`between_stages`]) run elsewhere in between.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Stage {
+    /// Every repeat's sweeps: the axis ends in `preload`, at rest.
+    #[default]
+    Sweeps,
+    /// Every repeat's gap shuttles and axis breakaways, then the move home and the mode back.
+    Shuttles,
+}
+
+impl Stage {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Sweeps => "sweeps",
+            Self::Shuttles => "gap shuttles and breakaways",
+        }
+    }
+}
+
+/// Where the experiments are: plain numbers and static text, published from the control
+/// thread (formatted, if at all, by whoever reads it).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Progress {
+    /// 1-based.
+    pub repeat: usize,
+    pub repeats: usize,
+    pub what: &'static str,
+    /// Where it happens (NaN: along the range).
+    pub position_rad: f64,
+}
+
+impl std::fmt::Display for Progress {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "repeat {}/{}: {}", self.repeat, self.repeats, self.what)?;
+        if self.position_rad.is_finite() {
+            write!(f, " at {:.1} deg", self.position_rad.to_degrees())?;
+        }
+        Ok(())
+    }
+}
+
+/// Why identification stopped. Every variant the control thread makes holds no heap memory;
+/// `Invalid` is made only off it.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum IdentifyError {
     #[error("identification cancelled")]
@@ -543,8 +663,66 @@ pub enum IdentifyError {
     NotEnabled(&'static str, &'static str),
     #[error("the axis refused the move to {0:.3} deg")]
     Refused(f64),
+    #[error("the axis did not switch to {0}")]
+    ModeNotReached(&'static str),
+    #[error("cannot identify this axis: {0}")]
+    Unfit(&'static str),
     #[error("cannot identify this axis: {0}")]
     Invalid(String),
+}
+
+/// The usable stretch of the range: the limits less the plan's margin.
+fn usable_range(plan: &Plan, p: &ControlParams) -> (f64, f64) {
+    (p.position_min_rad + plan.margin_rad, p.position_max_rad - plan.margin_rad)
+}
+
+/// Samples of one repeat's sweeps, with cycles of `period_s`, over `lo..hi`.
+fn sweep_capacity(plan: &Plan, lo: f64, hi: f64, period_s: f64) -> usize {
+    let per_s = (1.0 / period_s).ceil() as usize;
+    let sweep_len = ((hi - lo - 4f64.to_radians()).max(0.0) / plan.slow_rad_s * 1.3 + 2.0) as usize * per_s;
+    sweep_len * 8
+}
+
+fn cycles_per_s(period_s: f64) -> usize {
+    (1.0 / period_s).ceil() as usize
+}
+
+impl Recorded {
+    /// The storage `plan` fills on an axis of these parameters and this period: every
+    /// repeat's traces, shuttles and breakaways, at their full capacity. Allocates: call it
+    /// off the control thread, before [`run_stage`].
+    pub fn prepare(plan: &Plan, p: &ControlParams, period_ns: u64) -> Self {
+        let n = p.n_drives.min(MAX_DRIVES);
+        let period_s = period_ns.max(1) as f64 * 1e-9;
+        let (lo, hi) = usable_range(plan, p);
+        let per_s = cycles_per_s(period_s);
+        let sweep_cap = if lo.is_finite() && hi.is_finite() { sweep_capacity(plan, lo, hi, period_s) } else { 0 };
+        let following = 4f64.to_radians();
+        let repeats = (0..plan.repeats)
+            .map(|_| Repeat {
+                position_rad: f64::NAN,
+                shuttles: (0..n)
+                    .map(|i| GapShuttle::new(i, p.eps_rad[i], 1e-9, p.torque_limit_nm[i], following, 12 * per_s))
+                    .collect(),
+                // Built in place: a clone of a trace would not keep its capacity.
+                pushes: [1.0, -1.0].into_iter().map(|d| AxisPush::new(d, n, p.torque_limit_nm[0], 4 * per_s)).collect(),
+                sweeps: Vec::with_capacity(10),
+                sweep_trace: Trace::with_capacity(sweep_cap),
+                gravity_nm: 0.0,
+                gap_rad: [0.0; MAX_DRIVES],
+            })
+            .collect();
+        Self {
+            n,
+            period_s,
+            sides: [0.0; MAX_DRIVES],
+            count_rad: [0.0; MAX_DRIVES],
+            repeats,
+            cycles: 0,
+            home_rad: f64::NAN,
+            start_mode: p.mode,
+        }
+    }
 }
 
 struct Driver<'a, B: CanBus, C: Clock, S: CoSim> {
@@ -617,7 +795,9 @@ impl<B: CanBus, C: Clock, S: CoSim> Driver<'_, B, C, S> {
             }
         }
         let end = rep.sweep_trace.samples.len();
-        rep.sweeps.push(Sweep { mode, velocity_rad_s: v * (target - here).signum(), eps_scale, start, end });
+        if rep.sweeps.len() < rep.sweeps.capacity() {
+            rep.sweeps.push(Sweep { mode, velocity_rad_s: v * (target - here).signum(), eps_scale, start, end });
+        }
         Ok(())
     }
 
@@ -625,91 +805,171 @@ impl<B: CanBus, C: Clock, S: CoSim> Driver<'_, B, C, S> {
         self.runner.command(Command::SetMode(mode));
         self.idle(800, "a mode change")?;
         if self.runner.controller().mode() != mode {
-            return Err(IdentifyError::Invalid(format!("the axis did not switch to {}", mode.name())));
+            return Err(IdentifyError::ModeNotReached(mode.name()));
         }
         Ok(())
     }
 }
 
-/// Run `plan` on `runner` (brought up and enabled). The storage is allocated before each
-/// repeat starts; the cycles themselves allocate nothing. The axis ends in the mode it had, at
-/// the position it started from.
+/// Run `plan` on `runner` (brought up and enabled), the whole of it: the storage
+/// ([`Recorded::prepare`]), [`Stage::Sweeps`], the fits between ([`between_stages`]) and
+/// [`Stage::Shuttles`], one after the other on this thread (the stepped driver; the daemon runs
+/// the same stages, with the storage and the fits on other threads). The axis ends in the mode
+/// it had, at the position it started from.
 pub fn record<B: CanBus, C: Clock, S: CoSim>(
     runner: &mut Runner<B, C, S>,
     plan: &Plan,
     cancel: &AtomicBool,
-    progress: &mut dyn FnMut(&str),
+    progress: &mut dyn FnMut(Progress),
 ) -> Result<Recorded, IdentifyError> {
-    let p = *runner.controller().params();
+    let mut rec = Recorded::prepare(plan, runner.controller().params(), runner.period_ns());
+    run_stage(runner, Stage::Sweeps, plan, &mut rec, cancel, progress)?;
+    between_stages(&mut rec);
+    run_stage(runner, Stage::Shuttles, plan, &mut rec, cancel, progress)?;
+    Ok(rec)
+}
+
+/// Run one stage of `plan` on `runner` (brought up and enabled), into `rec` (from
+/// [`Recorded::prepare`] for this axis; [`between_stages`] run on it before
+/// [`Stage::Shuttles`]). Allocates nothing, frees nothing, formats nothing: the control
+/// thread's part. A cancel, or the axis leaving the enabled state, ends it at the next cycle.
+pub fn run_stage<B: CanBus, C: Clock, S: CoSim>(
+    runner: &mut Runner<B, C, S>,
+    stage: Stage,
+    plan: &Plan,
+    rec: &mut Recorded,
+    cancel: &AtomicBool,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<(), IdentifyError> {
+    let mut d = Driver { runner, cancel, cycles: 0 };
+    let out = match stage {
+        Stage::Sweeps => sweeps(&mut d, plan, rec, progress),
+        Stage::Shuttles => shuttles(&mut d, plan, rec, progress),
+    };
+    rec.cycles += d.cycles;
+    out
+}
+
+/// Stage 1: check the axis against the storage, then every repeat's sweeps.
+fn sweeps<B: CanBus, C: Clock, S: CoSim>(
+    d: &mut Driver<'_, B, C, S>,
+    plan: &Plan,
+    rec: &mut Recorded,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<(), IdentifyError> {
+    let p = *d.runner.controller().params();
     let n = p.n_drives.min(MAX_DRIVES);
     let mut sides = [0.0; MAX_DRIVES];
     let mut count_rad = [0.0; MAX_DRIVES];
     for i in 0..n {
         sides[i] = p.eps_rad[i].signum();
-        count_rad[i] = runner.actuator_count_rad(i).unwrap_or(0.0);
+        count_rad[i] = d.runner.actuator_count_rad(i).unwrap_or(0.0);
         if p.eps_rad[i] == 0.0 || count_rad[i] <= 0.0 {
-            return Err(IdentifyError::Invalid(format!("drive {} has no preload side or no encoder scale", i + 1)));
+            return Err(IdentifyError::Unfit("a drive has no preload side or no encoder scale"));
         }
     }
     if !(sides.iter().any(|s| *s > 0.0) && sides.iter().any(|s| *s < 0.0)) {
-        return Err(IdentifyError::Invalid("identification needs preloaded drives on both sides".into()));
+        return Err(IdentifyError::Unfit("identification needs preloaded drives on both sides"));
     }
-    let lo = p.position_min_rad + plan.margin_rad;
-    let hi = p.position_max_rad - plan.margin_rad;
+    let (lo, hi) = usable_range(plan, &p);
     if hi - lo <= 10f64.to_radians() || hi.is_nan() || lo.is_nan() || plan.repeats < 2 {
-        return Err(IdentifyError::Invalid("the range or the repeats are too small".into()));
+        return Err(IdentifyError::Unfit("the range or the repeats are too small"));
     }
-    let start_mode = runner.controller().mode();
-    let home = runner.output_position_rad();
-    let period_s = runner.period_ns() as f64 * 1e-9;
-    let per_s = (1.0 / period_s).ceil() as usize;
-    let mut d = Driver { runner, cancel, cycles: 0 };
-    if start_mode != Mode::Preload {
+    let period_s = d.runner.period_ns() as f64 * 1e-9;
+    let per_s = cycles_per_s(period_s);
+    let need = sweep_capacity(plan, lo, hi, period_s);
+    let fits = rec.n == n
+        && rec.repeats.len() == plan.repeats
+        && rec.repeats.iter().all(|r| {
+            r.sweep_trace.samples.capacity() >= need
+                && r.sweeps.capacity() >= 8
+                && r.shuttles.len() == n
+                && r.shuttles.iter().all(|s| s.trace.samples.capacity() >= 12 * per_s)
+                && r.pushes.len() == 2
+                && r.pushes.iter().all(|p| p.trace.samples.capacity() >= 4 * per_s)
+        });
+    if !fits {
+        return Err(IdentifyError::Unfit("its storage was prepared for other drives, limits or period"));
+    }
+    rec.period_s = period_s;
+    rec.sides = sides;
+    rec.count_rad = count_rad;
+    rec.start_mode = d.runner.controller().mode();
+    rec.home_rad = d.runner.output_position_rad();
+    if rec.start_mode != Mode::Preload {
         d.set_mode(Mode::Preload)?;
     }
-    let mut out = Recorded { n, period_s, sides, count_rad, repeats: Vec::with_capacity(plan.repeats), cycles: 0 };
     let fast_a = p.accel_limit_rad_s2;
-    let following = 4f64.to_radians();
-    for r in 0..plan.repeats {
+    for (r, rep) in rec.repeats.iter_mut().enumerate() {
         let frac = (r as f64 + 0.5) / plan.repeats as f64;
-        let pos = lo + frac * (hi - lo);
+        rep.position_rad = lo + frac * (hi - lo);
+        rep.sweeps.clear();
+        rep.sweep_trace.samples.clear();
         // Each repeat sweeps a slightly different stretch, so the ripple differs between them.
         let shift = (r as f64 / plan.repeats as f64) * 4f64.to_radians();
         let (a, b) = (lo + shift, hi - 4f64.to_radians() + shift);
-        let sweep_len = ((b - a) / plan.slow_rad_s * 1.3 + 2.0) as usize * per_s;
-        let mut rep = Repeat {
-            position_rad: pos,
-            shuttles: Vec::with_capacity(n),
-            pushes: Vec::with_capacity(2),
-            sweeps: Vec::with_capacity(10),
-            sweep_trace: Trace::with_capacity(sweep_len * 8),
-        };
-        progress(&format!("repeat {}/{}: sweeps", r + 1, plan.repeats));
+        progress(Progress { repeat: r + 1, repeats: plan.repeats, what: "sweeps", position_rad: f64::NAN });
         d.move_to(a, 0.0, 0.0, 300)?;
         for (v, acc, eps) in [
             (plan.slow_rad_s, plan.slow_accel_rad_s2, 1.0),
             (plan.fast_rad_s, fast_a, 1.0),
             (plan.slow_rad_s, plan.slow_accel_rad_s2, plan.high_preload),
         ] {
-            d.sweep(&mut rep, b, v, acc, eps)?;
+            d.sweep(rep, b, v, acc, eps)?;
             d.idle(200, "a sweep")?;
-            d.sweep(&mut rep, a, v, acc, eps)?;
+            d.sweep(rep, a, v, acc, eps)?;
             d.idle(200, "a sweep")?;
         }
         if plan.single {
             d.move_to(a, 0.0, 0.0, 100)?;
             d.set_mode(Mode::Single)?;
-            d.sweep(&mut rep, b, plan.slow_rad_s, plan.slow_accel_rad_s2, 1.0)?;
+            d.sweep(rep, b, plan.slow_rad_s, plan.slow_accel_rad_s2, 1.0)?;
             d.idle(200, "a sweep")?;
-            d.sweep(&mut rep, a, plan.slow_rad_s, plan.slow_accel_rad_s2, 1.0)?;
+            d.sweep(rep, a, plan.slow_rad_s, plan.slow_accel_rad_s2, 1.0)?;
             d.idle(200, "a sweep")?;
             d.set_mode(Mode::Preload)?;
         }
-        progress(&format!("repeat {}/{}: gap shuttles at {:.1} deg", r + 1, plan.repeats, pos.to_degrees()));
+    }
+    Ok(())
+}
+
+/// Between the stages, off the control thread: each repeat's gravity and each drive's half
+/// backlash from its sweeps (what the shuttles need). Allocates (least squares).
+pub fn between_stages(rec: &mut Recorded) {
+    let (n, dt) = (rec.n, rec.period_s);
+    for rep in &mut rec.repeats {
+        rep.gravity_nm = fit_axis(&rep.sweep_trace, &rep.sweeps, n, dt).map_or(0.0, |a| a.gravity);
+        // Half the backlash the sweeps show (friction not yet known: taken as none).
+        let none = BodyFit { inertia: 1.0, coulomb_pos: 0.0, coulomb_neg: 0.0, viscous: 0.0, sd: [0.0; 3] };
+        for i in 0..n {
+            let rows = contact_rows(&rep.sweep_trace, &rep.sweeps, i, &none, rec.count_rad[i], dt);
+            rep.gap_rad[i] = fit_contact(&rows).map_or(0.0, |c| 0.5 * c.0[0]);
+        }
+    }
+}
+
+/// Stage 2: every repeat's gap shuttles and axis breakaways, then home and the mode back.
+fn shuttles<B: CanBus, C: Clock, S: CoSim>(
+    d: &mut Driver<'_, B, C, S>,
+    plan: &Plan,
+    rec: &mut Recorded,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<(), IdentifyError> {
+    let p = *d.runner.controller().params();
+    let n = p.n_drives.min(MAX_DRIVES);
+    if rec.n != n || rec.repeats.len() != plan.repeats || !rec.home_rad.is_finite() {
+        return Err(IdentifyError::Unfit("the gap shuttles need the sweeps of this axis first"));
+    }
+    let (lo, hi) = usable_range(plan, &p);
+    let (sides, count_rad) = (rec.sides, rec.count_rad);
+    let following = 4f64.to_radians();
+    for (r, rep) in rec.repeats.iter_mut().enumerate() {
+        let pos = rep.position_rad;
+        let gravity = if rep.gravity_nm.is_finite() { rep.gravity_nm } else { 0.0 };
+        progress(Progress { repeat: r + 1, repeats: plan.repeats, what: "gap shuttles", position_rad: pos });
         d.move_to(pos, 0.0, 0.0, 300)?;
         // Gravity from this repeat's sweeps: the other drives hold it (those whose preload side
         // pushes against it) while one shuttles, and nothing else.
-        let gravity = fit_axis(&rep.sweep_trace, &rep.sweeps, n, period_s).map_or(0.0, |a| a.gravity);
         for i in 0..n {
             let mut at = pos;
             let mut load = gravity * at.cos();
@@ -728,40 +988,34 @@ pub fn record<B: CanBus, C: Clock, S: CoSim>(
             for j in (0..n).filter(|&j| j != i && sides[j] * load > 0.0) {
                 hold[j] = load / helpers as f64;
             }
-            // Half the backlash the sweeps show (friction not yet known: taken as none).
-            let none = BodyFit { inertia: 1.0, coulomb_pos: 0.0, coulomb_neg: 0.0, viscous: 0.0, sd: [0.0; 3] };
-            let rows = contact_rows(&rep.sweep_trace, &rep.sweeps, i, &none, count_rad[i], period_s);
-            let gap = fit_contact(&rows).map_or(0.0, |c| 0.5 * c.0[0]);
-            let mut s = GapShuttle::new(i, sides[i], count_rad[i], p.torque_limit_nm[i], following, 12 * per_s)
-                .with_hold(hold)
-                .with_min_travel(gap);
+            let s = &mut rep.shuttles[i];
+            s.reset(i, sides[i], count_rad[i], p.torque_limit_nm[i], following);
+            s.set_hold(hold);
+            s.set_min_travel(rep.gap_rad[i]);
             while !s.done() {
-                d.cycle(&mut s, "a gap shuttle")?;
+                d.cycle(s, "a gap shuttle")?;
             }
             d.idle(200, "a gap shuttle")?;
-            rep.shuttles.push(s);
             if at != pos {
                 d.move_to(pos, 0.0, 0.0, 300)?;
             }
         }
-        progress(&format!("repeat {}/{}: axis breakaway", r + 1, plan.repeats));
-        for dir in [1.0, -1.0] {
+        progress(Progress { repeat: r + 1, repeats: plan.repeats, what: "axis breakaway", position_rad: pos });
+        for (k, dir) in [1.0, -1.0].into_iter().enumerate() {
             d.move_to(pos, 0.0, 0.0, 300)?;
-            let mut e = AxisPush::new(dir, n, p.torque_limit_nm[0], 4 * per_s);
+            let e = &mut rep.pushes[k];
+            e.reset(dir, n, p.torque_limit_nm[0]);
             while !e.done() {
-                d.cycle(&mut e, "an axis breakaway")?;
+                d.cycle(e, "an axis breakaway")?;
             }
             d.idle(100, "an axis breakaway")?;
-            rep.pushes.push(e);
         }
-        out.repeats.push(rep);
     }
-    d.move_to(home, 0.0, 0.0, 200)?;
-    if start_mode != Mode::Preload {
-        d.set_mode(start_mode)?;
+    d.move_to(rec.home_rad, 0.0, 0.0, 200)?;
+    if rec.start_mode != Mode::Preload {
+        d.set_mode(rec.start_mode)?;
     }
-    out.cycles = d.cycles;
-    Ok(out)
+    Ok(())
 }
 
 // ---- estimation ----
@@ -1377,7 +1631,7 @@ pub mod sim {
     }
 
     /// Bring up `cfg`'s emulated axis in stepped time (plant seed `seed`) and identify it.
-    pub fn identify(cfg: &Config, plan: &Plan, seed: u64, progress: &mut dyn FnMut(&str)) -> Result<Run, String> {
+    pub fn identify(cfg: &Config, plan: &Plan, seed: u64, progress: &mut dyn FnMut(Progress)) -> Result<Run, String> {
         let t0 = std::time::Instant::now();
         let mut r = super::super::bench::runner(cfg, seed)?;
         let cancel = AtomicBool::new(false);

@@ -71,12 +71,17 @@ pub enum FromControl {
     Retired(Option<Table>),
 }
 
-/// Identification experiments for the control thread: the plan, and what they gave.
+/// Identification experiments for the control thread, one stage of them: the plan, the storage
+/// they fill (allocated by the API thread, [`Recorded::prepare`]) and how the stage ended. The
+/// worker runs the fits between the stages ([`identify::between_stages`]) and sends the job
+/// back for the next; the control thread only steps the runner and fills the storage.
 #[derive(Debug)]
 pub struct IdentifyJob {
     pub plan: Plan,
-    /// Set by the control thread when they end.
-    pub outcome: Option<Result<Recorded, IdentifyError>>,
+    pub stage: identify::Stage,
+    pub recorded: Recorded,
+    /// Set by the control thread when the stage ends.
+    pub outcome: Option<Result<(), IdentifyError>>,
 }
 
 /// Ring sizes. The control thread takes a message only when the other ring has room for its
@@ -94,6 +99,8 @@ const STAGE_PREPARING: u8 = 1;
 const STAGE_RUNNING: u8 = 2;
 const STAGE_RESTORING: u8 = 3;
 const STAGE_IDENTIFYING: u8 = 4;
+/// Between the identification's stages: the worker fits the sweeps.
+const STAGE_IDENTIFY_FITTING: u8 = 5;
 
 /// Progress the control thread publishes, and the cancel flag it reads: atomics only.
 #[derive(Debug, Default)]
@@ -173,14 +180,23 @@ impl ControlSide {
                     // (the runner's, as every cycle), with every supervision on; their storage
                     // was allocated by the API thread. A cancel (the API's, or the daemon
                     // stopping) ends them at the next cycle.
+                    // Progress goes out as numbers: the repeat reached, in `point`.
                     let outcome = if self.active.is_some() {
-                        Err(IdentifyError::Invalid("a calibration job is running".into()))
+                        Err(IdentifyError::Unfit("a calibration job is running"))
                     } else if r.axis_state() != AxisState::Enabled {
                         Err(IdentifyError::NotEnabled(r.axis_state().name(), "the start of identification"))
                     } else {
                         self.shared.stage.store(STAGE_IDENTIFYING, Ordering::Relaxed);
-                        let out = identify::record(r, &job.plan, &self.shared.cancel, &mut |_| {});
-                        self.shared.stage.store(STAGE_IDLE, Ordering::Relaxed);
+                        let shared = &self.shared;
+                        let IdentifyJob { plan, stage, recorded, .. } = &mut *job;
+                        let out = identify::run_stage(r, *stage, plan, recorded, &shared.cancel, &mut |p| {
+                            shared.point.store(p.repeat as u64, Ordering::Relaxed);
+                        });
+                        let next = match (&out, *stage) {
+                            (Ok(()), identify::Stage::Sweeps) => STAGE_IDENTIFY_FITTING,
+                            _ => STAGE_IDLE,
+                        };
+                        self.shared.stage.store(next, Ordering::Relaxed);
                         out
                     };
                     job.outcome = Some(outcome);
@@ -643,10 +659,16 @@ impl Service {
         match spec.tune {
             Tune::No => self.send(ToControl::Start(Box::new(job)))?,
             // Identification first; the worker tunes from it, then starts the table's job.
-            Tune::First | Tune::Only => self.send(ToControl::Identify(Box::new(IdentifyJob {
-                plan: Plan { repeats: spec.tune_repeats, ..Plan::default() },
-                outcome: None,
-            })))?,
+            Tune::First | Tune::Only => {
+                let plan = Plan { repeats: spec.tune_repeats, ..Plan::default() };
+                let recorded = Recorded::prepare(&plan, &self.cfg.control, self.cfg.daemon.period_ns);
+                self.send(ToControl::Identify(Box::new(IdentifyJob {
+                    plan,
+                    stage: identify::Stage::Sweeps,
+                    recorded,
+                    outcome: None,
+                })))?;
+            }
         }
         s.job += 1;
         s.state = JobState::Running;
@@ -681,7 +703,7 @@ impl Service {
     /// The worker: the identification experiments came back. Estimate the model, choose eps
     /// and gains; then either write the tuning alone and put it in force (`tune: only`), or
     /// put its gains in force and start the table's job with them (`tune: first`).
-    fn identified(&self, job: IdentifyJob) {
+    fn identified(&self, mut job: IdentifyJob) {
         let (spec, out, id, started) = {
             let s = self.lock();
             (s.spec.clone(), s.out.clone(), s.job, s.identify_started)
@@ -693,8 +715,20 @@ impl Service {
             s.error = Some(format!("{e}; the previous calibration stays in force"));
             s.elapsed_s = s.started.map_or(0.0, |t| t.elapsed().as_secs_f64());
         };
-        let recorded = match job.outcome {
-            Some(Ok(r)) => r,
+        let recorded = match job.outcome.take() {
+            Some(Ok(())) if job.stage == identify::Stage::Sweeps => {
+                // The fits the shuttles need, here; then the second stage.
+                identify::between_stages(&mut job.recorded);
+                if self.lock().cancel_fit || self.shared.cancel.load(Ordering::Relaxed) {
+                    return fail(JobState::Cancelled, "identification cancelled".into());
+                }
+                job.stage = identify::Stage::Shuttles;
+                if let Err(e) = self.send(ToControl::Identify(Box::new(job))) {
+                    return fail(JobState::Failed, e.message);
+                }
+                return;
+            }
+            Some(Ok(())) => job.recorded,
             Some(Err(IdentifyError::Cancelled)) => return fail(JobState::Cancelled, "identification cancelled".into()),
             Some(Err(e)) => return fail(JobState::Failed, format!("identification: {e}")),
             None => return fail(JobState::Failed, "identification did not run".into()),
@@ -809,6 +843,7 @@ impl Service {
             STAGE_RUNNING if running => "positioning",
             STAGE_RESTORING if running => "restoring the mode",
             STAGE_IDENTIFYING if running => "identifying",
+            STAGE_IDENTIFY_FITTING if running => "identifying: fitting the sweeps",
             _ => "",
         };
         fields(&reply::CalibrationStatus {
