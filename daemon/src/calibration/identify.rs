@@ -338,7 +338,12 @@ impl Experiment for GapShuttle {
                     self.phase = Shuttle::Push;
                     self.cycles = 0;
                     if self.flights.len() < self.flights.capacity() {
-                        self.flights.push(Flight { dir, ramp: push == Push::Ramp, push_start: idx, ..Flight::default() });
+                        self.flights.push(Flight {
+                            dir,
+                            ramp: push == Push::Ramp,
+                            push_start: idx,
+                            ..Flight::default()
+                        });
                     }
                 }
             }
@@ -1520,6 +1525,7 @@ pub fn estimate(rec: &Recorded) -> PlantModel {
             encoder_dead_zone_rad: widen(per_fit(&|r| r.contact[i].map(|c| (c.0[2], c.1[2])))),
         });
     }
+    complete_actuators(rec, &mut actuators, &per_fit);
     // The output: the axis's figures minus the actuators' (per repeat, all of them found).
     let minus = |r: &RepeatEstimates, total: f64, part: &dyn Fn(&BodyFit) -> f64| -> Option<f64> {
         let mut sum = 0.0;
@@ -1580,7 +1586,158 @@ pub fn estimate(rec: &Recorded) -> PlantModel {
         },
         gravity_nm: per_fit(&|r| r.axis.map(|a| (a.gravity, a.sd[4]))),
     };
-    PlantModel { actuators, output }
+    let mut model = PlantModel { actuators, output };
+    complete_output(&mut model, &per_fit);
+    model
+}
+
+/// Known: a finite value with a finite sd.
+fn known(e: Estimate) -> bool {
+    e.value.is_finite() && e.sd.is_finite()
+}
+
+/// What stands in for a figure an experiment could not tell: `value`, known only to within
+/// half of it (or `sd`, if wider): a prior, not a measurement.
+fn prior(value: f64, sd: f64) -> Estimate {
+    let sd = if sd.is_finite() { sd } else { 0.0 };
+    Estimate::new(value, sd.max(0.5 * value.abs()))
+}
+
+/// The actuators' figures the experiments could not tell (a shuttle that found no flight, a
+/// sweep with no steady contact, a fit of the wrong sign), filled so that every figure is finite, each with an honest
+/// sd: the same figure of the other actuators (their mean, the sd their spread or half of it);
+/// where none has it, the axis's share (inertia and friction: the axis fit over the bodies),
+/// the actuator's own Coulomb friction for its stiction, and the sweeps' contact fit without
+/// friction for its backlash, compliance and dead zone; as a last resort, 0 known to within
+/// the largest value of the others' figures.
+fn complete_actuators(
+    rec: &Recorded,
+    acts: &mut [ActuatorModel],
+    per_fit: &dyn Fn(&dyn Fn(&RepeatEstimates) -> Option<(f64, f64)>) -> Estimate,
+) {
+    type Field = fn(&mut ActuatorModel) -> &mut Estimate;
+    let fields: [Field; 9] = [
+        |a| &mut a.inertia_kgm2,
+        |a| &mut a.friction.coulomb_pos_nm,
+        |a| &mut a.friction.coulomb_neg_nm,
+        |a| &mut a.friction.stiction_pos_nm,
+        |a| &mut a.friction.stiction_neg_nm,
+        |a| &mut a.friction.viscous_nms_per_rad,
+        |a| &mut a.backlash_rad,
+        |a| &mut a.mesh_stiffness_nm_per_rad,
+        |a| &mut a.encoder_dead_zone_rad,
+    ];
+    let n = acts.len();
+    let bodies = (n + 1) as f64;
+    let axis = |f: &dyn Fn(&AxisFit) -> (f64, f64)| per_fit(&|r| r.axis.map(|a| f(&a)));
+    // The sweeps' contact fit for drive i with no friction taken off (the gap shuttle's guess).
+    let none = BodyFit { inertia: 1.0, coulomb_pos: 0.0, coulomb_neg: 0.0, viscous: 0.0, sd: [0.0; 3] };
+    let bare = |i: usize, k: usize| {
+        let v: Vec<f64> = rec
+            .repeats
+            .iter()
+            .filter_map(|rep| {
+                let rows = contact_rows(&rep.sweep_trace, &rep.sweeps, i, &none, rec.count_rad[i], rec.period_s);
+                fit_contact(&rows).map(|c| c.0[k])
+            })
+            .filter(|x| x.is_finite())
+            .collect();
+        let e = est(&v);
+        known(e).then_some(e)
+    };
+    for (fi, field) in fields.iter().enumerate() {
+        // Viscous friction and the dead zone may be 0; the others are positive: a figure of
+        // the wrong sign is one the experiment could not tell either.
+        let valid = |e: Estimate| known(e) && if matches!(fi, 5 | 8) { e.value >= 0.0 } else { e.value > 0.0 };
+        for i in 0..n {
+            if valid(*field(&mut acts[i])) {
+                continue;
+            }
+            let others: Vec<Estimate> =
+                (0..n).filter(|&j| j != i).map(|j| *field(&mut acts[j])).filter(|e| valid(*e)).collect();
+            let filled = if others.is_empty() {
+                let coulomb = |d: usize| {
+                    let c = if d == 0 { acts[i].friction.coulomb_pos_nm } else { acts[i].friction.coulomb_neg_nm };
+                    known(c).then(|| prior(1.2 * c.value, c.sd))
+                };
+                let share = |e: Estimate| known(e).then(|| prior(e.value / bodies, e.sd / bodies));
+                match fi {
+                    0 => share(axis(&|a| (a.inertia, a.sd[0]))),
+                    1 => share(axis(&|a| (a.coulomb_pos, a.sd[2]))),
+                    2 => share(axis(&|a| (a.coulomb_neg, a.sd[3]))),
+                    3 => coulomb(0),
+                    4 => coulomb(1),
+                    5 => share(axis(&|a| (a.viscous, a.sd[1]))),
+                    6 => bare(i, 0).map(|e| prior(e.value, e.sd)),
+                    7 => bare(i, 1).filter(|c| c.value > 0.0).map(|c| prior(1.0 / c.value, c.sd / c.value.powi(2))),
+                    _ => bare(i, 2).map(|e| prior(e.value, e.sd)),
+                }
+            } else {
+                let m = others.iter().map(|e| e.value).sum::<f64>() / others.len() as f64;
+                let spread = others.iter().map(|e| (e.value - m).abs() + e.sd).fold(0.0, f64::max);
+                Some(prior(m, spread))
+            };
+            *field(&mut acts[i]) = filled.filter(|e| valid(*e)).unwrap_or_else(|| {
+                // Nothing tells: 0, within the largest of the figure anywhere on the axis.
+                let wide =
+                    (0..n).map(|j| field(&mut acts[j]).value.abs()).filter(|v| v.is_finite()).fold(0.0, f64::max);
+                Estimate::new(0.0, wide)
+            });
+        }
+    }
+}
+
+/// The output's figures that came out unknown (an actuator's missing made the differences
+/// fail), from the axis fit minus the completed actuators' figures, their uncertainties
+/// added; its stiction, if the breakaways could not tell, from its Coulomb friction.
+fn complete_output(m: &mut PlantModel, per_fit: &dyn Fn(&dyn Fn(&RepeatEstimates) -> Option<(f64, f64)>) -> Estimate) {
+    let axis = |f: &dyn Fn(&AxisFit) -> (f64, f64)| per_fit(&|r| r.axis.map(|a| f(&a)));
+    let acts = &m.actuators;
+    let minus = |total: Estimate, part: &dyn Fn(&ActuatorModel) -> Estimate| -> Estimate {
+        let v = total.value - acts.iter().map(|a| part(a).value).sum::<f64>();
+        let var = total.sd.powi(2) + acts.iter().map(|a| part(a).sd.powi(2)).sum::<f64>();
+        prior(v, var.sqrt())
+    };
+    let o = &mut m.output;
+    let fill = |e: &mut Estimate, by: Estimate| {
+        if !known(*e) && known(by) {
+            *e = by;
+        }
+    };
+    let axis_stiction = |d: usize| per_fit(&|r| r.axis_stiction[d]);
+    fill(&mut o.inertia_kgm2, minus(axis(&|a| (a.inertia, a.sd[0])), &|a| a.inertia_kgm2));
+    fill(&mut o.friction.coulomb_pos_nm, minus(axis(&|a| (a.coulomb_pos, a.sd[2])), &|a| a.friction.coulomb_pos_nm));
+    fill(&mut o.friction.coulomb_neg_nm, minus(axis(&|a| (a.coulomb_neg, a.sd[3])), &|a| a.friction.coulomb_neg_nm));
+    fill(
+        &mut o.friction.viscous_nms_per_rad,
+        minus(axis(&|a| (a.viscous, a.sd[1])), &|a| a.friction.viscous_nms_per_rad),
+    );
+    fill(&mut o.friction.stiction_pos_nm, minus(axis_stiction(0), &|a| a.friction.stiction_pos_nm));
+    fill(&mut o.friction.stiction_neg_nm, minus(axis_stiction(1), &|a| a.friction.stiction_neg_nm));
+    let cp = o.friction.coulomb_pos_nm;
+    let cn = o.friction.coulomb_neg_nm;
+    fill(&mut o.friction.stiction_pos_nm, prior(1.2 * cp.value, cp.sd));
+    fill(&mut o.friction.stiction_neg_nm, prior(1.2 * cn.value, cn.sd));
+    fill(&mut o.gravity_nm, axis(&|a| (a.gravity, a.sd[4])));
+    // Nothing tells: 0, within the largest friction level found on the axis.
+    let wide = [o.friction.coulomb_pos_nm, o.friction.coulomb_neg_nm, o.inertia_kgm2]
+        .iter()
+        .map(|e| e.value.abs())
+        .filter(|v| v.is_finite())
+        .fold(0.0, f64::max);
+    for e in [
+        &mut o.inertia_kgm2,
+        &mut o.friction.coulomb_pos_nm,
+        &mut o.friction.coulomb_neg_nm,
+        &mut o.friction.stiction_pos_nm,
+        &mut o.friction.stiction_neg_nm,
+        &mut o.friction.viscous_nms_per_rad,
+        &mut o.gravity_nm,
+    ] {
+        if !known(*e) {
+            *e = Estimate::new(0.0, wide);
+        }
+    }
 }
 
 /// Every figure of `m` with its name, in a fixed order (the tables' rows).

@@ -180,22 +180,28 @@ impl ControlSide {
                     // (the runner's, as every cycle), with every supervision on; their storage
                     // was allocated by the API thread. A cancel (the API's, or the daemon
                     // stopping) ends them at the next cycle.
-                    // Progress goes out as numbers: the repeat reached, in `point`.
                     let outcome = if self.active.is_some() {
                         Err(IdentifyError::Unfit("a calibration job is running"))
                     } else if r.axis_state() != AxisState::Enabled {
                         Err(IdentifyError::NotEnabled(r.axis_state().name(), "the start of identification"))
                     } else {
                         self.shared.stage.store(STAGE_IDENTIFYING, Ordering::Relaxed);
-                        let shared = &self.shared;
                         let IdentifyJob { plan, stage, recorded, .. } = &mut *job;
-                        let out = identify::run_stage(r, *stage, plan, recorded, &shared.cancel, &mut |p| {
-                            shared.point.store(p.repeat as u64, Ordering::Relaxed);
-                        });
+                        let out = identify::run_stage(r, *stage, plan, recorded, &self.shared.cancel, &mut |_| {});
                         let next = match (&out, *stage) {
                             (Ok(()), identify::Stage::Sweeps) => STAGE_IDENTIFY_FITTING,
                             _ => STAGE_IDLE,
                         };
+                        // Cancelled or failed once the experiments had started: stop where the
+                        // axis is, in the mode it had (as a job's end), its target re-issued.
+                        if out.is_err() && recorded.home_rad.is_finite() && r.axis_state().accepts_moves() {
+                            r.command(Command::Stop);
+                            if r.controller().mode() != recorded.start_mode {
+                                r.command(Command::SetMode(recorded.start_mode));
+                            }
+                            let target = r.controller().profile().target_rad;
+                            r.set_target(target);
+                        }
                         self.shared.stage.store(next, Ordering::Relaxed);
                         out
                     };
@@ -718,10 +724,9 @@ impl Service {
         let recorded = match job.outcome.take() {
             Some(Ok(())) if job.stage == identify::Stage::Sweeps => {
                 // The fits the shuttles need, here; then the second stage.
+                // A cancel meanwhile is seen by the control thread at the second stage's first
+                // cycle: it puts the axis back in its mode and hands the job back, cancelled.
                 identify::between_stages(&mut job.recorded);
-                if self.lock().cancel_fit || self.shared.cancel.load(Ordering::Relaxed) {
-                    return fail(JobState::Cancelled, "identification cancelled".into());
-                }
                 job.stage = identify::Stage::Shuttles;
                 if let Err(e) = self.send(ToControl::Identify(Box::new(job))) {
                     return fail(JobState::Failed, e.message);
