@@ -104,3 +104,24 @@ fn identification_is_cancelled_with_the_axis_held() {
     }
     assert_eq!(r.axis_state(), AxisState::Enabled);
 }
+
+/// Family plants where some experiment could not tell a figure (soft meshes on four drives, a
+/// lone drive holding heavy gravity, a failed actuator fit): every figure still comes out
+/// finite, with a finite sd, and the tuning chosen from the model has no NaN in it.
+#[test]
+fn every_figure_is_finite_where_an_experiment_could_not_tell() {
+    for seed in [5, 6, 7] {
+        let text = tandem_sim::family::truth(seed).config_toml();
+        let cfg = Config::from_toml(&format!("family {seed}"), &text).unwrap();
+        let run = sim::identify(&cfg, &Plan::default(), 1, &mut |_| {}).unwrap();
+        let table = sim::table(&run.model, None);
+        for (name, e) in tandem_daemon::calibration::identify::rows(&run.model) {
+            assert!(e.value.is_finite() && e.sd.is_finite() && e.sd >= 0.0, "family {seed}: {name}\n{table}");
+        }
+        let tuned = tandem_daemon::tuning::gains::tune(&run.model, &cfg);
+        for (k, v) in &tuned.control {
+            assert!(v.is_finite(), "family {seed}: control.{k} = {v}\n{table}");
+        }
+        assert!(tuned.eps_deg.iter().all(|e| e.is_finite()), "family {seed}: eps {:?}", tuned.eps_deg);
+    }
+}

@@ -1738,6 +1738,20 @@ fn complete_output(m: &mut PlantModel, per_fit: &dyn Fn(&dyn Fn(&RepeatEstimates
             *e = Estimate::new(0.0, wide);
         }
     }
+    // A difference below 0 (the parts' errors exceed the output's share): 0, known to within
+    // what the difference said. Gravity keeps its sign.
+    for e in [
+        &mut o.inertia_kgm2,
+        &mut o.friction.coulomb_pos_nm,
+        &mut o.friction.coulomb_neg_nm,
+        &mut o.friction.stiction_pos_nm,
+        &mut o.friction.stiction_neg_nm,
+        &mut o.friction.viscous_nms_per_rad,
+    ] {
+        if e.value < 0.0 {
+            *e = Estimate::new(0.0, e.sd.max(-e.value));
+        }
+    }
 }
 
 /// Every figure of `m` with its name, in a fixed order (the tables' rows).
