@@ -100,7 +100,7 @@ pub fn python_venv(venv: &std::path::Path, pins: &[&str]) -> std::path::PathBuf 
     py
 }
 
-/// The emulator's truth for `cfg`'s plant as a [`PlantModel`] with zero uncertainty: what a
+/// The emulator's truth for `cfg`'s plant as a [`PlantModel`](tandem_daemon::tuning::model::PlantModel) with zero uncertainty: what a
 /// perfect identification would give. For tests and comparison tables only; the product path
 /// tunes from what identification measured on the bus.
 pub fn truth_model(cfg: &Config) -> tandem_daemon::tuning::model::PlantModel {

@@ -32,9 +32,21 @@
 //!    `single`): over the steady parts (preloads, directions, pushing or dragged) a weighted fit
 //!    gives its backlash `b`, mesh compliance `1/k` and encoder dead zone `dz` ([`fit_contact`]).
 //!
-//! [`record`] runs the plan on a runner (stepped or live, the same code), into storage
-//! allocated before it starts, so the control thread's part allocates nothing; [`estimate`]
-//! turns the record into the model (allocates; off the control thread in a daemon).
+//! The plan runs in two stages, on a runner (stepped or live, the same code), into storage
+//! allocated before it starts ([`Recorded::prepare`]: every trace at its full capacity, the
+//! experiments built once and restarted in place by allocation-free setters):
+//! [`Stage::Sweeps`] (every repeat's sweeps), then, after [`between_stages`] has fitted from
+//! them what the shuttles need (each repeat's gravity, each drive's half backlash), and
+//! [`Stage::Shuttles`] (every repeat's gap shuttles and axis breakaways, the move home and the
+//! mode back). [`run_stage`] is the control thread's part: it allocates, frees and formats
+//! nothing (progress as numbers, [`Progress`]; errors as static text). [`between_stages`] and
+//! [`estimate`] (the model from the record) allocate: in the daemon they run on the
+//! calibration worker; [`record`] runs all of it on one thread (the stepped driver).
+//!
+//! Where an experiment could not tell a figure (no flight, no steady contact, a fit of the
+//! wrong sign), [`estimate`] still gives a finite one, as a prior with a wide sd: the other
+//! actuators' figure, the axis's share, the sweeps' contact fit without friction (see
+//! `complete_actuators`), so the tuning never meets NaN.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -1591,6 +1603,9 @@ pub fn estimate(rec: &Recorded) -> PlantModel {
     model
 }
 
+/// A figure over the repeats from each repeat's value and sd (`estimate`'s `per_fit`).
+type PerFit<'a> = dyn Fn(&dyn Fn(&RepeatEstimates) -> Option<(f64, f64)>) -> Estimate + 'a;
+
 /// Known: a finite value with a finite sd.
 fn known(e: Estimate) -> bool {
     e.value.is_finite() && e.sd.is_finite()
@@ -1610,11 +1625,7 @@ fn prior(value: f64, sd: f64) -> Estimate {
 /// the actuator's own Coulomb friction for its stiction, and the sweeps' contact fit without
 /// friction for its backlash, compliance and dead zone; as a last resort, 0 known to within
 /// the largest value of the others' figures.
-fn complete_actuators(
-    rec: &Recorded,
-    acts: &mut [ActuatorModel],
-    per_fit: &dyn Fn(&dyn Fn(&RepeatEstimates) -> Option<(f64, f64)>) -> Estimate,
-) {
+fn complete_actuators(rec: &Recorded, acts: &mut [ActuatorModel], per_fit: &PerFit<'_>) {
     type Field = fn(&mut ActuatorModel) -> &mut Estimate;
     let fields: [Field; 9] = [
         |a| &mut a.inertia_kgm2,
@@ -1690,7 +1701,7 @@ fn complete_actuators(
 /// The output's figures that came out unknown (an actuator's missing made the differences
 /// fail), from the axis fit minus the completed actuators' figures, their uncertainties
 /// added; its stiction, if the breakaways could not tell, from its Coulomb friction.
-fn complete_output(m: &mut PlantModel, per_fit: &dyn Fn(&dyn Fn(&RepeatEstimates) -> Option<(f64, f64)>) -> Estimate) {
+fn complete_output(m: &mut PlantModel, per_fit: &PerFit<'_>) {
     let axis = |f: &dyn Fn(&AxisFit) -> (f64, f64)| per_fit(&|r| r.axis.map(|a| f(&a)));
     let acts = &m.actuators;
     let minus = |total: Estimate, part: &dyn Fn(&ActuatorModel) -> Estimate| -> Estimate {

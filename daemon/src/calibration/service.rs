@@ -13,6 +13,11 @@
 //!   a ring of [`FromControl`] messages. It never allocates, frees, blocks or formats: a message
 //!   is taken only when its answer has room, and anything it cannot hand back yet waits in a
 //!   slot for the next cycle;
+//! - identification (`tune`) goes the same way in two stages ([`IdentifyJob`]): the API thread
+//!   allocates its storage, the control thread runs the sweeps, the worker fits what the
+//!   shuttles need ([`identify::between_stages`]) and sends it back, the control thread runs
+//!   the shuttles and breakaways, the worker estimates and tunes. A cancel is seen at the next
+//!   cycle of either stage; a stage that ends without its result puts the axis back in its mode;
 //! - the worker thread (`tandem-calibration`) takes what comes back: it fits the spline and the
 //!   MLP ([`CalibrationFile::build`], as `tandem-calibrate` does), writes the file, loads it back
 //!   through the same validation as `calibration_load` and sends the table to be installed; and
