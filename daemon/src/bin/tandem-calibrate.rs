@@ -868,7 +868,14 @@ fn paper(base: &Config, out: &Path, a: &PaperArgs<'_>, others: &[Config]) -> Res
         plant_rows.push(row);
     }
     let md = results_md(base, &rows, &fig_stats, &cal, &log, t_all.elapsed().as_secs_f64(), &plant_rows);
-    std::fs::write(out.join("results.md"), md).with_context(|| out.join("results.md").display().to_string())?;
+    // The tuning suite's section (tandem-calibrate suite) is kept as it is.
+    let path = out.join("results.md");
+    let kept = std::fs::read_to_string(&path).ok().and_then(|old| suite::section_of(&old).map(str::to_owned));
+    let md = match kept {
+        Some(section) => format!("{}\n\n{}\n", md.trim_end(), section.trim_end()),
+        None => md,
+    };
+    std::fs::write(&path, md).with_context(|| path.display().to_string())?;
     eprintln!("wrote {} in {:.0} s", out.join("results.md").display(), t_all.elapsed().as_secs_f64());
     Ok(())
 }

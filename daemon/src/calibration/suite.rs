@@ -361,6 +361,14 @@ pub fn section(
     )
 }
 
+/// The tuning section of a results.md text, if it has one (from its heading to the next `## `).
+pub fn section_of(text: &str) -> Option<&str> {
+    let start = text.find(SECTION_HEADING)?;
+    let after = start + SECTION_HEADING.len();
+    let end = text[after..].find("\n## ").map_or(text.len(), |i| after + i + 1);
+    Some(&text[start..end])
+}
+
 /// Put `section` in place of the tuning section of the markdown file at `path` (from its
 /// heading to the next `## ` heading), or append it; the rest of the file is kept.
 pub fn replace_section(path: &std::path::Path, section: &str) -> Result<(), String> {
@@ -437,4 +445,30 @@ pub fn model_text(m: &PlantModel, truth: Option<&PlantModel>) -> String {
     );
     line("output gravity".into(), o.gravity_nm, t.map(|t| t.gravity_nm), "Nm", 1.0);
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_tuning_section_is_replaced_in_place_and_the_rest_kept() {
+        let dir = std::env::temp_dir().join(format!("tandem-suite-md-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap_or_else(|e| panic!("{e}"));
+        let path = dir.join("results.md");
+        let one = format!("{SECTION_HEADING}\n\nfirst\n");
+        let two = format!("{SECTION_HEADING}\n\nsecond\n");
+        std::fs::write(&path, "# Title\n\n## A\n\na\n").unwrap_or_else(|e| panic!("{e}"));
+        replace_section(&path, &one).unwrap_or_else(|e| panic!("{e}"));
+        let text = std::fs::read_to_string(&path).unwrap_or_default();
+        assert!(text.starts_with("# Title\n\n## A\n\na\n") && text.ends_with("first\n"), "appended: {text}");
+        // In the middle: the part after it stays.
+        std::fs::write(&path, format!("# T\n\n{one}\n## B\n\nb\n")).unwrap_or_else(|e| panic!("{e}"));
+        replace_section(&path, &two).unwrap_or_else(|e| panic!("{e}"));
+        let text = std::fs::read_to_string(&path).unwrap_or_default();
+        assert!(text.contains("second") && !text.contains("first") && text.ends_with("## B\n\nb\n"), "{text}");
+        assert_eq!(section_of(&text).map(str::trim_end), Some(two.trim_end()));
+        assert_eq!(section_of("# nothing\n"), None);
+        std::fs::remove_dir_all(&dir).ok();
+    }
 }
