@@ -271,13 +271,14 @@ pub fn markdown(results: &[PlantResult], count_deg: f64, limit_nm: f64) -> Strin
         };
         let ok = r.with_table.as_ref().is_ok_and(|w| counts(w, count_deg) <= 2.0 && w.settle_p95_s <= 0.2)
             && r.single.is_ok();
+        let ratio = sd(&r.single) / sd(&r.with_table).max(1e-9);
+        let ratio = if ratio.is_finite() { format!("{ratio:.0}x") } else { "-".to_string() };
         s.push_str(&format!(
-            "| {} | {} | {untuned} | {single} | {} | {} | {:.0}x | {} |\n",
+            "| {} | {} | {untuned} | {single} | {} | {} | {ratio} | {} |\n",
             r.source,
             r.n_drives,
             cell(&r.no_table),
             cell(&r.with_table),
-            sd(&r.single) / sd(&r.with_table).max(1e-9),
             if ok { "yes" } else { "**no**" }
         ));
     }
