@@ -104,36 +104,8 @@ pub fn python_venv(venv: &std::path::Path, pins: &[&str]) -> std::path::PathBuf 
 /// perfect identification would give. For tests and comparison tables only; the product path
 /// tunes from what identification measured on the bus.
 pub fn truth_model(cfg: &Config) -> tandem_daemon::tuning::model::PlantModel {
-    use tandem_daemon::tuning::model::{ActuatorModel, Estimate, Friction, OutputModel, PlantModel};
-    let plant = match embedded::plant_for(cfg) {
-        Ok(p) => p,
+    match tandem_daemon::calibration::suite::truth_model(cfg) {
+        Ok(m) => m,
         Err(e) => panic!("{}: no plant: {e}", cfg.source),
-    };
-    let p = &plant.params;
-    let exact = |v: f64| Estimate::new(v, 0.0);
-    let friction = |c: tandem_sim::plant::Directional, s: tandem_sim::plant::Directional, viscous: f64| Friction {
-        coulomb_pos_nm: exact(c.pos),
-        coulomb_neg_nm: exact(c.neg),
-        stiction_pos_nm: exact(s.pos),
-        stiction_neg_nm: exact(s.neg),
-        viscous_nms_per_rad: exact(viscous),
-    };
-    PlantModel {
-        actuators: p
-            .actuators
-            .iter()
-            .map(|a| ActuatorModel {
-                inertia_kgm2: exact(a.inertia_kgm2),
-                friction: friction(a.coulomb_nm, a.stiction_nm, a.viscous_nms_per_rad),
-                backlash_rad: exact(a.backlash_rad),
-                mesh_stiffness_nm_per_rad: exact(a.mesh_stiffness_nm_per_rad),
-                encoder_dead_zone_rad: exact(a.encoder_dead_zone_rad),
-            })
-            .collect(),
-        output: OutputModel {
-            inertia_kgm2: exact(p.output.inertia_kgm2),
-            friction: friction(p.output.coulomb_nm, p.output.stiction_nm, p.output.viscous_nms_per_rad),
-            gravity_nm: exact(p.output.gravity_nm),
-        },
     }
 }
