@@ -163,3 +163,32 @@ pub fn sim_on(plant: &PlantConfig, bus: &MemBus) -> Result<EmbeddedSim, RunError
     ep.set_tx_order(tandem_drivers::TxOrder::ById);
     Ok(EmbeddedSim { emu, bus: ep, epoch_ns: None })
 }
+
+/// The nodes of `cfg`'s axis: its drives and its output encoder.
+pub fn axis_nodes(cfg: &Config) -> Vec<u8> {
+    let mut nodes: Vec<u8> = cfg.axis.drives.iter().map(|d| d.node_id).collect();
+    nodes.push(cfg.axis.output_encoder.node_id);
+    nodes
+}
+
+/// Several axes on one embedded bus, in one group (`cycle::group`): each axis's plant is
+/// emulated on the bus the group reads, as its own devices. The first config's `[daemon]`
+/// gives the daemon's node and heartbeat. Returns the bus too, so tests can tap it.
+pub fn group<C: Clock>(
+    cfgs: &[&Config],
+    clock: C,
+) -> Result<(crate::cycle::group::BusGroup<MemEndpoint, C, EmbeddedSim>, MemBus), RunError> {
+    use crate::cycle::group::BusGroup;
+    let first = cfgs.first().ok_or(RunError::Group("no axes"))?;
+    let master =
+        tandem_drivers::units::NodeId::new(first.daemon.node_id).map_err(|_| RunError::Node(first.daemon.node_id))?;
+    let bus = MemBus::new();
+    let mut g = BusGroup::new(bus.endpoint(), clock, cfgs.len(), master, first.daemon.heartbeat_ms);
+    for cfg in cfgs {
+        let plant = plant_for(cfg).map_err(|e| RunError::Plant(e.0))?;
+        crate::cycle::runner::check_eds(cfg)?;
+        let sim = sim_on(&plant, &bus)?;
+        g.add_axis(&axis_nodes(cfg), |port, clock| Runner::new(cfg, port, clock, sim))?;
+    }
+    Ok((g, bus))
+}

@@ -273,6 +273,9 @@ pub enum FaultCode {
     NotOperational,
     /// Re-configuring the members after `fault_reset` failed (the bring-up error is logged).
     ConfigurationFailed,
+    /// Another axis of the robot was stopped by a fault, and the robot's policy
+    /// (`[robot] on_fault = "stop_all"`, the default) stops every axis.
+    RobotStop,
 }
 
 impl FaultCode {
@@ -299,6 +302,7 @@ impl FaultCode {
             Self::Rebooted => "rebooted",
             Self::NotOperational => "not_operational",
             Self::ConfigurationFailed => "configuration_failed",
+            Self::RobotStop => "robot_stop",
         }
     }
 }

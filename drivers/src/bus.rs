@@ -65,6 +65,14 @@ pub trait CanBus {
     fn rx_dropped(&self) -> u64 {
         0
     }
+    /// A frame already queued that came before the SYNC of the current cycle, without waiting
+    /// (the runner takes these first: a TPDO among them answers the previous SYNC, so it is
+    /// late). An endpoint that is the bus's only reader sees nothing but such frames before it
+    /// sends its SYNC: `recv(0)`. A share of a bus several axes use, where another axis may
+    /// have sent this cycle's SYNC already, holds back what came after it.
+    fn recv_queued(&mut self) -> Result<Option<Received>, BusError> {
+        self.recv(0)
+    }
 }
 
 impl<B: CanBus + ?Sized> CanBus for Box<B> {
@@ -76,6 +84,9 @@ impl<B: CanBus + ?Sized> CanBus for Box<B> {
     }
     fn rx_dropped(&self) -> u64 {
         (**self).rx_dropped()
+    }
+    fn recv_queued(&mut self) -> Result<Option<Received>, BusError> {
+        (**self).recv_queued()
     }
 }
 

@@ -8,6 +8,8 @@
 //! - [`transitions`]: enable, ramps and the torque slew limit;
 //! - [`seat`]: referencing each actuator across its backlash at enable;
 //! - [`experiment`]: torques an identification experiment chooses instead of the law's;
+//! - [`group`]: several axes on one bus in one thread (one SYNC, one heartbeat, one clock),
+//!   and the robot's fault policy across them;
 //! - [`health`]: counters, health figures, status publishing;
 //! - [`cob`]: the COB-IDs the cycle sends and the receive filters for what it hears. It sits
 //!   here because it must change with the frames the runner sends and handles.
@@ -21,6 +23,7 @@ pub mod bringup;
 pub mod clock;
 pub mod cob;
 pub mod experiment;
+pub mod group;
 pub mod health;
 pub mod runner;
 pub mod seat;

@@ -132,6 +132,9 @@ pub enum RunError {
     Bus(#[from] BusError),
     #[error("bad node id in config: {0}")]
     Node(u8),
+    /// Several axes on one bus could not be put together (`cycle::group`).
+    #[error("axes on one bus: {0}")]
+    Group(&'static str),
 }
 
 /// A drive of the axis, as the cycle last saw it.
@@ -300,6 +303,64 @@ pub struct Runner<B: CanBus, C: Clock, S: CoSim> {
     identity_out: [bool; SLOTS],
     /// An experiment's torques went out last cycle (the law takes over bumplessly).
     experimenting: bool,
+    /// Where the bring-up, the stop and the shutdown are: each runs one period a call, so
+    /// several runners on one bus go through them together (`cycle::group`).
+    bring_up_phase: BringUpPhase,
+    stop_phase: StopPhase,
+    shutdown_phase: ShutdownPhase,
+}
+
+/// The bring-up's parts, one period per [`Runner::bring_up_step`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum BringUpPhase {
+    Idle,
+    /// SDO configuration, until every device is configured; then NMT start.
+    Configuring {
+        t0_ns: u64,
+    },
+    /// The CiA 402 enable sequence through the RPDO controlword.
+    Enabling {
+        t0_ns: u64,
+    },
+    /// Seating and the ramp-in, through the cycle.
+    RampIn {
+        cycles_left: u64,
+    },
+    Done,
+}
+
+/// [`Runner::stop_and_disable`]'s parts, one period per [`Runner::stop_step`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum StopPhase {
+    Idle,
+    /// The profiled stop.
+    Profile {
+        cycles_left: u64,
+    },
+    /// The disable command (no period).
+    Disable,
+    /// The torque and the preload ramped out.
+    Ramp {
+        cycles_left: u64,
+    },
+}
+
+/// [`Runner::shutdown`]'s parts, one period per [`Runner::shutdown_step`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum ShutdownPhase {
+    Idle,
+    ZeroEnabled,
+    FirstDisable,
+    /// The recording turns lossless (no period).
+    Lossless {
+        enabled: bool,
+    },
+    WaitOff {
+        k: u32,
+        skip_first: bool,
+    },
+    ConsumersOff,
+    PreOperational,
 }
 
 impl<B: CanBus, C: Clock, S: CoSim> std::fmt::Debug for Runner<B, C, S> {
@@ -415,6 +476,9 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             identities: [None; SLOTS],
             identity_out: [false; SLOTS],
             experimenting: false,
+            bring_up_phase: BringUpPhase::Idle,
+            stop_phase: StopPhase::Idle,
+            shutdown_phase: ShutdownPhase::Idle,
         })
     }
 
@@ -534,7 +598,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         self.counters.late_this_cycle = 0;
         self.taking_late = true;
         // An error (bus-off) is left to the SYNC's send and `collect`, which report it as before.
-        while let Ok(Some(rx)) = self.bus.recv(0) {
+        while let Ok(Some(rx)) = self.bus.recv_queued() {
             self.handle(rx);
         }
         self.taking_late = false;

@@ -635,6 +635,7 @@ fn fault_text(code: FaultCode) -> &'static str {
         FaultCode::Rebooted => "member rebooted during the run (boot-up message)",
         FaultCode::NotOperational => "member's heartbeat left NMT operational during the run",
         FaultCode::ConfigurationFailed => "re-configuring the members after fault_reset failed",
+        FaultCode::RobotStop => "another axis of the robot was stopped by a fault (robot policy stop_all)",
     }
 }
 

@@ -125,7 +125,7 @@ const SCHEMA_EVENT: &str = r#"{
     "t_ns": {"type": "integer", "minimum": 0, "description": "Daemon clock, ns"},
     "kind": {"type": "string", "enum": ["drives_enabled", "drives_disabled", "move_accepted", "fault", "emcy", "torque_difference", "fault_reset", "mode_changed", "params_changed", "bus_error_frame", "late_frames", "rx_dropped", "seated", "recording_failed", "recording_resumed"]},
     "node_id": {"type": ["integer", "null"], "minimum": 0, "maximum": 255, "description": "Node concerned"},
-    "code": {"type": ["string", "null"], "enum": ["tpdo_timeout", "encoder_timeout", "drive_fault", "unexpected_state", "bus_off", "tx_queue_full", "following_error", "heartbeat_timeout", "encoder_mismatch", "control_stalled", "overspeed", "law_not_finite", "rebooted", "not_operational", "configuration_failed", null]},
+    "code": {"type": ["string", "null"], "enum": ["tpdo_timeout", "encoder_timeout", "drive_fault", "unexpected_state", "bus_off", "tx_queue_full", "following_error", "heartbeat_timeout", "encoder_mismatch", "control_stalled", "overspeed", "law_not_finite", "rebooted", "not_operational", "configuration_failed", "robot_stop", null]},
     "emcy_code": {"type": ["integer", "null"], "minimum": 0, "maximum": 65535, "description": "EMCY error code"},
     "emcy_register": {"type": ["integer", "null"], "minimum": 0, "maximum": 255, "description": "EMCY error register (0x1001)"},
     "policy": {"type": ["string", "null"], "enum": ["stop_all", "degrade", "hold", null], "description": "What the axis did about a fault"},

@@ -80,6 +80,11 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
     }
 
     /// Take commands from `commands`.
+    /// The daemon's heartbeat is the group's (one per bus, `cycle::group`), not this runner's.
+    pub(crate) fn leave_heartbeat_to_group(&mut self) {
+        self.timing.heartbeat_ns = 0;
+    }
+
     pub fn with_commands(mut self, commands: rtrb::Consumer<Command>) -> Self {
         self.commands = Some(commands);
         self
@@ -126,6 +131,12 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
     /// Loop timing, last and worst, and the next deadline.
     pub fn timing(&self) -> TimingSnapshot {
         self.counters.timing(self.schedule.next_ns())
+    }
+
+    /// TPDOs missing from their cycle's window, and TPDOs taken late (the previous SYNC's),
+    /// since start.
+    pub fn frame_losses(&self) -> (u64, u64) {
+        (self.counters.missed_total, self.counters.late_total)
     }
 
     /// Frames that matched no device of the axis.

@@ -98,6 +98,21 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         self.stop_all_again(node, code);
     }
 
+    /// The robot's policy stops this axis: another axis was stopped by a fault
+    /// (`cycle::group`). Torque off as `stop_all`, unless the axis is not running or is
+    /// stopped already.
+    pub fn robot_stop(&mut self) {
+        let live = self.running() || self.axis_state == AxisState::Enabling;
+        if live && self.axis_state != AxisState::Faulted {
+            self.stop_all(0, FaultCode::RobotStop);
+        }
+    }
+
+    /// Whether the axis's last stop was the robot's (not a fault of its own).
+    pub fn robot_stopped(&self) -> bool {
+        self.axis_state == AxisState::Faulted && matches!(self.last_fault, Some((_, FaultCode::RobotStop)))
+    }
+
     /// [`Runner::stop_all`] also when already stopped: a new fault while faulted (the
     /// re-configuration `fault_reset` started failed) is recorded as its own.
     pub(super) fn stop_all_again(&mut self, node: u8, code: FaultCode) {
