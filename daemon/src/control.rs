@@ -173,6 +173,29 @@ impl Profile {
         self.position_rad == self.target_rad && self.velocity_rad_s == 0.0
     }
 
+    /// How long a move of `distance_rad` from rest to rest takes under `v_max` and `a_max`
+    /// (the continuous trapezoid, or triangle when it never reaches `v_max`), s.
+    pub fn rest_to_rest_s(distance_rad: f64, v_max: f64, a_max: f64) -> f64 {
+        let d = distance_rad.abs();
+        if d == 0.0 || v_max <= 0.0 || a_max <= 0.0 {
+            return 0.0;
+        }
+        if d * a_max >= v_max * v_max { d / v_max + v_max / a_max } else { 2.0 * (d / a_max).sqrt() }
+    }
+
+    /// The limits that make a move of `distance_rad` take `duration_s` instead of its own
+    /// fastest time under `v_max` and `a_max`: the same profile slowed by k = duration / fastest
+    /// (velocity / k, acceleration / k²), so moves scaled to one duration arrive together.
+    /// A `duration_s` below the fastest time gives the limits themselves.
+    pub fn time_scaled(distance_rad: f64, v_max: f64, a_max: f64, duration_s: f64) -> (f64, f64) {
+        let own = Self::rest_to_rest_s(distance_rad, v_max, a_max);
+        if own <= 0.0 || duration_s <= own {
+            return (v_max, a_max);
+        }
+        let k = duration_s / own;
+        (v_max / k, a_max / (k * k))
+    }
+
     /// Advance one period. Brakes in time for the target, so it never overshoots.
     pub fn step(&mut self, v_max: f64, a_max: f64, dt: f64) {
         let d = self.target_rad - self.position_rad;

@@ -607,6 +607,10 @@ pub enum Command {
     /// Move to an absolute output position (already checked against the limits). Limits of 0
     /// or less mean the axis defaults; larger ones are capped at the axis defaults.
     Move { target_rad: f64, velocity_limit_rad_s: f64, accel_limit_rad_s2: f64 },
+    /// A [`Command::Move`] that starts with the first cycle whose deadline is at or after
+    /// `start_ns` (the daemon's clock): the axes of a coordinated move get one each, with
+    /// their limits scaled so they arrive together, and start in the same period.
+    MoveAt { target_rad: f64, velocity_limit_rad_s: f64, accel_limit_rad_s2: f64, start_ns: u64 },
     /// Profiled stop at the axis deceleration; the drives stay enabled.
     Stop,
     /// Stop at the quick-stop deceleration (4x the axis deceleration); the drives stay enabled.

@@ -82,6 +82,7 @@ fn moves_the_axis(line: &[u8], target_rad: f64) -> bool {
         access: Access::Command,
         max_rate_hz: 1000.0,
         config: &config,
+        axis_name: None,
     };
     match handle_request(text, &ctx).1 {
         Action::Command(Command::Move { target_rad: t, .. }) => t.to_bits() != target_rad.to_bits(),

@@ -78,6 +78,7 @@ pub const COMMANDS: &[(&str, bool)] = &[
     ("calibration_status", false),
     ("calibration_cancel", true),
     ("calibration_load", true),
+    ("move_together", true),
 ];
 
 /// Whether `cmd` commands the axis (needs command access); `None` for an unknown name.

@@ -86,7 +86,33 @@ pub struct StateReply {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StatusReply {
+    /// The axis named in the request; without one, the sole axis (with several, the first).
     pub status: Status,
+    /// Every axis, in config order, when the daemon runs several and the request named none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub axes: Option<Vec<Status>>,
+}
+
+/// `move_together`: when it starts, how long it takes, and each axis's share.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MoveTogetherReply {
+    /// The deadline every axis starts at (the daemon's clock), ns.
+    pub start_ns: u64,
+    /// The slowest axis's time at its own limits, which every axis takes, s.
+    pub duration_s: f64,
+    pub axes: std::collections::BTreeMap<String, MoveShare>,
+}
+
+/// One axis's share of a `move_together`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MoveShare {
+    pub target_rad: f64,
+    pub velocity_limit_rad_s: f64,
+    pub accel_limit_rad_s2: f64,
+    /// The time it would take at the axis's own limits, s.
+    pub own_duration_s: f64,
 }
 
 /// `subscribe`.

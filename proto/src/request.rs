@@ -140,6 +140,14 @@ pub enum Request {
         #[serde(default, skip_serializing_if = "Option::is_none", deserialize_with = "field_model")]
         model: Option<CalModel>,
     },
+    /// A coordinated move: every named axis to its position, their profiles time-scaled so
+    /// all arrive together, starting in the same period.
+    MoveTogether {
+        #[serde(deserialize_with = "field_targets")]
+        targets: std::collections::BTreeMap<String, f64>,
+        #[serde(deserialize_with = "field_unit")]
+        unit: Unit,
+    },
 }
 
 impl Request {
@@ -162,6 +170,7 @@ impl Request {
             Request::CalibrationStatus {} => "calibration_status",
             Request::CalibrationCancel {} => "calibration_cancel",
             Request::CalibrationLoad { .. } => "calibration_load",
+            Request::MoveTogether { .. } => "move_together",
         }
     }
 
@@ -246,6 +255,9 @@ pub struct RawRequest {
     pub cmd: &'static str,
     /// Whether the command needs command access.
     pub needs_command: bool,
+    /// The axis the request is for (`"axis": "name"`, any command); `None`: the daemon's sole
+    /// axis, or for `status`, `stop`, `quick_stop` and `subscribe`, every axis.
+    pub axis: Option<String>,
     fields: Map<String, Value>,
 }
 
@@ -273,7 +285,14 @@ impl RawRequest {
             let message = format!("unknown cmd {}; expected one of {}", Value::String(cmd.into()), names.join(", "));
             return Err((id, Refusal::new(code::UNKNOWN_CMD, message)));
         };
-        Ok(RawRequest { id, cmd, needs_command, fields })
+        let axis = match fields.remove("axis") {
+            None => None,
+            Some(Value::String(s)) if !s.is_empty() => Some(s),
+            Some(_) => {
+                return Err((id, Refusal::bad_request("field `axis` must be an axis name (a non-empty string)")));
+            }
+        };
+        Ok(RawRequest { id, cmd, needs_command, axis, fields })
     }
 
     /// Reads the fields into a [`Request`]: a missing, mistyped or unknown field is `bad_request`
@@ -308,6 +327,11 @@ field!(some field_rate_hz, f64, "field `rate_hz` must be a number");
 field!(some field_events, bool, "field `events` must be true or false");
 field!(some field_format, ConfigFormat, "field `format` must be \"json\" or \"toml\"");
 field!(field_file, String, "field `file` must be a string (a path)");
+field!(
+    field_targets,
+    std::collections::BTreeMap<String, f64>,
+    "field `targets` must be an object of axis names and positions, like {\"shoulder\": 30, \"elbow\": -45}"
+);
 field!(some field_model, CalModel, "field `model` must be \"spline\" or \"mlp\"");
 field!(some field_grid_deg, [f64; 3], "field `grid_deg` must be an array of 3 numbers");
 field!(some field_repeats, u64, "field `repeats` must be a whole number");
@@ -373,6 +397,8 @@ mod tests {
             (r#"{"cmd":"calibration_load","file":3}"#, "bad_request", "`file`"),
             ("{", "bad_json", "JSON"),
             ("[1]", "bad_request", "object"),
+            (r#"{"cmd":"move_together","targets":[1],"unit":"deg"}"#, "bad_request", "`targets`"),
+            (r#"{"cmd":"stop","axis":3}"#, "bad_request", "`axis`"),
         ] {
             let e = parse(line).unwrap_err();
             assert_eq!(e.code, code, "{line}");
@@ -388,6 +414,7 @@ mod tests {
                 "move" => r#"{"cmd":"move","position":1,"unit":"rad"}"#.to_owned(),
                 "set_mode" => r#"{"cmd":"set_mode","mode":"single"}"#.to_owned(),
                 "calibration_load" => r#"{"cmd":"calibration_load","file":"/x"}"#.to_owned(),
+                "move_together" => r#"{"cmd":"move_together","targets":{"a":1,"b":-2},"unit":"deg"}"#.to_owned(),
                 other => format!(r#"{{"cmd":"{other}"}}"#),
             };
             let r = parse(&line).unwrap();

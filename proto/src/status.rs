@@ -15,6 +15,9 @@ pub fn nan<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Status {
+    /// The axis's name, when the daemon runs several (absent with one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub axis: Option<String>,
     pub cycle: u64,
     pub t_ns: u64,
     pub axis_state: String,
@@ -204,6 +207,9 @@ pub struct Telemetry {
     pub id: Value,
     /// Stream messages this client lost so far (its queue was full).
     pub dropped: u64,
+    /// The axis it is about, when the daemon runs several.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub axis: Option<String>,
     pub telemetry: Status,
 }
 
@@ -213,6 +219,9 @@ pub struct Telemetry {
 pub struct EventMessage {
     pub id: Value,
     pub dropped: u64,
+    /// The axis it is about, when the daemon runs several.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub axis: Option<String>,
     pub event: Event,
 }
 

@@ -156,6 +156,7 @@ fn every_example_parses_into_its_type() {
                 replies += 1;
                 match last_cmd.unwrap_or_else(|| panic!("a reply with no request before it: {text}")) {
                     "move" => body_round_trip::<MoveReply>(&v, text),
+                    "move_together" => body_round_trip::<MoveTogetherReply>(&v, text),
                     "status" => body_round_trip::<StatusReply>(&v, text),
                     "subscribe" => body_round_trip::<SubscribeReply>(&v, text),
                     "config" => body_round_trip::<ConfigReply>(&v, text),

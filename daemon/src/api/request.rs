@@ -61,6 +61,8 @@ pub struct RequestContext<'a> {
     /// Highest `subscribe` rate: the cycle rate, at most [`tandem_proto::MAX_TELEMETRY_HZ`].
     pub max_rate_hz: f64,
     pub config: &'a ConfigView,
+    /// The axis's name when the daemon runs several (shown in its status); `None` with one.
+    pub axis_name: Option<&'a str>,
 }
 
 /// A `subscribe` request, accepted.
@@ -192,7 +194,13 @@ fn dispatch(raw: RawRequest, id: &Value, ctx: &RequestContext<'_>) -> Result<Acc
             }
             queued(Command::SetMode(mode))
         }
-        Request::Status {} => Ok((ok_reply(id, &StatusReply { status: views::status(ctx.status) }), Action::None)),
+        Request::Status {} => {
+            let mut status = views::status(ctx.status);
+            status.axis = ctx.axis_name.map(str::to_owned);
+            Ok((ok_reply(id, &StatusReply { status, axes: None }), Action::None))
+        }
+        // Several axes at once: the server answers it (`api::server`), never one axis.
+        Request::MoveTogether { .. } => Err(bad_request("move_together is answered for every axis by the server")),
         Request::Subscribe { rate_hz, events } => {
             let rate_hz = rate_hz.unwrap_or(10f64.min(ctx.max_rate_hz));
             if !(0.0..=ctx.max_rate_hz).contains(&rate_hz) {

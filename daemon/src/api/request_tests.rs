@@ -54,7 +54,8 @@ pub(crate) fn enabled() -> StatusSnapshot {
 
 fn req_in(line: &str, s: &StatusSnapshot, access: Access) -> (Value, Option<Command>) {
     let config = ConfigView::default();
-    let ctx = RequestContext { status: s, limits: &LIMITS, access, max_rate_hz: 1000.0, config: &config };
+    let ctx =
+        RequestContext { status: s, limits: &LIMITS, access, max_rate_hz: 1000.0, config: &config, axis_name: None };
     let (reply, action) = handle_request(line, &ctx);
     let cmd = match action {
         Action::Command(c) => Some(c),
@@ -273,8 +274,14 @@ fn read_only_clients_may_read_but_not_command() {
 fn subscribe_rates() {
     let config = ConfigView::default();
     let s = enabled();
-    let ctx =
-        RequestContext { status: &s, limits: &LIMITS, access: Access::ReadOnly, max_rate_hz: 500.0, config: &config };
+    let ctx = RequestContext {
+        status: &s,
+        limits: &LIMITS,
+        access: Access::ReadOnly,
+        max_rate_hz: 500.0,
+        config: &config,
+        axis_name: None,
+    };
     let (reply, action) = handle_request(r#"{"id":"s","cmd":"subscribe","rate_hz":500}"#, &ctx);
     assert_eq!(reply["rate_hz"], 500.0);
     assert_eq!(action, Action::Subscribe(Subscription { id: json!("s"), rate_hz: 500.0, events: true }));
@@ -291,8 +298,14 @@ fn subscribe_rates() {
 fn config_in_both_formats() {
     let config = ConfigView { source: "x.toml".into(), toml: "[a]\nb = 1\n".into(), json: json!({"a": {"b": 1}}) };
     let s = enabled();
-    let ctx =
-        RequestContext { status: &s, limits: &LIMITS, access: Access::ReadOnly, max_rate_hz: 1000.0, config: &config };
+    let ctx = RequestContext {
+        status: &s,
+        limits: &LIMITS,
+        access: Access::ReadOnly,
+        max_rate_hz: 1000.0,
+        config: &config,
+        axis_name: None,
+    };
     let (reply, _) = handle_request(r#"{"cmd":"config"}"#, &ctx);
     assert_eq!(reply["config"], json!({"a": {"b": 1}}));
     assert_eq!(reply["source"], "x.toml");

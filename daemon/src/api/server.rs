@@ -61,9 +61,24 @@ pub enum Listen {
     Inherited(std::os::unix::net::UnixListener),
 }
 
+/// One axis as the server meets it: its name, the snapshots its control thread publishes, the
+/// ring its commands go into, its limits and config, and its calibration service.
+#[derive(Debug)]
+pub struct AxisLink {
+    pub name: String,
+    pub status: triple_buffer::Output<StatusSnapshot>,
+    pub commands: rtrb::Producer<Command>,
+    pub limits: ApiLimits,
+    pub config: ConfigView,
+    /// Its calibration job (None: the `calibrat*` commands answer `bad_state` for it).
+    pub calibration: Option<std::sync::Arc<CalibrationService>>,
+}
+
 /// Everything the server is configured with.
 #[derive(Debug, Clone)]
 pub struct ServerSettings {
+    /// The sole axis's limits, config and calibration, for [`spawn`] ([`spawn_axes`] takes
+    /// each axis's from its [`AxisLink`]).
     pub limits: ApiLimits,
     pub api: ApiConfig,
     /// The daemon's uid: always allowed to command.
@@ -114,6 +129,8 @@ pub struct ApiServer {
 /// One connection's subscription.
 pub(super) struct Subscriber {
     pub(super) conn: u64,
+    /// The axis it streams (`None`: every axis).
+    pub(super) axis: Option<usize>,
     /// The subscribe request's `id`, already serialised.
     pub(super) id_json: String,
     pub(super) period_ns: Option<u64>,
@@ -126,27 +143,49 @@ pub(super) struct Subscriber {
 /// What the connections share. Only ever borrowed inside synchronous code, never across an
 /// `.await`, so the `RefCell` cannot be borrowed twice.
 pub(super) struct Shared {
-    pub(super) status: triple_buffer::Output<StatusSnapshot>,
-    pub(super) commands: rtrb::Producer<Command>,
+    /// Every axis, in config order; at least one.
+    pub(super) axes: Vec<AxisLink>,
     pub(super) settings: ServerSettings,
     pub(super) subscribers: Vec<Subscriber>,
     pub(super) active: usize,
     pub(super) next_conn: u64,
-    /// The identities logged so far.
-    pub(super) identity_log: IdentityLog,
+    /// The identities logged so far, per axis.
+    pub(super) identity_logs: Vec<IdentityLog>,
 }
 
-/// Starts the API server.
-///
-/// With [`Listen::Path`] it creates the parent directory, replaces a stale socket file (one
-/// nobody answers on), binds, sets the file mode to 0660 and the group from `[api]`. Then it
-/// starts the `tandem-api` thread.
+impl Shared {
+    /// Whether the daemon runs several axes (then statuses and stream messages carry names).
+    pub(super) fn several(&self) -> bool {
+        self.axes.len() > 1
+    }
+}
+
+/// Starts the API server for one axis (see [`spawn_axes`]); its limits, config and
+/// calibration are the settings'.
 pub fn spawn(
     listen: Listen,
     status: triple_buffer::Output<StatusSnapshot>,
     commands: rtrb::Producer<Command>,
     settings: ServerSettings,
 ) -> Result<ApiServer, ServerError> {
+    let axis = AxisLink {
+        name: String::new(),
+        status,
+        commands,
+        limits: settings.limits,
+        config: settings.config.clone(),
+        calibration: settings.calibration.clone(),
+    };
+    spawn_axes(listen, vec![axis], settings)
+}
+
+/// Starts the API server for every axis of `axes` (at least one; a request names its axis
+/// with `"axis"`).
+///
+/// With [`Listen::Path`] it creates the parent directory, replaces a stale socket file (one
+/// nobody answers on), binds, sets the file mode to 0660 and the group from `[api]`. Then it
+/// starts the `tandem-api` thread.
+pub fn spawn_axes(listen: Listen, axes: Vec<AxisLink>, settings: ServerSettings) -> Result<ApiServer, ServerError> {
     let runtime =
         tokio::runtime::Builder::new_current_thread().enable_io().enable_time().build().map_err(ServerError::Thread)?;
     let (listener, socket_path, socket_id) = match listen {
@@ -168,15 +207,8 @@ pub fn spawn(
     };
 
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel();
-    let shared = Shared {
-        status,
-        commands,
-        settings,
-        subscribers: Vec::new(),
-        active: 0,
-        next_conn: 0,
-        identity_log: IdentityLog::default(),
-    };
+    let identity_logs = axes.iter().map(|_| IdentityLog::default()).collect();
+    let shared = Shared { axes, settings, subscribers: Vec::new(), active: 0, next_conn: 0, identity_logs };
     let thread = std::thread::Builder::new().name("tandem-api".into()).spawn(move || {
         let local = tokio::task::LocalSet::new();
         local.block_on(&runtime, serve(listener, shared, stop_rx));
@@ -513,7 +545,10 @@ fn log_request(shared: &Shared, conn: u64, peer: Option<Peer>, line: &str, reply
     });
 }
 
-/// Answers one request: reads the latest snapshot, parses, and carries out the action.
+/// Answers one request: finds the axis it is for, reads that axis's latest snapshot, parses,
+/// and carries out the action. With several axes, a request names its axis (`"axis"`); one
+/// that names none is for every axis where that means something (`status`, `stop`,
+/// `quick_stop`, `subscribe`, `unsubscribe`, `version`, `move_together`) and refused otherwise.
 fn answer(
     line: &str,
     shared: &RefCell<Shared>,
@@ -524,16 +559,236 @@ fn answer(
 ) -> Value {
     let mut guard = shared.borrow_mut();
     let s = &mut *guard;
-    let status = *s.status.read();
+    // The axis first: the rest of the request is answered as that axis's.
+    let raw = match tandem_proto::request::RawRequest::split(line) {
+        Ok(raw) => raw,
+        // Not a request at all: answered (refused) as before, on any axis.
+        Err(_) => return answer_axis(line, s, 0, conn, access, out, wake_sampler),
+    };
+    let id = raw.id.clone();
+    let axis = match &raw.axis {
+        Some(name) => match s.axes.iter().position(|a| a.name == *name) {
+            Some(i) => Some(i),
+            // The sole axis of a one-axis daemon answers to its config's name too.
+            None if !s.several()
+                && s.axes[0].config.json.pointer("/axis/name") == Some(&Value::from(name.as_str())) =>
+            {
+                Some(0)
+            }
+            None => {
+                let names: Vec<&str> = s.axes.iter().map(|a| a.name.as_str()).collect();
+                return error_reply(
+                    &id,
+                    code::BAD_REQUEST,
+                    &format!("no axis named {name:?}; this daemon runs {}", names.join(", ")),
+                );
+            }
+        },
+        None if !s.several() => Some(0),
+        None => None,
+    };
+    if raw.cmd == "move_together" {
+        if raw.needs_command && access != Access::Command {
+            return error_reply(
+                &id,
+                code::FORBIDDEN,
+                "this connection is read-only; `move_together` needs command access",
+            );
+        }
+        return match raw.parse() {
+            Ok(tandem_proto::Request::MoveTogether { targets, unit }) => move_together(s, &id, &targets, unit),
+            Ok(_) => error_reply(&id, code::BAD_REQUEST, "move_together: unexpected request"),
+            Err(r) => error_reply(&id, r.code, &r.message),
+        };
+    }
+    let line = strip_axis(line, raw.axis.is_some());
+    match axis {
+        Some(i) => answer_axis(&line, s, i, conn, access, out, wake_sampler),
+        None => match raw.cmd {
+            "status" => every_status(s, &line, access),
+            // The robot's stop: every axis (a refusal on one is the reply).
+            "stop" | "quick_stop" => {
+                let mut reply = Value::Null;
+                for i in 0..s.axes.len() {
+                    let r = answer_axis(&line, s, i, conn, access, out, wake_sampler);
+                    if reply.is_null() || r.get("ok") != Some(&Value::Bool(true)) {
+                        reply = r;
+                    }
+                }
+                reply
+            }
+            "subscribe" | "unsubscribe" | "version" => {
+                let reply = answer_axis(&line, s, 0, conn, access, out, wake_sampler);
+                // A subscription naming no axis streams every axis.
+                if let Some(sub) = s.subscribers.iter_mut().find(|x| x.conn == conn) {
+                    sub.axis = None;
+                }
+                reply
+            }
+            cmd => {
+                let names: Vec<&str> = s.axes.iter().map(|a| a.name.as_str()).collect();
+                error_reply(
+                    &id,
+                    code::BAD_REQUEST,
+                    &format!(
+                        "this daemon runs {} axes ({}): `{cmd}` must name one with \"axis\"",
+                        names.len(),
+                        names.join(", ")
+                    ),
+                )
+            }
+        },
+    }
+}
+
+/// The request line without its `axis` field (the per-axis parser refuses unknown fields).
+fn strip_axis(line: &str, has_axis: bool) -> String {
+    if !has_axis {
+        return line.to_owned();
+    }
+    match serde_json::from_str::<Value>(line) {
+        Ok(Value::Object(mut m)) => {
+            m.remove("axis");
+            Value::Object(m).to_string()
+        }
+        _ => line.to_owned(),
+    }
+}
+
+/// `status` naming no axis on a daemon with several: the first axis's as `status`, and every
+/// axis's in `axes`.
+fn every_status(s: &mut Shared, line: &str, access: Access) -> Value {
+    let mut statuses = Vec::with_capacity(s.axes.len());
+    for a in &mut s.axes {
+        let mut st = super::views::status(a.status.read());
+        st.axis = Some(a.name.clone());
+        statuses.push(st);
+    }
+    let raw = tandem_proto::request::RawRequest::split(line);
+    let id = raw.as_ref().map_or(Value::Null, |r| r.id.clone());
+    let _ = access;
+    let first = statuses.first().cloned();
+    match first {
+        Some(status) => ok_reply(&id, &tandem_proto::reply::StatusReply { status, axes: Some(statuses) }),
+        None => error_reply(&id, code::BAD_STATE, "no axes"),
+    }
+}
+
+/// A coordinated move: each named axis's share is a `move_at` starting at the same deadline,
+/// its profile slowed so it takes as long as the slowest (`Profile::time_scaled`). Nothing is
+/// queued unless every axis takes its share.
+fn move_together(
+    s: &mut Shared,
+    id: &Value,
+    targets: &std::collections::BTreeMap<String, f64>,
+    unit: tandem_proto::Unit,
+) -> Value {
+    use crate::control::Profile;
+    if targets.is_empty() {
+        return error_reply(id, code::BAD_REQUEST, "move_together: `targets` names no axis");
+    }
+    // Each axis's own check of its target (limits, state), as a plain move would get.
+    let mut plan = Vec::with_capacity(targets.len());
+    for (name, &position) in targets {
+        let Some(i) = s.axes.iter().position(|a| a.name == *name) else {
+            let names: Vec<&str> = s.axes.iter().map(|a| a.name.as_str()).collect();
+            return error_reply(
+                id,
+                code::BAD_REQUEST,
+                &format!("move_together: no axis named {name:?}; this daemon runs {}", names.join(", ")),
+            );
+        };
+        let a = &mut s.axes[i];
+        let status = *a.status.read();
+        let target_rad = unit.to_rad(position);
+        let ctx = RequestContext {
+            status: &status,
+            limits: &a.limits,
+            access: Access::Command,
+            max_rate_hz: 1.0,
+            config: &a.config,
+            axis_name: Some(&a.name),
+        };
+        let line = serde_json::json!({"cmd": "move", "position": target_rad, "unit": "rad"}).to_string();
+        let (reply, _) = handle_request(&line, &ctx);
+        if reply.get("ok") != Some(&Value::Bool(true)) {
+            let message = reply.pointer("/error/message").and_then(Value::as_str).unwrap_or("refused");
+            let code = reply.pointer("/error/code").and_then(Value::as_str).unwrap_or(code::BAD_REQUEST);
+            let code = tandem_proto::code::ALL.iter().find(|c| **c == code).copied().unwrap_or(code::BAD_REQUEST);
+            return error_reply(id, code, &format!("move_together: axis {name}: {message}"));
+        }
+        if status.setpoint_rad != status.target_position_rad {
+            return error_reply(
+                id,
+                code::BAD_STATE,
+                &format!("move_together: axis {name} is still moving; a coordinated move starts from rest"),
+            );
+        }
+        if a.calibration.as_deref().is_some_and(CalibrationService::moving) {
+            return error_reply(
+                id,
+                code::BAD_STATE,
+                &format!("move_together: a calibration job is moving axis {name}"),
+            );
+        }
+        if a.commands.slots() == 0 {
+            return error_reply(
+                id,
+                code::BUSY,
+                &format!("move_together: axis {name}'s command queue is full; try again"),
+            );
+        }
+        let distance = target_rad - status.setpoint_rad;
+        let own_s = Profile::rest_to_rest_s(distance, a.limits.velocity_limit_rad_s, a.limits.accel_limit_rad_s2);
+        plan.push((i, target_rad, distance, own_s, status.timing.next_deadline_ns));
+    }
+    let duration_s = plan.iter().map(|p| p.3).fold(0.0, f64::max);
+    // Far enough ahead that every control thread takes its share before the deadline comes.
+    let lead_ns = (20 * s.settings.period_ns).max(20_000_000);
+    let start_ns = plan.iter().map(|p| p.4).max().unwrap_or(0) + lead_ns;
+    let mut shares = std::collections::BTreeMap::new();
+    for &(i, target_rad, distance, own_s, _) in &plan {
+        let a = &mut s.axes[i];
+        let (v, acc) =
+            Profile::time_scaled(distance, a.limits.velocity_limit_rad_s, a.limits.accel_limit_rad_s2, duration_s);
+        let command = Command::MoveAt { target_rad, velocity_limit_rad_s: v, accel_limit_rad_s2: acc, start_ns };
+        // Room was checked above, and this thread is the rings' only producer.
+        let _ = a.commands.push(command);
+        let share = tandem_proto::reply::MoveShare {
+            target_rad,
+            velocity_limit_rad_s: v,
+            accel_limit_rad_s2: acc,
+            own_duration_s: own_s,
+        };
+        shares.insert(a.name.clone(), share);
+    }
+    ok_reply(id, &tandem_proto::reply::MoveTogetherReply { start_ns, duration_s, axes: shares })
+}
+
+/// Answers a request for axis `i`.
+fn answer_axis(
+    line: &str,
+    s: &mut Shared,
+    i: usize,
+    conn: u64,
+    access: Access,
+    out: &mpsc::Sender<String>,
+    wake_sampler: &tokio::sync::Notify,
+) -> Value {
+    let several = s.several();
+    let max_rate_hz = s.settings.max_rate_hz();
+    let a = &mut s.axes[i];
+    let status = *a.status.read();
     let ctx = RequestContext {
         status: &status,
-        limits: &s.settings.limits,
+        limits: &a.limits,
         access,
-        max_rate_hz: s.settings.max_rate_hz(),
-        config: &s.settings.config,
+        max_rate_hz,
+        config: &a.config,
+        axis_name: several.then_some(a.name.as_str()),
     };
     let (reply, action) = handle_request(line, &ctx);
-    let cal = s.settings.calibration.as_deref();
+    let cal = a.calibration.as_deref();
     match action {
         Action::None => reply,
         Action::Calibration(req) => {
@@ -556,7 +811,7 @@ fn answer(
             {
                 c.cancel_quietly();
             }
-            match s.commands.push(command) {
+            match a.commands.push(command) {
                 Ok(()) => reply,
                 Err(rtrb::PushError::Full(_)) => {
                     let id = reply.get("id").cloned().unwrap_or(Value::Null);
@@ -573,6 +828,7 @@ fn answer(
             let period_ns = (sub.rate_hz > 0.0).then(|| (1e9 / sub.rate_hz) as u64);
             s.subscribers.push(Subscriber {
                 conn,
+                axis: Some(i),
                 id_json: sub.id.to_string(),
                 period_ns,
                 next_due_ns: 0,

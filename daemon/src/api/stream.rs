@@ -10,51 +10,82 @@ use serde_json::Value;
 use tokio::io::{AsyncBufRead, AsyncBufReadExt};
 
 use super::server::Shared;
-use super::views::{events_between, status_json};
+use super::views::events_between;
 use crate::telemetry::{DeviceIdentity, MAX_DRIVES, StatusSnapshot};
 
-/// Samples the latest snapshot once per cycle (at most once per ms) while anyone subscribes,
-/// and fans telemetry and events out to the subscribers' queues without waiting.
+/// Samples every axis's latest snapshot once per cycle (at most once per ms) while anyone
+/// subscribes, and fans telemetry and events out to the subscribers' queues without waiting.
+/// With several axes, each message names its axis; a subscription to every axis gets one
+/// telemetry message per axis at its rate, paced by the first axis's time.
 pub(super) async fn sampler(shared: Rc<RefCell<Shared>>, wake: Rc<tokio::sync::Notify>) {
     let period_ns = shared.borrow().settings.period_ns.max(1_000_000);
     let mut interval = tokio::time::interval(Duration::from_nanos(period_ns));
     interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-    let mut prev: Option<StatusSnapshot> = None;
+    let n = shared.borrow().axes.len();
+    let mut prev: Vec<Option<StatusSnapshot>> = vec![None; n];
     loop {
         if shared.borrow().subscribers.is_empty() {
-            prev = None;
+            prev.iter_mut().for_each(|p| *p = None);
             wake.notified().await;
             continue;
         }
         interval.tick().await;
         let mut guard = shared.borrow_mut();
         let s = &mut *guard;
-        let now = *s.status.read();
-        let Some(before) = prev.replace(now) else { continue };
-        if before.cycle == now.cycle {
-            continue;
-        }
-        let events: Vec<String> = events_between(&before, &now).iter().map(Value::to_string).collect();
+        let several = s.several();
+        let nows: Vec<StatusSnapshot> = s.axes.iter_mut().map(|a| *a.status.read()).collect();
+        // Which axes moved on since the last sample (an axis whose cycle did not has nothing new).
+        let moved: Vec<Option<StatusSnapshot>> = prev
+            .iter_mut()
+            .zip(&nows)
+            .map(|(p, now)| p.replace(*now).filter(|before| before.cycle != now.cycle))
+            .collect();
         let half_cycle = s.settings.period_ns / 2;
-        let mut status_text: Option<String> = None;
-        for sub in &mut s.subscribers {
-            if sub.events {
-                for e in &events {
-                    let line = format!("{{\"id\":{},\"dropped\":{},\"event\":{e}}}\n", sub.id_json, sub.dropped);
+        // Whose telemetry is due: paced by its axis's time (every axis: the first's).
+        let due: Vec<bool> = s
+            .subscribers
+            .iter_mut()
+            .map(|sub| {
+                let pace = sub.axis.unwrap_or(0);
+                let Some(p) = sub.period_ns else { return false };
+                if moved[pace].is_none() || nows[pace].t_ns + half_cycle < sub.next_due_ns {
+                    return false;
+                }
+                // At most one early message after a stall; the long-run rate stays the one asked.
+                sub.next_due_ns = (sub.next_due_ns + p).max(nows[pace].t_ns + p / 2);
+                true
+            })
+            .collect();
+        for (i, a) in s.axes.iter().enumerate() {
+            let (Some(before), now) = (moved[i], &nows[i]) else { continue };
+            // `"axis":"name",` before the payload, with several axes.
+            let tag = if several { format!("\"axis\":{},", Value::String(a.name.clone())) } else { String::new() };
+            let events: Vec<String> = events_between(&before, now).iter().map(Value::to_string).collect();
+            let mut status_text: Option<String> = None;
+            for (sub, due) in s.subscribers.iter_mut().zip(&due) {
+                if sub.axis.is_some_and(|x| x != i) {
+                    continue;
+                }
+                if sub.events {
+                    for e in &events {
+                        let line =
+                            format!("{{\"id\":{},\"dropped\":{},{tag}\"event\":{e}}}\n", sub.id_json, sub.dropped);
+                        if sub.out.try_send(line).is_err() {
+                            sub.dropped += 1;
+                        }
+                    }
+                }
+                if *due {
+                    let text = status_text.get_or_insert_with(|| {
+                        let mut st = super::views::status(now);
+                        st.axis = several.then(|| a.name.clone());
+                        serde_json::to_string(&st).unwrap_or_default()
+                    });
+                    let line =
+                        format!("{{\"id\":{},\"dropped\":{},{tag}\"telemetry\":{text}}}\n", sub.id_json, sub.dropped);
                     if sub.out.try_send(line).is_err() {
                         sub.dropped += 1;
                     }
-                }
-            }
-            if let Some(p) = sub.period_ns
-                && now.t_ns + half_cycle >= sub.next_due_ns
-            {
-                // At most one early message after a stall; the long-run rate stays the one asked.
-                sub.next_due_ns = (sub.next_due_ns + p).max(now.t_ns + p / 2);
-                let text = status_text.get_or_insert_with(|| status_json(&now).to_string());
-                let line = format!("{{\"id\":{},\"dropped\":{},\"telemetry\":{text}}}\n", sub.id_json, sub.dropped);
-                if sub.out.try_send(line).is_err() {
-                    sub.dropped += 1;
                 }
             }
         }
@@ -97,14 +128,23 @@ impl IdentityLog {
 
 /// One line per device whose identity the latest status brought (see [`IdentityLog`]).
 pub(super) fn log_identities(shared: &RefCell<Shared>) {
-    let news = {
+    let news: Vec<(String, Vec<DeviceIdentity>)> = {
         let mut guard = shared.borrow_mut();
         let s = &mut *guard;
-        let now = *s.status.read();
-        s.identity_log.news(&now)
+        let several = s.several();
+        s.axes
+            .iter_mut()
+            .zip(&mut s.identity_logs)
+            .map(|(a, log)| {
+                let now = *a.status.read();
+                (if several { format!("axis {}: ", a.name) } else { String::new() }, log.news(&now))
+            })
+            .collect()
     };
-    for id in news {
-        tracing::info!("identity: {id}");
+    for (axis, ids) in news {
+        for id in ids {
+            tracing::info!("identity: {axis}{id}");
+        }
     }
 }
 
@@ -139,7 +179,8 @@ pub(super) async fn watchdog_task(shared: Rc<RefCell<Shared>>, interval: Duratio
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
         ticker.tick().await;
-        let cycle = shared.borrow_mut().status.read().cycle;
+        // Every control thread must cycle: the slowest axis's counter gates the ping.
+        let cycle = shared.borrow_mut().axes.iter_mut().map(|a| a.status.read().cycle).min().unwrap_or(0);
         if gate.check(cycle) {
             if gate.stalled {
                 tracing::info!("control thread cycling again at cycle {cycle}; watchdog pings resume");

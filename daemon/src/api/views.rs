@@ -72,6 +72,7 @@ pub fn status(s: &StatusSnapshot) -> Status {
     let h = &s.health;
     let t = &s.timing;
     Status {
+        axis: None,
         cycle: s.cycle,
         t_ns: s.t_ns,
         axis_state: s.axis_state.name().to_owned(),

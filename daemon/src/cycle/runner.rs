@@ -306,6 +306,8 @@ pub struct Runner<B: CanBus, C: Clock, S: CoSim> {
     /// Where the bring-up, the stop and the shutdown are: each runs one period a call, so
     /// several runners on one bus go through them together (`cycle::group`).
     bring_up_phase: BringUpPhase,
+    /// A `move_at` waiting for its deadline: target, velocity and acceleration limits, start.
+    pending_move: Option<(f64, f64, f64, u64)>,
     stop_phase: StopPhase,
     shutdown_phase: ShutdownPhase,
 }
@@ -477,6 +479,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             identity_out: [false; SLOTS],
             experimenting: false,
             bring_up_phase: BringUpPhase::Idle,
+            pending_move: None,
             stop_phase: StopPhase::Idle,
             shutdown_phase: ShutdownPhase::Idle,
         })
@@ -833,6 +836,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         while let Some(cmd) = self.reloads.as_mut().and_then(|c| c.pop().ok()) {
             self.handle_command(cmd);
         }
+        self.start_pending_move();
         self.clock.entering_cycle(self.cycle);
         let t = self.sync_and_collect();
         // Sends refused since the last check (last cycle's RPDOs, this SYNC): a full queue
@@ -938,6 +942,19 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         self.record(Record::Cycle(rec));
         self.publish(&out);
         self.cycle += 1;
+    }
+
+    /// A coordinated move's share starts with the first cycle whose deadline reaches its start
+    /// (every axis of the move serves the same deadline); dropped if the axis stopped taking
+    /// moves meanwhile.
+    fn start_pending_move(&mut self) {
+        let Some((target_rad, v, a, start_ns)) = self.pending_move else { return };
+        if !self.axis_state.accepts_moves() {
+            self.pending_move = None;
+        } else if self.schedule.next_ns() >= start_ns {
+            self.pending_move = None;
+            self.move_to(target_rad, v, a);
+        }
     }
 
     /// One RPDO per drive: the law's torque `law_nm` (scaled, slew-limited) while running, the

@@ -192,6 +192,9 @@ pub(crate) struct CommandMsg {
     pub target_rad: Option<f64>,
     pub velocity_limit_rad_s: Option<f64>,
     pub accel_limit_rad_s2: Option<f64>,
+    /// move_at: the deadline it starts at, ns (absent in recordings made before it existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub start_ns: Option<u64>,
     pub mode: Option<Mode>,
     pub params: Option<ParamsMsg>,
 }
@@ -288,6 +291,7 @@ impl CommandMsg {
             target_rad: None,
             velocity_limit_rad_s: None,
             accel_limit_rad_s2: None,
+            start_ns: None,
             mode: None,
             params: None,
         };
@@ -297,6 +301,13 @@ impl CommandMsg {
                 m.velocity_limit_rad_s = Some(velocity_limit_rad_s);
                 m.accel_limit_rad_s2 = Some(accel_limit_rad_s2);
                 "move"
+            }
+            Command::MoveAt { target_rad, velocity_limit_rad_s, accel_limit_rad_s2, start_ns } => {
+                m.target_rad = Some(target_rad);
+                m.velocity_limit_rad_s = Some(velocity_limit_rad_s);
+                m.accel_limit_rad_s2 = Some(accel_limit_rad_s2);
+                m.start_ns = Some(start_ns);
+                "move_at"
             }
             Command::Stop => "stop",
             Command::QuickStop => "quick_stop",
@@ -323,6 +334,12 @@ impl CommandMsg {
                 target_rad: self.target_rad?,
                 velocity_limit_rad_s: self.velocity_limit_rad_s.unwrap_or(0.0),
                 accel_limit_rad_s2: self.accel_limit_rad_s2.unwrap_or(0.0),
+            },
+            "move_at" => Command::MoveAt {
+                target_rad: self.target_rad?,
+                velocity_limit_rad_s: self.velocity_limit_rad_s.unwrap_or(0.0),
+                accel_limit_rad_s2: self.accel_limit_rad_s2.unwrap_or(0.0),
+                start_ns: self.start_ns?,
             },
             "stop" => Command::Stop,
             "quick_stop" => Command::QuickStop,

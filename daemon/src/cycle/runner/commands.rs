@@ -11,9 +11,23 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         // Every command is recorded as it is taken, applied or not: replay feeds them back.
         let t_ns = self.now();
         self.record(Record::Command(CommandRecord { t_ns, command: cmd }));
+        if !matches!(cmd, Command::SetParams(_)) {
+            // A coordinated move's share not started yet: any other command replaces it.
+            self.pending_move = None;
+        }
         match cmd {
             Command::Move { target_rad, velocity_limit_rad_s, accel_limit_rad_s2 } => {
                 self.move_to(target_rad, velocity_limit_rad_s, accel_limit_rad_s2);
+            }
+            Command::MoveAt { target_rad, velocity_limit_rad_s, accel_limit_rad_s2, start_ns } => {
+                // Taken when its deadline comes (`start_pending_move`); a later move, stop or
+                // state change drops it.
+                self.pending_move = self.axis_state.accepts_moves().then_some((
+                    target_rad,
+                    velocity_limit_rad_s,
+                    accel_limit_rad_s2,
+                    start_ns,
+                ));
             }
             Command::Stop => {
                 if self.running() {
