@@ -174,7 +174,7 @@ pub fn axis_nodes(cfg: &Config) -> Vec<u8> {
 /// Several axes on one embedded bus, in one group (`cycle::group`): each axis's plant is
 /// emulated on the bus the group reads, as its own devices. The first config's `[daemon]`
 /// gives the daemon's node and heartbeat. Returns the bus too, so tests can tap it.
-pub fn group<C: Clock>(
+pub fn group<C: Clock + 'static>(
     cfgs: &[&Config],
     clock: C,
 ) -> Result<(crate::cycle::group::BusGroup<MemEndpoint, C, EmbeddedSim>, MemBus), RunError> {

@@ -33,7 +33,8 @@ use tandem_drivers::{BusError, CanBus, Frame, Received};
 
 use super::clock::Clock;
 use super::runner::{CoSim, RunError, Runner};
-use crate::telemetry::AxisState;
+use crate::recording::RecordSink;
+use crate::telemetry::{AxisState, Direction, FrameRecord, Record};
 
 /// Frames an axis's share of the bus holds for it while another axis reads.
 pub const PORT_QUEUE_FRAMES: usize = 256;
@@ -82,9 +83,12 @@ struct Queue {
 }
 
 /// The bus and what the axes' shares of it keep.
-#[derive(Debug)]
 struct Shared<B> {
     bus: B,
+    /// Where every frame on the bus is recorded, once, as it was sent or read off it (each
+    /// axis's own records, cycles, events and commands, go to its runner's sink).
+    sink: Option<RecordSink>,
+    clock: Rc<RefCell<dyn Clock>>,
     queues: Vec<Queue>,
     /// The axis each node belongs to (`u8::MAX`: none).
     owner: [u8; 128],
@@ -94,7 +98,36 @@ struct Shared<B> {
     synced: bool,
 }
 
+impl<B> std::fmt::Debug for Shared<B> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Shared").field("syncs", &self.syncs).field("axes", &self.queues.len()).finish()
+    }
+}
+
 impl<B: CanBus> Shared<B> {
+    fn record(&mut self, direction: Direction, frame: Frame, kernel_ts_ns: Option<u64>) {
+        if let Some(sink) = self.sink.as_mut() {
+            let t_ns = self.clock.borrow().now_ns();
+            sink.push(Record::Frame(FrameRecord { t_ns, direction, frame, kernel_ts_ns }));
+        }
+    }
+
+    /// Send a frame, recorded when it went.
+    fn send(&mut self, frame: &Frame) -> Result<(), BusError> {
+        self.bus.send(frame)?;
+        self.record(Direction::Tx, *frame, None);
+        Ok(())
+    }
+
+    /// Read a frame, recorded as it came off the bus.
+    fn recv(&mut self, deadline_ns: u64) -> Result<Option<Received>, BusError> {
+        let rx = self.bus.recv(deadline_ns)?;
+        if let Some(r) = rx {
+            self.record(Direction::Rx, r.frame, r.timestamp_ns);
+        }
+        Ok(rx)
+    }
+
     /// The axis a received frame is for: its device's, every axis for an error frame (`None`),
     /// or the reader for anything no axis owns (it counts it as unexpected).
     fn owner_of(&self, frame: &Frame, reader: usize) -> Option<usize> {
@@ -145,7 +178,7 @@ impl<B: CanBus> Shared<B> {
 
     /// Read everything already on the bus into the queues, without waiting.
     fn drain(&mut self, reader: usize) -> Result<(), BusError> {
-        while let Some(rx) = self.bus.recv(0)? {
+        while let Some(rx) = self.recv(0)? {
             if let Some(rx) = self.dispatch(reader, rx) {
                 self.hold(reader, rx);
             }
@@ -173,13 +206,13 @@ impl<B: CanBus> CanBus for AxisPort<B> {
             // What came before it is the previous cycle's: read it in first, so it is told
             // apart from the answers to this SYNC.
             s.drain(self.axis)?;
-            s.bus.send(frame)?;
+            s.send(frame)?;
             s.syncs += 1;
             s.synced = true;
             s.queues[self.axis].synced_at = s.syncs;
             return Ok(());
         }
-        s.bus.send(frame)
+        s.send(frame)
     }
 
     fn recv(&mut self, deadline_ns: u64) -> Result<Option<Received>, BusError> {
@@ -188,7 +221,7 @@ impl<B: CanBus> CanBus for AxisPort<B> {
             return Ok(Some(h.rx));
         }
         loop {
-            match s.bus.recv(deadline_ns)? {
+            match s.recv(deadline_ns)? {
                 None => return Ok(None),
                 Some(rx) => {
                     if let Some(rx) = s.dispatch(self.axis, rx) {
@@ -273,17 +306,20 @@ pub struct BusGroup<B: CanBus, C: Clock, S: CoSim> {
     next_heartbeat_ns: u64,
 }
 
-impl<B: CanBus, C: Clock, S: CoSim> BusGroup<B, C, S> {
+impl<B: CanBus, C: Clock + 'static, S: CoSim> BusGroup<B, C, S> {
     /// A group on `bus`, with room for `axes` axes. `master` and `heartbeat_ms` are the
     /// daemon's own node and heartbeat (`[daemon]`), sent once per bus.
     pub fn new(bus: B, clock: C, axes: usize, master: NodeId, heartbeat_ms: u16) -> Self {
         let queues = (0..axes)
             .map(|_| Queue { frames: VecDeque::with_capacity(PORT_QUEUE_FRAMES), dropped: 0, synced_at: 0 })
             .collect();
-        let shared = Shared { bus, queues, owner: [u8::MAX; 128], syncs: 0, synced: false };
+        let clock = Rc::new(RefCell::new(clock));
+        let dyn_clock: Rc<RefCell<dyn Clock>> = clock.clone();
+        let shared =
+            Shared { bus, sink: None, clock: dyn_clock, queues, owner: [u8::MAX; 128], syncs: 0, synced: false };
         Self {
             shared: Rc::new(RefCell::new(shared)),
-            clock: SharedClock(Rc::new(RefCell::new(clock))),
+            clock: SharedClock(clock),
             axes: Vec::with_capacity(axes),
             steps: Vec::with_capacity(axes),
             states: Vec::with_capacity(axes),
@@ -294,6 +330,18 @@ impl<B: CanBus, C: Clock, S: CoSim> BusGroup<B, C, S> {
             heartbeat_ns: u64::from(heartbeat_ms) * 1_000_000,
             next_heartbeat_ns: 0,
         }
+    }
+
+    /// Record every frame of the bus into `sink`, once, as it was sent or read (the runners then
+    /// record their cycles, events and commands only). Call before adding axes.
+    pub fn with_bus_recorder(self, sink: RecordSink) -> Self {
+        self.shared.borrow_mut().sink = Some(sink);
+        self
+    }
+
+    /// The bus recording's sink, to make it lossless (stepped runs) or read its health.
+    pub fn bus_recorder_mut(&mut self) -> Option<std::cell::RefMut<'_, RecordSink>> {
+        std::cell::RefMut::filter_map(self.shared.borrow_mut(), |s| s.sink.as_mut()).ok()
     }
 
     /// The robot's fault policy, and the counter every bus thread of the robot shares.
@@ -327,6 +375,9 @@ impl<B: CanBus, C: Clock, S: CoSim> BusGroup<B, C, S> {
         let port = AxisPort { shared: Rc::clone(&self.shared), axis };
         let mut r = build(port, self.clock.clone())?;
         r.leave_heartbeat_to_group();
+        if self.shared.borrow().sink.is_some() {
+            r.leave_frames_to_group();
+        }
         self.states.push(r.axis_state());
         self.axes.push(r);
         self.steps.push(Step::Done);
@@ -358,7 +409,7 @@ impl<B: CanBus, C: Clock, S: CoSim> BusGroup<B, C, S> {
             let starting = self.axes.iter().all(|r| r.axis_state() == AxisState::Starting);
             let state = if starting { NmtState::PreOperational } else { NmtState::Operational };
             // A refused heartbeat is the bus's trouble, which every axis sees in its own sends.
-            let _ = self.shared.borrow_mut().bus.send(&cia301::encode_heartbeat(self.master, state));
+            let _ = self.shared.borrow_mut().send(&cia301::encode_heartbeat(self.master, state));
         }
         for (i, r) in self.axes.iter().enumerate() {
             let now_faulted = r.axis_state() == AxisState::Faulted;
@@ -436,6 +487,11 @@ impl<B: CanBus, C: Clock, S: CoSim> BusGroup<B, C, S> {
     /// Shut every axis down together ([`Runner::shutdown`]): torque off, drives disabled,
     /// consumers off, NMT pre-operational.
     pub fn shutdown(&mut self) {
+        // As each runner's own recording does from its second shutdown period on: the end of
+        // the run (the disable) is kept, and every drive has zero torque by then.
+        if let Some(mut sink) = self.bus_recorder_mut() {
+            sink.set_lossless(true);
+        }
         for (r, s) in self.axes.iter_mut().zip(&mut self.steps) {
             r.begin_shutdown();
             *s = Step::Busy;

@@ -306,6 +306,9 @@ pub struct Runner<B: CanBus, C: Clock, S: CoSim> {
     /// Where the bring-up, the stop and the shutdown are: each runs one period a call, so
     /// several runners on one bus go through them together (`cycle::group`).
     bring_up_phase: BringUpPhase,
+    /// Frames go to this runner's recording (false in a group that records its bus's frames
+    /// itself, `cycle::group`: a frame is then recorded once, as it was on the bus).
+    record_frames: bool,
     /// A `move_at` waiting for its deadline: target, velocity and acceleration limits, start.
     pending_move: Option<(f64, f64, f64, u64)>,
     stop_phase: StopPhase,
@@ -480,6 +483,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             experimenting: false,
             bring_up_phase: BringUpPhase::Idle,
             pending_move: None,
+            record_frames: true,
             stop_phase: StopPhase::Idle,
             shutdown_phase: ShutdownPhase::Idle,
         })
@@ -509,7 +513,14 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         let failed = |error| Record::SendFailed(SendFailure { t_ns, frame, error });
         match self.bus.send(&frame) {
             Ok(()) => {
-                self.record(Record::Frame(FrameRecord { t_ns, direction: Direction::Tx, frame, kernel_ts_ns: None }))
+                if self.record_frames {
+                    self.record(Record::Frame(FrameRecord {
+                        t_ns,
+                        direction: Direction::Tx,
+                        frame,
+                        kernel_ts_ns: None,
+                    }))
+                }
             }
             Err(BusError::BusOff) => {
                 self.record(failed(SendError::BusOff));
@@ -615,12 +626,14 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
     fn handle(&mut self, rx: Received) {
         let t_ns = self.now();
         let frame = rx.frame;
-        self.record(Record::Frame(FrameRecord {
-            t_ns,
-            direction: Direction::Rx,
-            frame,
-            kernel_ts_ns: rx.timestamp_ns,
-        }));
+        if self.record_frames {
+            self.record(Record::Frame(FrameRecord {
+                t_ns,
+                direction: Direction::Rx,
+                frame,
+                kernel_ts_ns: rx.timestamp_ns,
+            }));
+        }
         if frame.is_error() {
             self.on_error_frame(frame.raw_id());
             return;

@@ -85,6 +85,11 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         self.timing.heartbeat_ns = 0;
     }
 
+    /// Frames are recorded by the group this runner is in, not by it (`cycle::group`).
+    pub(crate) fn leave_frames_to_group(&mut self) {
+        self.record_frames = false;
+    }
+
     pub fn with_commands(mut self, commands: rtrb::Consumer<Command>) -> Self {
         self.commands = Some(commands);
         self
