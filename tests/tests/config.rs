@@ -9,7 +9,7 @@
 use std::path::{Path, PathBuf};
 
 use proptest::prelude::*;
-use tandem_daemon::config::{Config, EMBEDDED_SIM_TOML};
+use tandem_daemon::config::{Config, EMBEDDED_SIM_TOML, RobotConfig};
 use tandem_daemon::embedded::plant_for;
 use tandem_daemon::telemetry::Mode;
 
@@ -118,13 +118,21 @@ fn every_file_under_config_parses() {
             file.table(None).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
             continue;
         }
-        let cfg = Config::from_path(path).unwrap_or_else(|e| panic!("{e}"));
-        // A calibration file it names loads, as tandemd loads it at startup.
-        tandem_daemon::calibration::file::load_configured(&cfg).unwrap_or_else(|e| panic!("{e}"));
-        if cfg.has_plant {
-            plant_for(&cfg).unwrap_or_else(|e| panic!("{e}"));
+        // A robot file (`[[axes]]`, tests/tests/config_robot.rs) is checked axis by axis.
+        let robot = RobotConfig::from_path(path).unwrap_or_else(|e| panic!("{e}"));
+        let configs: Vec<Config> = if robot.legacy {
+            vec![Config::from_path(path).unwrap_or_else(|e| panic!("{e}"))]
         } else {
-            assert!(cfg.bus.is_some(), "{}: neither [bus] nor [plant]", path.display());
+            robot.axes.into_iter().map(|a| a.config).collect()
+        };
+        for cfg in &configs {
+            // A calibration file it names loads, as tandemd loads it at startup.
+            tandem_daemon::calibration::file::load_configured(cfg).unwrap_or_else(|e| panic!("{e}"));
+            if cfg.has_plant {
+                plant_for(cfg).unwrap_or_else(|e| panic!("{e}"));
+            } else {
+                assert!(cfg.bus.is_some(), "{}: neither [bus] nor [plant]", path.display());
+            }
         }
     }
 }

@@ -23,10 +23,12 @@ pub mod pdo;
 mod raw;
 pub mod recording;
 pub mod reload;
+pub mod robot;
 pub mod service;
 
 use raw::RawConfig;
 pub use recording::RecordingConfig;
+pub use robot::{AxisEntry, BUS_BUDGET, BusKind, BusLoad, BusSpec, RobotConfig, RobotPolicy, bits_per_cycle_axes};
 pub use service::{ApiConfig, RealtimeConfig};
 
 /// The embedded default config (the emulator in process).
@@ -337,20 +339,17 @@ fn non_negative(key: &str, v: f64) -> Result<f64, SpannedError> {
     if v.is_finite() && v >= 0.0 { Ok(v) } else { Err(err(format!("{key} must be zero or more, got {v}"), None)) }
 }
 
-/// Worst-case bits on the wire per cycle with `n` drives: SYNC, one TPDO (8 bytes) and one
-/// RPDO (4 bytes) per drive, the encoder TPDO (4 bytes), and the daemon's heartbeat as if it
-/// came every cycle. Worst-case bit stuffing, 11-bit ids, intermission included.
+/// Worst-case bits on the wire per cycle with one axis of `n` drives on the bus: SYNC, one
+/// TPDO (8 bytes) and one RPDO (4 bytes) per drive, the encoder TPDO (4 bytes), and the
+/// daemon's heartbeat as if it came every cycle. Worst-case bit stuffing, 11-bit ids,
+/// intermission included. Several axes on a bus: [`bits_per_cycle_axes`].
 pub fn bits_per_cycle(n: usize) -> u32 {
-    use tandem_drivers::Frame;
-    let bits = |len: usize| Frame::from_raw(0x7FF, &[0xFF; 8][..len]).map_or(0, |f| f.bit_length(true));
-    let n = u32::try_from(n).unwrap_or(u32::MAX);
-    bits(0) + n * (bits(8) + bits(4)) + bits(4) + bits(1)
+    bits_per_cycle_axes(&[n])
 }
 
 /// Fraction of the bus a configuration needs in the worst case (1.0 = the whole period).
 pub fn bus_load(bitrate: u32, period_ns: u64, n_drives: usize) -> f64 {
-    let bit_ns = 1e9 / f64::from(bitrate.max(1));
-    f64::from(bits_per_cycle(n_drives)) * bit_ns / period_ns as f64
+    robot::load_of(&[n_drives], period_ns, bitrate).load
 }
 
 impl Config {
@@ -389,6 +388,48 @@ impl Config {
 
     fn build(source: &str, text: &str) -> Result<Self, SpannedError> {
         let raw: RawConfig = toml::from_str(text).map_err(|e| from_toml_error(text, &e))?;
+        let cfg = Self::validate(source, text, &raw)?;
+        if let (Some(b), Some(bus)) = (&raw.bus, &cfg.bus) {
+            let load = robot::load_of(&[cfg.axis.drives.len()], cfg.daemon.period_ns, bus.bitrate);
+            if load.load > BUS_BUDGET {
+                let span = b.bitrate.span();
+                return Err(err(
+                    format!(
+                        "bus.bitrate: {} drives at {} us need {} bits per cycle, {:.0} % of a {} bit/s bus in the worst case (budget {:.0} %); raise the bitrate or daemon.period_us",
+                        cfg.axis.drives.len(),
+                        cfg.daemon.period_ns / 1000,
+                        load.bits_per_cycle,
+                        load.load * 100.0,
+                        bus.bitrate,
+                        BUS_BUDGET * 100.0,
+                    ),
+                    (!span.is_empty()).then_some(span),
+                ));
+            }
+        }
+        Ok(cfg)
+    }
+
+    /// Validate one axis's raw tables into a config: everything but the bus-load budget,
+    /// which is per bus (the caller's: [`Config::build`] for a one-axis file, [`RobotConfig`]
+    /// for every axis on a bus together). Spans are into `text`, which is kept as the config's.
+    fn validate(source: &str, text: &str, raw: &RawConfig) -> Result<Self, SpannedError> {
+        let a = &raw.axis;
+        for (key, table, span) in [
+            ("bus", "[bus]", a.bus.as_ref().map(toml::Spanned::span)),
+            ("control", "[control]", a.control.as_ref().map(toml::Spanned::span)),
+            ("plant", "[plant]", a.plant.as_ref().map(toml::Spanned::span)),
+            ("supervision", "[supervision]", a.supervision.as_ref().map(toml::Spanned::span)),
+        ] {
+            if let Some(span) = span {
+                return Err(err(
+                    format!(
+                        "axis.{key}: only an axis of the multi-axis form ([[axes]]) has its own `{key}`; a one-axis file has {table} (docs/configuration.md)"
+                    ),
+                    Some(span),
+                ));
+            }
+        }
         let d = &raw.daemon;
         let preconfigured = embedded_devices_preconfigured(&raw);
         let period_us = *d.period_us.get_ref();
@@ -416,7 +457,7 @@ impl Config {
                 Some(d.device_heartbeat_ms.span()),
             ));
         }
-        let bus = raw.bus.as_ref().map(|b| BusConfig { interface: b.interface.clone(), bitrate: b.bitrate });
+        let bus = raw.bus.as_ref().map(|b| BusConfig { interface: b.interface.clone(), bitrate: *b.bitrate.get_ref() });
         if bus.is_some() && daemon.clock == ClockKind::Simulated {
             return Err(err(
                 "daemon.clock = \"simulated\" is for the embedded emulator only: a CAN bus runs in real time (remove it, or remove [bus])",
@@ -432,7 +473,6 @@ impl Config {
             ));
         }
 
-        let a = &raw.axis;
         let mode = *a.mode.get_ref();
         let mut ids: Vec<u8> = vec![master];
         let enc_id = node_id("axis.output_encoder.node_id", &a.output_encoder.node_id)?;
@@ -666,21 +706,6 @@ impl Config {
         }
         if supervision.receive_window_ns >= daemon.period_ns {
             return Err(err("supervision.receive_window_us must be shorter than daemon.period_us", None));
-        }
-        if let Some(b) = &bus {
-            let load = bus_load(b.bitrate, daemon.period_ns, axis.drives.len());
-            if load > 1.0 {
-                return Err(err(
-                    format!(
-                        "bus.bitrate: {} drives at {} us need {:.0} % of a {} bit/s bus in the worst case; raise the bitrate or daemon.period_us",
-                        axis.drives.len(),
-                        daemon.period_ns / 1000,
-                        load * 100.0,
-                        b.bitrate
-                    ),
-                    None,
-                ));
-            }
         }
         let has_plant = raw.plant.is_some();
         if bus.is_none() && !has_plant {

@@ -80,11 +80,11 @@ pub(super) fn d_heartbeat() -> u16 {
 pub(super) struct RawBus {
     pub(super) interface: String,
     #[serde(default = "d_bitrate")]
-    pub(super) bitrate: u32,
+    pub(super) bitrate: toml::Spanned<u32>,
 }
 
-pub(super) fn d_bitrate() -> u32 {
-    1_000_000
+pub(super) fn d_bitrate() -> toml::Spanned<u32> {
+    toml::Spanned::new(0..0, 1_000_000)
 }
 
 #[derive(Debug, Deserialize)]
@@ -112,6 +112,17 @@ pub(super) struct RawAxis {
     /// emulator's devices come aligned (its `convenient` profile).
     #[serde(default)]
     pub(super) actuator_reference: Option<ActuatorReference>,
+    /// Keys of an axis in the multi-axis form (`[[axes]]`, config/robot.rs), which takes them
+    /// out before the axis is read as this one-axis file's `[axis]`: here they are refused
+    /// with a hint to the top-level tables a one-axis file has instead.
+    #[serde(default)]
+    pub(super) bus: Option<toml::Spanned<serde::de::IgnoredAny>>,
+    #[serde(default)]
+    pub(super) control: Option<toml::Spanned<serde::de::IgnoredAny>>,
+    #[serde(default)]
+    pub(super) plant: Option<toml::Spanned<serde::de::IgnoredAny>>,
+    #[serde(default)]
+    pub(super) supervision: Option<toml::Spanned<serde::de::IgnoredAny>>,
 }
 
 pub(super) fn d_axis_name() -> String {
