@@ -431,7 +431,7 @@ impl Config {
             }
         }
         let d = &raw.daemon;
-        let preconfigured = embedded_devices_preconfigured(&raw);
+        let preconfigured = embedded_devices_preconfigured(raw);
         let period_us = *d.period_us.get_ref();
         if !(100..=100_000).contains(&period_us) {
             return Err(err(

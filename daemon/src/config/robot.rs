@@ -245,6 +245,27 @@ fn rekey(msg: &str, i: usize) -> String {
     out
 }
 
+/// Where the robot file writes the one-axis key a message starts with (`axis.mode: ...`,
+/// `supervision.receive_window_us must ...`), for the messages of checks that carry no span:
+/// the axis's own tables first, then the file's shared ones. `None` when the key is not
+/// written (a default) or sits in an array (`axis.drives.gear_ratio`).
+fn span_of_key(root: &DeTable<'_>, axis: &Spanned<DeValue<'_>>, message: &str) -> Option<Range<usize>> {
+    let key = message.split([':', ' ']).next()?;
+    let mut parts = key.split('.');
+    let first = parts.next()?;
+    let rest: Vec<&str> = parts.collect();
+    let bases: Vec<&Spanned<DeValue<'_>>> = match first {
+        "axis" => vec![axis],
+        "control" | "plant" => axis.get_ref().get(first).into_iter().collect(),
+        "supervision" => axis.get_ref().get(first).into_iter().chain(root.get(first)).collect(),
+        "daemon" | "api" | "realtime" | "recording" => root.get(first).into_iter().collect(),
+        _ => Vec::new(),
+    };
+    bases.into_iter().find_map(|base| {
+        rest.iter().try_fold(base, |v, part| v.get_ref().get(*part)).map(|v| v.span()).filter(|s| !s.is_empty())
+    })
+}
+
 fn de_key<'i>(name: &'static str, span: Range<usize>) -> Spanned<DeString<'i>> {
     Spanned::new(span, Cow::Borrowed(name))
 }
@@ -532,8 +553,8 @@ impl RobotConfig {
             let raw = RawConfig::deserialize(toml::de::Deserializer::from(tables.clone()))
                 .map_err(|e| from_toml_error(text, &e))?;
             let mut config = Config::validate(source, text, &raw).map_err(|e| SpannedError {
+                span: e.span.or_else(|| span_of_key(t, value, &e.message)).or_else(|| Some(head.name.span())),
                 message: rekey(&e.message, i),
-                span: e.span.or_else(|| Some(head.name.span())),
             })?;
             for d in &mut config.axis.drives {
                 if let Some(e) = &mut d.eds {
@@ -629,5 +650,20 @@ mod tests {
         );
         assert_eq!(rekey("control.kp_nm_per_rad must be", 1), "axes[1].control.kp_nm_per_rad must be");
         assert_eq!(rekey("bus.axis.x", 1), "bus.axis.x");
+    }
+
+    #[test]
+    fn a_key_without_a_span_is_found_where_it_is_written() {
+        let text = "[supervision]\nreceive_window_us = 5\n[[axes]]\nmode = 1\n[axes.supervision]\npolicy = 2\n";
+        let root = DeTable::parse(text).unwrap();
+        let axis = root.get_ref().get("axes").unwrap().get_ref().get(0).unwrap();
+        let line = |msg: &str| {
+            span_of_key(root.get_ref(), axis, msg).map(|s| tandem_drivers::config_text::line_col(text, s.start).0)
+        };
+        assert_eq!(line("supervision.receive_window_us must be shorter"), Some(2));
+        assert_eq!(line("axis.mode: no"), Some(4));
+        assert_eq!(line("supervision.policy: no"), Some(6));
+        assert_eq!(line("supervision.preload_ramp_ms: no"), None);
+        assert_eq!(line("axis.drives.gear_ratio must"), None);
     }
 }
