@@ -39,15 +39,7 @@ use crate::telemetry::{AxisState, Direction, FrameRecord, Record};
 /// Frames an axis's share of the bus holds for it while another axis reads.
 pub const PORT_QUEUE_FRAMES: usize = 256;
 
-/// What a fault that stops one axis does to the others (`[robot] on_fault`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum RobotPolicy {
-    /// Every axis stops (torque off, as `stop_all`): the default.
-    #[default]
-    StopAll,
-    /// Only the axis whose fault it was.
-    OwnAxis,
-}
+pub use crate::config::robot::RobotPolicy;
 
 /// The robot-wide count of axes a fault stopped, shared by every bus thread: each reads it
 /// once a period (one relaxed atomic load) and stops its axes when it grew.
