@@ -164,13 +164,6 @@ pub fn sim_on(plant: &PlantConfig, bus: &MemBus) -> Result<EmbeddedSim, RunError
     Ok(EmbeddedSim { emu, bus: ep, epoch_ns: None })
 }
 
-/// The nodes of `cfg`'s axis: its drives and its output encoder.
-pub fn axis_nodes(cfg: &Config) -> Vec<u8> {
-    let mut nodes: Vec<u8> = cfg.axis.drives.iter().map(|d| d.node_id).collect();
-    nodes.push(cfg.axis.output_encoder.node_id);
-    nodes
-}
-
 /// Several axes on one embedded bus, in one group (`cycle::group`): each axis's plant is
 /// emulated on the bus the group reads, as its own devices. The first config's `[daemon]`
 /// gives the daemon's node and heartbeat. Returns the bus too, so tests can tap it.
@@ -185,10 +178,19 @@ pub fn group<C: Clock + 'static>(
     let bus = MemBus::new();
     let mut g = BusGroup::new(bus.endpoint(), clock, cfgs.len(), master, first.daemon.heartbeat_ms);
     for cfg in cfgs {
-        let plant = plant_for(cfg).map_err(|e| RunError::Plant(e.0))?;
         crate::cycle::runner::check_eds(cfg)?;
-        let sim = sim_on(&plant, &bus)?;
-        g.add_axis(&axis_nodes(cfg), |port, clock| Runner::new(cfg, port, clock, sim))?;
+        g.add_axis(&cfg.axis_nodes(), |port, clock| group_runner(cfg, port, clock, &bus))?;
     }
     Ok((g, bus))
+}
+
+/// A runner for a group on the embedded `bus`: `cfg`'s plant emulated on it as its own devices.
+pub fn group_runner<C: Clock>(
+    cfg: &Config,
+    port: crate::cycle::group::AxisPort<MemEndpoint>,
+    clock: crate::cycle::group::SharedClock<C>,
+    bus: &MemBus,
+) -> Result<crate::cycle::group::GroupRunner<MemEndpoint, C, EmbeddedSim>, RunError> {
+    let plant = plant_for(cfg).map_err(|e| RunError::Plant(e.0))?;
+    Runner::new(cfg, port, clock, sim_on(&plant, bus)?)
 }

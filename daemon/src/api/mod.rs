@@ -41,7 +41,7 @@ mod stream;
 pub mod views;
 
 pub use request::{Action, ApiLimits, CalRequest, ConfigView, RequestContext, Subscription, handle_request};
-pub use server::{ApiServer, Listen, ServerError, ServerSettings, spawn};
+pub use server::{ApiServer, AxisLink, Listen, ServerError, ServerSettings, spawn, spawn_axes};
 pub use stream::{IdentityLog, WatchdogGate};
 pub use views::{config_json, events_between, status_json};
 

@@ -27,6 +27,9 @@ use tandem_daemon::telemetry::{Command, StatusSnapshot};
 use tandem_drivers::CanBus;
 use tandem_drivers::socketcan_bus::SocketCanBus;
 
+#[path = "tandemd/robot.rs"]
+mod robot;
+
 /// Position one geared output with two or more torque-mode CANopen drives.
 ///
 /// With no --config, tandemd runs the embedded default (config/sim.toml): the plant emulator
@@ -133,6 +136,14 @@ fn recorder_config(cfg: &Config, path: &std::path::Path, named: bool) -> Recorde
 }
 
 fn run(args: &Args) -> Result<(), String> {
+    // A robot config ([[axes]] on [[buses]]) runs one thread per bus (tandemd/robot.rs); a
+    // one-axis file runs as it always has.
+    if let Some(p) = &args.config {
+        let robot = tandem_daemon::config::RobotConfig::from_path(p).map_err(|e| e.0)?;
+        if !robot.legacy {
+            return robot::run(args);
+        }
+    }
     let (cfg, table) = load(args)?;
     if args.check_config {
         println!("{}", summary(&cfg));

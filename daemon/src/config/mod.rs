@@ -364,6 +364,13 @@ impl Config {
         }
     }
 
+    /// The nodes of the axis: its drives, then its output encoder.
+    pub fn axis_nodes(&self) -> Vec<u8> {
+        let mut nodes: Vec<u8> = self.axis.drives.iter().map(|d| d.node_id).collect();
+        nodes.push(self.axis.output_encoder.node_id);
+        nodes
+    }
+
     /// Worst-case bus load of this configuration, if it has a bus.
     pub fn bus_load(&self) -> Option<f64> {
         self.bus.as_ref().map(|b| bus_load(b.bitrate, self.daemon.period_ns, self.axis.drives.len()))

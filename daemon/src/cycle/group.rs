@@ -437,6 +437,14 @@ impl<B: CanBus, C: Clock + 'static, S: CoSim> BusGroup<B, C, S> {
     /// [`BusGroup::shutdown`].
     pub fn bring_up(&mut self) -> Result<(), (usize, RunError)> {
         let t0 = self.clock.now_ns();
+        self.bring_up_at(t0)
+    }
+
+    /// [`BusGroup::bring_up`] from the instant `t0_ns` (waiting for it): the bus threads of a
+    /// robot start at one instant, so their periods fall on one grid (on one clock).
+    pub fn bring_up_at(&mut self, t0_ns: u64) -> Result<(), (usize, RunError)> {
+        self.clock.wait_until(t0_ns);
+        let t0 = t0_ns;
         self.next_heartbeat_ns = t0;
         for (r, s) in self.axes.iter_mut().zip(&mut self.steps) {
             r.begin_bring_up(t0);
