@@ -145,3 +145,208 @@ fn other_bus_stop(stops: &RobotStops) {
     run(&mut g, 100);
     assert_eq!(g.axes()[0].axis_state(), AxisState::Faulted);
 }
+
+// ---- config/sim-robot.toml: four joints on two buses ----
+
+use std::collections::BTreeMap;
+use tandem_daemon::api::together::{self, AxisNow};
+use tandem_daemon::api::{ApiLimits, ConfigView};
+use tandem_daemon::config::RobotConfig;
+use tandem_daemon::telemetry::StatusSnapshot;
+
+/// One bus of the robot: its group, and each axis's snapshots (as the API reads them).
+struct Bus {
+    g: Group,
+    axes: Vec<usize>,
+    status: Vec<triple_buffer::Output<StatusSnapshot>>,
+}
+
+fn sim_robot(policy: Option<RobotPolicy>) -> (RobotConfig, Vec<Bus>) {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/sim-robot.toml");
+    let robot = match RobotConfig::from_path(&path) {
+        Ok(r) => r,
+        Err(e) => panic!("{e}"),
+    };
+    let stops = RobotStops::new();
+    let master = tandem_drivers::units::NodeId::new(robot.daemon().node_id).unwrap_or_else(|_| panic!("node id"));
+    let mut buses = Vec::new();
+    for b in 0..robot.buses.len() {
+        let axes: Vec<usize> = robot.axes_on(b).collect();
+        let bus = MemBus::new();
+        let mut g = BusGroup::new(bus.endpoint(), StepClock::new(), axes.len(), master, robot.daemon().heartbeat_ms)
+            .with_robot(policy.unwrap_or(robot.robot), stops.clone());
+        let mut status = Vec::new();
+        for &i in &axes {
+            let cfg = &robot.axes[i].config;
+            let (input, output) = triple_buffer::triple_buffer(&StatusSnapshot::default());
+            status.push(output);
+            let added = g.add_axis(&cfg.axis_nodes(), |port, clock| {
+                Ok(embedded::group_runner(cfg, port, clock, &bus)?.with_status(input))
+            });
+            if let Err(e) = added {
+                panic!("axis {}: {e}", robot.axes[i].name);
+            }
+        }
+        if let Err((i, e)) = g.bring_up() {
+            panic!("bus {b}: bring-up of its axis {i}: {e}");
+        }
+        buses.push(Bus { g, axes, status });
+    }
+    // Both buses' clocks on one instant (each grid is k periods from 0): the one behind catches up.
+    let latest = buses.iter().map(|b| b.g.now_ns()).max().unwrap_or(0);
+    for b in &mut buses {
+        while b.g.now_ns() < latest {
+            b.g.run_cycle();
+        }
+    }
+    (robot, buses)
+}
+
+fn robot_cycle(buses: &mut [Bus]) {
+    for b in buses {
+        b.g.run_cycle();
+    }
+}
+
+#[test]
+fn a_coordinated_move_of_the_four_joints_of_sim_robot_arrives_within_one_period() {
+    let (robot, mut buses) = sim_robot(None);
+    let period_ns = robot.daemon().period_ns;
+    for (targets, label) in [
+        (vec![("shoulder", 30.0), ("elbow", -20.0), ("wrist", 45.0), ("gripper", 10.0)], "first"),
+        (vec![("shoulder", 80.0), ("elbow", 5.0), ("wrist", -30.0), ("gripper", 2.0)], "second"),
+    ] {
+        let targets: BTreeMap<String, f64> = targets.into_iter().map(|(n, p)| (n.to_owned(), p)).collect();
+        // Planned as the API plans it, from every axis's published snapshot.
+        let snapshots: Vec<(usize, StatusSnapshot)> = buses
+            .iter_mut()
+            .flat_map(|b| b.axes.clone().into_iter().zip(b.status.iter_mut().map(|s| *s.read()).collect::<Vec<_>>()))
+            .collect();
+        let limits: Vec<ApiLimits> = snapshots.iter().map(|(i, _)| ApiLimits::from_config(&robot.axes[*i].config)).collect();
+        let views: Vec<ConfigView> = snapshots.iter().map(|(i, _)| ConfigView::from_config(&robot.axes[*i].config)).collect();
+        let now: Vec<AxisNow<'_>> = snapshots
+            .iter()
+            .zip(&limits)
+            .zip(&views)
+            .map(|(((i, s), l), v)| AxisNow {
+                name: &robot.axes[*i].name,
+                status: s,
+                limits: l,
+                config: v,
+                calibrating: false,
+                room: true,
+            })
+            .collect();
+        let (reply, shares) = match together::plan(&targets, tandem_proto::Unit::Deg, &now, period_ns) {
+            Ok(x) => x,
+            Err(r) => panic!("{}", r.message),
+        };
+        for (k, command) in shares {
+            let axis = snapshots[k].0;
+            let b = robot.axes[axis].bus;
+            let j = buses[b].axes.iter().position(|&a| a == axis).unwrap_or(usize::MAX);
+            buses[b].g.axis_mut(j).command(command);
+        }
+        // Each axis's arrival: the first deadline its profile is done at, after the start.
+        let mut arrived: BTreeMap<String, u64> = BTreeMap::new();
+        let mut started: BTreeMap<String, u64> = BTreeMap::new();
+        let cycles = ((reply.duration_s + 1.0) * 1e9 / period_ns as f64) as u64;
+        for _ in 0..cycles {
+            robot_cycle(&mut buses);
+            for b in &buses {
+                for (j, &axis) in b.axes.iter().enumerate() {
+                    let r = &b.g.axes()[j];
+                    let name = &robot.axes[axis].name;
+                    let t = b.g.now_ns();
+                    if !r.controller().profile().done() {
+                        started.entry(name.clone()).or_insert(t);
+                    } else if started.contains_key(name) {
+                        arrived.entry(name.clone()).or_insert(t);
+                    }
+                }
+            }
+        }
+        assert_eq!(arrived.len(), 4, "{label}: arrived {arrived:?}, started {started:?}");
+        let first_start = started.values().min().copied().unwrap_or(0);
+        let last_start = started.values().max().copied().unwrap_or(0);
+        assert_eq!(first_start, last_start, "{label}: every axis starts at the same deadline: {started:?}");
+        assert!(first_start >= reply.start_ns, "{label}");
+        let first = arrived.values().min().copied().unwrap_or(0);
+        let last = arrived.values().max().copied().unwrap_or(0);
+        println!(
+            "{label} coordinated move: {:.3} s planned; arrivals (ms after start) {:?}; spread {} us (period {} us)",
+            reply.duration_s,
+            arrived.iter().map(|(n, t)| (n.as_str(), (t - first_start) as f64 * 1e-6)).collect::<Vec<_>>(),
+            (last - first) / 1000,
+            period_ns / 1000
+        );
+        assert!(last - first <= period_ns, "{label}: arrivals spread {} ns > one period: {arrived:?}", last - first);
+        for b in &buses {
+            for (j, &axis) in b.axes.iter().enumerate() {
+                assert_eq!(b.g.axes()[j].axis_state(), AxisState::Enabled, "{}", robot.axes[axis].name);
+            }
+        }
+        // Let them settle before the next.
+        for _ in 0..500 {
+            robot_cycle(&mut buses);
+        }
+    }
+}
+
+/// Drop every TPDO of the gripper's drive (a single-drive joint on the second bus): a
+/// tpdo_timeout stops it by its own policy.
+fn fault_the_gripper(policy: RobotPolicy) -> (RobotConfig, Vec<Bus>) {
+    let (robot, mut buses) = sim_robot(Some(policy));
+    let Some(gripper) = robot.axis_index("gripper") else { panic!("no gripper") };
+    let b = robot.axes[gripper].bus;
+    let j = buses[b].axes.iter().position(|&a| a == gripper).unwrap_or(usize::MAX);
+    let node = robot.axes[gripper].config.axis.drives[0].node_id;
+    buses[b].g.axis_mut(j).sim_mut().inject(Fault::node(node, FaultKind::Drop { fraction: 1.0 }));
+    for _ in 0..200 {
+        robot_cycle(&mut buses);
+    }
+    assert_eq!(buses[b].g.axes()[j].axis_state(), AxisState::Faulted);
+    assert_eq!(buses[b].g.axes()[j].last_fault(), Some((node, FaultCode::TpdoTimeout)));
+    (robot, buses)
+}
+
+#[test]
+fn a_fault_on_one_joint_of_sim_robot_stops_all_four_under_the_default_policy() {
+    let (robot, mut buses) = fault_the_gripper(robot_default_policy());
+    for b in &buses {
+        for (j, &axis) in b.axes.iter().enumerate() {
+            let r = &b.g.axes()[j];
+            assert_eq!(r.axis_state(), AxisState::Faulted, "{}", robot.axes[axis].name);
+            if robot.axes[axis].name != "gripper" {
+                assert_eq!(r.last_fault(), Some((0, FaultCode::RobotStop)), "{}", robot.axes[axis].name);
+            }
+        }
+    }
+    for b in &mut buses {
+        b.g.shutdown();
+    }
+}
+
+#[test]
+fn a_fault_on_one_joint_of_sim_robot_stops_only_it_under_own_axis() {
+    let (robot, mut buses) = fault_the_gripper(RobotPolicy::OwnAxis);
+    for b in &buses {
+        for (j, &axis) in b.axes.iter().enumerate() {
+            let name = &robot.axes[axis].name;
+            let want = if name == "gripper" { AxisState::Faulted } else { AxisState::Enabled };
+            assert_eq!(b.g.axes()[j].axis_state(), want, "{name}");
+        }
+    }
+    for b in &mut buses {
+        b.g.stop_and_disable();
+        b.g.shutdown();
+    }
+}
+
+/// config/sim-robot.toml's own `[robot] on_fault` is the default one.
+fn robot_default_policy() -> RobotPolicy {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/sim-robot.toml");
+    let robot = RobotConfig::from_path(&path).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(robot.robot, RobotPolicy::default(), "sim-robot.toml runs the default robot policy");
+    robot.robot
+}

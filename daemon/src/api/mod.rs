@@ -19,6 +19,7 @@
 //!
 //! - [`request`]: one line in, a refusal or a reply and an [`Action`] out (pure);
 //! - [`views`]: the snapshot and the config as the protocol's types (pure);
+//! - [`together`]: `move_together` planned: each axis's share of a coordinated move (pure);
 //! - `server`: the thread, the socket, the connections and their queues;
 //! - `stream`: the subscribers' sampler, the watchdog gate, the identity log, the bounded line
 //!   reader.
@@ -38,6 +39,7 @@ use std::time::Duration;
 pub mod request;
 mod server;
 mod stream;
+pub mod together;
 pub mod views;
 
 pub use request::{Action, ApiLimits, CalRequest, ConfigView, RequestContext, Subscription, handle_request};

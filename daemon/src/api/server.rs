@@ -674,95 +674,37 @@ fn every_status(s: &mut Shared, line: &str, access: Access) -> Value {
     }
 }
 
-/// A coordinated move: each named axis's share is a `move_at` starting at the same deadline,
-/// its profile slowed so it takes as long as the slowest (`Profile::time_scaled`). Nothing is
-/// queued unless every axis takes its share.
+/// A coordinated move ([`super::together::plan`]): nothing is queued unless every axis takes
+/// its share.
 fn move_together(
     s: &mut Shared,
     id: &Value,
     targets: &std::collections::BTreeMap<String, f64>,
     unit: tandem_proto::Unit,
 ) -> Value {
-    use crate::control::Profile;
-    if targets.is_empty() {
-        return error_reply(id, code::BAD_REQUEST, "move_together: `targets` names no axis");
-    }
-    // Each axis's own check of its target (limits, state), as a plain move would get.
-    let mut plan = Vec::with_capacity(targets.len());
-    for (name, &position) in targets {
-        let Some(i) = s.axes.iter().position(|a| a.name == *name) else {
-            let names: Vec<&str> = s.axes.iter().map(|a| a.name.as_str()).collect();
-            return error_reply(
-                id,
-                code::BAD_REQUEST,
-                &format!("move_together: no axis named {name:?}; this daemon runs {}", names.join(", ")),
-            );
-        };
-        let a = &mut s.axes[i];
-        let status = *a.status.read();
-        let target_rad = unit.to_rad(position);
-        let ctx = RequestContext {
-            status: &status,
+    let snapshots: Vec<StatusSnapshot> = s.axes.iter_mut().map(|a| *a.status.read()).collect();
+    let axes: Vec<super::together::AxisNow<'_>> = s
+        .axes
+        .iter()
+        .zip(&snapshots)
+        .map(|(a, status)| super::together::AxisNow {
+            name: &a.name,
+            status,
             limits: &a.limits,
-            access: Access::Command,
-            max_rate_hz: 1.0,
             config: &a.config,
-            axis_name: Some(&a.name),
-        };
-        let line = serde_json::json!({"cmd": "move", "position": target_rad, "unit": "rad"}).to_string();
-        let (reply, _) = handle_request(&line, &ctx);
-        if reply.get("ok") != Some(&Value::Bool(true)) {
-            let message = reply.pointer("/error/message").and_then(Value::as_str).unwrap_or("refused");
-            let code = reply.pointer("/error/code").and_then(Value::as_str).unwrap_or(code::BAD_REQUEST);
-            let code = tandem_proto::code::ALL.iter().find(|c| **c == code).copied().unwrap_or(code::BAD_REQUEST);
-            return error_reply(id, code, &format!("move_together: axis {name}: {message}"));
-        }
-        if status.setpoint_rad != status.target_position_rad {
-            return error_reply(
-                id,
-                code::BAD_STATE,
-                &format!("move_together: axis {name} is still moving; a coordinated move starts from rest"),
-            );
-        }
-        if a.calibration.as_deref().is_some_and(CalibrationService::moving) {
-            return error_reply(
-                id,
-                code::BAD_STATE,
-                &format!("move_together: a calibration job is moving axis {name}"),
-            );
-        }
-        if a.commands.slots() == 0 {
-            return error_reply(
-                id,
-                code::BUSY,
-                &format!("move_together: axis {name}'s command queue is full; try again"),
-            );
-        }
-        let distance = target_rad - status.setpoint_rad;
-        let own_s = Profile::rest_to_rest_s(distance, a.limits.velocity_limit_rad_s, a.limits.accel_limit_rad_s2);
-        plan.push((i, target_rad, distance, own_s, status.timing.next_deadline_ns));
+            calibrating: a.calibration.as_deref().is_some_and(CalibrationService::moving),
+            room: a.commands.slots() > 0,
+        })
+        .collect();
+    let (reply, shares) = match super::together::plan(targets, unit, &axes, s.settings.period_ns) {
+        Ok(x) => x,
+        Err(r) => return error_reply(id, r.code, &r.message),
+    };
+    for (i, command) in shares {
+        // Room was checked in the plan, and this thread is the rings' only producer.
+        let _ = s.axes[i].commands.push(command);
     }
-    let duration_s = plan.iter().map(|p| p.3).fold(0.0, f64::max);
-    // Far enough ahead that every control thread takes its share before the deadline comes.
-    let lead_ns = (20 * s.settings.period_ns).max(20_000_000);
-    let start_ns = plan.iter().map(|p| p.4).max().unwrap_or(0) + lead_ns;
-    let mut shares = std::collections::BTreeMap::new();
-    for &(i, target_rad, distance, own_s, _) in &plan {
-        let a = &mut s.axes[i];
-        let (v, acc) =
-            Profile::time_scaled(distance, a.limits.velocity_limit_rad_s, a.limits.accel_limit_rad_s2, duration_s);
-        let command = Command::MoveAt { target_rad, velocity_limit_rad_s: v, accel_limit_rad_s2: acc, start_ns };
-        // Room was checked above, and this thread is the rings' only producer.
-        let _ = a.commands.push(command);
-        let share = tandem_proto::reply::MoveShare {
-            target_rad,
-            velocity_limit_rad_s: v,
-            accel_limit_rad_s2: acc,
-            own_duration_s: own_s,
-        };
-        shares.insert(a.name.clone(), share);
-    }
-    ok_reply(id, &tandem_proto::reply::MoveTogetherReply { start_ns, duration_s, axes: shares })
+    ok_reply(id, &reply)
 }
 
 /// Answers a request for axis `i`.
