@@ -313,6 +313,32 @@ fn an_axis_may_override_the_supervision_defaults() {
     assert_at(&refusal(&bad), line_of(&bad, "following_limit"), &["following_limit"]);
 }
 
+/// Relative paths in an axis (calibration_file, eds) are taken from the robot file's directory,
+/// as in a one-axis file; an EDS key names the robot file's line.
+#[test]
+fn relative_paths_are_beside_the_robot_file() {
+    let dir = std::env::temp_dir().join(format!("tandem-robot-paths-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("robot.toml");
+    let text = replace_nth(
+        &sim_robot_text(),
+        "in_position_counts = 20",
+        "in_position_counts = 20\ncalibration_file = \"cal/wrist.toml\"",
+        1,
+    );
+    let text = replace_nth(&text, "torque_limit_nm = 10.0\n", "torque_limit_nm = 10.0\neds = \"eds/drive.eds\"\n", 3);
+    std::fs::write(&path, &text).unwrap();
+    let robot = RobotConfig::from_path(&path).unwrap_or_else(|e| panic!("{e}"));
+    let wrist = &robot.axes[2].config;
+    assert_eq!(wrist.calibration_file.as_ref().unwrap().path, dir.join("cal/wrist.toml"));
+    assert_eq!(robot.axes[1].config.calibration_file, None);
+    let eds = wrist.axis.drives[0].eds.as_ref().unwrap();
+    assert_eq!(eds.path, dir.join("eds/drive.eds"));
+    let line = line_of(&text, "eds = ");
+    assert_eq!(eds.key, format!("{}:{line}: axes[2].drives[0].eds", path.display()));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 #[test]
 fn the_robot_policy_is_read() {
     let text = sim_robot_text().replace("on_fault = \"stop_all\"", "on_fault = \"own_axis\"");
@@ -554,4 +580,61 @@ fn each_axis_of_sim_robot_moves_alone() {
         }
     }
     assert!(failures.is_empty(), "{failures:?}");
+}
+
+// ---- never a panic --------------------------------------------------------------------------------
+
+/// Whatever the text, the loader gives a robot whose every axis's text parses back to its
+/// config, or a one-line refusal naming the file.
+fn check_total(text: &str) -> Result<(), proptest::test_runner::TestCaseError> {
+    use proptest::{prop_assert, prop_assert_eq};
+    match RobotConfig::from_toml(FILE, text) {
+        Ok(robot) => {
+            prop_assert!(!robot.axes.is_empty());
+            for a in &robot.axes {
+                let again = Config::from_toml(&a.config.source, &a.config.text);
+                prop_assert!(again.is_ok(), "{}: {:?}", a.name, again.as_ref().err());
+                // (sim-robot.toml names no EDS, whose key carries the robot file's line.)
+                prop_assert_eq!(format!("{:?}", again.ok()), format!("{:?}", Some(&a.config)));
+                if a.config.has_plant {
+                    let _ = plant_for(&a.config);
+                }
+            }
+        }
+        Err(e) => {
+            let msg = e.to_string();
+            prop_assert!(!msg.contains('\n'), "refusal is not one line: {:?}", msg);
+            prop_assert!(msg.starts_with(FILE), "{:?}", msg);
+        }
+    }
+    Ok(())
+}
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig {
+        cases: 256,
+        failure_persistence: Some(Box::new(proptest::test_runner::FileFailurePersistence::WithSource("proptest-regressions"))),
+        ..proptest::prelude::ProptestConfig::default()
+    })]
+
+    #[test]
+    fn deleting_a_byte_range_of_sim_robot_never_panics(start in 0usize..20_000, len in 0usize..300) {
+        let text = sim_robot_text();
+        let bytes = text.as_bytes();
+        let start = start % bytes.len();
+        let end = (start + len).min(bytes.len());
+        let mut cut = bytes[..start].to_vec();
+        cut.extend_from_slice(&bytes[end..]);
+        check_total(&String::from_utf8_lossy(&cut))?;
+    }
+
+    #[test]
+    fn moving_a_line_of_sim_robot_never_panics(from in proptest::prelude::any::<proptest::sample::Index>(), to in proptest::prelude::any::<proptest::sample::Index>()) {
+        let text = sim_robot_text();
+        let mut lines: Vec<&str> = text.split_inclusive('\n').collect();
+        let line = lines.remove(from.index(lines.len()));
+        let at = to.index(lines.len() + 1);
+        lines.insert(at, line);
+        check_total(&lines.concat())?;
+    }
 }
