@@ -339,11 +339,20 @@ fn one_axis_tables<'i>(
 
 /// The tables written out as a one-axis file.
 fn one_axis_text(source: &str, name: &str, tables: &Spanned<DeTable<'_>>) -> Result<String, SpannedError> {
-    let table = toml::Table::deserialize(toml::de::Deserializer::from(tables.clone()))
+    let mut table = toml::Table::deserialize(toml::de::Deserializer::from(tables.clone()))
         .map_err(|e| SpannedError::new(format!("axis {name}: {}", e.message()), e.span()))?;
-    let body = toml::to_string(&table)
-        .map_err(|e| SpannedError::new(format!("axis {name}: cannot write its one-axis config: {e}"), None))?;
-    Ok(format!("# Axis \"{name}\" of {source}, as a one-axis config (written by tandemd).\n\n{body}"))
+    let mut out = format!("# Axis \"{name}\" of {source}, as a one-axis config.\n");
+    // The tables in a one-axis file's order (a `toml::Table` would sort them).
+    for key in ["daemon", "bus", "axis", "control", "supervision", "api", "realtime", "recording", "plant"] {
+        if let Some(value) = table.remove(key) {
+            let one = toml::Table::from_iter([(key.to_string(), value)]);
+            let text = toml::to_string(&one)
+                .map_err(|e| SpannedError::new(format!("axis {name}: cannot write its one-axis config: {e}"), None))?;
+            out.push('\n');
+            out.push_str(&text);
+        }
+    }
+    Ok(out)
 }
 
 impl RobotConfig {
@@ -569,7 +578,7 @@ impl RobotConfig {
             // Node ids: unique on the bus, across its axes and the daemon's own.
             let on_bus = &mut ids[bus];
             if on_bus.is_empty() {
-                on_bus.push((config.daemon.node_id, "the daemon (daemon.node_id)".to_string()));
+                on_bus.push((config.daemon.node_id, "daemon.node_id".to_string()));
             }
             let enc = &raw.axis.output_encoder.node_id;
             let mut claims =
