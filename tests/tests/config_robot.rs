@@ -196,6 +196,15 @@ fn a_one_axis_file_refuses_the_keys_of_the_multi_axis_form_with_a_hint() {
     assert_at(&refusal(&text), line_of(&text, "[robot]"), &["robot", "[[axes]]"]);
 }
 
+/// The axis name of a one-axis file names MCAP topics and CLI arguments too: `Config` takes
+/// any name, the robot the plain ones.
+#[test]
+fn a_one_axis_file_needs_a_plain_axis_name() {
+    let text = EMBEDDED_SIM_TOML.replacen("name = \"joint1\"", "name = \"Joint 1\"", 1);
+    assert!(Config::from_toml(FILE, &text).is_ok());
+    assert_at(&refusal(&text), line_of(&text, "name = \"Joint 1\""), &["axis.name", "a-z, 0-9"]);
+}
+
 #[test]
 fn a_file_with_both_forms_is_refused() {
     let text = format!("{EMBEDDED_SIM_TOML}{}{}", socketcan_bus("can0"), tandem_axis("arm", "can0", 1));
