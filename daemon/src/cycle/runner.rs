@@ -132,6 +132,9 @@ pub enum RunError {
     Bus(#[from] BusError),
     #[error("bad node id in config: {0}")]
     Node(u8),
+    /// Several axes on one bus could not be put together (`cycle::group`).
+    #[error("axes on one bus: {0}")]
+    Group(&'static str),
 }
 
 /// A drive of the axis, as the cycle last saw it.
@@ -300,6 +303,69 @@ pub struct Runner<B: CanBus, C: Clock, S: CoSim> {
     identity_out: [bool; SLOTS],
     /// An experiment's torques went out last cycle (the law takes over bumplessly).
     experimenting: bool,
+    /// Where the bring-up, the stop and the shutdown are: each runs one period a call, so
+    /// several runners on one bus go through them together (`cycle::group`).
+    bring_up_phase: BringUpPhase,
+    /// Frames go to this runner's recording (false in a group that records its bus's frames
+    /// itself, `cycle::group`: a frame is then recorded once, as it was on the bus).
+    record_frames: bool,
+    /// A `move_at` waiting for its deadline: target, velocity and acceleration limits, start.
+    pending_move: Option<(f64, f64, f64, u64)>,
+    stop_phase: StopPhase,
+    shutdown_phase: ShutdownPhase,
+}
+
+/// The bring-up's parts, one period per [`Runner::bring_up_step`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum BringUpPhase {
+    Idle,
+    /// SDO configuration, until every device is configured; then NMT start.
+    Configuring {
+        t0_ns: u64,
+    },
+    /// The CiA 402 enable sequence through the RPDO controlword.
+    Enabling {
+        t0_ns: u64,
+    },
+    /// Seating and the ramp-in, through the cycle.
+    RampIn {
+        cycles_left: u64,
+    },
+    Done,
+}
+
+/// [`Runner::stop_and_disable`]'s parts, one period per [`Runner::stop_step`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum StopPhase {
+    Idle,
+    /// The profiled stop.
+    Profile {
+        cycles_left: u64,
+    },
+    /// The disable command (no period).
+    Disable,
+    /// The torque and the preload ramped out.
+    Ramp {
+        cycles_left: u64,
+    },
+}
+
+/// [`Runner::shutdown`]'s parts, one period per [`Runner::shutdown_step`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum ShutdownPhase {
+    Idle,
+    ZeroEnabled,
+    FirstDisable,
+    /// The recording turns lossless (no period).
+    Lossless {
+        enabled: bool,
+    },
+    WaitOff {
+        k: u32,
+        skip_first: bool,
+    },
+    ConsumersOff,
+    PreOperational,
 }
 
 impl<B: CanBus, C: Clock, S: CoSim> std::fmt::Debug for Runner<B, C, S> {
@@ -415,6 +481,11 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
             identities: [None; SLOTS],
             identity_out: [false; SLOTS],
             experimenting: false,
+            bring_up_phase: BringUpPhase::Idle,
+            pending_move: None,
+            record_frames: true,
+            stop_phase: StopPhase::Idle,
+            shutdown_phase: ShutdownPhase::Idle,
         })
     }
 
@@ -442,7 +513,14 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         let failed = |error| Record::SendFailed(SendFailure { t_ns, frame, error });
         match self.bus.send(&frame) {
             Ok(()) => {
-                self.record(Record::Frame(FrameRecord { t_ns, direction: Direction::Tx, frame, kernel_ts_ns: None }))
+                if self.record_frames {
+                    self.record(Record::Frame(FrameRecord {
+                        t_ns,
+                        direction: Direction::Tx,
+                        frame,
+                        kernel_ts_ns: None,
+                    }))
+                }
             }
             Err(BusError::BusOff) => {
                 self.record(failed(SendError::BusOff));
@@ -534,7 +612,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         self.counters.late_this_cycle = 0;
         self.taking_late = true;
         // An error (bus-off) is left to the SYNC's send and `collect`, which report it as before.
-        while let Ok(Some(rx)) = self.bus.recv(0) {
+        while let Ok(Some(rx)) = self.bus.recv_queued() {
             self.handle(rx);
         }
         self.taking_late = false;
@@ -548,12 +626,14 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
     fn handle(&mut self, rx: Received) {
         let t_ns = self.now();
         let frame = rx.frame;
-        self.record(Record::Frame(FrameRecord {
-            t_ns,
-            direction: Direction::Rx,
-            frame,
-            kernel_ts_ns: rx.timestamp_ns,
-        }));
+        if self.record_frames {
+            self.record(Record::Frame(FrameRecord {
+                t_ns,
+                direction: Direction::Rx,
+                frame,
+                kernel_ts_ns: rx.timestamp_ns,
+            }));
+        }
         if frame.is_error() {
             self.on_error_frame(frame.raw_id());
             return;
@@ -769,6 +849,7 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         while let Some(cmd) = self.reloads.as_mut().and_then(|c| c.pop().ok()) {
             self.handle_command(cmd);
         }
+        self.start_pending_move();
         self.clock.entering_cycle(self.cycle);
         let t = self.sync_and_collect();
         // Sends refused since the last check (last cycle's RPDOs, this SYNC): a full queue
@@ -874,6 +955,19 @@ impl<B: CanBus, C: Clock, S: CoSim> Runner<B, C, S> {
         self.record(Record::Cycle(rec));
         self.publish(&out);
         self.cycle += 1;
+    }
+
+    /// A coordinated move's share starts with the first cycle whose deadline reaches its start
+    /// (every axis of the move serves the same deadline); dropped if the axis stopped taking
+    /// moves meanwhile.
+    fn start_pending_move(&mut self) {
+        let Some((target_rad, v, a, start_ns)) = self.pending_move else { return };
+        if !self.axis_state.accepts_moves() {
+            self.pending_move = None;
+        } else if self.schedule.next_ns() >= start_ns {
+            self.pending_move = None;
+            self.move_to(target_rad, v, a);
+        }
     }
 
     /// One RPDO per drive: the law's torque `law_nm` (scaled, slew-limited) while running, the
