@@ -81,11 +81,17 @@ pub(crate) fn cmd_move(
     mv: MoveRequest,
     no_wait: bool,
     timeout: Duration,
-    tolerance_counts: u32,
+    tolerance_counts: Option<u32>,
 ) -> Result<(), Failure> {
     let target_rad = mv.target_rad;
-    // The tolerance is in the daemon's encoder counts, whatever its resolution.
-    let cpr = if no_wait { tandem_proto::OUTPUT_COUNTS_PER_REV } else { counts_per_rev(&client.get_config()?) };
+    // The tolerance is in the daemon's encoder counts, whatever its resolution; by default the
+    // axis's own in-position tolerance.
+    let (cpr, tolerance_counts) = if no_wait {
+        (tandem_proto::OUTPUT_COUNTS_PER_REV, tolerance_counts.unwrap_or(0))
+    } else {
+        let config = client.get_config()?;
+        (counts_per_rev(&config), tolerance_counts.unwrap_or(config.axis.in_position_counts))
+    };
     let mut req = json!({"id": 1, "cmd": "move", "position": target_rad, "unit": "rad"});
     if let Some(v) = mv.velocity_rad_s {
         req["velocity"] = json!(v);
@@ -153,14 +159,136 @@ pub(crate) fn cmd_move(
     }
 }
 
+/// A coordinated move: `move_together`, then (unless `no_wait`) a poll of every named axis's
+/// status until each is in position at its target within `tolerance_counts` of its encoder.
+pub(crate) fn cmd_move_together(
+    client: &mut Client,
+    json_out: bool,
+    targets: &[(String, f64)],
+    no_wait: bool,
+    timeout: Duration,
+    tolerance_counts: Option<u32>,
+) -> Result<(), Failure> {
+    let mut cpr = Vec::with_capacity(targets.len());
+    let mut tolerance = Vec::with_capacity(targets.len());
+    if !no_wait {
+        for (axis, _) in targets {
+            let reply = raw_request(client, json_out, &json!({"id": 1, "cmd": "config", "axis": axis}))?;
+            let config: tandem_proto::ConfigJson = typed(reply.get("config").unwrap_or(&Value::Null), "config")?;
+            cpr.push(counts_per_rev(&config));
+            tolerance.push(tolerance_counts.unwrap_or(config.axis.in_position_counts));
+        }
+    }
+    let map: serde_json::Map<String, Value> = targets.iter().map(|(n, rad)| (n.clone(), json!(rad))).collect();
+    let req = json!({"id": 1, "cmd": "move_together", "targets": map, "unit": "rad"});
+    let reply = raw_request(client, json_out, &req)?;
+    let plan: tandem_proto::reply::MoveTogetherReply = tandem_proto::reply::body(&reply)
+        .map_err(|e| Failure::from(tandem_proto::ApiError::BadReply(format!("move_together reply: {e}"))))?;
+    if no_wait || !json_out {
+        if json_out {
+            println!("{reply}");
+            return Ok(());
+        }
+        let names: Vec<String> = targets.iter().map(|(n, rad)| format!("{n} to {:.4} deg", rad.to_degrees())).collect();
+        println!("moving {} together in {:.3} s", names.join(", "), plan.duration_s);
+        if no_wait {
+            return Ok(());
+        }
+    }
+    let deadline = Instant::now() + timeout;
+    loop {
+        let mut arrived = 0;
+        let mut statuses = Vec::with_capacity(targets.len());
+        for (k, (axis, _)) in targets.iter().enumerate() {
+            let reply = raw_request(client, json_out, &json!({"id": 1, "cmd": "status", "axis": axis}))?;
+            let raw = reply.get("status").cloned().unwrap_or(Value::Null);
+            let s: Status = typed(&raw, "status")?;
+            let target = plan.axes.get(axis).map_or(f64::NAN, |a| a.target_rad);
+            let error_counts = rad_to_counts(s.output_position_rad - target, cpr[k]);
+            if s.in_position
+                && (s.target_position_rad - target).abs() <= TARGET_MATCH_RAD
+                && error_counts.abs() <= f64::from(tolerance[k])
+            {
+                arrived += 1;
+            }
+            if s.axis_state != "enabled" && s.axis_state != "degraded" {
+                return Err(Failure::refused(format!(
+                    "axis {axis} is {} (last fault: {}) before reaching {:.4} deg; output at {:.4} deg",
+                    s.axis_state,
+                    fault_text(&s),
+                    target.to_degrees(),
+                    s.output_position_rad.to_degrees()
+                )));
+            }
+            statuses.push((axis, target, error_counts, raw, s));
+        }
+        if arrived == targets.len() {
+            if json_out {
+                let all: Vec<Value> = statuses.into_iter().map(|x| x.3).collect();
+                print_pretty(&Value::Array(all));
+            } else {
+                for (axis, target, error_counts, _, s) in &statuses {
+                    println!(
+                        "{axis}: in position at {:.4} deg (target {:.4} deg): {:+.1} counts",
+                        s.output_position_rad.to_degrees(),
+                        target.to_degrees(),
+                        error_counts
+                    );
+                }
+            }
+            return Ok(());
+        }
+        if Instant::now() >= deadline {
+            let lines: Vec<String> = statuses
+                .iter()
+                .map(|(axis, target, e, _, s)| {
+                    format!(
+                        "{axis} at {:.4} deg (target {:.4}, {e:+.1} counts)",
+                        s.output_position_rad.to_degrees(),
+                        target.to_degrees()
+                    )
+                })
+                .collect();
+            return Err(Failure::timeout(format!(
+                "not every axis in position after {:.1} s: {}",
+                timeout.as_secs_f64(),
+                lines.join("; ")
+            )));
+        }
+        std::thread::sleep(POLL_INTERVAL);
+    }
+}
+
 pub(crate) fn cmd_status(client: &mut Client, json_out: bool) -> Result<(), Failure> {
     let reply = raw_request(client, json_out, &json!({"id": 1, "cmd": "status"}))?;
+    // A daemon with several axes answers a status naming none with every axis.
+    if let Some(Value::Array(axes)) = reply.get("axes") {
+        if json_out {
+            print_pretty(&Value::Array(axes.clone()));
+            return Ok(());
+        }
+        for (k, raw) in axes.iter().enumerate() {
+            if k > 0 {
+                println!();
+            }
+            let s: Status = typed(raw, "status")?;
+            println!("== axis {} ==", s.axis.as_deref().unwrap_or("?"));
+            print_status(&s);
+        }
+        return Ok(());
+    }
     let raw = reply.get("status").cloned().unwrap_or(Value::Null);
     if json_out {
         print_pretty(&raw);
         return Ok(());
     }
     let s: Status = typed(&raw, "status")?;
+    print_status(&s);
+    Ok(())
+}
+
+/// One axis's status, as `tandemctl status` prints it.
+fn print_status(s: &Status) {
     println!("axis      {} (mode {}, cycle {})", s.axis_state, s.mode, s.cycle);
     println!(
         "output    {:>10.4} deg   in position: {}",
@@ -175,7 +303,7 @@ pub(crate) fn cmd_status(client: &mut Client, json_out: bool) -> Result<(), Fail
     println!("delta     {:>10.4} deg", s.delta_rad.to_degrees());
     println!(
         "fault     {}   missed frames {}   recorder dropped {}",
-        fault_text(&s),
+        fault_text(s),
         s.missed_frames_total,
         s.recorder_dropped
     );
@@ -193,7 +321,6 @@ pub(crate) fn cmd_status(client: &mut Client, json_out: bool) -> Result<(), Fail
         println!("encoder {:>3}  {}", e.node_id, if s.encoder_ok { "in use" } else { "lost" });
         println!("           {}", identity_text(e.identity.as_ref()));
     }
-    Ok(())
 }
 
 /// A device's identity in one line, worded as the daemon logs it; `-` for an object the device

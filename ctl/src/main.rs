@@ -38,6 +38,7 @@ const TARGET_MATCH_RAD: f64 = 1e-9;
         daemon, 4 timeout, 5 not permitted (socket permissions, or a read-only connection), \
         130 interrupted (evaluate, after printing the results so far).",
     after_help = "Examples:\n  tandemctl status\n  tandemctl move 30deg\n  \
+        tandemctl --axis wrist move 30deg\n  tandemctl move shoulder=30deg elbow=-45deg\n  \
         tandemctl move 45deg --velocity 90deg --accel 900deg\n  \
         tandemctl move -0.5rad --no-wait\n  tandemctl watch\n  tandemctl --json status\n  \
         tandemctl calibrate --out /var/lib/tandem/joint1.toml\n  tandemctl calibration status\n  \
@@ -53,24 +54,35 @@ struct Cli {
     #[arg(long, global = true)]
     json: bool,
 
+    /// The axis to command or show (`[[axes]] name`), on a daemon running several; the sole
+    /// axis of a one-axis daemon needs none. Without it, `status`, `watch` and `stop` cover
+    /// every axis.
+    #[arg(long, global = true, value_name = "NAME")]
+    axis: Option<String>,
+
     #[command(subcommand)]
     command: Cmd,
 }
 
 #[derive(Debug, Subcommand)]
 enum Cmd {
-    /// Move the output to an absolute angle and wait until it is in position
+    /// Move the output to an absolute angle and wait until it is in position; or several
+    /// axes together (AXIS=ANGLE ...)
     #[command(long_about = "Move the output to an absolute angle and wait until it is in \
         position.\n\n\
         The angle needs a unit: 30deg, \"30 deg\", 30°, -5.5deg or 0.52rad. Unless --no-wait is \
         given, tandemctl polls the status every 20 ms until the daemon reports the output in \
         position at the target sent and the output encoder is within --tolerance-counts of \
         it, then prints the final position and the error. With --json it prints the final \
-        status object (or, with --no-wait, the daemon's move reply).")]
+        status object (or, with --no-wait, the daemon's move reply).\n\n\
+        A coordinated move names several axes: `tandemctl move shoulder=30deg elbow=-45deg`. \
+        Every axis's profile is slowed to the slowest one's time, so they all arrive together, \
+        and they start at the same deadline; it waits until every one is in position.")]
     Move {
-        /// Target angle with a unit, e.g. 30deg or 0.52rad (negative: -5deg)
-        #[arg(allow_hyphen_values = true, value_parser = tandem_proto::parse_angle)]
-        angle: f64,
+        /// Target angle with a unit, e.g. 30deg or 0.52rad (negative: -5deg); or AXIS=ANGLE for
+        /// each axis of a coordinated move
+        #[arg(allow_hyphen_values = true, required = true, num_args = 1.., value_name = "ANGLE | AXIS=ANGLE")]
+        targets: Vec<String>,
 
         /// Return as soon as the daemon accepts the move
         #[arg(long)]
@@ -81,9 +93,10 @@ enum Cmd {
         timeout: Duration,
 
         /// Largest output-encoder error, in counts of the daemon's output encoder
-        /// (axis.output_encoder.counts_per_rev), accepted as arrived
-        #[arg(long, value_name = "N", default_value_t = 3)]
-        tolerance_counts: u32,
+        /// (axis.output_encoder.counts_per_rev), accepted as arrived (default: the axis's
+        /// axis.in_position_counts, 3 in config/sim.toml)
+        #[arg(long, value_name = "N")]
+        tolerance_counts: Option<u32>,
 
         /// Velocity limit for this move, per second, e.g. 90deg (default: the axis limit)
         #[arg(long, value_name = "ANGLE", value_parser = tandem_proto::parse_angle)]
@@ -304,6 +317,43 @@ struct EvaluateArgs {
     plot: Option<PathBuf>,
 }
 
+/// What `move`'s arguments say: one angle, or an angle for each of several axes.
+enum MoveTargets {
+    One(f64),
+    Together(Vec<(String, f64)>),
+}
+
+fn parse_move_targets(args: &[String]) -> Result<MoveTargets, Failure> {
+    let usage = |message: String| Failure { exit: 2, message };
+    let named = args.iter().filter(|a| a.contains('=')).count();
+    if named == 0 {
+        if let [one] = args {
+            return tandem_proto::parse_angle(one).map(MoveTargets::One).map_err(usage);
+        }
+        return Err(usage(format!(
+            "move takes one angle, or AXIS=ANGLE for each axis of a coordinated move; got {}",
+            args.join(" ")
+        )));
+    }
+    if named != args.len() {
+        return Err(usage("a coordinated move names every axis: AXIS=ANGLE AXIS=ANGLE ...".into()));
+    }
+    let mut out: Vec<(String, f64)> = Vec::with_capacity(args.len());
+    for a in args {
+        let (axis, angle) = a.split_once('=').unwrap_or((a, ""));
+        let axis = axis.trim();
+        if axis.is_empty() {
+            return Err(usage(format!("{a:?}: no axis name before '='")));
+        }
+        if out.iter().any(|(n, _)| n == axis) {
+            return Err(usage(format!("axis {axis} is named twice")));
+        }
+        let rad = tandem_proto::parse_angle(angle).map_err(|e| usage(format!("{axis}: {e}")))?;
+        out.push((axis.to_owned(), rad));
+    }
+    Ok(MoveTargets::Together(out))
+}
+
 fn parse_range_deg(s: &str) -> Result<(f64, f64), String> {
     let bad = || format!("{s:?} is not LO:HI in degrees with LO < HI, e.g. 5:90");
     let (lo, hi) = s.split_once(':').ok_or_else(bad)?;
@@ -414,12 +464,30 @@ fn run(cli: &Cli) -> Result<(), Failure> {
             ),
         });
     }
-    let mut client = Client::connect(&cli.socket)?;
+    let move_targets = match &cli.command {
+        Cmd::Move { targets, .. } => Some(parse_move_targets(targets)?),
+        _ => None,
+    };
+    let mut client = Client::connect(&cli.socket)?.with_axis(cli.axis.clone());
     match &cli.command {
-        Cmd::Move { angle, no_wait, timeout, tolerance_counts, velocity, accel } => {
-            let req = MoveRequest { target_rad: *angle, velocity_rad_s: *velocity, accel_rad_s2: *accel };
-            cmd_move(&mut client, cli.json, req, *no_wait, *timeout, *tolerance_counts)
-        }
+        Cmd::Move { no_wait, timeout, tolerance_counts, velocity, accel, .. } => match move_targets {
+            Some(MoveTargets::One(angle)) => {
+                let req = MoveRequest { target_rad: angle, velocity_rad_s: *velocity, accel_rad_s2: *accel };
+                cmd_move(&mut client, cli.json, req, *no_wait, *timeout, *tolerance_counts)
+            }
+            Some(MoveTargets::Together(targets)) => {
+                if velocity.is_some() || accel.is_some() || cli.axis.is_some() {
+                    return Err(Failure {
+                        exit: 2,
+                        message: "a coordinated move (AXIS=ANGLE ...) takes no --velocity, --accel or --axis: \
+                                  each axis moves at its own limits, slowed to the slowest"
+                            .into(),
+                    });
+                }
+                commands::cmd_move_together(&mut client, cli.json, &targets, *no_wait, *timeout, *tolerance_counts)
+            }
+            None => Ok(()),
+        },
         Cmd::Stop { quick } => {
             let cmd = if *quick { "quick_stop" } else { "stop" };
             simple(&mut client, cli.json, cmd, json!({}), None)

@@ -44,19 +44,23 @@ impl Drop for RawTerminal {
     }
 }
 
-pub(crate) fn cmd_watch(client: &mut Client, json_out: bool, rate_hz: f64) -> Result<(), Failure> {
+/// The axes' names when the daemon runs several and the client names none (a status naming
+/// none answers with every axis).
+fn every_axis(client: &mut Client) -> Result<Option<Vec<String>>, Failure> {
+    if client.axis().is_some() {
+        return Ok(None);
+    }
+    let reply = tandem_proto::check_ok(client.request(&serde_json::json!({"id": 1, "cmd": "status"}))?)?;
+    let Some(serde_json::Value::Array(axes)) = reply.get("axes") else { return Ok(None) };
+    Ok(Some(axes.iter().map(|a| text(a, "axis").to_owned()).collect()))
+}
+
+/// Ctrl-C, SIGTERM and (on a terminal) q end the view.
+fn quit_flag(live: bool) -> Result<Arc<AtomicBool>, Failure> {
     let quit = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(sig, Arc::clone(&quit)).map_err(|e| Failure::io(format!("signal {sig}: {e}")))?;
     }
-    let config = client.get_config()?;
-    let cpr = counts_per_rev(&config);
-    let eps: Vec<f64> = config.axis.drives.iter().map(|d| d.eps_rad).collect();
-    let reply = client.subscribe(rate_hz, true)?;
-    let rate = reply["rate_hz"].as_f64().unwrap_or(rate_hz);
-    client.set_timeout(Duration::from_millis(200))?;
-    let live = !json_out && std::io::stdout().is_terminal();
-    let _terminal = live.then(RawTerminal::new);
     if live {
         let q = Arc::clone(&quit);
         // Reads keys until q; the thread ends with the process.
@@ -71,6 +75,118 @@ pub(crate) fn cmd_watch(client: &mut Client, json_out: bool, rate_hz: f64) -> Re
             }
         });
     }
+    Ok(quit)
+}
+
+/// An event message as one line of the view.
+fn event_line(e: &serde_json::Value, axis: Option<&str>) -> String {
+    let mut line = format!("{:>9} {}{}", e["cycle"], axis.map_or(String::new(), |a| format!("{a}: ")), text(e, "kind"));
+    for (k, v) in e.as_object().into_iter().flatten() {
+        if !matches!(k.as_str(), "kind" | "cycle" | "t_ns") {
+            line.push_str(&format!(" {k}={v}"));
+        }
+    }
+    line
+}
+
+/// `watch` of every axis: one line per axis, and the latest events of all.
+fn watch_every_axis(client: &mut Client, json_out: bool, rate_hz: f64, names: Vec<String>) -> Result<(), Failure> {
+    let mut cpr = Vec::with_capacity(names.len());
+    for name in &names {
+        let reply = tandem_proto::check_ok(
+            client.request(&serde_json::json!({"id": 1, "cmd": "config", "axis": name, "format": "json"}))?,
+        )?;
+        let config: tandem_proto::ConfigJson =
+            typed(reply.get("config").unwrap_or(&serde_json::Value::Null), "config")?;
+        cpr.push(counts_per_rev(&config));
+    }
+    let reply = client.subscribe(rate_hz, true)?;
+    let rate = reply["rate_hz"].as_f64().unwrap_or(rate_hz);
+    client.set_timeout(Duration::from_millis(200))?;
+    let live = !json_out && std::io::stdout().is_terminal();
+    // The terminal first: the key reader must start reading in non-canonical mode.
+    let _terminal = live.then(RawTerminal::new);
+    let quit = quit_flag(live)?;
+    let mut latest: Vec<Option<Status>> = vec![None; names.len()];
+    let mut events: VecDeque<String> = VecDeque::new();
+    while !quit.load(Ordering::Relaxed) {
+        let msg = match client.next_message() {
+            Ok(m) => m,
+            Err(ApiError::Timeout) => continue,
+            Err(e) => return Err(e.into()),
+        };
+        if !live {
+            println!("{msg}");
+            continue;
+        }
+        let axis = msg.get("axis").and_then(serde_json::Value::as_str);
+        if let Some(e) = msg.get("event") {
+            if events.len() >= 8 {
+                events.pop_front();
+            }
+            events.push_back(event_line(e, axis));
+        }
+        if msg.get("telemetry").is_some() {
+            let m: Telemetry = typed(&msg, "telemetry")?;
+            if let Some(i) = names.iter().position(|n| Some(n.as_str()) == m.axis.as_deref()) {
+                latest[i] = Some(m.telemetry);
+            }
+            let mut out = String::new();
+            let mut line = |l: String| {
+                out.push_str(&l);
+                out.push_str("\x1b[K\n");
+            };
+            line(format!(
+                "tandem watch — {} axes · {rate:.0} Hz · {} messages dropped   (q to quit)",
+                names.len(),
+                m.dropped
+            ));
+            line(String::new());
+            line(format!(
+                "{:<12} {:<10} {:<13} {:>11} {:>11} {:>9} {:>4}  {}",
+                "axis", "state", "mode", "output deg", "target deg", "err cnt", "pos", "last fault"
+            ));
+            for (k, name) in names.iter().enumerate() {
+                match &latest[k] {
+                    Some(s) => line(format!(
+                        "{:<12} {:<10} {:<13} {:>11.4} {:>11.4} {:>+9.1} {:>4}  {}",
+                        name,
+                        s.axis_state,
+                        s.mode,
+                        s.output_position_rad.to_degrees(),
+                        s.target_position_rad.to_degrees(),
+                        rad_to_counts(s.output_position_rad - s.target_position_rad, cpr[k]),
+                        if s.in_position { "yes" } else { "no" },
+                        fault_text(s)
+                    )),
+                    None => line(format!("{name:<12} (no telemetry yet)")),
+                }
+            }
+            line(String::new());
+            line("events".into());
+            for i in 0..8 {
+                line(events.get(i).cloned().unwrap_or_default());
+            }
+            print!("\x1b[H{out}");
+            let _ = std::io::stdout().flush();
+        }
+    }
+    Ok(())
+}
+
+pub(crate) fn cmd_watch(client: &mut Client, json_out: bool, rate_hz: f64) -> Result<(), Failure> {
+    if let Some(names) = every_axis(client)? {
+        return watch_every_axis(client, json_out, rate_hz, names);
+    }
+    let live = !json_out && std::io::stdout().is_terminal();
+    let config = client.get_config()?;
+    let cpr = counts_per_rev(&config);
+    let eps: Vec<f64> = config.axis.drives.iter().map(|d| d.eps_rad).collect();
+    let reply = client.subscribe(rate_hz, true)?;
+    let rate = reply["rate_hz"].as_f64().unwrap_or(rate_hz);
+    client.set_timeout(Duration::from_millis(200))?;
+    let _terminal = live.then(RawTerminal::new);
+    let quit = quit_flag(live)?;
     let mut events: VecDeque<String> = VecDeque::new();
     let mut last: Option<(u64, u64)> = None;
     let mut cycle_hz = f64::NAN;
@@ -88,16 +204,10 @@ pub(crate) fn cmd_watch(client: &mut Client, json_out: bool, rate_hz: f64) -> Re
             continue;
         }
         if let Some(e) = msg.get("event") {
-            let mut line = format!("{:>9} {}", e["cycle"], text(e, "kind"));
-            for (k, v) in e.as_object().into_iter().flatten() {
-                if !matches!(k.as_str(), "kind" | "cycle" | "t_ns") {
-                    line.push_str(&format!(" {k}={v}"));
-                }
-            }
             if events.len() >= 6 {
                 events.pop_front();
             }
-            events.push_back(line);
+            events.push_back(event_line(e, None));
         }
         if msg.get("telemetry").is_some() {
             let m: Telemetry = typed(&msg, "telemetry")?;

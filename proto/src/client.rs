@@ -48,6 +48,8 @@ pub struct Client {
     /// Set after a timeout or a broken reply: a late reply could still arrive and be taken for
     /// the answer to the next request, so the connection is not used again.
     poisoned: bool,
+    /// The axis every request names (`"axis"`), unless the request names one itself.
+    axis: Option<String>,
 }
 
 impl Client {
@@ -58,7 +60,26 @@ impl Client {
         stream.set_read_timeout(Some(CLIENT_TIMEOUT)).map_err(connect_error)?;
         stream.set_write_timeout(Some(CLIENT_TIMEOUT)).map_err(connect_error)?;
         let writer = stream.try_clone().map_err(connect_error)?;
-        Ok(Client { reader: BufReader::new(stream), writer, next_id: 1, pending: VecDeque::new(), poisoned: false })
+        Ok(Client {
+            reader: BufReader::new(stream),
+            writer,
+            next_id: 1,
+            pending: VecDeque::new(),
+            poisoned: false,
+            axis: None,
+        })
+    }
+
+    /// Name `axis` in every request from now on (a daemon running several axes needs one for
+    /// most commands; `None`: name none).
+    pub fn with_axis(mut self, axis: Option<String>) -> Self {
+        self.axis = axis;
+        self
+    }
+
+    /// The axis every request names, if any.
+    pub fn axis(&self) -> Option<&str> {
+        self.axis.as_deref()
     }
 
     /// Changes the read and write timeout.
@@ -72,6 +93,16 @@ impl Client {
         if self.poisoned {
             return Err(ApiError::BadReply("connection unusable after an earlier timeout or bad reply".into()));
         }
+        let named;
+        let req = match (&self.axis, req) {
+            (Some(axis), Value::Object(m)) if !m.contains_key("axis") => {
+                let mut m = m.clone();
+                m.insert("axis".into(), json!(axis));
+                named = Value::Object(m);
+                &named
+            }
+            _ => req,
+        };
         let result = self.exchange(req);
         if matches!(result, Err(ApiError::Timeout | ApiError::BadReply(_) | ApiError::Io(_))) {
             self.poisoned = true;

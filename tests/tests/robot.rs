@@ -222,8 +222,10 @@ fn a_coordinated_move_of_the_four_joints_of_sim_robot_arrives_within_one_period(
             .iter_mut()
             .flat_map(|b| b.axes.clone().into_iter().zip(b.status.iter_mut().map(|s| *s.read()).collect::<Vec<_>>()))
             .collect();
-        let limits: Vec<ApiLimits> = snapshots.iter().map(|(i, _)| ApiLimits::from_config(&robot.axes[*i].config)).collect();
-        let views: Vec<ConfigView> = snapshots.iter().map(|(i, _)| ConfigView::from_config(&robot.axes[*i].config)).collect();
+        let limits: Vec<ApiLimits> =
+            snapshots.iter().map(|(i, _)| ApiLimits::from_config(&robot.axes[*i].config)).collect();
+        let views: Vec<ConfigView> =
+            snapshots.iter().map(|(i, _)| ConfigView::from_config(&robot.axes[*i].config)).collect();
         let now: Vec<AxisNow<'_>> = snapshots
             .iter()
             .zip(&limits)

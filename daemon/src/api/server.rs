@@ -631,7 +631,7 @@ fn answer(
                     &id,
                     code::BAD_REQUEST,
                     &format!(
-                        "this daemon runs {} axes ({}): `{cmd}` must name one with \"axis\"",
+                        "this daemon runs {} axes ({}): `{cmd}` must name one with \"axis\" (tandemctl --axis NAME)",
                         names.len(),
                         names.join(", ")
                     ),

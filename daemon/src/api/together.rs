@@ -49,7 +49,10 @@ pub fn plan(
     let mut plan = Vec::with_capacity(targets.len());
     for (name, &position) in targets {
         let Some(i) = axes.iter().position(|a| a.name == name) else {
-            return Err(Refusal::bad_request(format!("move_together: no axis named {name:?}; this daemon runs {}", names())));
+            return Err(Refusal::bad_request(format!(
+                "move_together: no axis named {name:?}; this daemon runs {}",
+                names()
+            )));
         };
         let a = axes[i];
         let target_rad = unit.to_rad(position);
@@ -76,10 +79,16 @@ pub fn plan(
             ));
         }
         if a.calibrating {
-            return Err(Refusal::new(code::BAD_STATE, format!("move_together: a calibration job is moving axis {name}")));
+            return Err(Refusal::new(
+                code::BAD_STATE,
+                format!("move_together: a calibration job is moving axis {name}"),
+            ));
         }
         if !a.room {
-            return Err(Refusal::new(code::BUSY, format!("move_together: axis {name}'s command queue is full; try again")));
+            return Err(Refusal::new(
+                code::BUSY,
+                format!("move_together: axis {name}'s command queue is full; try again"),
+            ));
         }
         let distance = target_rad - a.status.setpoint_rad;
         let own_s = Profile::rest_to_rest_s(distance, a.limits.velocity_limit_rad_s, a.limits.accel_limit_rad_s2);
