@@ -81,8 +81,12 @@ enum Cmd {
     Move {
         /// Target angle with a unit, e.g. 30deg or 0.52rad (negative: -5deg); or AXIS=ANGLE for
         /// each axis of a coordinated move
-        #[arg(allow_hyphen_values = true, required = true, num_args = 1.., value_name = "ANGLE | AXIS=ANGLE")]
-        targets: Vec<String>,
+        #[arg(allow_hyphen_values = true, value_name = "ANGLE | AXIS=ANGLE")]
+        target: String,
+
+        /// The other axes of a coordinated move, AXIS=ANGLE each
+        #[arg(value_name = "AXIS=ANGLE")]
+        more: Vec<String>,
 
         /// Return as soon as the daemon accepts the move
         #[arg(long)]
@@ -465,7 +469,10 @@ fn run(cli: &Cli) -> Result<(), Failure> {
         });
     }
     let move_targets = match &cli.command {
-        Cmd::Move { targets, .. } => Some(parse_move_targets(targets)?),
+        Cmd::Move { target, more, .. } => {
+            let all: Vec<String> = std::iter::once(target.clone()).chain(more.iter().cloned()).collect();
+            Some(parse_move_targets(&all)?)
+        }
         _ => None,
     };
     let mut client = Client::connect(&cli.socket)?.with_axis(cli.axis.clone());
