@@ -597,3 +597,115 @@ fn identification_experiments_do_not_allocate() {
     assert!(!seen.is_empty());
     assert_eq!((allocs, frees), (0, 0));
 }
+
+/// Several axes on one bus in one thread (`cycle::group`), as tandemd runs config/sim-robot.toml:
+/// both buses, each group recording its frames and each axis its records, statuses published,
+/// commands through rings, coordinated moves (`move_at`), a fault that stops one axis and the
+/// robot's stop of every other: no allocation on either bus's control thread.
+#[test]
+fn no_allocation_with_several_axes_on_two_buses_coordinated_moves_and_a_robot_stop() {
+    use tandem_daemon::config::RobotConfig;
+    use tandem_daemon::cycle::group::{BusGroup, RobotStops};
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/sim-robot.toml");
+    let robot = RobotConfig::from_path(&path).unwrap();
+    let master = tandem_drivers::units::NodeId::new(robot.daemon().node_id).unwrap();
+    let stops = RobotStops::new();
+    let mut recorders = Vec::new();
+    let mut buses = Vec::new();
+    let mut rings = Vec::new();
+    let mut outputs = Vec::new();
+    for b in 0..robot.buses.len() {
+        let axes: Vec<usize> = robot.axes_on(b).collect();
+        let bus = MemBus::new();
+        let file = std::env::temp_dir().join(format!("tandem-alloc-robot-{}-bus{b}.mcap", std::process::id()));
+        let (mut sink, rec) = recording::start(RecorderConfig::new(&file), &[]).unwrap();
+        sink.set_lossless(true);
+        recorders.push((rec, file));
+        let mut g = BusGroup::new(bus.endpoint(), StepClock::new(), axes.len(), master, robot.daemon().heartbeat_ms)
+            .with_robot(robot.robot, stops.clone())
+            .with_bus_recorder(sink);
+        for &i in &axes {
+            let cfg = &robot.axes[i].config;
+            let file = std::env::temp_dir().join(format!("tandem-alloc-robot-{}-axis{i}.mcap", std::process::id()));
+            let (mut sink, rec) = recording::start(RecorderConfig::new(&file), &[]).unwrap();
+            sink.set_lossless(true);
+            recorders.push((rec, file));
+            let (st_in, st_out) = triple_buffer::triple_buffer(&StatusSnapshot::default());
+            outputs.push(st_out);
+            let (tx, rx) = rtrb::RingBuffer::new(64);
+            rings.push((b, g.axes().len(), tx));
+            g.add_axis(&cfg.axis_nodes(), |port, clock| {
+                Ok(embedded::group_runner(cfg, port, clock, &bus)?
+                    .with_recorder(sink)
+                    .with_status(st_in)
+                    .with_commands(rx))
+            })
+            .unwrap();
+        }
+        g.bring_up().unwrap();
+        buses.push(g);
+    }
+    let run = |buses: &mut Vec<BusGroup<_, _, _>>, cycles: u32| {
+        for _ in 0..cycles {
+            for g in buses.iter_mut() {
+                g.run_cycle();
+            }
+        }
+    };
+    // Warm-up outside the count: a first move of every axis.
+    for (_, _, tx) in &mut rings {
+        tx.push(Command::move_to(5f64.to_radians())).unwrap();
+    }
+    run(&mut buses, 3000);
+    let mut total = 0;
+    let mut n = 0u64;
+    for (k, target) in [20.0f64, 40.0, 10.0, 30.0].iter().enumerate() {
+        let start_ns = buses[0].now_ns() + 20_000_000;
+        for (j, (_, _, tx)) in rings.iter_mut().enumerate() {
+            let t = target + j as f64;
+            let cmd = Command::MoveAt {
+                target_rad: t.to_radians(),
+                velocity_limit_rad_s: 1.0 + 0.1 * k as f64,
+                accel_limit_rad_s2: 10.0,
+                start_ns,
+            };
+            tx.push(cmd).unwrap();
+        }
+        let ((), a) = armed(|| run(&mut buses, 4000));
+        total += a;
+        n += 4000;
+    }
+    for g in &buses {
+        for r in g.axes() {
+            assert_eq!(r.axis_state(), AxisState::Enabled);
+        }
+    }
+    // A fault on the gripper (bus 1): it stops, and the robot stops every other axis.
+    let Some(gripper) = robot.axis_index("gripper") else { panic!() };
+    let (gb, gj, _) = rings[gripper];
+    let node = robot.axes[gripper].config.axis.drives[0].node_id;
+    let ((), a) = armed(|| {
+        buses[gb].axis_mut(gj).sim_mut().inject(Fault::node(node, FaultKind::Drop { fraction: 1.0 }));
+        run(&mut buses, 2000);
+    });
+    total += a;
+    n += 2000;
+    for g in &buses {
+        for r in g.axes() {
+            assert_eq!(r.axis_state(), AxisState::Faulted);
+        }
+    }
+    for o in &mut outputs {
+        let _ = o.read();
+    }
+    assert_eq!(total, 0, "{total} allocations in {n} cycles of two buses, four axes");
+    for g in &mut buses {
+        g.shutdown();
+    }
+    drop(buses);
+    for (rec, file) in recorders {
+        let stats = rec.finish().unwrap();
+        assert_eq!(stats.dropped, 0, "{stats:?}");
+        std::fs::remove_file(&file).ok();
+    }
+}
