@@ -126,6 +126,40 @@ fn sim_robot_runs_under_tandemd_and_tandemctl_commands_each_axis_and_all_of_them
     assert!(err.contains("elbow"), "{err}");
     assert_eq!(statuses(&d.socket)[0]["target_position_rad"].as_f64().unwrap(), 30f64.to_radians());
 
+    // Calibration on one axis while the others hold: the table alone (tuning runs only on a
+    // one-axis daemon so far, and is refused in one line).
+    let (code, _, err) = ctl(&d.socket, &["--axis", "shoulder", "calibrate", "--tune-only"]);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("one axis") && err.contains("--no-tune"), "{err}");
+    let out_file = d.dir.join("shoulder-cal.toml");
+    let (code, out, err) = ctl(
+        &d.socket,
+        &[
+            "--axis",
+            "shoulder",
+            "calibrate",
+            "--no-tune",
+            "--grid",
+            "15:45:10",
+            "--eps-candidates",
+            "1.0",
+            "--repeats",
+            "2",
+            "--out",
+            out_file.to_str().unwrap(),
+            "--timeout",
+            "120",
+        ],
+    );
+    assert_eq!(code, 0, "{out}{err}");
+    assert!(out_file.exists(), "{out}");
+    let all = statuses(&d.socket);
+    for s in &all[1..] {
+        assert_eq!(s["axis_state"], "enabled", "{s}");
+        assert_eq!(s["in_position"], true, "{s}");
+    }
+    assert_eq!(all[1]["target_position_rad"].as_f64().unwrap(), (-20f64).to_radians(), "elbow held its target");
+
     // `stop` naming no axis stops every axis (they stay enabled, at rest).
     let (code, out, err) = ctl(&d.socket, &["stop"]);
     assert_eq!(code, 0, "{out}{err}");

@@ -15,6 +15,7 @@ use tokio::io::AsyncWriteExt;
 use tokio::net::{UnixListener, UnixStream};
 use tokio::sync::mpsc;
 
+use tandem_proto::request::Tune;
 use tandem_proto::{COMMANDS, MAX_LINE_BYTES, MAX_TELEMETRY_HZ, code, error_reply, ok_reply};
 
 use super::request::{Action, ApiLimits, CalRequest, ConfigView, RequestContext, handle_request};
@@ -733,6 +734,18 @@ fn answer_axis(
     let cal = a.calibration.as_deref();
     match action {
         Action::None => reply,
+        // Identification runs its experiments on the control thread as one long step of its
+        // axis (calibration::identify), which a bus thread running several axes as one cycle
+        // cannot give it yet: the other axes would go without SYNC, RPDOs and heartbeat.
+        Action::Calibration(CalRequest::Start(spec)) if several && spec.tune != Tune::No => {
+            let id = reply.get("id").cloned().unwrap_or(Value::Null);
+            error_reply(
+                &id,
+                code::BAD_STATE,
+                "tuning (identification) runs only on a daemon with one axis so far; calibrate this axis with \
+                 \"tune\": \"no\" (tandemctl calibrate --no-tune), or tune it offline with tandem-calibrate tune",
+            )
+        }
         Action::Calibration(req) => {
             let id = reply.get("id").cloned().unwrap_or(Value::Null);
             calibration_reply(cal, req, &status, &id)
