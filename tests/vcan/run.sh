@@ -66,7 +66,9 @@ build() {
 # --no-deps installs exactly that set and `pip check` proves it complete.
 make_venv() {
   local stamp="$VENV/requirements.txt" py t0=$SECONDS
-  if [ -x "$VENV/bin/python" ] && cmp -s "$REQUIREMENTS" "$stamp"; then
+  # The stamp alone is not enough: a venv moved with its target directory keeps its stamp and
+  # may no longer run; it must still import the peers' packages.
+  if [ -x "$VENV/bin/python" ] && cmp -s "$REQUIREMENTS" "$stamp" && "$VENV/bin/python" -c 'import canopen, can' 2>/dev/null; then
     return
   fi
   # The interpreter itself, not a wrapper such as pyenv's shim, so that the venv works in the
@@ -204,6 +206,15 @@ pack_initramfs() {
 }
 
 run_vm() {
+  # The VM runs the peers' python in a chroot of the host's root with a tmpfs of its own on
+  # /tmp (init), so a checkout or venv under /tmp is invisible there: every Python run would
+  # fail with "chroot: can't execute". Said once, here.
+  case "$ROOT/" in
+    /tmp/*) fail "the checkout $ROOT is under /tmp, which the VM's chroot of the host cannot see (it mounts its own /tmp); clone it elsewhere" ;;
+  esac
+  case "$VENV/" in
+    /tmp/*) fail "the peers' venv $VENV is under /tmp, which the VM's chroot of the host cannot see; set TANDEM_VCAN_OUT elsewhere" ;;
+  esac
   need_packages
   build
   make_venv
