@@ -92,4 +92,4 @@ pub use schema::{
     TOPIC_FRAMES, TOPIC_SEND_ERRORS,
 };
 pub use sink::{ApiLog, ApiRecord, RecordSink, memory_sink};
-pub use writer::{Recorder, start};
+pub use writer::{AxisLayout, BusLayout, Recorder, RobotLayout, RobotSinks, start, start_robot};

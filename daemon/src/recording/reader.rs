@@ -68,6 +68,8 @@ pub struct RecordedIdentity {
     pub product_code: Option<u32>,
     pub serial_number: Option<u32>,
     pub device_name: Option<String>,
+    /// The axis the device belongs to, in a robot file (`axis`); `None` in a one-axis file.
+    pub axis: Option<String>,
 }
 
 impl RecordedIdentity {
@@ -92,12 +94,13 @@ impl RecordedIdentity {
             product_code: hex(device_keys::PRODUCT_CODE),
             serial_number: hex(device_keys::SERIAL_NUMBER),
             device_name: m.get(device_keys::DEVICE_NAME).cloned(),
+            axis: m.get(super::schema::DEVICE_AXIS_KEY).cloned(),
         })
     }
 
     /// The same device (role and drive index).
     fn same_device(&self, other: &Self) -> bool {
-        self.role == other.role && self.index == other.index
+        self.role == other.role && self.index == other.index && self.axis == other.axis
     }
 }
 
@@ -129,7 +132,7 @@ impl Recording {
                 None => latest.push(d.clone()),
             }
         }
-        latest.sort_by_key(|d| (d.role != "drive", d.index));
+        latest.sort_by(|a, b| (&a.axis, a.role != "drive", a.index).cmp(&(&b.axis, b.role != "drive", b.index)));
         latest
     }
 

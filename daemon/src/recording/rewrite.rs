@@ -2,7 +2,6 @@
 //! a whole, finished MCAP file. It uses both the reading side (its input) and the writing side's
 //! parts (config, output, segment trailer), so it sits above both; neither depends on it.
 
-use std::collections::BTreeMap;
 use std::io::Seek;
 
 use mcap::records::{MessageHeader, Metadata};
@@ -10,8 +9,8 @@ use mcap::records::{MessageHeader, Metadata};
 use super::config::{RecorderConfig, RecorderError, RecorderStats, validate, write_options};
 use super::output::{Output, open_file};
 use super::reader::Recording;
-use super::rotation::{Counts, stats_metadata};
-use super::schema::{CHANNELS, METADATA_NAME, N_CHANNELS};
+use super::rotation::{Counts, add_channels, stats_metadata};
+use super::schema::{ChannelIndex, METADATA_NAME, channels_of};
 
 /// Writes `rec` as a new, finished MCAP file at `cfg.path`: the `tandem` metadata, the channels
 /// and every message with its original log time and sequence number, chunked and compressed as
@@ -24,14 +23,12 @@ pub fn rewrite(rec: &Recording, cfg: &RecorderConfig) -> Result<RecorderStats, R
     let mut writer = write_options(cfg).create(out).map_err(start_err)?;
     let metadata = Metadata { name: METADATA_NAME.to_owned(), metadata: rec.metadata.clone() };
     writer.write_metadata(&metadata).map_err(start_err)?;
-    let mut channel_ids = [0u16; N_CHANNELS];
-    for (id, (topic, schema_name, schema)) in channel_ids.iter_mut().zip(CHANNELS) {
-        let schema_id = writer.add_schema(schema_name, "jsonschema", schema.as_bytes()).map_err(start_err)?;
-        *id = writer.add_channel(schema_id, topic, "json", &BTreeMap::new()).map_err(start_err)?;
-    }
-    let mut counts = Counts::default();
+    // A robot file's channels come from its metadata, as the recorder made them.
+    let channels = channels_of(&rec.metadata);
+    let channel_ids = add_channels(&mut writer, &channels).map_err(start_err)?;
+    let mut counts = Counts::of(&channels);
     for m in &rec.messages {
-        let Some(i) = CHANNELS.iter().position(|(t, _, _)| *t == m.topic) else { continue };
+        let Some(i) = channels.iter().position(|c| c.topic == m.topic) else { continue };
         let header = MessageHeader {
             channel_id: channel_ids[i],
             sequence: m.sequence,
@@ -43,7 +40,7 @@ pub fn rewrite(rec: &Recording, cfg: &RecorderConfig) -> Result<RecorderStats, R
             messages: counts.total(),
             source,
         })?;
-        counts.0[i] += 1;
+        counts.per[i] += 1;
     }
     let write_err = |source| RecorderError::Write { path: path.clone(), messages: counts.total(), source };
     let dropped = rec.stats.get("dropped").and_then(|d| d.parse().ok()).unwrap_or(0);
@@ -55,14 +52,14 @@ pub fn rewrite(rec: &Recording, cfg: &RecorderConfig) -> Result<RecorderStats, R
     let close = |source| RecorderError::Close { path: path.clone(), source };
     let bytes = out.stream_position().map_err(close)?;
     out.close().map_err(close)?;
-    let c = counts.0;
+    let c = |k| counts.of_kind(k);
     Ok(RecorderStats {
         messages: counts.total(),
-        frames: c[0],
-        cycles: c[1],
-        events: c[2],
-        commands: c[3],
-        send_errors: c[4],
+        frames: c(ChannelIndex::Frames),
+        cycles: c(ChannelIndex::Cycle),
+        events: c(ChannelIndex::Events),
+        commands: c(ChannelIndex::Commands),
+        send_errors: c(ChannelIndex::SendErrors),
         dropped,
         files: 1,
         bytes,

@@ -13,7 +13,7 @@ use mcap::records::Metadata;
 
 use super::config::{RecorderConfig, RecorderError, write_options};
 use super::output::{Counted, Opener, Output};
-use super::schema::{CHANNELS, METADATA_NAME, N_CHANNELS, STATS_METADATA_NAME};
+use super::schema::{ChannelIndex, ChannelSpec, METADATA_NAME, STATS_METADATA_NAME};
 
 /// The file of segment `index` of a recording at `base`. With rotation on, every segment is
 /// numbered: `run.mcap` gives `run_000000.mcap`, `run_000001.mcap`, ... Without it, segment 0
@@ -37,19 +37,33 @@ pub(super) struct Segment<W: Output> {
     pub(super) bytes: Arc<AtomicU64>,
     pub(super) path: PathBuf,
     pub(super) index: u64,
-    pub(super) channel_ids: [u16; N_CHANNELS],
+    /// The MCAP channel id of each of the file's channels, in their order.
+    pub(super) channel_ids: Vec<u16>,
     /// Log time of the first record written to it.
     pub(super) first_t_ns: Option<u64>,
     pub(super) counts: Counts,
 }
 
-/// Messages per channel.
-#[derive(Debug, Clone, Copy, Default)]
-pub(super) struct Counts(pub(super) [u64; N_CHANNELS]);
+/// Messages per channel, with each channel's kind.
+#[derive(Debug, Clone, Default)]
+pub(super) struct Counts {
+    pub(super) per: Vec<u64>,
+    kinds: Vec<ChannelIndex>,
+}
 
 impl Counts {
+    /// No messages yet on `channels`.
+    pub(super) fn of(channels: &[ChannelSpec]) -> Self {
+        Self { per: vec![0; channels.len()], kinds: channels.iter().map(|c| c.kind).collect() }
+    }
+
     pub(super) fn total(&self) -> u64 {
-        self.0.iter().sum()
+        self.per.iter().sum()
+    }
+
+    /// Messages on the channels of `kind`.
+    pub(super) fn of_kind(&self, kind: ChannelIndex) -> u64 {
+        self.per.iter().zip(&self.kinds).filter(|(_, k)| **k == kind).map(|(n, _)| n).sum()
     }
 }
 
@@ -59,6 +73,7 @@ pub(super) fn open_segment<O: Opener>(
     opener: &mut O,
     cfg: &RecorderConfig,
     metadata: &BTreeMap<String, String>,
+    channels: &[ChannelSpec],
     index: u64,
 ) -> Result<Segment<O::Out>, RecorderError> {
     let path = segment_path(&cfg.path, index, cfg.rotates());
@@ -71,27 +86,46 @@ pub(super) fn open_segment<O: Opener>(
     pairs.insert("segment".to_owned(), index.to_string());
     pairs.entry(super::schema::PROFILE_DEFAULT_KEY.to_owned()).or_insert_with(|| "out_of_box".to_owned());
     writer.write_metadata(&Metadata { name: METADATA_NAME.to_owned(), metadata: pairs }).map_err(start_err)?;
-    let mut channel_ids = [0u16; N_CHANNELS];
-    for (id, (topic, schema_name, schema)) in channel_ids.iter_mut().zip(CHANNELS) {
-        let schema_id = writer.add_schema(schema_name, "jsonschema", schema.as_bytes()).map_err(start_err)?;
-        *id = writer.add_channel(schema_id, topic, "json", &BTreeMap::new()).map_err(start_err)?;
+    let channel_ids = add_channels(&mut writer, channels).map_err(start_err)?;
+    Ok(Segment { writer, bytes, path, index, channel_ids, first_t_ns: None, counts: Counts::of(channels) })
+}
+
+/// Adds `channels` to `writer` (one schema per kind, added before its first channel) and
+/// returns their ids in order.
+pub(super) fn add_channels<W: std::io::Write + std::io::Seek>(
+    writer: &mut mcap::Writer<W>,
+    channels: &[ChannelSpec],
+) -> Result<Vec<u16>, mcap::McapError> {
+    let mut schemas: BTreeMap<usize, u16> = BTreeMap::new();
+    let mut ids = Vec::with_capacity(channels.len());
+    for c in channels {
+        let schema_id = match schemas.get(&(c.kind as usize)) {
+            Some(&id) => id,
+            None => {
+                let (name, schema) = c.kind.schema();
+                let id = writer.add_schema(name, "jsonschema", schema.as_bytes())?;
+                schemas.insert(c.kind as usize, id);
+                id
+            }
+        };
+        ids.push(writer.add_channel(schema_id, &c.topic, "json", &BTreeMap::new())?);
     }
-    Ok(Segment { writer, bytes, path, index, channel_ids, first_t_ns: None, counts: Counts::default() })
+    Ok(ids)
 }
 
 /// The `tandem_stats` Metadata record written last in each segment: what the recorder counted
 /// in it, so a reader can tell a complete segment from one cut short, and one that lost
 /// records to a full ring (`dropped` counts since the recording started).
 pub(super) fn stats_metadata(counts: &Counts, dropped: u64) -> Metadata {
-    let c = &counts.0;
+    let c = |k| counts.of_kind(k);
     let pairs = [
         ("messages", counts.total()),
-        ("frames", c[0]),
-        ("cycles", c[1]),
-        ("events", c[2]),
-        ("commands", c[3]),
-        ("send_errors", c[4]),
-        ("api_requests", c[5]),
+        ("frames", c(ChannelIndex::Frames)),
+        ("cycles", c(ChannelIndex::Cycle)),
+        ("events", c(ChannelIndex::Events)),
+        ("commands", c(ChannelIndex::Commands)),
+        ("send_errors", c(ChannelIndex::SendErrors)),
+        ("api_requests", c(ChannelIndex::Api)),
         ("dropped", dropped),
     ];
     Metadata {
@@ -148,13 +182,14 @@ pub(super) fn open_next_free<O: Opener>(
     opener: &mut O,
     cfg: &RecorderConfig,
     metadata: &BTreeMap<String, String>,
+    channels: &[ChannelSpec],
     next_index: &mut u64,
 ) -> Result<Segment<O::Out>, RecorderError> {
     let mut result = Err(RecorderError::InvalidConfig("no segment name left"));
     for _ in 0..1000 {
         let index = *next_index;
         *next_index += 1;
-        result = open_segment(opener, cfg, metadata, index);
+        result = open_segment(opener, cfg, metadata, channels, index);
         match &result {
             Err(RecorderError::Create { source, .. }) if source.kind() == io::ErrorKind::AlreadyExists => {}
             _ => break,
@@ -207,11 +242,21 @@ mod tests {
 
     #[test]
     fn the_trailer_counts_each_channel() {
-        let m = stats_metadata(&Counts([5, 2, 1, 0, 3, 4]), 7);
+        let mut counts = Counts::of(&crate::recording::schema::one_axis_channels());
+        counts.per.copy_from_slice(&[5, 2, 1, 0, 3, 4]);
+        let m = stats_metadata(&counts, 7);
         assert_eq!(m.name, STATS_METADATA_NAME);
         let get = |k: &str| m.metadata[k].parse::<u64>().unwrap();
         assert_eq!((get("messages"), get("frames"), get("send_errors"), get("api_requests")), (15, 5, 3, 4));
         assert_eq!(get("dropped"), 7);
+        // A robot file: the kinds summed over its buses and axes.
+        let robot = crate::recording::schema::robot_channels(&["b0", "b1"], &["x"]).unwrap();
+        let mut counts = Counts::of(&robot);
+        counts.per.iter_mut().enumerate().for_each(|(i, n)| *n = i as u64 + 1);
+        let m = stats_metadata(&counts, 0);
+        let get = |k: &str| m.metadata[k].parse::<u64>().unwrap();
+        // b0 frames 1, b1 frames 2; x: cycle 3, events 4, commands 5, send errors 6; /events 7, api 8.
+        assert_eq!((get("frames"), get("cycles"), get("events"), get("api_requests")), (3, 3, 11, 8));
     }
 
     impl Output for io::Cursor<Vec<u8>> {}

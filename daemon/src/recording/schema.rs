@@ -210,6 +210,130 @@ pub(crate) enum ChannelIndex {
     Api = 5,
 }
 
+
+/// Kind of a channel: which records it holds and which schema it has.
+impl ChannelIndex {
+    /// Every kind, in [`CHANNELS`] order.
+    pub(crate) const ALL: [ChannelIndex; N_CHANNELS] = [
+        ChannelIndex::Frames,
+        ChannelIndex::Cycle,
+        ChannelIndex::Events,
+        ChannelIndex::Commands,
+        ChannelIndex::SendErrors,
+        ChannelIndex::Api,
+    ];
+
+    /// The schema name and JSON schema of this kind's channels.
+    pub(crate) fn schema(self) -> (&'static str, &'static str) {
+        let (_, name, schema) = CHANNELS[self as usize];
+        (name, schema)
+    }
+
+    /// The one-axis topic of this kind (`/can/frames`, ...), which a robot file's topic of the
+    /// same kind ends with.
+    pub(crate) fn one_axis_topic(self) -> &'static str {
+        CHANNELS[self as usize].0
+    }
+}
+
+/// One channel of a file: its topic and kind.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub(crate) struct ChannelSpec {
+    pub(crate) topic: String,
+    pub(crate) kind: ChannelIndex,
+}
+
+/// The six channels of a one-axis file, in their order.
+pub(crate) fn one_axis_channels() -> Vec<ChannelSpec> {
+    ChannelIndex::ALL.iter().map(|&kind| ChannelSpec { topic: kind.one_axis_topic().to_owned(), kind }).collect()
+}
+
+// ---- robot files: several axes on several buses (docs/recording.md, "Robot recordings")
+
+/// Metadata keys of a robot recording's `tandem` record, besides `version`, `clock`,
+/// `config_source` and `segment`. Its presence ([`robot_keys::LAYOUT`] = `robot`) tells a robot
+/// file from a one-axis one; a robot file has no `config_toml`.
+pub mod robot_keys {
+    /// `robot`.
+    pub const LAYOUT: &str = "layout";
+    /// The robot file's text, verbatim.
+    pub const ROBOT_TOML: &str = "robot_toml";
+    /// `[robot] on_fault`: `stop_all` or `own_axis`.
+    pub const ON_FAULT: &str = "robot_on_fault";
+    /// The buses' names, in config order, comma-separated.
+    pub const BUSES: &str = "buses";
+    /// The axes' names, in config order, comma-separated.
+    pub const AXES: &str = "axes";
+
+    /// `bus.<name>.interface`: the bus's SocketCAN interface; absent for an embedded bus.
+    pub fn bus_interface(bus: &str) -> String {
+        format!("bus.{bus}.interface")
+    }
+    /// `axis.<name>.bus`: the name of the bus the axis is on.
+    pub fn axis_bus(axis: &str) -> String {
+        format!("axis.{axis}.bus")
+    }
+    /// `axis.<name>.config_toml`: the axis's effective one-axis config, verbatim.
+    pub fn axis_config(axis: &str) -> String {
+        format!("axis.{axis}.config_toml")
+    }
+}
+
+/// The `tandem.device` key naming the axis a device belongs to (robot files only).
+pub const DEVICE_AXIS_KEY: &str = "axis";
+
+/// A robot file's topic of `kind` for bus or axis `owner`: `/<owner>` and the one-axis topic
+/// (`/sim0/can/frames`, `/wrist/control/cycle`, `/wrist/events`, `/wrist/commands`,
+/// `/wrist/can/send_errors`). The API log stays `/api/requests`; the recorder's own events
+/// (write failures) are on `/events`.
+pub fn robot_topic(owner: &str, kind_topic: &str) -> String {
+    format!("/{owner}{kind_topic}")
+}
+
+/// Bus `bus`'s frame topic in a robot file.
+pub fn bus_frames_topic(bus: &str) -> String {
+    robot_topic(bus, TOPIC_FRAMES)
+}
+
+/// A robot file's channels: per bus its frames, per axis its cycles, events, commands and
+/// refused sends, then the recorder's `/events` and `/api/requests`. Refused if two topics
+/// would be the same (an axis and a bus may share a name; their topics differ).
+pub(crate) fn robot_channels(buses: &[&str], axes: &[&str]) -> Result<Vec<ChannelSpec>, String> {
+    let mut out: Vec<ChannelSpec> = Vec::new();
+    for b in buses {
+        out.push(ChannelSpec { topic: bus_frames_topic(b), kind: ChannelIndex::Frames });
+    }
+    for a in axes {
+        for kind in [ChannelIndex::Cycle, ChannelIndex::Events, ChannelIndex::Commands, ChannelIndex::SendErrors] {
+            out.push(ChannelSpec { topic: robot_topic(a, kind.one_axis_topic()), kind });
+        }
+    }
+    out.push(ChannelSpec { topic: TOPIC_EVENTS.to_owned(), kind: ChannelIndex::Events });
+    out.push(ChannelSpec { topic: TOPIC_API.to_owned(), kind: ChannelIndex::Api });
+    let mut seen = std::collections::BTreeSet::new();
+    for c in &out {
+        if !seen.insert(c.topic.as_str()) {
+            return Err(format!("two channels would both be {}", c.topic));
+        }
+    }
+    Ok(out)
+}
+
+/// The channels a file with these `tandem` metadata pairs has: a robot file's
+/// ([`robot_channels`]), else the one-axis six.
+pub(crate) fn channels_of(metadata: &std::collections::BTreeMap<String, String>) -> Vec<ChannelSpec> {
+    if metadata.get(robot_keys::LAYOUT).map(String::as_str) != Some("robot") {
+        return one_axis_channels();
+    }
+    let list = |k: &str| -> Vec<String> {
+        metadata.get(k).map(|v| v.split(',').filter(|s| !s.is_empty()).map(str::to_owned).collect()).unwrap_or_default()
+    };
+    let (buses, axes) = (list(robot_keys::BUSES), list(robot_keys::AXES));
+    let b: Vec<&str> = buses.iter().map(String::as_str).collect();
+    let a: Vec<&str> = axes.iter().map(String::as_str).collect();
+    robot_channels(&b, &a).unwrap_or_else(|_| one_axis_channels())
+}
+
 #[cfg(test)]
 // The workspace warns on unwrap/expect; a failing unwrap is how a test fails.
 #[allow(clippy::unwrap_used, clippy::expect_used)]

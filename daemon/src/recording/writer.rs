@@ -16,7 +16,10 @@ use super::config::{RecorderConfig, RecorderError, RecorderStats, THREAD_NAME, v
 use super::encode::{Encoder, encode_api, identity_metadata};
 use super::output::{FileOpener, Opener};
 use super::rotation::{Segment, apply_retention, open_next_free, open_segment, segment_path};
-use super::schema::{ChannelIndex, DEVICE_METADATA_NAME, N_CHANNELS};
+use super::schema::{
+    ChannelIndex, ChannelSpec, DEVICE_AXIS_KEY, DEVICE_METADATA_NAME, N_CHANNELS, one_axis_channels, robot_channels,
+    robot_keys,
+};
 use super::sink::{ApiLog, ApiRecord, RecordSink, Shared, api_queue};
 use crate::telemetry::{DeviceRole, Event, EventKind, IdentityRecord, Record};
 
@@ -90,15 +93,186 @@ pub fn start(cfg: RecorderConfig, metadata: &[(&str, &str)]) -> Result<(RecordSi
 }
 
 pub(super) fn start_with<O: Opener>(
-    mut opener: O,
+    opener: O,
     cfg: RecorderConfig,
     metadata: &[(&str, &str)],
 ) -> Result<(RecordSink, Recorder), RecorderError> {
-    validate(&cfg)?;
     let metadata: BTreeMap<String, String> = metadata.iter().map(|&(k, v)| (k.to_owned(), v.to_owned())).collect();
-    let segment = open_segment(&mut opener, &cfg, &metadata, 0)?;
+    let capacity = cfg.queue_capacity;
+    let (mut sinks, recorder) = start_layout(opener, cfg, metadata, Layout::one_axis(), &[capacity])?;
+    match sinks.pop() {
+        Some(sink) => Ok((sink, recorder)),
+        None => Err(RecorderError::InvalidConfig("no sink")),
+    }
+}
 
-    let (producer, consumer) = rtrb::RingBuffer::new(cfg.queue_capacity);
+/// Where a robot's records go: its buses (each with its SocketCAN interface, `None` for the
+/// embedded emulator) and its axes (each with the index of its bus and its one-axis config
+/// text), in config order. Names must be plain (letters, digits, `_`, `-`), as the robot config
+/// makes them.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct RobotLayout {
+    pub buses: Vec<BusLayout>,
+    pub axes: Vec<AxisLayout>,
+}
+
+/// One bus of a [`RobotLayout`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct BusLayout {
+    pub name: String,
+    /// The SocketCAN interface; `None` on the embedded emulator.
+    pub interface: Option<String>,
+}
+
+/// One axis of a [`RobotLayout`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct AxisLayout {
+    pub name: String,
+    /// Index of its bus in [`RobotLayout::buses`].
+    pub bus: usize,
+    /// Its effective one-axis config, verbatim (`axis.<name>.config_toml`).
+    pub config_toml: String,
+}
+
+/// The records of one robot recording's sinks: every bus's frames (fed by
+/// `BusGroup::with_bus_recorder`) and every axis's own records (its runner's `with_recorder`).
+#[derive(Debug)]
+pub struct RobotSinks {
+    /// One per bus, in [`RobotLayout::buses`] order.
+    pub buses: Vec<RecordSink>,
+    /// One per axis, in [`RobotLayout::axes`] order.
+    pub axes: Vec<RecordSink>,
+}
+
+/// Opens a robot's recording: one file (segments as [`start`]'s) for every bus and axis, with
+/// the layout's topics (`/<bus>/can/frames`, `/<axis>/control/cycle`, `/<axis>/events`,
+/// `/<axis>/commands`, `/<axis>/can/send_errors`, the recorder's `/events`, `/api/requests`) and
+/// the layout in the `tandem` metadata beside `metadata` (which should hold `robot_toml`,
+/// `config_source`, `version`, `clock` and `robot_on_fault`). One `tandem-recorder` thread
+/// drains every sink. Each bus sink's ring has `cfg.queue_capacity` records, each axis's a
+/// quarter of it (at least 1024): the frames are the bulk.
+pub fn start_robot(
+    cfg: RecorderConfig,
+    metadata: &[(&str, &str)],
+    layout: &RobotLayout,
+) -> Result<(RobotSinks, Recorder), RecorderError> {
+    let mut meta: BTreeMap<String, String> = metadata.iter().map(|&(k, v)| (k.to_owned(), v.to_owned())).collect();
+    let plain = |n: &str| !n.is_empty() && n.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
+    if layout.axes.is_empty()
+        || !layout.buses.iter().map(|b| b.name.as_str()).chain(layout.axes.iter().map(|a| a.name.as_str())).all(plain)
+        || layout.axes.iter().any(|a| a.bus >= layout.buses.len())
+    {
+        return Err(RecorderError::InvalidConfig("a robot layout needs axes with plain names on its buses"));
+    }
+    let join = |v: Vec<&str>| v.join(",");
+    meta.insert(robot_keys::LAYOUT.to_owned(), "robot".to_owned());
+    meta.insert(robot_keys::BUSES.to_owned(), join(layout.buses.iter().map(|b| b.name.as_str()).collect()));
+    meta.insert(robot_keys::AXES.to_owned(), join(layout.axes.iter().map(|a| a.name.as_str()).collect()));
+    for b in &layout.buses {
+        if let Some(i) = &b.interface {
+            meta.insert(robot_keys::bus_interface(&b.name), i.clone());
+        }
+    }
+    for a in &layout.axes {
+        meta.insert(robot_keys::axis_bus(&a.name), layout.buses[a.bus].name.clone());
+        meta.insert(robot_keys::axis_config(&a.name), a.config_toml.clone());
+    }
+    let robot = Layout::robot(layout)?;
+    let axis_capacity = (cfg.queue_capacity / 4).max(1024);
+    let capacities: Vec<usize> = std::iter::repeat_n(cfg.queue_capacity, layout.buses.len())
+        .chain(std::iter::repeat_n(axis_capacity, layout.axes.len()))
+        .collect();
+    let (mut sinks, recorder) = start_layout(FileOpener, cfg, meta, robot, &capacities)?;
+    let axes = sinks.split_off(layout.buses.len());
+    Ok((RobotSinks { buses: sinks, axes }, recorder))
+}
+
+/// Which channel each source's records go to.
+#[derive(Debug, Clone)]
+struct Route {
+    /// The channel (index into the file's channels) of each kind of record.
+    slots: [usize; N_CHANNELS],
+    /// Pairs added to this source's `tandem.device` records (`axis` in a robot file).
+    identity: Vec<(String, String)>,
+}
+
+/// A file's channels and where each source's records go.
+#[derive(Debug, Clone)]
+struct Layout {
+    channels: Vec<ChannelSpec>,
+    /// One per sink, in the order the sinks are made; then the recorder's own.
+    routes: Vec<Route>,
+    /// The route of the recorder's own events (`recording_failed`, `recording_resumed`).
+    recorder: usize,
+    /// The channel of `/api/requests`.
+    api: usize,
+}
+
+impl Layout {
+    fn one_axis() -> Self {
+        let channels = one_axis_channels();
+        let slots = std::array::from_fn(|i| i);
+        Self {
+            channels,
+            routes: vec![Route { slots, identity: Vec::new() }],
+            recorder: 0,
+            api: ChannelIndex::Api as usize,
+        }
+    }
+
+    fn robot(layout: &RobotLayout) -> Result<Self, RecorderError> {
+        let buses: Vec<&str> = layout.buses.iter().map(|b| b.name.as_str()).collect();
+        let axes: Vec<&str> = layout.axes.iter().map(|a| a.name.as_str()).collect();
+        let channels = robot_channels(&buses, &axes)
+            .map_err(|_| RecorderError::InvalidConfig("two topics of the robot layout would be the same"))?;
+        let nb = buses.len();
+        let axis_slot = |a: usize, kind: ChannelIndex| -> usize {
+            match kind {
+                ChannelIndex::Frames => layout.axes[a].bus,
+                ChannelIndex::Cycle => nb + 4 * a,
+                ChannelIndex::Events => nb + 4 * a + 1,
+                ChannelIndex::Commands => nb + 4 * a + 2,
+                ChannelIndex::SendErrors => nb + 4 * a + 3,
+                ChannelIndex::Api => nb + 4 * axes.len() + 1,
+            }
+        };
+        let recorder_events = nb + 4 * axes.len();
+        let mut routes = Vec::with_capacity(nb + axes.len() + 1);
+        for b in 0..nb {
+            // A bus sink holds frames only; anything else would go to its first axis.
+            let first = layout.axes.iter().position(|a| a.bus == b).unwrap_or(0);
+            let mut slots: [usize; N_CHANNELS] = std::array::from_fn(|k| axis_slot(first, ChannelIndex::ALL[k]));
+            slots[ChannelIndex::Frames as usize] = b;
+            routes.push(Route { slots, identity: Vec::new() });
+        }
+        for (a, axis) in layout.axes.iter().enumerate() {
+            let slots = std::array::from_fn(|k| axis_slot(a, ChannelIndex::ALL[k]));
+            routes.push(Route { slots, identity: vec![(DEVICE_AXIS_KEY.to_owned(), axis.name.clone())] });
+        }
+        let mut slots: [usize; N_CHANNELS] = std::array::from_fn(|k| axis_slot(0, ChannelIndex::ALL[k]));
+        slots[ChannelIndex::Events as usize] = recorder_events;
+        routes.push(Route { slots, identity: Vec::new() });
+        let recorder = routes.len() - 1;
+        Ok(Self { channels, routes, recorder, api: recorder_events + 1 })
+    }
+}
+
+/// Opens the first segment of a file with `layout`'s channels and starts the thread draining a
+/// sink per `capacities` entry (route `i` for sink `i`).
+fn start_layout<O: Opener>(
+    mut opener: O,
+    cfg: RecorderConfig,
+    metadata: BTreeMap<String, String>,
+    layout: Layout,
+    capacities: &[usize],
+) -> Result<(Vec<RecordSink>, Recorder), RecorderError> {
+    validate(&cfg)?;
+    for &c in capacities {
+        validate(&RecorderConfig { queue_capacity: c, ..cfg.clone() })?;
+    }
+    let segment = open_segment(&mut opener, &cfg, &metadata, &layout.channels, 0)?;
+
+    let (producers, consumers): (Vec<_>, Vec<_>) = capacities.iter().map(|&c| rtrb::RingBuffer::new(c)).unzip();
     let (api_log, api_consumer) = api_queue();
     let shared = Arc::new(Shared::default());
     shared.files.store(1, Ordering::Relaxed);
@@ -111,7 +285,8 @@ pub(super) fn start_with<O: Opener>(
         segment: Some(segment),
         next_index: 1,
         finished: VecDeque::new(),
-        sequences: [0; N_CHANNELS],
+        sequences: vec![0; layout.channels.len()],
+        layout,
         encoder: Encoder::default(),
         buf: Vec::with_capacity(4096),
         stats: RecorderStats { files: 1, ..RecorderStats::default() },
@@ -124,14 +299,12 @@ pub(super) fn start_with<O: Opener>(
         let stop = Arc::clone(&stop);
         std::thread::Builder::new()
             .name(THREAD_NAME.to_owned())
-            .spawn(move || worker.run(consumer, api_consumer, &stop))
+            .spawn(move || worker.run(consumers, api_consumer, &stop))
             .map_err(RecorderError::Spawn)?
     };
 
-    Ok((
-        RecordSink::new(producer, Arc::clone(&shared)),
-        Recorder { running: Some(Running { stop, thread }), shared, api_log },
-    ))
+    let sinks = producers.into_iter().map(|p| RecordSink::new(p, Arc::clone(&shared))).collect();
+    Ok((sinks, Recorder { running: Some(Running { stop, thread }), shared, api_log }))
 }
 
 /// Why the recorder is not writing, since when.
@@ -156,7 +329,8 @@ struct Worker<O: Opener> {
     /// Finished (or abandoned) segments of this recording, oldest first, with their sizes.
     finished: VecDeque<(PathBuf, u64)>,
     /// Last sequence number used on each channel; continues across segments.
-    sequences: [u32; N_CHANNELS],
+    sequences: Vec<u32>,
+    layout: Layout,
     encoder: Encoder,
     buf: Vec<u8>,
     stats: RecorderStats,
@@ -166,13 +340,13 @@ struct Worker<O: Opener> {
     last_was_cycle: bool,
     /// The latest `tandem.device` record of each device, written again at the start of every
     /// later segment, so each segment names the devices it was recorded with.
-    devices: BTreeMap<DeviceRole, Metadata>,
+    devices: BTreeMap<(usize, DeviceRole), Metadata>,
 }
 
 impl<O: Opener> Worker<O> {
     fn run(
         mut self,
-        mut consumer: rtrb::Consumer<Record>,
+        mut consumers: Vec<rtrb::Consumer<Record>>,
         mut api: rtrb::Consumer<ApiRecord>,
         stop: &AtomicBool,
     ) -> Result<RecorderStats, RecorderError> {
@@ -181,11 +355,15 @@ impl<O: Opener> Worker<O> {
             // set it is in the ring by now, so the last pass takes it. Each pass takes only what
             // was queued when it began, so a producer that keeps pushing cannot hold off finish().
             let stopping = stop.load(Ordering::Acquire);
-            let queued = consumer.slots();
-            for _ in 0..queued {
-                match consumer.pop() {
-                    Ok(record) => self.write(&record),
-                    Err(_) => break,
+            let mut queued = 0;
+            for (source, consumer) in consumers.iter_mut().enumerate() {
+                let n = consumer.slots();
+                queued += n;
+                for _ in 0..n {
+                    match consumer.pop() {
+                        Ok(record) => self.write(source, &record),
+                        Err(_) => break,
+                    }
                 }
             }
             let api_queued = api.slots();
@@ -207,16 +385,16 @@ impl<O: Opener> Worker<O> {
         self.finish()
     }
 
-    fn write(&mut self, record: &Record) {
+    fn write(&mut self, source: usize, record: &Record) {
         if let Record::Identity(r) = record {
-            return self.write_identity(r);
+            return self.write_identity(source, r);
         }
         let t_ns = record_time(record);
         if !self.admit(t_ns) {
             return;
         }
         self.last_was_cycle = matches!(record, Record::Cycle(_));
-        if let Err(err) = self.write_record(record) {
+        if let Err(err) = self.write_record(source, record) {
             self.fail(err, t_ns);
             self.stats.lost += 1;
             self.shared.lost.fetch_add(1, Ordering::Relaxed);
@@ -226,8 +404,12 @@ impl<O: Opener> Worker<O> {
     /// A device's identity: a `tandem.device` Metadata record in the open segment (MCAP allows
     /// them anywhere in the data section; the writer closes the chunk before it), kept for the
     /// segments that follow.
-    fn write_identity(&mut self, r: &IdentityRecord) {
-        let meta = Metadata { name: DEVICE_METADATA_NAME.to_owned(), metadata: identity_metadata(r) };
+    fn write_identity(&mut self, source: usize, r: &IdentityRecord) {
+        let mut pairs = identity_metadata(r);
+        if let Some(route) = self.layout.routes.get(source) {
+            pairs.extend(route.identity.iter().cloned());
+        }
+        let meta = Metadata { name: DEVICE_METADATA_NAME.to_owned(), metadata: pairs };
         if self.admit(r.t_ns)
             && let Err(err) = self.write_metadata(&meta)
         {
@@ -236,7 +418,7 @@ impl<O: Opener> Worker<O> {
             self.shared.lost.fetch_add(1, Ordering::Relaxed);
         }
         // After the write: a segment this admit opened has the earlier ones already.
-        self.devices.insert(r.identity.role, meta);
+        self.devices.insert((source, r.identity.role), meta);
     }
 
     fn write_metadata(&mut self, meta: &Metadata) -> Result<(), RecorderError> {
@@ -261,7 +443,7 @@ impl<O: Opener> Worker<O> {
                 let path = seg.path.clone();
                 encode_api(a, &mut self.buf)
                     .map_err(|source| RecorderError::Encode { path, source })
-                    .and_then(|()| self.put(ChannelIndex::Api, a.t_ns))
+                    .and_then(|()| self.put(self.layout.api, ChannelIndex::Api, a.t_ns))
             }
         };
         if let Err(err) = result {
@@ -297,22 +479,25 @@ impl<O: Opener> Worker<O> {
     }
 
     /// Encodes and writes one record to the open segment.
-    fn write_record(&mut self, record: &Record) -> Result<(), RecorderError> {
+    fn write_record(&mut self, source: usize, record: &Record) -> Result<(), RecorderError> {
         let Some(seg) = self.segment.as_mut() else { return Ok(()) };
         let encoded = self
             .encoder
             .encode(record, &mut self.buf)
             .map_err(|source| RecorderError::Encode { path: seg.path.clone(), source })?;
         match encoded {
-            Some((channel, t_ns)) => self.put(channel, t_ns),
+            Some((kind, t_ns)) => {
+                let route = self.layout.routes.get(source).unwrap_or(&self.layout.routes[self.layout.recorder]);
+                self.put(route.slots[kind as usize], kind, t_ns)
+            }
             None => Ok(()),
         }
     }
 
-    /// Writes the message in `self.buf` on `channel` to the open segment.
-    fn put(&mut self, channel: ChannelIndex, t_ns: u64) -> Result<(), RecorderError> {
+    /// Writes the message in `self.buf` (a record of `kind`) on channel `i` of the layout to
+    /// the open segment.
+    fn put(&mut self, i: usize, kind: ChannelIndex, t_ns: u64) -> Result<(), RecorderError> {
         let Some(seg) = self.segment.as_mut() else { return Ok(()) };
-        let i = channel as usize;
         let sequence = self.sequences[i].wrapping_add(1);
         let header = MessageHeader { channel_id: seg.channel_ids[i], sequence, log_time: t_ns, publish_time: t_ns };
         seg.writer.write_to_known_channel(&header, &self.buf).map_err(|source| RecorderError::Write {
@@ -322,9 +507,9 @@ impl<O: Opener> Worker<O> {
         })?;
         self.sequences[i] = sequence;
         seg.first_t_ns.get_or_insert(t_ns);
-        seg.counts.0[i] += 1;
+        seg.counts.per[i] += 1;
         self.stats.messages += 1;
-        let count = match channel {
+        let count = match kind {
             ChannelIndex::Frames => &mut self.stats.frames,
             ChannelIndex::Cycle => &mut self.stats.cycles,
             ChannelIndex::Events => &mut self.stats.events,
@@ -351,7 +536,8 @@ impl<O: Opener> Worker<O> {
     }
 
     fn open_next(&mut self, t_ns: u64) {
-        match open_next_free(&mut self.opener, &self.cfg, &self.metadata, &mut self.next_index) {
+        match open_next_free(&mut self.opener, &self.cfg, &self.metadata, &self.layout.channels, &mut self.next_index)
+        {
             Ok(seg) => {
                 let current = seg.bytes.load(Ordering::Relaxed);
                 self.segment = Some(seg);
@@ -436,8 +622,9 @@ impl<O: Opener> Worker<O> {
             Record::Event(Event { t_ns, kind: EventKind::RecordingResumed { lost } }),
         ];
         let mut result = Ok(());
+        let recorder = self.layout.recorder;
         for e in &events {
-            result = result.and_then(|()| self.write_record(e));
+            result = result.and_then(|()| self.write_record(recorder, e));
         }
         // Make sure the space is really there: the header and these events reach the disk now.
         if let Some(seg) = self.segment.as_mut()

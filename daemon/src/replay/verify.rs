@@ -173,11 +173,11 @@ impl fmt::Display for VerifyReport {
 
 /// The calls the replay makes, taken from the recording.
 #[derive(Debug, Clone, Default)]
-struct Plan {
+pub(super) struct Plan {
     /// Commands to queue before the cycle of the key.
-    commands: BTreeMap<u64, Vec<Command>>,
+    pub(super) commands: BTreeMap<u64, Vec<Command>>,
     /// The last cycle number recorded.
-    last_cycle: Option<u64>,
+    pub(super) last_cycle: Option<u64>,
     /// Frames follow the last cycle record: the run shut down.
     shutdown: bool,
 }
@@ -187,7 +187,7 @@ fn mode_from_message(msg: &str) -> Option<Mode> {
     [Mode::Single, Mode::Preload, Mode::PreloadBias].into_iter().find(|m| m.name() == name)
 }
 
-fn plan(rec: &Recording, notes: &mut Vec<String>) -> Plan {
+pub(super) fn plan(rec: &Recording, notes: &mut Vec<String>) -> Plan {
     let mut p = Plan::default();
     // Newer recordings hold every command; older ones only the events some commands caused.
     let recorded_commands = rec.channels.contains(TOPIC_COMMANDS);
@@ -265,7 +265,7 @@ fn start_time(rec: &Recording, period_ns: u64) -> u64 {
 }
 
 /// A message made comparable: the bytes, or (for `Fields`) the JSON without its times.
-fn normalized(topic: &str, data: &[u8], exactness: Exactness) -> Result<Value, String> {
+pub(super) fn normalized(topic: &str, data: &[u8], exactness: Exactness) -> Result<Value, String> {
     let mut v: Value = serde_json::from_slice(data).map_err(|e| format!("not JSON: {e}"))?;
     if exactness == Exactness::Fields
         && let Some(o) = v.as_object_mut()
@@ -283,7 +283,7 @@ fn normalized(topic: &str, data: &[u8], exactness: Exactness) -> Result<Value, S
 }
 
 /// Path and values of the first difference between two JSON values.
-fn first_difference(path: &str, a: &Value, b: &Value) -> Option<(String, String, String)> {
+pub(super) fn first_difference(path: &str, a: &Value, b: &Value) -> Option<(String, String, String)> {
     match (a, b) {
         (Value::Object(x), Value::Object(y)) => {
             for (k, va) in x {
@@ -320,7 +320,7 @@ struct Item<'a> {
 }
 
 /// An event the recorder wrote about itself (a write failure, resuming): not the control law's.
-fn is_recorder_event(topic: &str, data: &[u8]) -> bool {
+pub(super) fn is_recorder_event(topic: &str, data: &[u8]) -> bool {
     #[derive(serde::Deserialize)]
     struct Kind<'a> {
         kind: &'a str,
@@ -329,7 +329,7 @@ fn is_recorder_event(topic: &str, data: &[u8]) -> bool {
 }
 
 /// A `/can/send_errors` message back as (time, frame, why).
-fn decode_send_error(data: &[u8]) -> Option<(u64, Frame, SendError)> {
+pub(super) fn decode_send_error(data: &[u8]) -> Option<(u64, Frame, SendError)> {
     #[derive(serde::Deserialize)]
     struct Msg<'a> {
         reason: &'a str,
@@ -353,7 +353,7 @@ fn is_master_heartbeat(topic: &str, data: &[u8], master_hb: u32) -> bool {
     topic == TOPIC_FRAMES && decode_frame(data).is_ok_and(|f| f.direction == Direction::Tx && f.frame.id == master_hb)
 }
 
-fn topic_name(ch: ChannelIndex) -> &'static str {
+pub(super) fn topic_name(ch: ChannelIndex) -> &'static str {
     match ch {
         ChannelIndex::Frames => TOPIC_FRAMES,
         ChannelIndex::Cycle => TOPIC_CYCLE,
