@@ -79,7 +79,8 @@ struct RunArgs {
     /// Write the recording as FORMAT (candump or csv) to OUT; may be given more than once.
     #[arg(long, num_args = 2, value_names = ["FORMAT", "OUT"], action = clap::ArgAction::Append)]
     export: Vec<String>,
-    /// Interface name written into candump lines.
+    /// Interface name written into candump lines (a robot recording names each bus's own:
+    /// its SocketCAN interface, or the bus's name on the embedded emulator).
     #[arg(long, default_value = "can0", value_name = "IFACE")]
     iface: String,
     /// Plot position, target, torques, eps and delta to a PNG file.
@@ -107,6 +108,10 @@ struct RunArgs {
     /// For --to-bus: which recorded frames to send.
     #[arg(long, value_enum, value_name = "WHICH", default_value_t = Which::Both, requires = "to_bus")]
     frames: Which,
+    /// In a robot recording (several axes): summarise, export as csv or plot only this axis,
+    /// as a one-axis recording of it.
+    #[arg(long, value_name = "NAME")]
+    axis: Option<String>,
     /// Print no summary (with --verify, --export, --plot or --to-bus).
     #[arg(long, short)]
     quiet: bool,
@@ -216,6 +221,24 @@ fn run(args: &RunArgs) -> Result<ExitCode, String> {
             rec.metadata["segment"]
         );
     }
+    if let Some(file) = replay::robot_file(&rec) {
+        let file = file.map_err(|e| format!("{}: a robot recording, but {e}", first.display()))?;
+        match &args.axis {
+            Some(name) => {
+                let Some(a) = file.axes.iter().position(|x| &x.name == name) else {
+                    let names: Vec<&str> = file.axes.iter().map(|a| a.name.as_str()).collect();
+                    return Err(format!("--axis {name}: the recording's axes are {}", names.join(", ")));
+                };
+                if args.verify || args.to_bus.is_some() {
+                    return Err("--axis: --verify and --to-bus take the whole robot (leave --axis out)".into());
+                }
+                rec = file.axis_part(&rec, a);
+            }
+            None => return run_robot(args, &rec, &file),
+        }
+    } else if args.axis.is_some() {
+        return Err("--axis: this is a one-axis recording".into());
+    }
     let mut code = ExitCode::SUCCESS;
     let quiet = args.quiet && (args.verify || !args.export.is_empty() || args.plot.is_some() || args.to_bus.is_some());
     if !quiet {
@@ -259,6 +282,117 @@ fn run(args: &RunArgs) -> Result<ExitCode, String> {
         }
     }
     Ok(code)
+}
+
+/// A robot recording: the summary per bus and per axis, the candump export naming each bus's
+/// interface, verify of every bus.
+fn run_robot(args: &RunArgs, rec: &Recording, file: &replay::RobotFile) -> Result<ExitCode, String> {
+    if args.to_bus.is_some() {
+        return Err("--to-bus: not for a robot recording yet (its buses' frames would need one interface each)".into());
+    }
+    if args.plot.is_some() {
+        return Err("--plot: a robot recording has several axes; name one with --axis NAME".into());
+    }
+    if args.config.is_some() {
+        return Err("--config: a robot recording replays with each axis's recorded config".into());
+    }
+    let quiet = args.quiet && (args.verify || !args.export.is_empty());
+    if !quiet {
+        print!("{}", robot_summary(rec, file, args.bitrate));
+    }
+    for pair in args.export.chunks(2) {
+        let [format, out] = pair else { return Err("--export needs FORMAT and OUT".into()) };
+        let format = Format::from_str(format, true)
+            .map_err(|_| format!("--export: unknown format {format:?} (candump, csv)"))?;
+        if format == Format::Csv {
+            return Err("--export csv: a robot recording has several axes; name one with --axis NAME".into());
+        }
+        let out = PathBuf::from(out);
+        let f = File::create(&out).map_err(|e| format!("cannot create {}: {e}", out.display()))?;
+        let mut w = BufWriter::new(f);
+        let n = replay::export_robot_candump(rec, file, &mut w)
+            .and_then(|n| w.flush().map(|()| n))
+            .map_err(|e| format!("writing {}: {e}", out.display()))?;
+        eprintln!("wrote {n} frames of {} buses to {}", file.buses.len(), out.display());
+    }
+    let mut code = ExitCode::SUCCESS;
+    if args.verify {
+        let mut p = Progress::new("verify", rec.messages.len());
+        let report = replay::verify_robot(rec, &mut |d, t| p.report(d, t)).map_err(|e| e.to_string())?;
+        println!("{report}");
+        if !report.passed() {
+            code = ExitCode::from(2);
+        }
+    }
+    Ok(code)
+}
+
+/// The robot's summary: its layout, each bus's traffic and load, each axis as one axis.
+fn robot_summary(rec: &Recording, file: &replay::RobotFile, bitrate: Option<u32>) -> String {
+    use std::fmt::Write as _;
+    let mut out = String::new();
+    let names: Vec<&str> = file.axes.iter().map(|a| a.name.as_str()).collect();
+    let first = rec.messages.iter().map(|m| m.log_time).min().unwrap_or(0);
+    let last = rec.messages.iter().map(|m| m.log_time).max().unwrap_or(0);
+    let _ = writeln!(
+        out,
+        "robot         {} axes ({}) on {} buses, robot on_fault {}; {} messages over {:.3} s; recorder dropped {}",
+        file.axes.len(),
+        names.join(", "),
+        file.buses.len(),
+        file.on_fault,
+        rec.messages.len(),
+        (last - first) as f64 * 1e-9,
+        rec.stats.get("dropped").map_or("unknown", String::as_str)
+    );
+    for (b, bus) in file.buses.iter().enumerate() {
+        let part = file.bus_part(rec, b);
+        let s = replay::summarize(&part, bitrate, &mut |_, _| {});
+        let on: Vec<&str> = file.axes_on(b).map(|a| file.axes[a].name.as_str()).collect();
+        let what = bus.interface.as_ref().map_or("embedded emulator".to_string(), |i| format!("SocketCAN {i}"));
+        let _ = writeln!(out, "\n== bus {} ({what}; axes {}) ==", bus.name, on.join(", "));
+        let _ = writeln!(
+            out,
+            "frames        {} ({} tx, {} rx)",
+            s.frames_tx + s.frames_rx,
+            s.frames_tx,
+            s.frames_rx
+        );
+        let _ = writeln!(
+            out,
+            "bus load      {:.1} % (worst-case stuffing {:.1} %, peak 100 ms {:.1} %) at {} kbit/s",
+            100.0 * s.bus_load,
+            100.0 * s.bus_load_worst,
+            100.0 * s.peak_bus_load_worst,
+            s.bitrate / 1000
+        );
+        let dur = (s.last_ns - s.first_ns) as f64 * 1e-9;
+        let _ = writeln!(out, "frames per id");
+        for c in &s.per_id {
+            let rate = if dur > 0.0 { c.frames as f64 / dur } else { 0.0 };
+            let _ = writeln!(
+                out,
+                "  {:>8} {} {:<18} {:>9} frames {:>9.1}/s",
+                format!("0x{:03X}", c.id),
+                c.direction.name(),
+                replay::cob_name(c.id),
+                c.frames,
+                rate
+            );
+        }
+    }
+    for (a, axis) in file.axes.iter().enumerate() {
+        let part = file.axis_part(rec, a);
+        let s = replay::summarize(&part, bitrate, &mut |_, _| {});
+        let _ = writeln!(
+            out,
+            "\n== axis {} (bus {}; its own devices' frames only) ==",
+            axis.name,
+            file.buses[axis.bus].name
+        );
+        let _ = write!(out, "{s}");
+    }
+    out
 }
 
 fn to_bus(rec: &Recording, iface: &str, args: &RunArgs) -> Result<(), String> {

@@ -21,6 +21,7 @@ use tandem_daemon::config::{BusKind, ClockKind, Config, RobotConfig};
 use tandem_daemon::cycle::clock::{Clock, RealClock};
 use tandem_daemon::cycle::group::{BusGroup, RobotStops};
 use tandem_daemon::cycle::runner::{CoSim, NoSim, Runner};
+use tandem_daemon::recording::{self, RecordSink, Recorder};
 use tandem_daemon::telemetry::{Command, StatusSnapshot};
 use tandem_drivers::CanBus;
 use tandem_drivers::socketcan_bus::SocketCanBus;
@@ -35,6 +36,8 @@ struct AxisParts {
     status: triple_buffer::Input<StatusSnapshot>,
     commands: rtrb::Consumer<Command>,
     calibration: ControlSide,
+    /// Its runner's recording (cycles, events, commands), or none.
+    sink: Option<RecordSink>,
 }
 
 /// The robot's config with every axis's tuning in force and its table read and checked.
@@ -145,12 +148,15 @@ pub(super) fn run(args: &Args) -> Result<(), String> {
         });
     }
 
+    // One recording for the robot: a sink per bus (its frames) and per axis (its records).
+    let (record_path, recorder, mut bus_sinks, mut axis_sinks) = start_recording(args, &robot, &axes)?;
+
     // Each axis: its snapshots, its command ring, its calibration service.
     let mut links = Vec::with_capacity(axes.len());
     let mut parts: Vec<Option<AxisParts>> = Vec::with_capacity(axes.len());
     let mut services = Vec::with_capacity(axes.len());
     let mut workers: Vec<Worker> = Vec::with_capacity(axes.len());
-    for (entry, (cfg, table)) in robot.axes.iter().zip(axes) {
+    for (i, (entry, (cfg, table))) in robot.axes.iter().zip(axes).enumerate() {
         let (status_in, status_out) = triple_buffer::triple_buffer(&StatusSnapshot::default());
         let (cmd_tx, cmd_rx) = rtrb::RingBuffer::<Command>::new(64);
         let (service, control, worker) = calibration::start(&cfg, table.as_ref())?;
@@ -164,7 +170,8 @@ pub(super) fn run(args: &Args) -> Result<(), String> {
             config: ConfigView::from_config(&cfg),
             calibration: Some(service),
         });
-        parts.push(Some(AxisParts { cfg, table, status: status_in, commands: cmd_rx, calibration: control }));
+        let sink = axis_sinks.get_mut(i).and_then(Option::take);
+        parts.push(Some(AxisParts { cfg, table, status: status_in, commands: cmd_rx, calibration: control, sink }));
     }
     let listen = match listenfd::ListenFd::from_env().take_unix_listener(0) {
         Ok(Some(l)) => Listen::Inherited(l),
@@ -178,6 +185,7 @@ pub(super) fn run(args: &Args) -> Result<(), String> {
     settings.api = first.api.clone();
     settings.period_ns = daemon.period_ns;
     settings.watchdog_interval = watchdog_interval;
+    settings.api_log = recorder.as_ref().map(Recorder::api_log);
     let server = api::spawn_axes(listen, links, settings).map_err(|e| e.to_string())?;
     tracing::info!("{}", summary(&robot));
 
@@ -192,6 +200,7 @@ pub(super) fn run(args: &Args) -> Result<(), String> {
         let axes_here: Vec<AxisParts> = robot.axes_on(b).filter_map(|i| parts[i].take()).collect();
         let names: Vec<String> = robot.axes_on(b).map(|i| robot.axes[i].name.clone()).collect();
         let hw = hardware[b].take();
+        let bus_sink = bus_sinks.get_mut(b).and_then(Option::take);
         let ctx = BusThread {
             name: bus.name.clone(),
             names,
@@ -210,7 +219,7 @@ pub(super) fn run(args: &Args) -> Result<(), String> {
         let t = std::thread::Builder::new()
             .name(format!("tandem-bus-{}", bus.name))
             .stack_size(CONTROL_STACK_KIB as usize * 1024)
-            .spawn(move || bus_thread(ctx, hw, axes_here))
+            .spawn(move || bus_thread(ctx, hw, bus_sink, axes_here))
             .map_err(|e| format!("cannot start the control thread of bus {}: {e}", bus.name))?;
         threads.push(t);
     }
@@ -250,7 +259,63 @@ pub(super) fn run(args: &Args) -> Result<(), String> {
     }
     server.shutdown();
     drop(workers);
+    super::finish_recording(recorder, record_path);
     result
+}
+
+/// Sinks of the robot's recording, `None` once handed to a thread.
+type Sinks = Vec<Option<RecordSink>>;
+
+/// The robot's recording (`--record FILE` or `daemon.recording_dir`, as for one axis), if any:
+/// its path, the recorder, a sink per bus and per axis.
+fn start_recording(
+    args: &Args,
+    robot: &RobotConfig,
+    axes: &[(Config, Option<Table>)],
+) -> Result<(Option<std::path::PathBuf>, Option<Recorder>, Sinks, Sinks), String> {
+    let first = &axes[0].0;
+    let Some(path) = super::recording_path(first, args) else { return Ok((None, None, Vec::new(), Vec::new())) };
+    let clock = match first.daemon.clock {
+        ClockKind::Realtime => "monotonic",
+        ClockKind::Simulated => "simulated",
+    };
+    let on_fault = match robot.robot {
+        tandem_daemon::config::RobotPolicy::StopAll => "stop_all",
+        tandem_daemon::config::RobotPolicy::OwnAxis => "own_axis",
+    };
+    let meta = [
+        ("robot_toml", robot.text.as_str()),
+        ("config_source", robot.source.as_str()),
+        ("version", env!("CARGO_PKG_VERSION")),
+        ("clock", clock),
+        ("robot_on_fault", on_fault),
+    ];
+    let layout = recording::RobotLayout {
+        buses: robot
+            .buses
+            .iter()
+            .map(|b| recording::BusLayout {
+                name: b.name.clone(),
+                interface: match &b.kind {
+                    BusKind::SocketCan { interface, .. } => Some(interface.clone()),
+                    BusKind::Embedded { .. } => None,
+                },
+            })
+            .collect(),
+        // Each axis's config as it runs (its tuning in force), as one axis records it.
+        axes: robot
+            .axes
+            .iter()
+            .zip(axes)
+            .map(|(e, (cfg, _))| recording::AxisLayout { name: e.name.clone(), bus: e.bus, config_toml: cfg.text.clone() })
+            .collect(),
+    };
+    let (sinks, recorder) =
+        recording::start_robot(super::recorder_config(first, &path, args.record.is_some()), &meta, &layout)
+            .map_err(|e| format!("recording {}: {e}", path.display()))?;
+    let bus_sinks = sinks.buses.into_iter().map(Some).collect();
+    let axis_sinks = sinks.axes.into_iter().map(Some).collect();
+    Ok((Some(path), Some(recorder), bus_sinks, axis_sinks))
 }
 
 /// What a bus thread is given besides its bus and axes.
@@ -270,15 +335,20 @@ struct BusThread {
     realtime: tandem_daemon::config::RealtimeConfig,
 }
 
-fn bus_thread(ctx: BusThread, hw: Option<SocketCanBus>, axes: Vec<AxisParts>) -> Result<(), String> {
+fn bus_thread(
+    ctx: BusThread,
+    hw: Option<SocketCanBus>,
+    sink: Option<RecordSink>,
+    axes: Vec<AxisParts>,
+) -> Result<(), String> {
     apply_realtime(&ctx.realtime);
     prefault_stack(ctx.realtime.prefault_stack_kib);
     let result = match (hw, ctx.clock) {
         (Some(bus), _) => {
-            run_group(&ctx, bus, RealClock, axes, |cfg, port, clock| Runner::new(cfg, port, clock, NoSim))
+            run_group(&ctx, bus, RealClock, sink, axes, |cfg, port, clock| Runner::new(cfg, port, clock, NoSim))
         }
         #[cfg(feature = "sim")]
-        (None, clock) => embedded_bus(&ctx, clock, axes),
+        (None, clock) => embedded_bus(&ctx, clock, sink, axes),
         #[cfg(not(feature = "sim"))]
         (None, _) => Err(format!("bus {}: this build has no embedded emulator", ctx.name)),
     };
@@ -289,17 +359,22 @@ fn bus_thread(ctx: BusThread, hw: Option<SocketCanBus>, axes: Vec<AxisParts>) ->
 }
 
 #[cfg(feature = "sim")]
-fn embedded_bus(ctx: &BusThread, clock: ClockKind, axes: Vec<AxisParts>) -> Result<(), String> {
+fn embedded_bus(
+    ctx: &BusThread,
+    clock: ClockKind,
+    sink: Option<RecordSink>,
+    axes: Vec<AxisParts>,
+) -> Result<(), String> {
     use tandem_daemon::embedded;
     // One in-memory bus: the group reads one endpoint, each axis's plant is emulated on its own.
     let bus = tandem_drivers::MemBus::new();
     let endpoint = bus.endpoint();
     match clock {
         ClockKind::Realtime => {
-            run_group(ctx, endpoint, RealClock, axes, |cfg, port, clk| embedded::group_runner(cfg, port, clk, &bus))
+            run_group(ctx, endpoint, RealClock, sink, axes, |cfg, port, clk| embedded::group_runner(cfg, port, clk, &bus))
         }
         ClockKind::Simulated => {
-            run_group(ctx, endpoint, tandem_daemon::cycle::clock::SimClock::new(), axes, |cfg, port, clk| {
+            run_group(ctx, endpoint, tandem_daemon::cycle::clock::SimClock::new(), sink, axes, |cfg, port, clk| {
                 embedded::group_runner(cfg, port, clk, &bus)
             })
         }
@@ -310,6 +385,7 @@ fn run_group<B: CanBus, C: Clock + 'static, S: CoSim>(
     ctx: &BusThread,
     bus: B,
     clock: C,
+    sink: Option<RecordSink>,
     axes: Vec<AxisParts>,
     build: impl Fn(
         &Config,
@@ -318,16 +394,24 @@ fn run_group<B: CanBus, C: Clock + 'static, S: CoSim>(
     ) -> Result<tandem_daemon::cycle::group::GroupRunner<B, C, S>, tandem_daemon::cycle::RunError>,
 ) -> Result<(), String> {
     let master = NodeId::new(ctx.master).map_err(|_| format!("bad daemon.node_id {}", ctx.master))?;
-    let mut g =
-        BusGroup::new(bus, clock, axes.len(), master, ctx.heartbeat_ms).with_robot(ctx.policy, ctx.stops.clone());
+    let mut g = BusGroup::new(bus, clock, axes.len(), master, ctx.heartbeat_ms);
+    // The bus's frames are recorded once, by the group, before any axis is added.
+    if let Some(s) = sink {
+        g = g.with_bus_recorder(s);
+    }
+    let mut g = g.with_robot(ctx.policy, ctx.stops.clone());
     let mut calibration = Vec::with_capacity(axes.len());
     for (a, name) in axes.into_iter().zip(&ctx.names) {
-        let AxisParts { cfg, table, status, commands, calibration: cal } = a;
+        let AxisParts { cfg, table, status, commands, calibration: cal, sink } = a;
         let nodes = cfg.axis_nodes();
         g.add_axis(&nodes, |port, clk| {
             let mut r = build(&cfg, port, clk)?;
             r.set_calibration(table);
-            Ok(r.with_status(status).with_commands(commands))
+            let r = r.with_status(status).with_commands(commands);
+            Ok(match sink {
+                Some(s) => r.with_recorder(s),
+                None => r,
+            })
         })
         .map_err(|e| format!("axis {name}: {e}"))?;
         calibration.push(cal);
