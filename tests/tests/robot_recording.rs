@@ -20,7 +20,7 @@ use tandem_daemon::cycle::group::{BusGroup, RobotStops};
 use tandem_daemon::embedded::{self, EmbeddedSim};
 use tandem_daemon::recording::{self, AxisLayout, BusLayout, RecorderConfig, Recording, RobotLayout};
 use tandem_daemon::replay::{self, Exactness};
-use tandem_daemon::telemetry::{AxisState, FaultCode, StatusSnapshot};
+use tandem_daemon::telemetry::{AxisState, Command, FaultCode, StatusSnapshot};
 use tandem_drivers::{MemBus, MemEndpoint};
 use tandem_sim::faults::{Fault, FaultKind};
 
@@ -30,6 +30,8 @@ struct Bus {
     g: Group,
     axes: Vec<usize>,
     status: Vec<triple_buffer::Output<StatusSnapshot>>,
+    /// Each axis's command ring, as the API feeds it in tandemd.
+    commands: Vec<rtrb::Producer<Command>>,
 }
 
 fn root() -> PathBuf {
@@ -92,21 +94,27 @@ fn session(path: &Path) -> RobotConfig {
             .with_bus_recorder(sink)
             .with_robot(robot.robot, stops.clone());
         let mut status = Vec::new();
+        let mut commands = Vec::new();
         for &i in &axes {
+            let (tx, rx) = rtrb::RingBuffer::<Command>::new(16);
+            commands.push(tx);
             let cfg = &robot.axes[i].config;
             let (input, output) = triple_buffer::triple_buffer(&StatusSnapshot::default());
             status.push(output);
             let mut sink = axis_sinks[i].take().unwrap();
             sink.set_lossless(true);
             g.add_axis(&cfg.axis_nodes(), |port, clock| {
-                Ok(embedded::group_runner(cfg, port, clock, &mem)?.with_status(input).with_recorder(sink))
+                Ok(embedded::group_runner(cfg, port, clock, &mem)?
+                    .with_status(input)
+                    .with_commands(rx)
+                    .with_recorder(sink))
             })
             .unwrap();
         }
         if let Err((i, e)) = g.bring_up() {
             panic!("bus {b}: bring-up of its axis {i}: {e}");
         }
-        buses.push(Bus { g, axes, status });
+        buses.push(Bus { g, axes, status, commands });
     }
     let latest = buses.iter().map(|b| b.g.now_ns()).max().unwrap();
     for b in &mut buses {
@@ -150,13 +158,15 @@ fn session(path: &Path) -> RobotConfig {
         let axis = snapshots[k].0;
         let b = robot.axes[axis].bus;
         let j = buses[b].axes.iter().position(|&a| a == axis).unwrap();
-        buses[b].g.axis_mut(j).command(command);
+        buses[b].commands[j].push(command).unwrap();
     }
-    let cycles = ((reply.duration_s + 0.5) * 1e9 / robot.daemon().period_ns as f64) as u32;
+    let cycles = ((reply.duration_s + 1.0) * 1e9 / robot.daemon().period_ns as f64) as u32;
     cycle(&mut buses, cycles);
     for b in &buses {
         for (j, &a) in b.axes.iter().enumerate() {
-            assert!(b.g.axes()[j].in_position(), "{} did not arrive", robot.axes[a].name);
+            let r = &b.g.axes()[j];
+            assert!(r.controller().profile().done(), "{}: its profile is not done", robot.axes[a].name);
+            assert_eq!(r.axis_state(), AxisState::Enabled, "{}", robot.axes[a].name);
         }
     }
 
@@ -263,14 +273,23 @@ fn a_robot_session_records_to_one_file_that_summarises_verifies_and_exports_per_
     }
     assert_eq!(bus_frames, rec.stats["frames"].parse::<u64>().unwrap());
     for (a, axis) in file.axes.iter().enumerate() {
-        let s = replay::summarize(&file.axis_part(&rec, a), None, &mut |_, _| {});
+        let part = file.axis_part(&rec, a);
+        let s = replay::summarize(&part, None, &mut |_, _| {});
         assert_eq!(s.cycles as usize, count(&rec, &format!("/{}/control/cycle", axis.name)), "{}", axis.name);
         assert_eq!(s.devices.len(), robot.axes[a].config.axis.drives.len() + 1, "{}", axis.name);
         assert!(s.frames_rx > 0 && s.frames_tx > 0, "{}: its devices' frames", axis.name);
-        assert_eq!(s.moves.len(), 1, "{}: the coordinated move", axis.name);
-        let fault = s.notable_events.iter().find(|e| e.kind == "fault").unwrap_or_else(|| panic!("{}", axis.name));
+        let target = [("shoulder", 30.0), ("elbow", -20.0), ("wrist", 45.0), ("gripper", 10.0)]
+            .into_iter()
+            .find(|(n, _)| *n == axis.name)
+            .map(|(_, d)| d)
+            .unwrap();
+        let mv = s.moves.iter().find(|m| (m.target_rad.to_degrees() - target).abs() < 1e-9);
+        let mv = mv.unwrap_or_else(|| panic!("{}: no move to {target} deg among {:?}", axis.name, s.moves));
+        assert!(mv.profile_s.is_some(), "{}: the coordinated move's profile ended", axis.name);
+        assert_eq!(s.events_by_kind.get("fault"), Some(&1), "{}: {:?}", axis.name, s.events_by_kind);
+        let fault = part.events.iter().find(|e| e["kind"] == "fault").unwrap();
         let want = if axis.name == "gripper" { "tpdo_timeout" } else { "robot_stop" };
-        assert!(fault.message.contains(want), "{}: {}", axis.name, fault.message);
+        assert_eq!(fault["code"], want, "{}: {fault}", axis.name);
     }
 
     // Verify: every stream byte for byte.
