@@ -89,6 +89,10 @@ run_host() {
   for t in candump cansend canplayer; do
     command -v "$t" >/dev/null 2>&1 || fail "$t is missing (apt-get install can-utils)"
   done
+  # The robot run's second bus.
+  if ! ip link show vcan1 >/dev/null 2>&1; then
+    { ip link add dev vcan1 type vcan && ip link set vcan1 up; } || fail "cannot create vcan1 (the robot run's second bus)"
+  fi
   build
   make_venv
   # The peers run the venv's python directly here; TANDEM_VCAN_SRC is the checkout as that

@@ -23,6 +23,7 @@ mod compare;
 mod cpu;
 mod peers;
 mod peers_drives;
+mod robot;
 mod scenarios;
 
 use std::path::PathBuf;

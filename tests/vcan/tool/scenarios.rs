@@ -167,6 +167,8 @@ pub fn run_all(env: &Env, only: &[String]) -> Checks {
         ("mode_single", |e, t, c| run_mode(e, t, c, "single")),
         ("mode_preload", |e, t, c| run_mode(e, t, c, "preload")),
     ];
+    // Two axes on vcan0 and vcan1 (tool/robot.rs).
+    runs.push(("robot", crate::robot::run_robot));
     // The runs with a Python peer (tool/peers.rs).
     runs.extend_from_slice(crate::peers::RUNS);
     runs.extend_from_slice(crate::peers_drives::RUNS);

@@ -307,7 +307,11 @@ fn start_recording(
             .axes
             .iter()
             .zip(axes)
-            .map(|(e, (cfg, _))| recording::AxisLayout { name: e.name.clone(), bus: e.bus, config_toml: cfg.text.clone() })
+            .map(|(e, (cfg, _))| recording::AxisLayout {
+                name: e.name.clone(),
+                bus: e.bus,
+                config_toml: cfg.text.clone(),
+            })
             .collect(),
     };
     let (sinks, recorder) =
@@ -370,9 +374,9 @@ fn embedded_bus(
     let bus = tandem_drivers::MemBus::new();
     let endpoint = bus.endpoint();
     match clock {
-        ClockKind::Realtime => {
-            run_group(ctx, endpoint, RealClock, sink, axes, |cfg, port, clk| embedded::group_runner(cfg, port, clk, &bus))
-        }
+        ClockKind::Realtime => run_group(ctx, endpoint, RealClock, sink, axes, |cfg, port, clk| {
+            embedded::group_runner(cfg, port, clk, &bus)
+        }),
         ClockKind::Simulated => {
             run_group(ctx, endpoint, tandem_daemon::cycle::clock::SimClock::new(), sink, axes, |cfg, port, clk| {
                 embedded::group_runner(cfg, port, clk, &bus)
