@@ -149,18 +149,9 @@ fn run(args: &Args) -> Result<(), String> {
         println!("{}", summary(&cfg));
         return Ok(());
     }
-    let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(sig, Arc::clone(&stop)).map_err(|e| format!("cannot handle signal {sig}: {e}"))?;
-    }
-    let reload = Arc::new(AtomicBool::new(false));
-    signal_hook::flag::register(signal_hook::consts::SIGHUP, Arc::clone(&reload))
-        .map_err(|e| format!("cannot handle SIGHUP: {e}"))?;
-    if cfg.realtime.lock_memory {
-        lock_memory();
-    }
+    let (stop, reload) = signals()?;
     // Kept open for the daemon's life: closing it gives the idle states back.
-    let _cpu_dma_latency = if cfg.realtime.priority.is_some() { hold_cpu_dma_latency() } else { None };
+    let _cpu_dma_latency = process_realtime(&cfg.realtime);
 
     // Open the bus before anything else, so a missing interface is the one line printed.
     enum Plant {
@@ -292,6 +283,27 @@ fn run(args: &Args) -> Result<(), String> {
     drop(cal_worker);
     finish_recording(recorder, record_path);
     result
+}
+
+/// SIGINT and SIGTERM set the first flag (stop), SIGHUP the second (reload).
+fn signals() -> Result<(Arc<AtomicBool>, Arc<AtomicBool>), String> {
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, Arc::clone(&stop)).map_err(|e| format!("cannot handle signal {sig}: {e}"))?;
+    }
+    let reload = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGHUP, Arc::clone(&reload))
+        .map_err(|e| format!("cannot handle SIGHUP: {e}"))?;
+    Ok((stop, reload))
+}
+
+/// The process-wide parts of `[realtime]`: memory locked, and the CPU held out of deep idle
+/// states while the returned file stays open.
+fn process_realtime(rt: &RealtimeConfig) -> Option<std::fs::File> {
+    if rt.lock_memory {
+        lock_memory();
+    }
+    if rt.priority.is_some() { hold_cpu_dma_latency() } else { None }
 }
 
 fn notify(state: &[sd_notify::NotifyState<'_>]) {

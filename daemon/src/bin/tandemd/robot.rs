@@ -27,7 +27,7 @@ use tandem_drivers::CanBus;
 use tandem_drivers::socketcan_bus::SocketCanBus;
 use tandem_drivers::units::NodeId;
 
-use super::{Args, LoopOptions, apply_realtime, hold_cpu_dma_latency, lock_memory, notify, prefault_stack};
+use super::{Args, LoopOptions, apply_realtime, notify, prefault_stack, process_realtime, signals};
 
 /// One axis, as its bus thread takes it.
 struct AxisParts {
@@ -110,17 +110,8 @@ pub(super) fn run(args: &Args) -> Result<(), String> {
     }
     let daemon = robot.daemon().clone();
     let first = axes[0].0.clone();
-    let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(sig, Arc::clone(&stop)).map_err(|e| format!("cannot handle signal {sig}: {e}"))?;
-    }
-    let reload = Arc::new(AtomicBool::new(false));
-    signal_hook::flag::register(signal_hook::consts::SIGHUP, Arc::clone(&reload))
-        .map_err(|e| format!("cannot handle SIGHUP: {e}"))?;
-    if first.realtime.lock_memory {
-        lock_memory();
-    }
-    let _cpu_dma_latency = if first.realtime.priority.is_some() { hold_cpu_dma_latency() } else { None };
+    let (stop, reload) = signals()?;
+    let _cpu_dma_latency = process_realtime(&first.realtime);
 
     // Every SocketCAN bus opened before anything else, so a missing interface is the one line.
     let mut hardware: Vec<Option<SocketCanBus>> = Vec::with_capacity(robot.buses.len());
