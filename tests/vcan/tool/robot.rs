@@ -17,11 +17,13 @@ use tandem_daemon::config::RobotConfig;
 use tandem_daemon::recording;
 use tandem_daemon::replay::robot_file;
 
+use crate::analysis;
 use crate::candump::WireFrame;
 use crate::capture::Capture;
-use crate::compare::{self, AxisIds, Ending};
+use crate::compare::{AxisIds, Ending};
 use crate::scenarios::{
-    CONTROL_PRIORITY, Checks, Env, SIM_PRIORITY, realtime_priority, signal, spawn, start_capture, wait_exit,
+    CONTROL_PRIORITY, Checks, Env, SIM_PRIORITY, TIMING_FAULTS, cross_check, mono_minus_real, realtime_priority,
+    signal, spawn, start_capture, wait_exit,
 };
 
 /// The interfaces of the run (tests/vcan/init makes both).
@@ -37,6 +39,16 @@ fn robot_text(vcan0: &str) -> Result<String, String> {
     for k in ["daemon", "supervision", "realtime"] {
         out.insert(k.into(), get(k)?);
     }
+    // Twice vcan0.toml's period and window: two axes are twice the work (two emulators, two
+    // bus threads, two candumps) for the VM's one emulated CPU, which at 2 ms skipped 53
+    // deadlines in 586 cycles and missed TPDOs up to 26 cycles in a row (tests/vcan/README.md).
+    let set = |t: &mut toml::Table, table: &str, key: &str, v: i64| {
+        if let Some(toml::Value::Table(x)) = t.get_mut(table) {
+            x.insert(key.into(), toml::Value::Integer(v));
+        }
+    };
+    set(&mut out, "daemon", "period_us", 4000);
+    set(&mut out, "supervision", "receive_window_us", 3000);
     let bitrate = get("bus")?.get("bitrate").cloned().unwrap_or(toml::Value::Integer(1_000_000));
     let mut buses = Vec::new();
     let mut axes = Vec::new();
@@ -67,6 +79,8 @@ struct Robot {
     captures: Vec<Option<Capture>>,
     sims: Vec<Child>,
     daemon: Option<Child>,
+    /// CLOCK_MONOTONIC minus CLOCK_REALTIME (the recording's clock minus candump's).
+    mono_minus_real_ns: i64,
 }
 
 impl Robot {
@@ -92,6 +106,7 @@ impl Robot {
             captures: Vec::new(),
             sims: Vec::new(),
             daemon: None,
+            mono_minus_real_ns: mono_minus_real(),
         };
         for iface in IFACES {
             let log = run.dir.join(format!("candump-{iface}.log"));
@@ -135,7 +150,9 @@ impl Robot {
         }
         match serde_json::from_str::<Value>(&out).map_err(|e| format!("{e}: {out}"))? {
             Value::Array(a) => Ok(a),
-            other => Err(format!("a status of one axis: {other}")),
+            // A daemon running one axis answers with its status alone.
+            one @ Value::Object(_) => Ok(vec![one]),
+            other => Err(format!("not a status: {other}")),
         }
     }
 
@@ -185,9 +202,17 @@ impl Robot {
     /// SIGTERM, then every process ended and both captures drained.
     fn finish(&mut self) -> (Result<String, String>, Vec<Result<Vec<WireFrame>, String>>) {
         let stopped = match self.daemon.as_mut() {
-            Some(d) => signal(d, Signal::SIGTERM).and_then(|()| wait_exit(d, Duration::from_secs(60))).and_then(|s| {
-                if s.success() { Ok(format!("tandemd exited {s}")) } else { Err(format!("tandemd exited {s}")) }
-            }),
+            Some(d) => match d.try_wait() {
+                // It ended by itself: a bring-up that failed (judged as such).
+                Ok(Some(s)) => Err(format!("tandemd had exited by itself ({s}) before SIGTERM")),
+                _ => signal(d, Signal::SIGTERM).and_then(|()| wait_exit(d, Duration::from_secs(60))).and_then(|s| {
+                    if s.success() {
+                        Ok(format!("tandemd exited {s} on SIGTERM"))
+                    } else {
+                        Err(format!("tandemd exited {s}"))
+                    }
+                }),
+            },
             None => Err("tandemd was not started".into()),
         };
         std::thread::sleep(Duration::from_millis(100));
@@ -205,6 +230,30 @@ impl Robot {
     }
 }
 
+impl Robot {
+    /// The processes' last lines and each axis's faults in the recording, for whoever reads the
+    /// console (the VM's files are gone).
+    fn dump_logs(&self) {
+        if let Ok(rec) = recording::read(&self.record)
+            && let Some(Ok(file)) = robot_file(&rec)
+        {
+            for (a, axis) in file.axes.iter().enumerate() {
+                let part = file.axis_part(&rec, a);
+                for e in part.events.iter().filter(|e| e["kind"] != "identity") {
+                    println!("vcan-log: robot: axis {}: event {e}", axis.name);
+                }
+            }
+        }
+        for log in
+            ["tandemd.log", "tandem-sim-vcan0.log", "tandem-sim-vcan1.log", "candump-vcan0.err", "candump-vcan1.err"]
+        {
+            for line in crate::scenarios::tail(&self.dir.join(log), 10).split(" | ") {
+                println!("vcan-log: robot: {log}: {line}");
+            }
+        }
+    }
+}
+
 impl Drop for Robot {
     fn drop(&mut self) {
         let caps = self.captures.iter_mut().flatten().map(|c| &mut c.child);
@@ -215,6 +264,38 @@ impl Drop for Robot {
     }
 }
 
+/// Each axis's timing over the run (its part of the recording, as one axis's), and the first
+/// fault of the robot's own (not a `robot_stop`) with whether the VM kept the period before it.
+fn timing(run: &Robot, rec: &recording::Recording, c: &mut Checks) -> Option<(String, bool)> {
+    let file = robot_file(rec)?.ok()?;
+    let mut first: Option<(u64, String, bool)> = None;
+    for (a, axis) in file.axes.iter().enumerate() {
+        let part = file.axis_part(rec, a);
+        let cfg = &run.robot.axes.iter().find(|x| x.name == axis.name)?.config;
+        let an = analysis::Run::new(&part, cfg, Some(run.mono_minus_real_ns));
+        let whole = an.lateness_between(0, u64::MAX / 2, 0);
+        c.info(&format!("robot/timing_{}", axis.name), &format!("whole run: {}", whole.figures()));
+        if let Some(f) = an.faults.iter().find(|f| f.code != "robot_stop")
+            && first.as_ref().is_none_or(|(t, _, _)| f.t_ns < *t)
+        {
+            let limit = u64::from(cfg.supervision.missed_cycles_limit);
+            let span = (limit + 2) * an.period_ns;
+            let l = an.lateness_between(f.t_ns.saturating_sub(span), f.t_ns, limit * an.period_ns);
+            let what = format!(
+                "axis {} faulted ({} node {}) at {:.1} ms; in the {} ms before: {}",
+                axis.name,
+                f.code,
+                f.node,
+                an.ms(f.t_ns),
+                span / 1_000_000,
+                l.figures()
+            );
+            first = Some((f.t_ns, what, TIMING_FAULTS.contains(&f.code.as_str()) && !l.kept_period()));
+        }
+    }
+    first.map(|(_, what, excused)| (what, excused))
+}
+
 pub fn run_robot(env: &Env, text: &str, c: &mut Checks) {
     let mut run = match Robot::start(env, text) {
         Ok(r) => r,
@@ -223,43 +304,75 @@ pub fn run_robot(env: &Env, text: &str, c: &mut Checks) {
             return;
         }
     };
-    if !c.essential("robot/bringup", || run.bring_up()) {
-        return;
+    let up = run.bring_up();
+    let mut results: Vec<(&str, Result<String, String>)> = Vec::new();
+    if up.is_ok() {
+        results.push((
+            "robot/status",
+            (|| {
+                let all = run.statuses()?;
+                let names: Vec<&str> = all.iter().map(|s| s["axis"].as_str().unwrap_or("?")).collect();
+                if names != AXES {
+                    return Err(format!("axes {names:?}"));
+                }
+                Ok(format!("tandemctl status lists {}", names.join(", ")))
+            })(),
+        ));
+        results.push((
+            "robot/move_together",
+            (|| {
+                let (code, out, err) = run.ctl(&["move", "left=30deg", "right=20deg", "--timeout", "30"])?;
+                if code != 0 {
+                    return Err(format!("{out} {err}"));
+                }
+                Ok(out.replace('\n', "; "))
+            })(),
+        ));
+        results.push((
+            "robot/move_one",
+            (|| {
+                let (code, out, err) = run.ctl(&["--axis", "right", "move", "12.5deg", "--timeout", "30"])?;
+                let all = run.statuses()?;
+                let left = all.first().and_then(|s| s["target_position_rad"].as_f64()).unwrap_or(f64::NAN);
+                if code != 0 || (left - 30f64.to_radians()).abs() > 1e-9 {
+                    return Err(format!("{out} {err}; left's target {:.4} deg", left.to_degrees()));
+                }
+                Ok(format!("{out}; left held its target"))
+            })(),
+        ));
+        results.push((
+            "robot/stop",
+            (|| {
+                let (code, out, err) = run.ctl(&["stop"])?;
+                if code != 0 {
+                    return Err(err);
+                }
+                Ok(format!("tandemctl stop (no axis): {out}"))
+            })(),
+        ));
     }
-    c.check("robot/status", || {
-        let all = run.statuses()?;
-        let names: Vec<&str> = all.iter().map(|s| s["axis"].as_str().unwrap_or("?")).collect();
-        if names != AXES {
-            return Err(format!("axes {names:?}"));
-        }
-        Ok(format!("tandemctl status lists {}", names.join(", ")))
-    });
-    c.check("robot/move_together", || {
-        let (code, out, err) = run.ctl(&["move", "left=30deg", "right=20deg", "--timeout", "30"])?;
-        if code != 0 {
-            return Err(format!("{out} {err}"));
-        }
-        Ok(out.replace('\n', "; "))
-    });
-    c.check("robot/move_one", || {
-        let (code, out, err) = run.ctl(&["--axis", "right", "move", "12.5deg", "--timeout", "30"])?;
-        let all = run.statuses()?;
-        let left = all.first().and_then(|s| s["target_position_rad"].as_f64()).unwrap_or(f64::NAN);
-        if code != 0 || (left - 30f64.to_radians()).abs() > 1e-9 {
-            return Err(format!("{out} {err}; left's target {:.4} deg", left.to_degrees()));
-        }
-        Ok(format!("{out}; left held its target"))
-    });
-    c.check("robot/stop", || {
-        let (code, out, err) = run.ctl(&["stop"])?;
-        if code != 0 {
-            return Err(err);
-        }
-        Ok(format!("tandemctl stop (no axis): {out}"))
-    });
     let (stopped, wires) = run.finish();
-    c.check("robot/sigterm", || stopped);
     let rec = recording::read(&run.record).map_err(|e| e.to_string());
+    // A fault the VM's timing explains (as the one-axis runs judge it): the checks it broke are
+    // not judged; the safety checks below are, whatever happened.
+    let fault = rec.as_ref().ok().and_then(|r| timing(&run, r, c));
+    let excuse = fault
+        .as_ref()
+        .filter(|(_, excused)| *excused)
+        .map(|(what, _)| format!("the VM did not keep the period: {what}"));
+    let bringup = up.map_err(|e| match &fault {
+        Some((what, _)) => format!("{e}; {what}"),
+        None => e,
+    });
+    c.judge("robot/bringup", bringup, excuse.clone());
+    for (name, r) in results {
+        let r = r.map_err(|e| match &fault {
+            Some((what, _)) => format!("{e}; {what}"),
+            None => e,
+        });
+        c.judge(name, r, excuse.clone());
+    }
+    c.judge("robot/sigterm", stopped, excuse.clone());
     let file = rec
         .as_ref()
         .map_err(String::clone)
@@ -274,8 +387,7 @@ pub fn run_robot(env: &Env, text: &str, c: &mut Checks) {
             let part = file.bus_part(rec, bus);
             let axis = run.robot.axes.iter().find(|a| run.robot.buses[a.bus].name == *iface).ok_or("no axis")?;
             let ids = AxisIds::from_config(&axis.config);
-            let r = compare::compare(&ids, wire, &part.frames, Ending::Finished);
-            if r.ok() { Ok(r.line()) } else { Err(format!("{}; {}", r.line(), r.problems.join("; "))) }
+            cross_check(&format!("robot/{iface}"), &ids, wire, &part, Ending::Finished)
         });
         let name = format!("robot/drives_disabled_{iface}");
         c.check(&name, || {
@@ -295,10 +407,6 @@ pub fn run_robot(env: &Env, text: &str, c: &mut Checks) {
         });
     }
     if c.failed > 0 {
-        for log in ["tandemd.log", "tandem-sim-vcan0.log", "tandem-sim-vcan1.log"] {
-            for line in crate::scenarios::tail(&run.dir.join(log), 6).split(" | ") {
-                println!("vcan-log: robot: {log}: {line}");
-            }
-        }
+        run.dump_logs();
     }
 }

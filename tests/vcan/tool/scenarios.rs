@@ -77,7 +77,7 @@ pub struct Checks {
 
 /// A check's outcome once judged.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Judged {
+pub(crate) enum Judged {
     Pass,
     Fail,
     Excused,
@@ -121,7 +121,7 @@ impl Checks {
 
     /// A check whose outcome is known: passed, failed, or failed where `excuse` (the VM's
     /// lateness at the time) says the VM did not keep the period, so it is not judged.
-    fn judge(&mut self, name: &str, r: Result<String, String>, excuse: Option<String>) -> Judged {
+    pub(crate) fn judge(&mut self, name: &str, r: Result<String, String>, excuse: Option<String>) -> Judged {
         match (r, excuse) {
             (Ok(d), _) => {
                 self.check(name, || Ok(d));
@@ -326,7 +326,7 @@ pub(crate) fn realtime_ns() -> u64 {
 }
 
 /// CLOCK_MONOTONIC minus CLOCK_REALTIME, from the closest of a few readings.
-fn mono_minus_real() -> i64 {
+pub(crate) fn mono_minus_real() -> i64 {
     (0..5)
         .map(|_| {
             let a = monotonic_now_ns();
@@ -372,7 +372,7 @@ const STOP_TIMEOUT: Duration = Duration::from_secs(60);
 /// with TPDOs late and in bursts the loop runs on feedback cycles old, goes unstable and runs
 /// away, and overspeed is what stops it (a loaded run: 29 bursts in the 25 ms before one in the
 /// ramp-in); the torque-off check after it is judged whatever the VM did.
-const TIMING_FAULTS: [&str; 5] =
+pub(crate) const TIMING_FAULTS: [&str; 5] =
     ["tpdo_timeout", "encoder_timeout", "control_stalled", "unexpected_state", "overspeed"];
 
 impl Run {
@@ -947,55 +947,7 @@ impl Run {
     }
 
     fn cross_check(&self, wire: &[WireFrame], rec: &Recording, ending: Ending) -> Result<String, String> {
-        let r = compare::compare(&self.ids, wire, &rec.frames, ending);
-        if r.ok() {
-            return Ok(r.line());
-        }
-        // A recorder starved on the VM's one CPU drops records when its ring is full, and
-        // counts them (tandem_stats). A frame-for-frame match is then impossible (the match loses
-        // its place at each gap). What must hold is still checked: no recorded frame without an
-        // equal on the wire (nothing invented), none from another node, and no more frames
-        // missing than the recorder declared dropped or lost (nothing lost uncounted, as far as
-        // a count of records of every kind can say: an uncounted loss smaller than the declared
-        // drops cannot be told apart, which the line says).
-        // Frames the kernel dropped from the daemon's socket before it read them: the daemon's
-        // rx_dropped events say how many (SO_RXQ_OVFL), so those are declared too.
-        let kernel = rec
-            .events
-            .iter()
-            .filter(|e| e["kind"] == "rx_dropped")
-            .filter_map(|e| e["value"].as_f64())
-            .fold(0.0, f64::max) as u64;
-        let declared = ["dropped", "lost"]
-            .iter()
-            .filter_map(|k| rec.stats.get(*k).and_then(|v| v.parse::<u64>().ok()))
-            .sum::<u64>()
-            + kernel;
-        let invented = r.extra - r.extra_further_on;
-        if declared > 0 && r.missing as u64 <= declared && invented == 0 && r.recorded_other == 0 {
-            return Ok(format!(
-                "{}; not frame for frame: {} missing, within the {declared} declared: records the recorder dropped or \
-                 lost, and {kernel} frames the kernel dropped from the daemon's socket (an uncounted loss smaller than \
-                 that cannot be told apart); every recorded frame is on the wire",
-                r.line(),
-                r.missing
-            ));
-        }
-        let note = if declared > 0 {
-            format!(
-                "; {} missing {} the {declared} declared (records the recorder dropped or lost, {kernel} frames the \
-                 kernel dropped), {invented} recorded frames with no equal on the wire",
-                r.missing,
-                if r.missing as u64 <= declared { "within" } else { "MORE THAN" }
-            )
-        } else {
-            String::new()
-        };
-        // Where it went wrong, for whoever reads the console (the VM's files are gone).
-        for line in compare::context(&self.ids, wire, &rec.frames, &r, 12, 24) {
-            println!("vcan-diag: {}: crosscheck: {line}", self.name);
-        }
-        Err(format!("{}{note}; {}; {}", r.line(), recorder_losses(rec), r.problems.join("; ")))
+        cross_check(&self.name, &self.ids, wire, rec, ending)
     }
 
     /// A check on the drained capture and the recording; not judged (INFO) when the tier lost
@@ -1031,6 +983,62 @@ impl Drop for Run {
             let _ = c.wait();
         }
     }
+}
+
+/// The recording's frames against the wire: frame for frame, or, where the recorder declared
+/// records dropped or lost (a starved recorder), nothing invented and no more missing than
+/// declared. `name` labels the diagnostic lines.
+pub(crate) fn cross_check(
+    name: &str,
+    ids: &AxisIds,
+    wire: &[WireFrame],
+    rec: &Recording,
+    ending: Ending,
+) -> Result<String, String> {
+    let r = compare::compare(ids, wire, &rec.frames, ending);
+    if r.ok() {
+        return Ok(r.line());
+    }
+    // A recorder starved on the VM's one CPU drops records when its ring is full, and
+    // counts them (tandem_stats). A frame-for-frame match is then impossible (the match loses
+    // its place at each gap). What must hold is still checked: no recorded frame without an
+    // equal on the wire (nothing invented), none from another node, and no more frames
+    // missing than the recorder declared dropped or lost (nothing lost uncounted, as far as
+    // a count of records of every kind can say: an uncounted loss smaller than the declared
+    // drops cannot be told apart, which the line says).
+    // Frames the kernel dropped from the daemon's socket before it read them: the daemon's
+    // rx_dropped events say how many (SO_RXQ_OVFL), so those are declared too.
+    let kernel =
+        rec.events.iter().filter(|e| e["kind"] == "rx_dropped").filter_map(|e| e["value"].as_f64()).fold(0.0, f64::max)
+            as u64;
+    let declared =
+        ["dropped", "lost"].iter().filter_map(|k| rec.stats.get(*k).and_then(|v| v.parse::<u64>().ok())).sum::<u64>()
+            + kernel;
+    let invented = r.extra - r.extra_further_on;
+    if declared > 0 && r.missing as u64 <= declared && invented == 0 && r.recorded_other == 0 {
+        return Ok(format!(
+            "{}; not frame for frame: {} missing, within the {declared} declared: records the recorder dropped or \
+             lost, and {kernel} frames the kernel dropped from the daemon's socket (an uncounted loss smaller than \
+             that cannot be told apart); every recorded frame is on the wire",
+            r.line(),
+            r.missing
+        ));
+    }
+    let note = if declared > 0 {
+        format!(
+            "; {} missing {} the {declared} declared (records the recorder dropped or lost, {kernel} frames the \
+             kernel dropped), {invented} recorded frames with no equal on the wire",
+            r.missing,
+            if r.missing as u64 <= declared { "within" } else { "MORE THAN" }
+        )
+    } else {
+        String::new()
+    };
+    // Where it went wrong, for whoever reads the console (the VM's files are gone).
+    for line in compare::context(ids, wire, &rec.frames, &r, 12, 24) {
+        println!("vcan-diag: {name}: crosscheck: {line}");
+    }
+    Err(format!("{}{note}; {}; {}", r.line(), recorder_losses(rec), r.problems.join("; ")))
 }
 
 fn read_recording(path: &Path) -> Result<Recording, String> {
