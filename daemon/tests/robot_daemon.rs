@@ -21,6 +21,16 @@ struct Daemon {
     log: PathBuf,
 }
 
+impl Drop for Daemon {
+    /// A test that failed midway leaves no daemon behind.
+    fn drop(&mut self) {
+        if self.child.try_wait().ok().flatten().is_none() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
 fn start(name: &str) -> Daemon {
     let dir = std::env::temp_dir().join(format!("tandem-robot-daemon-{}-{name}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
