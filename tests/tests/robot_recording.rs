@@ -336,6 +336,7 @@ fn a_robot_session_records_to_one_file_that_summarises_verifies_and_exports_per_
     assert_eq!(d.cycle, Some(cycle_no));
     assert_eq!(d.field, "data");
     assert!(report.to_string().contains(&format!("cycle {cycle_no}")), "{report}");
+    assert!(report.notes.iter().any(|n| n.contains(&format!("node {drive}, of axis wrist"))), "{report}");
 
     // A cycle record of the elbow changed: its own stream names it.
     let bad2 = temp("tampered-cycle.mcap");

@@ -34,6 +34,12 @@
 //! | `/commands`        | `tandem.Command`   | command the control thread took                   |
 //! | `/events`          | `tandem.Event`     | event (drives enabled or disabled, move, fault)   |
 //!
+//! A robot ([`start_robot`]: several axes on several buses) records into one file too, one
+//! `tandem-recorder` thread draining a ring per bus (its frames, `/<bus>/can/frames`) and a
+//! ring per axis (`/<axis>/control/cycle`, `/<axis>/events`, `/<axis>/commands`,
+//! `/<axis>/can/send_errors`), with the layout in the `tandem` metadata
+//! ([`schema::robot_keys`]); docs/recording.md, "Robot recordings".
+//!
 //! Fields are written in a fixed order, so the message bytes are a pure function of the
 //! records: two runs that record the same records produce byte-identical messages. Non-finite
 //! floats are written as `null` (JSON has no NaN). docs/recording.md has every field.

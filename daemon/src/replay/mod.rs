@@ -8,6 +8,7 @@
 //! | part       | what                                                                 |
 //! |------------|----------------------------------------------------------------------|
 //! | `verify`   | re-runs the control law on a recording and compares, message by message |
+//! | `robot`    | robot files: layout, per-axis and per-bus views, [`verify_robot`], candump |
 //! | `bus`      | [`ReplayClock`] and [`ReplayBus`], what the re-run runner runs on     |
 //! | `summary`  | traffic, timing, events and moves, for a person                      |
 //! | `export`   | candump and CSV                                                      |

@@ -590,6 +590,16 @@ pub fn verify_robot(rec: &Recording, progress: &mut dyn FnMut(usize, usize)) -> 
     let cycle_divergence =
         divergences.iter().find(|(_, d)| d.topic.ends_with(TOPIC_CYCLE)).map(|(_, d)| d.clone());
     let divergence = divergences.into_iter().next().map(|(_, d)| d);
+    // A bus's frame: say whose device it is from or for.
+    if let Some(d) = &divergence
+        && let Some((ChannelIndex::Frames, Ok(b))) = file.owner_of(&d.topic)
+        && let Some(node) = rec.messages.get(d.message).and_then(|m| decode_frame(&m.data).ok()).and_then(|f| node_of(&f.frame))
+        && let Some(a) = file.axes_on(b).find(|&a| {
+            Config::from_toml("recording", &file.axes[a].config_toml).is_ok_and(|c| c.axis_nodes().contains(&node))
+        })
+    {
+        notes.push(format!("the first differing frame is from or for node {node}, of axis {}", file.axes[a].name));
+    }
     progress(total, total);
     let recorded_ns = rec.messages.iter().map(|m| m.log_time).max().unwrap_or(0)
         - rec.messages.iter().map(|m| m.log_time).min().unwrap_or(0);
