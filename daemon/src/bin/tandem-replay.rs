@@ -373,7 +373,7 @@ fn robot_summary(rec: &Recording, file: &replay::RobotFile, bitrate: Option<u32>
             let _ = writeln!(
                 out,
                 "  {:>8} {} {:<18} {:>9} frames {:>9.1}/s",
-                format!("0x{:03X}", c.id),
+                format!("{:03X}", c.id),
                 c.direction.name(),
                 replay::cob_name(c.id),
                 c.frames,

@@ -283,6 +283,10 @@ pub fn verify_robot(rec: &Recording, progress: &mut dyn FnMut(usize, usize)) -> 
         .map_err(|_| ReplayError::Config(format!("bad daemon.node_id {}", daemon.node_id)))?;
     let heartbeat_ms = daemon.heartbeat_ms;
     let plans: Vec<_> = parts.iter().map(|p| plan(p, &mut notes)).collect();
+    // Which of each axis's commands were taken between cycles (the group's stop, a test's
+    // direct command): recorded before the deadline of the cycle they precede, they go back
+    // the same way, not through the ring the next cycle reads.
+    let direct: Vec<BTreeMap<u64, Vec<bool>>> = parts.iter().map(direct_commands).collect();
 
     // Each bus: its frames, in the order its group recorded them.
     let bus_frames: Vec<Vec<RecordedFrame>> = (0..file.buses.len())
@@ -369,6 +373,7 @@ pub fn verify_robot(rec: &Recording, progress: &mut dyn FnMut(usize, usize)) -> 
     let thread = {
         let stop = Arc::clone(&stop);
         let plans = plans.clone();
+        let direct = direct.clone();
         std::thread::Builder::new()
             .name("tandem-replay".into())
             .spawn(move || -> Result<(), String> {
@@ -418,8 +423,14 @@ pub fn verify_robot(rec: &Recording, progress: &mut dyn FnMut(usize, usize)) -> 
                     for (j, (a, tx)) in cmds[b].iter_mut().enumerate() {
                         let cycle = groups[b].axes()[j].cycle();
                         if let Some(list) = plans[*a].commands.get(&cycle) {
-                            for &c in list {
-                                let _ = tx.push(c);
+                            let how = direct[*a].get(&cycle);
+                            for (k, &c) in list.iter().enumerate() {
+                                if how.and_then(|h| h.get(k)).copied().unwrap_or(false) {
+                                    groups[b].axis_mut(j).apply_command(c);
+                                } else {
+                                    // 256 slots, emptied every cycle.
+                                    let _ = tx.push(c);
+                                }
                             }
                         }
                     }
@@ -617,6 +628,33 @@ pub fn verify_robot(rec: &Recording, progress: &mut dyn FnMut(usize, usize)) -> 
         elapsed: started.elapsed(),
         notes,
     })
+}
+
+/// For each cycle, whether each command [`plan`] puts before it was taken outside a cycle:
+/// its time is before that cycle's deadline (a command from the ring is taken in the cycle, at
+/// or after its deadline). Same order as the plan's commands of that cycle.
+fn direct_commands(part: &Recording) -> BTreeMap<u64, Vec<bool>> {
+    let deadline: BTreeMap<u64, u64> = part
+        .cycles
+        .iter()
+        .filter_map(|c| Some((c["cycle"].as_u64()?, c["t_ns"].as_u64()?)))
+        .collect();
+    let mut out: BTreeMap<u64, Vec<bool>> = BTreeMap::new();
+    let mut last: Option<u64> = None;
+    for m in &part.messages {
+        match m.topic.as_str() {
+            TOPIC_CYCLE => {
+                last = serde_json::from_slice::<serde_json::Value>(&m.data).ok().and_then(|v| v["cycle"].as_u64()).or(last);
+            }
+            TOPIC_COMMANDS => {
+                let next = last.map_or(0, |c| c + 1);
+                let direct = deadline.get(&next).is_some_and(|&d| m.log_time < d);
+                out.entry(next).or_default().push(direct);
+            }
+            _ => {}
+        }
+    }
+    out
 }
 
 /// The cycle message `i` of a robot file belongs to: for an axis's messages the cycle whose
