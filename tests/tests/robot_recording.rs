@@ -84,10 +84,10 @@ fn session(path: &Path) -> RobotConfig {
     let stops = RobotStops::new();
     let master = tandem_drivers::units::NodeId::new(robot.daemon().node_id).unwrap();
     let mut buses = Vec::new();
-    for b in 0..robot.buses.len() {
+    for (b, slot) in bus_sinks.iter_mut().enumerate() {
         let axes: Vec<usize> = robot.axes_on(b).collect();
         let mem = MemBus::new();
-        let mut sink = bus_sinks[b].take().unwrap();
+        let mut sink = slot.take().unwrap();
         // Stepped: no deadline to keep, and a lost record would make the run irreproducible.
         sink.set_lossless(true);
         let mut g = BusGroup::new(mem.endpoint(), StepClock::new(), axes.len(), master, robot.daemon().heartbeat_ms)
@@ -137,8 +137,10 @@ fn session(path: &Path) -> RobotConfig {
         .iter_mut()
         .flat_map(|b| b.axes.clone().into_iter().zip(b.status.iter_mut().map(|s| *s.read()).collect::<Vec<_>>()))
         .collect();
-    let limits: Vec<ApiLimits> = snapshots.iter().map(|(i, _)| ApiLimits::from_config(&robot.axes[*i].config)).collect();
-    let views: Vec<ConfigView> = snapshots.iter().map(|(i, _)| ConfigView::from_config(&robot.axes[*i].config)).collect();
+    let limits: Vec<ApiLimits> =
+        snapshots.iter().map(|(i, _)| ApiLimits::from_config(&robot.axes[*i].config)).collect();
+    let views: Vec<ConfigView> =
+        snapshots.iter().map(|(i, _)| ConfigView::from_config(&robot.axes[*i].config)).collect();
     let now: Vec<AxisNow<'_>> = snapshots
         .iter()
         .zip(&limits)
@@ -210,9 +212,8 @@ fn topics(robot: &RobotConfig) -> Vec<String> {
 fn python_counts(path: &Path) -> serde_json::Value {
     let venv = Path::new(env!("CARGO_TARGET_TMPDIR")).join("pyvenv-mcap");
     let python = tandem_tests::python_venv(&venv, &["mcap==1.6.0", "zstandard==0.26.0"]);
-    let out = tandem_tests::run_ok(
-        std::process::Command::new(python).arg(root().join("tests/py/mcap_counts.py")).arg(path),
-    );
+    let out =
+        tandem_tests::run_ok(std::process::Command::new(python).arg(root().join("tests/py/mcap_counts.py")).arg(path));
     serde_json::from_str(out.lines().next().unwrap()).unwrap()
 }
 
@@ -325,7 +326,11 @@ fn a_robot_session_records_to_one_file_that_summarises_verifies_and_exports_per_
             .expect("the wrist's RPDO of that cycle");
         let mut v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
         let data = v["data"].as_str().unwrap().to_owned();
-        let flipped = if data.ends_with('0') { format!("{}1", &data[..data.len() - 1]) } else { format!("{}0", &data[..data.len() - 1]) };
+        let flipped = if data.ends_with('0') {
+            format!("{}1", &data[..data.len() - 1])
+        } else {
+            format!("{}0", &data[..data.len() - 1])
+        };
         v["data"] = flipped.into();
         m.data = serde_json::to_vec(&v).unwrap();
     });

@@ -351,13 +351,7 @@ fn robot_summary(rec: &Recording, file: &replay::RobotFile, bitrate: Option<u32>
         let on: Vec<&str> = file.axes_on(b).map(|a| file.axes[a].name.as_str()).collect();
         let what = bus.interface.as_ref().map_or("embedded emulator".to_string(), |i| format!("SocketCAN {i}"));
         let _ = writeln!(out, "\n== bus {} ({what}; axes {}) ==", bus.name, on.join(", "));
-        let _ = writeln!(
-            out,
-            "frames        {} ({} tx, {} rx)",
-            s.frames_tx + s.frames_rx,
-            s.frames_tx,
-            s.frames_rx
-        );
+        let _ = writeln!(out, "frames        {} ({} tx, {} rx)", s.frames_tx + s.frames_rx, s.frames_tx, s.frames_rx);
         let _ = writeln!(
             out,
             "bus load      {:.1} % (worst-case stuffing {:.1} %, peak 100 ms {:.1} %) at {} kbit/s",
@@ -387,8 +381,7 @@ fn robot_summary(rec: &Recording, file: &replay::RobotFile, bitrate: Option<u32>
         let _ = writeln!(
             out,
             "\n== axis {} (bus {}; its own devices' frames only) ==",
-            axis.name,
-            file.buses[axis.bus].name
+            axis.name, file.buses[axis.bus].name
         );
         let _ = write!(out, "{s}");
     }

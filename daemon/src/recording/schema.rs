@@ -210,7 +210,6 @@ pub(crate) enum ChannelIndex {
     Api = 5,
 }
 
-
 /// Kind of a channel: which records it holds and which schema it has.
 impl ChannelIndex {
     /// Every kind, in [`CHANNELS`] order.

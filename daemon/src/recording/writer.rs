@@ -536,8 +536,7 @@ impl<O: Opener> Worker<O> {
     }
 
     fn open_next(&mut self, t_ns: u64) {
-        match open_next_free(&mut self.opener, &self.cfg, &self.metadata, &self.layout.channels, &mut self.next_index)
-        {
+        match open_next_free(&mut self.opener, &self.cfg, &self.metadata, &self.layout.channels, &mut self.next_index) {
             Ok(seg) => {
                 let current = seg.bytes.load(Ordering::Relaxed);
                 self.segment = Some(seg);

@@ -23,8 +23,8 @@ mod verify;
 
 pub use bus::{ReplayBus, ReplayClock};
 pub use export::{candump_line, export_candump, export_csv};
-pub use summary::{DEFAULT_BITRATE, EventLine, IdCount, MoveStats, Percentiles, Summary, cob_name, summarize};
 pub use robot::{RobotAxis, RobotBus, RobotFile, export_robot_candump, robot_file, verify_robot};
+pub use summary::{DEFAULT_BITRATE, EventLine, IdCount, MoveStats, Percentiles, Summary, cob_name, summarize};
 pub use verify::{Divergence, Exactness, ReplayError, VerifyReport, verify};
 
 use crate::recording::Recording;

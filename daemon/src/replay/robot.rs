@@ -90,8 +90,9 @@ pub fn robot_file(rec: &Recording) -> Option<Result<RobotFile, String>> {
             .collect();
         let mut axes = Vec::new();
         for name in list(robot_keys::AXES) {
-            let bus_name =
-                m.get(&robot_keys::axis_bus(&name)).ok_or_else(|| format!("axis {name}: no {}", robot_keys::axis_bus(&name)))?;
+            let bus_name = m
+                .get(&robot_keys::axis_bus(&name))
+                .ok_or_else(|| format!("axis {name}: no {}", robot_keys::axis_bus(&name)))?;
             let bus = buses
                 .iter()
                 .position(|b| &b.name == bus_name)
@@ -160,7 +161,8 @@ impl RobotFile {
     /// devices.
     pub fn axis_part(&self, rec: &Recording, a: usize) -> Recording {
         let axis = &self.axes[a];
-        let nodes: Vec<u8> = Config::from_toml("recording", &axis.config_toml).map(|c| c.axis_nodes()).unwrap_or_default();
+        let nodes: Vec<u8> =
+            Config::from_toml("recording", &axis.config_toml).map(|c| c.axis_nodes()).unwrap_or_default();
         let frames = bus_frames_topic(&self.buses[axis.bus].name);
         let own: Vec<(String, &'static str)> =
             [ChannelIndex::Cycle, ChannelIndex::Events, ChannelIndex::Commands, ChannelIndex::SendErrors]
@@ -171,7 +173,8 @@ impl RobotFile {
             rec,
             |m| {
                 if m.topic == frames {
-                    let mine = decode_frame(&m.data).ok().and_then(|f| node_of(&f.frame)).is_some_and(|n| nodes.contains(&n));
+                    let mine =
+                        decode_frame(&m.data).ok().and_then(|f| node_of(&f.frame)).is_some_and(|n| nodes.contains(&n));
                     return mine.then_some(TOPIC_FRAMES);
                 }
                 own.iter().find(|(t, _)| *t == m.topic).map(|(_, k)| *k)
@@ -315,7 +318,8 @@ pub fn verify_robot(rec: &Recording, progress: &mut dyn FnMut(usize, usize)) -> 
         for f in frames {
             match f.direction {
                 Direction::Rx => {
-                    let refused_before = refused.iter().filter(|r| r.0 < f.t_ns && !(skip && r.1.id == master_hb)).count();
+                    let refused_before =
+                        refused.iter().filter(|r| r.0 < f.t_ns && !(skip && r.1.id == master_hb)).count();
                     gate.push(sent + refused_before as u64);
                 }
                 Direction::Tx if skip && f.frame.id == master_hb => {}
@@ -337,11 +341,8 @@ pub fn verify_robot(rec: &Recording, progress: &mut dyn FnMut(usize, usize)) -> 
             bus = bus.in_time_too();
         }
         // The run shut down when this bus has frames after its last cycle's period.
-        let last_t = on
-            .iter()
-            .filter_map(|&a| parts[a].cycles.last().and_then(|c| c["t_ns"].as_u64()))
-            .max()
-            .unwrap_or(0);
+        let last_t =
+            on.iter().filter_map(|&a| parts[a].cycles.last().and_then(|c| c["t_ns"].as_u64())).max().unwrap_or(0);
         let shutdown = !cut_short(rec) && frames.last().is_some_and(|f| f.t_ns >= last_t + period_ns);
         buses.push((bus, clock, on, shutdown));
     }
@@ -410,9 +411,14 @@ pub fn verify_robot(rec: &Recording, progress: &mut dyn FnMut(usize, usize)) -> 
                         }
                     }
                 }
-                let done = |b: usize, g: &BusGroup<ReplayBus, ReplayClock, NoSim>, cmds: &[(usize, rtrb::Producer<Command>)]| {
+                let done = |b: usize,
+                            g: &BusGroup<ReplayBus, ReplayClock, NoSim>,
+                            cmds: &[(usize, rtrb::Producer<Command>)]| {
                     !up[b]
-                        || cmds.iter().zip(g.axes()).all(|((a, _), r)| plans[*a].last_cycle.is_none_or(|l| r.cycle() > l))
+                        || cmds
+                            .iter()
+                            .zip(g.axes())
+                            .all(|((a, _), r)| plans[*a].last_cycle.is_none_or(|l| r.cycle() > l))
                 };
                 // The cycles: the bus behind runs first, ties in bus order.
                 while !stop.load(Ordering::Relaxed) {
@@ -443,7 +449,8 @@ pub fn verify_robot(rec: &Recording, progress: &mut dyn FnMut(usize, usize)) -> 
                     // Commands taken after the last cycle: the shutdown came right after them.
                     for (j, (a, _)) in cmds[b].iter().enumerate() {
                         let from = g.axes()[j].cycle();
-                        let later: Vec<Command> = plans[*a].commands.range(from..).flat_map(|(_, c)| c.iter().copied()).collect();
+                        let later: Vec<Command> =
+                            plans[*a].commands.range(from..).flat_map(|(_, c)| c.iter().copied()).collect();
                         for c in later {
                             g.axis_mut(j).apply_command(c);
                         }
@@ -598,13 +605,13 @@ pub fn verify_robot(rec: &Recording, progress: &mut dyn FnMut(usize, usize)) -> 
     }
     // The first divergence in time: what went wrong first.
     divergences.sort_by_key(|(t, d)| (*t, d.message));
-    let cycle_divergence =
-        divergences.iter().find(|(_, d)| d.topic.ends_with(TOPIC_CYCLE)).map(|(_, d)| d.clone());
+    let cycle_divergence = divergences.iter().find(|(_, d)| d.topic.ends_with(TOPIC_CYCLE)).map(|(_, d)| d.clone());
     let divergence = divergences.into_iter().next().map(|(_, d)| d);
     // A bus's frame: say whose device it is from or for.
     if let Some(d) = &divergence
         && let Some((ChannelIndex::Frames, Ok(b))) = file.owner_of(&d.topic)
-        && let Some(node) = rec.messages.get(d.message).and_then(|m| decode_frame(&m.data).ok()).and_then(|f| node_of(&f.frame))
+        && let Some(node) =
+            rec.messages.get(d.message).and_then(|m| decode_frame(&m.data).ok()).and_then(|f| node_of(&f.frame))
         && let Some(a) = file.axes_on(b).find(|&a| {
             Config::from_toml("recording", &file.axes[a].config_toml).is_ok_and(|c| c.axis_nodes().contains(&node))
         })
@@ -634,17 +641,17 @@ pub fn verify_robot(rec: &Recording, progress: &mut dyn FnMut(usize, usize)) -> 
 /// its time is before that cycle's deadline (a command from the ring is taken in the cycle, at
 /// or after its deadline). Same order as the plan's commands of that cycle.
 fn direct_commands(part: &Recording) -> BTreeMap<u64, Vec<bool>> {
-    let deadline: BTreeMap<u64, u64> = part
-        .cycles
-        .iter()
-        .filter_map(|c| Some((c["cycle"].as_u64()?, c["t_ns"].as_u64()?)))
-        .collect();
+    let deadline: BTreeMap<u64, u64> =
+        part.cycles.iter().filter_map(|c| Some((c["cycle"].as_u64()?, c["t_ns"].as_u64()?))).collect();
     let mut out: BTreeMap<u64, Vec<bool>> = BTreeMap::new();
     let mut last: Option<u64> = None;
     for m in &part.messages {
         match m.topic.as_str() {
             TOPIC_CYCLE => {
-                last = serde_json::from_slice::<serde_json::Value>(&m.data).ok().and_then(|v| v["cycle"].as_u64()).or(last);
+                last = serde_json::from_slice::<serde_json::Value>(&m.data)
+                    .ok()
+                    .and_then(|v| v["cycle"].as_u64())
+                    .or(last);
             }
             TOPIC_COMMANDS => {
                 let next = last.map_or(0, |c| c + 1);

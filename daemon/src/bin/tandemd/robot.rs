@@ -41,7 +41,10 @@ struct AxisParts {
 }
 
 /// The robot's config with every axis's tuning in force and its table read and checked.
-fn load(args: &Args) -> Result<(RobotConfig, Vec<(Config, Option<Table>)>), String> {
+/// Every axis's config (its tuning in force) and calibration table, in config order.
+type AxisConfigs = Vec<(Config, Option<Table>)>;
+
+fn load(args: &Args) -> Result<(RobotConfig, AxisConfigs), String> {
     let robot = match &args.config {
         Some(p) => RobotConfig::from_path(p),
         None => RobotConfig::embedded(),
@@ -307,7 +310,11 @@ fn start_recording(
             .axes
             .iter()
             .zip(axes)
-            .map(|(e, (cfg, _))| recording::AxisLayout { name: e.name.clone(), bus: e.bus, config_toml: cfg.text.clone() })
+            .map(|(e, (cfg, _))| recording::AxisLayout {
+                name: e.name.clone(),
+                bus: e.bus,
+                config_toml: cfg.text.clone(),
+            })
             .collect(),
     };
     let (sinks, recorder) =
@@ -370,9 +377,9 @@ fn embedded_bus(
     let bus = tandem_drivers::MemBus::new();
     let endpoint = bus.endpoint();
     match clock {
-        ClockKind::Realtime => {
-            run_group(ctx, endpoint, RealClock, sink, axes, |cfg, port, clk| embedded::group_runner(cfg, port, clk, &bus))
-        }
+        ClockKind::Realtime => run_group(ctx, endpoint, RealClock, sink, axes, |cfg, port, clk| {
+            embedded::group_runner(cfg, port, clk, &bus)
+        }),
         ClockKind::Simulated => {
             run_group(ctx, endpoint, tandem_daemon::cycle::clock::SimClock::new(), sink, axes, |cfg, port, clk| {
                 embedded::group_runner(cfg, port, clk, &bus)
