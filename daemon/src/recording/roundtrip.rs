@@ -611,3 +611,99 @@ fn identities_are_device_metadata_in_their_segment_and_every_later_one() {
     assert_eq!((all.devices[0].index, all.devices[0].device_name.as_deref()), (Some(0), Some("a drive")));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_robot_records_every_bus_and_axis_into_one_rotated_recording() {
+    use super::writer::{AxisLayout, BusLayout, RobotLayout, start_robot};
+    use crate::telemetry::{DeviceIdentity, DeviceName, DeviceRole, IdentityRecord};
+    let dir = temp_path("robot");
+    let base = dir.join("robot.mcap");
+    let cfg =
+        RecorderConfig { chunk_size_bytes: 16 * 1024, rotate_bytes: Some(64 * 1024), ..RecorderConfig::new(&base) };
+    let layout = RobotLayout {
+        buses: vec![
+            BusLayout { name: "arm".into(), interface: Some("can0".into()) },
+            BusLayout { name: "hand".into(), interface: None },
+        ],
+        axes: vec![
+            AxisLayout { name: "shoulder".into(), bus: 0, config_toml: "[axis]\nname = \"shoulder\"\n".into() },
+            AxisLayout { name: "elbow".into(), bus: 0, config_toml: "e".into() },
+            AxisLayout { name: "arm".into(), bus: 1, config_toml: "a".into() },
+        ],
+    };
+    let (mut sinks, rec) = start_robot(cfg, &[("robot_toml", "R"), ("version", "test")], &layout).unwrap();
+    for s in sinks.buses.iter_mut().chain(sinks.axes.iter_mut()) {
+        s.set_lossless(true);
+    }
+    let encoder = IdentityRecord {
+        t_ns: 1,
+        identity: DeviceIdentity {
+            role: DeviceRole::Encoder,
+            node_id: 10,
+            device_type: 0x0002_0196,
+            vendor_id: Some(7),
+            product_code: None,
+            serial_number: None,
+            name: DeviceName::new(b""),
+        },
+    };
+    // The same role on two axes: two devices.
+    sinks.axes[1].push(Record::Identity(encoder));
+    sinks.axes[2].push(Record::Identity(IdentityRecord { t_ns: 2, ..encoder }));
+    let records = cycles_then_frames(4000);
+    let mut pushed: BTreeMap<String, u64> = BTreeMap::new();
+    for (k, &r) in records.iter().enumerate() {
+        match r {
+            Record::Frame(_) => {
+                let b = k % 2;
+                sinks.buses[b].push(r);
+                *pushed.entry(format!("/{}/can/frames", layout.buses[b].name)).or_default() += 1;
+            }
+            _ => {
+                for (a, s) in sinks.axes.iter_mut().enumerate() {
+                    s.push(r);
+                    *pushed.entry(format!("/{}/control/cycle", layout.axes[a].name)).or_default() += 1;
+                }
+            }
+        }
+    }
+    drop(sinks);
+    let stats = rec.finish().unwrap();
+    assert_eq!(stats.messages, pushed.values().sum::<u64>());
+    assert_eq!(stats.frames, 4000 * 6);
+    assert_eq!(stats.cycles, 4000 * 3);
+    let files = all_files(&dir);
+    assert!(files.len() >= 3, "{files:?}");
+    let topics = crate::recording::schema::robot_channels(&["arm", "hand"], &["shoulder", "elbow", "arm"]).unwrap();
+    for f in &files {
+        let seg = read(f).unwrap();
+        let have: Vec<&String> = seg.channels.iter().collect();
+        let mut want: Vec<&String> = topics.iter().map(|c| &c.topic).collect();
+        want.sort();
+        assert_eq!(have, want, "{f:?}: every segment has every channel");
+        assert_eq!(seg.metadata["layout"], "robot");
+        assert_eq!(seg.metadata["buses"], "arm,hand");
+        assert_eq!(seg.metadata["axes"], "shoulder,elbow,arm");
+        assert_eq!(seg.metadata["bus.arm.interface"], "can0");
+        assert!(!seg.metadata.contains_key("bus.hand.interface"));
+        assert_eq!(seg.metadata["axis.arm.bus"], "hand");
+        assert_eq!(seg.metadata["axis.shoulder.config_toml"], "[axis]\nname = \"shoulder\"\n");
+        let axes: Vec<Option<String>> = seg.identities().into_iter().map(|d| d.axis).collect();
+        assert_eq!(
+            axes,
+            [Some("arm".to_owned()), Some("elbow".to_owned())],
+            "{f:?}: each axis's encoder, named with its axis"
+        );
+    }
+    let (all, damage) = recording::read_segments(&files).unwrap();
+    assert!(damage.is_empty());
+    let mut counted: BTreeMap<String, u64> = BTreeMap::new();
+    let mut last_seq: BTreeMap<String, u32> = BTreeMap::new();
+    for m in &all.messages {
+        *counted.entry(m.topic.clone()).or_default() += 1;
+        let prev = last_seq.insert(m.topic.clone(), m.sequence).unwrap_or(0);
+        assert_eq!(m.sequence, prev + 1, "{}: sequence numbers continue across segments", m.topic);
+    }
+    assert_eq!(counted, pushed);
+    let _ = std::fs::remove_dir_all(&dir);
+}
