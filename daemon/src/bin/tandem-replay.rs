@@ -8,6 +8,8 @@
 //! tandem-replay run.mcap --export candump run.log --export csv run.csv
 //! tandem-replay run.mcap --plot run.png --from 10 --to 12
 //! tandem-replay recover cut.mcap fixed.mcap       rewrite a cut file as a finished one
+//! tandem-replay robot.mcap --verify               a robot file: every bus and axis
+//! tandem-replay robot.mcap --axis wrist --export csv w.csv   one axis of a robot file
 //! ```
 
 use std::fs::File;
