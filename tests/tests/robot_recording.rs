@@ -84,10 +84,10 @@ fn session(path: &Path) -> RobotConfig {
     let stops = RobotStops::new();
     let master = tandem_drivers::units::NodeId::new(robot.daemon().node_id).unwrap();
     let mut buses = Vec::new();
-    for b in 0..robot.buses.len() {
+    for (b, slot) in bus_sinks.iter_mut().enumerate() {
         let axes: Vec<usize> = robot.axes_on(b).collect();
         let mem = MemBus::new();
-        let mut sink = bus_sinks[b].take().unwrap();
+        let mut sink = slot.take().unwrap();
         // Stepped: no deadline to keep, and a lost record would make the run irreproducible.
         sink.set_lossless(true);
         let mut g = BusGroup::new(mem.endpoint(), StepClock::new(), axes.len(), master, robot.daemon().heartbeat_ms)
@@ -341,6 +341,7 @@ fn a_robot_session_records_to_one_file_that_summarises_verifies_and_exports_per_
     assert_eq!(d.cycle, Some(cycle_no));
     assert_eq!(d.field, "data");
     assert!(report.to_string().contains(&format!("cycle {cycle_no}")), "{report}");
+    assert!(report.notes.iter().any(|n| n.contains(&format!("node {drive}, of axis wrist"))), "{report}");
 
     // A cycle record of the elbow changed: its own stream names it.
     let bad2 = temp("tampered-cycle.mcap");

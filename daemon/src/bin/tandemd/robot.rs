@@ -41,7 +41,10 @@ struct AxisParts {
 }
 
 /// The robot's config with every axis's tuning in force and its table read and checked.
-fn load(args: &Args) -> Result<(RobotConfig, Vec<(Config, Option<Table>)>), String> {
+/// Every axis's config (its tuning in force) and calibration table, in config order.
+type AxisConfigs = Vec<(Config, Option<Table>)>;
+
+fn load(args: &Args) -> Result<(RobotConfig, AxisConfigs), String> {
     let robot = match &args.config {
         Some(p) => RobotConfig::from_path(p),
         None => RobotConfig::embedded(),
