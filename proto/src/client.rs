@@ -314,7 +314,14 @@ mod tests {
             req
         });
         let writer = a.try_clone().unwrap();
-        let mut c = Client { reader: BufReader::new(a), writer, next_id: 1, pending: VecDeque::new(), poisoned: false };
+        let mut c = Client {
+            reader: BufReader::new(a),
+            writer,
+            next_id: 1,
+            pending: VecDeque::new(),
+            poisoned: false,
+            axis: None,
+        };
         assert_eq!(c.move_to(0.5).unwrap(), 0.5);
         let req = server.join().unwrap();
         assert_eq!(req, json!({"id": 1, "cmd": "move", "position": 0.5, "unit": "rad"}));

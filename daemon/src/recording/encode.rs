@@ -192,8 +192,9 @@ pub(crate) struct CommandMsg {
     pub target_rad: Option<f64>,
     pub velocity_limit_rad_s: Option<f64>,
     pub accel_limit_rad_s2: Option<f64>,
-    /// move_at: the deadline it starts at, ns (absent in recordings made before it existed).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    /// move_at: the deadline it starts at, ns (null for other commands; absent in recordings
+    /// made before it existed).
+    #[serde(default)]
     pub start_ns: Option<u64>,
     pub mode: Option<Mode>,
     pub params: Option<ParamsMsg>,
@@ -777,6 +778,12 @@ mod tests {
         };
         let commands = [
             Command::Move { target_rad: 0.1 + 0.2, velocity_limit_rad_s: 1.5, accel_limit_rad_s2: 0.0 },
+            Command::MoveAt {
+                target_rad: 0.5,
+                velocity_limit_rad_s: 1.25,
+                accel_limit_rad_s2: 9.5,
+                start_ns: 1_234_567_890,
+            },
             Command::Stop,
             Command::QuickStop,
             Command::Enable,

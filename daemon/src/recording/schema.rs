@@ -146,7 +146,7 @@ pub(super) const SCHEMA_COMMAND: &str = r#"{
     "target_rad": {"type": ["number", "null"], "description": "move: target, rad"},
     "velocity_limit_rad_s": {"type": ["number", "null"], "description": "move: velocity limit, rad/s (0 or less = the axis default)"},
     "accel_limit_rad_s2": {"type": ["number", "null"], "description": "move: acceleration limit, rad/s^2 (0 or less = the axis default)"},
-    "start_ns": {"type": "integer", "minimum": 0, "description": "move_at (a coordinated move's share): the first deadline it runs at, daemon clock, ns; absent for other commands"},
+    "start_ns": {"type": ["integer", "null"], "minimum": 0, "description": "move_at (a coordinated move's share): the first deadline it runs at, daemon clock, ns; null for other commands (absent in recordings before it)"},
     "mode": {"type": ["string", "null"], "enum": ["single", "preload", "preload_bias", null], "description": "set_mode: the mode asked for"},
     "params": {"type": ["object", "null"], "description": "set_params: the control law's gains and limits (every field of ControlParams), in_position_rad, following_error_limit_rad, torque_difference_limit_nm"}
   },

@@ -70,6 +70,9 @@ fn robot_text(vcan0: &str) -> Result<String, String> {
     toml::to_string(&out).map_err(|e| e.to_string())
 }
 
+/// One interface's drained capture, or why there is none.
+type Captured = Result<Vec<WireFrame>, String>;
+
 struct Robot {
     dir: PathBuf,
     bin_dir: PathBuf,
@@ -200,7 +203,7 @@ impl Robot {
     }
 
     /// SIGTERM, then every process ended and both captures drained.
-    fn finish(&mut self) -> (Result<String, String>, Vec<Result<Vec<WireFrame>, String>>) {
+    fn finish(&mut self) -> (Result<String, String>, Vec<Captured>) {
         let stopped = match self.daemon.as_mut() {
             Some(d) => match d.try_wait() {
                 // It ended by itself: a bring-up that failed (judged as such).
