@@ -5,6 +5,8 @@
 //!     cargo bench -p tandem-daemon --bench bus_limit -- --seconds 30 --window-fraction 0.6
 //!     cargo bench -p tandem-daemon --bench bus_limit -- --no-heartbeats
 //!     cargo bench -p tandem-daemon --bench bus_limit -- --master-tx-order by-id
+//!     cargo bench -p tandem-daemon --bench bus_limit -- --group            # 1, 2, 4, 8 axes
+//!     cargo bench -p tandem-daemon --bench bus_limit -- --group --axes 1,2 --bit-rates 1000000
 //!
 //! Each run is the daemon's real `Runner` on the embedded emulator over a [`MemBus`] with its
 //! bit-rate model on, in stepped time shared by the runner, the bus and the emulator
@@ -23,15 +25,28 @@
 //! The theoretical limit is the daemon's own frame budget (`config::bits_per_cycle`, the one it
 //! refuses configurations with): SYNC, a TPDO and an RPDO per drive, the encoder TPDO and the
 //! daemon's heartbeat, all worst-case stuffed, back to back.
+//!
+//! With `--group`, the same for several axes of 2 drives on one bus, run as one cycle by one
+//! [`BusGroup`] (as tandemd's bus thread does): config/sim.toml's axis once per axis, node ids
+//! moved apart, each axis's plant emulated on the bus. The group's runners share one
+//! [`BusClock`] through the group's `SharedClock`; the group sends the one SYNC and the one
+//! daemon heartbeat per period. The theoretical limit is `config::bits_per_cycle_axes` over the
+//! bit rate, and each row says where the config's budget (`config::BUS_BUDGET`) puts the
+//! fastest period it accepts. An axis's emulated devices answer the SYNC when its runner polls
+//! the emulator, i.e. after the axes before it in the group took their TPDOs: the wire carries
+//! the same frames without a gap, axis by axis, where on hardware every device would queue its
+//! TPDO at the SYNC's end and the drives' TPDOs of all axes would go first (lower identifiers).
 
 use std::process::ExitCode;
 
-use tandem_daemon::config::{Config, EMBEDDED_SIM_TOML, bits_per_cycle};
+use tandem_daemon::config::{BUS_BUDGET, Config, EMBEDDED_SIM_TOML, bits_per_cycle, bits_per_cycle_axes};
 use tandem_daemon::cycle::clock::BusClock;
+use tandem_daemon::cycle::group::BusGroup;
 use tandem_daemon::embedded;
 use tandem_daemon::telemetry::{AxisState, FaultCode, StatusSnapshot};
 use tandem_drivers::bus::{Transmission, frame_duration_ns};
 use tandem_drivers::cia301::{self, CobKind};
+use tandem_drivers::units::NodeId;
 use tandem_drivers::{Frame, MemBus, TxOrder};
 
 /// A config for `n` drives at `period_us`, with the TPDO receive window closing `window_us`
@@ -193,6 +208,93 @@ fn run(n: usize, bit_rate: u32, period_us: u64, window_us: u64, a: &Args) -> Res
     Ok(out)
 }
 
+/// Axis `k` of a group: the 2-drive axis of [`config_text`] with its drives at nodes 2k+1 and
+/// 2k+2 and its encoder at 64+k (axis and plant alike).
+fn group_axis_text(k: usize, period_us: u64, window_us: u64, heartbeats: bool) -> String {
+    config_text(2, period_us, window_us, heartbeats)
+        .replace("name = \"joint1\"", &format!("name = \"axis{k}\""))
+        .replace("node_id = 10\n", &format!("node_id = {}\n", 64 + k))
+        .replace("node_id = 1\n", &format!("node_id = {}\n", 2 * k + 1))
+        .replace("node_id = 2\n", &format!("node_id = {}\n", 2 * k + 2))
+}
+
+/// [`run`] for `axes` axes of 2 drives in one [`BusGroup`] on the timed bus.
+fn run_group(axes: usize, bit_rate: u32, period_us: u64, window_us: u64, a: &Args) -> Result<Outcome, String> {
+    let mut cfgs = Vec::with_capacity(axes);
+    for k in 0..axes {
+        let text = group_axis_text(k, period_us, window_us, a.heartbeats);
+        cfgs.push(Config::from_toml(&format!("axis{k}.toml"), &text).map_err(|e| e.to_string())?);
+    }
+    let bus = MemBus::new().with_bit_rate(bit_rate).with_tx_order(a.master_tx_order).with_log();
+    let master = NodeId::new(cfgs[0].daemon.node_id).map_err(|e| format!("{e:?}"))?;
+    let mut g = BusGroup::new(bus.endpoint(), BusClock::new(&bus), axes, master, cfgs[0].daemon.heartbeat_ms);
+    let mut status = Vec::with_capacity(axes);
+    for cfg in &cfgs {
+        let (st_in, st_out) = triple_buffer::triple_buffer(&StatusSnapshot::default());
+        status.push(st_out);
+        g.add_axis(&cfg.axis_nodes(), |port, clock| {
+            Ok(embedded::group_runner(cfg, port, clock, &bus)?.with_status(st_in))
+        })
+        .map_err(|e| e.to_string())?;
+    }
+    if let Err((i, e)) = g.bring_up() {
+        g.shutdown();
+        return Err(format!("bring-up of axis {i} at {period_us} us: {e}"));
+    }
+    let _ = bus.take_transmissions();
+    let busy0 = bus.busy_ns();
+    let t0 = bus.now_ns();
+    let cycles = (a.seconds * 1e6 / period_us as f64).ceil() as u64;
+    let move_every = (1.5e6 / period_us as f64).ceil() as u64;
+    let mut out = Outcome::default();
+    g.run_cycle();
+    let totals = |g: &BusGroup<_, _, _>, status: &mut Vec<triple_buffer::Output<StatusSnapshot>>| {
+        let (mut missed, mut late) = (0, 0);
+        for s in status.iter_mut() {
+            let s = s.read();
+            missed += s.missed_frames_total;
+            late += s.late_frames_total;
+        }
+        let overruns: u64 = g.axes().iter().map(|r| r.timing().overruns).sum();
+        (missed, late, overruns)
+    };
+    let (missed0, late0, overruns0) = totals(&g, &mut status);
+    'cycles: for k in 0..cycles {
+        if k.is_multiple_of(move_every) {
+            if k > 0 && g.axes().iter().all(|r| r.in_position()) {
+                out.moves_in_position += 1;
+            }
+            let target_deg = if (k / move_every).is_multiple_of(2) { 30.0f64 } else { 40.0 };
+            for i in 0..axes {
+                g.axis_mut(i).set_target(target_deg.to_radians());
+            }
+            out.moves += 1;
+        }
+        g.run_cycle();
+        for r in g.axes() {
+            if r.axis_state() != AxisState::Enabled {
+                out.faulted = true;
+                break 'cycles;
+            }
+        }
+        out.cycles += 1;
+    }
+    let (missed, late, overruns) = totals(&g, &mut status);
+    out.missed_tpdos = missed - missed0;
+    out.late_taken = late - late0;
+    out.overruns = overruns - overruns0;
+    for (i, s) in status.iter_mut().enumerate() {
+        if let Some(f) = s.read().last_fault {
+            out.faulted = true;
+            out.fault.get_or_insert((i as u8, f.1));
+        }
+    }
+    let elapsed = bus.now_ns() - t0;
+    out.bus_load = (bus.busy_ns() - busy0) as f64 / elapsed.max(1) as f64;
+    analyse(&bus.take_transmissions(), window_us * 1000, &mut out);
+    Ok(out)
+}
+
 struct Args {
     seconds: f64,
     /// Receive window as a fraction of the period; by default the window closes just in time
@@ -202,10 +304,21 @@ struct Args {
     heartbeats: bool,
     /// How the daemon's own frames leave it: FIFO as on SocketCAN, or by identifier.
     master_tx_order: TxOrder,
+    /// Several axes in one group (`--group`): the axis counts to run.
+    group: Option<Vec<usize>>,
+    bit_rates: Vec<u32>,
 }
 
 fn args() -> Result<Args, String> {
-    let mut a = Args { seconds: 10.0, window_fraction: None, heartbeats: true, master_tx_order: TxOrder::Fifo };
+    let mut a = Args {
+        seconds: 10.0,
+        window_fraction: None,
+        heartbeats: true,
+        master_tx_order: TxOrder::Fifo,
+        group: None,
+        bit_rates: vec![1_000_000, 500_000],
+    };
+    let mut axes = vec![1usize, 2, 4, 8];
     let mut it = std::env::args().skip(1);
     while let Some(arg) = it.next() {
         let mut value = |name: &str| -> Result<f64, String> {
@@ -222,6 +335,23 @@ fn args() -> Result<Args, String> {
                 a.window_fraction = Some(f);
             }
             "--no-heartbeats" => a.heartbeats = false,
+            "--group" => a.group = Some(Vec::new()),
+            "--axes" => {
+                let v = it.next().ok_or("--axes needs a list, e.g. 1,2,4")?;
+                axes = v
+                    .split(',')
+                    .map(|x| x.trim().parse::<usize>().ok().filter(|&n| (1..=32).contains(&n)))
+                    .collect::<Option<Vec<_>>>()
+                    .ok_or(format!("--axes: a list of axis counts from 1 to 32, got {v}"))?;
+            }
+            "--bit-rates" => {
+                let v = it.next().ok_or("--bit-rates needs a list, e.g. 1000000,500000")?;
+                a.bit_rates = v
+                    .split(',')
+                    .map(|x| x.trim().parse::<u32>().ok().filter(|&r| r > 0))
+                    .collect::<Option<Vec<_>>>()
+                    .ok_or(format!("--bit-rates: a list of bit rates, got {v}"))?;
+            }
             "--master-tx-order" => {
                 a.master_tx_order = match it.next().as_deref() {
                     Some("fifo") => TxOrder::Fifo,
@@ -233,7 +363,7 @@ fn args() -> Result<Args, String> {
             "--bench" => {}
             "--help" | "-h" => {
                 return Err(
-                    "usage: bus_limit [--seconds S (plant time per run, default 10)] [--window-fraction F] [--no-heartbeats] [--master-tx-order fifo|by-id]".into()
+                    "usage: bus_limit [--seconds S (plant time per run, default 10)] [--window-fraction F] [--no-heartbeats] [--master-tx-order fifo|by-id] [--group [--axes 1,2,4,8]] [--bit-rates 1000000,500000]".into()
                 );
             }
             other => return Err(format!("unknown argument {other} (try --help)")),
@@ -241,6 +371,9 @@ fn args() -> Result<Args, String> {
     }
     if !a.seconds.is_finite() || a.seconds <= 0.0 {
         return Err(format!("--seconds must be positive, got {}", a.seconds));
+    }
+    if a.group.is_some() {
+        a.group = Some(axes);
     }
     Ok(a)
 }
@@ -273,12 +406,15 @@ fn main() -> ExitCode {
         "bus limit: {} s of plant time per run, receive window = {window}, heartbeats {hb}, the daemon sends {:?}",
         a.seconds, a.master_tx_order
     );
+    if let Some(axes) = &a.group {
+        return group_table(axes, &a);
+    }
     println!(
         "| bit rate | drives | budget bits/cycle | theoretical max | measured max (period) | ratio | SYNC + PDOs alone | last TPDO by | last RPDO by | longest SYNC wait | bus load | moves settled |"
     );
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     let mut failed = false;
-    for bit_rate in [1_000_000u32, 500_000] {
+    for &bit_rate in &a.bit_rates {
         for n in [2usize, 4] {
             let bits = bits_per_cycle(n);
             // The budget counts the daemon's heartbeat in every cycle; without it, the frames
@@ -327,6 +463,90 @@ fn main() -> ExitCode {
                 bit_rate / 1000,
                 100.0 * measured_hz / theory_hz,
                 1e6 / pdo_us,
+                best.tpdos_done_max_ns as f64 / 1e3,
+                best.rpdos_done_max_ns as f64 / 1e3,
+                best.sync_wait_max_ns as f64 / 1e3,
+                100.0 * best.bus_load,
+                best.moves_in_position,
+                best.moves - 1,
+            );
+            match at(lo) {
+                Ok(o) => println!(
+                    "|   at {lo} us it fails: | | | | | | runner: missed TPDOs {}, taken late {}; wire: late TPDOs {}, late RPDOs {}, overruns {}, fault {:?} | {:.0} us | {:.0} us | {:.0} us | | |",
+                    o.missed_tpdos,
+                    o.late_taken,
+                    o.late_tpdos,
+                    o.late_rpdos,
+                    o.overruns,
+                    o.fault,
+                    o.tpdos_done_max_ns as f64 / 1e3,
+                    o.rpdos_done_max_ns as f64 / 1e3,
+                    o.sync_wait_max_ns as f64 / 1e3,
+                ),
+                Err(e) => println!("|   at {lo} us it fails: {e} | | | | | | | | | | | |"),
+            }
+        }
+    }
+    if failed { ExitCode::FAILURE } else { ExitCode::SUCCESS }
+}
+
+/// The limit of a group of `axes` axes of 2 drives on one bus, for each count and bit rate.
+fn group_table(axes: &[usize], a: &Args) -> ExitCode {
+    println!(
+        "several axes of 2 drives in one group (one bus thread, one SYNC and one daemon heartbeat per period), budget {:.0} %",
+        BUS_BUDGET * 100.0
+    );
+    println!(
+        "| bit rate | axes × drives | budget bits/cycle | theoretical max | budget's max (× {BUS_BUDGET}) | measured max (period) | measured ÷ theoretical | last TPDO by | last RPDO by | longest SYNC wait | bus load | moves settled (all axes) |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    let mut failed = false;
+    for &bit_rate in &a.bit_rates {
+        for &n in axes {
+            let drives = 2 * n;
+            let bits = bits_per_cycle_axes(&vec![2; n]);
+            let theory_hz = f64::from(bit_rate) / f64::from(bits);
+            let theory_us = 1e6 / theory_hz;
+            let budget_us = theory_us / BUS_BUDGET;
+            let at = |p: u64| run_group(n, bit_rate, p, window_us(drives, bit_rate, p, a.window_fraction), a);
+            let passes = |p: u64| at(p).is_ok_and(|o| o.passed());
+            // Bracket: half the budget's period must fail, twice it must pass.
+            let (mut lo, mut hi) = ((theory_us * 0.5) as u64, (theory_us * 2.0).ceil() as u64);
+            if passes(lo) || !passes(hi) {
+                eprintln!(
+                    "bus_limit: {n} axes at {bit_rate} bit/s: no bracket: {:?} at {lo} us, {:?} at {hi} us",
+                    at(lo),
+                    at(hi)
+                );
+                failed = true;
+                continue;
+            }
+            while hi - lo > 1 {
+                let mid = (lo + hi) / 2;
+                if passes(mid) {
+                    hi = mid;
+                } else {
+                    lo = mid;
+                }
+            }
+            let above: Vec<u64> = (hi + 1..=hi + 10).filter(|&p| !passes(p)).collect();
+            if !above.is_empty() {
+                println!("note: {n} axes at {bit_rate} bit/s: periods above {hi} us that fail: {above:?}");
+            }
+            let best = match at(hi) {
+                Ok(o) => o,
+                Err(e) => {
+                    eprintln!("bus_limit: {e}");
+                    failed = true;
+                    continue;
+                }
+            };
+            let measured_hz = 1e6 / hi as f64;
+            println!(
+                "| {} kbit/s | {n} × 2 | {bits} | {theory_hz:.0} Hz ({theory_us:.0} us) | {:.0} Hz ({budget_us:.0} us) | {measured_hz:.0} Hz ({hi} us) | {:.1} % | {:.0} us | {:.0} us | {:.0} us | {:.1} % | {}/{} |",
+                bit_rate / 1000,
+                1e6 / budget_us,
+                100.0 * measured_hz / theory_hz,
                 best.tpdos_done_max_ns as f64 / 1e3,
                 best.rpdos_done_max_ns as f64 / 1e3,
                 best.sync_wait_max_ns as f64 / 1e3,
