@@ -79,9 +79,10 @@ fn config_text(n: usize, period_us: u64, window_us: u64, heartbeats: bool) -> St
         ));
     }
     let splice = |text: &str, from: &str, to: &str, with: &str| -> String {
-        match (text.find(from), text.find(to)) {
-            (Some(a), Some(b)) if a < b => format!("{}{}{}", &text[..a], with, &text[b..]),
-            _ => panic!("config/sim.toml has no {from} .. {to}"),
+        // The first `to` after `from`: a comment above may name `to` too.
+        match text.find(from).and_then(|a| text[a..].find(to).map(|b| (a, a + b))) {
+            Some((a, b)) => format!("{}{}{}", &text[..a], with, &text[b..]),
+            None => panic!("config/sim.toml has no {from} .. {to}"),
         }
     };
     let text = splice(&base, "[[axis.drives]]", "[control]", &axis);
@@ -295,6 +296,37 @@ fn run_group(axes: usize, bit_rate: u32, period_us: u64, window_us: u64, a: &Arg
     Ok(out)
 }
 
+/// A group of `axes` axes on the untimed in-memory bus in stepped time: the cycle each axis
+/// first left Enabled, if any, over the same moves as [`run_group`].
+fn untimed_group(axes: usize, period_us: u64, a: &Args) -> String {
+    let cfgs: Vec<Config> = (0..axes)
+        .map(|k| Config::from_toml("axis.toml", &group_axis_text(k, period_us, period_us / 2, a.heartbeats)))
+        .collect::<Result<_, _>>()
+        .unwrap_or_else(|e| panic!("{e}"));
+    let refs: Vec<&Config> = cfgs.iter().collect();
+    let (mut g, _bus) = embedded::group(&refs, tandem_daemon::cycle::clock::StepClock::new()).unwrap_or_else(|e| panic!("{e}"));
+    if let Err((i, e)) = g.bring_up() {
+        return format!("bring-up of axis {i}: {e}");
+    }
+    let cycles = (a.seconds * 1e6 / period_us as f64).ceil() as u64;
+    let move_every = (1.5e6 / period_us as f64).ceil() as u64;
+    for k in 0..cycles {
+        if k.is_multiple_of(move_every) {
+            let target_deg = if (k / move_every).is_multiple_of(2) { 30.0f64 } else { 40.0 };
+            for i in 0..axes {
+                g.axis_mut(i).set_target(target_deg.to_radians());
+            }
+        }
+        g.run_cycle();
+        for (i, r) in g.axes().iter().enumerate() {
+            if r.axis_state() != AxisState::Enabled {
+                return format!("axis {i} left Enabled at cycle {k}: {:?}", r.last_fault());
+            }
+        }
+    }
+    format!("{cycles} cycles, every axis enabled")
+}
+
 struct Args {
     seconds: f64,
     /// Receive window as a fraction of the period; by default the window closes just in time
@@ -307,6 +339,8 @@ struct Args {
     /// Several axes in one group (`--group`): the axis counts to run.
     group: Option<Vec<usize>>,
     bit_rates: Vec<u32>,
+    /// Run this one period and print what each load saw (`--probe US`).
+    probe: Option<u64>,
 }
 
 fn args() -> Result<Args, String> {
@@ -317,6 +351,7 @@ fn args() -> Result<Args, String> {
         master_tx_order: TxOrder::Fifo,
         group: None,
         bit_rates: vec![1_000_000, 500_000],
+        probe: None,
     };
     let mut axes = vec![1usize, 2, 4, 8];
     let mut it = std::env::args().skip(1);
@@ -336,6 +371,7 @@ fn args() -> Result<Args, String> {
             }
             "--no-heartbeats" => a.heartbeats = false,
             "--group" => a.group = Some(Vec::new()),
+            "--probe" => a.probe = Some(value("--probe")? as u64),
             "--axes" => {
                 let v = it.next().ok_or("--axes needs a list, e.g. 1,2,4")?;
                 axes = v
@@ -406,6 +442,26 @@ fn main() -> ExitCode {
         "bus limit: {} s of plant time per run, receive window = {window}, heartbeats {hb}, the daemon sends {:?}",
         a.seconds, a.master_tx_order
     );
+    if let Some(p) = a.probe {
+        for &bit_rate in &a.bit_rates {
+            match &a.group {
+                Some(axes) => {
+                    for &n in axes {
+                        let o = run_group(n, bit_rate, p, window_us(2 * n, bit_rate, p, a.window_fraction), &a);
+                        println!("probe: {n} axes of 2 drives in a group, {bit_rate} bit/s, {p} us: {o:?}");
+                        println!("probe:   the same on the untimed bus: {}", untimed_group(n, p, &a));
+                    }
+                }
+                None => {
+                    for n in [2usize, 4] {
+                        let o = run(n, bit_rate, p, window_us(n, bit_rate, p, a.window_fraction), &a);
+                        println!("probe: one runner of {n} drives, {bit_rate} bit/s, {p} us: {o:?}");
+                    }
+                }
+            }
+        }
+        return ExitCode::SUCCESS;
+    }
     if let Some(axes) = &a.group {
         return group_table(axes, &a);
     }
@@ -472,7 +528,7 @@ fn main() -> ExitCode {
             );
             match at(lo) {
                 Ok(o) => println!(
-                    "|   at {lo} us it fails: | | | | | | runner: missed TPDOs {}, taken late {}; wire: late TPDOs {}, late RPDOs {}, overruns {}, fault {:?} | {:.0} us | {:.0} us | {:.0} us | | |",
+                    "|   at {lo} us it fails: | | | | | | | runner: missed TPDOs {}, taken late {}; wire: late TPDOs {}, late RPDOs {}, overruns {}, fault {:?} | {:.0} us | {:.0} us | {:.0} us | | |",
                     o.missed_tpdos,
                     o.late_taken,
                     o.late_tpdos,
@@ -483,7 +539,7 @@ fn main() -> ExitCode {
                     o.rpdos_done_max_ns as f64 / 1e3,
                     o.sync_wait_max_ns as f64 / 1e3,
                 ),
-                Err(e) => println!("|   at {lo} us it fails: {e} | | | | | | | | | | | |"),
+                Err(e) => println!("|   at {lo} us it fails: {e} | | | | | | | | | | | | |"),
             }
         }
     }
@@ -497,9 +553,9 @@ fn group_table(axes: &[usize], a: &Args) -> ExitCode {
         BUS_BUDGET * 100.0
     );
     println!(
-        "| bit rate | axes × drives | budget bits/cycle | theoretical max | budget's max (× {BUS_BUDGET}) | measured max (period) | measured ÷ theoretical | last TPDO by | last RPDO by | longest SYNC wait | bus load | moves settled (all axes) |"
+        "| bit rate | axes × drives | budget bits/cycle | theoretical max | budget's max (× {BUS_BUDGET}) | at the budget's period | measured max (period) | measured ÷ theoretical | last TPDO by | last RPDO by | longest SYNC wait | bus load | moves settled (all axes) |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     let mut failed = false;
     for &bit_rate in &a.bit_rates {
         for &n in axes {
@@ -510,17 +566,21 @@ fn group_table(axes: &[usize], a: &Args) -> ExitCode {
             let budget_us = theory_us / BUS_BUDGET;
             let at = |p: u64| run_group(n, bit_rate, p, window_us(drives, bit_rate, p, a.window_fraction), a);
             let passes = |p: u64| at(p).is_ok_and(|o| o.passed());
-            // Bracket: half the budget's period must fail, twice it must pass.
-            let (mut lo, mut hi) = ((theory_us * 0.5) as u64, (theory_us * 2.0).ceil() as u64);
-            if passes(lo) || !passes(hi) {
+            // Bracket: half the budget's period must fail, and one of 1.25, 1.5, 1.75 or 2 times
+            // it pass (much slower than the 1 kHz it is tuned for, config/sim.toml's law is
+            // no longer stable: a failure there is the control's, not the bus's).
+            let mut lo = (theory_us * 0.5) as u64;
+            let hi = [1.25, 1.5, 1.75, 2.0].iter().map(|f| (theory_us * f).ceil() as u64).find(|&p| passes(p));
+            let Some(mut hi) = hi.filter(|_| !passes(lo)) else {
                 eprintln!(
-                    "bus_limit: {n} axes at {bit_rate} bit/s: no bracket: {:?} at {lo} us, {:?} at {hi} us",
+                    "bus_limit: {n} axes at {bit_rate} bit/s: no bracket: {:?} at {lo} us, {:?} at {} us",
                     at(lo),
-                    at(hi)
+                    at((theory_us * 2.0).ceil() as u64),
+                    (theory_us * 2.0).ceil() as u64
                 );
                 failed = true;
                 continue;
-            }
+            };
             while hi - lo > 1 {
                 let mid = (lo + hi) / 2;
                 if passes(mid) {
@@ -532,6 +592,21 @@ fn group_table(axes: &[usize], a: &Args) -> ExitCode {
             let above: Vec<u64> = (hi + 1..=hi + 10).filter(|&p| !passes(p)).collect();
             if !above.is_empty() {
                 println!("note: {n} axes at {bit_rate} bit/s: periods above {hi} us that fail: {above:?}");
+                for &p in &above {
+                    match at(p) {
+                        Ok(o) => println!(
+                            "note:   at {p} us: runner: missed TPDOs {}, taken late {}; wire: late TPDOs {}, late RPDOs {}; overruns {}; fault {:?}; longest SYNC wait {:.0} us",
+                            o.missed_tpdos,
+                            o.late_taken,
+                            o.late_tpdos,
+                            o.late_rpdos,
+                            o.overruns,
+                            o.fault,
+                            o.sync_wait_max_ns as f64 / 1e3
+                        ),
+                        Err(e) => println!("note:   at {p} us: {e}"),
+                    }
+                }
             }
             let best = match at(hi) {
                 Ok(o) => o,
@@ -542,8 +617,18 @@ fn group_table(axes: &[usize], a: &Args) -> ExitCode {
                 }
             };
             let measured_hz = 1e6 / hi as f64;
+            // The fastest period the config's budget accepts for this load.
+            let budget_p = budget_us.ceil() as u64;
+            let at_budget = match at(budget_p) {
+                Ok(o) if o.passed() => format!("passes ({budget_p} us)"),
+                Ok(o) => format!(
+                    "fails ({budget_p} us: missed {}, late TPDOs {}, late RPDOs {}, fault {:?})",
+                    o.missed_tpdos, o.late_tpdos, o.late_rpdos, o.fault
+                ),
+                Err(e) => format!("fails ({budget_p} us: {e})"),
+            };
             println!(
-                "| {} kbit/s | {n} × 2 | {bits} | {theory_hz:.0} Hz ({theory_us:.0} us) | {:.0} Hz ({budget_us:.0} us) | {measured_hz:.0} Hz ({hi} us) | {:.1} % | {:.0} us | {:.0} us | {:.0} us | {:.1} % | {}/{} |",
+                "| {} kbit/s | {n} × 2 | {bits} | {theory_hz:.0} Hz ({theory_us:.0} us) | {:.0} Hz ({budget_us:.0} us) | {at_budget} | {measured_hz:.0} Hz ({hi} us) | {:.1} % | {:.0} us | {:.0} us | {:.0} us | {:.1} % | {}/{} |",
                 bit_rate / 1000,
                 1e6 / budget_us,
                 100.0 * measured_hz / theory_hz,
@@ -556,7 +641,7 @@ fn group_table(axes: &[usize], a: &Args) -> ExitCode {
             );
             match at(lo) {
                 Ok(o) => println!(
-                    "|   at {lo} us it fails: | | | | | | runner: missed TPDOs {}, taken late {}; wire: late TPDOs {}, late RPDOs {}, overruns {}, fault {:?} | {:.0} us | {:.0} us | {:.0} us | | |",
+                    "|   at {lo} us it fails: | | | | | | | runner: missed TPDOs {}, taken late {}; wire: late TPDOs {}, late RPDOs {}, overruns {}, fault {:?} | {:.0} us | {:.0} us | {:.0} us | | |",
                     o.missed_tpdos,
                     o.late_taken,
                     o.late_tpdos,
@@ -567,7 +652,7 @@ fn group_table(axes: &[usize], a: &Args) -> ExitCode {
                     o.rpdos_done_max_ns as f64 / 1e3,
                     o.sync_wait_max_ns as f64 / 1e3,
                 ),
-                Err(e) => println!("|   at {lo} us it fails: {e} | | | | | | | | | | | |"),
+                Err(e) => println!("|   at {lo} us it fails: {e} | | | | | | | | | | | | |"),
             }
         }
     }

@@ -93,11 +93,30 @@ fn args() -> Result<Args, String> {
     Ok(Args { config: config.ok_or("--config ROBOT.toml is needed")?, seconds })
 }
 
-/// SCHED_FIFO at `priority` for the calling thread; false when refused (not root).
+/// SCHED_FIFO at `priority` for the calling thread, as tandemd sets it; false when refused.
 fn set_fifo(priority: u8) -> bool {
-    let param = libc::sched_param { sched_priority: i32::from(priority) };
-    // SAFETY: a valid sched_param for the calling thread (pid 0).
-    unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) == 0 }
+    use thread_priority::{
+        RealtimeThreadSchedulePolicy, ThreadPriority, ThreadPriorityValue, ThreadSchedulePolicy,
+        set_thread_priority_and_policy, thread_native_id,
+    };
+    ThreadPriorityValue::try_from(priority).is_ok_and(|v| {
+        set_thread_priority_and_policy(
+            thread_native_id(),
+            ThreadPriority::Crossplatform(v),
+            ThreadSchedulePolicy::Realtime(RealtimeThreadSchedulePolicy::Fifo),
+        )
+        .is_ok()
+    })
+}
+
+/// Touch `kib` KiB of stack, so the first periods take no page faults on it (as tandemd does).
+fn prefault_stack(kib: u32) {
+    let mut buf = [0u8; 256 * 1024];
+    let n = (kib as usize * 1024).min(buf.len());
+    for b in buf.iter_mut().take(n).step_by(4096) {
+        *b = 1;
+    }
+    std::hint::black_box(&buf);
 }
 
 fn bus_thread(
@@ -108,7 +127,12 @@ fn bus_thread(
     t0: u64,
     cycles: u64,
     priority: Option<u8>,
+    prefault_kib: u32,
 ) -> Result<BusReport, String> {
+    if priority.is_some() {
+        let _ = nix::sys::prctl::set_timerslack(1);
+    }
+    prefault_stack(prefault_kib);
     if let Some(p) = priority
         && !set_fifo(p)
     {
@@ -186,10 +210,11 @@ fn main() -> ExitCode {
         }
     };
     let priority = first.realtime.priority;
+    let prefault_kib = first.realtime.prefault_stack_kib;
     if first.realtime.lock_memory {
-        // SAFETY: mlockall has no memory-safety preconditions.
-        if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } != 0 {
-            eprintln!("bus_threads: mlockall refused");
+        use nix::sys::mman::{MlockAllFlags, mlockall};
+        if let Err(e) = mlockall(MlockAllFlags::MCL_CURRENT | MlockAllFlags::MCL_FUTURE) {
+            eprintln!("bus_threads: mlockall refused ({e})");
         }
     }
     // As tandemd does with a priority: no deep C-states, no timer slack.
@@ -199,10 +224,6 @@ fn main() -> ExitCode {
         f.write_all(&0i32.to_ne_bytes()).ok()?;
         Some(f)
     });
-    if priority.is_some() {
-        // SAFETY: PR_SET_TIMERSLACK takes a plain integer.
-        unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong) };
-    }
     let period_ns = daemon.period_ns;
     let cycles = (a.seconds * 1e9 / period_ns as f64) as u64;
     let t0 = monotonic_now_ns() + 200_000_000;
@@ -218,7 +239,7 @@ fn main() -> ExitCode {
         let t = std::thread::Builder::new()
             .name(format!("tandem-bus-{name}"))
             .stack_size(8 << 20)
-            .spawn(move || bus_thread(name, cfgs, master, heartbeat_ms, t0, cycles, priority));
+            .spawn(move || bus_thread(name, cfgs, master, heartbeat_ms, t0, cycles, priority, prefault_kib));
         match t {
             Ok(t) => threads.push(t),
             Err(e) => {
