@@ -112,9 +112,24 @@ struct Outcome {
     bus_load: f64,
     moves_in_position: u32,
     moves: u32,
+    /// Group runs: the first fault of the law's own (overspeed, following error; the other
+    /// axes' robot stop that follows it), with the cycle it came in. The frames go on as before
+    /// (the drives still answer every SYNC), so the wire is still judged.
+    control_fault: Option<(u8, FaultCode, u64)>,
 }
 
 impl Outcome {
+    /// The wire and the runners' frame counts only, for group runs: a fault of the law's own
+    /// (`control_fault`) does not fail the period, any other does.
+    fn passed_bus(&self) -> bool {
+        self.missed_tpdos == 0
+            && self.late_tpdos == 0
+            && self.late_rpdos == 0
+            && self.overruns == 0
+            && !self.faulted
+            && self.cycles > 0
+    }
+
     fn passed(&self) -> bool {
         self.missed_tpdos == 0
             && self.late_tpdos == 0
@@ -272,10 +287,20 @@ fn run_group(axes: usize, bit_rate: u32, period_us: u64, window_us: u64, a: &Arg
             out.moves += 1;
         }
         g.run_cycle();
-        for r in g.axes() {
+        for (i, r) in g.axes().iter().enumerate() {
             if r.axis_state() != AxisState::Enabled {
-                out.faulted = true;
-                break 'cycles;
+                match r.last_fault().map(|f| f.1) {
+                    Some(FaultCode::Overspeed | FaultCode::FollowingError | FaultCode::RobotStop) => {
+                        if out.control_fault.is_none() {
+                            out.control_fault = r.last_fault().map(|f| (i as u8, f.1, k));
+                        }
+                    }
+                    _ => {
+                        out.faulted = true;
+                        out.fault = r.last_fault();
+                        break 'cycles;
+                    }
+                }
             }
         }
         out.cycles += 1;
@@ -284,12 +309,7 @@ fn run_group(axes: usize, bit_rate: u32, period_us: u64, window_us: u64, a: &Arg
     out.missed_tpdos = missed - missed0;
     out.late_taken = late - late0;
     out.overruns = overruns - overruns0;
-    for (i, s) in status.iter_mut().enumerate() {
-        if let Some(f) = s.read().last_fault {
-            out.faulted = true;
-            out.fault.get_or_insert((i as u8, f.1));
-        }
-    }
+
     let elapsed = bus.now_ns() - t0;
     out.bus_load = (bus.busy_ns() - busy0) as f64 / elapsed.max(1) as f64;
     analyse(&bus.take_transmissions(), window_us * 1000, &mut out);
@@ -546,6 +566,14 @@ fn main() -> ExitCode {
     if failed { ExitCode::FAILURE } else { ExitCode::SUCCESS }
 }
 
+/// What the law did in a group run the wire passed: stayed enabled, or its first own fault.
+fn law(o: &Outcome) -> String {
+    match o.control_fault {
+        None => String::new(),
+        Some((axis, code, k)) => format!("; law: axis {axis} {code:?} at cycle {k}"),
+    }
+}
+
 /// The limit of a group of `axes` axes of 2 drives on one bus, for each count and bit rate.
 fn group_table(axes: &[usize], a: &Args) -> ExitCode {
     println!(
@@ -565,12 +593,12 @@ fn group_table(axes: &[usize], a: &Args) -> ExitCode {
             let theory_us = 1e6 / theory_hz;
             let budget_us = theory_us / BUS_BUDGET;
             let at = |p: u64| run_group(n, bit_rate, p, window_us(drives, bit_rate, p, a.window_fraction), a);
-            let passes = |p: u64| at(p).is_ok_and(|o| o.passed());
+            let passes = |p: u64| at(p).is_ok_and(|o| o.passed_bus());
             // Bracket: half the budget's period must fail, and one of 1.25, 1.5, 1.75 or 2 times
             // it pass (much slower than the 1 kHz it is tuned for, config/sim.toml's law is
             // no longer stable: a failure there is the control's, not the bus's).
             let mut lo = (theory_us * 0.5) as u64;
-            let hi = [1.25, 1.5, 1.75, 2.0].iter().map(|f| (theory_us * f).ceil() as u64).find(|&p| passes(p));
+            let hi = [1.25, 1.5, 2.0].iter().map(|f| (theory_us * f).ceil() as u64).find(|&p| passes(p));
             let Some(mut hi) = hi.filter(|_| !passes(lo)) else {
                 eprintln!(
                     "bus_limit: {n} axes at {bit_rate} bit/s: no bracket: {:?} at {lo} us, {:?} at {} us",
@@ -620,7 +648,7 @@ fn group_table(axes: &[usize], a: &Args) -> ExitCode {
             // The fastest period the config's budget accepts for this load.
             let budget_p = budget_us.ceil() as u64;
             let at_budget = match at(budget_p) {
-                Ok(o) if o.passed() => format!("passes ({budget_p} us)"),
+                Ok(o) if o.passed_bus() => format!("passes ({budget_p} us){}", law(&o)),
                 Ok(o) => format!(
                     "fails ({budget_p} us: missed {}, late TPDOs {}, late RPDOs {}, fault {:?})",
                     o.missed_tpdos, o.late_tpdos, o.late_rpdos, o.fault
@@ -628,9 +656,10 @@ fn group_table(axes: &[usize], a: &Args) -> ExitCode {
                 Err(e) => format!("fails ({budget_p} us: {e})"),
             };
             println!(
-                "| {} kbit/s | {n} × 2 | {bits} | {theory_hz:.0} Hz ({theory_us:.0} us) | {:.0} Hz ({budget_us:.0} us) | {at_budget} | {measured_hz:.0} Hz ({hi} us) | {:.1} % | {:.0} us | {:.0} us | {:.0} us | {:.1} % | {}/{} |",
+                "| {} kbit/s | {n} × 2 | {bits} | {theory_hz:.0} Hz ({theory_us:.0} us) | {:.0} Hz ({budget_us:.0} us) | {at_budget} | {measured_hz:.0} Hz ({hi} us){} | {:.1} % | {:.0} us | {:.0} us | {:.0} us | {:.1} % | {}/{} |",
                 bit_rate / 1000,
                 1e6 / budget_us,
+                law(&best),
                 100.0 * measured_hz / theory_hz,
                 best.tpdos_done_max_ns as f64 / 1e3,
                 best.rpdos_done_max_ns as f64 / 1e3,
