@@ -324,7 +324,8 @@ fn untimed_group(axes: usize, period_us: u64, a: &Args) -> String {
         .collect::<Result<_, _>>()
         .unwrap_or_else(|e| panic!("{e}"));
     let refs: Vec<&Config> = cfgs.iter().collect();
-    let (mut g, _bus) = embedded::group(&refs, tandem_daemon::cycle::clock::StepClock::new()).unwrap_or_else(|e| panic!("{e}"));
+    let (mut g, _bus) =
+        embedded::group(&refs, tandem_daemon::cycle::clock::StepClock::new()).unwrap_or_else(|e| panic!("{e}"));
     if let Err((i, e)) = g.bring_up() {
         return format!("bring-up of axis {i}: {e}");
     }
@@ -467,7 +468,7 @@ fn main() -> ExitCode {
             match &a.group {
                 Some(axes) => {
                     for &n in axes {
-                        let o = run_group(n, bit_rate, p, window_us(2 * n, bit_rate, p, a.window_fraction), &a);
+                        let o = run_group(n, bit_rate, p, window_us(2, bit_rate, p, a.window_fraction), &a);
                         println!("probe: {n} axes of 2 drives in a group, {bit_rate} bit/s, {p} us: {o:?}");
                         println!("probe:   the same on the untimed bus: {}", untimed_group(n, p, &a));
                     }
@@ -587,12 +588,14 @@ fn group_table(axes: &[usize], a: &Args) -> ExitCode {
     let mut failed = false;
     for &bit_rate in &a.bit_rates {
         for &n in axes {
-            let drives = 2 * n;
             let bits = bits_per_cycle_axes(&vec![2; n]);
             let theory_hz = f64::from(bit_rate) / f64::from(bits);
             let theory_us = 1e6 / theory_hz;
             let budget_us = theory_us / BUS_BUDGET;
-            let at = |p: u64| run_group(n, bit_rate, p, window_us(drives, bit_rate, p, a.window_fraction), a);
+            // The runners take their TPDOs axis by axis and each sends its RPDOs at once, so
+            // only the last axis's RPDOs come after the last TPDO: the window closes in time for
+            // those (2 drives), unless `--window-fraction` says otherwise.
+            let at = |p: u64| run_group(n, bit_rate, p, window_us(2, bit_rate, p, a.window_fraction), a);
             let passes = |p: u64| at(p).is_ok_and(|o| o.passed_bus());
             // Bracket: half the budget's period must fail, and one of 1.25, 1.5, 1.75 or 2 times
             // it pass (much slower than the 1 kHz it is tuned for, config/sim.toml's law is

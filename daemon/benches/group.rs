@@ -102,7 +102,8 @@ fn alone(spent_ns: &Rc<Cell<u64>>) -> Result<Runner<MemEndpoint, StepClock, Time
     let cfg = axis_config(0);
     let plant = embedded::plant_for(&cfg).map_err(|e| e.0)?;
     let bus = MemBus::new();
-    let sim = TimedSim { sim: embedded::sim_on(&plant, &bus).map_err(|e| e.to_string())?, spent_ns: Rc::clone(spent_ns) };
+    let sim =
+        TimedSim { sim: embedded::sim_on(&plant, &bus).map_err(|e| e.to_string())?, spent_ns: Rc::clone(spent_ns) };
     let mut r = Runner::new(&cfg, bus.endpoint(), StepClock::new(), sim).map_err(|e| e.to_string())?;
     r.bring_up().map_err(|e| e.to_string())?;
     Ok(r)
@@ -181,7 +182,9 @@ fn args() -> Result<(usize, u64), String> {
             "--rounds" => rounds = it.next().and_then(|v| v.parse().ok()).ok_or("--rounds needs a number")?,
             "--batch" => batch = it.next().and_then(|v| v.parse().ok()).ok_or("--batch needs a number")?,
             "--bench" => {}
-            "--help" | "-h" => return Err("usage: group [--rounds R (default 40)] [--batch PERIODS (default 1000)]".into()),
+            "--help" | "-h" => {
+                return Err("usage: group [--rounds R (default 40)] [--batch PERIODS (default 1000)]".into());
+            }
             other => return Err(format!("unknown argument {other} (try --help)")),
         }
     }
@@ -202,7 +205,9 @@ fn main() -> ExitCode {
     let mut cases = Vec::new();
     let spent = Rc::new(Cell::new(0));
     match alone(&spent) {
-        Ok(r) => cases.push(Case::new("1 axis, its Runner alone (no group)".into(), 1, Load::Alone(Box::new(r)), spent)),
+        Ok(r) => {
+            cases.push(Case::new("1 axis, its Runner alone (no group)".into(), 1, Load::Alone(Box::new(r)), spent))
+        }
         Err(e) => {
             eprintln!("group: one runner: {e}");
             return ExitCode::FAILURE;
@@ -236,10 +241,15 @@ fn main() -> ExitCode {
             return ExitCode::FAILURE;
         }
     }
-    println!("group: {rounds} rounds of {batch} periods of each load, interleaved; medians over the rounds, per period");
-    println!("| load | drives | whole period | emulator | daemon (whole - emulator) | daemon per axis | daemon ÷ 1-axis group's | per axis ÷ 1-axis group's |");
+    println!(
+        "group: {rounds} rounds of {batch} periods of each load, interleaved; medians over the rounds, per period"
+    );
+    println!(
+        "| load | drives | whole period | emulator | daemon (whole - emulator) | daemon per axis | daemon ÷ 1-axis group's | per axis ÷ 1-axis group's |"
+    );
     println!("|---|---|---|---|---|---|---|---|");
-    let one = cases.iter().find(|c| c.axes == 1 && matches!(c.load, Load::Group(_))).map_or(f64::NAN, |c| median(&c.daemon));
+    let one =
+        cases.iter().find(|c| c.axes == 1 && matches!(c.load, Load::Group(_))).map_or(f64::NAN, |c| median(&c.daemon));
     for c in &cases {
         let (w, e, d) = (median(&c.whole), median(&c.emulator), median(&c.daemon));
         let per_axis = d / c.axes as f64;
