@@ -31,7 +31,7 @@ use tandem_daemon::cycle::{CoSim, Runner};
 use tandem_daemon::embedded::{self, EmbeddedSim};
 use tandem_daemon::telemetry::AxisState;
 use tandem_drivers::units::NodeId;
-use tandem_drivers::{MemBus, MemEndpoint};
+use tandem_drivers::{BusError, CanBus, Frame, MemBus, MemEndpoint, Received};
 
 /// The embedded emulator, with the time spent in its `poll` added to a shared counter.
 struct TimedSim {
@@ -44,6 +44,33 @@ impl CoSim for TimedSim {
         let t = Instant::now();
         self.sim.poll(now_ns);
         self.spent_ns.set(self.spent_ns.get() + t.elapsed().as_nanos() as u64);
+    }
+}
+
+/// The group's end of the in-memory bus, counting its calls (each takes the hub's lock; a send
+/// copies the frame into every other endpoint's queue): what a SocketCAN bus would make system
+/// calls. Counted, not timed: two `Instant::now()` per call would cost as much as the call.
+struct TimedBus {
+    bus: MemEndpoint,
+    calls: Rc<Cell<u64>>,
+}
+
+impl TimedBus {
+    fn time<T>(&mut self, f: impl FnOnce(&mut MemEndpoint) -> T) -> T {
+        self.calls.set(self.calls.get() + 1);
+        f(&mut self.bus)
+    }
+}
+
+impl CanBus for TimedBus {
+    fn send(&mut self, frame: &Frame) -> Result<(), BusError> {
+        self.time(|b| b.send(frame))
+    }
+    fn recv(&mut self, deadline_ns: u64) -> Result<Option<Received>, BusError> {
+        self.time(|b| b.recv(deadline_ns))
+    }
+    fn rx_dropped(&self) -> u64 {
+        self.bus.rx_dropped()
     }
 }
 
@@ -60,36 +87,50 @@ fn axis_config(k: u8) -> Config {
     }
 }
 
-type Group = BusGroup<MemEndpoint, StepClock, TimedSim>;
+type Group = BusGroup<TimedBus, StepClock, TimedSim>;
 
 /// One load of the bench: `n` axes in one group, or one runner on its own.
 enum Load {
     Group(Box<Group>),
-    Alone(Box<Runner<MemEndpoint, StepClock, TimedSim>>),
+    Alone(Box<Runner<TimedBus, StepClock, TimedSim>>),
+}
+
+/// Where a load's time is counted.
+#[derive(Clone, Default)]
+struct Meters {
+    emulator_ns: Rc<Cell<u64>>,
+    bus_calls: Rc<Cell<u64>>,
+}
+
+impl Meters {
+    fn bus(&self, bus: &MemBus) -> TimedBus {
+        TimedBus { bus: bus.endpoint(), calls: Rc::clone(&self.bus_calls) }
+    }
 }
 
 struct Case {
     name: String,
     axes: usize,
     load: Load,
-    spent_ns: Rc<Cell<u64>>,
+    meters: Meters,
     /// Periods run so far, for the moves.
     k: u64,
-    /// Per-period cost of each batch, ns: whole, emulator, daemon.
+    /// Per-period cost of each batch, ns: whole, emulator, daemon (the rest).
     whole: Vec<f64>,
     emulator: Vec<f64>,
     daemon: Vec<f64>,
+    bus_calls: f64,
 }
 
-fn group_of(n: usize, spent_ns: &Rc<Cell<u64>>) -> Result<Group, String> {
+fn group_of(n: usize, m: &Meters) -> Result<Group, String> {
     let cfgs: Vec<Config> = (0..n as u8).map(axis_config).collect();
     let master = NodeId::new(cfgs[0].daemon.node_id).map_err(|e| format!("{e:?}"))?;
     let bus = MemBus::new();
-    let mut g = BusGroup::new(bus.endpoint(), StepClock::new(), n, master, cfgs[0].daemon.heartbeat_ms);
+    let mut g = BusGroup::new(m.bus(&bus), StepClock::new(), n, master, cfgs[0].daemon.heartbeat_ms);
     for cfg in &cfgs {
         g.add_axis(&cfg.axis_nodes(), |port, clock| {
             let plant = embedded::plant_for(cfg).map_err(|e| tandem_daemon::cycle::RunError::Plant(e.0))?;
-            let sim = TimedSim { sim: embedded::sim_on(&plant, &bus)?, spent_ns: Rc::clone(spent_ns) };
+            let sim = TimedSim { sim: embedded::sim_on(&plant, &bus)?, spent_ns: Rc::clone(&m.emulator_ns) };
             Runner::new(cfg, port, clock, sim)
         })
         .map_err(|e| e.to_string())?;
@@ -98,20 +139,32 @@ fn group_of(n: usize, spent_ns: &Rc<Cell<u64>>) -> Result<Group, String> {
     Ok(g)
 }
 
-fn alone(spent_ns: &Rc<Cell<u64>>) -> Result<Runner<MemEndpoint, StepClock, TimedSim>, String> {
+fn alone(m: &Meters) -> Result<Runner<TimedBus, StepClock, TimedSim>, String> {
     let cfg = axis_config(0);
     let plant = embedded::plant_for(&cfg).map_err(|e| e.0)?;
     let bus = MemBus::new();
-    let sim =
-        TimedSim { sim: embedded::sim_on(&plant, &bus).map_err(|e| e.to_string())?, spent_ns: Rc::clone(spent_ns) };
-    let mut r = Runner::new(&cfg, bus.endpoint(), StepClock::new(), sim).map_err(|e| e.to_string())?;
+    let sim = TimedSim {
+        sim: embedded::sim_on(&plant, &bus).map_err(|e| e.to_string())?,
+        spent_ns: Rc::clone(&m.emulator_ns),
+    };
+    let mut r = Runner::new(&cfg, m.bus(&bus), StepClock::new(), sim).map_err(|e| e.to_string())?;
     r.bring_up().map_err(|e| e.to_string())?;
     Ok(r)
 }
 
 impl Case {
-    fn new(name: String, axes: usize, load: Load, spent_ns: Rc<Cell<u64>>) -> Self {
-        Self { name, axes, load, spent_ns, k: 0, whole: Vec::new(), emulator: Vec::new(), daemon: Vec::new() }
+    fn new(name: String, axes: usize, load: Load, meters: Meters) -> Self {
+        Self {
+            name,
+            axes,
+            load,
+            meters,
+            k: 0,
+            whole: Vec::new(),
+            emulator: Vec::new(),
+            daemon: Vec::new(),
+            bus_calls: 0.0,
+        }
     }
 
     /// A move every 3000 periods, on every axis.
@@ -142,7 +195,8 @@ impl Case {
     fn batch(&mut self, periods: u64) {
         // Moves are set outside the timed part (a command from the API does the same work).
         let mut spent_moves = 0u64;
-        let spent0 = self.spent_ns.get();
+        let m = self.meters.clone();
+        let (emu0, calls0) = (m.emulator_ns.get(), m.bus_calls.get());
         let t0 = Instant::now();
         for _ in 0..periods {
             if self.k.is_multiple_of(3000) {
@@ -154,7 +208,8 @@ impl Case {
             self.k += 1;
         }
         let whole = (t0.elapsed().as_nanos() as u64).saturating_sub(spent_moves) as f64 / periods as f64;
-        let emu = (self.spent_ns.get() - spent0) as f64 / periods as f64;
+        let emu = (m.emulator_ns.get() - emu0) as f64 / periods as f64;
+        self.bus_calls = (m.bus_calls.get() - calls0) as f64 / periods as f64;
         self.whole.push(whole);
         self.emulator.push(emu);
         self.daemon.push(whole - emu);
@@ -194,6 +249,16 @@ fn args() -> Result<(usize, u64), String> {
     Ok((rounds, batch))
 }
 
+/// What one `Instant::now()` costs here, ns (each timed call takes two).
+fn instant_cost_ns() -> f64 {
+    let n = 1_000_000u32;
+    let t = Instant::now();
+    for _ in 0..n {
+        std::hint::black_box(Instant::now());
+    }
+    t.elapsed().as_nanos() as f64 / f64::from(n)
+}
+
 fn main() -> ExitCode {
     let (rounds, batch) = match args() {
         Ok(a) => a,
@@ -203,20 +268,18 @@ fn main() -> ExitCode {
         }
     };
     let mut cases = Vec::new();
-    let spent = Rc::new(Cell::new(0));
-    match alone(&spent) {
-        Ok(r) => {
-            cases.push(Case::new("1 axis, its Runner alone (no group)".into(), 1, Load::Alone(Box::new(r)), spent))
-        }
+    let m = Meters::default();
+    match alone(&m) {
+        Ok(r) => cases.push(Case::new("1 axis, its Runner alone (no group)".into(), 1, Load::Alone(Box::new(r)), m)),
         Err(e) => {
             eprintln!("group: one runner: {e}");
             return ExitCode::FAILURE;
         }
     }
     for n in [1usize, 4, 8] {
-        let spent = Rc::new(Cell::new(0));
-        match group_of(n, &spent) {
-            Ok(g) => cases.push(Case::new(format!("{n} axes in one group"), n, Load::Group(Box::new(g)), spent)),
+        let m = Meters::default();
+        match group_of(n, &m) {
+            Ok(g) => cases.push(Case::new(format!("{n} axes in one group"), n, Load::Group(Box::new(g)), m)),
             Err(e) => {
                 eprintln!("group: {n} axes: {e}");
                 return ExitCode::FAILURE;
@@ -242,27 +305,29 @@ fn main() -> ExitCode {
         }
     }
     println!(
-        "group: {rounds} rounds of {batch} periods of each load, interleaved; medians over the rounds, per period"
+        "group: {rounds} rounds of {batch} periods of each load, interleaved; medians over the rounds, per period; one Instant::now() costs {:.0} ns",
+        instant_cost_ns()
     );
     println!(
-        "| load | drives | whole period | emulator | daemon (whole - emulator) | daemon per axis | daemon ÷ 1-axis group's | per axis ÷ 1-axis group's |"
+        "| load | drives | whole period | emulator | daemon (whole - emulator) | daemon per axis | daemon ÷ 1-axis group's | per axis ÷ 1-axis group's | daemon's bus calls per period |"
     );
-    println!("|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|");
     let one =
         cases.iter().find(|c| c.axes == 1 && matches!(c.load, Load::Group(_))).map_or(f64::NAN, |c| median(&c.daemon));
     for c in &cases {
         let (w, e, d) = (median(&c.whole), median(&c.emulator), median(&c.daemon));
-        let per_axis = d / c.axes as f64;
+        let n = c.axes as f64;
         println!(
-            "| {} | {} | {:.2} µs | {:.2} µs | **{:.2} µs** | {:.2} µs | {:.2} | {:.2} |",
+            "| {} | {} | {:.2} µs | {:.2} µs | **{:.2} µs** | {:.2} µs | {:.2} | {:.2} | {:.0} |",
             c.name,
             2 * c.axes,
             w / 1e3,
             e / 1e3,
             d / 1e3,
-            per_axis / 1e3,
+            d / n / 1e3,
             d / one,
-            per_axis / one
+            d / n / one,
+            c.bus_calls
         );
     }
     ExitCode::SUCCESS
