@@ -58,11 +58,16 @@ for i in $(seq "$pairs"); do
     cyclictest -m -p 80 -i 1000 -D "$((secs + 2))" -q -h 10000 > "$work/cyc.txt" &
     cpid=$!
     if [ "$prog" = tandemd ]; then
-      ./target/release/tandemd --config "$work/robot.toml" --report-timing --run-for "$secs" > "$work/out.txt" 2>/dev/null
+      ./target/release/tandemd --config "$work/robot.toml" --report-timing --run-for "$secs" > "$work/out.txt" 2> "$work/err.txt" || true
     else
-      "$bench" --config "$work/robot.toml" --seconds "$secs" > "$work/out.txt"
+      "$bench" --config "$work/robot.toml" --seconds "$secs" > "$work/out.txt" 2> "$work/err.txt" || true
     fi
     wait "$cpid"
+    if ! grep -q '^timing: bus sim0:' "$work/out.txt" || ! grep -q '^timing: bus sim1:' "$work/out.txt"; then
+      echo "$prog run $i: no timing printed; its last lines:"
+      tail -n 5 "$work/err.txt" | sed 's/^/    /'
+      continue
+    fi
     read -r c50 c99 cmax < <(cyclic_stats < "$work/cyc.txt")
     read -r a50 a99 amax < <(bus_stats "$work/out.txt" sim0)
     read -r b50 b99 bmax < <(bus_stats "$work/out.txt" sim1)
