@@ -119,16 +119,20 @@ fn prefault_stack(kib: u32) {
     std::hint::black_box(&buf);
 }
 
-fn bus_thread(
-    name: String,
-    cfgs: Vec<Config>,
+/// What every bus thread is told alike.
+#[derive(Clone, Copy)]
+struct Plan {
     master: NodeId,
     heartbeat_ms: u16,
+    /// The instant every bus brings its axes up from, CLOCK_MONOTONIC ns.
     t0: u64,
     cycles: u64,
     priority: Option<u8>,
     prefault_kib: u32,
-) -> Result<BusReport, String> {
+}
+
+fn bus_thread(name: String, cfgs: Vec<Config>, plan: Plan) -> Result<BusReport, String> {
+    let Plan { master, heartbeat_ms, t0, cycles, priority, prefault_kib } = plan;
     if priority.is_some() {
         let _ = nix::sys::prctl::set_timerslack(1);
     }
@@ -227,6 +231,7 @@ fn main() -> ExitCode {
     let period_ns = daemon.period_ns;
     let cycles = (a.seconds * 1e9 / period_ns as f64) as u64;
     let t0 = monotonic_now_ns() + 200_000_000;
+    let plan = Plan { master, heartbeat_ms: daemon.heartbeat_ms, t0, cycles, priority, prefault_kib };
     let mut threads = Vec::new();
     for (b, bus) in robot.buses.iter().enumerate() {
         if !matches!(bus.kind, BusKind::Embedded { .. }) {
@@ -235,11 +240,10 @@ fn main() -> ExitCode {
         }
         let cfgs: Vec<Config> = robot.axes_on(b).map(|i| robot.axes[i].config.clone()).collect();
         let name = bus.name.clone();
-        let heartbeat_ms = daemon.heartbeat_ms;
         let t = std::thread::Builder::new()
             .name(format!("tandem-bus-{name}"))
             .stack_size(8 << 20)
-            .spawn(move || bus_thread(name, cfgs, master, heartbeat_ms, t0, cycles, priority, prefault_kib));
+            .spawn(move || bus_thread(name, cfgs, plan));
         match t {
             Ok(t) => threads.push(t),
             Err(e) => {
