@@ -90,7 +90,7 @@ fn config_text(n: usize, period_us: u64, window_us: u64, heartbeats: bool) -> St
 }
 
 /// What one run at one period saw.
-#[derive(Debug, Default, Clone, Copy)]
+#[derive(Debug, Default, Clone)]
 struct Outcome {
     cycles: u64,
     /// TPDOs the runner counted as missing.
@@ -116,6 +116,9 @@ struct Outcome {
     /// axes' robot stop that follows it), with the cycle it came in. The frames go on as before
     /// (the drives still answer every SYNC), so the wire is still judged.
     control_fault: Option<(u8, FaultCode, u64)>,
+    /// Group runs: each axis's cycles run when the group's bring-up ended (an axis through it
+    /// early runs its ordinary cycle, holding, while the others finish).
+    enabled_cycles: Vec<u64>,
 }
 
 impl Outcome {
@@ -262,7 +265,7 @@ fn run_group(axes: usize, bit_rate: u32, period_us: u64, window_us: u64, a: &Arg
     let t0 = bus.now_ns();
     let cycles = (a.seconds * 1e6 / period_us as f64).ceil() as u64;
     let move_every = (1.5e6 / period_us as f64).ceil() as u64;
-    let mut out = Outcome::default();
+    let mut out = Outcome { enabled_cycles: g.axes().iter().map(|r| r.cycle()).collect(), ..Outcome::default() };
     g.run_cycle();
     let totals = |g: &BusGroup<_, _, _>, status: &mut Vec<triple_buffer::Output<StatusSnapshot>>| {
         let (mut missed, mut late) = (0, 0);
