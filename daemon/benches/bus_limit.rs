@@ -473,6 +473,9 @@ fn main() -> ExitCode {
                     for &n in axes {
                         let o = run_group(n, bit_rate, p, window_us(2, bit_rate, p, a.window_fraction), &a);
                         println!("probe: {n} axes of 2 drives in a group, {bit_rate} bit/s, {p} us: {o:?}");
+                        if let Ok(o) = &o {
+                            println!("probe:   each axis's cycles at the end of the bring-up: {:?}", o.enabled_cycles);
+                        }
                         println!("probe:   the same on the untimed bus: {}", untimed_group(n, p, &a));
                     }
                 }
