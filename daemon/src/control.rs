@@ -75,7 +75,7 @@ pub struct ControlParams {
     pub position_min_rad: f64,
     pub position_max_rad: f64,
     /// What the law knows of the plant beyond the paper (feed-forwards, the integral's band);
-    /// all zero is the law without them. Used in `preload` and `preload_bias`, never in `single`.
+    /// all zero is the law without them. Used in `preload` and `preload_bias`; `single` uses only its own gains.
     pub assist: Assist,
 }
 
@@ -116,6 +116,12 @@ pub struct Assist {
     /// the axis torque toward the target at this rate, so a small error breaks away in a time
     /// of its own instead of one inversely proportional to it.
     pub breakaway_ramp_nm_per_s: f64,
+    /// `single`'s own P and D (0: `kp_nm_per_rad` and `kd_nms_per_rad`, the paper's baseline).
+    /// In `single` one drive carries the whole axis; where the shared gains, tuned on a share
+    /// of the inertia, cannot make it follow the profile, the tuning gives it stiffer ones
+    /// (`tuning::follow`). The only parts of [`Assist`] `single` uses.
+    pub single_kp_nm_per_rad: f64,
+    pub single_kd_nms_per_rad: f64,
 }
 
 impl Assist {
@@ -532,7 +538,14 @@ impl Controller {
                 }
                 let e = s - inputs.actuator_rad[k];
                 let lim = p.torque_limit_nm[k];
-                let unsat = p.kp_nm_per_rad * e + p.kd_nms_per_rad * (v_ref - self.velocity_rad_s[k]);
+                let kp =
+                    if p.assist.single_kp_nm_per_rad > 0.0 { p.assist.single_kp_nm_per_rad } else { p.kp_nm_per_rad };
+                let kd = if p.assist.single_kd_nms_per_rad > 0.0 {
+                    p.assist.single_kd_nms_per_rad
+                } else {
+                    p.kd_nms_per_rad
+                };
+                let unsat = kp * e + kd * (v_ref - self.velocity_rad_s[k]);
                 // Integrate only while the result is not saturated (anti-windup).
                 let candidate = self.single_integral + p.ki_single_nm_per_rad_s * e * dt;
                 if (unsat + candidate).abs() < lim {

@@ -5,5 +5,6 @@
 //! uncertainty. It depends on nothing else in the crate, so the job, the file and the law's
 //! tuning can all use it.
 
+pub mod follow;
 pub mod gains;
 pub mod model;

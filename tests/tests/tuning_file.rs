@@ -22,6 +22,7 @@ fn tuning(eps_deg: &[f64], control: &[(&str, f64)]) -> TuningRecord {
         eps_deg: eps_deg.to_vec(),
         notes: vec!["a note".into()],
         control: control.iter().map(|(k, v)| (k.to_string(), *v)).collect::<BTreeMap<_, _>>(),
+        axis: BTreeMap::new(),
         model,
     }
 }

@@ -53,7 +53,9 @@ impl Law {
 }
 
 /// The `[control]` keys of the model-based parts of the law (`control::Assist`); 0 is off.
-pub const ASSIST_KEYS: [&str; 8] = [
+pub const ASSIST_KEYS: [&str; 10] = [
+    "single_kp_nm_per_rad",
+    "single_kd_nms_per_rad",
     "breakaway_give_back",
     "breakaway_ramp_nm_per_s",
     "friction_ff_pos_nm",

@@ -147,6 +147,10 @@ pub struct TuningRecord {
     pub notes: Vec<String>,
     /// `[control]` keys and values (the config's units) that replace the config's.
     pub control: BTreeMap<String, f64>,
+    /// `[axis]` keys (the motion-profile limits one drive can follow), the same way; absent
+    /// when the config's are kept.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub axis: BTreeMap<String, f64>,
     /// The identified plant.
     pub model: crate::tuning::model::PlantModel,
 }
@@ -602,6 +606,9 @@ fn check_tuning(t: &TuningRecord, n_drives: usize) -> Result<(), String> {
     if let Some((k, v)) = t.control.iter().find(|(_, v)| !v.is_finite()) {
         return Err(format!("tuning.control.{k} = {v} is not a finite number"));
     }
+    if let Some((k, v)) = t.axis.iter().find(|(k, v)| !v.is_finite() || k.as_str() != "accel_limit_deg_s2") {
+        return Err(format!("tuning.axis.{k} = {v}: only a finite accel_limit_deg_s2 is tuned"));
+    }
     Ok(())
 }
 
@@ -611,8 +618,12 @@ fn check_tuning(t: &TuningRecord, n_drives: usize) -> Result<(), String> {
 /// made with it carries the gains that ran.
 pub fn apply_tuning(cfg: &Config, t: &TuningRecord) -> Result<Config, String> {
     check_tuning(t, cfg.axis.drives.len())?;
-    let tuned =
-        crate::tuning::gains::Tuned { control: t.control.clone(), eps_deg: t.eps_deg.clone(), notes: Vec::new() };
+    let tuned = crate::tuning::gains::Tuned {
+        control: t.control.clone(),
+        axis: t.axis.clone(),
+        eps_deg: t.eps_deg.clone(),
+        notes: Vec::new(),
+    };
     crate::tuning::gains::apply(cfg, &tuned).map_err(|e| format!("the tuning does not fit the config: {e}"))
 }
 

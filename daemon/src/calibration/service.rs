@@ -756,6 +756,7 @@ impl Service {
             eps_deg: tuned.eps_deg,
             notes: tuned.notes,
             control: tuned.control,
+            axis: tuned.axis,
             model,
         };
         let tuned_cfg = match apply_tuning(&self.cfg, &record) {

@@ -67,6 +67,7 @@ pub fn tune_on_emulator(cfg: &Config, seed: u64, _cancel: &AtomicBool) -> Result
         eps_deg: tuned.eps_deg,
         notes: tuned.notes,
         control: tuned.control,
+        axis: tuned.axis,
         model,
     })
 }

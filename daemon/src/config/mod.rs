@@ -587,6 +587,8 @@ impl Config {
                     / f64::from(axis.output_encoder.counts_per_rev),
                 breakaway_give_back: fraction("control.breakaway_give_back", c.breakaway_give_back)?,
                 breakaway_ramp_nm_per_s: non_negative("control.breakaway_ramp_nm_per_s", c.breakaway_ramp_nm_per_s)?,
+                single_kp_nm_per_rad: non_negative("control.single_kp_nm_per_rad", c.single_kp_nm_per_rad)?,
+                single_kd_nms_per_rad: non_negative("control.single_kd_nms_per_rad", c.single_kd_nms_per_rad)?,
             },
         };
         let s = &raw.supervision;

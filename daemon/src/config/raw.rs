@@ -213,6 +213,10 @@ pub(super) struct RawControl {
     pub(super) breakaway_give_back: f64,
     #[serde(default)]
     pub(super) breakaway_ramp_nm_per_s: f64,
+    #[serde(default)]
+    pub(super) single_kp_nm_per_rad: f64,
+    #[serde(default)]
+    pub(super) single_kd_nms_per_rad: f64,
 }
 
 #[derive(Debug, Deserialize)]

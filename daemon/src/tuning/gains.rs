@@ -38,6 +38,9 @@ use crate::config::Config;
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Tuned {
     pub control: BTreeMap<String, f64>,
+    /// `[axis]` keys: the motion-profile limits (`accel_limit_deg_s2`) where the config's are
+    /// more than one drive can follow (see [`super::follow`]); empty when they are kept.
+    pub axis: BTreeMap<String, f64>,
     pub eps_deg: Vec<f64>,
     pub notes: Vec<String>,
 }
@@ -212,12 +215,71 @@ pub fn tune(model: &PlantModel, cfg: &Config) -> Tuned {
     set("breakaway_give_back", if fs_axis > 0.0 { (excess / fs_axis).clamp(0.0, MAX_GIVE_BACK) } else { 0.0 });
     set("integral_band_counts", 1.0);
     set("breakaway_ramp_nm_per_s", BREAKAWAY_RAMP_PER_S * fs_axis);
+    single_and_profile(&mut t, model, cfg, kp, kd);
     t.notes.push(format!(
         "feed-forward: inertia {j:.4} kg m^2, viscous {viscous:.3} Nm s/rad, gravity {gravity:.2} Nm; \
          breakaway excess {excess:.3} Nm given back at each breakaway; integral band 1 count ({:.2e} rad)",
         count_rad
     ));
     t
+}
+
+/// The share of the following-error limit the model of `single` may use: the model left out
+/// the encoders and the friction ripple; on family plants 1 and 14 it put the peak within
+/// 0.1-0.3 deg of what the emulator's supervision faulted on or passed.
+const FOLLOW_BUDGET: f64 = 0.8;
+
+/// `single` with the tuned gains, and the profile the axis is given: one drive carries the
+/// whole axis in `single` (the paper's baseline, and where a `degrade` ends), so the profile
+/// must be one it can follow. In order, the first the model of `single` (`tuning::follow`)
+/// keeps within [`FOLLOW_BUDGET`] of the following-error limit over the longest moves of the
+/// range: the shared gains at the config's acceleration (nothing changes); `single`'s own
+/// stiffer gains (the actuator loop's rule on the whole inertia, at most the drives' kp
+/// together, kd at the same damping ratio, the paper's integral zero) at the config's
+/// acceleration; those gains at the largest acceleration of the config's x 0.9^k that it
+/// follows, for every mode (one profile for the baseline and the tandem law).
+fn single_and_profile(t: &mut Tuned, model: &PlantModel, cfg: &Config, kp: f64, kd: f64) {
+    use super::follow::{SingleLoop, single_accel};
+    let period_s = cfg.daemon.period_ns as f64 * 1e-9;
+    let tau = cfg.axis.drives.first().map_or(10.0, |d| d.torque_limit_nm);
+    let budget = FOLLOW_BUDGET * cfg.supervision.following_error_limit_rad;
+    let range = (cfg.axis.position_min_rad, cfg.axis.position_max_rad);
+    let (v_max, a_cfg) = (cfg.axis.velocity_limit_rad_s, cfg.axis.accel_limit_rad_s2);
+    let limit_deg = cfg.supervision.following_error_limit_rad.to_degrees();
+    let shared = SingleLoop::of_model(model, kp, kd, kp * SINGLE_INTEGRAL_ZERO_RAD_S, tau, period_s);
+    let e_shared = shared.worst_following_error(range, v_max, a_cfg);
+    if e_shared <= budget {
+        t.notes.push(format!(
+            "single: the shared kp and kd follow the profile ({:.2} deg peak following error in the model, limit {limit_deg:.1})",
+            e_shared.to_degrees()
+        ));
+        return;
+    }
+    let n = cfg.axis.drives.len().max(1) as f64;
+    let j = (finite_or(model.output.inertia_kgm2.value, 0.0).max(0.0)
+        + model.actuators.iter().map(|a| finite_or(a.inertia_kgm2.value, 0.0).max(0.0)).sum::<f64>())
+    .max(1e-6);
+    let kp_s = (j * ACTUATOR_BANDWIDTH_RAD_S * ACTUATOR_BANDWIDTH_RAD_S).clamp(kp, n * kp);
+    let kd_s = kd * (kp_s / kp).sqrt();
+    let ki_s = kp_s * SINGLE_INTEGRAL_ZERO_RAD_S;
+    let own = SingleLoop::of_model(model, kp_s, kd_s, ki_s, tau, period_s);
+    let (accel, e_own) = single_accel(&own, range, v_max, a_cfg, budget);
+    t.control.insert("single_kp_nm_per_rad".to_string(), kp_s);
+    t.control.insert("single_kd_nms_per_rad".to_string(), kd_s);
+    t.control.insert("ki_single_nm_per_rad_s".to_string(), ki_s);
+    let a = accel.unwrap_or(0.05 * a_cfg);
+    if a < a_cfg {
+        t.axis.insert("accel_limit_deg_s2".to_string(), a.to_degrees());
+    }
+    t.notes.push(format!(
+        "single: the shared kp {kp:.0} peaks at {:.2} deg of following error in the model (limit {limit_deg:.1}); \
+         its own kp {kp_s:.0}, kd {kd_s:.2}, ki {ki_s:.0} at {:.0} deg/s^2 for every mode (config {:.0}): {:.2} deg{}",
+        e_shared.to_degrees(),
+        a.to_degrees(),
+        a_cfg.to_degrees(),
+        e_own.to_degrees(),
+        if accel.is_none() { " - still over the budget: one drive cannot follow this axis" } else { "" }
+    ));
 }
 
 /// `cfg` with `tuned` applied: its `[control]` values and each drive's `eps_deg` written into
@@ -230,6 +292,15 @@ pub fn apply(cfg: &Config, tuned: &Tuned) -> Result<Config, String> {
         .ok_or_else(|| format!("{}: no [control] section", cfg.source))?;
     for (k, v) in &tuned.control {
         control.insert(k.clone(), toml::Value::Float(*v));
+    }
+    if !tuned.axis.is_empty() {
+        let axis = doc
+            .get_mut("axis")
+            .and_then(|s| s.as_table_mut())
+            .ok_or_else(|| format!("{}: no [axis] section", cfg.source))?;
+        for (k, v) in &tuned.axis {
+            axis.insert(k.clone(), toml::Value::Float(*v));
+        }
     }
     if !tuned.eps_deg.is_empty() {
         let drives = doc
