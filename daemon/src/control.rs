@@ -79,6 +79,17 @@ pub struct ControlParams {
     pub assist: Assist,
 }
 
+impl ControlParams {
+    /// `single`'s P and D: its own ([`Assist::single_kp_nm_per_rad`]) where set, else the
+    /// shared ones.
+    pub fn single_gains(&self) -> (f64, f64) {
+        let a = &self.assist;
+        let kp = if a.single_kp_nm_per_rad > 0.0 { a.single_kp_nm_per_rad } else { self.kp_nm_per_rad };
+        let kd = if a.single_kd_nms_per_rad > 0.0 { a.single_kd_nms_per_rad } else { self.kd_nms_per_rad };
+        (kp, kd)
+    }
+}
+
 /// The model-based parts of the law (issue 14), all output-referred and for the whole axis:
 /// each drive adds its share (1 / active drives) of the feed-forward torque to its PD loop.
 /// Every field at 0 switches its part off; all at 0 is the law as it was (the paper's with
@@ -358,9 +369,9 @@ impl Controller {
         self.set_mode(mode);
         if mode == Mode::Single {
             let k = self.single_drive.min(MAX_DRIVES - 1);
-            let p = &self.params;
+            let (kp, kd) = self.params.single_gains();
             let e = self.profile.position_rad - self.last_actuator_rad[k];
-            let pd = p.kp_nm_per_rad * e + p.kd_nms_per_rad * (self.profile.velocity_rad_s - self.velocity_rad_s[k]);
+            let pd = kp * e + kd * (self.profile.velocity_rad_s - self.velocity_rad_s[k]);
             self.single_integral = torque_now_nm[k] - pd;
         }
     }
@@ -538,13 +549,7 @@ impl Controller {
                 }
                 let e = s - inputs.actuator_rad[k];
                 let lim = p.torque_limit_nm[k];
-                let kp =
-                    if p.assist.single_kp_nm_per_rad > 0.0 { p.assist.single_kp_nm_per_rad } else { p.kp_nm_per_rad };
-                let kd = if p.assist.single_kd_nms_per_rad > 0.0 {
-                    p.assist.single_kd_nms_per_rad
-                } else {
-                    p.kd_nms_per_rad
-                };
+                let (kp, kd) = p.single_gains();
                 let unsat = kp * e + kd * (v_ref - self.velocity_rad_s[k]);
                 // Integrate only while the result is not saturated (anti-windup).
                 let candidate = self.single_integral + p.ki_single_nm_per_rad_s * e * dt;
