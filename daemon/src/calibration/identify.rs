@@ -323,6 +323,18 @@ impl Experiment for GapShuttle {
         self.trace.push(Sample::of(obs));
         let idx = self.trace.last_index();
         let band = *self.band.get_or_insert(Band::around(obs.output_rad, self.band_half_rad));
+        // Half-way to the band's edge the shuttle ends and hands back to the law, which brings
+        // the output back: on a plant whose output is freer than this actuator (family 18: a
+        // step of 1.4 x the actuator's breakaway carried the output 4 deg, a following-error
+        // fault) the traverses so far are kept and the axis stays enabled.
+        let centre = 0.5 * (band.lo_rad + band.hi_rad);
+        if (obs.output_rad - centre).abs() > 0.5 * self.band_half_rad {
+            if matches!(self.phase, Shuttle::Push | Shuttle::Fly) {
+                self.end_traverse(false, idx);
+            }
+            self.phase = Shuttle::Done;
+            return Action::Law;
+        }
         if self.start_nm.is_nan() {
             self.start_nm = obs.applied_nm[d];
             self.others_from_nm = obs.applied_nm;
@@ -678,6 +690,9 @@ pub enum IdentifyError {
     Cancelled,
     #[error("the axis left the enabled state (it is {0}) during {1}")]
     NotEnabled(&'static str, &'static str),
+    /// The axis faulted: during what, the member (its node id, 0 for the axis) and the fault.
+    #[error("the axis faulted ({2:?} on node {1}) during {0}")]
+    Faulted(&'static str, u8, crate::telemetry::FaultCode),
     #[error("the axis refused the move to {0:.3} deg")]
     Refused(f64),
     #[error("the axis did not switch to {0}")]
@@ -755,7 +770,10 @@ impl<B: CanBus, C: Clock, S: CoSim> Driver<'_, B, C, S> {
         }
         match self.runner.axis_state() {
             AxisState::Enabled => Ok(()),
-            s => Err(IdentifyError::NotEnabled(s.name(), what)),
+            s => match (s, self.runner.last_fault()) {
+                (AxisState::Faulted, Some((node, code))) => Err(IdentifyError::Faulted(what, node, code)),
+                _ => Err(IdentifyError::NotEnabled(s.name(), what)),
+            },
         }
     }
 
