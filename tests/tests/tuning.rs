@@ -132,3 +132,26 @@ fn tuned_gains_meet_the_settling_targets_and_untuned_ones_do_not() {
         }
     }
 }
+
+/// `single` (one drive alone, the paper's baseline) with the tuned gains follows the profile on
+/// family plants 1 and 14, where one drive at config/sim.toml's kp and 1800 deg/s^2 cannot
+/// (peaks of 5.8 and 11.5 deg against the 5 deg following-error limit): the tuning gives
+/// `single` its own gains and the axis the acceleration the model of `single` follows. A reduced
+/// run; with the tuning switched off (the config's gains and profile) each faults.
+#[test]
+fn single_with_the_tuned_gains_does_not_fault_where_the_config_profile_does() {
+    for name in ["family:1", "family:14"] {
+        let cfg = plant(name);
+        let single =
+            |c: &Config| ok(bench::variant(c, &bench::Law { mode: Some(Mode::Single), ..bench::Law::default() }), name);
+        let t = tuned(&cfg);
+        match evaluate(&single(&t), 12, 1) {
+            Ok(s) => eprintln!("{name} single tuned: {}", line(name, &t, &Ok(s))),
+            Err(e) => panic!("{name}: single with the tuned gains: {e}"),
+        }
+        match evaluate(&single(&cfg), 12, 1) {
+            Ok(s) => panic!("{name}: single with the config's gains already follows: {}", line(name, &cfg, &Ok(s))),
+            Err(e) => eprintln!("{name} single untuned: {e}"),
+        }
+    }
+}
