@@ -223,8 +223,9 @@ enum Cmd {
         grid: String,
         #[arg(long, default_value_t = 10)]
         repeats: usize,
-        /// The calibration's eps candidates, as multiples of the tuned eps.
-        #[arg(long, value_delimiter = ',', default_value = "0.7,0.85,1,1.2,1.4")]
+        /// The calibration's eps candidates, as multiples of the tuned eps (default: the tuned
+        /// eps alone, as `tandemctl calibrate` after a tune; see `EpsSearch::around_deg`).
+        #[arg(long, value_delimiter = ',', default_value = "1")]
         eps_scales: Vec<f64>,
         /// Where results.md is (its tuning section is replaced).
         #[arg(long)]

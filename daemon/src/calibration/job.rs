@@ -37,9 +37,17 @@ pub enum EpsSearch {
 }
 
 impl EpsSearch {
-    /// Candidates around a tuned eps magnitude (deg): x0.7, x0.85, x1, x1.2, x1.4.
+    /// The eps of a tuned law (deg): that eps alone, and the table learns delta at it.
+    ///
+    /// The job's pick is the least spread in `preload` (no integral, paper section 5), the
+    /// paper law's criterion; the tuned law's eps is chosen for what its integral and
+    /// feed-forward need (the preload that holds the flanks while delta carries the breakaway,
+    /// `tuning::gains`). Candidates x0.7..x1.4 around it made the table worse than none on
+    /// family 3 (sd 0.91 against 0.67 counts, settle p95 2.2 against 1.4 s, 300 targets),
+    /// family 10 (5.13 against 4.21) and family 7's settling (253 against 229 ms); x1..x1.4
+    /// alone as well (family 10: 6.10); the tuned eps alone: 0.67 / 1.40 s, 4.00, 185 ms.
     pub fn around_deg(eps_deg: f64) -> Self {
-        Self::Candidates([0.7, 0.85, 1.0, 1.2, 1.4].iter().map(|k| (k * eps_deg).to_radians()).collect())
+        Self::Candidates(vec![eps_deg.to_radians()])
     }
 
     fn evaluations(&self) -> usize {

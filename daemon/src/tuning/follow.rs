@@ -121,8 +121,12 @@ impl SingleLoop {
     }
 
     /// The peak following error (rad) of a move from `from` to `to` at rest, under the profile
-    /// limits given, until 0.3 s after the profile arrived.
-    pub fn peak_following_error(&self, from: f64, to: f64, v_max: f64, a_max: f64) -> f64 {
+    /// limits given, until 0.3 s after the profile arrived. `back_flank`: the move starts with
+    /// the actuator on the flank behind it and the output on the setpoint (as after seating,
+    /// which leaves each gear on its preload's flank, and a move at once), so the drive crosses
+    /// its whole gap first; else on the flank that holds the output against gravity, as the
+    /// single loop leaves it at rest.
+    pub fn peak_following_error(&self, from: f64, to: f64, v_max: f64, a_max: f64, back_flank: bool) -> f64 {
         let t = self.period_s;
         const SUB: u32 = 20;
         let dt = t / f64::from(SUB);
@@ -136,8 +140,9 @@ impl SingleLoop {
         let g0 = -self.gravity_nm * from.cos();
         let hang =
             if g0 == 0.0 || self.k_mesh <= 0.0 { 0.0 } else { g0.signum() * self.half_gap_rad + g0 / self.k_mesh };
-        let mut xa = from;
-        let (mut y, mut v) = (from + hang, 0.0);
+        let (mut xa, mut y) =
+            if back_flank { (from - (to - from).signum() * self.half_gap_rad, from) } else { (from, from + hang) };
+        let mut v = 0.0;
         let mut va = 0.0;
         let mut integral = 0.0;
         let mut peak = 0.0f64;
@@ -184,11 +189,15 @@ impl SingleLoop {
         peak
     }
 
-    /// The worst peak following error over the longest moves of `range` (rad), both ways.
+    /// The worst peak following error over the longest moves of `range` (rad), both ways, from
+    /// either start (see [`SingleLoop::peak_following_error`]).
     pub fn worst_following_error(&self, range: (f64, f64), v_max: f64, a_max: f64) -> f64 {
-        let up = self.peak_following_error(range.0, range.1, v_max, a_max);
-        let down = self.peak_following_error(range.1, range.0, v_max, a_max);
-        up.max(down)
+        let mut worst = 0.0f64;
+        for back in [false, true] {
+            worst = worst.max(self.peak_following_error(range.0, range.1, v_max, a_max, back));
+            worst = worst.max(self.peak_following_error(range.1, range.0, v_max, a_max, back));
+        }
+        worst
     }
 }
 
