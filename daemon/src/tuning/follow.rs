@@ -216,3 +216,57 @@ pub fn single_accel(l: &SingleLoop, range: (f64, f64), v_max: f64, a_max: f64, b
     }
     (None, last)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::tuning::model::{ActuatorModel, Estimate, OutputModel};
+
+    fn e(v: f64) -> Estimate {
+        Estimate::new(v, 0.0)
+    }
+
+    fn friction(c: f64) -> Friction {
+        Friction {
+            coulomb_pos_nm: e(c),
+            coulomb_neg_nm: e(c),
+            stiction_pos_nm: e(1.2 * c),
+            stiction_neg_nm: e(1.2 * c),
+            viscous_nms_per_rad: e(0.05),
+        }
+    }
+
+    /// Four drives on a heavy output with gravity (like family plant 1).
+    fn heavy() -> PlantModel {
+        let a = ActuatorModel {
+            inertia_kgm2: e(0.004),
+            friction: friction(0.9),
+            backlash_rad: e(1.7f64.to_radians()),
+            mesh_stiffness_nm_per_rad: e(2800.0),
+            encoder_dead_zone_rad: e(0.002),
+        };
+        PlantModel {
+            actuators: vec![a; 4],
+            output: OutputModel { inertia_kgm2: e(0.055), friction: friction(1.0), gravity_nm: e(1.1) },
+        }
+    }
+
+    #[test]
+    fn a_gentler_profile_or_a_stiffer_loop_follows_closer_and_the_search_stays_in_its_budget() {
+        let m = heavy();
+        let range = (-5f64.to_radians(), 95f64.to_radians());
+        let (v, a) = (180f64.to_radians(), 1800f64.to_radians());
+        let shared = SingleLoop::of_model(&m, 150.0, 1.5, 500.0, 10.0, 1e-3);
+        let fast = shared.worst_following_error(range, v, a);
+        let slow = shared.worst_following_error(range, v, 0.5 * a);
+        assert!(fast.is_finite() && slow < fast, "1800 deg/s^2: {fast} rad, 900: {slow} rad");
+        // At least half the gap and the holding torque's error are always there.
+        assert!(slow > 0.5 * 1.7f64.to_radians());
+        let stiff = SingleLoop::of_model(&m, 450.0, 2.6, 1500.0, 10.0, 1e-3);
+        assert!(stiff.worst_following_error(range, v, a) < fast);
+        let budget = 0.8 * fast;
+        let (found, peak) = single_accel(&shared, range, v, a, budget);
+        let found = found.expect("a gentler profile within the budget");
+        assert!(found < a && peak <= budget);
+    }
+}
