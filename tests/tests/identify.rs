@@ -125,3 +125,16 @@ fn every_figure_is_finite_where_an_experiment_could_not_tell() {
         assert!(tuned.eps_deg.iter().all(|e| e.is_finite()), "family {seed}: eps {:?}", tuned.eps_deg);
     }
 }
+
+/// Family plant 18 (3 drives, gaps of 2.3-2.7 deg, an output freer than its lone positive
+/// drive): a gap shuttle's step carried the output to its band's edge, a following-error fault
+/// that stopped identification. The shuttle now hands back to the law half-way there, and the
+/// experiments finish with every figure finite.
+#[test]
+fn family_18s_identification_finishes_without_a_fault() {
+    let cfg = Config::from_toml("family-18", &tandem_sim::family::draw(18)).unwrap();
+    let run = sim::identify(&cfg, &Plan::default(), 1, &mut |_| {}).unwrap_or_else(|e| panic!("family 18: {e}"));
+    for (name, e) in tandem_daemon::calibration::identify::rows(&run.model) {
+        assert!(e.value.is_finite(), "family 18: {name} is {}", e.value);
+    }
+}
