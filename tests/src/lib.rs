@@ -109,3 +109,36 @@ pub fn truth_model(cfg: &Config) -> tandem_daemon::tuning::model::PlantModel {
         Err(e) => panic!("{}: no plant: {e}", cfg.source),
     }
 }
+
+/// A `move_together` of `targets` (degrees) planned as the API plans it, from each axis's
+/// published snapshot (`(index in robot.axes, snapshot)`): the reply, and each share as
+/// `(index in robot.axes, its command)`.
+pub fn plan_together(
+    robot: &tandem_daemon::config::RobotConfig,
+    snapshots: &[(usize, tandem_daemon::telemetry::StatusSnapshot)],
+    targets: &std::collections::BTreeMap<String, f64>,
+) -> (tandem_proto::reply::MoveTogetherReply, Vec<(usize, tandem_daemon::telemetry::Command)>) {
+    use tandem_daemon::api::together::{self, AxisNow};
+    use tandem_daemon::api::{ApiLimits, ConfigView};
+    let limits: Vec<ApiLimits> =
+        snapshots.iter().map(|(i, _)| ApiLimits::from_config(&robot.axes[*i].config)).collect();
+    let views: Vec<ConfigView> =
+        snapshots.iter().map(|(i, _)| ConfigView::from_config(&robot.axes[*i].config)).collect();
+    let now: Vec<AxisNow<'_>> = snapshots
+        .iter()
+        .zip(&limits)
+        .zip(&views)
+        .map(|(((i, s), l), v)| AxisNow {
+            name: &robot.axes[*i].name,
+            status: s,
+            limits: l,
+            config: v,
+            calibrating: false,
+            room: true,
+        })
+        .collect();
+    match together::plan(targets, tandem_proto::Unit::Deg, &now, robot.daemon().period_ns) {
+        Ok((reply, shares)) => (reply, shares.into_iter().map(|(k, c)| (snapshots[k].0, c)).collect()),
+        Err(r) => panic!("{}", r.message),
+    }
+}

@@ -149,8 +149,6 @@ fn other_bus_stop(stops: &RobotStops) {
 // ---- config/sim-robot.toml: four joints on two buses ----
 
 use std::collections::BTreeMap;
-use tandem_daemon::api::together::{self, AxisNow};
-use tandem_daemon::api::{ApiLimits, ConfigView};
 use tandem_daemon::config::RobotConfig;
 use tandem_daemon::telemetry::StatusSnapshot;
 
@@ -222,29 +220,8 @@ fn a_coordinated_move_of_the_four_joints_of_sim_robot_arrives_within_one_period(
             .iter_mut()
             .flat_map(|b| b.axes.clone().into_iter().zip(b.status.iter_mut().map(|s| *s.read()).collect::<Vec<_>>()))
             .collect();
-        let limits: Vec<ApiLimits> =
-            snapshots.iter().map(|(i, _)| ApiLimits::from_config(&robot.axes[*i].config)).collect();
-        let views: Vec<ConfigView> =
-            snapshots.iter().map(|(i, _)| ConfigView::from_config(&robot.axes[*i].config)).collect();
-        let now: Vec<AxisNow<'_>> = snapshots
-            .iter()
-            .zip(&limits)
-            .zip(&views)
-            .map(|(((i, s), l), v)| AxisNow {
-                name: &robot.axes[*i].name,
-                status: s,
-                limits: l,
-                config: v,
-                calibrating: false,
-                room: true,
-            })
-            .collect();
-        let (reply, shares) = match together::plan(&targets, tandem_proto::Unit::Deg, &now, period_ns) {
-            Ok(x) => x,
-            Err(r) => panic!("{}", r.message),
-        };
-        for (k, command) in shares {
-            let axis = snapshots[k].0;
+        let (reply, shares) = tandem_tests::plan_together(&robot, &snapshots, &targets);
+        for (axis, command) in shares {
             let b = robot.axes[axis].bus;
             let j = buses[b].axes.iter().position(|&a| a == axis).unwrap_or(usize::MAX);
             buses[b].g.axis_mut(j).command(command);

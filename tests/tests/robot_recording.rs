@@ -12,8 +12,6 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use tandem_daemon::api::together::{self, AxisNow};
-use tandem_daemon::api::{ApiLimits, ConfigView};
 use tandem_daemon::config::{BusKind, RobotConfig, RobotPolicy};
 use tandem_daemon::cycle::clock::StepClock;
 use tandem_daemon::cycle::group::{BusGroup, RobotStops};
@@ -137,27 +135,8 @@ fn session(path: &Path) -> RobotConfig {
         .iter_mut()
         .flat_map(|b| b.axes.clone().into_iter().zip(b.status.iter_mut().map(|s| *s.read()).collect::<Vec<_>>()))
         .collect();
-    let limits: Vec<ApiLimits> =
-        snapshots.iter().map(|(i, _)| ApiLimits::from_config(&robot.axes[*i].config)).collect();
-    let views: Vec<ConfigView> =
-        snapshots.iter().map(|(i, _)| ConfigView::from_config(&robot.axes[*i].config)).collect();
-    let now: Vec<AxisNow<'_>> = snapshots
-        .iter()
-        .zip(&limits)
-        .zip(&views)
-        .map(|(((i, s), l), v)| AxisNow {
-            name: &robot.axes[*i].name,
-            status: s,
-            limits: l,
-            config: v,
-            calibrating: false,
-            room: true,
-        })
-        .collect();
-    let (reply, shares) = together::plan(&targets, tandem_proto::Unit::Deg, &now, robot.daemon().period_ns)
-        .unwrap_or_else(|r| panic!("{}", r.message));
-    for (k, command) in shares {
-        let axis = snapshots[k].0;
+    let (reply, shares) = tandem_tests::plan_together(&robot, &snapshots, &targets);
+    for (axis, command) in shares {
         let b = robot.axes[axis].bus;
         let j = buses[b].axes.iter().position(|&a| a == axis).unwrap();
         buses[b].commands[j].push(command).unwrap();
