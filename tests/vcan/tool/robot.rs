@@ -39,16 +39,10 @@ fn robot_text(vcan0: &str) -> Result<String, String> {
     for k in ["daemon", "supervision", "realtime"] {
         out.insert(k.into(), get(k)?);
     }
-    // Twice vcan0.toml's period and window: two axes are twice the work (two emulators, two
-    // bus threads, two candumps) for the VM's one emulated CPU, which at 2 ms skipped 53
-    // deadlines in 586 cycles and missed TPDOs up to 26 cycles in a row (tests/vcan/README.md).
-    let set = |t: &mut toml::Table, table: &str, key: &str, v: i64| {
-        if let Some(toml::Value::Table(x)) = t.get_mut(table) {
-            x.insert(key.into(), toml::Value::Integer(v));
-        }
-    };
-    set(&mut out, "daemon", "period_us", 4000);
-    set(&mut out, "supervision", "receive_window_us", 3000);
+    // vcan0.toml's period (2 ms) and gains as they are: the gains are for that period, and at
+    // 4 ms the same gains ran the left axis away (overspeed in the coordinated move, with the VM
+    // keeping the period: wake-up p99 0.16 ms). A VM too loaded for two axes at 2 ms is judged
+    // as the one-axis runs judge theirs (not judged where it did not keep the period).
     let bitrate = get("bus")?.get("bitrate").cloned().unwrap_or(toml::Value::Integer(1_000_000));
     let mut buses = Vec::new();
     let mut axes = Vec::new();
