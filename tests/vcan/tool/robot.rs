@@ -263,7 +263,12 @@ impl Drop for Robot {
 
 /// Each axis's timing over the run (its part of the recording, as one axis's), and the first
 /// fault of the robot's own (not a `robot_stop`) with whether the VM kept the period before it.
-fn timing(run: &Robot, rec: &recording::Recording, c: &mut Checks) -> Option<(String, bool)> {
+fn timing(
+    run: &Robot,
+    rec: &recording::Recording,
+    c: &mut Checks,
+    kept: &mut Option<String>,
+) -> Option<(String, bool)> {
     let file = robot_file(rec)?.ok()?;
     let mut first: Option<(u64, String, bool)> = None;
     for (a, axis) in file.axes.iter().enumerate() {
@@ -272,6 +277,9 @@ fn timing(run: &Robot, rec: &recording::Recording, c: &mut Checks) -> Option<(St
         let an = analysis::Run::new(&part, cfg, Some(run.mono_minus_real_ns));
         let whole = an.lateness_between(0, u64::MAX / 2, 0);
         c.info(&format!("robot/timing_{}", axis.name), &format!("whole run: {}", whole.figures()));
+        if !whole.kept_period() && kept.is_none() {
+            *kept = Some(format!("axis {}'s whole run: {}", axis.name, whole.figures()));
+        }
         if let Some(f) = an.faults.iter().find(|f| f.code != "robot_stop")
             && first.as_ref().is_none_or(|(t, _, _)| f.t_ns < *t)
         {
@@ -352,11 +360,17 @@ pub fn run_robot(env: &Env, text: &str, c: &mut Checks) {
     let rec = recording::read(&run.record).map_err(|e| e.to_string());
     // A fault the VM's timing explains (as the one-axis runs judge it): the checks it broke are
     // not judged; the safety checks below are, whatever happened.
-    let fault = rec.as_ref().ok().and_then(|r| timing(&run, r, c));
+    let mut not_kept = None;
+    let fault = rec.as_ref().ok().and_then(|r| timing(&run, r, c, &mut not_kept));
     let excuse = fault
         .as_ref()
         .filter(|(_, excused)| *excused)
         .map(|(what, _)| format!("the VM did not keep the period: {what}"));
+    // A move that missed without a fault is judged as the one-axis runs judge theirs: not
+    // where the VM did not keep the period (here, over the run of either axis).
+    let move_excuse = excuse.clone().or_else(|| {
+        fault.is_none().then(|| not_kept.map(|w| format!("the VM did not keep the period: {w}"))).flatten()
+    });
     let bringup = up.map_err(|e| match &fault {
         Some((what, _)) => format!("{e}; {what}"),
         None => e,
@@ -367,7 +381,7 @@ pub fn run_robot(env: &Env, text: &str, c: &mut Checks) {
             Some((what, _)) => format!("{e}; {what}"),
             None => e,
         });
-        c.judge(name, r, excuse.clone());
+        c.judge(name, r, move_excuse.clone());
     }
     c.judge("robot/sigterm", stopped, excuse.clone());
     let file = rec
